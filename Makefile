@@ -1,0 +1,51 @@
+# Set-up and entry points. `make demo` and `make test` are the two commands of the README.
+SHELL := /bin/bash
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip
+STAMP := $(VENV)/.stamp-install
+# Debian packages for offscreen MuJoCo rendering: EGL (Mesa) first, OSMesa as the fallback.
+GL_DEBS := libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6
+DEMO_OUT ?= runs/demo
+
+.PHONY: setup system-deps demo test test-slow bench clean
+
+setup: system-deps $(STAMP)
+
+# Installs only what is missing, and only as root (otherwise prints what to install).
+system-deps:
+	@missing=""; for p in $(GL_DEBS); do \
+	  dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "install ok installed" || missing="$$missing $$p"; \
+	done; \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = "0" ] && command -v apt-get >/dev/null; then \
+	    echo "installing rendering libraries:$$missing"; \
+	    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing) >/dev/null \
+	      || { echo "error: could not install$$missing (needed for offscreen rendering)"; exit 1; }; \
+	  else \
+	    echo "warning: missing Debian packages for offscreen rendering:$$missing (install them as root)"; \
+	  fi; \
+	fi
+
+$(STAMP): pyproject.toml constraints.txt
+	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (Python 3.11 is required)"; exit 1; }
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PIP) install -q --upgrade "pip>=24" setuptools wheel
+	$(PIP) install -q -c constraints.txt -e ".[dev]"
+	@touch $(STAMP)
+
+demo: setup
+	$(VENV)/bin/aqf demo --out $(DEMO_OUT)
+
+test: setup
+	$(VENV)/bin/python -m pytest -n 2 -q
+
+test-slow: setup
+	$(VENV)/bin/python -m pytest -n 2 -q -m slow
+
+bench: setup
+	$(VENV)/bin/aqf sim bench
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

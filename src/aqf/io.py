@@ -1,0 +1,67 @@
+"""Atomic file output: a file is either fully written or not there at all."""
+
+from __future__ import annotations
+
+import contextlib
+import gzip
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Iterator
+
+from aqf.errors import AQFError
+
+
+def ensure_writable_dir(path: str | os.PathLike) -> Path:
+    """Creates ``path`` (and parents) and checks it is writable; raises AQFError naming it otherwise."""
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise AQFError(f"output path '{p}' cannot be created: {exc.strerror or exc}") from None
+    if not p.is_dir():
+        raise AQFError(f"output path '{p}' exists and is not a directory")
+    if not os.access(p, os.W_OK | os.X_OK):
+        raise AQFError(f"output path '{p}' is not writable")
+    return p
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yields a temporary path next to ``path``; renames it over ``path`` only if the block succeeds.
+
+    The temporary name keeps the real suffix so that writers choosing a format by extension
+    (imageio, PIL) still work.
+    """
+    target = Path(path)
+    ensure_writable_dir(target.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.stem}.", suffix="".join(target.suffixes) or ".tmp",
+                               dir=target.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        os.replace(tmp_path, target)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            tmp_path.unlink()
+        raise
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+    return Path(path)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any, *, indent: int | None = 2) -> Path:
+    text = json.dumps(obj, indent=indent, sort_keys=False)
+    data = text.encode("utf-8")
+    if str(path).endswith(".gz"):
+        data = gzip.compress(data, mtime=0)  # mtime=0: same content -> same bytes
+    return atomic_write_bytes(path, data)

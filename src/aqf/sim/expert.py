@@ -1,0 +1,96 @@
+"""The expert: plans a clearance-keeping path to the nearest goal view point and follows it with
+pure pursuit under the robot's limits, turns to face the goal object, then calls stop."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from aqf.sim.geometry import wrap_angle
+from aqf.sim.navmesh import PlannedPath
+from aqf.sim.robot import Pose
+from aqf.sim.world import World, spl
+
+
+@dataclass
+class ExpertRollout:
+    poses: np.ndarray          # (T, 3) world (x, y, yaw) at every sim step, start included
+    path: PlannedPath
+    collisions: int
+    called_stop: bool
+    success: bool
+    spl: float
+    distance_to_goal: float
+    path_length: float
+    goal_object: int
+
+
+def _lookahead_point(path: np.ndarray, cum: np.ndarray, xy: np.ndarray, lookahead: float, s_min: float):
+    """Point ``lookahead`` metres ahead of the projection of ``xy`` on the polyline (not behind s_min)."""
+    best_s, best_d = s_min, np.inf
+    for i in range(len(path) - 1):
+        a, b = path[i], path[i + 1]
+        seg = b - a
+        L = float(np.linalg.norm(seg))
+        if L < 1e-9 or cum[i + 1] < s_min:
+            continue
+        u = float(np.clip(np.dot(xy - a, seg) / (L * L), 0.0, 1.0))
+        s = cum[i] + u * L
+        d = float(np.linalg.norm(a + u * seg - xy))
+        if d < best_d and s >= s_min - 1e-9:
+            best_d, best_s = d, s
+    s_target = min(best_s + lookahead, cum[-1])
+    k = int(np.searchsorted(cum, s_target, side="right") - 1)
+    k = min(max(k, 0), len(path) - 2)
+    L = cum[k + 1] - cum[k]
+    u = 0.0 if L < 1e-9 else (s_target - cum[k]) / L
+    return path[k] + u * (path[k + 1] - path[k]), best_s
+
+
+def run_expert(world: World, start: Pose, category: str, max_time: float = 300.0) -> ExpertRollout:
+    """Drives from ``start`` to the nearest ``category`` goal; deterministic given the scene."""
+    cfg = world.cfg
+    plan = world.plan_to_goal(start.xy, category)
+    robot = world.make_robot(start)
+    path = plan.points
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    dt = cfg.robot.sim_dt
+    max_w = np.deg2rad(cfg.robot.max_turn_rate_deg)
+    poses = [robot.pose.as_array()]
+    s_prog = 0.0
+    goal_obj = world.closest_goal_object(category, path[-1])
+    face = np.asarray(world.scene.objects[goal_obj].center) if goal_obj is not None else path[-1]
+    phase = "drive"
+    called_stop = False
+    for _ in range(int(max_time / dt)):
+        xy = robot.pose.xy
+        if phase == "drive":
+            to_end = float(np.linalg.norm(path[-1] - xy))
+            if to_end <= 0.04 and s_prog >= cum[-1] - cfg.planner.lookahead:
+                phase = "face"
+                continue
+            target, s_prog = _lookahead_point(path, cum, xy, cfg.planner.lookahead, s_prog)
+            delta = target - xy
+            err = wrap_angle(np.arctan2(delta[1], delta[0]) - robot.pose.yaw)
+            if abs(err) > np.deg2rad(cfg.controller.turn_in_place_deg):
+                v, w = 0.0, np.clip(err / dt, -max_w, max_w)
+            else:
+                v = min(cfg.robot.max_speed, to_end / dt) * max(0.0, np.cos(err)) ** 2
+                w = np.clip(cfg.controller.heading_gain * err, -max_w, max_w)
+        else:
+            delta = face - xy
+            err = wrap_angle(np.arctan2(delta[1], delta[0]) - robot.pose.yaw)
+            if abs(err) < np.deg2rad(2.0):
+                called_stop = True
+                break
+            v, w = 0.0, np.clip(err / dt, -max_w, max_w)
+        robot.step(float(v), float(w))
+        poses.append(robot.pose.as_array())
+    d_goal = world.distance_to_goal(category, robot.pose.xy)
+    shortest = world.distance_to_goal(category, start.xy)
+    success = called_stop and d_goal <= cfg.episode.success_distance
+    return ExpertRollout(
+        poses=np.asarray(poses), path=plan, collisions=robot.collisions, called_stop=called_stop,
+        success=success, spl=spl(success, shortest, robot.path_length), distance_to_goal=d_goal,
+        path_length=robot.path_length, goal_object=-1 if goal_obj is None else goal_obj)

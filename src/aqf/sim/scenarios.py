@@ -1,0 +1,308 @@
+"""Closed-loop test scenarios (the paper's four) as seeded generators of ObjectNav episodes.
+
+* ``fridge_far_target`` — find the fridge, several rooms away: geodesic >= 6 m, start in another room.
+* ``door_obstacle`` — find the door: an obstacle stands 0.9-1.3 m in front of the goal doorway and
+  blocks the straight line from the start, so the path must bend around it.
+* ``chair_turn_around`` — find the chair, which is behind the start: bearing > 135 degrees.
+* ``table_sharp_turn`` — find the table around a corner: out of sight from the start, and the path
+  turns > 70 degrees within its first 4 m.
+* ``objectnav`` — any category, any reachable start (training-style episodes).
+
+Each generator walks a deterministic sequence of layout seeds of the requested domain, rejects
+candidate starts that miss the scenario's geometry or whose goal is unreachable, and reports how many
+it rejected. Everything is a pure function of (scenario, domain, n, seed, config).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from typing import Callable, Iterator
+
+import numpy as np
+
+from aqf.errors import AQFError, ConfigError, UnreachableGoalError
+from aqf.sim.configuration_sim import SimConfig
+from aqf.sim.domains import get_domain, layout_seed
+from aqf.sim.episodes import ObjectNavEpisode
+from aqf.sim.geometry import wrap_angle
+from aqf.sim.layout import generate_apartment
+from aqf.sim.objects import SceneObject, build_object
+from aqf.sim.robot import Pose
+from aqf.sim.scene import SceneSpec
+from aqf.sim.world import World
+
+SCENARIOS = ("fridge_far_target", "door_obstacle", "chair_turn_around", "table_sharp_turn", "objectnav")
+SCENARIO_GOAL = {"fridge_far_target": "fridge", "door_obstacle": "door", "chair_turn_around": "chair",
+                 "table_sharp_turn": "table"}
+CLOSED_LOOP_SCENARIOS = SCENARIOS[:4]
+SHARP_TURN_DEG, SHARP_TURN_WITHIN_M = 70.0, 4.0
+TURN_AROUND_DEG = 135.0
+FAR_TARGET_M = 6.0
+
+
+def check_scenario(name: str) -> str:
+    if name not in SCENARIOS:
+        raise ConfigError(f"unknown scenario '{name}' (choose from {', '.join(SCENARIOS)})")
+    return name
+
+
+@dataclass
+class GenerationStats:
+    scenes: int = 0
+    candidates: int = 0
+    rejected: int = 0
+    unreachable: int = 0
+    reasons: dict[str, int] = field(default_factory=dict)
+
+    def reject(self, reason: str) -> None:
+        self.rejected += 1
+        self.reasons[reason] = self.reasons.get(reason, 0) + 1
+
+
+def scene_id_for(scene: SceneSpec) -> str:
+    return f"aqf/{scene.name}.scene"
+
+
+def apply_scene_edit(scene: SceneSpec, edit: dict) -> SceneSpec:
+    """Returns a copy of ``scene`` with a scenario's additions (``add_object``) applied."""
+    if not edit:
+        return scene
+    spec = copy.deepcopy(scene)
+    spec._fp = None
+    add = edit.get("add_object")
+    if add:
+        rng = np.random.default_rng(int(add["shape_seed"]))
+        parts, fp, size = build_object(add["category"], int(add["variant"]), add["rgb"], rng)
+        spec.objects.append(SceneObject(index=len(spec.objects), category=add["category"], variant=int(add["variant"]),
+                                        color=add["color"], center=tuple(add["center"]), yaw=float(add["yaw"]),
+                                        size=size, parts=parts, footprint=fp, room=int(add.get("room", -1))))
+    spec.name = f"{scene.name}-{edit['tag']}"
+    return spec
+
+
+def scene_for_episode(ep: ObjectNavEpisode, cfg: SimConfig) -> SceneSpec:
+    base = generate_apartment(ep.scene_seed, ep.domain, cfg.scene, cfg.robot.radius, cfg.planner.clearance)
+    return apply_scene_edit(base, ep.scene_edit)
+
+
+def _sample_start(world: World, rng, goal_field: np.ndarray) -> np.ndarray | None:
+    free = np.nonzero(world.grid.free_plan & np.isfinite(goal_field))[0]
+    if len(free) == 0:
+        return None
+    c = free[int(rng.integers(len(free)))]
+    return world.grid.centers[c] + rng.uniform(-0.3, 0.3, 2) * world.grid.cell
+
+
+def _bearing(start: np.ndarray, yaw: float, target) -> float:
+    d = np.asarray(target) - start
+    return float(abs(wrap_angle(np.arctan2(d[1], d[0]) - yaw)))
+
+
+def max_turn_within(points: np.ndarray, within: float) -> float:
+    """Largest heading change (degrees) from the first segment's heading within ``within`` metres."""
+    seg = np.diff(points, axis=0)
+    lengths = np.linalg.norm(seg, axis=1)
+    keep = lengths > 1e-6
+    seg, lengths = seg[keep], lengths[keep]
+    if len(seg) == 0:
+        return 0.0
+    heading = np.arctan2(seg[:, 1], seg[:, 0])
+    start_s = np.concatenate([[0.0], np.cumsum(lengths)[:-1]])
+    inside = start_s <= within
+    return float(np.rad2deg(np.abs(wrap_angle(heading[inside] - heading[0])).max()))
+
+
+def _make_episode(world: World, scenario: str, idx: int, start: np.ndarray, yaw: float, category: str,
+                  edit: dict | None = None) -> ObjectNavEpisode:
+    geo = world.distance_to_goal(category, start)
+    goal = world.closest_goal_object(category, start)
+    obj = world.scene.objects[goal]
+    return ObjectNavEpisode(
+        episode_id=f"{scenario}-{world.scene.domain}-{idx:05d}", scene_id=scene_id_for(world.scene),
+        scenario=scenario, domain=world.scene.domain, scene_seed=world.scene.seed,
+        start=(float(start[0]), float(start[1]), float(wrap_angle(yaw))), object_category=category,
+        geodesic_distance=float(geo), euclidean_distance=float(np.linalg.norm(np.asarray(obj.center) - start)),
+        closest_goal_object_id=int(goal), scene_edit=dict(edit or {}))
+
+
+# --------------------------------------------------------------------------- per-scenario candidates
+def _cand_generic(world, rng, stats, category) -> tuple | None:
+    goals = world.goals(category)
+    if not goals.object_ids:
+        stats.reject("no reachable goal instance")
+        return None
+    start = _sample_start(world, rng, goals.field)
+    if start is None:
+        stats.reject("no free start")
+        return None
+    if world.distance_to_goal(category, start) < world.cfg.episode.min_geodesic:
+        stats.reject("start too close")
+        return None
+    return start, float(rng.uniform(-np.pi, np.pi)), None
+
+
+def _cand_far(world, rng, stats, category):
+    got = _cand_generic(world, rng, stats, category)
+    if got is None:
+        return None
+    start, yaw, _ = got
+    goal = world.scene.objects[world.closest_goal_object(category, start)]
+    room = world.scene.room_at(start)
+    if world.distance_to_goal(category, start) < FAR_TARGET_M or room is None or room.index == goal.room:
+        stats.reject("target not far")
+        return None
+    return start, yaw, None
+
+
+def _cand_turn_around(world, rng, stats, category):
+    got = _cand_generic(world, rng, stats, category)
+    if got is None:
+        return None
+    start, _, _ = got
+    if world.distance_to_goal(category, start) > 6.0:
+        stats.reject("target too far for a turn-around")
+        return None
+    goal = world.scene.objects[world.closest_goal_object(category, start)]
+    d = np.asarray(goal.center) - start
+    yaw = float(np.arctan2(d[1], d[0]) + np.pi + rng.uniform(-np.deg2rad(25), np.deg2rad(25)))
+    return start, yaw, None
+
+
+def _cand_sharp_turn(world, rng, stats, category):
+    got = _cand_generic(world, rng, stats, category)
+    if got is None:
+        return None
+    start, _, _ = got
+    goal = world.scene.objects[world.closest_goal_object(category, start)]
+    _, owner = world.footprints.first_hits(start[None], np.asarray(goal.center)[None])
+    if owner[0] == goal.index:
+        stats.reject("target visible from the start")
+        return None
+    path = world.plan_to_goal(start, category).points
+    if max_turn_within(path, SHARP_TURN_WITHIN_M) <= SHARP_TURN_DEG:
+        stats.reject("no sharp turn")
+        return None
+    first = path[1] - path[0]
+    return start, float(np.arctan2(first[1], first[0])), None
+
+
+def _cand_door_obstacle(world, rng, stats, category):
+    scene = world.scene
+    if not scene.doors:
+        stats.reject("no doorway")
+        return None
+    door = scene.doors[int(rng.integers(len(scene.doors)))]
+    normal = np.array([1.0, 0.0]) if door.axis == "y" else np.array([0.0, 1.0])
+    tangent = np.array([-normal[1], normal[0]])
+    side = 1.0 if rng.random() < 0.5 else -1.0
+    c = np.asarray(door.center)
+    dom = get_domain(scene.domain)
+    cat = ["plant", "chair", "cabinet"][int(rng.integers(3))]
+    col = dom.palette[int(rng.integers(len(dom.palette)))]
+    center = c + side * normal * rng.uniform(0.9, 1.3) + tangent * rng.uniform(-0.25, 0.25)
+    edit = {"tag": f"door{door.index}-obs{int(rng.integers(1 << 30))}",
+            "add_object": {"category": cat, "variant": int(rng.choice(dom.object_variants)), "color": col[0],
+                           "rgb": list(col[1]), "center": [float(center[0]), float(center[1])],
+                           "yaw": float(np.arctan2(side * normal[1], side * normal[0])),
+                           "shape_seed": int(rng.integers(1 << 30)), "room": -1, "door": door.index}}
+    edited = apply_scene_edit(scene, edit)
+    new_obj = edited.objects[-1]
+    fp_before = scene.footprints()
+    pts = np.vstack([np.asarray(s.center) for s in new_obj.world_shapes()])
+    if (fp_before.distance(pts) < 0.3).any():
+        stats.reject("obstacle overlaps the scene")
+        return None
+    w2 = World(edited, world.cfg)
+    goals = w2.goals(category)
+    if door.object_index not in goals.object_ids:
+        stats.reject("goal door unreachable with obstacle")
+        return None
+    # start 2.5-5 m away on the obstacle's side, straight line to the door blocked by the obstacle
+    for _ in range(20):
+        ang = np.arctan2(side * normal[1], side * normal[0]) + rng.uniform(-0.6, 0.6)
+        start = c + np.array([np.cos(ang), np.sin(ang)]) * rng.uniform(2.5, 5.0)
+        if not w2.grid.is_free(start, plan=True) or not np.isfinite(w2.distance_to_goal(category, start)):
+            continue
+        if w2.closest_goal_object(category, start) != door.object_index:
+            continue
+        t, owner = w2.footprints.sweep(start, c, w2.cfg.robot.radius)
+        if t < 1.0 and owner == new_obj.index:
+            d = c - start
+            yaw = float(np.arctan2(d[1], d[0]) + rng.uniform(-0.3, 0.3))
+            return start, yaw, (edit, w2)
+    stats.reject("no start whose straight line the obstacle blocks")
+    return None
+
+
+_CANDIDATES: dict[str, Callable] = {"fridge_far_target": _cand_far, "door_obstacle": _cand_door_obstacle,
+                                    "chair_turn_around": _cand_turn_around, "table_sharp_turn": _cand_sharp_turn}
+_SALT = {name: i for i, name in enumerate(SCENARIOS)}
+
+
+def scene_seeds(scenario: str, domain: str, seed: int) -> Iterator[int]:
+    """Layout seeds a scenario generator visits, in order (disjoint between domains by parity)."""
+    k = 0
+    while True:
+        yield layout_seed(domain, (int(seed) * 5 + _SALT[scenario]) * 100_000 + k)
+        k += 1
+
+
+def generate_episodes(scenario: str, domain: str, n: int, seed: int, cfg: SimConfig, per_scene: int = 4,
+                      tries_per_scene: int = 40, progress: Callable[[int], None] | None = None
+                      ) -> tuple[list[ObjectNavEpisode], dict[str, World], GenerationStats]:
+    """``n`` episodes of ``scenario`` in ``domain``; returns episodes, their worlds (by scene_id) and stats."""
+    check_scenario(scenario)
+    get_domain(domain)
+    if n < 0:
+        raise ConfigError(f"number of episodes must be >= 0, got {n}")
+    stats = GenerationStats()
+    episodes: list[ObjectNavEpisode] = []
+    worlds: dict[str, World] = {}
+    cand_fn = _CANDIDATES.get(scenario)
+    limit = cfg.episode.max_resamples * max(1, n)
+    for sseed in scene_seeds(scenario, domain, seed):
+        if len(episodes) >= n:
+            break
+        if stats.candidates > limit:
+            raise AQFError(f"scenario '{scenario}' produced only {len(episodes)}/{n} episodes after "
+                           f"{stats.rejected} rejected candidates ({stats.reasons})")
+        scene = generate_apartment(sseed, domain, cfg.scene, cfg.robot.radius, cfg.planner.clearance)
+        world = World(scene, cfg)
+        stats.scenes += 1
+        rng = np.random.default_rng([int(seed), int(sseed), _SALT[scenario]])
+        accepted = 0
+        for _ in range(tries_per_scene):
+            if accepted >= per_scene or len(episodes) >= n:
+                break
+            stats.candidates += 1
+            if scenario == "objectnav":
+                category = scene.categories()[int(rng.integers(len(scene.categories())))]
+                got = _cand_generic(world, rng, stats, category)
+            else:
+                category = SCENARIO_GOAL[scenario]
+                got = cand_fn(world, rng, stats, category)
+            if got is None:
+                continue
+            start, yaw, extra = got
+            w = world
+            edit = None
+            if extra is not None:
+                edit, w = extra
+            try:
+                w.plan_to_goal(start, category)
+            except UnreachableGoalError:
+                stats.unreachable += 1
+                stats.reject("goal unreachable")
+                continue
+            ep = _make_episode(w, scenario, len(episodes), start, yaw, category, edit)
+            episodes.append(ep)
+            worlds[ep.scene_id] = w
+            accepted += 1
+            if progress:
+                progress(1)
+    return episodes, worlds, stats
+
+
+def start_pose(ep: ObjectNavEpisode) -> Pose:
+    return Pose(*ep.start)
