@@ -231,25 +231,41 @@ class _Placer:
                 zones.append(Shape("box", d.center, (depth, along)))
         self.zones = build_footprints(zones, [])
         self.placed: list[SceneObject] = []
+        self._near: dict[int, tuple[Footprints, Footprints]] = {}
+        self._placed_key: tuple | None = None
+        self._placed_fp = build_footprints([], [])
+        self._placed_owner = np.zeros(0, dtype=np.int64)
+
+    def _room_obstacles(self, room: Room) -> tuple[Footprints, Footprints, Footprints]:
+        """(walls and doors, door zones, furniture placed so far) near ``room``; the first two cached."""
+        if room.index not in self._near:
+            self._near[room.index] = (self.static.near(room.lo, room.hi, 0.2), self.zones.near(room.lo, room.hi, 0.2))
+        key = (room.index, len(self.placed))
+        if self._placed_key != key:
+            self._placed_fp = build_footprints([], [o for o in self.placed if o.room == room.index])
+            self._placed_owner = self._placed_fp.owners()
+            self._placed_key = key
+        return (*self._near[room.index], self._placed_fp)
 
     def fits(self, obj: SceneObject, room: Room, gap_objects: float, allow_touch: SceneObject | None = None) -> bool:
         shapes = obj.world_shapes()
-        pts = np.vstack([shape_points(s, step=0.08) for s in shapes])
         lo = np.asarray(room.lo) + self.t / 2 + 0.01
         hi = np.asarray(room.hi) - self.t / 2 - 0.01
+        for sh in shapes:                  # cheap bounding test before sampling points
+            ext = sh.radius if sh.kind == "circle" else float(np.hypot(*sh.half))
+            if sh.center[0] + ext < lo[0] or sh.center[0] - ext > hi[0] or \
+                    sh.center[1] + ext < lo[1] or sh.center[1] - ext > hi[1]:
+                return False
+        pts = np.vstack([shape_points(s, step=0.08) for s in shapes])
         if (pts < lo).any() or (pts > hi).any():
             return False
-        static = self.static.near(room.lo, room.hi, 0.2)
-        zones = self.zones.near(room.lo, room.hi, 0.2)
+        static, zones, placed = self._room_obstacles(room)
         if (static.distance(pts) < 0.01).any() or (zones.distance(pts) < 0.0).any():
             return False
-        others = [o for o in self.placed if o is not allow_touch and o.room == room.index]
-        if others:
-            fp = build_footprints([], others)
-            if (fp.distance(pts) < gap_objects).any():
-                return False
-        if allow_touch is not None:
-            if (build_footprints([], [allow_touch]).distance(pts) < 0.02).any():
+        if placed.n_shapes:
+            d = placed.shape_distances(pts).min(axis=0)
+            need = np.where(self._placed_owner == (allow_touch.index if allow_touch else -9), 0.02, gap_objects)
+            if (d < need).any():
                 return False
         return True
 
@@ -259,8 +275,8 @@ def _try_place(rng, placer: _Placer, category: str, mode: str, room: Room, index
     tables = [o for o in placer.placed if o.category == "table" and o.room == room.index]
     if mode == "by_table" and not tables:
         mode = "free"
+    parts, fp, size = build_object(category, variant, color[1], rng)   # one instance, many positions
     for _ in range(25):
-        parts, fp, size = build_object(category, variant, color[1], rng)
         obj = SceneObject(index=index, category=category, variant=variant, color=color[0], center=(0.0, 0.0),
                           yaw=0.0, size=size, parts=parts, footprint=fp, room=room.index)
         sh = fp[0]

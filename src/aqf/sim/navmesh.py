@@ -16,7 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy import ndimage
+from scipy.sparse.csgraph import dijkstra
 
 from aqf.errors import UnreachableGoalError
 from aqf.sim.geometry import Footprints
@@ -140,8 +141,10 @@ class NavGrid:
     def components(self) -> np.ndarray:
         """Connected-component label of each plan-free cell (-1 for blocked cells)."""
         if self._components is None:
-            _, labels = connected_components(self.graph(True), directed=False)
-            self._components = np.where(self.free_plan, labels, -1)
+            # 8-connected labelling of the plan-free mask (the plan graph only adds knight moves,
+            # which never join regions that 8-connectivity keeps apart)
+            labels, _ = ndimage.label(self.free_plan.reshape(self.ny, self.nx), structure=np.ones((3, 3)))
+            self._components = np.where(self.free_plan, labels.ravel() - 1, -1)
         return self._components
 
     def is_free(self, xy, *, plan: bool = False) -> bool:

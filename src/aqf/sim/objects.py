@@ -83,7 +83,7 @@ def _rgba(rgb, a: float = 1.0) -> tuple[float, float, float, float]:
 
 
 def _shade(rgb, k: float) -> tuple[float, float, float]:
-    return tuple(float(np.clip(v * k, 0.0, 1.0)) for v in rgb)
+    return tuple(min(1.0, max(0.0, float(v) * k)) for v in rgb)
 
 
 def _box(x, y, z, hx, hy, hz, rgb, yaw=0.0) -> Part:

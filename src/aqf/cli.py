@@ -1,0 +1,310 @@
+"""``aqf`` command line. Every command takes ``--preset`` (a YAML in configs/ or a path) and any
+number of ``--set key.path=value`` overrides; errors are one line on stderr with exit code 2."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from aqf import __version__
+from aqf.errors import AQFError
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="tiny", help="config preset name (configs/NAME.yaml) or a YAML path")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. --set sim.camera.width=128 (repeatable)")
+
+
+def _cfg(args):
+    from aqf.config import load_config
+    return load_config(args.preset, args.overrides)
+
+
+def _add_source_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--scenario", help="closed-loop scenario (fridge_far_target, door_obstacle, "
+                                      "chair_turn_around, table_sharp_turn, objectnav)")
+    g.add_argument("--probe", help="probe scene (bifurcation, object_grounding, hallway)")
+    g.add_argument("--scene-index", type=int, help="plain apartment: index into the domain's layout seeds")
+    p.add_argument("--domain", default="train", help="visual domain: train or shifted (default train)")
+    p.add_argument("--seed", type=int, default=None, help="generator seed (default: config seed)")
+
+
+# ---------------------------------------------------------------------------- commands
+def cmd_config_show(args) -> int:
+    from aqf.config import dump_yaml
+    print(dump_yaml(_cfg(args)), end="")
+    return 0
+
+
+def _world_and_pose(args, cfg, index: int = 0):
+    """The scene (and a start pose and goal category) the render/rollout commands act on."""
+    from aqf.sim.domains import get_domain, layout_seed
+    from aqf.sim.layout import generate_apartment
+    from aqf.sim.probes import build_probe
+    from aqf.sim.robot import Pose
+    from aqf.sim.scenarios import check_scenario, generate_episodes
+    from aqf.sim.world import World
+    get_domain(args.domain)
+    seed = cfg.seed if args.seed is None else args.seed
+    if args.probe:
+        scene = build_probe(args.probe, args.domain, seed, cfg.sim.robot.radius)
+        v = scene.views[index % len(scene.views)]
+        return World(scene, cfg.sim), Pose(*v), None, None
+    if args.scene_index is not None:
+        scene = generate_apartment(layout_seed(args.domain, args.scene_index), args.domain, cfg.sim.scene,
+                                   cfg.sim.robot.radius, cfg.sim.planner.clearance)
+        world = World(scene, cfg.sim)
+        room = scene.rooms[0]
+        c = room.center
+        return world, Pose(float(c[0]), float(c[1]), 0.0), None, None
+    scenario = check_scenario(args.scenario or "fridge_far_target")
+    eps, worlds, _ = generate_episodes(scenario, args.domain, index + 1, seed, cfg.sim)
+    ep = eps[index]
+    return worlds[ep.scene_id], Pose(*ep.start), ep.object_category, ep
+
+
+def cmd_sim_render(args) -> int:
+    from aqf.io import ensure_writable_dir
+    from aqf.sim.topdown import draw_scene, save_png
+    cfg = _cfg(args)
+    out = ensure_writable_dir(args.out)
+    world, pose, category, ep = _world_and_pose(args, cfg)
+    rgb = world.renderer(seed=cfg.seed).rgb(pose.x, pose.y, pose.yaw)
+    vps = world.goals(category).view_points if category else None
+    path = world.plan_to_goal(pose.xy, category).points if category else None
+    cv = draw_scene(world.scene, view_points=vps, path=path, robot=(pose.x, pose.y, pose.yaw),
+                    robot_radius=cfg.sim.robot.radius)
+    save_png(rgb, out / "view.png")
+    save_png(cv.array(), out / "map.png")
+    if args.segmentation:
+        import numpy as np
+        seg = world.renderer().segmentation(pose.x, pose.y, pose.yaw)
+        rng = np.random.default_rng(0)
+        lut = rng.integers(40, 255, (len(world.scene.objects) + 1, 3)).astype(np.uint8)
+        lut[-1] = 0
+        save_png(lut[seg], out / "segmentation.png")
+    world.close()
+    print(f"wrote {out / 'view.png'} and {out / 'map.png'} ({world.scene.name})")
+    return 0
+
+
+def cmd_sim_episodes(args) -> int:
+    from tqdm import tqdm
+    from aqf.sim.episodes import goal_entries, goals_key, save_episodes
+    from aqf.sim.scenarios import check_scenario, generate_episodes
+    from aqf.config import to_dict
+    cfg = _cfg(args)
+    check_scenario(args.scenario)
+    if not str(args.out).endswith(".json.gz"):
+        raise AQFError(f"output '{args.out}' must end in .json.gz")
+    from aqf.io import ensure_writable_dir
+    ensure_writable_dir(Path(args.out).parent)
+    seed = cfg.seed if args.seed is None else args.seed
+    with tqdm(total=args.episodes, desc=f"{args.scenario}/{args.domain}", unit="ep") as bar:
+        eps, worlds, stats = generate_episodes(args.scenario, args.domain, args.episodes, seed, cfg.sim,
+                                               progress=bar.update)
+    goals = {}
+    for ep in eps:
+        key = goals_key(ep.scene_id, ep.object_category)
+        if key not in goals:
+            w = worlds[ep.scene_id]
+            g = w.goals(ep.object_category)
+            goals[key] = goal_entries(ep.scene_id, ep.object_category, w.scene.objects_of(ep.object_category),
+                                      g.view_points)
+    meta = {"scene_config": to_dict(cfg.sim.scene), "robot_radius": cfg.sim.robot.radius,
+            "clearance": cfg.sim.planner.clearance, "generator_seed": seed, "stats": vars(stats)}
+    save_episodes(args.out, eps, goals, meta)
+    print(f"wrote {len(eps)} episodes to {args.out} ({stats.scenes} scenes, {stats.rejected} candidates rejected:"
+          f" {stats.reasons})")
+    return 0
+
+
+def cmd_sim_rollout(args) -> int:
+    from tqdm import tqdm
+    from aqf.io import ensure_writable_dir
+    from aqf.sim.rollout import render_rollout
+    from aqf.sim.scenarios import check_scenario, generate_episodes
+    cfg = _cfg(args)
+    scenario = check_scenario(args.scenario)
+    out = ensure_writable_dir(args.out)
+    seed = cfg.seed if args.seed is None else args.seed
+    eps, worlds, stats = generate_episodes(scenario, args.domain, args.episodes, seed, cfg.sim)
+    rows = []
+    for ep in tqdm(eps, desc="rollouts", unit="ep"):
+        path = out / f"{ep.episode_id}.{args.format}"
+        r = render_rollout(worlds[ep.scene_id], ep, path, every=args.every)
+        rows.append({"episode_id": ep.episode_id, "file": path.name, "success": r.success, "spl": r.spl,
+                     "collisions": r.collisions, "path_length": r.path_length,
+                     "geodesic_distance": ep.geodesic_distance})
+        worlds[ep.scene_id].close()
+    for row in rows:
+        print(f"{row['episode_id']}: success={row['success']} spl={row['spl']:.3f} "
+              f"collisions={row['collisions']} -> {row['file']}")
+    return 0
+
+
+def _print_bench(res: dict) -> None:
+    from aqf.sim.bench import TARGETS
+    for k, v in res.items():
+        if isinstance(v, float):
+            tgt = TARGETS.get(k)
+            note = f"   (target {tgt[0]} {tgt[1]:g}: {'met' if res['targets_met'][k] else 'NOT met'})" if tgt else ""
+            print(f"{k:32s} {v:10.2f}{note}")
+        elif not isinstance(v, dict):
+            print(f"{k:32s} {v}")
+
+
+def cmd_sim_bench(args) -> int:
+    from aqf.io import atomic_write_json
+    from aqf.sim.bench import run_bench
+    cfg = _cfg(args)
+    if args.json:
+        from aqf.io import ensure_writable_dir
+        ensure_writable_dir(Path(args.json).parent)
+    res = run_bench(cfg.sim, frames=args.frames, scenes=args.scenes, seed=cfg.seed)
+    _print_bench(res)
+    if args.json:
+        atomic_write_json(args.json, res)
+        print(f"wrote {args.json}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    """Simulator part of the main job: episodes per scenario, rollout GIFs, maps, benchmark JSON."""
+    from tqdm import tqdm
+    from aqf.io import atomic_write_json, atomic_write_text, ensure_writable_dir
+    from aqf.sim.bench import run_bench
+    from aqf.sim.episodes import goal_entries, goals_key, save_episodes
+    from aqf.sim.rollout import render_rollout
+    from aqf.sim.scenarios import CLOSED_LOOP_SCENARIOS, generate_episodes
+    from aqf.sim.topdown import draw_scene, save_png
+    cfg = _cfg(args)
+    out = ensure_writable_dir(args.out)
+    t0 = time.time()
+    summary = {"preset": cfg.preset, "scenarios": {}}
+    plan = [(s, d) for s in CLOSED_LOOP_SCENARIOS for d in ("train", "shifted")]
+    bar = tqdm(total=len(plan) * args.episodes, desc="demo rollouts", unit="ep")
+    for scenario, domain in plan:
+        eps, worlds, stats = generate_episodes(scenario, domain, args.episodes, cfg.seed, cfg.sim)
+        goals = {}
+        rows = []
+        for ep in eps:
+            w = worlds[ep.scene_id]
+            g = w.goals(ep.object_category)
+            goals.setdefault(goals_key(ep.scene_id, ep.object_category),
+                             goal_entries(ep.scene_id, ep.object_category, w.scene.objects_of(ep.object_category),
+                                          g.view_points))
+            r = render_rollout(w, ep, out / f"{ep.episode_id}.gif", every=5)
+            rows.append({"episode_id": ep.episode_id, "success": r.success, "spl": round(r.spl, 4),
+                         "collisions": r.collisions, "geodesic_distance": round(ep.geodesic_distance, 3)})
+            bar.update(1)
+        first = eps[0]
+        w = worlds[first.scene_id]
+        cv = draw_scene(w.scene, view_points=w.goals(first.object_category).view_points,
+                        path=w.plan_to_goal(first.start[:2], first.object_category).points,
+                        robot=first.start, robot_radius=cfg.sim.robot.radius)
+        save_png(cv.array(), out / f"map_{scenario}_{domain}.png")
+        save_episodes(out / f"episodes_{scenario}_{domain}.json.gz", eps, goals, {"stats": vars(stats)})
+        summary["scenarios"][f"{scenario}/{domain}"] = {"episodes": rows, "rejected": stats.rejected}
+        for wd in worlds.values():
+            wd.close()
+    bar.close()
+    print("benchmarking the simulator ...")
+    bench = run_bench(cfg.sim, frames=200, scenes=8, seed=cfg.seed)
+    atomic_write_json(out / "bench.json", bench)
+    summary["wall_time_s"] = round(time.time() - t0, 1)
+    atomic_write_json(out / "summary.json", summary)
+    lines = ["# Demo (simulator stage)", "", f"preset: `{cfg.preset}`, wall time {summary['wall_time_s']} s", "",
+             "| scenario / domain | episodes | expert success | collisions | rejected candidates |", "|---|---|---|---|---|"]
+    for key, val in summary["scenarios"].items():
+        eps_ = val["episodes"]
+        lines.append(f"| {key} | {len(eps_)} | {sum(e['success'] for e in eps_)}/{len(eps_)} | "
+                     f"{sum(e['collisions'] for e in eps_)} | {val['rejected']} |")
+    lines += ["", "| benchmark | value |", "|---|---|"]
+    lines += [f"| {k} | {v:.2f} |" for k, v in bench.items() if isinstance(v, float)]
+    atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
+    _print_bench(bench)
+    print(f"demo finished in {summary['wall_time_s']} s; outputs in {out}/")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="aqf", description="Action QFormer VLA navigation framework.")
+    p.add_argument("--version", action="version", version=f"aqf {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    c = sub.add_parser("config", help="inspect configuration presets")
+    csub = c.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
+    csub.required = True
+    s = csub.add_parser("show", help="print the resolved config (preset + overrides) as YAML")
+    _add_config_args(s)
+    s.set_defaults(func=cmd_config_show)
+
+    sim = sub.add_parser("sim", help="the MuJoCo ObjectNav simulator: render, rollout, episodes, bench")
+    ssub = sim.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
+    ssub.required = True
+    s = ssub.add_parser("render", help="first-person PNG and top-down map of a scene or episode")
+    _add_config_args(s)
+    _add_source_args(s)
+    s.add_argument("--out", required=True, help="output directory")
+    s.add_argument("--segmentation", action="store_true", help="also write the object segmentation")
+    s.set_defaults(func=cmd_sim_render)
+    s = ssub.add_parser("rollout", help="expert rollouts to GIF/MP4, camera view beside the map")
+    _add_config_args(s)
+    s.add_argument("--scenario", required=True, help="scenario name")
+    s.add_argument("--domain", default="train")
+    s.add_argument("--seed", type=int, default=None)
+    s.add_argument("--episodes", type=int, default=1)
+    s.add_argument("--format", choices=["gif", "mp4"], default="gif")
+    s.add_argument("--every", type=int, default=4, help="render every Nth simulation step")
+    s.add_argument("--out", required=True, help="output directory")
+    s.set_defaults(func=cmd_sim_rollout)
+    s = ssub.add_parser("episodes", help="generate ObjectNav episodes to a Habitat-style json.gz")
+    _add_config_args(s)
+    s.add_argument("--scenario", required=True)
+    s.add_argument("--domain", default="train")
+    s.add_argument("--seed", type=int, default=None)
+    s.add_argument("--episodes", type=int, default=10)
+    s.add_argument("--out", required=True, help="output file (.json.gz)")
+    s.set_defaults(func=cmd_sim_episodes)
+    s = ssub.add_parser("bench", help="measure render FPS, collision checks, planning and scene build")
+    _add_config_args(s)
+    s.add_argument("--json", nargs="?", const="runs/bench/sim_bench.json", default=None,
+                   help="also write the numbers as JSON (default path runs/bench/sim_bench.json)")
+    s.add_argument("--frames", type=int, default=300)
+    s.add_argument("--scenes", type=int, default=10)
+    s.set_defaults(func=cmd_sim_bench)
+
+    d = sub.add_parser("demo", help="the main job on the tiny preset (currently: the simulator stage)")
+    _add_config_args(d)
+    d.add_argument("--out", default="runs/demo")
+    d.add_argument("--episodes", type=int, default=1, help="episodes per scenario and domain")
+    d.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    for name in ("episodes", "frames", "scenes", "every"):
+        v = getattr(args, name, None)
+        if v is not None and v < 1:
+            parser.error(f"--{name} must be >= 1, got {v}")
+    try:
+        return int(args.func(args) or 0)
+    except AQFError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
