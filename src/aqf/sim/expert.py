@@ -26,6 +26,10 @@ class ExpertRollout:
     goal_object: int
 
 
+CORNER_RADIUS = 0.1         # m: how early the expert starts turning around a path vertex
+TURN_IN_PLACE_DEG = 30.0    # heading errors above this are turned away before driving
+
+
 def _lookahead_point(path: np.ndarray, cum: np.ndarray, xy: np.ndarray, lookahead: float, s_min: float):
     """Point ``lookahead`` metres ahead of the projection of ``xy`` on the polyline (not behind s_min)."""
     best_s, best_d = s_min, np.inf
@@ -40,7 +44,15 @@ def _lookahead_point(path: np.ndarray, cum: np.ndarray, xy: np.ndarray, lookahea
         d = float(np.linalg.norm(a + u * seg - xy))
         if d < best_d and s >= s_min - 1e-9:
             best_d, best_s = d, s
-    s_target = min(best_s + lookahead, cum[-1])
+    # Do not look past the next vertex until within CORNER_RADIUS of it: string-pulled segments are
+    # clear with half the planner's clearance, and cutting a corner by more than that could touch.
+    nxt = int(np.searchsorted(cum, best_s + 1e-9, side="right"))
+    nxt = min(nxt, len(cum) - 1)
+    if cum[nxt] - best_s > CORNER_RADIUS or nxt == len(cum) - 1:
+        cap = cum[nxt]
+    else:
+        cap = cum[min(nxt + 1, len(cum) - 1)]
+    s_target = min(best_s + lookahead, cap)
     k = int(np.searchsorted(cum, s_target, side="right") - 1)
     k = min(max(k, 0), len(path) - 2)
     L = cum[k + 1] - cum[k]
@@ -73,7 +85,7 @@ def run_expert(world: World, start: Pose, category: str, max_time: float = 300.0
             target, s_prog = _lookahead_point(path, cum, xy, cfg.planner.lookahead, s_prog)
             delta = target - xy
             err = wrap_angle(np.arctan2(delta[1], delta[0]) - robot.pose.yaw)
-            if abs(err) > np.deg2rad(cfg.controller.turn_in_place_deg):
+            if abs(err) > np.deg2rad(TURN_IN_PLACE_DEG):
                 v, w = 0.0, np.clip(err / dt, -max_w, max_w)
             else:
                 v = min(cfg.robot.max_speed, to_end / dt) * max(0.0, np.cos(err)) ** 2

@@ -1,8 +1,8 @@
 """Closed-loop test scenarios (the paper's four) as seeded generators of ObjectNav episodes.
 
 * ``fridge_far_target`` — find the fridge, several rooms away: geodesic >= 6 m, start in another room.
-* ``door_obstacle`` — find the door: an obstacle stands 0.9-1.3 m in front of the goal doorway and
-  blocks the straight line from the start, so the path must bend around it.
+* ``door_obstacle`` — find the door: an obstacle stands 0.9-1.3 m in front of the goal doorway,
+  blocks the straight line from the start, and the expert's path passes within 0.8 m of it.
 * ``chair_turn_around`` — find the chair, which is behind the start: bearing > 135 degrees.
 * ``table_sharp_turn`` — find the table around a corner: out of sight from the start, and the path
   turns > 70 degrees within its first 4 m.
@@ -179,7 +179,12 @@ def _cand_sharp_turn(world, rng, stats, category):
     if owner[0] == goal.index:
         stats.reject("target visible from the start")
         return None
-    path = world.plan_to_goal(start, category).points
+    try:
+        path = world.plan_to_goal(start, category).points
+    except UnreachableGoalError:
+        stats.unreachable += 1
+        stats.reject("goal unreachable")
+        return None
     if max_turn_within(path, SHARP_TURN_WITHIN_M) <= SHARP_TURN_DEG:
         stats.reject("no sharp turn")
         return None
@@ -227,12 +232,26 @@ def _cand_door_obstacle(world, rng, stats, category):
         if w2.closest_goal_object(category, start) != door.object_index:
             continue
         t, owner = w2.footprints.sweep(start, c, w2.cfg.robot.radius)
-        if t < 1.0 and owner == new_obj.index:
+        if t < 1.0 and owner == new_obj.index and _path_passes(w2, start, category, new_obj.index, 0.8):
             d = c - start
             yaw = float(np.arctan2(d[1], d[0]) + rng.uniform(-0.3, 0.3))
             return start, yaw, (edit, w2)
     stats.reject("no start whose straight line the obstacle blocks")
     return None
+
+
+def _path_passes(world: World, start: np.ndarray, category: str, owner: int, within: float) -> bool:
+    """True if the planned path to the goal comes within ``within`` metres of object ``owner``."""
+    try:
+        pts = world.plan_to_goal(start, category).points
+    except UnreachableGoalError:
+        return False
+    seg = np.diff(pts, axis=0)
+    n = np.maximum(1, (np.linalg.norm(seg, axis=1) / 0.05).astype(int))
+    dense = np.vstack([pts[i] + np.linspace(0, 1, k, endpoint=False)[:, None] * seg[i] for i, k in enumerate(n)]
+                      + [pts[-1:]])
+    d = world.footprints.shape_distances(dense)[:, world.footprints.owners() == owner]
+    return bool(d.size) and float(d.min()) < within
 
 
 _CANDIDATES: dict[str, Callable] = {"fridge_far_target": _cand_far, "door_obstacle": _cand_door_obstacle,

@@ -1,0 +1,137 @@
+import gzip
+import json
+
+import numpy as np
+import pytest
+
+from aqf.errors import ConfigError, EpisodeFileError, UnreachableGoalError
+from aqf.sim.episodes import (goal_entries, goals_key, habitat_quat_to_yaw, load_episodes, save_episodes,
+                              yaw_to_habitat_quat)
+from aqf.sim.expert import run_expert
+from aqf.sim.probes import PROBES, build_probe
+from aqf.sim.geometry import point_in_polygon
+from aqf.sim.scenarios import (CLOSED_LOOP_SCENARIOS, SHARP_TURN_DEG, SHARP_TURN_WITHIN_M, TURN_AROUND_DEG,
+                               generate_episodes, max_turn_within, scene_for_episode, start_pose)
+from aqf.sim.world import World, spl
+
+
+@pytest.mark.parametrize("yaw", np.linspace(-3.1, 3.1, 9))
+def test_habitat_rotation_round_trip(yaw):
+    assert habitat_quat_to_yaw(yaw_to_habitat_quat(yaw)) == pytest.approx(yaw, abs=1e-9)
+
+
+def test_episodes_round_trip_json_gz(tmp_path, sim_cfg):
+    eps, worlds, stats = generate_episodes("door_obstacle", "shifted", 3, 0, sim_cfg)
+    goals = {}
+    for ep in eps:
+        w = worlds[ep.scene_id]
+        goals[goals_key(ep.scene_id, ep.object_category)] = goal_entries(
+            ep.scene_id, ep.object_category, w.scene.objects_of(ep.object_category),
+            w.goals(ep.object_category).view_points)
+    path = tmp_path / "eps.json.gz"
+    save_episodes(path, eps, goals, {"x": 1})
+    raw = json.loads(gzip.decompress(path.read_bytes()))
+    e0 = raw["episodes"][0]
+    assert {"episode_id", "scene_id", "start_position", "start_rotation", "object_category", "info"} <= set(e0)
+    assert "geodesic_distance" in e0["info"] and goals_key(e0["scene_id"], "door") in raw["goals_by_category"]
+    assert raw["goals_by_category"][goals_key(e0["scene_id"], "door")][0]["view_points"]
+    loaded = load_episodes(path)
+    assert loaded.episodes == eps and loaded.meta["x"] == 1
+    # the scene (with the scenario's obstacle) regenerates from the file alone
+    for ep in loaded.episodes:
+        assert scene_for_episode(ep, sim_cfg).geom_signature() == worlds[ep.scene_id].scene.geom_signature()
+
+
+def test_bad_episode_files(tmp_path):
+    with pytest.raises(EpisodeFileError, match="does not exist"):
+        load_episodes(tmp_path / "nope.json.gz")
+    bad = tmp_path / "bad.json.gz"
+    bad.write_bytes(b"not gzip")
+    with pytest.raises(EpisodeFileError, match="not valid gzipped JSON"):
+        load_episodes(bad)
+    bad.write_bytes(gzip.compress(b'{"foo": 1}'))
+    with pytest.raises(EpisodeFileError, match="no 'episodes' list"):
+        load_episodes(bad)
+    bad.write_bytes(gzip.compress(b'{"episodes": [{"episode_id": 1}]}'))
+    with pytest.raises(EpisodeFileError, match="episode 0 .* malformed"):
+        load_episodes(bad)
+
+
+def test_unknown_scenario_and_unreachable_goal(sim_cfg):
+    with pytest.raises(ConfigError, match="unknown scenario 'fridge'"):
+        generate_episodes("fridge", "train", 1, 0, sim_cfg)
+    eps, worlds, _ = generate_episodes("objectnav", "train", 1, 0, sim_cfg)
+    w = worlds[eps[0].scene_id]
+    with pytest.raises(UnreachableGoalError):
+        w.grid.plan(eps[0].start[:2], np.array([0]))      # the corner cell outside the walls
+
+
+def _scenario_geometry_ok(scenario, ep, world, rollout) -> bool:
+    s = np.asarray(ep.start[:2])
+    goal = world.scene.objects[ep.closest_goal_object_id]
+    if scenario == "chair_turn_around":
+        d = np.asarray(goal.center) - s
+        bearing = abs(np.degrees(np.arctan2(np.sin(np.arctan2(d[1], d[0]) - ep.start[2]),
+                                            np.cos(np.arctan2(d[1], d[0]) - ep.start[2]))))
+        return bearing > TURN_AROUND_DEG
+    if scenario == "table_sharp_turn":
+        return max_turn_within(rollout.path.points, SHARP_TURN_WITHIN_M) > SHARP_TURN_DEG
+    if scenario == "fridge_far_target":
+        return ep.geodesic_distance >= 6.0 and world.scene.room_at(s).index != goal.room
+    if scenario == "door_obstacle":
+        obst = world.scene.objects[-1]
+        near_door = np.linalg.norm(np.asarray(obst.center) - np.asarray(goal.center)) < 1.6
+        t, owner = world.footprints.sweep(s, np.asarray(goal.center), world.cfg.robot.radius)
+        path_near = world.footprints.shape_distances(rollout.poses[:, :2])[:, world.footprints.owners() == obst.index].min() < 1.0
+        return near_door and owner == obst.index and path_near
+    raise AssertionError(scenario)
+
+
+@pytest.mark.parametrize("domain", ["train", "shifted"])
+@pytest.mark.parametrize("scenario", CLOSED_LOOP_SCENARIOS)
+def test_expert_solves_scenarios_without_collision(scenario, domain, sim_cfg):
+    n = 200
+    eps, worlds, stats = generate_episodes(scenario, domain, n, 0, sim_cfg)
+    assert len(eps) == n and stats.rejected >= 0
+    ok = geometry_ok = 0
+    for ep in eps:
+        w = worlds[ep.scene_id]
+        r = run_expert(w, start_pose(ep), ep.object_category)
+        ok += int(r.success and r.collisions == 0)
+        geometry_ok += int(_scenario_geometry_ok(scenario, ep, w, r))
+        assert 0.0 <= r.spl <= 1.0
+    assert ok >= 0.99 * n, f"expert succeeded collision-free in {ok}/{n}"
+    assert geometry_ok == n
+
+
+def test_spl_and_success_rule(sim_cfg):
+    eps, worlds, _ = generate_episodes("chair_turn_around", "train", 1, 1, sim_cfg)
+    ep, w = eps[0], worlds[eps[0].scene_id]
+    r = run_expert(w, start_pose(ep), ep.object_category)
+    assert r.success and r.distance_to_goal <= sim_cfg.episode.success_distance
+    assert r.spl == pytest.approx(spl(True, ep.geodesic_distance, r.path_length))
+    assert not w.is_success(ep.object_category, ep.start[:2])
+    assert spl(False, 3.0, 3.0) == 0.0 and spl(True, 3.0, 6.0) == 0.5
+
+
+@pytest.mark.parametrize("probe", PROBES)
+def test_probe_scenes(probe, sim_cfg):
+    for domain in ("train", "shifted"):
+        sc = build_probe(probe, domain, 0, sim_cfg.robot.radius)
+        assert sc == build_probe(probe, domain, 0, sim_cfg.robot.radius) or \
+            sc.geom_signature() == build_probe(probe, domain, 0, sim_cfg.robot.radius).geom_signature()
+        assert sc.forbidden and sc.regions and sc.views
+        w = World(sc, sim_cfg)
+        for v in sc.views:                                   # views are free and outside forbidden areas
+            assert w.grid.is_free(v[:2])
+            assert not any(point_in_polygon(np.array([v[:2]]), np.array(p))[0] for p in sc.forbidden)
+        # every wall lies inside some forbidden polygon
+        for wall in sc.walls:
+            assert any(point_in_polygon(np.array([wall.center]), np.array(p))[0] for p in sc.forbidden)
+        if probe == "bifurcation":
+            assert {"left_branch", "right_branch"} <= set(sc.regions)
+            right = np.array(sc.regions["right_branch"])
+            assert right[:, 1].max() < 0 < np.array(sc.regions["left_branch"])[:, 1].min()
+        if probe == "object_grounding":
+            assert len([k for k in sc.regions if k.startswith("endpoint_")]) == len(sc.objects) >= 3
+            assert len({o.category for o in sc.objects}) == len(sc.objects)
