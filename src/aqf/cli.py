@@ -4,7 +4,6 @@ number of ``--set key.path=value`` overrides; errors are one line on stderr with
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -68,10 +67,23 @@ def _world_and_pose(args, cfg, index: int = 0):
     return worlds[ep.scene_id], Pose(*ep.start), ep.object_category, ep
 
 
+def _validate_source(args) -> None:
+    """Checks scene-source names before anything is written."""
+    from aqf.sim.domains import get_domain
+    from aqf.sim.probes import check_probe
+    from aqf.sim.scenarios import check_scenario
+    get_domain(args.domain)
+    if getattr(args, "probe", None):
+        check_probe(args.probe)
+    if getattr(args, "scenario", None):
+        check_scenario(args.scenario)
+
+
 def cmd_sim_render(args) -> int:
     from aqf.io import ensure_writable_dir
     from aqf.sim.topdown import draw_scene, save_png
     cfg = _cfg(args)
+    _validate_source(args)
     out = ensure_writable_dir(args.out)
     world, pose, category, ep = _world_and_pose(args, cfg)
     rgb = world.renderer(seed=cfg.seed).rgb(pose.x, pose.y, pose.yaw)
@@ -130,6 +142,7 @@ def cmd_sim_rollout(args) -> int:
     from aqf.sim.rollout import render_rollout
     from aqf.sim.scenarios import check_scenario, generate_episodes
     cfg = _cfg(args)
+    _validate_source(args)
     scenario = check_scenario(args.scenario)
     out = ensure_writable_dir(args.out)
     seed = cfg.seed if args.seed is None else args.seed

@@ -19,3 +19,10 @@ class UnreachableGoalError(AQFError):
 
 class EpisodeFileError(AQFError):
     """An episode file is missing, corrupt or not in the ObjectNav layout."""
+
+
+def check_choice(what: str, name: str, choices) -> str:
+    """Returns ``name`` if it is one of ``choices``, else raises ConfigError listing them."""
+    if name not in choices:
+        raise ConfigError(f"unknown {what} '{name}' (choose from {', '.join(choices)})")
+    return name

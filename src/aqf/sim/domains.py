@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aqf.errors import ConfigError
+from aqf.errors import ConfigError, check_choice
 
 DOMAIN_NAMES = ("train", "shifted")
 
@@ -127,9 +127,7 @@ DOMAINS = {"train": TRAIN, "shifted": SHIFTED}
 
 
 def get_domain(name: str) -> DomainSpec:
-    if name not in DOMAINS:
-        raise ConfigError(f"unknown domain '{name}' (choose from {', '.join(DOMAIN_NAMES)})")
-    return DOMAINS[name]
+    return DOMAINS[check_choice("domain", name, DOMAIN_NAMES)]
 
 
 def layout_seed(domain: str, index: int) -> int:

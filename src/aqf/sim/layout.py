@@ -3,9 +3,9 @@ spanning tree of the room adjacency graph (plus extra loops), walls with door ga
 placed by room type with clear zones in front of every door.
 
 ``generate_apartment(seed, domain, cfg)`` is a pure function of its arguments. A layout that fails
-its checks (rooms unreachable from each other, a door blocked) is resampled with the next attempt
-number of the same seed; the number of rejected attempts is recorded in the scene name suffix-free
-field ``SceneSpec.name`` and returned by :func:`generate_apartment_with_stats`.
+its checks (rooms unreachable from each other, a door blocked, a required piece of furniture that does
+not fit) is resampled with the next attempt number of the same seed;
+:func:`generate_apartment_with_stats` also returns how many attempts were rejected.
 """
 
 from __future__ import annotations
@@ -412,4 +412,4 @@ def _room_samples(room: Room) -> list[np.ndarray]:
     return [np.array([x, y]) for x in xs for y in ys]
 
 
-__all__ = ["generate_apartment", "generate_apartment_with_stats", "Footprints"]
+__all__ = ["generate_apartment", "generate_apartment_with_stats"]

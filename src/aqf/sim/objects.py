@@ -12,16 +12,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from aqf.errors import ConfigError
+from aqf.errors import ConfigError, check_choice
 
 CATEGORIES = ("chair", "table", "fridge", "sofa", "bed", "tv", "toilet", "plant", "cabinet", "door")
 N_VARIANTS = 4
 
 
 def check_category(name: str) -> str:
-    if name not in CATEGORIES:
-        raise ConfigError(f"unknown object category '{name}' (choose from {', '.join(CATEGORIES)})")
-    return name
+    return check_choice("object category", name, CATEGORIES)
 
 
 @dataclass

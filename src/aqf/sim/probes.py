@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from aqf.errors import ConfigError
+from aqf.errors import check_choice
 from aqf.sim.domains import get_domain, sample_visual_params
 from aqf.sim.objects import SceneObject, Shape, build_object
 from aqf.sim.scene import Room, SceneSpec
@@ -24,9 +24,7 @@ WALL_T = 0.1
 
 
 def check_probe(name: str) -> str:
-    if name not in PROBES:
-        raise ConfigError(f"unknown probe scene '{name}' (choose from {', '.join(PROBES)})")
-    return name
+    return check_choice("probe scene", name, PROBES)
 
 
 def _segment_wall(a, b, t: float = WALL_T) -> Shape:

@@ -21,7 +21,7 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from aqf.errors import AQFError, ConfigError, UnreachableGoalError
+from aqf.errors import AQFError, ConfigError, UnreachableGoalError, check_choice
 from aqf.sim.configuration_sim import SimConfig
 from aqf.sim.domains import get_domain, layout_seed
 from aqf.sim.episodes import ObjectNavEpisode
@@ -42,9 +42,7 @@ FAR_TARGET_M = 6.0
 
 
 def check_scenario(name: str) -> str:
-    if name not in SCENARIOS:
-        raise ConfigError(f"unknown scenario '{name}' (choose from {', '.join(SCENARIOS)})")
-    return name
+    return check_choice("scenario", name, SCENARIOS)
 
 
 @dataclass

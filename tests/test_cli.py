@@ -1,0 +1,39 @@
+import gzip
+import json
+
+import pytest
+
+from aqf.cli import main
+
+
+def test_help_lists_commands(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert "sim" in out and "demo" in out and "config" in out
+
+
+@pytest.mark.parametrize("argv, msg", [
+    (["sim", "render", "--scenario", "nope", "--out", "{tmp}/r"], "unknown scenario 'nope'"),
+    (["sim", "render", "--probe", "hallway", "--domain", "moon", "--out", "{tmp}/r"], "unknown domain 'moon'"),
+    (["sim", "episodes", "--scenario", "objectnav", "--out", "{tmp}/e.json"], "must end in .json.gz"),
+    (["config", "show", "--set", "sim.robot.radius=abc"], "sim.robot.radius' expects float"),
+    (["sim", "render", "--probe", "hallway", "--out", "/proc/no/such/dir"], "cannot be created"),
+])
+def test_bad_input_is_one_line_error(argv, msg, tmp_path, capsys):
+    rc = main([a.replace("{tmp}", str(tmp_path)) for a in argv])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and msg in err and len(err.splitlines()) == 1
+    assert not any(tmp_path.iterdir())                         # nothing half-written
+
+
+def test_render_and_episodes_commands(tmp_path):
+    assert main(["sim", "render", "--probe", "object_grounding", "--domain", "shifted", "--segmentation",
+                 "--out", str(tmp_path / "r")]) == 0
+    assert {p.name for p in (tmp_path / "r").iterdir()} == {"view.png", "map.png", "segmentation.png"}
+    out = tmp_path / "e.json.gz"
+    assert main(["sim", "episodes", "--scenario", "chair_turn_around", "--episodes", "2", "--out", str(out)]) == 0
+    data = json.loads(gzip.decompress(out.read_bytes()))
+    assert len(data["episodes"]) == 2 and data["aqf"]["stats"]["scenes"] >= 1
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []   # no temp files left
