@@ -5,12 +5,11 @@ import numpy as np
 import pytest
 
 from aqf.errors import ConfigError, EpisodeFileError, UnreachableGoalError
-from aqf.sim.episodes import (goal_entries, goals_key, habitat_quat_to_yaw, load_episodes, save_episodes,
-                              yaw_to_habitat_quat)
+from aqf.sim.episodes import goals_key, habitat_quat_to_yaw, load_episodes, save_episodes, yaw_to_habitat_quat
 from aqf.sim.expert import run_expert
 from aqf.sim.probes import PROBES, build_probe
 from aqf.sim.geometry import point_in_polygon
-from aqf.sim.scenarios import (CLOSED_LOOP_SCENARIOS, SHARP_TURN_DEG, SHARP_TURN_WITHIN_M, TURN_AROUND_DEG,
+from aqf.sim.scenarios import (CLOSED_LOOP_SCENARIOS, episode_file_meta, goals_by_category, SHARP_TURN_DEG, SHARP_TURN_WITHIN_M, TURN_AROUND_DEG,
                                generate_episodes, max_turn_within, scene_for_episode, start_pose)
 from aqf.sim.world import World, spl
 
@@ -22,14 +21,9 @@ def test_habitat_rotation_round_trip(yaw):
 
 def test_episodes_round_trip_json_gz(tmp_path, sim_cfg):
     eps, worlds, stats = generate_episodes("door_obstacle", "shifted", 3, 0, sim_cfg)
-    goals = {}
-    for ep in eps:
-        w = worlds[ep.scene_id]
-        goals[goals_key(ep.scene_id, ep.object_category)] = goal_entries(
-            ep.scene_id, ep.object_category, w.scene.objects_of(ep.object_category),
-            w.goals(ep.object_category).view_points)
+    goals = goals_by_category(eps, worlds)
     path = tmp_path / "eps.json.gz"
-    save_episodes(path, eps, goals, {"x": 1})
+    save_episodes(path, eps, goals, dict(episode_file_meta(sim_cfg, 0, stats), x=1))
     raw = json.loads(gzip.decompress(path.read_bytes()))
     e0 = raw["episodes"][0]
     assert {"episode_id", "scene_id", "start_position", "start_rotation", "object_category", "info"} <= set(e0)
@@ -37,6 +31,7 @@ def test_episodes_round_trip_json_gz(tmp_path, sim_cfg):
     assert raw["goals_by_category"][goals_key(e0["scene_id"], "door")][0]["view_points"]
     loaded = load_episodes(path)
     assert loaded.episodes == eps and loaded.meta["x"] == 1
+    assert loaded.meta["scene_config"]["min_room_side"] == sim_cfg.scene.min_room_side
     # the scene (with the scenario's obstacle) regenerates from the file alone
     for ep in loaded.episodes:
         assert scene_for_episode(ep, sim_cfg).geom_signature() == worlds[ep.scene_id].scene.geom_signature()

@@ -42,13 +42,12 @@ def cmd_config_show(args) -> int:
 
 def _world_and_pose(args, cfg, index: int = 0):
     """The scene (and a start pose and goal category) the render/rollout commands act on."""
-    from aqf.sim.domains import get_domain, layout_seed
+    from aqf.sim.domains import layout_seed
     from aqf.sim.layout import generate_apartment
     from aqf.sim.probes import build_probe
     from aqf.sim.robot import Pose
-    from aqf.sim.scenarios import check_scenario, generate_episodes
+    from aqf.sim.scenarios import generate_episodes
     from aqf.sim.world import World
-    get_domain(args.domain)
     seed = cfg.seed if args.seed is None else args.seed
     if args.probe:
         scene = build_probe(args.probe, args.domain, seed, cfg.sim.robot.radius)
@@ -61,8 +60,7 @@ def _world_and_pose(args, cfg, index: int = 0):
         room = scene.rooms[0]
         c = room.center
         return world, Pose(float(c[0]), float(c[1]), 0.0), None, None
-    scenario = check_scenario(args.scenario or "fridge_far_target")
-    eps, worlds, _ = generate_episodes(scenario, args.domain, index + 1, seed, cfg.sim)
+    eps, worlds, _ = generate_episodes(args.scenario or "fridge_far_target", args.domain, index + 1, seed, cfg.sim)
     ep = eps[index]
     return worlds[ep.scene_id], Pose(*ep.start), ep.object_category, ep
 
@@ -107,30 +105,19 @@ def cmd_sim_render(args) -> int:
 
 def cmd_sim_episodes(args) -> int:
     from tqdm import tqdm
-    from aqf.sim.episodes import goal_entries, goals_key, save_episodes
-    from aqf.sim.scenarios import check_scenario, generate_episodes
-    from aqf.config import to_dict
+    from aqf.io import ensure_writable_dir
+    from aqf.sim.episodes import save_episodes
+    from aqf.sim.scenarios import episode_file_meta, generate_episodes, goals_by_category
     cfg = _cfg(args)
-    check_scenario(args.scenario)
+    _validate_source(args)
     if not str(args.out).endswith(".json.gz"):
         raise AQFError(f"output '{args.out}' must end in .json.gz")
-    from aqf.io import ensure_writable_dir
     ensure_writable_dir(Path(args.out).parent)
     seed = cfg.seed if args.seed is None else args.seed
     with tqdm(total=args.episodes, desc=f"{args.scenario}/{args.domain}", unit="ep") as bar:
         eps, worlds, stats = generate_episodes(args.scenario, args.domain, args.episodes, seed, cfg.sim,
                                                progress=bar.update)
-    goals = {}
-    for ep in eps:
-        key = goals_key(ep.scene_id, ep.object_category)
-        if key not in goals:
-            w = worlds[ep.scene_id]
-            g = w.goals(ep.object_category)
-            goals[key] = goal_entries(ep.scene_id, ep.object_category, w.scene.objects_of(ep.object_category),
-                                      g.view_points)
-    meta = {"scene_config": to_dict(cfg.sim.scene), "robot_radius": cfg.sim.robot.radius,
-            "clearance": cfg.sim.planner.clearance, "generator_seed": seed, "stats": vars(stats)}
-    save_episodes(args.out, eps, goals, meta)
+    save_episodes(args.out, eps, goals_by_category(eps, worlds), episode_file_meta(cfg.sim, seed, stats))
     print(f"wrote {len(eps)} episodes to {args.out} ({stats.scenes} scenes, {stats.rejected} candidates rejected:"
           f" {stats.reasons})")
     return 0
@@ -140,13 +127,12 @@ def cmd_sim_rollout(args) -> int:
     from tqdm import tqdm
     from aqf.io import ensure_writable_dir
     from aqf.sim.rollout import render_rollout
-    from aqf.sim.scenarios import check_scenario, generate_episodes
+    from aqf.sim.scenarios import generate_episodes
     cfg = _cfg(args)
     _validate_source(args)
-    scenario = check_scenario(args.scenario)
     out = ensure_writable_dir(args.out)
     seed = cfg.seed if args.seed is None else args.seed
-    eps, worlds, stats = generate_episodes(scenario, args.domain, args.episodes, seed, cfg.sim)
+    eps, worlds, stats = generate_episodes(args.scenario, args.domain, args.episodes, seed, cfg.sim)
     rows = []
     for ep in tqdm(eps, desc="rollouts", unit="ep"):
         path = out / f"{ep.episode_id}.{args.format}"
@@ -192,9 +178,9 @@ def cmd_demo(args) -> int:
     from tqdm import tqdm
     from aqf.io import atomic_write_json, atomic_write_text, ensure_writable_dir
     from aqf.sim.bench import run_bench
-    from aqf.sim.episodes import goal_entries, goals_key, save_episodes
+    from aqf.sim.episodes import save_episodes
     from aqf.sim.rollout import render_rollout
-    from aqf.sim.scenarios import CLOSED_LOOP_SCENARIOS, generate_episodes
+    from aqf.sim.scenarios import CLOSED_LOOP_SCENARIOS, episode_file_meta, generate_episodes, goals_by_category
     from aqf.sim.topdown import draw_scene, save_png
     cfg = _cfg(args)
     out = ensure_writable_dir(args.out)
@@ -204,15 +190,9 @@ def cmd_demo(args) -> int:
     bar = tqdm(total=len(plan) * args.episodes, desc="demo rollouts", unit="ep")
     for scenario, domain in plan:
         eps, worlds, stats = generate_episodes(scenario, domain, args.episodes, cfg.seed, cfg.sim)
-        goals = {}
         rows = []
         for ep in eps:
-            w = worlds[ep.scene_id]
-            g = w.goals(ep.object_category)
-            goals.setdefault(goals_key(ep.scene_id, ep.object_category),
-                             goal_entries(ep.scene_id, ep.object_category, w.scene.objects_of(ep.object_category),
-                                          g.view_points))
-            r = render_rollout(w, ep, out / f"{ep.episode_id}.gif", every=5)
+            r = render_rollout(worlds[ep.scene_id], ep, out / f"{ep.episode_id}.gif", every=5)
             rows.append({"episode_id": ep.episode_id, "success": r.success, "spl": round(r.spl, 4),
                          "collisions": r.collisions, "geodesic_distance": round(ep.geodesic_distance, 3)})
             bar.update(1)
@@ -222,7 +202,8 @@ def cmd_demo(args) -> int:
                         path=w.plan_to_goal(first.start[:2], first.object_category).points,
                         robot=first.start, robot_radius=cfg.sim.robot.radius)
         save_png(cv.array(), out / f"map_{scenario}_{domain}.png")
-        save_episodes(out / f"episodes_{scenario}_{domain}.json.gz", eps, goals, {"stats": vars(stats)})
+        save_episodes(out / f"episodes_{scenario}_{domain}.json.gz", eps, goals_by_category(eps, worlds),
+                      episode_file_meta(cfg.sim, cfg.seed, stats))
         summary["scenarios"][f"{scenario}/{domain}"] = {"episodes": rows, "rejected": stats.rejected}
         for wd in worlds.values():
             wd.close()

@@ -4,12 +4,14 @@ render_fps_224 >= 300, render_fps_128 >= 400, scene_build_ms < 50, plan_ms < 50.
 from __future__ import annotations
 
 import copy
+import os
 import platform
 import statistics
 import time
 
 import numpy as np
 
+from aqf.errors import UnreachableGoalError
 from aqf.sim.configuration_sim import SimConfig
 from aqf.sim.domains import layout_seed
 from aqf.sim.layout import generate_apartment
@@ -44,7 +46,7 @@ def run_bench(cfg: SimConfig, frames: int = 300, scenes: int = 10, seed: int = 0
     from aqf.sim.mjcf import scene_to_mjcf
     rng = np.random.default_rng(seed)
     out: dict = {}
-    gen_ms, compile_ms = [], []
+    gen_ms, compile_ms, built = [], [], []
     for k in range(scenes):
         t = time.perf_counter()
         sc = generate_apartment(layout_seed("train", 50_000 + k), "train", cfg.scene, cfg.robot.radius,
@@ -52,6 +54,7 @@ def run_bench(cfg: SimConfig, frames: int = 300, scenes: int = 10, seed: int = 0
         t1 = time.perf_counter()
         mujoco.MjModel.from_xml_string(scene_to_mjcf(sc, cfg.camera))
         t2 = time.perf_counter()
+        built.append(sc)
         gen_ms.append(1e3 * (t1 - t))
         compile_ms.append(1e3 * (t2 - t1))
         if progress:
@@ -59,7 +62,7 @@ def run_bench(cfg: SimConfig, frames: int = 300, scenes: int = 10, seed: int = 0
     out["scene_generate_ms"] = statistics.median(gen_ms)
     out["mjcf_compile_ms"] = statistics.median(compile_ms)
     out["scene_build_ms"] = statistics.median([a + b for a, b in zip(gen_ms, compile_ms)])
-    scene = generate_apartment(layout_seed("train", 50_000), "train", cfg.scene)
+    scene = built[0]
     world = World(scene, cfg)
     poses = _poses(world, frames, rng)
     out["render_fps_224"] = _render_fps(scene, cfg, 224, poses)
@@ -84,11 +87,10 @@ def run_bench(cfg: SimConfig, frames: int = 300, scenes: int = 10, seed: int = 0
     out["collision_checks_per_s"] = n / (time.perf_counter() - t)
     # planning: fresh goal sets per query (grid built once per scene, as in episode generation)
     plan_ms = []
-    worlds = [World(generate_apartment(layout_seed("train", 50_000 + k), "train", cfg.scene), cfg) for k in range(5)]
-    for w in worlds:
+    for w in [world] + [World(sc, cfg) for sc in built[1:5]]:
         w.grid.graph(True)
         for _ in range(4):
-            cats = [c for c in w.scene.categories()]
+            cats = w.scene.categories()
             cat = cats[int(rng.integers(len(cats)))]
             goals = w.goals(cat)
             if len(goals.cells) == 0:
@@ -99,15 +101,14 @@ def run_bench(cfg: SimConfig, frames: int = 300, scenes: int = 10, seed: int = 0
             t = time.perf_counter()
             try:
                 w.grid.plan(start, goals.cells)
-            except Exception:
+            except UnreachableGoalError:
                 continue
             plan_ms.append(1e3 * (time.perf_counter() - t))
     out["plan_ms"] = statistics.median(plan_ms) if plan_ms else float("nan")
     out["shapes_in_scene"] = int(fp.n_shapes)
     out["grid_cells"] = int(world.grid.nx * world.grid.ny)
-    out["machine"] = {"processor": platform.processor() or platform.machine(), "python": platform.python_version()}
-    import os
-    out["machine"]["cpus"] = os.cpu_count()
+    out["machine"] = {"processor": platform.processor() or platform.machine(), "python": platform.python_version(),
+                      "cpus": os.cpu_count()}
     out["mujoco_gl"] = os.environ.get("MUJOCO_GL", "")
     out["targets_met"] = {k: (out[k] >= v if op == ">=" else out[k] < v) for k, (op, v) in TARGETS.items()}
     return out

@@ -16,6 +16,7 @@ it rejected. Everything is a pure function of (scenario, domain, n, seed, config
 from __future__ import annotations
 
 import copy
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Callable, Iterator
 
@@ -24,7 +25,7 @@ import numpy as np
 from aqf.errors import AQFError, ConfigError, UnreachableGoalError, check_choice
 from aqf.sim.configuration_sim import SimConfig
 from aqf.sim.domains import get_domain, layout_seed
-from aqf.sim.episodes import ObjectNavEpisode
+from aqf.sim.episodes import ObjectNavEpisode, goal_entries, goals_key
 from aqf.sim.geometry import wrap_angle
 from aqf.sim.layout import generate_apartment
 from aqf.sim.objects import SceneObject, build_object
@@ -319,6 +320,24 @@ def generate_episodes(scenario: str, domain: str, n: int, seed: int, cfg: SimCon
             if progress:
                 progress(1)
     return episodes, worlds, stats
+
+
+def goals_by_category(episodes: list[ObjectNavEpisode], worlds: dict[str, World]) -> dict[str, list[dict]]:
+    """The ``goals_by_category`` block of an episode file: view points of every goal instance."""
+    goals: dict[str, list[dict]] = {}
+    for ep in episodes:
+        key = goals_key(ep.scene_id, ep.object_category)
+        if key not in goals:
+            w = worlds[ep.scene_id]
+            goals[key] = goal_entries(ep.scene_id, ep.object_category, w.scene.objects_of(ep.object_category),
+                                      w.goals(ep.object_category).view_points)
+    return goals
+
+
+def episode_file_meta(cfg: SimConfig, seed: int, stats: GenerationStats) -> dict:
+    """What an episode file records so that its scenes regenerate (see :func:`scene_for_episode`)."""
+    return {"scene_config": dataclasses.asdict(cfg.scene), "robot_radius": cfg.robot.radius,
+            "clearance": cfg.planner.clearance, "generator_seed": int(seed), "stats": vars(stats)}
 
 
 def start_pose(ep: ObjectNavEpisode) -> Pose:

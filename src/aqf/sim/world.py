@@ -31,6 +31,7 @@ class GoalSet:
     view_points: dict[int, np.ndarray]      # object index -> (V, 2) xy
     cells: np.ndarray
     field: np.ndarray                       # metric geodesic distance of each cell to the nearest view point
+    object_cells: dict[int, np.ndarray] = dataclasses.field(default_factory=dict)    # per instance
     object_fields: dict[int, np.ndarray] = dataclasses.field(default_factory=dict)   # per instance, lazily
 
 
@@ -70,17 +71,18 @@ class World:
     def goals(self, category: str) -> GoalSet:
         check_category(category)
         if category not in self._goals:
-            ids, vps, cells = [], {}, []
+            ids, vps, obj_cells = [], {}, {}
             for obj in self.scene.objects_of(category):
                 pts = self.view_points(obj.index)
                 if len(pts) == 0:
                     continue
                 ids.append(obj.index)
                 vps[obj.index] = pts
-                cells.extend(self.grid.cell_of(p) for p in pts)
-            cells_arr = np.unique(np.asarray(cells, dtype=np.int64))
+                obj_cells[obj.index] = np.unique(np.asarray([self.grid.cell_of(p) for p in pts], dtype=np.int64))
+            cells_arr = np.unique(np.concatenate(list(obj_cells.values()))) if obj_cells \
+                else np.zeros(0, dtype=np.int64)
             field = self.grid.distance_field(cells_arr)
-            self._goals[category] = GoalSet(category, ids, vps, cells_arr, field)
+            self._goals[category] = GoalSet(category, ids, vps, cells_arr, field, obj_cells)
         return self._goals[category]
 
     def distance_to_goal(self, category: str, xy) -> float:
@@ -91,10 +93,9 @@ class World:
         """Index of the ``category`` instance whose view points are geodesically nearest to ``xy``."""
         goals = self.goals(category)
         best, best_id = np.inf, None
-        for oid, pts in goals.view_points.items():
+        for oid in goals.object_ids:
             if oid not in goals.object_fields:
-                cells = np.unique([self.grid.cell_of(p) for p in pts])
-                goals.object_fields[oid] = self.grid.distance_field(cells)
+                goals.object_fields[oid] = self.grid.distance_field(goals.object_cells[oid])
             d = self.grid.distance_at(goals.object_fields[oid], xy)
             if d < best:
                 best, best_id = d, oid
