@@ -9,18 +9,10 @@ import time
 from pathlib import Path
 
 from aqf import __version__
+from aqf.cli_args import add_config_args as _add_config_args
+from aqf.cli_args import config_from_args as _cfg
+from aqf.cli_args import print_bench
 from aqf.errors import AQFError
-
-
-def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="tiny", help="config preset name (configs/NAME.yaml) or a YAML path")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config value, e.g. --set sim.camera.width=128 (repeatable)")
-
-
-def _cfg(args):
-    from aqf.config import load_config
-    return load_config(args.preset, args.overrides)
 
 
 def _add_source_args(p: argparse.ArgumentParser) -> None:
@@ -149,13 +141,7 @@ def cmd_sim_rollout(args) -> int:
 
 def _print_bench(res: dict) -> None:
     from aqf.sim.bench import TARGETS
-    for k, v in res.items():
-        if isinstance(v, float):
-            tgt = TARGETS.get(k)
-            note = f"   (target {tgt[0]} {tgt[1]:g}: {'met' if res['targets_met'][k] else 'NOT met'})" if tgt else ""
-            print(f"{k:32s} {v:10.2f}{note}")
-        elif not isinstance(v, dict):
-            print(f"{k:32s} {v}")
+    print_bench(res, TARGETS)
 
 
 def cmd_sim_bench(args) -> int:
@@ -274,6 +260,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--frames", type=int, default=300)
     s.add_argument("--scenes", type=int, default=10)
     s.set_defaults(func=cmd_sim_bench)
+
+    from aqf.data.commands import register as register_data
+    register_data(sub)
 
     d = sub.add_parser("demo", help="the main job on the tiny preset (currently: the simulator stage)")
     _add_config_args(d)

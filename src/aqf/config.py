@@ -20,6 +20,7 @@ from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 import yaml
 
 from aqf.errors import ConfigError
+from aqf.data.configuration_data import DataConfig
 from aqf.sim.configuration_sim import SimConfig
 
 
@@ -30,6 +31,7 @@ class AQFConfig:
     seed: int = 0
     preset: str = "custom"
     sim: SimConfig = field(default_factory=SimConfig)
+    data: DataConfig = field(default_factory=DataConfig)
 
 
 def config_dir() -> Path:

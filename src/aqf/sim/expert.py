@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aqf.sim.geometry import wrap_angle
+from aqf.sim.geometry import clamp, wrap_angle
 from aqf.sim.navmesh import PlannedPath
 from aqf.sim.robot import Pose
 from aqf.sim.world import World, spl
@@ -32,18 +32,18 @@ TURN_IN_PLACE_DEG = 30.0    # heading errors above this are turned away before d
 
 def _lookahead_point(path: np.ndarray, cum: np.ndarray, xy: np.ndarray, lookahead: float, s_min: float):
     """Point ``lookahead`` metres ahead of the projection of ``xy`` on the polyline (not behind s_min)."""
-    best_s, best_d = s_min, np.inf
-    for i in range(len(path) - 1):
-        a, b = path[i], path[i + 1]
-        seg = b - a
-        L = float(np.linalg.norm(seg))
-        if L < 1e-9 or cum[i + 1] < s_min:
-            continue
-        u = float(np.clip(np.dot(xy - a, seg) / (L * L), 0.0, 1.0))
-        s = cum[i] + u * L
-        d = float(np.linalg.norm(a + u * seg - xy))
-        if d < best_d and s >= s_min - 1e-9:
-            best_d, best_s = d, s
+    a, seg = path[:-1], np.diff(path, axis=0)
+    L2 = np.einsum("ij,ij->i", seg, seg)
+    ok = (L2 > 1e-18) & (cum[1:] >= s_min)
+    best_s = s_min
+    if ok.any():
+        u = np.clip(np.einsum("ij,ij->i", xy[None] - a, seg) / np.where(ok, L2, 1.0), 0.0, 1.0)
+        s_all = cum[:-1] + u * np.sqrt(L2)
+        d_all = np.linalg.norm(a + u[:, None] * seg - xy[None], axis=1)
+        ok &= s_all >= s_min - 1e-9
+        if ok.any():
+            k = int(np.flatnonzero(ok)[np.argmin(d_all[ok])])   # first of equally near segments, as before
+            best_s = float(s_all[k])
     # Do not look past the next vertex until within CORNER_RADIUS of it: string-pulled segments are
     # clear with half the planner's clearance, and cutting a corner by more than that could touch.
     nxt = int(np.searchsorted(cum, best_s + 1e-9, side="right"))
@@ -86,17 +86,17 @@ def run_expert(world: World, start: Pose, category: str, max_time: float = 300.0
             delta = target - xy
             err = wrap_angle(np.arctan2(delta[1], delta[0]) - robot.pose.yaw)
             if abs(err) > np.deg2rad(TURN_IN_PLACE_DEG):
-                v, w = 0.0, np.clip(err / dt, -max_w, max_w)
+                v, w = 0.0, clamp(float(err) / dt, max_w)
             else:
                 v = min(cfg.robot.max_speed, to_end / dt) * max(0.0, np.cos(err)) ** 2
-                w = np.clip(cfg.controller.heading_gain * err, -max_w, max_w)
+                w = clamp(cfg.controller.heading_gain * float(err), max_w)
         else:
             delta = face - xy
             err = wrap_angle(np.arctan2(delta[1], delta[0]) - robot.pose.yaw)
             if abs(err) < np.deg2rad(2.0):
                 called_stop = True
                 break
-            v, w = 0.0, np.clip(err / dt, -max_w, max_w)
+            v, w = 0.0, clamp(float(err) / dt, max_w)
         robot.step(float(v), float(w))
         poses.append(robot.pose.as_array())
     d_goal = world.distance_to_goal(category, robot.pose.xy)

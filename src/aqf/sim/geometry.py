@@ -14,6 +14,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import math
+
 import numpy as np
 
 _EPS = 1e-12
@@ -246,8 +248,15 @@ def _ray_circle(px, py, dx, dy, radius) -> np.ndarray:
     return np.where(c < 0.0, 0.0, t)
 
 
+def clamp(x: float, limit: float) -> float:
+    """``x`` clipped to [-limit, limit] (plain floats: np.clip costs microseconds per scalar)."""
+    return -limit if x < -limit else (limit if x > limit else x)
+
+
 def wrap_angle(a):
     """Wraps angles (scalar or array) to [-pi, pi]."""
+    if isinstance(a, float):
+        return math.atan2(math.sin(a), math.cos(a))
     out = np.arctan2(np.sin(a), np.cos(a))
     return float(out) if np.ndim(out) == 0 else out
 

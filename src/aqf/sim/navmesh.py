@@ -67,6 +67,7 @@ class NavGrid:
         self.free_plan = self.sdf > self.radius + self.clearance
         self._clearance_cost = float(clearance_cost)
         self._graphs: dict[bool, object] = {}
+        self._trees: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}     # goal set -> (dist, pred)
         self._components: np.ndarray | None = None
 
     def graph(self, plan: bool):
@@ -123,6 +124,21 @@ class NavGrid:
             return np.full(self.nx * self.ny, np.inf)
         return dijkstra(self.graph(plan), directed=True, indices=sources, min_only=True)
 
+    def distances_at(self, field: np.ndarray, xy) -> np.ndarray:
+        """Vectorised :meth:`distance_at` for (N, 2) points."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        i = np.clip(np.floor((xy[:, 0] - self.origin[0]) / self.cell).astype(np.int64), 0, self.nx - 1)
+        j = np.clip(np.floor((xy[:, 1] - self.origin[1]) / self.cell).astype(np.int64), 0, self.ny - 1)
+        best = np.full(len(xy), np.inf)
+        for dj in (-1, 0, 1):
+            for di in (-1, 0, 1):
+                jj, ii = j + dj, i + di
+                ok = (jj >= 0) & (jj < self.ny) & (ii >= 0) & (ii < self.nx)
+                k = np.where(ok, jj * self.nx + ii, 0)
+                hop = np.linalg.norm(self.centers[k] - xy, axis=1)
+                best = np.minimum(best, np.where(ok, field[k] + hop, np.inf))
+        return best
+
     def distance_at(self, field: np.ndarray, xy) -> float:
         """Geodesic distance of a continuous point: min over nearby free cells of field + straight hop."""
         xy = np.asarray(xy, dtype=np.float64)
@@ -163,8 +179,7 @@ class NavGrid:
         goal_cells = goal_cells[self.free_plan[goal_cells]]
         if len(goal_cells) == 0:
             raise UnreachableGoalError("no goal cell keeps the planner's clearance")
-        dist, pred, _ = dijkstra(self.graph(True), directed=False, indices=goal_cells, min_only=True,
-                                 return_predecessors=True)
+        dist, pred = self._goal_tree(goal_cells)
         entry = self._entry_cell(start, dist)
         if entry is None:
             raise UnreachableGoalError(f"no collision-free path from ({start[0]:.2f}, {start[1]:.2f}) to the goal")
@@ -175,6 +190,19 @@ class NavGrid:
         pts = self._string_pull(pts)
         length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
         return PlannedPath(points=pts, length=length, goal_cell=cells[-1])
+
+    def _goal_tree(self, goal_cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Distances and predecessors of the planning graph towards ``goal_cells``; the last few goal
+        sets are cached, since every replan towards the same goal reuses them."""
+        key = goal_cells.tobytes()
+        cache = self._trees
+        if key not in cache:
+            if len(cache) >= 8:
+                cache.pop(next(iter(cache)))
+            dist, pred, _ = dijkstra(self.graph(True), directed=False, indices=goal_cells, min_only=True,
+                                     return_predecessors=True)
+            cache[key] = (dist, pred)
+        return cache[key]
 
     def _entry_cell(self, start: np.ndarray, dist: np.ndarray) -> int | None:
         """Reachable plan cell near ``start`` joined to it by a clear straight segment (cheapest total)."""

@@ -40,6 +40,7 @@ class SceneRenderer:
             self._renderer = mujoco.Renderer(self.model, camera.height, camera.width)
         except Exception as exc:  # GL start failures surface as assorted exception types
             raise render_error(exc) from None
+        self._small: dict[int, object] = {}           # downscaled renderers for segmentation
         self._cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, "rgb")
         self._rng = np.random.default_rng([int(seed), int(scene.seed), 31337])
         # geom id -> scene object index (BACKGROUND for walls / floor / ceiling)
@@ -62,8 +63,11 @@ class SceneRenderer:
         self._renderer.update_scene(self.data, camera=self._cam)
         return self._renderer.render()
 
-    def rgb(self, x: float, y: float, yaw: float) -> np.ndarray:
-        """RGB frame (H, W, 3) uint8 with the domain's sensor noise and blur."""
+    def rgb(self, x: float, y: float, yaw: float, rng: np.random.Generator | None = None) -> np.ndarray:
+        """RGB frame (H, W, 3) uint8 with the domain's sensor noise and blur.
+
+        Noise is drawn from ``rng`` when given (so a frame's pixels depend only on that generator),
+        else from the renderer's own generator, in call order."""
         img = self.render_clean(x, y, yaw)
         v = self.scene.visual
         if v.blur_kernel <= 1 and v.noise_std <= 0:
@@ -72,24 +76,42 @@ class SceneRenderer:
         if v.blur_kernel > 1:
             out = _box_blur(out, v.blur_kernel)
         if v.noise_std > 0:
-            out += self._rng.normal(0.0, v.noise_std, size=out.shape).astype(np.float32)
+            out += (rng or self._rng).normal(0.0, v.noise_std, size=out.shape).astype(np.float32)
         return np.clip(out + 0.5, 0, 255).astype(np.uint8)
 
-    def segmentation(self, x: float, y: float, yaw: float) -> np.ndarray:
-        """(H, W) int32 scene-object index per pixel, BACKGROUND (-1) for walls, floor and ceiling."""
+    def segmentation(self, x: float, y: float, yaw: float, downscale: int = 1) -> np.ndarray:
+        """(H, W) int32 scene-object index per pixel, BACKGROUND (-1) for walls, floor and ceiling.
+
+        ``downscale`` > 1 renders at (H // downscale, W // downscale), which is faster when only
+        which objects are visible matters (a separate, lazily created renderer)."""
         self._set_pose(x, y, yaw)
-        self._renderer.enable_segmentation_rendering()
+        r = self._seg_renderer(int(downscale))
+        r.enable_segmentation_rendering()
         try:
-            self._renderer.update_scene(self.data, camera=self._cam)
-            seg = self._renderer.render()
+            r.update_scene(self.data, camera=self._cam)
+            seg = r.render()
         finally:
-            self._renderer.disable_segmentation_rendering()
+            r.disable_segmentation_rendering()
         geom = seg[..., 0]
         obj_type = seg[..., 1]
         geom = np.where(obj_type == int(self._mj.mjtObj.mjOBJ_GEOM), geom, -1)
         return self._geom_to_object[np.clip(geom, -1, None)]
 
+    def _seg_renderer(self, downscale: int):
+        if downscale <= 1:
+            return self._renderer
+        if downscale not in self._small:
+            h, w = max(1, self.camera.height // downscale), max(1, self.camera.width // downscale)
+            try:
+                self._small[downscale] = self._mj.Renderer(self.model, h, w)
+            except Exception as exc:  # GL start failures surface as assorted exception types
+                raise render_error(exc) from None
+        return self._small[downscale]
+
     def close(self) -> None:
+        for r in self._small.values():
+            r.close()
+        self._small.clear()
         self._renderer.close()
 
     def __enter__(self) -> "SceneRenderer":

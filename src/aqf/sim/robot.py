@@ -17,9 +17,10 @@ import numpy as np
 
 from aqf.errors import AQFError
 from aqf.sim.configuration_sim import ControllerConfig, RobotConfig
-from aqf.sim.geometry import Footprints, wrap_angle
+from aqf.sim.geometry import Footprints, clamp, wrap_angle
 
 _BACKOFF = 2e-3
+_LOCAL_MARGIN = 0.75        # m: slack of the cached nearby-shape box
 
 
 @dataclass
@@ -59,21 +60,51 @@ class Robot:
         self.collisions = 0
         self.path_length = 0.0
         self.pose = Pose(pose.x, pose.y, pose.yaw)
+        self._local: Footprints | None = None            # shapes near the robot (see _nearby)
+        self._local_box = (np.zeros(2), np.zeros(2))
+        self._free = (np.zeros(2), -1.0)                 # a ball known to be free for the disc centre
         if footprints.disc_collides(self.pose.xy, cfg.radius):
             raise AQFError(f"start pose ({pose.x:.2f}, {pose.y:.2f}) overlaps an obstacle")
+
+    def _nearby(self, p0: np.ndarray, p1: np.ndarray) -> Footprints:
+        """Shapes that can touch a disc swept from p0 to p1: the scene's subset intersecting a box
+        around the robot, rebuilt when the swept disc's bounds leave it. Exact, because a shape can
+        only touch the disc if its bounds meet the disc's bounds, which lie inside the box."""
+        r = self.cfg.radius
+        lo, hi = np.minimum(p0, p1) - r, np.maximum(p0, p1) + r
+        box_lo, box_hi = self._local_box
+        if self._local is None or (lo < box_lo).any() or (hi > box_hi).any():
+            box_lo, box_hi = lo - _LOCAL_MARGIN, hi + _LOCAL_MARGIN
+            self._local = self.footprints.near(box_lo, box_hi, 0.0)
+            self._local_box = (box_lo, box_hi)
+        return self._local
+
+    def _sweep(self, p0: np.ndarray, p1: np.ndarray) -> float:
+        """Fraction of the motion p0 -> p1 completed before contact. Motions inside a ball around
+        a past position whose radius is that position's clearance are free without a sweep."""
+        c, free_r = self._free
+        if np.linalg.norm(p1 - c) < free_r and np.linalg.norm(p0 - c) < free_r:
+            return 1.0
+        local = self._nearby(p0, p1)
+        clear = min(float(local.distance(p0[None])[0]) if local.n_shapes else np.inf,
+                    _LOCAL_MARGIN) - self.cfg.radius
+        self._free = (p0.copy(), clear)
+        if clear > np.linalg.norm(p1 - p0):
+            return 1.0
+        return local.sweep(p0, p1, self.cfg.radius)[0]
 
     def step(self, v: float, w: float, dt: float | None = None) -> bool:
         """Integrates one unicycle step; returns True if the motion was stopped by a collision."""
         dt = self.cfg.sim_dt if dt is None else dt
-        v = float(np.clip(v, -self.cfg.max_speed, self.cfg.max_speed))
-        w = float(np.clip(w, -self.max_turn, self.max_turn))
+        v = clamp(float(v), self.cfg.max_speed)
+        w = clamp(float(w), self.max_turn)
         yaw_mid = self.pose.yaw + 0.5 * w * dt
         p0 = self.pose.xy
         disp = v * dt * np.array([np.cos(yaw_mid), np.sin(yaw_mid)])
         collided = False
         dist = float(np.linalg.norm(disp))
         if dist > 1e-12:
-            t, _ = self.footprints.sweep(p0, p0 + disp, self.cfg.radius)
+            t = self._sweep(p0, p0 + disp)
             if t < 1.0:
                 collided = True
                 self.collisions += 1
@@ -123,12 +154,12 @@ class TrajectoryController:
         dist = float(np.linalg.norm(delta))
         if dist <= self.cfg.position_tolerance:
             err = wrap_angle(target_yaw - pose.yaw)
-            return 0.0, float(np.clip(err / dt, -max_w, max_w))
+            return 0.0, clamp(float(err) / dt, max_w)
         err = wrap_angle(np.arctan2(delta[1], delta[0]) - pose.yaw)
         if abs(err) > np.deg2rad(self.cfg.turn_in_place_deg):
-            return 0.0, float(np.clip(err / dt, -max_w, max_w))
+            return 0.0, clamp(float(err) / dt, max_w)
         v = min(self.robot_cfg.max_speed, dist / dt) * max(0.0, np.cos(err))
-        return float(v), float(np.clip(self.cfg.heading_gain * err, -max_w, max_w))
+        return float(v), clamp(self.cfg.heading_gain * float(err), max_w)
 
     def execute(self, robot: Robot, trajectory: np.ndarray, n_steps: int | None = None) -> ExecutionResult:
         """Executes the first ``n_steps`` waypoints (all by default); stops at the first collision."""

@@ -1,0 +1,27 @@
+"""Argument helpers shared by every ``aqf`` command group."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="tiny", help="config preset name (configs/NAME.yaml) or a YAML path")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. --set sim.camera.width=128 (repeatable)")
+
+
+def config_from_args(args):
+    from aqf.config import load_config
+    return load_config(args.preset, args.overrides)
+
+
+def print_bench(res: dict, targets: dict) -> None:
+    """Prints a benchmark result as aligned rows, with each target and whether it was met."""
+    for k, v in res.items():
+        if isinstance(v, float):
+            tgt = targets.get(k)
+            note = f"   (target {tgt[0]} {tgt[1]:g}: {'met' if res['targets_met'][k] else 'NOT met'})" if tgt else ""
+            print(f"{k:32s} {v:10.2f}{note}")
+        elif not isinstance(v, dict):
+            print(f"{k:32s} {v}")

@@ -1,0 +1,146 @@
+"""``aqf data`` commands: generate, inspect, import-habitat, bench."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from aqf.cli_args import add_config_args, config_from_args, print_bench
+
+
+def cmd_generate(args) -> int:
+    from aqf.data.generate import check_split, generate_split
+    cfg = config_from_args(args)
+    check_split(args.split)
+    res = generate_split(args.split, args.episodes, args.out, cfg, workers=args.workers, seed=args.seed,
+                         show_progress=not args.quiet)
+    if res.already_complete:
+        print(f"{res.root} is already complete ({res.rows} rows); nothing to do")
+    else:
+        print(f"wrote {res.rows} samples to {res.root} in {res.seconds:.1f} s "
+              f"({res.shards_written} shards written, {res.shards_skipped} already done); card: {res.root / 'README.md'}")
+    return 0
+
+
+def cmd_inspect(args) -> int:
+    from aqf.data.card import label_stats, rare_templates, save_grid
+    from aqf.data.grammar import TEMPLATES
+    from aqf.data.semantics import DIRECTIONS
+    from aqf.data.store import load_dataset_dir
+    table, manifest = load_dataset_dir(args.dir)
+    st = label_stats(table)
+    n = max(1, st["rows"])
+    ident = (manifest or {}).get("identity", {})
+    print(f"dataset {args.dir}: {st['rows']} rows, {st['episodes']} episodes, {st['scenes']} scenes"
+          + (f", split {ident.get('split')}, domain {ident.get('domain')}" if ident else ""))
+    print(f"sample kinds {dict(sorted(st['sample_kind'].items()))}; label sources {dict(sorted(st['label_source'].items()))}")
+    print(f"valid action steps {100 * st['valid_step_fraction']:.1f}%; rows without a valid step {st['fully_padded']}")
+    print(f"\n{'template':14s} {'rows':>6s} {'share':>7s}")
+    for t in TEMPLATES:
+        c = st["template"].get(t, 0)
+        print(f"{t:14s} {c:6d} {100 * c / n:6.1f}%")
+    print(f"\n{'direction':14s} {'rows':>6s} {'share':>7s}")
+    for d in DIRECTIONS + ("unresolved",):
+        c = st["direction"].get(d, 0)
+        if c or d in DIRECTIONS:
+            print(f"{d:14s} {c:6d} {100 * c / n:6.1f}%")
+    rare = rare_templates(st)
+    if rare:
+        print("\ntemplates under 3%: " + ", ".join(f"{t} ({100 * s:.1f}%)" for t, s in rare))
+    out = Path(args.out) if args.out else Path(args.dir) / "inspect-samples.png"
+    save_grid(table, out, n=args.samples, seed=args.seed)
+    print(f"\nwrote the sample grid to {out}")
+    return 0
+
+
+def cmd_import_habitat(args) -> int:
+    from aqf.data.generate import check_split
+    from aqf.data.habitat_import import import_habitat
+    cfg = config_from_args(args)
+    check_split(args.split)
+    n, stats = import_habitat(args.src, args.out, cfg, split=args.split, step_dt=args.step_dt,
+                              show_progress=not args.quiet)
+    if stats.get("already_complete"):
+        print(f"{args.out} is already complete ({n} rows); nothing to do")
+    else:
+        print(f"imported {n} samples into {args.out} ({stats['episodes_without_trajectory']} of "
+              f"{stats['source_episodes']} episodes had no trajectory)")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from aqf.data.bench import TARGETS, run_bench
+    from aqf.io import atomic_write_json, ensure_writable_dir
+    cfg = config_from_args(args)
+    if args.json:
+        ensure_writable_dir(Path(args.json).parent)
+    res = run_bench(cfg, episodes=args.episodes, workers=args.workers, seed=cfg.seed)
+    print_bench(res, TARGETS)
+    if args.json:
+        atomic_write_json(args.json, res)
+        print(f"wrote {args.json}")
+        print(json.dumps(res))
+    return 0
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got '{text}'") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {v}")
+    return v
+
+
+def register(sub) -> None:
+    d = sub.add_parser("data", help="training data: generate, inspect, import-habitat, bench")
+    dsub = d.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
+    dsub.required = True
+
+    s = dsub.add_parser("generate", help="generate a sample dataset (Hugging Face datasets, sharded, resumable)")
+    add_config_args(s)
+    s.add_argument("--split", required=True, help="train, val (train domain, other scenes) or shifted")
+    s.add_argument("--episodes", type=_positive_int, required=True, help="ObjectNav episodes to sample")
+    s.add_argument("--workers", type=_positive_int, default=None, help="processes (default data.dataset.workers)")
+    s.add_argument("--seed", type=int, default=None, help="generator seed (default: config seed)")
+    s.add_argument("--out", required=True, help="dataset directory (re-running resumes it)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_generate)
+
+    s = dsub.add_parser("inspect", help="print dataset statistics and write a sample grid")
+    s.add_argument("dir", help="dataset directory")
+    s.add_argument("--out", default=None, help="grid PNG path (default DIR/inspect-samples.png)")
+    s.add_argument("--samples", type=_positive_int, default=12)
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(func=cmd_inspect)
+
+    s = dsub.add_parser("import-habitat", help="convert recorded Habitat ObjectNav trajectories into a dataset")
+    add_config_args(s)
+    s.add_argument("src", help="directory with episodes.json.gz and trajectories/<episode_id>/{rgb/,poses.json}")
+    s.add_argument("--out", required=True, help="dataset directory")
+    s.add_argument("--split", default="train", help="split recorded in the rows: train, val or shifted (default train)")
+    s.add_argument("--step-dt", type=_positive_float, default=0.5,
+                   help="seconds per recorded step when poses.json has no time_s (default 0.5)")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_import_habitat)
+
+    s = dsub.add_parser("bench", help="measure samples/s end to end and labels/s")
+    add_config_args(s)
+    s.add_argument("--json", nargs="?", const="runs/bench/data_bench.json", default=None,
+                   help="write the numbers as JSON (default path runs/bench/data_bench.json) and print them "
+                        "as one JSON line")
+    s.add_argument("--episodes", type=_positive_int, default=24)
+    s.add_argument("--workers", type=_positive_int, default=None)
+    s.set_defaults(func=cmd_bench)

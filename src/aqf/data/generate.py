@@ -1,0 +1,319 @@
+"""Dataset generation: episodes -> expert and recovery sample states -> labels -> frames -> shards.
+
+Every shard is a pure function of (its episodes, the config, the seed): episode e's random streams
+are seeded by (seed, split, e) and sample k's by (seed, split, e, k), so the rows do not depend on
+how many workers run or on whether a run was interrupted and resumed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import multiprocessing as mp
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from aqf.config import AQFConfig
+from aqf.data import store
+from aqf.data.labeler import LabelInput, make_labeler
+from aqf.data.landmarks import visible_objects
+from aqf.data.samples import episode_states
+from aqf.data.tasks import task_text
+from aqf.errors import ConfigError, UnreachableGoalError, check_choice
+from aqf.sim.episodes import ObjectNavEpisode, load_episodes, save_episodes
+from aqf.sim.scenarios import episode_file_meta, generate_episodes, goals_by_category, scene_for_episode
+from aqf.sim.world import World
+
+# split -> (visual domain, generator-seed offset). Offsets keep the layout seeds of train and val
+# disjoint (see aqf.sim.scenarios.scene_seeds); shifted differs from both by domain.
+SPLITS: dict[str, tuple[str, int]] = {"train": ("train", 0), "val": ("train", 1000), "shifted": ("shifted", 0)}
+_SPLIT_SALT = {"train": 11, "val": 12, "shifted": 13}
+
+
+def check_split(name: str) -> str:
+    return check_choice("split", name, tuple(SPLITS))
+
+
+@dataclass
+class ShardReport:
+    index: int
+    rows: int
+    candidates: int
+    skipped_episodes: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass
+class GenerateResult:
+    root: Path
+    rows: int
+    shards_written: int
+    shards_skipped: int
+    seconds: float
+    already_complete: bool = False
+
+
+def split_identity(split: str, n_episodes: int, cfg: AQFConfig, seed: int) -> dict:
+    """What makes two generations the same dataset."""
+    return {"split": split, "domain": SPLITS[split][0], "episodes": int(n_episodes), "seed": int(seed),
+            "horizon": cfg.data.sampling.horizon, "episodes_per_shard": cfg.data.dataset.episodes_per_shard,
+            "config_digest": store.config_digest({"sim": dataclasses.asdict(cfg.sim),
+                                                  "data": dataclasses.asdict(cfg.data) | {"dataset": {
+                                                      k: v for k, v in dataclasses.asdict(cfg.data.dataset).items()
+                                                      if k != "workers"}}})}
+
+
+def encode_image(rgb: np.ndarray, fmt: str, quality: int = 95) -> bytes:
+    from PIL import Image
+    buf = io.BytesIO()
+    if fmt == "png":
+        Image.fromarray(rgb).save(buf, format="PNG", compress_level=1)
+    else:
+        Image.fromarray(rgb).save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
+
+
+def cap_template_share(templates: list[str], max_share: float, rng: np.random.Generator) -> list[int]:
+    """Indices to keep so that no template exceeds ``max_share`` of the kept rows; only the
+    over-represented templates lose rows (uniformly at random), order is preserved."""
+    keep = np.ones(len(templates), bool)
+    names = np.asarray(templates, dtype=object)
+    for _ in range(len(set(templates))):
+        counts = {t: int(((names == t) & keep).sum()) for t in set(templates)}
+        n = int(keep.sum())
+        worst = max(counts, key=lambda t: (counts[t], t)) if counts else None
+        if worst is None or counts[worst] <= max_share * n:
+            break
+        others = n - counts[worst]
+        allowed = max(1, int(np.floor(max_share * others / (1.0 - max_share)))) if max_share < 1 else counts[worst]
+        idx = np.flatnonzero((names == worst) & keep)
+        drop = rng.choice(idx, size=len(idx) - allowed, replace=False)
+        keep[drop] = False
+    return np.flatnonzero(keep).tolist()
+
+
+def _episode_number(ep: ObjectNavEpisode) -> int:
+    return int(ep.episode_id.rsplit("-", 1)[1])
+
+
+def shard_rows(episodes: list[ObjectNavEpisode], cfg: AQFConfig, split: str, seed: int,
+               progress: Callable[[int, int], None] | None = None) -> tuple[dict[str, list], ShardReport]:
+    """Rows of one shard (column -> values), in episode order then sample order."""
+    dc = cfg.data
+    labeler = make_labeler(dc.labeler, dc.motion)
+    salt = _SPLIT_SALT[split]
+    min_px = max(1, int(dc.labeler.min_pixel_frac * cfg.sim.camera.width * cfg.sim.camera.height))
+    worlds: dict[str, World] = {}
+    cands = []
+    skipped: dict[str, int] = {}
+    for ep in episodes:
+        e = _episode_number(ep)
+        world = worlds.get(ep.scene_id)
+        if world is None:
+            world = worlds[ep.scene_id] = World(scene_for_episode(ep, cfg.sim), cfg.sim)
+        rng = np.random.default_rng([seed, salt, e])
+        try:
+            states, roll = episode_states(world, ep, cfg.sim, dc.sampling, rng)
+        except UnreachableGoalError:
+            skipped["goal unreachable"] = skipped.get("goal unreachable", 0) + 1
+            if progress:
+                progress(1, 0)
+            continue
+        if not roll.success:
+            skipped["expert failed"] = skipped.get("expert failed", 0) + 1
+            if progress:
+                progress(1, 0)
+            continue
+        task = task_text(ep.object_category, np.random.default_rng([seed, salt, e, 1]))
+        renderer = world.renderer(seed=seed)
+        for k, s in enumerate(states):
+            srng = np.random.default_rng([seed, salt, e, 2, k])
+            ds_ = dc.labeler.segmentation_downscale
+            seg = renderer.segmentation(s.pose.x, s.pose.y, s.pose.yaw, ds_)
+            vis = visible_objects(seg, world.scene, s.pose, min_px, ds_)
+            lab = labeler.label(LabelInput(s.chunk, s.pose, ep.object_category, task, vis, world.scene,
+                                           cfg.sim.robot.radius), srng)
+            cands.append((ep, e, k, s, vis, lab, task))
+        if progress:
+            progress(1, len(states))
+    keep = cap_template_share([c[5].instruction.template for c in cands], dc.dataset.max_template_share,
+                              np.random.default_rng([seed, salt, 3, _episode_number(episodes[0]) if episodes else 0]))
+    rows: dict[str, list] = {k: [] for k in store.features(dc.sampling.horizon)}
+    for i in keep:
+        ep, e, k, s, vis, lab, task = cands[i]
+        world = worlds[ep.scene_id]
+        rgb = world.renderer().rgb(s.pose.x, s.pose.y, s.pose.yaw, rng=np.random.default_rng([seed, salt, e, 4, k]))
+        values = {
+            "image": {"bytes": encode_image(rgb, dc.dataset.image_format, dc.dataset.jpeg_quality), "path": None},
+            "task": task, "instruction": lab.text, "template": lab.instruction.template,
+            "family": lab.instruction.family, "direction": lab.direction or "unresolved",
+            "motion": lab.motion.template, "label_source": lab.source,
+            "actions": s.chunk.actions.astype(np.float32), "mask": s.chunk.mask.astype(bool).tolist(),
+            "progress": s.chunk.progress.astype(np.float32).tolist(), "progress_now": float(s.chunk.progress_now),
+            "episode_id": ep.episode_id, "scene_id": ep.scene_id, "split": split, "domain": ep.domain,
+            "scenario": ep.scenario, "object_category": ep.object_category, "sample_kind": s.kind,
+            "step": int(s.step), "time_s": float(s.time_s), "pose": [s.pose.x, s.pose.y, s.pose.yaw],
+            "visible_objects": [v.as_dict() for v in vis],
+        }
+        for key, v in values.items():
+            rows[key].append(v)
+    for w in worlds.values():
+        w.close()
+    return rows, ShardReport(-1, len(keep), len(cands), skipped)
+
+
+# ----------------------------------------------------------------------------- workers
+_QUEUE = None
+
+
+def _init_worker(queue) -> None:
+    global _QUEUE
+    _QUEUE = queue
+    # software GL (llvmpipe) would start one render thread per core in every worker; with one
+    # worker per core that oversubscribes the CPU
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+
+
+def _warm_up() -> None:
+    """Imports what a shard needs and starts GL, so workers are ready when their first shard comes."""
+    from aqf.sim.gl import require_gl
+    store.features()
+    require_gl()
+
+
+def _queue_progress(n_ep: int, n_samples: int) -> None:
+    if _QUEUE is not None:
+        _QUEUE.put((n_ep, n_samples))
+
+
+def _build_shard(root: str, index: int, episodes: list[ObjectNavEpisode], cfg: AQFConfig, split: str,
+                 seed: int, progress: Callable[[int, int], None] | None = None) -> ShardReport:
+    """Builds and writes shard ``index`` (in a worker process, progress goes through the queue)."""
+    rows, rep = shard_rows(episodes, cfg, split, seed, progress or _queue_progress)
+    rep.index = index
+    store.write_shard(Path(root), index, rows, cfg.data.sampling.horizon,
+                      {"episodes": [e.episode_id for e in episodes], "candidates": rep.candidates,
+                       "skipped_episodes": rep.skipped_episodes})
+    return rep
+
+
+def generate_split(split: str, n_episodes: int, out: str | Path, cfg: AQFConfig, workers: int | None = None,
+                   seed: int | None = None, show_progress: bool = True) -> GenerateResult:
+    """Generates (or resumes) the dataset of ``split`` with ``n_episodes`` episodes into ``out``."""
+    check_split(split)
+    if n_episodes < 1:
+        raise ConfigError(f"number of episodes must be >= 1, got {n_episodes}")
+    workers = cfg.data.dataset.workers if workers is None else int(workers)
+    if workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {workers}")
+    seed = cfg.seed if seed is None else int(seed)
+    root = Path(out)
+    identity = split_identity(split, n_episodes, cfg, seed)
+    manifest = store.prepare_output(root, identity)
+    t0 = time.time()
+    if manifest is not None and manifest.get("state") == "complete":
+        store.load_dataset_dir(root, cfg.data.sampling.horizon)     # validates what is there
+        return GenerateResult(root, int(manifest.get("rows", 0)), 0, 0, 0.0, already_complete=True)
+    root.mkdir(parents=True, exist_ok=True)
+    with contextlib.ExitStack() as stack:
+        pool = queue = None
+        if workers > 1:
+            # started first, so that the workers' imports and GL start overlap episode generation here
+            ctx = mp.get_context("spawn")        # GL contexts and forked processes do not mix
+            queue = ctx.Queue()
+            pool = stack.enter_context(ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                                                           initializer=_init_worker, initargs=(queue,)))
+            for _ in range(workers):
+                pool.submit(_warm_up)
+        eps, gen_stats = _split_episodes(root, manifest, split, n_episodes, seed, cfg)
+        per = cfg.data.dataset.episodes_per_shard
+        shards = [eps[i:i + per] for i in range(0, len(eps), per)]
+        store.write_manifest(root, identity, state="generating", n_shards=len(shards), episode_generation=gen_stats)
+        store.clean_partial_shards(root)
+        todo = [i for i in range(len(shards)) if store.finished_shard(root, i, cfg.data.sampling.horizon) is None]
+        done_eps = sum(len(shards[i]) for i in range(len(shards)) if i not in todo)
+        reports = _run_shards(root, todo, shards, cfg, split, seed, pool, queue, done_eps, len(eps), show_progress)
+    rows = finalize_dataset(root, len(shards), identity, cfg.data.sampling.horizon,
+                            {"episode_generation": gen_stats})
+    return GenerateResult(root, rows, len(reports), len(shards) - len(todo), time.time() - t0)
+
+
+def _split_episodes(root: Path, manifest: dict | None, split: str, n_episodes: int, seed: int,
+                    cfg: AQFConfig) -> tuple[list[ObjectNavEpisode], dict]:
+    """The split's episodes: generated and saved on the first run, read back when resuming."""
+    domain, offset = SPLITS[split]
+    ep_path = root / "episodes.json.gz"
+    if manifest is None or not ep_path.exists():
+        eps, worlds, gstats = generate_episodes("objectnav", domain, n_episodes, seed + offset, cfg.sim)
+        save_episodes(ep_path, eps, goals_by_category(eps, worlds), episode_file_meta(cfg.sim, seed + offset, gstats))
+        for w in worlds.values():
+            w.close()
+        return eps, vars(gstats)
+    eps = load_episodes(ep_path).episodes
+    if len(eps) != n_episodes:
+        raise store.DatasetFileError(f"'{ep_path}' holds {len(eps)} episodes, the dataset needs {n_episodes}")
+    return eps, manifest.get("episode_generation", {})
+
+
+def finalize_dataset(root: Path, n_shards: int, identity: dict, horizon: int, stats: dict) -> int:
+    """Assembles the finished shards, writes the card and the manifest marked complete, then removes
+    the shards. Returns the row count."""
+    from aqf.data.card import write_card
+    table = store.assemble(root, n_shards, horizon)
+    skipped: dict[str, int] = {}
+    candidates = 0
+    for i in range(n_shards):
+        meta = store.shard_meta(root, i)
+        candidates += int(meta.get("candidates", 0))
+        for k, v in meta.get("skipped_episodes", {}).items():
+            skipped[k] = skipped.get(k, 0) + v
+    stats = dict(stats, skipped_episodes=skipped, candidates=candidates)
+    write_card(root, table, identity, stats)
+    store.write_manifest(root, identity, state="complete", n_shards=n_shards, rows=len(table), **stats)
+    store.remove_shards(root)
+    return len(table)
+
+
+def _run_shards(root: Path, todo: list[int], shards, cfg, split, seed, pool, queue, done_eps, total_eps,
+                show_progress: bool) -> list[ShardReport]:
+    """Builds the shards in ``todo``: in ``pool`` (progress through ``queue``) or here when it is None."""
+    from tqdm import tqdm
+    bar = tqdm(total=total_eps, initial=done_eps, unit="ep", desc=f"{split} samples", disable=not show_progress,
+               dynamic_ncols=True)
+    samples = 0
+    start = time.time()
+
+    def tick(n_ep: int, n_s: int) -> None:
+        nonlocal samples
+        samples += n_s
+        bar.update(n_ep)
+        bar.set_postfix(samples=samples, per_s=f"{samples / max(time.time() - start, 1e-9):.1f}")
+
+    def drain() -> None:
+        while not queue.empty():
+            tick(*queue.get())
+
+    reports = []
+    try:
+        if pool is None:
+            for i in todo:
+                reports.append(_build_shard(str(root), i, shards[i], cfg, split, seed, tick))
+            return reports
+        pending = {pool.submit(_build_shard, str(root), i, shards[i], cfg, split, seed) for i in todo}
+        while pending:
+            drain()
+            for f in [f for f in pending if f.done()]:
+                pending.discard(f)
+                reports.append(f.result())      # re-raises a worker's error here
+            if pending:
+                time.sleep(0.05)
+        drain()
+    finally:
+        bar.close()
+    return reports

@@ -1,0 +1,190 @@
+"""Import of recorded Habitat ObjectNav trajectories (e.g. HM3D) into the sample dataset format.
+
+Expected layout of the source directory::
+
+    SRC/episodes.json.gz                    the Habitat ObjectNav episode file (ObjectNavDatasetV1)
+    SRC/trajectories/<episode_id>/rgb/*.png one RGB frame per recorded step (.png or .jpg, in name order)
+    SRC/trajectories/<episode_id>/poses.json
+        {"position": [[x, y, z], ...],       agent_state.position per step (Habitat frame, y up)
+         "rotation": [[x, y, z, w], ...],    agent_state.rotation per step (quaternion, Habitat order)
+         "time_s": [...],                    optional: seconds of each step (default: step * --step-dt)
+         "geodesic_distance": [...]}         optional: distance to goal per step (progress-to-go)
+
+Poses are converted to our z-up frame (``aqf.sim.episodes``: x = x, y = -z, yaw = heading + pi/2).
+Every ``sample_every_s`` of recorded time becomes one sample: its frame, and the chunk of poses at
+t + k * waypoint_dt interpolated from the recording (steps past the recording's end are padding).
+Without geodesic distances, progress-to-go is the remaining recorded path length over the total.
+Instructions come from the rule labeler's motion rules only (no segmentation is recorded, so no
+landmark can be named); the card states the label source. Episodes without a trajectory folder
+are skipped and counted.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from aqf.config import AQFConfig
+from aqf.data import store
+from aqf.data.chunks import chunk_at_time
+from aqf.data.generate import finalize_dataset
+from aqf.data.labeler import LabelInput, RuleLabeler
+from aqf.data.tasks import task_text
+from aqf.errors import AQFError
+from aqf.sim.episodes import from_habitat_position, habitat_quat_to_yaw, load_episodes
+from aqf.sim.robot import Pose
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
+def _fail(path: Path, what: str) -> store.DatasetFileError:
+    return store.DatasetFileError(f"'{path}': {what}")
+
+
+def read_trajectory(folder: Path) -> tuple[list[Path], np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Frames, (T, 3) poses in our frame, optional times and geodesic distances of one recording."""
+    pfile = folder / "poses.json"
+    try:
+        data = json.loads(pfile.read_text())
+    except FileNotFoundError:
+        raise _fail(pfile, "missing (each trajectory needs poses.json)") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise _fail(pfile, f"not valid JSON ({exc})") from None
+    if not isinstance(data, dict) or "position" not in data or "rotation" not in data:
+        raise _fail(pfile, "needs 'position' and 'rotation' lists")
+    try:
+        pos = np.asarray(data["position"], dtype=np.float64)
+        rot = np.asarray(data["rotation"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise _fail(pfile, "'position' and 'rotation' must be lists of numbers") from None
+    if pos.ndim != 2 or pos.shape[1] != 3 or rot.ndim != 2 or rot.shape[1] != 4 or len(pos) != len(rot):
+        raise _fail(pfile, f"'position' must be (T, 3) and 'rotation' (T, 4), got {pos.shape} and {rot.shape}")
+    if len(pos) == 0:
+        raise _fail(pfile, "holds no poses")
+    for name, arr in (("position", pos), ("rotation", rot)):
+        bad = np.flatnonzero(~np.isfinite(arr).all(axis=1))
+        if len(bad):
+            raise _fail(pfile, f"'{name}' has NaN or inf at step {int(bad[0])}")
+    norms = np.linalg.norm(rot, axis=1)
+    if np.any(norms < 1e-6):
+        raise _fail(pfile, f"'rotation' has a zero quaternion at step {int(np.flatnonzero(norms < 1e-6)[0])}")
+    poses = np.array([[*from_habitat_position(p), habitat_quat_to_yaw(q / n)] for p, q, n in zip(pos, rot, norms)])
+    extras = []
+    for key in ("time_s", "geodesic_distance"):
+        v = data.get(key)
+        if v is None:
+            extras.append(None)
+            continue
+        arr = np.asarray(v, dtype=np.float64)
+        if arr.shape != (len(pos),) or not np.isfinite(arr).all():
+            raise _fail(pfile, f"'{key}' must hold {len(pos)} finite numbers")
+        extras.append(arr)
+    if extras[0] is not None and np.any(np.diff(extras[0]) <= 0):
+        raise _fail(pfile, "'time_s' must be strictly increasing")
+    frames = sorted(p for p in (folder / "rgb").glob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
+    if len(frames) != len(pos):
+        raise _fail(folder / "rgb", f"holds {len(frames)} frames for {len(pos)} poses")
+    return frames, poses, extras[0], extras[1]
+
+
+def _frame_bytes(path: Path) -> bytes:
+    from PIL import Image, UnidentifiedImageError
+    raw = path.read_bytes()
+    try:
+        with Image.open(io.BytesIO(raw)) as im:
+            im.verify()
+    except (UnidentifiedImageError, OSError, SyntaxError) as exc:
+        raise _fail(path, f"not a readable image ({exc})") from None
+    return raw
+
+
+def import_identity(src: Path, split: str, cfg: AQFConfig, step_dt: float, listing: list[str]) -> dict:
+    return {"source": str(src.resolve()), "split": split, "domain": "habitat", "step_dt": float(step_dt),
+            "horizon": cfg.data.sampling.horizon, "episodes_per_shard": cfg.data.dataset.episodes_per_shard,
+            "sample_every_s": cfg.data.sampling.sample_every_s, "waypoint_dt": cfg.sim.controller.waypoint_dt,
+            "seed": int(cfg.seed), "listing_digest": store.config_digest(listing)}
+
+
+def import_habitat(src: str | Path, out: str | Path, cfg: AQFConfig, split: str = "train", step_dt: float = 0.5,
+                   show_progress: bool = True) -> tuple[int, dict]:
+    """Converts ``src`` (layout in the module docstring) into a dataset at ``out``; returns (rows, stats)."""
+    from tqdm import tqdm
+    src, root = Path(src), Path(out)
+    if not src.is_dir():
+        raise AQFError(f"Habitat source '{src}' is not a directory")
+    if step_dt <= 0:
+        raise AQFError(f"--step-dt must be > 0, got {step_dt}")
+    ep_file = load_episodes(src / "episodes.json.gz").episodes
+    tdir = src / "trajectories"
+    present = [e for e in ep_file if (tdir / e.episode_id).is_dir()]
+    if not present:
+        raise AQFError(f"no episode of '{src / 'episodes.json.gz'}' has a folder under '{tdir}'")
+    identity = import_identity(src, split, cfg, step_dt, [e.episode_id for e in present])
+    manifest = store.prepare_output(root, identity)
+    if manifest is not None and manifest.get("state") == "complete":
+        table, _ = store.load_dataset_dir(root, cfg.data.sampling.horizon)
+        return len(table), {"already_complete": True}
+    root.mkdir(parents=True, exist_ok=True)
+    per = cfg.data.dataset.episodes_per_shard
+    shards = [present[i:i + per] for i in range(0, len(present), per)]
+    store.write_manifest(root, identity, state="generating", n_shards=len(shards))
+    store.clean_partial_shards(root)
+    H = cfg.data.sampling.horizon
+    dt = cfg.sim.controller.waypoint_dt
+    labeler = RuleLabeler(cfg.data.labeler, cfg.data.motion)
+    t0 = time.time()
+    with tqdm(total=len(present), unit="ep", desc="import", disable=not show_progress) as bar:
+        for si, eps in enumerate(shards):
+            if store.finished_shard(root, si, H) is not None:
+                bar.update(len(eps))
+                continue
+            rows: dict[str, list] = {k: [] for k in store.features(H)}
+            for ep in eps:
+                _import_episode(ep, tdir / ep.episode_id, rows, labeler, cfg, split, step_dt, dt)
+                bar.update(1)
+            store.write_shard(root, si, rows, H, {"episodes": [e.episode_id for e in eps],
+                                                  "candidates": len(rows["task"])})
+    stats = {"source_episodes": len(ep_file), "episodes_without_trajectory": len(ep_file) - len(present),
+             "seconds": round(time.time() - t0, 2)}
+    n = finalize_dataset(root, len(shards), identity, H, stats)
+    return n, stats
+
+
+def _import_episode(ep, folder: Path, rows: dict, labeler: RuleLabeler, cfg: AQFConfig, split: str,
+                    step_dt: float, dt: float) -> None:
+    frames, poses, times, geo = read_trajectory(folder)
+    times = step_dt * np.arange(len(poses)) if times is None else times - times[0]
+    if geo is None:
+        seg = np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1)
+        geo = np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]])
+    norm = float(geo[0]) if geo[0] > 1e-6 else 1.0
+    e = int(store.config_digest(ep.episode_id)[:8], 16)     # stable per-episode seed (hash() is salted)
+    task = task_text(ep.object_category, np.random.default_rng([cfg.seed, e, 1]))
+    every = cfg.data.sampling.sample_every_s
+    picks, last = [], -np.inf
+    for i, t in enumerate(times):
+        if t - last >= every - 1e-9:
+            picks.append(i)
+            last = t
+    if picks[-1] != len(times) - 1:
+        picks.append(len(times) - 1)
+    for k, i in enumerate(picks):
+        chunk = chunk_at_time(times, poses, float(times[i]), dt, cfg.data.sampling.horizon, geo, norm)
+        pose = Pose(*poses[i])
+        lab = labeler.label(LabelInput(chunk, pose, ep.object_category, task), np.random.default_rng([cfg.seed, e, 2, k]))
+        values = {
+            "image": {"bytes": _frame_bytes(frames[i]), "path": None}, "task": task, "instruction": lab.text,
+            "template": lab.instruction.template, "family": lab.instruction.family, "direction": lab.direction,
+            "motion": lab.motion.template, "label_source": "rule-motion-only",
+            "actions": chunk.actions, "mask": chunk.mask.tolist(), "progress": chunk.progress.tolist(),
+            "progress_now": chunk.progress_now, "episode_id": ep.episode_id, "scene_id": ep.scene_id,
+            "split": split, "domain": "habitat", "scenario": ep.scenario, "object_category": ep.object_category,
+            "sample_kind": "expert", "step": int(i), "time_s": float(times[i]), "pose": pose.as_array().tolist(),
+            "visible_objects": [],
+        }
+        for key, v in values.items():
+            rows[key].append(v)

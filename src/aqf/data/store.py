@@ -1,0 +1,258 @@
+"""On-disk datasets: the schema, atomically written shards, validation and final assembly.
+
+Layout of a dataset directory ``DIR``::
+
+    DIR/aqf_dataset.json        manifest: what the dataset is (split, seed, config digest, ...) and its state
+    DIR/episodes.json.gz        the episodes it was made from (Habitat ObjectNav layout)
+    DIR/shards/shard-00003/     one finished shard (a `datasets` save_to_disk folder), renamed into place
+    DIR/data-*.arrow, state.json, dataset_info.json
+                                the assembled dataset, written when every shard is done
+                                (``datasets.load_from_disk(DIR)`` loads it)
+    DIR/README.md, DIR/samples.png
+                                the dataset card and its sample grid
+
+A shard is written to a hidden temporary folder and renamed, so after a kill a shard is either
+complete or absent; re-running skips complete shards. The shards folder is removed only after the
+assembled dataset and the manifest marked ``complete`` are in place.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+from aqf.errors import AQFError
+from aqf.io import atomic_write_json
+
+MANIFEST = "aqf_dataset.json"
+FORMAT = "aqf-objectnav-samples"
+FORMAT_VERSION = 1
+
+
+class DatasetFileError(AQFError):
+    """A dataset directory, shard or file is missing, corrupt or not what was expected."""
+
+
+def _datasets():
+    os.environ.setdefault("HF_DATASETS_OFFLINE", "1")     # never reach for the hub
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    import datasets
+    datasets.disable_progress_bars()                        # our own progress bars report instead
+    return datasets
+
+
+def features(horizon: int = 8):
+    """The row schema. Arrays have fixed shapes: actions (H, 4), mask and progress (H,), pose (3,)."""
+    ds = _datasets()
+    V, L = ds.Value, ds.List
+    return ds.Features({
+        "image": ds.Image(),
+        "task": V("string"),
+        "instruction": V("string"),
+        "template": V("string"),
+        "family": V("string"),
+        "direction": V("string"),
+        "motion": V("string"),
+        "label_source": V("string"),
+        "actions": ds.Array2D((horizon, 4), "float32"),
+        "mask": L(V("bool"), length=horizon),
+        "progress": L(V("float32"), length=horizon),
+        "progress_now": V("float32"),
+        "episode_id": V("string"),
+        "scene_id": V("string"),
+        "split": V("string"),
+        "domain": V("string"),
+        "scenario": V("string"),
+        "object_category": V("string"),
+        "sample_kind": V("string"),
+        "step": V("int32"),
+        "time_s": V("float32"),
+        "pose": L(V("float64"), length=3),
+        "visible_objects": L({"object_id": V("int32"), "category": V("string"), "color": V("string"),
+                              "box": L(V("int32"), length=4), "pixels": V("int32"),
+                              "distance": V("float32"), "bearing": V("float32")}),
+    })
+
+
+def config_digest(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def read_manifest(root: Path) -> dict | None:
+    p = Path(root) / MANIFEST
+    if not p.exists():
+        return None
+    try:
+        m = json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DatasetFileError(f"manifest '{p}' is corrupt ({exc}); it is not a dataset this tool wrote") from None
+    if not isinstance(m, dict) or m.get("format") != FORMAT:
+        raise DatasetFileError(f"'{p}' is not an {FORMAT} manifest")
+    return m
+
+
+def prepare_output(root: Path, identity: dict) -> dict | None:
+    """Checks that ``root`` is empty, or holds this same dataset (returns its manifest then).
+
+    ``identity`` is what makes two generations the same dataset (split, seed, episodes, config
+    digest, ...); any difference is an error that names the differing keys, and nothing is touched.
+    """
+    root = Path(root)
+    if root.exists() and not root.is_dir():
+        raise DatasetFileError(f"output '{root}' exists and is not a directory")
+    m = read_manifest(root) if root.exists() else None
+    if m is None:
+        if root.exists() and any(p.name != ".gitkeep" for p in root.iterdir()):
+            raise DatasetFileError(f"output directory '{root}' is not empty and holds no {MANIFEST}; "
+                                   "choose an empty or new directory")
+        return None
+    diff = sorted(k for k in set(identity) | set(m.get("identity", {}))
+                  if identity.get(k) != m.get("identity", {}).get(k))
+    if diff:
+        detail = ", ".join(f"{k}: {m.get('identity', {}).get(k)!r} on disk vs {identity.get(k)!r} requested"
+                           for k in diff[:4])
+        raise DatasetFileError(f"output directory '{root}' holds a different dataset ({detail}); "
+                               "choose another --out or delete it")
+    return m
+
+
+def write_manifest(root: Path, identity: dict, **state) -> None:
+    atomic_write_json(Path(root) / MANIFEST, {"format": FORMAT, "format_version": FORMAT_VERSION,
+                                              "identity": identity, **state})
+
+
+def shard_dir(root: Path, index: int) -> Path:
+    return Path(root) / "shards" / f"shard-{index:05d}"
+
+
+def write_shard(root: Path, index: int, rows: dict[str, list], horizon: int, meta: dict) -> int:
+    """Writes one shard atomically (temporary folder + rename); returns its row count."""
+    ds = _datasets()
+    final = shard_dir(root, index)
+    tmp = final.parent / f".{final.name}.tmp-{os.getpid()}"
+    final.parent.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        table = ds.Dataset.from_dict(rows, features=features(horizon))
+        table.save_to_disk(str(tmp))
+        atomic_write_json(tmp / "aqf_shard.json", {"index": index, "rows": len(table), **meta})
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return len(table)
+
+
+def clean_partial_shards(root: Path) -> None:
+    """Removes temporary folders left by a killed run (never a finished shard)."""
+    d = Path(root) / "shards"
+    if d.is_dir():
+        for p in d.iterdir():
+            if p.name.startswith(".") and ".tmp-" in p.name:
+                shutil.rmtree(p, ignore_errors=True)
+
+
+def load_checked(path: Path, horizon: int, what: str, rows: int | None = None):
+    """Loads a saved dataset folder and checks its schema (and row count); errors name the file."""
+    ds = _datasets()
+    path = Path(path)
+    try:
+        table = ds.load_from_disk(str(path))
+    except FileNotFoundError as exc:
+        raise DatasetFileError(f"{what} '{path}' is incomplete: {exc.filename or exc} is missing") from None
+    except Exception as exc:     # arrow raises assorted errors on truncated or corrupt files
+        raise DatasetFileError(f"{what} '{path}' is corrupt or truncated: {type(exc).__name__}: {exc}") from None
+    if not isinstance(table, ds.Dataset):
+        raise DatasetFileError(f"{what} '{path}' holds a DatasetDict, expected one dataset")
+    expected = features(horizon)
+    if table.features != expected:
+        got, want = set(table.features), set(expected)
+        detail = (f"missing columns {sorted(want - got)}" if want - got else
+                  f"unexpected columns {sorted(got - want)}" if got - want else
+                  "columns " + ", ".join(sorted(k for k in want if table.features[k] != expected[k])) +
+                  " have other types")
+        raise DatasetFileError(f"{what} '{path}' does not match the sample schema: {detail}")
+    if rows is not None and len(table) != rows:
+        raise DatasetFileError(f"{what} '{path}' has {len(table)} rows, its record says {rows}")
+    return table
+
+
+def shard_meta(root: Path, index: int) -> dict:
+    """The record a finished shard carries (episodes, candidates, skipped episodes)."""
+    rec = shard_dir(root, index) / "aqf_shard.json"
+    try:
+        return json.loads(rec.read_text())
+    except (OSError, ValueError) as exc:
+        raise DatasetFileError(f"shard record '{rec}' is missing or corrupt ({type(exc).__name__})") from None
+
+
+def finished_shard(root: Path, index: int, horizon: int):
+    """The finished shard ``index`` (validated), or None if it has not been written yet."""
+    d = shard_dir(root, index)
+    if not d.exists():
+        return None
+    try:
+        rows = int(shard_meta(root, index)["rows"])
+    except (DatasetFileError, KeyError, TypeError, ValueError) as exc:
+        raise DatasetFileError(f"shard '{d}' has no valid record ({exc}); delete it to regenerate that shard") from None
+    try:
+        return load_checked(d, horizon, "shard", rows)
+    except DatasetFileError as exc:
+        raise DatasetFileError(f"{exc}; delete '{d}' to regenerate that shard") from None
+
+
+def assemble(root: Path, n_shards: int, horizon: int):
+    """Concatenates the finished shards in order into the dataset at ``root`` (``load_from_disk``-able).
+
+    The new arrow files and dataset_info.json are moved in first and state.json last, so a kill
+    leaves either the previous state or the complete dataset; the shards are kept for the caller
+    to remove once the manifest says complete.
+    """
+    ds = _datasets()
+    root = Path(root)
+    parts = []
+    for i in range(n_shards):
+        t = finished_shard(root, i, horizon)
+        if t is None:
+            raise DatasetFileError(f"cannot assemble '{root}': shard {i} is missing")
+        parts.append(t)
+    table = ds.concatenate_datasets(parts) if parts else ds.Dataset.from_dict(
+        {k: [] for k in features(horizon)}, features=features(horizon))
+    tmp = root / ".assemble-tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    table.save_to_disk(str(tmp), num_shards=max(1, n_shards) if len(table) >= max(1, n_shards) else 1)
+    for old in root.glob("data-*.arrow"):
+        old.unlink()
+    names = sorted(p.name for p in tmp.iterdir())
+    for name in names:
+        if name != "state.json":
+            os.replace(tmp / name, root / name)
+    os.replace(tmp / "state.json", root / "state.json")
+    shutil.rmtree(tmp, ignore_errors=True)
+    return load_checked(root, horizon, "dataset", len(table))
+
+
+def remove_shards(root: Path) -> None:
+    with contextlib.suppress(FileNotFoundError):
+        shutil.rmtree(Path(root) / "shards")
+
+
+def load_dataset_dir(root: str | os.PathLike, horizon: int | None = None):
+    """Loads a finished dataset directory with schema checks; errors name the file and the problem."""
+    root = Path(root)
+    if not root.is_dir():
+        raise DatasetFileError(f"dataset directory '{root}' does not exist")
+    m = read_manifest(root)
+    if m is not None and m.get("state") != "complete":
+        raise DatasetFileError(f"dataset '{root}' is not finished (state {m.get('state')!r}); re-run the "
+                               "command that makes it to resume")
+    if not (root / "state.json").exists():
+        raise DatasetFileError(f"'{root}' holds no assembled dataset (state.json is missing)")
+    if horizon is None:
+        horizon = int((m or {}).get("identity", {}).get("horizon", 8))
+    return load_checked(root, horizon, "dataset", (m or {}).get("rows")), m
