@@ -45,7 +45,8 @@ test-slow: setup
 	$(VENV)/bin/python -m pytest -n 2 -q -m slow
 
 bench: setup
-	$(VENV)/bin/aqf sim bench
+	$(VENV)/bin/aqf sim bench --json
+	$(VENV)/bin/aqf data bench --json
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -20,6 +20,11 @@ def test_help_lists_commands(capsys):
     (["sim", "episodes", "--scenario", "objectnav", "--out", "{tmp}/e.json"], "must end in .json.gz"),
     (["config", "show", "--set", "sim.robot.radius=abc"], "sim.robot.radius' expects float"),
     (["sim", "render", "--probe", "hallway", "--out", "/proc/no/such/dir"], "cannot be created"),
+    (["data", "generate", "--split", "moon", "--episodes", "2", "--out", "{tmp}/d"], "unknown split 'moon'"),
+    (["data", "generate", "--split", "train", "--episodes", "2", "--set", "data.labeler.kind=gpt",
+      "--out", "{tmp}/d"], "data.labeler.kind' must be one of"),
+    (["data", "import-habitat", "{tmp}/nothing", "--out", "{tmp}/d"], "is not a directory"),
+    (["data", "inspect", "{tmp}/nothing"], "does not exist"),
 ])
 def test_bad_input_is_one_line_error(argv, msg, tmp_path, capsys):
     rc = main([a.replace("{tmp}", str(tmp_path)) for a in argv])

@@ -160,7 +160,8 @@ def cmd_sim_bench(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    """Simulator part of the main job: episodes per scenario, rollout GIFs, maps, benchmark JSON."""
+    """The main job so far: episodes per scenario, rollout GIFs, maps, train/shifted data splits with
+    their cards, benchmark JSON."""
     from tqdm import tqdm
     from aqf.io import atomic_write_json, atomic_write_text, ensure_writable_dir
     from aqf.sim.bench import run_bench
@@ -194,17 +195,29 @@ def cmd_demo(args) -> int:
         for wd in worlds.values():
             wd.close()
     bar.close()
+    from aqf.data.card import label_stats
+    from aqf.data.generate import generate_split
+    from aqf.data.store import load_dataset_dir
+    summary["data"] = {}
+    for split, n in (("train", args.data_episodes), ("shifted", max(1, args.data_episodes // 2))):
+        res = generate_split(split, n, out / "data" / split, cfg)
+        st = label_stats(load_dataset_dir(res.root)[0])
+        summary["data"][split] = {"episodes": n, "rows": res.rows, "template": st["template"],
+                                  "direction": st["direction"]}
     print("benchmarking the simulator ...")
     bench = run_bench(cfg.sim, frames=200, scenes=8, seed=cfg.seed)
     atomic_write_json(out / "bench.json", bench)
     summary["wall_time_s"] = round(time.time() - t0, 1)
     atomic_write_json(out / "summary.json", summary)
-    lines = ["# Demo (simulator stage)", "", f"preset: `{cfg.preset}`, wall time {summary['wall_time_s']} s", "",
+    lines = ["# Demo (simulator and data stages)", "", f"preset: `{cfg.preset}`, wall time {summary['wall_time_s']} s", "",
              "| scenario / domain | episodes | expert success | collisions | rejected candidates |", "|---|---|---|---|---|"]
     for key, val in summary["scenarios"].items():
         eps_ = val["episodes"]
         lines.append(f"| {key} | {len(eps_)} | {sum(e['success'] for e in eps_)}/{len(eps_)} | "
                      f"{sum(e['collisions'] for e in eps_)} | {val['rejected']} |")
+    lines += ["", "| data split | episodes | samples | card |", "|---|---|---|---|"]
+    lines += [f"| {k} | {v['episodes']} | {v['rows']} | [data/{k}/README.md](data/{k}/README.md) |"
+              for k, v in summary["data"].items()]
     lines += ["", "| benchmark | value |", "|---|---|"]
     lines += [f"| {k} | {v:.2f} |" for k, v in bench.items() if isinstance(v, float)]
     atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
@@ -268,6 +281,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(d)
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--episodes", type=int, default=1, help="episodes per scenario and domain")
+    d.add_argument("--data-episodes", type=int, default=8,
+                   help="episodes of the demo's train data split (the shifted split gets half)")
     d.set_defaults(func=cmd_demo)
     return p
 
@@ -275,10 +290,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    for name in ("episodes", "frames", "scenes", "every"):
+    for name in ("episodes", "frames", "scenes", "every", "data_episodes"):
         v = getattr(args, name, None)
         if v is not None and v < 1:
-            parser.error(f"--{name} must be >= 1, got {v}")
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {v}")
     try:
         return int(args.func(args) or 0)
     except AQFError as exc:

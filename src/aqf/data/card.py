@@ -189,11 +189,17 @@ def sample_grid(table, n: int = 12, cols: int = 4, seed: int = 0, thumb: int = 1
         chosen += rng.choice(rest, size=min(n - len(chosen), len(rest)), replace=False).tolist()
     n = len(chosen)
     rows = (n + cols - 1) // cols
-    cap = 34
+    cap = 46
     grid = Image.new("RGB", (cols * thumb, rows * (thumb + cap)), (255, 255, 255))
     draw = ImageDraw.Draw(grid)
     font = _font(11)
     sub = table.select(chosen)
+
+    def fit(text: str) -> str:
+        while text and draw.textlength(text, font=font) > thumb - 6:
+            text = text[:-2] + "…"
+        return text
+
     for k in range(n):
         r = sub[k]
         img = r["image"].convert("RGB").resize((thumb, thumb))
@@ -201,8 +207,9 @@ def sample_grid(table, n: int = 12, cols: int = 4, seed: int = 0, thumb: int = 1
         img.paste(inset, (thumb - inset.width - 3, thumb - inset.height - 3), inset)
         x0, y0 = (k % cols) * thumb, (k // cols) * (thumb + cap)
         grid.paste(img, (x0, y0))
-        draw.text((x0 + 3, y0 + thumb + 2), f"{r['instruction']}", fill=(0, 0, 0), font=font)
-        draw.text((x0 + 3, y0 + thumb + 17), f"[{r['task']}] {r['template']}/{r['direction']}",
+        draw.text((x0 + 3, y0 + thumb + 2), fit(r["instruction"]), fill=(0, 0, 0), font=font)
+        draw.text((x0 + 3, y0 + thumb + 16), fit(f"task: {r['task']}"), fill=(90, 90, 90), font=font)
+        draw.text((x0 + 3, y0 + thumb + 30), fit(f"{r['template']} · {r['direction']} · {r['sample_kind']}"),
                   fill=(90, 90, 90), font=font)
     return grid
 

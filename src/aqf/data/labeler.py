@@ -98,11 +98,16 @@ def _qualified(v: VisibleObject, others: list[VisibleObject], th: MotionThreshol
     return make()
 
 
-def _compatible(obj_dir: str | None, motion: MotionSemantics) -> bool:
+def _compatible(template: str, obj_dir: str | None, motion: MotionSemantics) -> bool:
+    """Whether an object template's direction agrees with the chunk's motion."""
     if obj_dir is None:
         return False
     if obj_dir == motion.direction:
         return True
+    if template == "go_around":
+        # passing an obstacle: any mild motion that does not head towards its side
+        toward = {"left": "right", "right": "left"}.get(obj_dir)
+        return motion.template in ("move_forward", "veer", "turn") and motion.direction != toward
     # a straight landmark with a slight veer, or a veer toward a landmark beside the path
     return motion.template in ("move_forward", "veer") and obj_dir in ("straight", motion.side)
 
@@ -130,7 +135,7 @@ class RuleLabeler:
             if target is None:
                 return
             instr = Instruction(template, None, target)
-            if _compatible(direction(instr, ctx), motion):
+            if _compatible(template, direction(instr, ctx), motion):
                 out.append(instr)
 
         door = doorway_passed(scene, path, near, cfg.near_field_m)

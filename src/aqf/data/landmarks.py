@@ -160,22 +160,36 @@ def pathway_followed(scene: SceneSpec, pose: Pose, path_xy: np.ndarray, min_leng
 
 
 def obstacle_bypassed(scene: SceneSpec, pose: Pose, path_xy: np.ndarray, visible: list[VisibleObject],
-                      robot_radius: float, exclude_category: str | None = None, pass_within: float = 0.6,
+                      robot_radius: float, exclude_category: str | None = None, pass_within: float = 0.8,
+                      block_margin: float = 0.05, min_deviation: float = 0.15,
                       min_length: float = 1.0) -> VisibleObject | None:
-    """A visible object ahead that blocks the straight line to the chunk's end while the path bends
-    around it, passing within ``pass_within`` metres of its footprint."""
+    """A visible object ahead that is in the way — it blocks the straight line to the chunk's end,
+    or the line along the current heading over the chunk's length — while the path bends around it:
+    it swerves at least ``min_deviation`` metres sideways, away from the object (relative to the
+    current heading), and passes within ``pass_within`` metres of its footprint."""
     end = path_xy[-1]
+    length = float(np.linalg.norm(np.diff(path_xy, axis=0), axis=1).sum())
     if float(np.linalg.norm(end - pose.xy)) < min_length:
         return None
     fp = scene.footprints()
-    t, owner = fp.sweep(pose.xy, end, robot_radius + 0.03)
-    if t >= 1.0 or owner is None or owner < 0:
+    owner = None
+    ahead = pose.xy + min(length, 2.5) * np.array([np.cos(pose.yaw), np.sin(pose.yaw)])
+    for target in (end, ahead):
+        t, hit = fp.sweep(pose.xy, target, robot_radius + block_margin)
+        if t < 1.0 and hit is not None and hit >= 0:
+            owner = hit
+            break
+    if owner is None:
         return None
     for v in visible:
         if v.object_id != owner or v.category in ("door", exclude_category):
             continue
         local = world_to_local(pose, np.asarray(scene.objects[owner].center)[None])[0]
         if not (0.2 <= local[0] <= 2.5 and abs(np.rad2deg(v.bearing)) <= 45.0):
+            return None
+        lat = world_to_local(pose, path_xy)[:, 1]
+        swerve = float(np.max(-np.sign(local[1]) * lat)) if abs(local[1]) > 0.05 else float(np.max(np.abs(lat)))
+        if swerve < min_deviation:
             return None
         dense = _densify(path_xy, 0.05)
         d = fp.shape_distances(dense)[:, fp.owners() == owner]
