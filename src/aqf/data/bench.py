@@ -39,7 +39,7 @@ def _label_inputs(cfg: AQFConfig, episodes: int, seed: int):
     return inputs
 
 
-def run_bench(cfg: AQFConfig, episodes: int = 24, workers: int | None = None, seed: int = 0) -> dict:
+def run_bench(cfg: AQFConfig, episodes: int = 64, workers: int | None = None, seed: int = 0) -> dict:
     from aqf.data.generate import generate_split
     from aqf.data.labeler import RuleLabeler
     cfg = copy.deepcopy(cfg)

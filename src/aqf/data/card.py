@@ -22,8 +22,8 @@ from aqf.sim.topdown import CATEGORY_COLORS
 RARE_SHARE = 0.03
 # Why a template can be rare in procedurally generated ObjectNav data; stated in the card when it is.
 RARE_REASONS = {
-    "go_around": "the expert plans with clearance, so a visible obstacle blocking the straight line to the "
-                 "chunk's end is uncommon",
+    "go_around": "an obstacle must stand in the robot's way and the path swerve around it; the expert plans "
+                 "with clearance and furniture mostly stands along walls, so this is uncommon",
     "follow": "only apartments with a corridor (corridor_prob) or a long, narrow room have pathways",
     "go_through": "a chunk crosses a doorway only in the few seconds around a room change",
     "turn_around": "it happens once per episode at most, when the start faces away from the path",

@@ -141,6 +141,7 @@ def register(sub) -> None:
     s.add_argument("--json", nargs="?", const="runs/bench/data_bench.json", default=None,
                    help="write the numbers as JSON (default path runs/bench/data_bench.json) and print them "
                         "as one JSON line")
-    s.add_argument("--episodes", type=_positive_int, default=24)
+    s.add_argument("--episodes", type=_positive_int, default=64,
+                   help="episodes of the measured generation (default 64, about 1.6k samples)")
     s.add_argument("--workers", type=_positive_int, default=None)
     s.set_defaults(func=cmd_bench)
