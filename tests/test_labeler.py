@@ -194,3 +194,20 @@ def test_chat_labeler_uses_parsable_replies_and_falls_back(chat_server):
                                                 timeout_s=2))
     assert dead.label(x, np.random.default_rng(0)).source == "fallback" and dead.stats["failed"] == 1
     assert lab.stats == {"ok": 1, "unparsable": 1, "failed": 0}
+
+
+def test_rule_labeler_is_mirror_symmetric():
+    """Mirroring a chunk left-right mirrors the motion instruction (same generator state)."""
+    from test_semantics_grammar import HAND_BUILT, mirror, unicycle
+    lab = RuleLabeler()
+    swap = {"left": "right", "right": "left"}
+    rng = np.random.default_rng(3)
+    chunks = list(HAND_BUILT.values()) + [unicycle(rng.uniform(0, 0.5), rng.uniform(-1.5, 1.5)) for _ in range(50)]
+    for a in chunks:
+        mk = lambda arr: LabelInput(ActionChunk(arr.astype(np.float32), np.ones(8, bool), np.zeros(8, np.float32)),  # noqa: E731
+                                    Pose(0.0, 0.0, 0.0), "chair", "find the chair")
+        l1 = lab.label(mk(a), np.random.default_rng(7))
+        l2 = lab.label(mk(mirror(a)), np.random.default_rng(7))
+        assert l1.instruction.template == l2.instruction.template
+        assert l2.instruction.side == swap.get(l1.instruction.side, l1.instruction.side)
+        assert l2.direction == swap.get(l1.direction, l1.direction)

@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from aqf.data.grammar import Landmark
+from aqf.sim.geometry import densify_polyline
 from aqf.sim.robot import Pose, world_to_local
 from aqf.sim.scene import Doorway, Room, SceneSpec
 
@@ -191,7 +192,7 @@ def obstacle_bypassed(scene: SceneSpec, pose: Pose, path_xy: np.ndarray, visible
         swerve = float(np.max(-np.sign(local[1]) * lat)) if abs(local[1]) > 0.05 else float(np.max(np.abs(lat)))
         if swerve < min_deviation:
             return None
-        dense = _densify(path_xy, 0.05)
+        dense = densify_polyline(path_xy, 0.05)
         d = fp.shape_distances(dense)[:, fp.owners() == owner]
         if d.size and float(d.min()) <= pass_within:
             return v
@@ -213,10 +214,3 @@ def goal_approached(pose: Pose, path_xy: np.ndarray, visible: list[VisibleObject
         if sel.any() and v.distance - float(end_d[sel].min()) >= min_gain:
             out.append(v)
     return sorted(out, key=lambda v: v.distance)
-
-
-def _densify(pts: np.ndarray, step: float) -> np.ndarray:
-    seg = np.diff(pts, axis=0)
-    n = np.maximum(1, (np.linalg.norm(seg, axis=1) / step).astype(int))
-    parts = [pts[i] + np.linspace(0, 1, k, endpoint=False)[:, None] * seg[i] for i, k in enumerate(n)]
-    return np.vstack(parts + [pts[-1:]])

@@ -248,6 +248,17 @@ def _ray_circle(px, py, dx, dy, radius) -> np.ndarray:
     return np.where(c < 0.0, 0.0, t)
 
 
+def densify_polyline(points: np.ndarray, step: float) -> np.ndarray:
+    """Points every ``step`` metres (at most) along a (N, 2) polyline, its vertices included."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    if len(pts) < 2:
+        return pts.copy()
+    seg = np.diff(pts, axis=0)
+    n = np.maximum(1, (np.linalg.norm(seg, axis=1) / step).astype(int))
+    parts = [pts[i] + np.linspace(0, 1, k, endpoint=False)[:, None] * seg[i] for i, k in enumerate(n)]
+    return np.vstack(parts + [pts[-1:]])
+
+
 def clamp(x: float, limit: float) -> float:
     """``x`` clipped to [-limit, limit] (plain floats: np.clip costs microseconds per scalar)."""
     return -limit if x < -limit else (limit if x > limit else x)

@@ -26,7 +26,7 @@ from aqf.errors import AQFError, ConfigError, UnreachableGoalError, check_choice
 from aqf.sim.configuration_sim import SimConfig
 from aqf.sim.domains import get_domain, layout_seed
 from aqf.sim.episodes import ObjectNavEpisode, goal_entries, goals_key
-from aqf.sim.geometry import wrap_angle
+from aqf.sim.geometry import densify_polyline, wrap_angle
 from aqf.sim.layout import generate_apartment
 from aqf.sim.objects import SceneObject, build_object
 from aqf.sim.robot import Pose
@@ -245,10 +245,7 @@ def _path_passes(world: World, start: np.ndarray, category: str, owner: int, wit
         pts = world.plan_to_goal(start, category).points
     except UnreachableGoalError:
         return False
-    seg = np.diff(pts, axis=0)
-    n = np.maximum(1, (np.linalg.norm(seg, axis=1) / 0.05).astype(int))
-    dense = np.vstack([pts[i] + np.linspace(0, 1, k, endpoint=False)[:, None] * seg[i] for i, k in enumerate(n)]
-                      + [pts[-1:]])
+    dense = densify_polyline(pts, 0.05)
     d = world.footprints.shape_distances(dense)[:, world.footprints.owners() == owner]
     return bool(d.size) and float(d.min()) < within
 
