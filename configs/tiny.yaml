@@ -4,3 +4,6 @@ sim:
   camera:
     width: 224
     height: 224
+backbone:
+  max_pixels: 19600          # 140 x 140 after rounding: 25 visual tokens per image
+  min_pixels: 3136

@@ -25,6 +25,9 @@ def test_help_lists_commands(capsys):
       "--out", "{tmp}/d"], "data.labeler.kind' must be one of"),
     (["data", "import-habitat", "{tmp}/nothing", "--out", "{tmp}/d"], "is not a directory"),
     (["data", "inspect", "{tmp}/nothing"], "does not exist"),
+    (["backbone", "info", "{tmp}/nothing"], "is not a directory"),
+    (["train", "backbone", "--data", "{tmp}/nothing", "--out", "{tmp}/o"], "does not exist"),
+    (["backbone", "build-random", "--shape", "qwen9", "--out", "{tmp}/o"], "unknown backbone shape 'qwen9'"),
 ])
 def test_bad_input_is_one_line_error(argv, msg, tmp_path, capsys):
     rc = main([a.replace("{tmp}", str(tmp_path)) for a in argv])
@@ -42,3 +45,16 @@ def test_render_and_episodes_commands(tmp_path):
     data = json.loads(gzip.decompress(out.read_bytes()))
     assert len(data["episodes"]) == 2 and data["aqf"]["stats"]["scenes"] >= 1
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []   # no temp files left
+
+
+def test_backbone_commands(tmp_path, capsys):
+    out = tmp_path / "tiny"
+    assert main(["backbone", "build-tiny", "--out", str(out)]) == 0
+    assert {"config.json", "model.safetensors", "tokenizer.json", "processor_config.json"} <= \
+        {p.name for p in out.iterdir()}
+    assert main(["backbone", "build-tiny", "--out", str(out)]) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert main(["backbone", "info", str(out)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["text_hidden_size"] == 256 and info["ids"]["instr_start"] == 7
+    assert main(["backbone", "build-random", "--shape", "tiny", "--dtype", "float32", "--out", str(tmp_path / "r")]) == 0

@@ -161,7 +161,7 @@ def cmd_sim_bench(args) -> int:
 
 def cmd_demo(args) -> int:
     """The main job so far: episodes per scenario, rollout GIFs, maps, train/shifted data splits with
-    their cards, benchmark JSON."""
+    their cards, a short backbone pretraining with its held-out report, benchmark JSON."""
     from tqdm import tqdm
     from aqf.io import atomic_write_json, atomic_write_text, ensure_writable_dir
     from aqf.sim.bench import run_bench
@@ -204,12 +204,17 @@ def cmd_demo(args) -> int:
         st = label_stats(load_dataset_dir(res.root)[0])
         summary["data"][split] = {"episodes": n, "rows": res.rows, "template": st["template"],
                                   "direction": st["direction"]}
+    from aqf.train.pretrain_backbone import pretrain_backbone
+    print(f"pretraining the tiny backbone for {args.backbone_steps} steps ...")
+    bm = pretrain_backbone(out / "data" / "train", out / "backbone", cfg, shifted=out / "data" / "shifted",
+                           steps=args.backbone_steps)
+    summary["backbone"] = {k: bm[k] for k in ("steps", "train_loss", "train_seconds")} | {"eval": bm["eval"]}
     print("benchmarking the simulator ...")
     bench = run_bench(cfg.sim, frames=200, scenes=8, seed=cfg.seed)
     atomic_write_json(out / "bench.json", bench)
     summary["wall_time_s"] = round(time.time() - t0, 1)
     atomic_write_json(out / "summary.json", summary)
-    lines = ["# Demo (simulator and data stages)", "", f"preset: `{cfg.preset}`, wall time {summary['wall_time_s']} s", "",
+    lines = ["# Demo (simulator, data and backbone stages)", "", f"preset: `{cfg.preset}`, wall time {summary['wall_time_s']} s", "",
              "| scenario / domain | episodes | expert success | collisions | rejected candidates |", "|---|---|---|---|---|"]
     for key, val in summary["scenarios"].items():
         eps_ = val["episodes"]
@@ -218,6 +223,11 @@ def cmd_demo(args) -> int:
     lines += ["", "| data split | episodes | samples | card |", "|---|---|---|---|"]
     lines += [f"| {k} | {v['episodes']} | {v['rows']} | [data/{k}/README.md](data/{k}/README.md) |"
               for k, v in summary["data"].items()]
+    lines += ["", f"Backbone pretraining: {bm['steps']} steps in {bm['train_seconds']} s, final loss "
+              f"{bm['train_loss']:.3f} ([metrics](backbone/metrics.json)).", "",
+              "| held-out images | rows | grounding accuracy | majority answer | instruction OOD |", "|---|---|---|---|---|"]
+    lines += [f"| {k} | {e['rows']} | {100 * e['grounding_accuracy']:.1f}% | {100 * e['grounding_majority_baseline']:.1f}% | "
+              f"{100 * e['instruction_ood_rate']:.1f}% |" for k, e in bm["eval"].items()]
     lines += ["", "| benchmark | value |", "|---|---|"]
     lines += [f"| {k} | {v:.2f} |" for k, v in bench.items() if isinstance(v, float)]
     atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
@@ -275,7 +285,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_sim_bench)
 
     from aqf.data.commands import register as register_data
+    from aqf.model.commands import register as register_backbone
+    from aqf.model.commands import register_bench, register_train
     register_data(sub)
+    register_backbone(sub)
+    t = sub.add_parser("train", help="training stages: backbone (vision-language pretraining)")
+    tsub = t.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
+    tsub.required = True
+    register_train(tsub)
+    bn = sub.add_parser("bench", help="benchmarks that print numbers: backbone (sim and data: `aqf sim bench`, "
+                                      "`aqf data bench`)")
+    bnsub = bn.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
+    bnsub.required = True
+    register_bench(bnsub)
 
     d = sub.add_parser("demo", help="the main job on the tiny preset (currently: the simulator stage)")
     _add_config_args(d)
@@ -283,6 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--episodes", type=int, default=1, help="episodes per scenario and domain")
     d.add_argument("--data-episodes", type=int, default=8,
                    help="episodes of the demo's train data split (the shifted split gets half)")
+    d.add_argument("--backbone-steps", type=int, default=200, help="steps of the demo's backbone pretraining")
     d.set_defaults(func=cmd_demo)
     return p
 
@@ -290,7 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    for name in ("episodes", "frames", "scenes", "every", "data_episodes"):
+    for name in ("episodes", "frames", "scenes", "every", "data_episodes", "backbone_steps"):
         v = getattr(args, name, None)
         if v is not None and v < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {v}")

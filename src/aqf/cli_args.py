@@ -9,11 +9,17 @@ def add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="tiny", help="config preset name (configs/NAME.yaml) or a YAML path")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set sim.camera.width=128 (repeatable)")
+    p.add_argument("--backbone", default=None, metavar="PATH",
+                   help="a local Qwen2.5-VL checkpoint folder to use instead of the tiny backbone "
+                        "(same as --set backbone.source=PATH)")
 
 
 def config_from_args(args):
     from aqf.config import load_config
-    return load_config(args.preset, args.overrides)
+    overrides = list(args.overrides)
+    if getattr(args, "backbone", None):
+        overrides.append(f"backbone.source={args.backbone}")
+    return load_config(args.preset, overrides)
 
 
 def print_bench(res: dict, targets: dict) -> None:

@@ -21,7 +21,9 @@ import yaml
 
 from aqf.errors import ConfigError
 from aqf.data.configuration_data import DataConfig
+from aqf.model.configuration_backbone import BackboneConfig
 from aqf.sim.configuration_sim import SimConfig
+from aqf.train.configuration_train import TrainConfig
 
 
 @dataclass
@@ -32,6 +34,8 @@ class AQFConfig:
     preset: str = "custom"
     sim: SimConfig = field(default_factory=SimConfig)
     data: DataConfig = field(default_factory=DataConfig)
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
 
 
 def config_dir() -> Path:

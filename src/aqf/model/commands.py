@@ -1,0 +1,134 @@
+"""``aqf backbone`` (build-tiny, build-random, info), ``aqf train backbone`` and ``aqf bench backbone``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from aqf.cli_args import add_config_args, config_from_args, print_bench
+
+
+def _fresh_dir(path: str) -> Path:
+    from aqf.errors import AQFError
+    from aqf.io import ensure_writable_dir
+    p = Path(path)
+    if p.exists() and any(p.iterdir()):
+        raise AQFError(f"output directory '{p}' is not empty; choose a new one")
+    return ensure_writable_dir(p)
+
+
+def cmd_build_tiny(args) -> int:
+    from aqf.model.backbone import build_tiny, save_backbone
+    cfg = config_from_args(args)
+    out = _fresh_dir(args.out)
+    bb = build_tiny(cfg.backbone, seed=cfg.seed)
+    save_backbone(bb, out)
+    n = sum(p.numel() for p in bb.model.parameters())
+    print(f"wrote a tiny Qwen2.5-VL ({n / 1e6:.2f} M parameters, vocabulary {len(bb.tokenizer)}) to {out}")
+    return 0
+
+
+def cmd_build_random(args) -> int:
+    import torch
+    from aqf.errors import AQFError
+    from aqf.model.backbone import SHAPES, Backbone, build_random, save_backbone
+    from aqf.model.processor import build_processor
+    from aqf.model.tokenizer import train_tokenizer
+    cfg = config_from_args(args)
+    if args.shape not in SHAPES:
+        raise AQFError(f"unknown backbone shape '{args.shape}' (choose from {', '.join(SHAPES)})")
+    out = _fresh_dir(args.out)
+    tok = train_tokenizer(cfg.backbone.tiny.vocab_size, cfg.seed)
+    proc = build_processor(tok, cfg.backbone.min_pixels, cfg.backbone.max_pixels)
+    torch.manual_seed(cfg.seed)
+    dtype = {"bfloat16": torch.bfloat16, "float32": torch.float32}[args.dtype]
+    model = build_random(args.shape, tok, device=args.device, dtype=dtype)
+    save_backbone(Backbone(model, proc, "random"), out)
+    n = sum(p.numel() for p in model.parameters())
+    print(f"wrote a randomly initialised {args.shape} ({n / 1e9:.3f} B parameters, {args.dtype}) to {out}")
+    return 0
+
+
+def cmd_info(args) -> int:
+    from aqf.model.backbone import load_backbone
+    cfg = config_from_args(args)
+    bb = load_backbone(args.path, cfg.backbone)
+    c = bb.model.config
+    n = sum(p.numel() for p in bb.model.parameters())
+    print(json.dumps({"path": args.path, "parameters": n, "text_hidden_size": c.text_config.hidden_size,
+                      "text_layers": c.text_config.num_hidden_layers, "vision_depth": c.vision_config.depth,
+                      "vocabulary": len(bb.tokenizer), "ids": vars(bb.ids)}, indent=2))
+    return 0
+
+
+def cmd_train_backbone(args) -> int:
+    from aqf.train.pretrain_backbone import pretrain_backbone
+    cfg = config_from_args(args)
+    m = pretrain_backbone(args.data, args.out, cfg, val=args.val, shifted=args.shifted, steps=args.steps)
+    print(f"trained {m['steps']} steps in {m['train_seconds']} s (final loss {m['train_loss']:.3f}); "
+          f"backbone saved to {Path(args.out) / 'backbone'}")
+    for name, e in m["eval"].items():
+        print(f"  {name:22s} grounding accuracy {100 * e['grounding_accuracy']:5.1f}% "
+              f"(majority answer {100 * e['grounding_majority_baseline']:.1f}%), "
+              f"instruction OOD {100 * e['instruction_ood_rate']:5.1f}%, exact {100 * e['instruction_exact_match']:.1f}% "
+              f"({e['rows']} rows)")
+    return 0
+
+
+def cmd_bench_backbone(args) -> int:
+    from aqf.io import atomic_write_json, ensure_writable_dir
+    from aqf.model.bench import TARGETS, run_bench
+    cfg = config_from_args(args)
+    if args.json:
+        ensure_writable_dir(Path(args.json).parent)
+    res = run_bench(cfg, shape=args.shape, device=args.device, batch=args.batch, steps=args.steps)
+    print_bench(res, TARGETS)
+    if args.json:
+        atomic_write_json(args.json, res)
+        print(f"wrote {args.json}")
+        print(json.dumps(res))
+    return 0
+
+
+def register(sub) -> None:
+    b = sub.add_parser("backbone", help="the Qwen2.5-VL backbone: build-tiny, build-random, info")
+    bsub = b.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
+    bsub.required = True
+    s = bsub.add_parser("build-tiny", help="write a randomly initialised tiny Qwen2.5-VL as an HF checkpoint")
+    add_config_args(s)
+    s.add_argument("--out", required=True)
+    s.set_defaults(func=cmd_build_tiny)
+    s = bsub.add_parser("build-random", help="write a randomly initialised model of a given shape (e.g. the real 3B)")
+    add_config_args(s)
+    s.add_argument("--shape", default="qwen2.5-vl-3b", help="tiny or qwen2.5-vl-3b")
+    s.add_argument("--device", default="cpu")
+    s.add_argument("--dtype", choices=["bfloat16", "float32"], default="bfloat16")
+    s.add_argument("--out", required=True)
+    s.set_defaults(func=cmd_build_random)
+    s = bsub.add_parser("info", help="load a local Qwen2.5-VL folder the way the project does and describe it")
+    add_config_args(s)
+    s.add_argument("path")
+    s.set_defaults(func=cmd_info)
+
+
+def register_train(tsub) -> None:
+    s = tsub.add_parser("backbone", help="vision-language pretraining of the backbone on simulator frames")
+    add_config_args(s)
+    s.add_argument("--data", required=True, help="a train split made by `aqf data generate`")
+    s.add_argument("--val", default=None, help="held-out train-domain split (default: 10%% of --data episodes)")
+    s.add_argument("--shifted", default=None, help="a shifted-domain split for the held-out report")
+    s.add_argument("--steps", type=int, default=None, help="optimizer steps (default train.backbone.steps)")
+    s.add_argument("--out", required=True, help="run folder (re-running resumes from its last checkpoint)")
+    s.set_defaults(func=cmd_train_backbone)
+
+
+def register_bench(bsub) -> None:
+    s = bsub.add_parser("backbone", help="forward+backward samples/s, visual tokens, generation latency, peak RSS")
+    add_config_args(s)
+    s.add_argument("--shape", default="tiny", help="tiny (default) or qwen2.5-vl-3b (random weights; GPU)")
+    s.add_argument("--device", default="cpu")
+    s.add_argument("--batch", type=int, default=8)
+    s.add_argument("--steps", type=int, default=10, help="timed training steps")
+    s.add_argument("--json", nargs="?", const="runs/bench/backbone_bench.json", default=None,
+                   help="write the numbers as JSON (default runs/bench/backbone_bench.json) and print them")
+    s.set_defaults(func=cmd_bench_backbone)

@@ -1,0 +1,1 @@
+"""Training stages: the backbone's vision-language pretraining (and, later, the policy)."""

@@ -1,0 +1,184 @@
+"""Vision-language pretraining of the tiny backbone on simulator frames (``aqf train backbone``).
+
+Each dataset row gives three language-only examples (``aqf.data.vl_tasks``): a caption of the
+visible objects with coarse positions, a grounding question, and instruction generation from image
+and task. Training uses the HF ``Trainer`` (cosine schedule with warmup, gradient clipping,
+TensorBoard logs under ``OUT/logs``, checkpoints under ``OUT/checkpoints``; a re-run resumes from the
+last checkpoint). Afterwards the held-out grounding accuracy (exact answer) and instruction OOD rate
+are measured by greedy generation on train-domain and shifted-domain images, next to the majority
+answer's accuracy (the chance baseline), and the pretrained backbone is saved to ``OUT/backbone``.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections import Counter
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from aqf.data.store import load_dataset_dir
+from aqf.data.vl_tasks import GROUNDING_ANSWERS, TASK_KINDS, examples_for_row
+from aqf.errors import AQFError
+from aqf.io import atomic_write_json, ensure_writable_dir
+from aqf.model.backbone import Backbone, backbone_from_config, save_backbone
+from aqf.model.decoding import generate_instructions
+from aqf.model.losses import LanguageLossWeights, language_loss
+from aqf.model.sequence import SequenceBuilder, frame_array
+from aqf.model.tokenizer import IM_END
+from aqf.train.configuration_train import PretrainConfig
+
+
+class VLTaskDataset(Dataset):
+    """Row i // 3 of a sample dataset, task kind i % 3, encoded for the backbone."""
+
+    def __init__(self, table, builder: SequenceBuilder, seed: int = 0) -> None:
+        self.table, self.builder, self.seed = table, builder, seed
+
+    def __len__(self) -> int:
+        return len(self.table) * len(TASK_KINDS)
+
+    def example(self, i: int):
+        row = self.table[i // len(TASK_KINDS)]
+        ex = examples_for_row(row, np.random.default_rng([self.seed, i // len(TASK_KINDS)]))[i % len(TASK_KINDS)]
+        return row, ex
+
+    def __getitem__(self, i: int):
+        row, ex = self.example(i)
+        return self.builder.encode(frame_array(row["image"]), ex.prompt, ex.answer, ex.kind)
+
+
+def split_by_episode(table, fraction: float, seed: int):
+    """(train, held-out) row subsets with whole episodes on either side."""
+    eps = sorted(set(table["episode_id"]))
+    rng = np.random.default_rng(seed)
+    held = set(rng.choice(eps, size=max(1, int(round(fraction * len(eps)))), replace=False).tolist()) if fraction else set()
+    ids = table["episode_id"]
+    tr = [i for i, e in enumerate(ids) if e not in held]
+    va = [i for i, e in enumerate(ids) if e in held]
+    return table.select(tr), table.select(va)
+
+
+def _make_trainer_class():
+    from transformers import Trainer
+
+    class BackboneTrainer(Trainer):
+        """Trainer whose loss is :func:`language_loss` with settable weights."""
+
+        def __init__(self, *args, loss_weights: LanguageLossWeights, boundary_ids: tuple[int, int], **kwargs):
+            super().__init__(*args, **kwargs)
+            self.loss_weights = loss_weights
+            self.boundary_ids = boundary_ids
+
+        def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
+            labels = inputs.pop("labels")
+            out = model(**inputs)
+            loss = language_loss(out.logits, labels, *self.boundary_ids, self.loss_weights)
+            return (loss.total, out) if return_outputs else loss.total
+
+    return BackboneTrainer
+
+
+@torch.no_grad()
+def evaluate_backbone(bb: Backbone, builder: SequenceBuilder, table, rows: int, seed: int, batch: int = 16) -> dict:
+    """Grounding accuracy (with the majority-answer baseline) and instruction OOD / exact-match rates."""
+    model, tok = bb.model.eval(), bb.tokenizer
+    ds = VLTaskDataset(table, builder, seed)
+    n = min(rows, len(table))
+    idx = np.random.default_rng(seed).choice(len(table), size=n, replace=False) if n < len(table) else np.arange(n)
+    ground, instr = [], []
+    for r in idx.tolist():
+        row, ex = ds.example(r * len(TASK_KINDS) + 1)
+        ground.append((row, ex))
+        row, ex = ds.example(r * len(TASK_KINDS) + 2)
+        instr.append((row, ex))
+    correct, answers = 0, []
+    for s in range(0, n, batch):
+        part = ground[s:s + batch]
+        b = builder.collate([builder.encode_prompt(frame_array(r["image"]), ex.prompt) for r, ex in part], "left")
+        out = model.generate(input_ids=b["input_ids"], attention_mask=b["attention_mask"],
+                             pixel_values=b["pixel_values"], image_grid_thw=b["image_grid_thw"],
+                             mm_token_type_ids=b["mm_token_type_ids"], max_new_tokens=6, do_sample=False)
+        for (r, ex), seq in zip(part, out[:, b["input_ids"].shape[1]:]):
+            text = tok.decode(seq, skip_special_tokens=False).split(IM_END)[0].strip()
+            answers.append(ex.answer)
+            correct += int(text == ex.answer)
+    majority = Counter(answers).most_common(1)[0][1] if answers else 0
+    ood, exact = 0, 0
+    for s in range(0, n, batch):
+        part = instr[s:s + batch]
+        b = builder.collate([builder.encode_prompt(frame_array(r["image"]), ex.prompt) for r, ex in part], "left")
+        g = generate_instructions(model, tok, b, max_new_tokens=builder.cfg.max_new_tokens, build_pack=False)
+        ood += sum(g.ood)
+        exact += sum(int(t == ex.answer) for t, (r, ex) in zip(g.texts, part))
+    return {"rows": int(n), "grounding_accuracy": correct / max(1, n), "grounding_majority_baseline": majority / max(1, n),
+            "grounding_answers": dict(Counter(answers)), "instruction_ood_rate": ood / max(1, n),
+            "instruction_exact_match": exact / max(1, n)}
+
+
+def pretrain_backbone(data: str | Path, out: str | Path, cfg, val: str | Path | None = None,
+                      shifted: str | Path | None = None, steps: int | None = None) -> dict:
+    """Runs the pretraining stage (see the module docstring); returns the metrics it wrote."""
+    from transformers import TrainingArguments
+    pc: PretrainConfig = cfg.train.backbone
+    out = Path(out)
+    table, _ = load_dataset_dir(data)
+    if val is not None:
+        train_t, val_t = table, load_dataset_dir(val)[0]
+    else:
+        train_t, val_t = split_by_episode(table, pc.val_fraction, cfg.seed)
+    if len(train_t) == 0:
+        raise AQFError(f"dataset '{data}' has no rows to train on")
+    shifted_t = load_dataset_dir(shifted)[0] if shifted is not None else None
+    ensure_writable_dir(out)
+    bb = backbone_from_config(cfg.backbone, seed=cfg.seed)
+    builder = SequenceBuilder(bb.processor, cfg.backbone)
+    ids = bb.ids
+    n_steps = int(steps or pc.steps)
+    args = TrainingArguments(
+        output_dir=str(out / "checkpoints"), max_steps=n_steps, per_device_train_batch_size=pc.batch_size,
+        learning_rate=pc.lr, lr_scheduler_type="cosine", warmup_steps=pc.warmup_ratio, weight_decay=pc.weight_decay,
+        max_grad_norm=pc.max_grad_norm, logging_steps=pc.logging_steps, save_steps=pc.save_steps, save_total_limit=2,
+        report_to=["tensorboard"], remove_unused_columns=False, seed=cfg.seed,
+        data_seed=cfg.seed, dataloader_num_workers=0, use_cpu=not torch.cuda.is_available(), disable_tqdm=False)
+    previous = os.environ.get("TENSORBOARD_LOGGING_DIR")
+    os.environ["TENSORBOARD_LOGGING_DIR"] = str(out / "logs")      # read by the Trainer's TensorBoard callback
+    trainer = _make_trainer_class()(
+        model=bb.model, args=args, train_dataset=VLTaskDataset(train_t, builder, cfg.seed),
+        data_collator=lambda xs: builder.collate(xs, "right"),
+        loss_weights=LanguageLossWeights(format_weight=pc.format_weight), boundary_ids=(ids.instr_start, ids.instr_end))
+    last = _last_checkpoint(out / "checkpoints")
+    t0 = time.time()
+    try:
+        result = trainer.train(resume_from_checkpoint=str(last) if last else None)
+    finally:
+        if previous is None:
+            os.environ.pop("TENSORBOARD_LOGGING_DIR", None)
+        else:
+            os.environ["TENSORBOARD_LOGGING_DIR"] = previous
+    train_s = time.time() - t0
+    bb.model = trainer.model
+    save_backbone(bb, out / "backbone")
+    metrics = {"steps": n_steps, "train_loss": float(result.training_loss), "train_seconds": round(train_s, 1),
+               "resumed_from": str(last) if last else None, "train_rows": len(train_t),
+               "config": asdict(pc), "eval": {}}
+    for name, t in (("train_domain_heldout", val_t), ("shifted", shifted_t)):
+        if t is not None and len(t):
+            metrics["eval"][name] = evaluate_backbone(bb, builder, t, pc.eval_rows, cfg.seed)
+    atomic_write_json(out / "metrics.json", metrics)
+    return metrics
+
+
+def _last_checkpoint(d: Path) -> Path | None:
+    if not d.is_dir():
+        return None
+    cks = sorted((p for p in d.glob("checkpoint-*") if p.name.split("-")[-1].isdigit()),
+                 key=lambda p: int(p.name.split("-")[-1]))
+    return cks[-1] if cks else None
+
+
+__all__ = ["PretrainConfig", "pretrain_backbone", "evaluate_backbone", "VLTaskDataset", "GROUNDING_ANSWERS"]

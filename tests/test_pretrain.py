@@ -1,0 +1,93 @@
+"""The backbone's vision-language pretraining stage: CLI smoke run with resume, decoding of a learnt
+instruction through the grammar, and (slow) grounding accuracy well above the majority answer."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from aqf.cli import main
+from aqf.config import load_config
+from aqf.data.generate import generate_split
+from aqf.model.backbone import build_tiny, load_backbone
+from aqf.model.decoding import generate_instructions
+from aqf.model.losses import language_loss
+from aqf.model.sequence import SequenceBuilder
+
+SMALL = ["sim.camera.width=96", "sim.camera.height=96", "data.dataset.episodes_per_shard=2"]
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("vl") / "train"
+    generate_split("train", 3, out, load_config("tiny", SMALL), workers=1, show_progress=False)
+    return out
+
+
+def test_train_backbone_cli_smoke_and_resume(data_dir, tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["train", "backbone", "--data", str(data_dir), "--out", str(out), "--set", "train.backbone.eval_rows=4",
+            "--set", "train.backbone.save_steps=3", "--set", "train.backbone.logging_steps=1"]
+    assert main(args + ["--steps", "3"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["steps"] == 3 and m["resumed_from"] is None and np.isfinite(m["train_loss"])
+    ev = m["eval"]["train_domain_heldout"]
+    assert 0.0 <= ev["grounding_accuracy"] <= 1.0 and 0.0 <= ev["instruction_ood_rate"] <= 1.0
+    assert "grounding accuracy" in capsys.readouterr().out
+    assert load_backbone(out / "backbone").model.config.model_type == "qwen2_5_vl"
+    assert any((out / "logs").rglob("events.out.tfevents*"))               # TensorBoard logs
+    assert main(args + ["--steps", "5"]) == 0                             # resumes from checkpoint-3
+    m2 = json.loads((out / "metrics.json").read_text())
+    assert m2["resumed_from"].endswith("checkpoint-3") and m2["steps"] == 5
+
+
+def test_train_backbone_from_a_local_checkpoint_folder(data_dir, tmp_path):
+    """--backbone PATH: a saved checkpoint in the HF layout (as a downloaded Qwen2.5-VL would be)."""
+    ck = tmp_path / "ck"
+    assert main(["backbone", "build-tiny", "--out", str(ck)]) == 0
+    out = tmp_path / "run"
+    assert main(["train", "backbone", "--backbone", str(ck), "--data", str(data_dir), "--out", str(out), "--steps", "2",
+                 "--set", "train.backbone.eval_rows=2"]) == 0
+    trained = load_backbone(out / "backbone")
+    fresh = load_backbone(ck)
+    assert trained.ids == fresh.ids
+    moved = [n for (n, a), (_, b) in zip(trained.model.named_parameters(), fresh.model.named_parameters())
+             if not torch.equal(a, b)]
+    assert moved                                                           # training started from ck and changed it
+
+
+def test_a_learnt_instruction_decodes_and_parses():
+    """Overfitting one (image, task) -> instruction pair: greedy decoding reproduces it between the
+    boundary tokens, and the grammar parses it (not OOD)."""
+    from aqf.model.configuration_backbone import BackboneConfig
+    cfg = BackboneConfig(min_pixels=3136, max_pixels=19600)
+    bb = build_tiny(cfg, seed=0)
+    sb = SequenceBuilder(bb.processor, cfg)
+    img = np.random.default_rng(0).integers(0, 255, (96, 96, 3), dtype=np.uint8)
+    batch = sb.collate([sb.encode(img, "find the fridge", "make a sharp left turn")])
+    labels = batch.pop("labels")
+    opt = torch.optim.AdamW(bb.model.parameters(), lr=3e-3)
+    bb.model.train()
+    torch.manual_seed(0)
+    for _ in range(60):
+        loss = language_loss(bb.model(**batch).logits, labels, bb.ids.instr_start, bb.ids.instr_end).total
+        loss.backward()
+        opt.step()
+        opt.zero_grad()
+    bb.model.eval()
+    g = generate_instructions(bb.model, bb.tokenizer, sb.collate([sb.encode_prompt(img, "find the fridge")], "left"))
+    assert g.texts == ["make a sharp left turn"] and g.ood == [False]
+    assert g.instructions[0].template == "sharp_turn" and g.instructions[0].side == "left"
+    assert bool(g.pack.has_end[0]) and g.pack.instruction_mask.sum() == len(g.pack.instruction_positions[0])
+
+
+@pytest.mark.slow
+def test_pretraining_raises_grounding_accuracy_well_above_the_majority_answer(tmp_path):
+    from aqf.train.pretrain_backbone import pretrain_backbone
+    cfg = load_config("tiny", ["sim.camera.width=128", "sim.camera.height=128"])
+    generate_split("train", 60, tmp_path / "train", cfg, show_progress=False)
+    m = pretrain_backbone(tmp_path / "train", tmp_path / "run", cfg, steps=1500)
+    ev = m["eval"]["train_domain_heldout"]
+    assert ev["grounding_accuracy"] >= ev["grounding_majority_baseline"] + 0.1, ev
+    assert ev["instruction_ood_rate"] <= 0.2, ev
