@@ -11,7 +11,7 @@ from pathlib import Path
 from aqf import __version__
 from aqf.cli_args import add_config_args as _add_config_args
 from aqf.cli_args import config_from_args as _cfg
-from aqf.cli_args import print_bench
+from aqf.cli_args import bench_command, print_bench
 from aqf.errors import AQFError
 
 
@@ -145,18 +145,10 @@ def _print_bench(res: dict) -> None:
 
 
 def cmd_sim_bench(args) -> int:
-    from aqf.io import atomic_write_json
-    from aqf.sim.bench import run_bench
+    from aqf.sim.bench import TARGETS, run_bench
     cfg = _cfg(args)
-    if args.json:
-        from aqf.io import ensure_writable_dir
-        ensure_writable_dir(Path(args.json).parent)
-    res = run_bench(cfg.sim, frames=args.frames, scenes=args.scenes, seed=cfg.seed)
-    _print_bench(res)
-    if args.json:
-        atomic_write_json(args.json, res)
-        print(f"wrote {args.json}")
-    return 0
+    return bench_command(args, TARGETS, lambda: run_bench(cfg.sim, frames=args.frames, scenes=args.scenes,
+                                                          seed=cfg.seed))
 
 
 def cmd_demo(args) -> int:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import json
+from pathlib import Path
 
 
 def add_config_args(p: argparse.ArgumentParser) -> None:
@@ -31,3 +33,18 @@ def print_bench(res: dict, targets: dict) -> None:
             print(f"{k:32s} {v:10.2f}{note}")
         elif not isinstance(v, dict):
             print(f"{k:32s} {v}")
+
+
+def bench_command(args, targets: dict, run) -> int:
+    """Runs a benchmark (``run()`` returns its result dict), prints it and, with ``--json [PATH]``,
+    writes it atomically and prints it as one JSON line."""
+    from aqf.io import atomic_write_json, ensure_writable_dir
+    if args.json:
+        ensure_writable_dir(Path(args.json).parent)
+    res = run()
+    print_bench(res, targets)
+    if args.json:
+        atomic_write_json(args.json, res)
+        print(f"wrote {args.json}")
+        print(json.dumps(res))
+    return 0

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
-from aqf.cli_args import add_config_args, config_from_args, print_bench
+from aqf.cli_args import add_config_args, bench_command, config_from_args
 
 
 def cmd_generate(args) -> int:
@@ -71,17 +70,9 @@ def cmd_import_habitat(args) -> int:
 
 def cmd_bench(args) -> int:
     from aqf.data.bench import TARGETS, run_bench
-    from aqf.io import atomic_write_json, ensure_writable_dir
     cfg = config_from_args(args)
-    if args.json:
-        ensure_writable_dir(Path(args.json).parent)
-    res = run_bench(cfg, episodes=args.episodes, workers=args.workers, seed=cfg.seed)
-    print_bench(res, TARGETS)
-    if args.json:
-        atomic_write_json(args.json, res)
-        print(f"wrote {args.json}")
-        print(json.dumps(res))
-    return 0
+    return bench_command(args, TARGETS, lambda: run_bench(cfg, episodes=args.episodes, workers=args.workers,
+                                                          seed=cfg.seed))
 
 
 def _positive_int(text: str) -> int:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from aqf.cli_args import add_config_args, config_from_args, print_bench
+from aqf.cli_args import add_config_args, bench_command, config_from_args
 
 
 def _fresh_dir(path: str) -> Path:
@@ -76,18 +76,10 @@ def cmd_train_backbone(args) -> int:
 
 
 def cmd_bench_backbone(args) -> int:
-    from aqf.io import atomic_write_json, ensure_writable_dir
     from aqf.model.bench import TARGETS, run_bench
     cfg = config_from_args(args)
-    if args.json:
-        ensure_writable_dir(Path(args.json).parent)
-    res = run_bench(cfg, shape=args.shape, device=args.device, batch=args.batch, steps=args.steps)
-    print_bench(res, TARGETS)
-    if args.json:
-        atomic_write_json(args.json, res)
-        print(f"wrote {args.json}")
-        print(json.dumps(res))
-    return 0
+    return bench_command(args, TARGETS, lambda: run_bench(cfg, shape=args.shape, device=args.device,
+                                                          batch=args.batch, steps=args.steps))
 
 
 def register(sub) -> None:

@@ -69,10 +69,28 @@ def _make_trainer_class():
     class BackboneTrainer(Trainer):
         """Trainer whose loss is :func:`language_loss` with settable weights."""
 
-        def __init__(self, *args, loss_weights: LanguageLossWeights, boundary_ids: tuple[int, int], **kwargs):
+        def __init__(self, *args, loss_weights: LanguageLossWeights, boundary_ids: tuple[int, int],
+                     vision_lr_scale: float = 1.0, **kwargs):
             super().__init__(*args, **kwargs)
+            self.vision_lr_scale = vision_lr_scale
             self.loss_weights = loss_weights
             self.boundary_ids = boundary_ids
+
+        def create_optimizer(self, *args, **kwargs):
+            """AdamW with the vision tower at ``vision_lr_scale`` times the base rate: a vision tower
+            trained from scratch at the LM's rate drifts faster than the LM can learn to read it."""
+            if self.optimizer is None:
+                decay = self.args.weight_decay
+                vis, rest = [], []
+                for n, p in self.model.named_parameters():
+                    if p.requires_grad:
+                        (vis if ".visual." in f".{n}" else rest).append(p)
+                groups = [{"params": rest, "lr": self.args.learning_rate, "weight_decay": decay}]
+                if vis:
+                    groups.append({"params": vis, "lr": self.args.learning_rate * self.vision_lr_scale,
+                                   "weight_decay": decay})
+                self.optimizer = torch.optim.AdamW(groups, lr=self.args.learning_rate)
+            return self.optimizer
 
         def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
             labels = inputs.pop("labels")
@@ -150,7 +168,8 @@ def pretrain_backbone(data: str | Path, out: str | Path, cfg, val: str | Path | 
     trainer = _make_trainer_class()(
         model=bb.model, args=args, train_dataset=VLTaskDataset(train_t, builder, cfg.seed),
         data_collator=lambda xs: builder.collate(xs, "right"),
-        loss_weights=LanguageLossWeights(format_weight=pc.format_weight), boundary_ids=(ids.instr_start, ids.instr_end))
+        loss_weights=LanguageLossWeights(format_weight=pc.format_weight), boundary_ids=(ids.instr_start, ids.instr_end),
+        vision_lr_scale=pc.vision_lr_scale)
     last = _last_checkpoint(out / "checkpoints")
     t0 = time.time()
     try:
