@@ -26,3 +26,9 @@ def check_choice(what: str, name: str, choices) -> str:
     if name not in choices:
         raise ConfigError(f"unknown {what} '{name}' (choose from {', '.join(choices)})")
     return name
+
+
+def require(cond: bool, msg: str) -> None:
+    """Raises ConfigError(msg) unless ``cond`` holds (the config dataclasses' value checks)."""
+    if not cond:
+        raise ConfigError(msg)

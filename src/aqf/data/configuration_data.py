@@ -6,12 +6,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from aqf.data.semantics import MotionThresholds
-from aqf.errors import ConfigError
-
-
-def _check(cond: bool, msg: str) -> None:
-    if not cond:
-        raise ConfigError(msg)
+from aqf.errors import require as _check
 
 
 @dataclass

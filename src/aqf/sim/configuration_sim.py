@@ -10,12 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from aqf.errors import ConfigError
-
-
-def _check(cond: bool, msg: str) -> None:
-    if not cond:
-        raise ConfigError(msg)
+from aqf.errors import require as _check
 
 
 def _check_range(name: str, lo_hi: tuple[float, float], lo: float = 0.0) -> None:
