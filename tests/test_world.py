@@ -163,3 +163,39 @@ def test_missing_gl_library_is_a_clear_error(monkeypatch):
     monkeypatch.setattr(gl, "configure_gl", lambda preferred="auto": None)
     with pytest.raises(gl.GLUnavailableError, match="libegl1.*libosmesa6"):
         gl.require_gl()
+
+
+def test_fast_robot_stepping_agrees_with_exact_sweeps(sim_cfg):
+    """The robot's free-ball shortcut and cached nearby shapes give the same motion as sweeping every
+    step against the whole scene, including motions that end in contact."""
+    from aqf.sim.layout import generate_apartment
+    from aqf.sim.robot import Pose, Robot
+    from aqf.sim.world import World
+    scene = generate_apartment(2, "train", sim_cfg.scene, sim_cfg.robot.radius, sim_cfg.planner.clearance)
+    world = World(scene, sim_cfg)
+    rng = np.random.default_rng(0)
+    free = np.nonzero(world.grid.free_metric)[0]
+    total_hits = 0
+    for trial in range(12):
+        start = world.grid.centers[free[rng.integers(len(free))]]
+        fast = Robot(world.footprints, sim_cfg.robot, Pose(start[0], start[1], rng.uniform(-np.pi, np.pi)))
+        ref = Pose(fast.pose.x, fast.pose.y, fast.pose.yaw)
+        hits_ref = 0
+        for _ in range(200):
+            v, w = rng.uniform(0.2, 0.5), rng.uniform(-1.0, 1.0)
+            fast.step(v, w)
+            # reference: the same unicycle step swept against every shape of the scene
+            dt = sim_cfg.robot.sim_dt
+            yaw_mid = ref.yaw + 0.5 * w * dt
+            p0 = np.array([ref.x, ref.y])
+            disp = v * dt * np.array([np.cos(yaw_mid), np.sin(yaw_mid)])
+            t, _ = world.footprints.sweep(p0, p0 + disp, sim_cfg.robot.radius)
+            if t < 1.0:
+                hits_ref += 1
+                t = max(0.0, t - 2e-3 / np.linalg.norm(disp))
+            p1 = p0 + t * disp
+            ref = Pose(float(p1[0]), float(p1[1]), float(np.arctan2(np.sin(ref.yaw + w * dt), np.cos(ref.yaw + w * dt))))
+            assert abs(fast.pose.x - ref.x) < 1e-9 and abs(fast.pose.y - ref.y) < 1e-9, trial
+        assert fast.collisions == hits_ref
+        total_hits += hits_ref
+    assert total_hits > 0                      # contacts were part of what was compared

@@ -81,13 +81,16 @@ class Robot:
 
     def _sweep(self, p0: np.ndarray, p1: np.ndarray) -> float:
         """Fraction of the motion p0 -> p1 completed before contact. Motions inside a ball around
-        a past position whose radius is that position's clearance are free without a sweep."""
+        a past position whose radius is that position's clearance (distance to the nearest
+        obstacle minus the robot radius) are free without a sweep."""
         c, free_r = self._free
         if np.linalg.norm(p1 - c) < free_r and np.linalg.norm(p0 - c) < free_r:
             return 1.0
         local = self._nearby(p0, p1)
-        clear = min(float(local.distance(p0[None])[0]) if local.n_shapes else np.inf,
-                    _LOCAL_MARGIN) - self.cfg.radius
+        # shapes outside the cached box do not meet it, so they are at least as far as its edge
+        box_lo, box_hi = self._local_box
+        edge = float(min((p0 - box_lo).min(), (box_hi - p0).min()))
+        clear = min(float(local.distance(p0[None])[0]) if local.n_shapes else np.inf, edge) - self.cfg.radius
         self._free = (p0.copy(), clear)
         if clear > np.linalg.norm(p1 - p0):
             return 1.0
