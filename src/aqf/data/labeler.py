@@ -120,7 +120,8 @@ class RuleLabeler:
         self.th = thresholds or MotionThresholds()
 
     def object_candidates(self, x: LabelInput, motion: MotionSemantics, rng: np.random.Generator
-                          ) -> list[Instruction]:
+                          ) -> list[tuple[Instruction, str]]:
+        """Object-template instructions that describe this chunk, each with its resolved direction."""
         if x.scene is None or motion.template in MOTION_ONLY:
             return []
         cfg, scene = self.cfg, x.scene
@@ -129,14 +130,15 @@ class RuleLabeler:
             return []
         near = [v for v in x.visible if v.distance <= cfg.near_field_m]
         ctx = DirectionContext(view_landmarks(scene, x.pose, x.visible), self.th)
-        out: list[Instruction] = []
+        out: list[tuple[Instruction, str]] = []
 
         def add(template: str, target: Target | None) -> None:
             if target is None:
                 return
             instr = Instruction(template, None, target)
-            if _compatible(template, direction(instr, ctx), motion):
-                out.append(instr)
+            dirn = direction(instr, ctx)
+            if _compatible(template, dirn, motion):
+                out.append((instr, dirn))
 
         door = doorway_passed(scene, path, near, cfg.near_field_m)
         if door is not None:
@@ -160,9 +162,7 @@ class RuleLabeler:
         motion = motion_semantics(x.chunk.actions, x.chunk.mask, self.th)
         cands = self.object_candidates(x, motion, rng)
         if cands and rng.random() < self.cfg.object_prob:
-            instr = cands[int(rng.integers(len(cands)))]
-            ctx = DirectionContext(view_landmarks(x.scene, x.pose, x.visible), self.th)
-            dirn = direction(instr, ctx)
+            instr, dirn = cands[int(rng.integers(len(cands)))]
         else:
             instr = Instruction(motion.template, motion.side)
             dirn = motion.direction
