@@ -291,7 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
     bnsub.required = True
     register_bench(bnsub)
 
-    d = sub.add_parser("demo", help="the main job on the tiny preset (currently: the simulator stage)")
+    d = sub.add_parser("demo", help="the main job on the tiny preset (currently: simulator, data and backbone stages)")
     _add_config_args(d)
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--episodes", type=int, default=1, help="episodes per scenario and domain")
