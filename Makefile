@@ -47,6 +47,7 @@ test-slow: setup
 bench: setup
 	$(VENV)/bin/aqf sim bench --json
 	$(VENV)/bin/aqf data bench --json
+	$(VENV)/bin/aqf bench backbone --json
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
