@@ -11,7 +11,7 @@ from pathlib import Path
 from aqf import __version__
 from aqf.cli_args import add_config_args as _add_config_args
 from aqf.cli_args import config_from_args as _cfg
-from aqf.cli_args import bench_command, print_bench
+from aqf.cli_args import add_command_group, add_json_arg, bench_command, print_bench
 from aqf.errors import AQFError
 
 
@@ -234,16 +234,12 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
-    c = sub.add_parser("config", help="inspect configuration presets")
-    csub = c.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
-    csub.required = True
+    csub = add_command_group(sub, "config", "inspect configuration presets")
     s = csub.add_parser("show", help="print the resolved config (preset + overrides) as YAML")
     _add_config_args(s)
     s.set_defaults(func=cmd_config_show)
 
-    sim = sub.add_parser("sim", help="the MuJoCo ObjectNav simulator: render, rollout, episodes, bench")
-    ssub = sim.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
-    ssub.required = True
+    ssub = add_command_group(sub, "sim", "the MuJoCo ObjectNav simulator: render, rollout, episodes, bench")
     s = ssub.add_parser("render", help="first-person PNG and top-down map of a scene or episode")
     _add_config_args(s)
     _add_source_args(s)
@@ -270,8 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_sim_episodes)
     s = ssub.add_parser("bench", help="measure render FPS, collision checks, planning and scene build")
     _add_config_args(s)
-    s.add_argument("--json", nargs="?", const="runs/bench/sim_bench.json", default=None,
-                   help="also write the numbers as JSON (default path runs/bench/sim_bench.json)")
+    add_json_arg(s, "runs/bench/sim_bench.json")
     s.add_argument("--frames", type=int, default=300)
     s.add_argument("--scenes", type=int, default=10)
     s.set_defaults(func=cmd_sim_bench)
@@ -281,14 +276,10 @@ def build_parser() -> argparse.ArgumentParser:
     from aqf.model.commands import register_bench, register_train
     register_data(sub)
     register_backbone(sub)
-    t = sub.add_parser("train", help="training stages: backbone (vision-language pretraining)")
-    tsub = t.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
-    tsub.required = True
+    tsub = add_command_group(sub, "train", "training stages: backbone (vision-language pretraining)")
     register_train(tsub)
-    bn = sub.add_parser("bench", help="benchmarks that print numbers: backbone (sim and data: `aqf sim bench`, "
+    bnsub = add_command_group(sub, "bench", "benchmarks that print numbers: backbone (sim and data: `aqf sim bench`, "
                                       "`aqf data bench`)")
-    bnsub = bn.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
-    bnsub.required = True
     register_bench(bnsub)
 
     d = sub.add_parser("demo", help="the main job on the tiny preset (currently: simulator, data and backbone stages)")

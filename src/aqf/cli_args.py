@@ -16,6 +16,20 @@ def add_config_args(p: argparse.ArgumentParser) -> None:
                         "(same as --set backbone.source=PATH)")
 
 
+def add_command_group(sub, name: str, help: str):
+    """``aqf NAME SUBCOMMAND ...``: a command group whose subcommand is required."""
+    group = sub.add_parser(name, help=help)
+    inner = group.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
+    inner.required = True
+    return inner
+
+
+def add_json_arg(p: argparse.ArgumentParser, default_path: str) -> None:
+    """``--json [PATH]`` of the benchmark commands (see :func:`bench_command`)."""
+    p.add_argument("--json", nargs="?", const=default_path, default=None,
+                   help=f"write the numbers as JSON (default path {default_path}) and print them as one JSON line")
+
+
 def config_from_args(args):
     from aqf.config import load_config
     overrides = list(args.overrides)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from aqf.cli_args import add_config_args, bench_command, config_from_args
+from aqf.cli_args import add_command_group, add_config_args, add_json_arg, bench_command, config_from_args
 
 
 def cmd_generate(args) -> int:
@@ -96,9 +96,7 @@ def _positive_float(text: str) -> float:
 
 
 def register(sub) -> None:
-    d = sub.add_parser("data", help="training data: generate, inspect, import-habitat, bench")
-    dsub = d.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
-    dsub.required = True
+    dsub = add_command_group(sub, "data", "training data: generate, inspect, import-habitat, bench")
 
     s = dsub.add_parser("generate", help="generate a sample dataset (Hugging Face datasets, sharded, resumable)")
     add_config_args(s)
@@ -129,9 +127,7 @@ def register(sub) -> None:
 
     s = dsub.add_parser("bench", help="measure samples/s end to end and labels/s")
     add_config_args(s)
-    s.add_argument("--json", nargs="?", const="runs/bench/data_bench.json", default=None,
-                   help="write the numbers as JSON (default path runs/bench/data_bench.json) and print them "
-                        "as one JSON line")
+    add_json_arg(s, "runs/bench/data_bench.json")
     s.add_argument("--episodes", type=_positive_int, default=64,
                    help="episodes of the measured generation (default 64, about 1.6k samples)")
     s.add_argument("--workers", type=_positive_int, default=None)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from aqf.cli_args import add_config_args, bench_command, config_from_args
+from aqf.cli_args import add_command_group, add_config_args, add_json_arg, bench_command, config_from_args
 
 
 def _fresh_dir(path: str) -> Path:
@@ -83,9 +83,7 @@ def cmd_bench_backbone(args) -> int:
 
 
 def register(sub) -> None:
-    b = sub.add_parser("backbone", help="the Qwen2.5-VL backbone: build-tiny, build-random, info")
-    bsub = b.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
-    bsub.required = True
+    bsub = add_command_group(sub, "backbone", "the Qwen2.5-VL backbone: build-tiny, build-random, info")
     s = bsub.add_parser("build-tiny", help="write a randomly initialised tiny Qwen2.5-VL as an HF checkpoint")
     add_config_args(s)
     s.add_argument("--out", required=True)
@@ -121,6 +119,5 @@ def register_bench(bsub) -> None:
     s.add_argument("--device", default="cpu")
     s.add_argument("--batch", type=int, default=8)
     s.add_argument("--steps", type=int, default=10, help="timed training steps")
-    s.add_argument("--json", nargs="?", const="runs/bench/backbone_bench.json", default=None,
-                   help="write the numbers as JSON (default runs/bench/backbone_bench.json) and print them")
+    add_json_arg(s, "runs/bench/backbone_bench.json")
     s.set_defaults(func=cmd_bench_backbone)
