@@ -231,6 +231,16 @@ def test_real_3b_shapes_without_weights(bb):
     n = sum(p.numel() for p in m.parameters())
     assert 3.6e9 < n < 3.9e9, n                                   # Qwen2.5-VL-3B: 3.75 B parameters
     assert QWEN25_VL_3B["text"]["num_hidden_layers"] == 36
+    assert cfg.text_config.rope_parameters["rope_theta"] == 1e6                 # the real model's theta
+
+
+def test_tiny_shape_sets_the_mrope_theta(bb):
+    """The tiny preset's low theta (see TinyShape.rope_theta) reaches the HF config; bad values are refused."""
+    from aqf.model.configuration_backbone import TinyShape
+    assert qwen_config(bb.tokenizer, TinyShape(rope_theta=50.0)).text_config.rope_parameters["rope_theta"] == 50.0
+    assert bb.model.config.text_config.rope_parameters["rope_theta"] == TinyShape().rope_theta
+    with pytest.raises(AQFError, match="rope_theta must be > 1"):
+        TinyShape(rope_theta=0.5)
 
 
 def test_lora_adapts_only_the_language_model(bb):

@@ -4,8 +4,9 @@ real VLM would know before navigation training.
 * ``caption``: "what do you see?" -> up to three clearly visible objects (at least 1.5% of the
   frame), largest first, each with a coarse
   position ("a fridge ahead, a door on the left, a chair on the right"); "nothing but walls" if none.
-* ``grounding``: "where is the sofa?" -> left / right / ahead / not visible (the largest visible
-  instance's bearing; within +-15 degrees is ahead).
+* ``grounding``: "where is the sofa?" or, half of the time, "where is the red sofa?" (the noun
+  phrases of the instruction grammar) -> left / right / ahead / not visible (the bearing of the largest
+  visible instance that matches category and, when named, colour; within +-15 degrees is ahead).
 * ``instruction``: the sample's task text -> its navigation instruction (the main sequence).
 
 Everything is read from a dataset row (``visible_objects``, ``task``, ``instruction``).
@@ -17,16 +18,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aqf.data.grammar import OBJECT_NOUNS
+from aqf.data.grammar import COLORS, OBJECT_NOUNS
 
 GROUNDING_ANSWERS: tuple[str, ...] = ("left", "right", "ahead", "not visible")
 AHEAD_DEG = 15.0
 CAPTION_QUESTIONS: tuple[str, ...] = ("what do you see?", "describe the view.")
 GROUNDING_QUESTION = "where is the {noun}?"
+GROUNDING_COLOR_QUESTION = "where is the {color} {noun}?"
 NOTHING = "nothing but walls"
 TASK_KINDS: tuple[str, ...] = ("caption", "grounding", "instruction")
 MIN_AREA = 0.015            # objects smaller than this share of the frame are too small to be named
 VISIBLE_QUESTION_PROB = 0.7  # grounding asks about a (clearly) visible category this often
+COLOR_QUESTION_PROB = 0.5    # ... and names the colour this often
 
 
 @dataclass(frozen=True)
@@ -34,6 +37,7 @@ class VLExample:
     kind: str                   # caption | grounding | instruction
     prompt: str                 # user text after the image
     answer: str                 # assistant text (the instruction for kind "instruction")
+    names_color: bool = False   # a grounding question that names the object's colour
 
 
 def position_word(bearing_rad: float) -> str:
@@ -62,9 +66,9 @@ def caption(visible: list[dict], k: int = 3) -> str:
     return ", ".join(parts)
 
 
-def grounding_answer(visible: list[dict], category: str) -> str:
-    v = _largest_by_category(visible).get(category)
-    return "not visible" if v is None else position_word(v["bearing"])
+def grounding_answer(visible: list[dict], category: str, color: str | None = None) -> str:
+    match = [v for v in visible if v["category"] == category and (color is None or v["color"] == color)]
+    return "not visible" if not match else position_word(max(match, key=lambda v: v["pixels"])["bearing"])
 
 
 def clear_objects(row: dict, min_area: float = MIN_AREA) -> tuple[list[dict], set[str]]:
@@ -78,21 +82,31 @@ def clear_objects(row: dict, min_area: float = MIN_AREA) -> tuple[list[dict], se
 
 def examples_for_row(row: dict, rng: np.random.Generator) -> list[VLExample]:
     """One example of each kind for a dataset row. Only objects covering at least ``MIN_AREA`` of
-    the frame are named; the grounding category is a clearly visible one with probability
-    ``VISIBLE_QUESTION_PROB``, otherwise any category that is not marginally visible."""
+    the frame are named. The grounding question is about a clearly visible object with probability
+    ``VISIBLE_QUESTION_PROB``, otherwise about any category that is not marginally visible; it names
+    the colour (the object's, or a random one for the other questions) with probability
+    ``COLOR_QUESTION_PROB``."""
     vis, faint = clear_objects(row)
     cats = [c for c in sorted(OBJECT_NOUNS) if c not in faint]
-    seen = sorted({v["category"] for v in vis})
-    cat = (seen[int(rng.integers(len(seen)))] if seen and rng.random() < VISIBLE_QUESTION_PROB
-           else cats[int(rng.integers(len(cats)))])
+    if vis and rng.random() < VISIBLE_QUESTION_PROB:
+        obj = vis[int(rng.integers(len(vis)))]
+        cat, color = obj["category"], obj["color"]
+    else:
+        cat, color = cats[int(rng.integers(len(cats)))], COLORS[int(rng.integers(len(COLORS)))]
+    noun = OBJECT_NOUNS[cat][0]
+    if rng.random() < COLOR_QUESTION_PROB:
+        question = GROUNDING_COLOR_QUESTION.format(color=color, noun=noun)
+    else:
+        question, color = GROUNDING_QUESTION.format(noun=noun), None
     q = CAPTION_QUESTIONS[int(rng.integers(len(CAPTION_QUESTIONS)))]
     return [VLExample("caption", q, caption(vis)),
-            VLExample("grounding", GROUNDING_QUESTION.format(noun=OBJECT_NOUNS[cat][0]), grounding_answer(vis, cat)),
+            VLExample("grounding", question, grounding_answer(vis, cat, color), names_color=color is not None),
             VLExample("instruction", row["task"], row["instruction"])]
 
 
 def question_forms() -> list[str]:
-    return list(CAPTION_QUESTIONS) + [GROUNDING_QUESTION.format(noun=ns[0]) for ns in OBJECT_NOUNS.values()]
+    return (list(CAPTION_QUESTIONS) + [GROUNDING_QUESTION.format(noun=ns[0]) for ns in OBJECT_NOUNS.values()]
+            + [GROUNDING_COLOR_QUESTION.format(color=c, noun=ns[0]) for c in COLORS for ns in OBJECT_NOUNS.values()])
 
 
 def answer_vocabulary() -> list[str]:

@@ -65,7 +65,7 @@ def qwen_config(tokenizer, shape: str | TinyShape = "tiny"):
         text = dict(vocab_size=len(tokenizer), hidden_size=t.hidden_size, intermediate_size=t.intermediate_size,
                     num_hidden_layers=t.num_hidden_layers, num_attention_heads=t.num_attention_heads,
                     num_key_value_heads=t.num_key_value_heads, max_position_embeddings=4096,
-                    rope_parameters={"rope_type": "default", "rope_theta": 10000.0,
+                    rope_parameters={"rope_type": "default", "rope_theta": float(t.rope_theta),
                                      "mrope_section": list(t.mrope_section)})
         vision = dict(depth=t.vision_depth, hidden_size=t.vision_hidden_size, intermediate_size=t.vision_intermediate_size,
                       num_heads=t.vision_heads, patch_size=t.patch_size, spatial_merge_size=t.spatial_merge_size,

@@ -72,6 +72,9 @@ def cmd_train_backbone(args) -> int:
               f"(majority answer {100 * e['grounding_majority_baseline']:.1f}%), "
               f"instruction OOD {100 * e['instruction_ood_rate']:5.1f}%, exact {100 * e['instruction_exact_match']:.1f}% "
               f"({e['rows']} rows)")
+        forms = ", ".join(f"{k} {100 * v:.1f}%" for k, v in e.get("grounding_accuracy_by_question", {}).items())
+        if forms:
+            print(f"  {'':22s} grounding by question: {forms}")
     return 0
 
 

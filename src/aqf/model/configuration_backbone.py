@@ -14,7 +14,7 @@ class TinyShape:
     """Shape of the in-project Qwen2.5-VL (same HF class as the 3B model, 4.3 M parameters).
 
     Text: ``hidden_size`` 256, 4 layers, 4 attention heads (head dim 64) with 2 KV heads, MLP 688,
-    M-RoPE sections [8, 12, 12] (sum = head_dim / 2). Vision: 4 blocks of width 128 with 4 heads,
+    M-RoPE sections [8, 12, 12] (sum = head_dim / 2) with theta 20 (see ``rope_theta``). Vision: 4 blocks of width 128 with 4 heads,
     patch 14, spatial merge 2 (one visual token per 28x28 pixels), temporal patch 2, full attention
     in blocks 1 and 3 (window attention elsewhere), projected to the text width.
     """
@@ -34,6 +34,12 @@ class TinyShape:
     temporal_patch_size: int = 2
     fullatt_block_indexes: tuple[int, ...] = (1, 3)
     vocab_size: int = 1024            # target of the tokenizer trainer (navigation text saturates earlier)
+    # M-RoPE gives the width axis the lowest frequencies (sections are consecutive: t, h, w). At
+    # Qwen's theta (1e6) or the common 1e4, a 5 x 5 visual grid then rotates by < 0.02 rad across
+    # its columns: the language model cannot tell left from right by position. A low theta makes
+    # the h / w sections resolve the grid (measured: red/blue two-box binding learns in ~500 steps at
+    # theta 20, stays at chance after 1,500 steps at 1e4). Text sequences here are < 512 tokens.
+    rope_theta: float = 20.0
 
     def __post_init__(self) -> None:
         _check(self.hidden_size % self.num_attention_heads == 0,
@@ -45,6 +51,7 @@ class TinyShape:
                "num_attention_heads must be a multiple of num_key_value_heads")
         _check(all(0 <= i < self.vision_depth for i in self.fullatt_block_indexes),
                f"fullatt_block_indexes {list(self.fullatt_block_indexes)} must lie in [0, vision_depth)")
+        _check(self.rope_theta > 1.0, f"rope_theta must be > 1, got {self.rope_theta}")
         _check(self.vocab_size >= 300, f"vocab_size must be >= 300 (bytes + specials), got {self.vocab_size}")
 
 

@@ -114,7 +114,7 @@ def evaluate_backbone(bb: Backbone, builder: SequenceBuilder, table, rows: int, 
         ground.append((row, ex))
         row, ex = ds.example(r * len(TASK_KINDS) + 2)
         instr.append((row, ex))
-    correct, answers = 0, []
+    correct, answers, by_form = 0, [], {"category": [], "colour and category": []}
     for s in range(0, n, batch):
         part = ground[s:s + batch]
         b = builder.collate([builder.encode_prompt(frame_array(r["image"]), ex.prompt) for r, ex in part], "left")
@@ -125,6 +125,7 @@ def evaluate_backbone(bb: Backbone, builder: SequenceBuilder, table, rows: int, 
             text = tok.decode(seq, skip_special_tokens=False).split(IM_END)[0].strip()
             answers.append(ex.answer)
             correct += int(text == ex.answer)
+            by_form["colour and category" if ex.names_color else "category"].append(text == ex.answer)
     majority = Counter(answers).most_common(1)[0][1] if answers else 0
     ood, exact = 0, 0
     for s in range(0, n, batch):
@@ -134,7 +135,9 @@ def evaluate_backbone(bb: Backbone, builder: SequenceBuilder, table, rows: int, 
         ood += sum(g.ood)
         exact += sum(int(t == ex.answer) for t, (r, ex) in zip(g.texts, part))
     return {"rows": int(n), "grounding_accuracy": correct / max(1, n), "grounding_majority_baseline": majority / max(1, n),
-            "grounding_answers": dict(Counter(answers)), "instruction_ood_rate": ood / max(1, n),
+            "grounding_answers": dict(Counter(answers)),
+            "grounding_accuracy_by_question": {k: float(np.mean(v)) for k, v in by_form.items() if v},
+            "instruction_ood_rate": ood / max(1, n),
             "instruction_exact_match": exact / max(1, n)}
 
 
