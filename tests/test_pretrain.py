@@ -83,14 +83,55 @@ def test_a_learnt_instruction_decodes_and_parses():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-14: after 1500 CPU steps the tiny backbone answers "
-                   "grounding questions at the majority-answer rate (it reads synthetic boxes, not furniture); "
-                   "the acceptance criterion of issue 4 is not met yet")
 def test_pretraining_raises_grounding_accuracy_well_above_the_majority_answer(tmp_path):
+    """The README's measured run (about 30 min on 2 cores): 320 training episodes (seed 7), 6000 steps,
+    evaluated on 400 rows of 84 episodes from other layouts (seed 0). Measured: 51.2% against a
+    majority answer of 37.2%; a 1500-step run stays at the majority rate."""
     from aqf.train.pretrain_backbone import pretrain_backbone
-    cfg = load_config("tiny", ["sim.camera.width=128", "sim.camera.height=128"])
-    generate_split("train", 60, tmp_path / "train", cfg, show_progress=False)
-    m = pretrain_backbone(tmp_path / "train", tmp_path / "run", cfg, steps=1500)
+    cfg = load_config("tiny", ["train.backbone.eval_rows=400"])
+    generate_split("train", 320, tmp_path / "pretrain", cfg, seed=7, show_progress=False)
+    generate_split("train", 84, tmp_path / "val", cfg, seed=0, show_progress=False)
+    m = pretrain_backbone(tmp_path / "pretrain", tmp_path / "run", cfg, val=tmp_path / "val", steps=6000)
     ev = m["eval"]["train_domain_heldout"]
     assert ev["grounding_accuracy"] >= ev["grounding_majority_baseline"] + 0.1, ev
-    assert ev["instruction_ood_rate"] <= 0.2, ev
+    assert ev["instruction_ood_rate"] <= 0.05, ev
+
+
+def _two_box_frame(rng):
+    """A grey frame with a red and a blue box in two of three columns; asks where one of them is."""
+    img = np.full((224, 224, 3), 90, np.uint8)
+    cols = rng.permutation(3)[:2]
+    for (rgb, c) in zip(((220, 30, 30), (30, 30, 220)), cols):
+        img[60:160, (20, 92, 160)[c]:(20, 92, 160)[c] + 44] = rgb
+    k = int(rng.integers(2))
+    return img, f"where is the {('red', 'blue')[k]} box?", ("left", "ahead", "right")[cols[k]]
+
+
+@pytest.mark.slow
+def test_the_tiny_backbone_learns_to_bind_a_colour_word_to_a_position():
+    """Content -> position binding (the core of grounding) on synthetic frames: learnt within 600
+    steps at the tiny preset's M-RoPE theta (at theta 1e4 it stays at chance; see TinyShape.rope_theta)."""
+    from aqf.model.configuration_backbone import BackboneConfig
+    cfg = BackboneConfig(min_pixels=3136, max_pixels=19600)
+    torch.manual_seed(0)
+    bb = build_tiny(cfg, seed=0)
+    sb = SequenceBuilder(bb.processor, cfg)
+    vision = [p for n, p in bb.model.named_parameters() if "visual" in n]
+    rest = [p for n, p in bb.model.named_parameters() if "visual" not in n]
+    opt = torch.optim.AdamW([{"params": rest, "lr": 1e-3}, {"params": vision, "lr": 1e-4}])
+    rng = np.random.default_rng(0)
+    bb.model.train()
+    hits = []
+    for _ in range(600):
+        batch = sb.collate([sb.encode(im, q, a, kind="grounding") for im, q, a in (_two_box_frame(rng) for _ in range(16))])
+        labels = batch.pop("labels")
+        logits = bb.model(**batch).logits
+        first = (labels[:, 1:] != -100).float().argmax(1)                  # position predicting the answer word
+        rows = torch.arange(len(labels))
+        hits += (logits[rows, first].argmax(-1) == labels[rows, first + 1]).tolist()
+        language_loss(logits, labels, bb.ids.instr_start, bb.ids.instr_end).total.backward()
+        torch.nn.utils.clip_grad_norm_(bb.model.parameters(), 1.0)
+        opt.step()
+        opt.zero_grad()
+    assert np.mean(hits[:800]) < 0.5                                       # chance at first (three answers)
+    assert np.mean(hits[-1600:]) > 0.9, np.mean(hits[-1600:])             # the last 100 steps

@@ -34,11 +34,12 @@ class TinyShape:
     temporal_patch_size: int = 2
     fullatt_block_indexes: tuple[int, ...] = (1, 3)
     vocab_size: int = 1024            # target of the tokenizer trainer (navigation text saturates earlier)
-    # M-RoPE gives the width axis the lowest frequencies (sections are consecutive: t, h, w). At
-    # Qwen's theta (1e6) or the common 1e4, a 5 x 5 visual grid then rotates by < 0.02 rad across
-    # its columns: the language model cannot tell left from right by position. A low theta makes
-    # the h / w sections resolve the grid (measured: red/blue two-box binding learns in ~500 steps at
-    # theta 20, stays at chance after 1,500 steps at 1e4). Text sequences here are < 512 tokens.
+    # M-RoPE gives the width axis the lowest frequencies (sections are consecutive: t, h, w): at the
+    # common theta 1e4 the w section rotates by at most 0.003 rad from one visual column to the next
+    # (0.15 rad at theta 20), so attention scores hardly see where a token sits. Measured on synthetic
+    # two-box frames (batch 16): "what colour is leftmost?" is learnt in 200 steps at 1e4, but
+    # "where is the red box?" stays at chance (35% after 500 steps); at theta 20 it reaches 77% at
+    # step 400 and 100% at 500. Text sequences here are short (< 512 tokens).
     rope_theta: float = 20.0
 
     def __post_init__(self) -> None:

@@ -187,7 +187,7 @@ def pretrain_backbone(data: str | Path, out: str | Path, cfg, val: str | Path | 
     save_backbone(bb, out / "backbone")
     metrics = {"steps": n_steps, "train_loss": float(result.training_loss), "train_seconds": round(train_s, 1),
                "resumed_from": str(last) if last else None, "train_rows": len(train_t),
-               "config": asdict(pc), "eval": {}}
+               "config": {**asdict(pc), "steps": n_steps}, "eval": {}}
     for name, t in (("train_domain_heldout", val_t), ("shifted", shifted_t)):
         if t is not None and len(t):
             metrics["eval"][name] = evaluate_backbone(bb, builder, t, pc.eval_rows, cfg.seed)
