@@ -36,6 +36,19 @@ def test_bad_input_is_one_line_error(argv, msg, tmp_path, capsys):
     assert not any(tmp_path.iterdir())                         # nothing half-written
 
 
+@pytest.mark.parametrize("argv, msg", [
+    (["train", "backbone", "--data", "d", "--out", "o", "--steps", "0"], "argument --steps: must be >= 1, got 0"),
+    (["bench", "backbone", "--batch", "two"], "argument --batch: expected an integer, got 'two'"),
+    (["demo", "--backbone-steps", "-3"], "argument --backbone-steps: must be >= 1, got -3"),
+    (["sim", "episodes", "--episodes", "0", "--out", "e.json.gz"], "argument --episodes: must be >= 1, got 0"),
+    (["data", "generate", "--split", "train", "--episodes", "0", "--out", "d"], "argument --episodes: must be >= 1"),
+])
+def test_counts_must_be_positive(argv, msg, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2 and msg in capsys.readouterr().err
+
+
 def test_render_and_episodes_commands(tmp_path):
     assert main(["sim", "render", "--probe", "object_grounding", "--domain", "shifted", "--segmentation",
                  "--out", str(tmp_path / "r")]) == 0

@@ -11,7 +11,7 @@ from pathlib import Path
 from aqf import __version__
 from aqf.cli_args import add_config_args as _add_config_args
 from aqf.cli_args import config_from_args as _cfg
-from aqf.cli_args import add_command_group, add_json_arg, bench_command, print_bench
+from aqf.cli_args import add_command_group, add_json_arg, bench_command, positive_int, print_bench
 from aqf.errors import AQFError
 
 
@@ -251,9 +251,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scenario", required=True, help="scenario name")
     s.add_argument("--domain", default="train")
     s.add_argument("--seed", type=int, default=None)
-    s.add_argument("--episodes", type=int, default=1)
+    s.add_argument("--episodes", type=positive_int, default=1)
     s.add_argument("--format", choices=["gif", "mp4"], default="gif")
-    s.add_argument("--every", type=int, default=4, help="render every Nth simulation step")
+    s.add_argument("--every", type=positive_int, default=4, help="render every Nth simulation step")
     s.add_argument("--out", required=True, help="output directory")
     s.set_defaults(func=cmd_sim_rollout)
     s = ssub.add_parser("episodes", help="generate ObjectNav episodes to a Habitat-style json.gz")
@@ -261,14 +261,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scenario", required=True)
     s.add_argument("--domain", default="train")
     s.add_argument("--seed", type=int, default=None)
-    s.add_argument("--episodes", type=int, default=10)
+    s.add_argument("--episodes", type=positive_int, default=10)
     s.add_argument("--out", required=True, help="output file (.json.gz)")
     s.set_defaults(func=cmd_sim_episodes)
     s = ssub.add_parser("bench", help="measure render FPS, collision checks, planning and scene build")
     _add_config_args(s)
     add_json_arg(s, "runs/bench/sim_bench.json")
-    s.add_argument("--frames", type=int, default=300)
-    s.add_argument("--scenes", type=int, default=10)
+    s.add_argument("--frames", type=positive_int, default=300)
+    s.add_argument("--scenes", type=positive_int, default=10)
     s.set_defaults(func=cmd_sim_bench)
 
     from aqf.data.commands import register as register_data
@@ -285,10 +285,10 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="the main job on the tiny preset (currently: simulator, data and backbone stages)")
     _add_config_args(d)
     d.add_argument("--out", default="runs/demo")
-    d.add_argument("--episodes", type=int, default=1, help="episodes per scenario and domain")
-    d.add_argument("--data-episodes", type=int, default=8,
+    d.add_argument("--episodes", type=positive_int, default=1, help="episodes per scenario and domain")
+    d.add_argument("--data-episodes", type=positive_int, default=8,
                    help="episodes of the demo's train data split (the shifted split gets half)")
-    d.add_argument("--backbone-steps", type=int, default=200, help="steps of the demo's backbone pretraining")
+    d.add_argument("--backbone-steps", type=positive_int, default=200, help="steps of the demo's backbone pretraining")
     d.set_defaults(func=cmd_demo)
     return p
 
@@ -296,10 +296,6 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    for name in ("episodes", "frames", "scenes", "every", "data_episodes", "backbone_steps"):
-        v = getattr(args, name, None)
-        if v is not None and v < 1:
-            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {v}")
     try:
         return int(args.func(args) or 0)
     except AQFError as exc:

@@ -62,3 +62,25 @@ def bench_command(args, targets: dict, run) -> int:
         print(f"wrote {args.json}")
         print(json.dumps(res))
     return 0
+
+
+def positive_int(text: str) -> int:
+    """argparse ``type`` for counts: an integer >= 1 (argparse names the option in its error)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got '{text}'") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+def positive_float(text: str) -> float:
+    """argparse ``type`` for durations and rates: a number > 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {v}")
+    return v

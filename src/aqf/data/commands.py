@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
-from aqf.cli_args import add_command_group, add_config_args, add_json_arg, bench_command, config_from_args
+from aqf.cli_args import (add_command_group, add_config_args, add_json_arg, bench_command, config_from_args,
+                          positive_float, positive_int)
 
 
 def cmd_generate(args) -> int:
@@ -75,34 +75,14 @@ def cmd_bench(args) -> int:
                                                           seed=cfg.seed))
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got '{text}'") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {v}")
-    return v
-
-
 def register(sub) -> None:
     dsub = add_command_group(sub, "data", "training data: generate, inspect, import-habitat, bench")
 
     s = dsub.add_parser("generate", help="generate a sample dataset (Hugging Face datasets, sharded, resumable)")
     add_config_args(s)
     s.add_argument("--split", required=True, help="train, val (train domain, other scenes) or shifted")
-    s.add_argument("--episodes", type=_positive_int, required=True, help="ObjectNav episodes to sample")
-    s.add_argument("--workers", type=_positive_int, default=None, help="processes (default data.dataset.workers)")
+    s.add_argument("--episodes", type=positive_int, required=True, help="ObjectNav episodes to sample")
+    s.add_argument("--workers", type=positive_int, default=None, help="processes (default data.dataset.workers)")
     s.add_argument("--seed", type=int, default=None, help="generator seed (default: config seed)")
     s.add_argument("--out", required=True, help="dataset directory (re-running resumes it)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -111,7 +91,7 @@ def register(sub) -> None:
     s = dsub.add_parser("inspect", help="print dataset statistics and write a sample grid")
     s.add_argument("dir", help="dataset directory")
     s.add_argument("--out", default=None, help="grid PNG path (default DIR/inspect-samples.png)")
-    s.add_argument("--samples", type=_positive_int, default=12)
+    s.add_argument("--samples", type=positive_int, default=12)
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(func=cmd_inspect)
 
@@ -120,7 +100,7 @@ def register(sub) -> None:
     s.add_argument("src", help="directory with episodes.json.gz and trajectories/<episode_id>/{rgb/,poses.json}")
     s.add_argument("--out", required=True, help="dataset directory")
     s.add_argument("--split", default="train", help="split recorded in the rows: train, val or shifted (default train)")
-    s.add_argument("--step-dt", type=_positive_float, default=0.5,
+    s.add_argument("--step-dt", type=positive_float, default=0.5,
                    help="seconds per recorded step when poses.json has no time_s (default 0.5)")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_import_habitat)
@@ -128,7 +108,7 @@ def register(sub) -> None:
     s = dsub.add_parser("bench", help="measure samples/s end to end and labels/s")
     add_config_args(s)
     add_json_arg(s, "runs/bench/data_bench.json")
-    s.add_argument("--episodes", type=_positive_int, default=64,
+    s.add_argument("--episodes", type=positive_int, default=64,
                    help="episodes of the measured generation (default 64, about 1.6k samples)")
-    s.add_argument("--workers", type=_positive_int, default=None)
+    s.add_argument("--workers", type=positive_int, default=None)
     s.set_defaults(func=cmd_bench)

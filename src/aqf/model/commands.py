@@ -5,7 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from aqf.cli_args import add_command_group, add_config_args, add_json_arg, bench_command, config_from_args
+from aqf.cli_args import (add_command_group, add_config_args, add_json_arg, bench_command, config_from_args,
+                          positive_int)
 
 
 def _fresh_dir(path: str) -> Path:
@@ -110,7 +111,7 @@ def register_train(tsub) -> None:
     s.add_argument("--data", required=True, help="a train split made by `aqf data generate`")
     s.add_argument("--val", default=None, help="held-out train-domain split (default: 10%% of --data episodes)")
     s.add_argument("--shifted", default=None, help="a shifted-domain split for the held-out report")
-    s.add_argument("--steps", type=int, default=None, help="optimizer steps (default train.backbone.steps)")
+    s.add_argument("--steps", type=positive_int, default=None, help="optimizer steps (default train.backbone.steps)")
     s.add_argument("--out", required=True, help="run folder (re-running resumes from its last checkpoint)")
     s.set_defaults(func=cmd_train_backbone)
 
@@ -120,7 +121,7 @@ def register_bench(bsub) -> None:
     add_config_args(s)
     s.add_argument("--shape", default="tiny", help="tiny (default) or qwen2.5-vl-3b (random weights; GPU)")
     s.add_argument("--device", default="cpu")
-    s.add_argument("--batch", type=int, default=8)
-    s.add_argument("--steps", type=int, default=10, help="timed training steps")
+    s.add_argument("--batch", type=positive_int, default=8)
+    s.add_argument("--steps", type=positive_int, default=10, help="timed training steps")
     add_json_arg(s, "runs/bench/backbone_bench.json")
     s.set_defaults(func=cmd_bench_backbone)

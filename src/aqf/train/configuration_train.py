@@ -11,7 +11,7 @@ from aqf.errors import ConfigError
 class PretrainConfig:
     """``aqf train backbone`` settings (``train.backbone`` in the config)."""
 
-    steps: int = 1500
+    steps: int = 6000                  # measured: 1500 steps stay at the majority answer, 6000 do not
     batch_size: int = 8
     lr: float = 1e-3
     vision_lr_scale: float = 0.1      # the vision tower's rate relative to lr (measured: 1.0 barely learns)
@@ -20,7 +20,7 @@ class PretrainConfig:
     max_grad_norm: float = 1.0
     save_steps: int = 500
     logging_steps: int = 25
-    eval_rows: int = 200               # held-out rows per domain for the accuracy / OOD report
+    eval_rows: int = 400               # held-out rows per domain for the accuracy / OOD report
     val_fraction: float = 0.1          # of --data episodes held out when no --val is given
     format_weight: float = 0.0
 

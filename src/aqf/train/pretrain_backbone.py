@@ -23,7 +23,7 @@ from torch.utils.data import Dataset
 
 from aqf.data.store import load_dataset_dir
 from aqf.data.vl_tasks import GROUNDING_ANSWERS, TASK_KINDS, examples_for_row
-from aqf.errors import AQFError
+from aqf.errors import AQFError, ConfigError
 from aqf.io import atomic_write_json, ensure_writable_dir
 from aqf.model.backbone import Backbone, backbone_from_config, save_backbone
 from aqf.model.decoding import generate_instructions
@@ -159,7 +159,9 @@ def pretrain_backbone(data: str | Path, out: str | Path, cfg, val: str | Path | 
     bb = backbone_from_config(cfg.backbone, seed=cfg.seed)
     builder = SequenceBuilder(bb.processor, cfg.backbone)
     ids = bb.ids
-    n_steps = int(steps or pc.steps)
+    n_steps = pc.steps if steps is None else int(steps)
+    if n_steps < 1:
+        raise ConfigError(f"steps must be >= 1, got {n_steps}")
     args = TrainingArguments(
         output_dir=str(out / "checkpoints"), max_steps=n_steps, per_device_train_batch_size=pc.batch_size,
         learning_rate=pc.lr, lr_scheduler_type="cosine", warmup_steps=pc.warmup_ratio, weight_decay=pc.weight_decay,
