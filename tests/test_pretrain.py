@@ -88,7 +88,7 @@ def test_pretraining_raises_grounding_accuracy_well_above_the_majority_answer(tm
     evaluated on 400 rows of 84 episodes from other layouts (seed 0). Measured: 51.2% against a
     majority answer of 37.2%; a 1500-step run stays at the majority rate."""
     from aqf.train.pretrain_backbone import pretrain_backbone
-    cfg = load_config("tiny", ["train.backbone.eval_rows=400"])
+    cfg = load_config("tiny")                                          # eval_rows 400, as measured
     generate_split("train", 320, tmp_path / "pretrain", cfg, seed=7, show_progress=False)
     generate_split("train", 84, tmp_path / "val", cfg, seed=0, show_progress=False)
     m = pretrain_backbone(tmp_path / "pretrain", tmp_path / "run", cfg, val=tmp_path / "val", steps=6000)

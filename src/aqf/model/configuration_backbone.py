@@ -14,9 +14,10 @@ class TinyShape:
     """Shape of the in-project Qwen2.5-VL (same HF class as the 3B model, 4.3 M parameters).
 
     Text: ``hidden_size`` 256, 4 layers, 4 attention heads (head dim 64) with 2 KV heads, MLP 688,
-    M-RoPE sections [8, 12, 12] (sum = head_dim / 2) with theta 20 (see ``rope_theta``). Vision: 4 blocks of width 128 with 4 heads,
-    patch 14, spatial merge 2 (one visual token per 28x28 pixels), temporal patch 2, full attention
-    in blocks 1 and 3 (window attention elsewhere), projected to the text width.
+    M-RoPE sections [8, 12, 12] (sum = head_dim / 2) with theta 20 (see ``rope_theta``). Vision: 4
+    blocks of width 128 with 4 heads, patch 14, spatial merge 2 (one visual token per 28x28 pixels),
+    temporal patch 2, full attention in blocks 1 and 3 (window attention elsewhere), projected to the
+    text width.
     """
 
     hidden_size: int = 256
