@@ -37,10 +37,10 @@ class TinyShape:
     vocab_size: int = 1024            # target of the tokenizer trainer (navigation text saturates earlier)
     # M-RoPE gives the width axis the lowest frequencies (sections are consecutive: t, h, w): at the
     # common theta 1e4 the w section rotates by at most 0.003 rad from one visual column to the next
-    # (0.15 rad at theta 20), so attention scores hardly see where a token sits. Measured on synthetic
-    # two-box frames (batch 16): "what colour is leftmost?" is learnt in 200 steps at 1e4, but
-    # "where is the red box?" stays at chance (35% after 500 steps); at theta 20 it reaches 77% at
-    # step 400 and 100% at 500. Text sequences here are short (< 512 tokens).
+    # (0.15 rad at theta 20), so attention scores hardly see where a token sits. On synthetic two-box
+    # frames "where is the red box?" stayed at chance at 1e4 and was learnt by step 500 at theta 20
+    # in one run (init-dependent: another initialisation reached 42% by step 1500; README). Text
+    # sequences here are short (< 512 tokens).
     rope_theta: float = 20.0
 
     def __post_init__(self) -> None:
