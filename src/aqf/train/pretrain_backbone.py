@@ -114,7 +114,7 @@ def evaluate_backbone(bb: Backbone, builder: SequenceBuilder, table, rows: int, 
         ground.append((row, ex))
         row, ex = ds.example(r * len(TASK_KINDS) + 2)
         instr.append((row, ex))
-    correct, answers, by_form = 0, [], {"category": [], "colour and category": []}
+    answers, by_form = [], {"category": [], "colour and category": []}
     for s in range(0, n, batch):
         part = ground[s:s + batch]
         b = builder.collate([builder.encode_prompt(frame_array(r["image"]), ex.prompt) for r, ex in part], "left")
@@ -124,7 +124,6 @@ def evaluate_backbone(bb: Backbone, builder: SequenceBuilder, table, rows: int, 
         for (r, ex), seq in zip(part, out[:, b["input_ids"].shape[1]:]):
             text = tok.decode(seq, skip_special_tokens=False).split(IM_END)[0].strip()
             answers.append(ex.answer)
-            correct += int(text == ex.answer)
             by_form["colour and category" if ex.names_color else "category"].append(text == ex.answer)
     majority = Counter(answers).most_common(1)[0][1] if answers else 0
     ood, exact = 0, 0
@@ -134,6 +133,7 @@ def evaluate_backbone(bb: Backbone, builder: SequenceBuilder, table, rows: int, 
         g = generate_instructions(model, tok, b, max_new_tokens=builder.cfg.max_new_tokens, build_pack=False)
         ood += sum(g.ood)
         exact += sum(int(t == ex.answer) for t, (r, ex) in zip(g.texts, part))
+    correct = sum(sum(hits) for hits in by_form.values())
     return {"rows": int(n), "grounding_accuracy": correct / max(1, n), "grounding_majority_baseline": majority / max(1, n),
             "grounding_answers": dict(Counter(answers)),
             "grounding_accuracy_by_question": {k: float(np.mean(v)) for k, v in by_form.items() if v},
