@@ -22,6 +22,7 @@ import yaml
 from aqf.errors import ConfigError
 from aqf.data.configuration_data import DataConfig
 from aqf.model.configuration_backbone import BackboneConfig
+from aqf.model.configuration_vla import PolicyConfig
 from aqf.sim.configuration_sim import SimConfig
 from aqf.train.configuration_train import TrainConfig
 
@@ -35,6 +36,7 @@ class AQFConfig:
     sim: SimConfig = field(default_factory=SimConfig)
     data: DataConfig = field(default_factory=DataConfig)
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
 
 
@@ -115,10 +117,15 @@ def load_config(preset: str = "tiny", overrides: list[str] | None = None) -> AQF
     path = resolve_preset(preset)
     tree = _read_yaml(path)
     tree.setdefault("preset", path.stem)
+    return from_dict(AQFConfig, apply_overrides(tree, overrides))
+
+
+def apply_overrides(tree: dict, overrides: list[str] | None) -> dict:
+    """Applies dotted ``key=value`` overrides to a nested config mapping (in place; returned)."""
     for item in overrides or []:
         key, value = parse_override(item)
         _set_dotted(tree, key, value)
-    return from_dict(AQFConfig, tree)
+    return tree
 
 
 def from_dict(cls: type, data: Any, prefix: str = "") -> Any:
@@ -222,5 +229,5 @@ def dump_yaml(cfg: Any) -> str:
     return yaml.safe_dump(plain(to_dict(cfg)), sort_keys=False)
 
 
-__all__ = ["AQFConfig", "load_config", "from_dict", "to_dict", "dump_yaml", "list_presets",
+__all__ = ["AQFConfig", "apply_overrides", "load_config", "from_dict", "to_dict", "dump_yaml", "list_presets",
            "parse_override", "config_dir"]

@@ -8,7 +8,8 @@
 * ``L_margin``: at the position that must emit B_S, ``relu(margin - (logit[B_S] - max other logit))``
   averaged over the batch: B_S has to beat every competing token by ``margin``.
 
-All weights are plain attributes of :class:`LanguageLossWeights`, so a schedule can set them at every
+With one B_S and one E_S per sample (teacher forcing) the format and margin terms weigh every
+sample equally. All weights are plain attributes of :class:`LanguageLossWeights`, so a schedule can set them at every
 step.
 """
 
@@ -40,8 +41,14 @@ class LanguageLoss:
 
 
 def language_loss(logits: torch.Tensor, labels: torch.Tensor, instr_start: int, instr_end: int,
-                  w: LanguageLossWeights | None = None) -> LanguageLoss:
-    """``logits`` (B, T, V) and ``labels`` (B, T) unshifted (position t predicts labels[t + 1])."""
+                  w: LanguageLossWeights | None = None, reduction: str = "token") -> LanguageLoss:
+    """``logits`` (B, T, V) and ``labels`` (B, T) unshifted (position t predicts labels[t + 1]).
+
+    ``reduction="token"`` averages ``L_tok`` over all supervised tokens of the batch; ``"sample"``
+    averages each sample's tokens first, then the samples (so a batch split across processes or
+    accumulation steps gives the same loss as the whole batch)."""
+    if reduction not in ("token", "sample"):
+        raise ValueError(f"reduction must be 'token' or 'sample', got {reduction!r}")
     w = w or LanguageLossWeights()
     lg = logits[:, :-1].float()
     tg = labels[:, 1:]
@@ -50,7 +57,11 @@ def language_loss(logits: torch.Tensor, labels: torch.Tensor, instr_start: int, 
     if not valid.any():
         return LanguageLoss(zero, zero, zero, zero)
     ce = F.cross_entropy(lg.reshape(-1, lg.shape[-1]), tg.clamp_min(0).reshape(-1), reduction="none").view_as(tg)
-    token = ce[valid].mean()
+    if reduction == "token":
+        token = ce[valid].mean()
+    else:
+        v = valid.to(ce.dtype)
+        token = ((ce * v).sum(1) / v.sum(1).clamp_min(1.0)).mean()
     fmt = zero
     if w.format_weight:
         ws = (tg == instr_start).float() * w.start_weight + (tg == instr_end).float() * w.end_weight

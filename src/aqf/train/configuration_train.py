@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from aqf.errors import ConfigError
+from aqf.train.schedules import LossSchedules
 
 
 @dataclass
@@ -36,7 +37,73 @@ class PretrainConfig:
             raise ConfigError(f"train.backbone.val_fraction must be in [0, 0.9), got {self.val_fraction}")
 
 
+PAPER_BATCH_SETUP: dict[str, tuple[int, int]] = {"direct_fusion": (16, 4), "action_qformer": (8, 8)}
+
+
+@dataclass
+class PolicyTrainConfig:
+    """``aqf train policy`` settings (``train.policy``); defaults are the paper's (Supplement A.6).
+
+    ``batch_setup``: per interface, (per-device batch, gradient-accumulation steps); the paper's
+    16 x 4 (direct fusion) and 8 x 8 (Action QFormer) give both the same effective batch of 64.
+    ``routing``: the gradient-routing setting (:mod:`aqf.model.routing`).
+    ``schedules``: the loss-side schedules set on the model every step.
+    ``grad_norm_every``: every this many steps the backbone's gradient norm of L_action alone is
+    measured (an extra backward pass) and logged as ``grad_norm/backbone_action``; 0 turns it off.
+    """
+
+    steps: int = 6000
+    lr: float = 2e-4
+    lr_scheduler: str = "cosine"
+    warmup_ratio: float = 0.05
+    weight_decay: float = 0.0
+    max_grad_norm: float = 0.5
+    batch_setup: dict[str, tuple[int, int]] = field(default_factory=lambda: dict(PAPER_BATCH_SETUP))
+    routing: str = "full_update"
+    schedules: LossSchedules = field(default_factory=LossSchedules)
+    logging_steps: int = 10
+    save_steps: int = 500
+    save_total_limit: int = 2
+    grad_norm_every: int = 10
+    val_fraction: float = 0.1         # of the episodes held out when no --val is given
+    eval_rows: int = 64               # held-out rows of the open-loop report after training
+
+    def __post_init__(self) -> None:
+        from aqf.model.interfaces import INTERFACES
+        from aqf.model.routing import ROUTINGS
+        for name in ("steps", "logging_steps", "save_steps", "save_total_limit", "eval_rows"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"train.policy.{name} must be >= 1, got {getattr(self, name)}")
+        if self.grad_norm_every < 0:
+            raise ConfigError(f"train.policy.grad_norm_every must be >= 0, got {self.grad_norm_every}")
+        if not 0 < self.lr < 1:
+            raise ConfigError(f"train.policy.lr must be in (0, 1), got {self.lr}")
+        if not 0 <= self.warmup_ratio < 1:
+            raise ConfigError(f"train.policy.warmup_ratio must be in [0, 1), got {self.warmup_ratio}")
+        if not self.max_grad_norm > 0:
+            raise ConfigError(f"train.policy.max_grad_norm must be > 0, got {self.max_grad_norm}")
+        if self.lr_scheduler not in ("cosine", "linear", "constant_with_warmup"):
+            raise ConfigError(f"unknown train.policy.lr_scheduler '{self.lr_scheduler}' "
+                              "(choose from cosine, linear, constant_with_warmup)")
+        if self.routing not in ROUTINGS:
+            raise ConfigError(f"unknown gradient routing '{self.routing}' (choose from {', '.join(ROUTINGS)})")
+        self.batch_setup = {**PAPER_BATCH_SETUP, **self.batch_setup}    # an override of one entry keeps the other
+        for name, bs in self.batch_setup.items():
+            if name not in INTERFACES:
+                raise ConfigError(f"train.policy.batch_setup has unknown interface '{name}' "
+                                  f"(choose from {', '.join(INTERFACES)})")
+            if bs[0] < 1 or bs[1] < 1:
+                raise ConfigError(f"train.policy.batch_setup.{name} must be (batch >= 1, accumulation >= 1), got {list(bs)}")
+        if not 0 <= self.val_fraction < 0.9:
+            raise ConfigError(f"train.policy.val_fraction must be in [0, 0.9), got {self.val_fraction}")
+
+    def batch_for(self, interface: str) -> tuple[int, int]:
+        if interface not in self.batch_setup:
+            raise ConfigError(f"train.policy.batch_setup has no entry for interface '{interface}'")
+        return tuple(self.batch_setup[interface])
+
 
 @dataclass
 class TrainConfig:
     backbone: PretrainConfig = field(default_factory=PretrainConfig)
+    policy: PolicyTrainConfig = field(default_factory=PolicyTrainConfig)

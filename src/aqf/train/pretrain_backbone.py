@@ -11,7 +11,6 @@ answer's accuracy (the chance baseline), and the pretrained backbone is saved to
 
 from __future__ import annotations
 
-import os
 import time
 from collections import Counter
 from dataclasses import asdict
@@ -31,6 +30,7 @@ from aqf.model.losses import LanguageLossWeights, language_loss
 from aqf.model.sequence import SequenceBuilder, frame_array
 from aqf.model.tokenizer import IM_END
 from aqf.train.configuration_train import PretrainConfig
+from aqf.train.hf import last_checkpoint, tensorboard_dir
 
 
 class VLTaskDataset(Dataset):
@@ -168,22 +168,15 @@ def pretrain_backbone(data: str | Path, out: str | Path, cfg, val: str | Path | 
         max_grad_norm=pc.max_grad_norm, logging_steps=pc.logging_steps, save_steps=pc.save_steps, save_total_limit=2,
         report_to=["tensorboard"], remove_unused_columns=False, seed=cfg.seed,
         data_seed=cfg.seed, dataloader_num_workers=0, use_cpu=not torch.cuda.is_available(), disable_tqdm=False)
-    previous = os.environ.get("TENSORBOARD_LOGGING_DIR")
-    os.environ["TENSORBOARD_LOGGING_DIR"] = str(out / "logs")      # read by the Trainer's TensorBoard callback
-    trainer = _make_trainer_class()(
-        model=bb.model, args=args, train_dataset=VLTaskDataset(train_t, builder, cfg.seed),
-        data_collator=lambda xs: builder.collate(xs, "right"),
-        loss_weights=LanguageLossWeights(format_weight=pc.format_weight), boundary_ids=(ids.instr_start, ids.instr_end),
-        vision_lr_scale=pc.vision_lr_scale)
-    last = _last_checkpoint(out / "checkpoints")
+    last = last_checkpoint(out / "checkpoints")
     t0 = time.time()
-    try:
+    with tensorboard_dir(out / "logs"):       # read by the TensorBoard callback when the Trainer is built
+        trainer = _make_trainer_class()(
+            model=bb.model, args=args, train_dataset=VLTaskDataset(train_t, builder, cfg.seed),
+            data_collator=lambda xs: builder.collate(xs, "right"),
+            loss_weights=LanguageLossWeights(format_weight=pc.format_weight), boundary_ids=(ids.instr_start, ids.instr_end),
+            vision_lr_scale=pc.vision_lr_scale)
         result = trainer.train(resume_from_checkpoint=str(last) if last else None)
-    finally:
-        if previous is None:
-            os.environ.pop("TENSORBOARD_LOGGING_DIR", None)
-        else:
-            os.environ["TENSORBOARD_LOGGING_DIR"] = previous
     train_s = time.time() - t0
     bb.model = trainer.model
     save_backbone(bb, out / "backbone")
@@ -195,14 +188,6 @@ def pretrain_backbone(data: str | Path, out: str | Path, cfg, val: str | Path | 
             metrics["eval"][name] = evaluate_backbone(bb, builder, t, pc.eval_rows, cfg.seed)
     atomic_write_json(out / "metrics.json", metrics)
     return metrics
-
-
-def _last_checkpoint(d: Path) -> Path | None:
-    if not d.is_dir():
-        return None
-    cks = sorted((p for p in d.glob("checkpoint-*") if p.name.split("-")[-1].isdigit()),
-                 key=lambda p: int(p.name.split("-")[-1]))
-    return cks[-1] if cks else None
 
 
 __all__ = ["PretrainConfig", "pretrain_backbone", "evaluate_backbone", "VLTaskDataset", "GROUNDING_ANSWERS"]

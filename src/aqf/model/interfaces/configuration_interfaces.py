@@ -1,0 +1,84 @@
+"""Config dataclasses of the two action-facing interfaces (paper §3.2-3.3, Supplement A.6).
+
+Both read the same :class:`~aqf.model.parse_pack.ParsePack` and produce an action-facing
+representation ``z`` of width ``d_model``. The Action QFormer's ablations of the paper are plain
+values here (``ABLATIONS`` names them as config overrides):
+
+* ``visual_source``: ``vision_encoder`` (default: the vision tower's merged output) or
+  ``image_latent`` (the language model's hidden states at the image positions);
+* ``query_only``: ``z`` from the pooled queries alone, without the instruction representation;
+* reduced depth (``num_layers``) and reduced queries (``num_queries``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from aqf.errors import require as _check
+
+INTERFACES: tuple[str, ...] = ("direct_fusion", "action_qformer")
+VISUAL_SOURCES: tuple[str, ...] = ("vision_encoder", "image_latent")
+POOLINGS: tuple[str, ...] = ("mean", "first")
+
+
+def _check_attention(prefix: str, d_model: int, num_heads: int, ffn_mult: int, dropout: float) -> None:
+    _check(d_model >= 8 and d_model % num_heads == 0,
+           f"{prefix}.d_model ({d_model}) must be >= 8 and divisible by num_heads ({num_heads})")
+    _check(num_heads >= 1, f"{prefix}.num_heads must be >= 1, got {num_heads}")
+    _check(ffn_mult >= 1, f"{prefix}.ffn_mult must be >= 1, got {ffn_mult}")
+    _check(0.0 <= dropout < 1.0, f"{prefix}.dropout must be in [0, 1), got {dropout}")
+
+
+@dataclass
+class DirectFusionConfig:
+    """``SelfAttn(Concat(H_I, H_S)) -> Pool -> z``: ``num_layers`` pre-norm transformer layers over
+    the concatenated image and instruction tokens (each projected to ``d_model`` and tagged with a
+    learned type embedding), then masked mean pooling (``pool = mean``) or the first image token."""
+
+    d_model: int = 256
+    num_layers: int = 2
+    num_heads: int = 4
+    ffn_mult: int = 4
+    dropout: float = 0.0
+    pool: str = "mean"
+    visual_source: str = "vision_encoder"
+
+    def __post_init__(self) -> None:
+        _check_attention("policy.direct_fusion", self.d_model, self.num_heads, self.ffn_mult, self.dropout)
+        _check(self.num_layers >= 1, f"policy.direct_fusion.num_layers must be >= 1, got {self.num_layers}")
+        _check(self.pool in POOLINGS, f"unknown policy.direct_fusion.pool '{self.pool}' (choose from {', '.join(POOLINGS)})")
+        _check(self.visual_source in VISUAL_SOURCES, f"unknown policy.direct_fusion.visual_source "
+               f"'{self.visual_source}' (choose from {', '.join(VISUAL_SOURCES)})")
+
+
+@dataclass
+class ActionQFormerConfig:
+    """M learnable queries, K layers; per layer: self-attention over ``[Q; H_S]`` keeping the query
+    slice, then cross-attention from the queries to ``H_I``, each as a pre-norm residual block
+    followed by a residual FFN. ``z = W [mean(Q_K); mean(H_S)]`` (``W mean(Q_K)`` with ``query_only``)."""
+
+    d_model: int = 256
+    num_queries: int = 16
+    num_layers: int = 4
+    num_heads: int = 4
+    ffn_mult: int = 4
+    dropout: float = 0.0
+    visual_source: str = "vision_encoder"
+    query_only: bool = False
+
+    def __post_init__(self) -> None:
+        _check_attention("policy.action_qformer", self.d_model, self.num_heads, self.ffn_mult, self.dropout)
+        _check(self.num_queries >= 1, f"policy.action_qformer.num_queries must be >= 1, got {self.num_queries}")
+        _check(self.num_layers >= 1, f"policy.action_qformer.num_layers must be >= 1, got {self.num_layers}")
+        _check(self.visual_source in VISUAL_SOURCES, f"unknown policy.action_qformer.visual_source "
+               f"'{self.visual_source}' (choose from {', '.join(VISUAL_SOURCES)})")
+
+
+# The paper's Action QFormer ablations (Supplement B.3) as config overrides. The reduced variants
+# halve depth (4 -> 2 layers) and queries (16 -> 8); the paper does not give its reduced sizes.
+ABLATIONS: dict[str, tuple[str, ...]] = {
+    "image_latent": ("policy.interface=action_qformer", "policy.action_qformer.visual_source=image_latent"),
+    "query_only": ("policy.interface=action_qformer", "policy.action_qformer.query_only=true"),
+    "reduced_depth": ("policy.interface=action_qformer", "policy.action_qformer.num_layers=2"),
+    "reduced_queries": ("policy.interface=action_qformer", "policy.action_qformer.num_queries=8"),
+}

@@ -1,0 +1,180 @@
+"""The navigation VLA: backbone -> parse_pack -> action-facing interface -> diffusion policy head,
+trained with the paper's joint objective (§3.4, Supplement A.5):
+
+    L = L_action                           if r = 0   (the language loss is not computed)
+        L_lang                             if r = 1   (the action branch is not run)
+        (1 - r) L_action + r L_lang        otherwise
+
+``L_lang`` is :func:`~aqf.model.losses.language_loss` with the format and margin terms of
+``lang_weights``; ``L_action`` the head's masked denoising loss (plus ``progress_weight`` times the
+progress loss). ``r_loss_weight`` and ``lang_weights`` are plain attributes that the training
+callbacks set at every step. Gradient routing (:mod:`aqf.model.routing`) is applied through the
+parse_pack detach flags and parameter freezing.
+
+Diffusion noise is drawn per sample from a generator seeded by (``seed``, ``noise_step``,
+sample id), so a batch split across processes or resumed mid-run sees the same noise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from aqf.errors import AQFError
+from aqf.model.backbone import Backbone
+from aqf.model.configuration_backbone import BackboneConfig
+from aqf.model.configuration_vla import PolicyConfig
+from aqf.model.interfaces import InterfaceOutput, build_interface
+from aqf.model.losses import LanguageLoss, LanguageLossWeights, language_loss
+from aqf.model.parse_pack import ParsePack, build_parse_pack
+from aqf.model.policy import ActionNormalizer, DiffusionPolicyHead, HeadLoss
+from aqf.model.routing import PARAMETER_GROUPS, GradientRouting, backbone_group, freeze_for_routing
+from aqf.model.tokenizer import token_ids
+
+BACKBONE_INPUTS = ("input_ids", "attention_mask", "pixel_values", "image_grid_thw", "mm_token_type_ids")
+
+
+@dataclass
+class VLAOutput:
+    """``loss``: the objective; ``action_loss``: L_action with its graph (None when r = 1), for
+    gradient probes; ``lang`` / ``head``: the parts (None when not computed)."""
+
+    loss: torch.Tensor
+    r: float
+    action_loss: torch.Tensor | None = None
+    lang: LanguageLoss | None = None
+    head: HeadLoss | None = None
+    pack: ParsePack | None = None
+    interface: InterfaceOutput | None = None
+
+    def metrics(self) -> dict[str, float]:
+        m = {"loss/total": float(self.loss.detach())}
+        if self.head is not None:
+            m["loss/action"] = float(self.head.action)
+            if self.head.progress is not None:
+                m["loss/progress"] = float(self.head.progress)
+                m["loss/action_with_progress"] = float(self.action_loss.detach())
+        if self.lang is not None:
+            m.update({"loss/lang": float(self.lang.total.detach()), "loss/lang_token": float(self.lang.token),
+                      "loss/lang_format": float(self.lang.format), "loss/lang_margin": float(self.lang.margin)})
+        return m
+
+
+def sample_noise_seed(seed: int, step: int, sample_id: int) -> int:
+    return int(np.random.SeedSequence([int(seed), int(step), int(sample_id)]).generate_state(1)[0])
+
+
+class NavVLA(nn.Module):
+    """Backbone + interface + policy head (see the module docstring).
+
+    Args:
+        backbone: the (VL-pretrained) Qwen2.5-VL with its processor.
+        cfg: the action side (interface and head).
+        routing: a :class:`GradientRouting` or its name.
+        backbone_cfg: sequence/parse settings (hidden layer, boundary inclusion).
+    """
+
+    def __init__(self, backbone: Backbone, cfg: PolicyConfig, routing: GradientRouting | str = "full_update",
+                 backbone_cfg: BackboneConfig | None = None, seed: int = 0) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.backbone_cfg = backbone_cfg or BackboneConfig()
+        self.backbone = backbone.model
+        self.processor = backbone.processor
+        self.ids = token_ids(backbone.processor.tokenizer)
+        self.routing = routing if isinstance(routing, GradientRouting) else GradientRouting.from_name(routing)
+        c = self.backbone.config
+        d_text = int(c.text_config.hidden_size)
+        icfg = cfg.interface_config
+        d_image = d_text if icfg.visual_source == "image_latent" else int(c.vision_config.out_hidden_size)
+        self.interface = build_interface(icfg, d_image, d_text)
+        self.head = DiffusionPolicyHead(cfg.head, icfg.d_model)
+        self.normalizer = ActionNormalizer(cfg.head.position_scale)
+        freeze_for_routing(self.backbone, self.routing)
+        self.seed = int(seed)
+        self.noise_step = 0                   # set by the training loop each step
+        self.r_loss_weight = 0.5              # set by the schedule callback each step
+        self.lang_weights = LanguageLossWeights()
+
+    # ------------------------------------------------------------------ parts
+    def parameter_groups(self) -> dict[str, list[tuple[str, nn.Parameter]]]:
+        """Parameters by group: vision_encoder, language_backbone, interface, head."""
+        groups: dict[str, list] = {g: [] for g in PARAMETER_GROUPS}
+        for n, p in self.backbone.named_parameters():
+            groups[backbone_group(n)].append((f"backbone.{n}", p))
+        groups["interface"] = [(f"interface.{n}", p) for n, p in self.interface.named_parameters()]
+        groups["head"] = [(f"head.{n}", p) for n, p in self.head.named_parameters()]
+        return groups
+
+    def backbone_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.backbone.parameters() if p.requires_grad]
+
+    def parse(self, input_ids: torch.Tensor, backbone_out, attention_mask: torch.Tensor | None) -> ParsePack:
+        """parse_pack of a teacher-forced forward, with the routing's detach flags."""
+        return build_parse_pack(input_ids, backbone_out.hidden_states[self.backbone_cfg.hidden_layer],
+                                list(backbone_out.image_outputs.pooler_output), self.ids, attention_mask=attention_mask,
+                                include_boundaries=self.backbone_cfg.include_boundaries, detach=self.routing.detach)
+
+    def noise_for(self, sample_ids: torch.Tensor | None, batch: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-sample diffusion noise (B, H, A) and steps (B,) (see the module docstring)."""
+        if sample_ids is None:
+            sample_ids = torch.arange(batch)
+        noise, steps = [], []
+        for sid in sample_ids.tolist():
+            g = torch.Generator().manual_seed(sample_noise_seed(self.seed, self.noise_step, sid))
+            n, t = self.head.draw_noise(1, g)
+            noise.append(n)
+            steps.append(t)
+        return torch.cat(noise).to(device), torch.cat(steps).to(device)
+
+    def compute_language_loss(self, logits: torch.Tensor, labels: torch.Tensor) -> LanguageLoss:
+        return language_loss(logits, labels, self.ids.instr_start, self.ids.instr_end, self.lang_weights,
+                             reduction="sample")
+
+    def action_branch(self, pack: ParsePack, actions: torch.Tensor, action_mask: torch.Tensor,
+                      progress: torch.Tensor | None, sample_ids: torch.Tensor | None
+                      ) -> tuple[HeadLoss, InterfaceOutput]:
+        """Interface -> head loss. ``actions`` (B, H, 4) in metres, ``action_mask`` (B, H)."""
+        iface = self.interface(pack)
+        noise, steps = self.noise_for(sample_ids, actions.shape[0], actions.device)
+        head = self.head.loss(iface.z, self.normalizer.normalize(actions), action_mask.bool(), progress,
+                              noise=noise, timesteps=steps)
+        return head, iface
+
+    # ------------------------------------------------------------------ training
+    def forward(self, input_ids, attention_mask, pixel_values, image_grid_thw, mm_token_type_ids, labels=None,
+                actions=None, action_mask=None, progress=None, sample_ids=None) -> VLAOutput:
+        r = float(self.r_loss_weight)
+        if not 0.0 <= r <= 1.0:
+            raise AQFError(f"r_loss_weight must be in [0, 1], got {r}")
+        need_action, need_lang = r < 1.0, r > 0.0
+        if need_lang and labels is None:
+            raise AQFError("r_loss_weight > 0 needs language labels")
+        if need_action and (actions is None or action_mask is None):
+            raise AQFError("r_loss_weight < 1 needs actions and action_mask")
+        out = self.backbone(input_ids=input_ids, attention_mask=attention_mask, pixel_values=pixel_values,
+                            image_grid_thw=image_grid_thw, mm_token_type_ids=mm_token_type_ids,
+                            output_hidden_states=need_action, logits_to_keep=0 if need_lang else 1)
+        lang = self.compute_language_loss(out.logits, labels) if need_lang else None
+        head = iface = pack = None
+        if need_action:
+            pack = self.parse(input_ids, out, attention_mask)
+            head, iface = self.action_branch(pack, actions, action_mask, progress, sample_ids)
+        if r == 0.0:
+            loss = head.total
+        elif r == 1.0:
+            loss = lang.total
+        else:
+            loss = (1.0 - r) * head.total + r * lang.total
+        return VLAOutput(loss, r, head.total if head is not None else None, lang, head, pack, iface)
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def sample_actions(self, pack: ParsePack, num_samples: int | None = None, generator: torch.Generator | None = None,
+                       steps: int | None = None) -> torch.Tensor:
+        """(B, N, H, 4) trajectories in metres (local frame) for a parse_pack."""
+        z = self.interface(pack).z
+        return self.normalizer.unnormalize(self.head.sample(z, num_samples, generator, steps))

@@ -1,0 +1,58 @@
+"""Rows of a sample dataset as joint training examples: the instruction sequence (language labels
+on the B_S..E_S span) plus the action chunk, its mask and the progress-to-go targets."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from aqf.data.store import DatasetFileError
+from aqf.model.sequence import SequenceBuilder, frame_array
+
+REQUIRED_COLUMNS = ("image", "task", "instruction", "actions", "mask", "progress", "episode_id")
+
+
+def check_policy_table(table, where: str) -> None:
+    """A dataset that lacks what joint training reads is an error naming the missing columns."""
+    cols = set(table.column_names)
+    missing = [c for c in REQUIRED_COLUMNS if c not in cols]
+    if missing:
+        raise DatasetFileError(f"dataset '{where}' lacks the column(s) {', '.join(missing)} that policy training "
+                               "reads (make it with `aqf data generate`)")
+    if len(table) == 0:
+        raise DatasetFileError(f"dataset '{where}' has no rows")
+
+
+class PolicyDataset(Dataset):
+    """Item i: ``{"encoded": Encoded, "actions": (H, 4), "mask": (H,), "progress": (H,), "sample_id": i}``."""
+
+    def __init__(self, table, builder: SequenceBuilder, id_offset: int = 0) -> None:
+        self.table, self.builder, self.id_offset = table, builder, int(id_offset)
+
+    def __len__(self) -> int:
+        return len(self.table)
+
+    def __getitem__(self, i: int) -> dict:
+        row = self.table[int(i)]
+        actions = np.asarray(row["actions"], dtype=np.float32)
+        if not np.isfinite(actions).all():
+            raise DatasetFileError(f"row {i} (episode {row['episode_id']}) has non-finite actions")
+        return {"encoded": self.builder.encode(frame_array(row["image"]), row["task"], row["instruction"]),
+                "actions": torch.from_numpy(actions), "mask": torch.tensor(row["mask"], dtype=torch.bool),
+                "progress": torch.tensor(row["progress"], dtype=torch.float32), "sample_id": self.id_offset + int(i)}
+
+
+class PolicyCollator:
+    """Pads a list of :class:`PolicyDataset` items into the keyword arguments of ``NavVLA.forward``."""
+
+    def __init__(self, builder: SequenceBuilder) -> None:
+        self.builder = builder
+
+    def __call__(self, items: list[dict]) -> dict[str, torch.Tensor]:
+        batch = self.builder.collate([it["encoded"] for it in items], "right")
+        batch["actions"] = torch.stack([it["actions"] for it in items])
+        batch["action_mask"] = torch.stack([it["mask"] for it in items])
+        batch["progress"] = torch.stack([it["progress"] for it in items])
+        batch["sample_ids"] = torch.tensor([it["sample_id"] for it in items], dtype=torch.long)
+        return batch

@@ -1,0 +1,315 @@
+"""Joint language-action training of the navigation VLA (``aqf train policy``; paper §3.4,
+Supplement A.5-A.6).
+
+A Hugging Face ``Trainer`` subclass runs the optimisation (AdamW, cosine LR with warmup, gradient
+clipping, gradient accumulation, TensorBoard logs under ``OUT/logs``, checkpoints under
+``OUT/checkpoints``, multi-process data parallel when launched with ``torchrun`` / ``accelerate
+launch``). :class:`LossScheduleCallback` sets r and the language-side weights on the model at every
+step. Each checkpoint is a complete policy folder (:mod:`aqf.model.checkpoint`) plus the Trainer's
+optimizer, scheduler, RNG and callback state, so a re-run resumes exactly where it stopped; the
+finished policy goes to ``OUT/policy`` and an open-loop report on held-out rows to ``OUT/metrics.json``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from aqf.data.semantics import trajectory_direction
+from aqf.data.store import load_dataset_dir
+from aqf.errors import AQFError
+from aqf.io import atomic_write_json, ensure_writable_dir
+from aqf.model.checkpoint import load_action_weights, load_backbone_weights, save_policy
+from aqf.model.losses import LanguageLossWeights
+from aqf.model.policy import representative_index
+from aqf.model.sequence import SequenceBuilder
+from aqf.train.hf import last_checkpoint, tensorboard_dir, world_size
+from aqf.train.policy_data import PolicyCollator, PolicyDataset, check_policy_table
+from aqf.train.pretrain_backbone import split_by_episode
+from aqf.train.schedules import LossSchedules, ScheduleConfig
+
+RUN_RECORD = "run.json"
+
+
+class TrainingDivergedError(AQFError):
+    """The loss became NaN or infinite; training stopped and the last checkpoint was kept."""
+
+
+def build_model(cfg, device: str = "cpu"):
+    """The NavVLA of a config: its backbone (``backbone.source``), interface, head and routing."""
+    from aqf.model.backbone import backbone_from_config
+    from aqf.model.modeling_vla import NavVLA
+    bb = backbone_from_config(cfg.backbone, seed=cfg.seed, device=device)
+    torch.manual_seed(cfg.seed)
+    return NavVLA(bb, cfg.policy, cfg.train.policy.routing, cfg.backbone, seed=cfg.seed).to(device)
+
+
+def _schedules_from(value) -> LossSchedules:
+    if isinstance(value, LossSchedules):
+        return value
+    return LossSchedules(**{k: ScheduleConfig(**v) for k, v in value.items()})
+
+
+def _make_classes():
+    from transformers import Trainer, TrainerCallback
+    from transformers.trainer_callback import ExportableState
+
+    class LossScheduleCallback(TrainerCallback, ExportableState):
+        """Sets ``r_loss_weight`` and the language-loss weights on the model at every step boundary
+        (and the step that seeds the diffusion noise); keeps the current values for logging."""
+
+        def __init__(self, schedules: LossSchedules | dict, total_steps: int):
+            self.schedules = _schedules_from(schedules)
+            self.total_steps = int(total_steps)
+            self.values: dict[str, float] = self.schedules.values(0, self.total_steps)
+
+        def apply(self, model, step: int) -> None:
+            self.values = self.schedules.values(step, self.total_steps)
+            model.r_loss_weight = self.values["r_loss_weight"]
+            model.lang_weights = LanguageLossWeights(**{k: v for k, v in self.values.items() if k != "r_loss_weight"})
+            model.noise_step = int(step)
+
+        def on_train_begin(self, args, state, control, model=None, **kw):
+            self.apply(model, state.global_step)
+
+        def on_step_begin(self, args, state, control, model=None, **kw):
+            self.apply(model, state.global_step)
+
+        def state(self) -> dict:
+            return {"args": {"schedules": self.schedules.to_dict(), "total_steps": self.total_steps},
+                    "attributes": {"values": dict(self.values)}}
+
+    class PolicyTrainer(Trainer):
+        """``compute_loss`` runs the joint objective of :class:`~aqf.model.modeling_vla.NavVLA`, stops on a
+        non-finite loss, logs every part of it and, every ``grad_norm_every`` steps, the backbone's
+        gradient norm of L_action alone; checkpoints are policy folders."""
+
+        def __init__(self, *args, run_cfg, schedule_callback: LossScheduleCallback, grad_norm_every: int = 0, **kwargs):
+            super().__init__(*args, **kwargs)
+            self.run_cfg = run_cfg
+            self.schedule_callback = schedule_callback
+            self.grad_norm_every = int(grad_norm_every)
+            self._sums: dict[str, float] = {}
+            self._counts: dict[str, int] = {}
+            self._probed_step = -1
+
+        def _record(self, metrics: dict[str, float]) -> None:
+            for k, v in metrics.items():
+                self._sums[k] = self._sums.get(k, 0.0) + float(v)
+                self._counts[k] = self._counts.get(k, 0) + 1
+
+        def _probe_grad_norm(self, module, out) -> None:
+            step = self.state.global_step
+            if (not self.grad_norm_every or step % self.grad_norm_every or step == self._probed_step
+                    or out.action_loss is None or not module.training):
+                return
+            self._probed_step = step
+            groups = module.parameter_groups()
+            named = [(g, p) for g in ("vision_encoder", "language_backbone") for _, p in groups[g] if p.requires_grad]
+            if not named:
+                self._record({"grad_norm/backbone_action": 0.0})
+                return
+            grads = torch.autograd.grad(out.action_loss, [p for _, p in named], retain_graph=True, allow_unused=True)
+            sq = {"vision_encoder": 0.0, "language_backbone": 0.0}
+            for (g, _), gr in zip(named, grads):
+                if gr is not None:
+                    sq[g] += float(gr.detach().float().pow(2).sum())
+            self._record({"grad_norm/backbone_action": math.sqrt(sum(sq.values())),
+                          "grad_norm/vision_encoder_action": math.sqrt(sq["vision_encoder"]),
+                          "grad_norm/language_backbone_action": math.sqrt(sq["language_backbone"])})
+
+        def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
+            out = model(**inputs)
+            if not torch.isfinite(out.loss):
+                ids = inputs["sample_ids"].tolist()
+                raise TrainingDivergedError(
+                    f"non-finite loss ({float(out.loss)}) at step {self.state.global_step + 1}, batch of sample ids "
+                    f"{ids[:16]}{' ...' if len(ids) > 16 else ''}; training stopped, the last checkpoint under "
+                    f"{self.args.output_dir} is intact")
+            self._record(out.metrics())
+            self._probe_grad_norm(self.accelerator.unwrap_model(model), out)
+            return (out.loss, out) if return_outputs else out.loss
+
+        def log(self, logs: dict[str, float], start_time: float | None = None) -> None:
+            if "loss" in logs:             # training logs: add the averaged parts and the scheduled values
+                logs.update({k: self._sums[k] / self._counts[k] for k in self._sums})
+                logs.update({f"schedule/{k}": v for k, v in self.schedule_callback.values.items()})
+                self._sums, self._counts = {}, {}
+            super().log(logs, start_time)
+
+        def _save(self, output_dir: str | None = None, state_dict: dict | None = None) -> None:
+            if not self.args.should_save:
+                return
+            model = self.accelerator.unwrap_model(self.model)
+            save_policy(model, output_dir or self.args.output_dir, self.run_cfg, step=self.state.global_step)
+            torch.save(self.args, Path(output_dir or self.args.output_dir) / "training_args.bin")
+
+        def _load_from_checkpoint(self, resume_from_checkpoint: str, model=None) -> None:
+            model = self.accelerator.unwrap_model(model or self.model)
+            load_backbone_weights(model, resume_from_checkpoint)
+            load_action_weights(model, resume_from_checkpoint)
+
+    return LossScheduleCallback, PolicyTrainer
+
+
+def check_run_record(out: Path, record: dict) -> None:
+    """A run folder belongs to one config and data set; resuming it with another is refused."""
+    from aqf.io import atomic_write_json as write
+    f = out / RUN_RECORD
+    if f.is_file():
+        import json
+        try:
+            old = json.loads(f.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise AQFError(f"run record '{f}' is unreadable ({exc}); move the folder aside or choose a new --out") from None
+        # a longer or shorter run may continue the same one (the LR schedule then follows the new length)
+        diffs = [d for d in _differences(old, record) if not d.startswith("config.train.policy.steps:")]
+        if diffs:
+            raise AQFError(f"'{out}' holds a run with a different config or data ({'; '.join(diffs[:5])}); "
+                           "choose a new --out (resuming it would mix two runs)")
+        return
+    if (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()):
+        raise AQFError(f"'{out}' has checkpoints but no {RUN_RECORD}; choose a new --out")
+    write(f, record)
+
+
+def _differences(a, b, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _differences(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else str(k))
+        return out
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        a, b = list(a), list(b)
+    return [] if a == b else [f"{prefix}: {a!r} -> {b!r}"]
+
+
+@torch.no_grad()
+def evaluate_open_loop(model, builder: SequenceBuilder, table, rows: int, seed: int, mean_chunk: np.ndarray | None = None,
+                       batch: int = 16) -> dict:
+    """Open-loop report on held-out rows with the labeled (oracle) instruction teacher-forced: the
+    representative (medoid) of ``num_samples`` sampled chunks against the expert's chunk — ADE/FDE
+    over valid steps (metres), best-of-N ADE, and whether their directions agree
+    (:func:`~aqf.data.semantics.trajectory_direction`). ``mean_chunk`` (H, 4), the training rows'
+    mean chunk, gives a constant-prediction baseline ADE."""
+    model.eval()
+    n = min(rows, len(table))
+    idx = np.random.default_rng(seed).choice(len(table), size=n, replace=False).tolist()
+    ds = PolicyDataset(table, builder)
+    coll = PolicyCollator(builder)
+    gen = torch.Generator().manual_seed(int(seed))
+    ade, fde, min_ade, agree, base, counted = [], [], [], [], [], 0
+    for s in range(0, n, batch):
+        b = coll([ds[i] for i in idx[s:s + batch]])
+        out = model.backbone(input_ids=b["input_ids"], attention_mask=b["attention_mask"], pixel_values=b["pixel_values"],
+                             image_grid_thw=b["image_grid_thw"], mm_token_type_ids=b["mm_token_type_ids"],
+                             output_hidden_states=True, logits_to_keep=1)
+        pack = model.parse(b["input_ids"], out, b["attention_mask"])
+        samples = model.sample_actions(pack, generator=gen)                      # (B, N, H, 4)
+        mask = b["action_mask"]
+        rep = samples[torch.arange(len(samples)), representative_index(samples, mask)]
+        gt = b["actions"]
+        for k in range(len(gt)):
+            m = mask[k].numpy()
+            if not m.any():
+                continue
+            counted += 1
+            err = (rep[k, :, :2] - gt[k, :, :2]).norm(dim=-1).numpy()[m]
+            ade.append(err.mean())
+            fde.append(err[-1])
+            all_err = (samples[k, :, :, :2] - gt[k, None, :, :2]).norm(dim=-1).numpy()[:, m].mean(-1)
+            min_ade.append(all_err.min())
+            agree.append(trajectory_direction(rep[k].numpy(), m) == trajectory_direction(gt[k].numpy(), m))
+            if mean_chunk is not None:
+                base.append(np.linalg.norm(mean_chunk[:, :2] - gt[k, :, :2].numpy(), axis=-1)[m].mean())
+    res = {"rows": int(n), "rows_with_motion": counted, "num_samples": int(model.cfg.head.num_samples),
+           "sampler": model.cfg.head.sampler, "inference_steps": int(model.cfg.head.inference_steps)}
+    if counted:
+        res.update({"ade_m": float(np.mean(ade)), "fde_m": float(np.mean(fde)), "min_ade_m": float(np.mean(min_ade)),
+                    "direction_agreement": float(np.mean(agree))})
+        if base:
+            res["mean_chunk_baseline_ade_m"] = float(np.mean(base))
+    return res
+
+
+def _mean_chunk(table, limit: int = 4096) -> np.ndarray:
+    n = min(limit, len(table))
+    rows = table.select(range(n))
+    a = np.asarray(rows["actions"], dtype=np.float64)
+    m = np.asarray(rows["mask"], dtype=bool)
+    w = m[..., None].astype(np.float64)
+    return (a * w).sum(0) / np.maximum(w.sum(0), 1.0)
+
+
+def train_policy(data: str | Path, out: str | Path, cfg, val: str | Path | None = None, steps: int | None = None,
+                 deepspeed: str | None = None, callbacks: list | None = None) -> dict:
+    """Runs ``aqf train policy`` (see the module docstring); returns the metrics it wrote.
+
+    ``steps`` overrides ``train.policy.steps``; ``deepspeed`` is a DeepSpeed config file (GPU
+    clusters); ``callbacks`` are extra ``TrainerCallback`` objects (tests use them to interrupt)."""
+    from transformers import TrainingArguments
+    from aqf.config import to_dict
+    tp = cfg.train.policy
+    if steps is not None:
+        if int(steps) < 1:
+            raise AQFError(f"steps must be >= 1, got {steps}")
+        tp.steps = int(steps)
+    out = Path(out)
+    table, _ = load_dataset_dir(data)
+    check_policy_table(table, str(data))
+    if val is not None:
+        train_t, val_t = table, load_dataset_dir(val)[0]
+        check_policy_table(val_t, str(val))
+    else:
+        train_t, val_t = split_by_episode(table, tp.val_fraction, cfg.seed)
+    if len(train_t) == 0:
+        raise AQFError(f"dataset '{data}' has no rows left to train on after holding out validation episodes")
+    per_device, accum = tp.batch_for(cfg.policy.interface)
+    ensure_writable_dir(out)
+    cuda = torch.cuda.is_available()
+    record = {"config": to_dict(cfg), "data": str(Path(data).resolve()), "val": str(Path(val).resolve()) if val else None}
+    main_process = int(os.environ.get("RANK", "0")) == 0
+    if main_process:
+        check_run_record(out, record)
+    model = build_model(cfg, "cuda" if cuda else "cpu")
+    builder = SequenceBuilder(model.processor, cfg.backbone)
+    args = TrainingArguments(
+        output_dir=str(out / "checkpoints"), max_steps=tp.steps, per_device_train_batch_size=per_device,
+        gradient_accumulation_steps=accum, learning_rate=tp.lr, lr_scheduler_type=tp.lr_scheduler,
+        warmup_steps=tp.warmup_ratio, weight_decay=tp.weight_decay, max_grad_norm=tp.max_grad_norm,
+        logging_steps=tp.logging_steps, save_steps=tp.save_steps, save_total_limit=tp.save_total_limit,
+        report_to=["tensorboard"], remove_unused_columns=False, seed=cfg.seed, data_seed=cfg.seed,
+        dataloader_num_workers=0, use_cpu=not cuda, bf16=cuda and cfg.backbone.dtype in ("auto", "bfloat16"),
+        ddp_backend="gloo" if (world_size() > 1 and not cuda) else None, ddp_find_unused_parameters=True, deepspeed=deepspeed,
+        disable_tqdm=False)
+    LossScheduleCallback, PolicyTrainer = _make_classes()
+    sched = LossScheduleCallback(tp.schedules, tp.steps)
+    last = last_checkpoint(out / "checkpoints")
+    t0 = time.time()
+    with tensorboard_dir(out / "logs"):
+        trainer = PolicyTrainer(model=model, args=args, train_dataset=PolicyDataset(train_t, builder),
+                                data_collator=PolicyCollator(builder), callbacks=[sched, *(callbacks or [])],
+                                run_cfg=cfg, schedule_callback=sched, grad_norm_every=tp.grad_norm_every)
+        result = trainer.train(resume_from_checkpoint=str(last) if last else None)
+    train_s = time.time() - t0
+    metrics = {"steps": tp.steps, "interface": cfg.policy.interface, "routing": tp.routing,
+               "batch_setup": [per_device, accum], "world_size": world_size(),
+               "effective_batch": per_device * accum * world_size(), "train_loss": float(result.training_loss),
+               "train_seconds": round(train_s, 1), "resumed_from": str(last) if last else None,
+               "train_rows": len(train_t), "val_rows": len(val_t)}
+    if trainer.is_world_process_zero():
+        model = trainer.accelerator.unwrap_model(trainer.model)
+        save_policy(model, out / "policy", cfg, step=tp.steps, extra={"train_seconds": metrics["train_seconds"]})
+        if len(val_t):
+            metrics["open_loop"] = evaluate_open_loop(model, builder, val_t, tp.eval_rows, cfg.seed, _mean_chunk(train_t))
+        metrics["log_history"] = trainer.state.log_history
+        atomic_write_json(out / "metrics.json", metrics)
+    return metrics
+
+
+__all__ = ["TrainingDivergedError", "build_model", "evaluate_open_loop", "train_policy"]

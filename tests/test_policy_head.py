@@ -1,0 +1,95 @@
+"""The diffusion policy head: masked MSE, the epsilon objective, batched sampling, progress head,
+normalisation and the representative sample."""
+
+import pytest
+import torch
+
+from aqf.model.policy import (ActionNormalizer, DiffusionHeadConfig, DiffusionPolicyHead, masked_mse,
+                              representative_index)
+
+SMALL = dict(cond_dim=32, down_dims=(16, 32), step_embed_dim=16, train_timesteps=20, inference_steps=4)
+
+
+def test_masked_mse_equals_a_hand_computation():
+    pred = torch.tensor([[[1.0, 0.0], [2.0, 2.0], [9.0, 9.0]],
+                         [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]])
+    target = torch.zeros(2, 3, 2)
+    mask = torch.tensor([[True, True, False], [False, False, False]])
+    # sample 0: step errors 0.5 and 4.0, third masked -> 2.25; sample 1: no valid step -> 0
+    assert float(masked_mse(pred, target, mask)) == pytest.approx((2.25 + 0.0) / 2)
+    mask2 = torch.tensor([[True, False, False], [True, True, True]])
+    assert float(masked_mse(pred, target, mask2)) == pytest.approx((0.5 + 0.0) / 2)
+
+
+def test_loss_is_the_epsilon_mse_of_the_denoiser():
+    torch.manual_seed(0)
+    h = DiffusionPolicyHead(DiffusionHeadConfig(**SMALL), 8)
+    z, a = torch.randn(3, 8), torch.randn(3, 8, 4) * 0.3
+    mask = torch.tensor([[True] * 8, [True] * 5 + [False] * 3, [False] * 8])
+    noise, t = h.draw_noise(3, torch.Generator().manual_seed(1))
+    out = h.loss(z, a, mask, noise=noise, timesteps=t)
+    noisy = h.train_scheduler.add_noise(a, noise, t)
+    ab = h.train_scheduler.alphas_cumprod[t].view(-1, 1, 1)
+    torch.testing.assert_close(noisy, ab.sqrt() * a + (1 - ab).sqrt() * noise)
+    eps = h.denoiser(noisy, t, h.projector(z))
+    torch.testing.assert_close(out.total, masked_mse(eps, noise, mask))
+    assert out.progress is None
+
+
+def test_progress_head_adds_its_weighted_masked_loss():
+    torch.manual_seed(0)
+    h = DiffusionPolicyHead(DiffusionHeadConfig(**SMALL, progress_weight=0.5), 8)
+    z, a, prog = torch.randn(2, 8), torch.randn(2, 8, 4), torch.rand(2, 8)
+    mask = torch.ones(2, 8, dtype=torch.bool)
+    noise, t = h.draw_noise(2, torch.Generator().manual_seed(0))
+    out = h.loss(z, a, mask, prog, noise=noise, timesteps=t)
+    want = masked_mse(torch.sigmoid(h.progress_head(h.projector(z))), prog, mask)
+    torch.testing.assert_close(out.total, out.action + 0.5 * want)
+    assert h.predict_progress(z).shape == (2, 8)
+
+
+@pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
+def test_sampling_draws_n_trajectories_in_one_batched_call(sampler):
+    torch.manual_seed(0)
+    h = DiffusionPolicyHead(DiffusionHeadConfig(**SMALL, sampler=sampler), 8).eval()
+    calls = []
+    h.denoiser.register_forward_hook(lambda m, args, out: calls.append(args[0].shape[0]))
+    z = torch.randn(3, 8)
+    s = h.sample(z, 8, torch.Generator().manual_seed(0))
+    assert s.shape == (3, 8, 8, 4)
+    assert calls == [24] * 4                                       # inference_steps calls over B * N rows
+    torch.testing.assert_close(h.sample(z, 8, torch.Generator().manual_seed(0)), s)     # seeded
+    assert not torch.allclose(h.sample(z, 8, torch.Generator().manual_seed(1)), s)
+    calls.clear()
+    h.sample(z[:1], 2, torch.Generator().manual_seed(0), steps=20)                    # the full chain
+    assert len(calls) == 20
+
+
+def test_normalizer_round_trip_and_unit_headings():
+    n = ActionNormalizer(2.0)
+    a = torch.tensor([[[1.0, -0.5, 0.6, 0.8]]])
+    assert n.normalize(a)[0, 0, :2].tolist() == [0.5, -0.25]
+    torch.testing.assert_close(n.unnormalize(n.normalize(a)), a)
+    out = n.unnormalize(torch.tensor([[[0.0, 0.0, 3.0, 4.0], [0.0, 0.0, 0.0, 0.0]]]))
+    torch.testing.assert_close(out[0, :, 2:], torch.tensor([[0.6, 0.8], [1.0, 0.0]]))
+
+
+def test_representative_is_the_medoid():
+    base = torch.zeros(1, 5, 8, 4)
+    for i, y in enumerate([1.0, 0.1, 0.0, -0.1, -0.2]):   # a far-left outlier and a cluster around 0
+        base[0, i, :, 1] = y
+    assert representative_index(base).tolist() == [2]
+    mask = torch.zeros(1, 8, dtype=torch.bool)
+    mask[0, :2] = True
+    base[0, 0, 2:, 1] = -50.0                             # masked steps do not count
+    assert representative_index(base, mask).tolist() == [2]
+
+
+def test_bad_head_settings_are_refused():
+    from aqf.errors import ConfigError
+    with pytest.raises(ConfigError, match="sampler"):
+        DiffusionHeadConfig(sampler="euler")
+    with pytest.raises(ConfigError, match="inference_steps"):
+        DiffusionHeadConfig(train_timesteps=10, inference_steps=20)
+    with pytest.raises(ConfigError, match="divisible"):
+        DiffusionHeadConfig(horizon=6, down_dims=(8, 16, 32))

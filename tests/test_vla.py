@@ -1,0 +1,169 @@
+"""The joint model: gradient routing decides exactly which parameter groups L_action reaches, the
+r = 0 / r = 1 special cases skip the other branch, and the interpolation in between."""
+
+import numpy as np
+import pytest
+import torch
+
+from aqf.errors import AQFError, ConfigError
+from aqf.model.backbone import build_tiny
+from aqf.model.configuration_backbone import BackboneConfig
+from aqf.model.configuration_vla import PolicyConfig
+from aqf.model.interfaces import ActionQFormerConfig, DirectFusionConfig
+from aqf.model.modeling_vla import NavVLA
+from aqf.model.policy import DiffusionHeadConfig
+from aqf.model.routing import ROUTINGS, GradientRouting
+from aqf.model.sequence import SequenceBuilder
+
+CFG = BackboneConfig(min_pixels=3136, max_pixels=3136)
+HEAD = DiffusionHeadConfig(cond_dim=32, down_dims=(16, 32), step_embed_dim=16, train_timesteps=20, inference_steps=3)
+ALL = {"vision_encoder", "language_backbone", "interface", "head"}
+# Which groups L_action reaches under each setting (default visual source: the vision encoder's tokens).
+EXPECTED = {
+    "action_update_blocked": {"interface", "head"},
+    "lang_backbone_blocked": {"vision_encoder", "interface", "head"},
+    "vision_encoder_frozen": {"language_backbone", "interface", "head"},
+    "full_update": ALL,
+    "block_image_route": ALL,                         # H_S carries it into the LM and, through it, the vision tower
+    "block_instruction_route": {"vision_encoder", "interface", "head"},
+}
+
+
+@pytest.fixture(scope="module")
+def bb():
+    return build_tiny(CFG, seed=0)
+
+
+def policy_cfg(interface="action_qformer", **aqf):
+    return PolicyConfig(interface=interface, action_qformer=ActionQFormerConfig(d_model=32, num_heads=2, num_queries=4,
+                                                                                num_layers=2, ffn_mult=2, **aqf),
+                        direct_fusion=DirectFusionConfig(d_model=32, num_heads=2, num_layers=1, ffn_mult=2), head=HEAD)
+
+
+def make_batch(bb, n=2):
+    b = SequenceBuilder(bb.processor, CFG)
+    rng = np.random.default_rng(0)
+    items = [b.encode(rng.integers(0, 255, (56, 56, 3), dtype=np.uint8), "find the fridge", instr)
+             for instr in ("turn left", "move towards the red sofa")[:n]]
+    batch = b.collate(items)
+    batch["actions"] = torch.tensor(rng.normal(size=(n, 8, 4)) * 0.3, dtype=torch.float32)
+    batch["action_mask"] = torch.ones(n, 8, dtype=torch.bool)
+    batch["action_mask"][1, 5:] = False
+    batch["progress"] = torch.rand(n, 8)
+    batch["sample_ids"] = torch.arange(n)
+    return batch
+
+
+def fresh(bb, routing, interface="action_qformer", **aqf):
+    import copy
+    from aqf.model.backbone import Backbone
+    clone = Backbone(copy.deepcopy(bb.model), bb.processor, bb.path)
+    torch.manual_seed(0)
+    return NavVLA(clone, policy_cfg(interface, **aqf), routing, CFG)
+
+
+def groups_with_gradient(model) -> set[str]:
+    hit = set()
+    for g, params in model.parameter_groups().items():
+        if any(p.grad is not None and float(p.grad.abs().sum()) > 0 for _, p in params):
+            hit.add(g)
+    return hit
+
+
+@pytest.mark.parametrize("interface", ["action_qformer", "direct_fusion"])
+@pytest.mark.parametrize("routing", ROUTINGS)
+def test_action_loss_reaches_exactly_the_groups_the_routing_allows(bb, routing, interface):
+    model = fresh(bb, routing, interface)
+    model.r_loss_weight = 0.0                       # L_action alone
+    out = model(**make_batch(bb))
+    out.loss.backward()
+    assert groups_with_gradient(model) == EXPECTED[routing]
+    frozen = [n for n, p in model.parameter_groups()["vision_encoder"] if p.requires_grad]
+    assert (not frozen) == (routing == "vision_encoder_frozen")
+
+
+def test_image_latent_source_routes_through_the_language_model(bb):
+    model = fresh(bb, "block_instruction_route", visual_source="image_latent")
+    model.r_loss_weight = 0.0
+    model(**make_batch(bb)).loss.backward()
+    assert groups_with_gradient(model) == ALL        # H_I now comes from the LM's hidden states
+    model = fresh(bb, "lang_backbone_blocked", visual_source="image_latent")
+    model.r_loss_weight = 0.0
+    model(**make_batch(bb)).loss.backward()
+    assert groups_with_gradient(model) == {"interface", "head"}
+
+
+def test_language_loss_still_trains_the_backbone_when_the_action_route_is_blocked(bb):
+    model = fresh(bb, "action_update_blocked")
+    model.r_loss_weight = 1.0
+    model(**make_batch(bb)).loss.backward()
+    assert groups_with_gradient(model) == {"vision_encoder", "language_backbone"}
+
+
+def test_r_one_never_runs_the_action_branch_and_r_zero_never_the_language_loss(bb):
+    model = fresh(bb, "full_update")
+    calls = {"action": 0, "lang": 0}
+    act, lang = model.action_branch, model.compute_language_loss
+
+    def count_action(*a, **k):
+        calls["action"] += 1
+        return act(*a, **k)
+
+    def count_lang(*a, **k):
+        calls["lang"] += 1
+        return lang(*a, **k)
+    model.action_branch, model.compute_language_loss = count_action, count_lang
+    batch = make_batch(bb)
+    model.r_loss_weight = 1.0
+    out1 = model(**batch)
+    assert calls == {"action": 0, "lang": 1} and out1.head is None and out1.action_loss is None
+    model.r_loss_weight = 0.0
+    out0 = model(**batch)
+    assert calls == {"action": 1, "lang": 1} and out0.lang is None
+    model.r_loss_weight = 0.25
+    out = model(**batch)
+    assert calls == {"action": 2, "lang": 2}
+    torch.testing.assert_close(out.loss, 0.75 * out0.loss + 0.25 * out1.loss)   # same noise: seeded per sample
+    torch.testing.assert_close(out0.loss, out0.action_loss)
+
+
+def test_language_loss_includes_format_and_margin_terms(bb):
+    from aqf.model.losses import LanguageLossWeights
+    model = fresh(bb, "full_update")
+    model.r_loss_weight = 1.0
+    batch = make_batch(bb)
+    plain = model(**batch).loss
+    model.lang_weights = LanguageLossWeights(format_weight=0.5, start_weight=2.0, margin_weight=0.3, margin=1.0)
+    out = model(**batch)
+    torch.testing.assert_close(out.loss, out.lang.token + 0.5 * out.lang.format + 0.3 * out.lang.margin)
+    assert float(out.loss.detach()) > float(plain.detach())
+
+
+def test_noise_is_seeded_per_sample_and_step(bb):
+    model = fresh(bb, "full_update")
+    n1, t1 = model.noise_for(torch.tensor([3, 4]), 2, "cpu")
+    n2, t2 = model.noise_for(torch.tensor([4]), 1, "cpu")
+    torch.testing.assert_close(n1[1:], n2)
+    model.noise_step = 1
+    n3, _ = model.noise_for(torch.tensor([4]), 1, "cpu")
+    assert not torch.allclose(n3, n2)
+
+
+def test_sampled_actions_are_metres_with_unit_headings(bb):
+    model = fresh(bb, "full_update").eval()
+    batch = make_batch(bb)
+    out = model.backbone(**{k: batch[k] for k in ("input_ids", "attention_mask", "pixel_values", "image_grid_thw",
+                                                  "mm_token_type_ids")}, output_hidden_states=True)
+    pack = model.parse(batch["input_ids"], out, batch["attention_mask"])
+    s = model.sample_actions(pack, 3, torch.Generator().manual_seed(0))
+    assert s.shape == (2, 3, 8, 4)
+    torch.testing.assert_close(s[..., 2:].norm(dim=-1), torch.ones(2, 3, 8))
+
+
+def test_bad_routing_and_r_are_refused(bb):
+    with pytest.raises(ConfigError, match="unknown gradient routing 'half'"):
+        GradientRouting.from_name("half")
+    model = fresh(bb, "full_update")
+    model.r_loss_weight = 1.5
+    with pytest.raises(AQFError, match=r"r_loss_weight must be in \[0, 1\]"):
+        model(**make_batch(bb))
