@@ -1,4 +1,4 @@
-# CPU default: the whole pipeline on a laptop-class machine. Later stages add their sections.
+# CPU default: the whole pipeline on a laptop-class machine (2 cores).
 seed: 0
 sim:
   camera:
@@ -7,3 +7,51 @@ sim:
 backbone:
   max_pixels: 19600          # 140 x 140 after rounding: 25 visual tokens per image
   min_pixels: 3136
+# The action side, scaled to the tiny backbone (width 256): both interfaces at width 128, the
+# Action QFormer with the paper's 16 queries and 4 layers, a small 1D U-Net denoiser.
+policy:
+  interface: action_qformer
+  direct_fusion:
+    d_model: 128
+    num_layers: 2
+    ffn_mult: 2
+  action_qformer:
+    d_model: 128
+    num_queries: 16
+    num_layers: 4
+    ffn_mult: 2
+  head:
+    cond_dim: 128
+    down_dims: [32, 64, 128]
+    sampler: ddim
+    inference_steps: 10
+    num_samples: 8
+    # 8 (noise, step) draws per sample: measured on 600 AQF steps, held-out open-loop ADE 0.48 m
+    # instead of 1.00 m with one draw at the same wall time order (README).
+    noise_draws: 8
+train:
+  policy:
+    steps: 1000
+    lr: 2.0e-4
+    action_lr_scale: 5.0       # interface + head (from scratch) at 1e-3; the pretrained backbone at 2e-4
+    warmup_ratio: 0.05
+    max_grad_norm: 0.5
+    # The paper splits 64 as 16 x 4 (DF) and 8 x 8 (AQF) for GPU memory; on a CPU both fit the
+    # same micro-batch, so both use 8 x 2 (effective batch 16) and step times compare directly.
+    batch_setup:
+      direct_fusion: [8, 2]
+      action_qformer: [8, 2]
+    routing: full_update
+    logging_steps: 10
+    save_steps: 250
+    grad_norm_every: 10
+    # The paper's main instruction-training configuration: r cosine-scheduled from a high
+    # language-side weight to a lower one, with the format-loss and start-margin schedules on.
+    # The paper does not publish the values; these are ours.
+    schedules:
+      r_loss_weight: {kind: cosine, start: 0.8, end: 0.2}
+      format_weight: {kind: linear, start: 0.5, end: 0.1}
+      start_weight: {kind: linear, start: 2.0, end: 1.0}
+      end_weight: {kind: constant, start: 1.0}
+      margin_weight: {kind: linear, start: 0.2, end: 0.05}
+      margin: {kind: linear, start: 1.0, end: 2.0}

@@ -35,3 +35,31 @@ def test_invalid_values_rejected_with_section():
         load_config("tinny")
     with pytest.raises(ConfigError, match="must look like key.path=value"):
         load_config("tiny", ["sim.camera.width"])
+
+
+def test_exponent_floats_without_a_dot_are_floats():
+    """YAML 1.1 reads 1e-3 as a string; a float key takes it as the number it is."""
+    cfg = load_config("tiny", ["train.policy.lr=1e-3", "sim.robot.radius=2E-1"])
+    assert cfg.train.policy.lr == 0.001 and cfg.sim.robot.radius == 0.2
+    with pytest.raises(ConfigError, match="train.policy.lr' expects float, got str 'fast'"):
+        load_config("tiny", ["train.policy.lr=fast"])
+
+
+def test_presets_enable_the_main_instruction_training_configuration():
+    from aqf.model.interfaces import build_interface
+    from aqf.model.policy import DiffusionPolicyHead
+    for name in ("tiny", "paper"):
+        tp = load_config(name).train.policy
+        s = tp.schedules
+        assert s.r_loss_weight.kind == "cosine" and s.r_loss_weight.start > s.r_loss_weight.stop   # high -> low
+        assert s.format_weight.start > 0 and s.margin_weight.start > 0
+        df, aqf = tp.batch_for("direct_fusion"), tp.batch_for("action_qformer")
+        assert df[0] * df[1] == aqf[0] * aqf[1]                                                    # same effective batch
+    paper = load_config("paper")
+    assert paper.train.policy.batch_for("direct_fusion") == (16, 4) and paper.train.policy.batch_for("action_qformer") == (8, 8)
+    assert paper.train.policy.steps == 6000 and paper.backbone.max_pixels == 200_000 and paper.backbone.dtype == "bfloat16"
+    assert paper.policy.action_qformer.num_queries == 16 and paper.policy.action_qformer.num_layers == 4
+    # the paper's action side builds at the 3B backbone's width (2048)
+    iface = build_interface(paper.policy.action_qformer, 2048, 2048)
+    head = DiffusionPolicyHead(paper.policy.head, paper.policy.action_qformer.d_model)
+    assert iface.queries.shape == (16, 1024) and head.projector[1].in_features == 1024

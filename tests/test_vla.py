@@ -167,3 +167,24 @@ def test_bad_routing_and_r_are_refused(bb):
     model.r_loss_weight = 1.5
     with pytest.raises(AQFError, match=r"r_loss_weight must be in \[0, 1\]"):
         model(**make_batch(bb))
+
+
+def test_several_noise_draws_average_the_single_draw_losses(bb):
+    import copy
+    model = fresh(bb, "full_update")
+    model.r_loss_weight = 0.0
+    batch = make_batch(bb)
+    three = copy.deepcopy(model.cfg)
+    three.head.noise_draws = 3
+    model.cfg = three
+    noise, steps = model.noise_for(batch["sample_ids"], 2, "cpu")
+    assert noise.shape == (6, 8, 4) and steps.shape == (6,)
+    out = model(**batch)
+    # the same loss by hand: each row repeated 3 times against its own 3 draws
+    from aqf.model.policy import masked_mse
+    pack = out.pack
+    z = model.interface(pack).z.repeat_interleave(3, 0)
+    a = model.normalizer.normalize(batch["actions"]).repeat_interleave(3, 0)
+    m = batch["action_mask"].repeat_interleave(3, 0)
+    eps = model.head.denoiser(model.head.train_scheduler.add_noise(a, noise, steps), steps, model.head.projector(z))
+    torch.testing.assert_close(out.loss, masked_mse(eps, noise, m))

@@ -274,13 +274,18 @@ def build_parser() -> argparse.ArgumentParser:
     from aqf.data.commands import register as register_data
     from aqf.model.commands import register as register_backbone
     from aqf.model.commands import register_bench, register_train
+    from aqf.train.commands import register_bench as register_train_bench
+    from aqf.train.commands import register_train as register_policy_train
     register_data(sub)
     register_backbone(sub)
-    tsub = add_command_group(sub, "train", "training stages: backbone (vision-language pretraining)")
+    tsub = add_command_group(sub, "train", "training stages: backbone (vision-language pretraining), policy "
+                                           "(joint language-action training)")
     register_train(tsub)
-    bnsub = add_command_group(sub, "bench", "benchmarks that print numbers: backbone (sim and data: `aqf sim bench`, "
-                                      "`aqf data bench`)")
+    register_policy_train(tsub)
+    bnsub = add_command_group(sub, "bench", "benchmarks that print numbers: backbone, train (sim and data: "
+                                            "`aqf sim bench`, `aqf data bench`)")
     register_bench(bnsub)
+    register_train_bench(bnsub)
 
     d = sub.add_parser("demo", help="the main job on the tiny preset (currently: simulator, data and backbone stages)")
     _add_config_args(d)

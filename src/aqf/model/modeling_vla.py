@@ -119,13 +119,14 @@ class NavVLA(nn.Module):
                                 include_boundaries=self.backbone_cfg.include_boundaries, detach=self.routing.detach)
 
     def noise_for(self, sample_ids: torch.Tensor | None, batch: int, device) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-sample diffusion noise (B, H, A) and steps (B,) (see the module docstring)."""
+        """Per-sample diffusion noise (B * K, H, A) and steps (B * K,), K = ``head.noise_draws``
+        consecutive draws per sample (see the module docstring)."""
         if sample_ids is None:
             sample_ids = torch.arange(batch)
         noise, steps = [], []
         for sid in sample_ids.tolist():
             g = torch.Generator().manual_seed(sample_noise_seed(self.seed, self.noise_step, sid))
-            n, t = self.head.draw_noise(1, g)
+            n, t = self.head.draw_noise(self.cfg.head.noise_draws, g)
             noise.append(n)
             steps.append(t)
         return torch.cat(noise).to(device), torch.cat(steps).to(device)
@@ -140,8 +141,10 @@ class NavVLA(nn.Module):
         """Interface -> head loss. ``actions`` (B, H, 4) in metres, ``action_mask`` (B, H)."""
         iface = self.interface(pack)
         noise, steps = self.noise_for(sample_ids, actions.shape[0], actions.device)
-        head = self.head.loss(iface.z, self.normalizer.normalize(actions), action_mask.bool(), progress,
-                              noise=noise, timesteps=steps)
+        k = self.cfg.head.noise_draws
+        rep = (lambda x: x.repeat_interleave(k, 0)) if k > 1 else (lambda x: x)   # K draws per sample
+        head = self.head.loss(rep(iface.z), rep(self.normalizer.normalize(actions)), rep(action_mask.bool()),
+                              None if progress is None else rep(progress), noise=noise, timesteps=steps)
         return head, iface
 
     # ------------------------------------------------------------------ training

@@ -54,6 +54,7 @@ class PolicyTrainConfig:
 
     steps: int = 6000
     lr: float = 2e-4
+    action_lr_scale: float = 1.0      # interface + head learning rate relative to lr (backbone at lr)
     lr_scheduler: str = "cosine"
     warmup_ratio: float = 0.05
     weight_decay: float = 0.0
@@ -67,6 +68,7 @@ class PolicyTrainConfig:
     grad_norm_every: int = 10
     val_fraction: float = 0.1         # of the episodes held out when no --val is given
     eval_rows: int = 64               # held-out rows of the open-loop report after training
+    max_train_rows: int = 0           # > 0: train on the first this many rows only (debugging, overfit checks)
 
     def __post_init__(self) -> None:
         from aqf.model.interfaces import INTERFACES
@@ -74,10 +76,14 @@ class PolicyTrainConfig:
         for name in ("steps", "logging_steps", "save_steps", "save_total_limit", "eval_rows"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"train.policy.{name} must be >= 1, got {getattr(self, name)}")
+        if self.max_train_rows < 0:
+            raise ConfigError(f"train.policy.max_train_rows must be >= 0, got {self.max_train_rows}")
         if self.grad_norm_every < 0:
             raise ConfigError(f"train.policy.grad_norm_every must be >= 0, got {self.grad_norm_every}")
         if not 0 < self.lr < 1:
             raise ConfigError(f"train.policy.lr must be in (0, 1), got {self.lr}")
+        if not 0 < self.action_lr_scale <= 100:
+            raise ConfigError(f"train.policy.action_lr_scale must be in (0, 100], got {self.action_lr_scale}")
         if not 0 <= self.warmup_ratio < 1:
             raise ConfigError(f"train.policy.warmup_ratio must be in [0, 1), got {self.warmup_ratio}")
         if not self.max_grad_norm > 0:

@@ -89,14 +89,29 @@ def _make_classes():
         non-finite loss, logs every part of it and, every ``grad_norm_every`` steps, the backbone's
         gradient norm of L_action alone; checkpoints are policy folders."""
 
-        def __init__(self, *args, run_cfg, schedule_callback: LossScheduleCallback, grad_norm_every: int = 0, **kwargs):
+        def __init__(self, *args, run_cfg, schedule_callback: LossScheduleCallback, grad_norm_every: int = 0,
+                     action_lr_scale: float = 1.0, **kwargs):
             super().__init__(*args, **kwargs)
+            self.action_lr_scale = float(action_lr_scale)
             self.run_cfg = run_cfg
             self.schedule_callback = schedule_callback
             self.grad_norm_every = int(grad_norm_every)
             self._sums: dict[str, float] = {}
             self._counts: dict[str, int] = {}
             self._probed_step = -1
+
+        def create_optimizer(self, *args, **kwargs):
+            """AdamW with the backbone at the base rate and the interface + head (trained from scratch)
+            at ``action_lr_scale`` times it; the LR schedule scales both."""
+            if self.optimizer is None:
+                groups = self.model.parameter_groups()
+                wd, lr = self.args.weight_decay, self.args.learning_rate
+                backbone = [p for g in ("vision_encoder", "language_backbone") for _, p in groups[g] if p.requires_grad]
+                action = [p for g in ("interface", "head") for _, p in groups[g] if p.requires_grad]
+                self.optimizer = torch.optim.AdamW([{"params": backbone, "lr": lr, "weight_decay": wd},
+                                                    {"params": action, "lr": lr * self.action_lr_scale, "weight_decay": wd}],
+                                                   lr=lr)
+            return self.optimizer
 
         def _record(self, metrics: dict[str, float]) -> None:
             for k, v in metrics.items():
@@ -157,9 +172,9 @@ def _make_classes():
     return LossScheduleCallback, PolicyTrainer
 
 
-def check_run_record(out: Path, record: dict) -> None:
-    """A run folder belongs to one config and data set; resuming it with another is refused."""
-    from aqf.io import atomic_write_json as write
+def check_run_record(out: Path, record: dict, write: bool = True) -> None:
+    """A run folder belongs to one config and data set; resuming it with another is refused.
+    ``write`` records ``record`` in a folder that has none yet."""
     f = out / RUN_RECORD
     if f.is_file():
         import json
@@ -175,7 +190,8 @@ def check_run_record(out: Path, record: dict) -> None:
         return
     if (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()):
         raise AQFError(f"'{out}' has checkpoints but no {RUN_RECORD}; choose a new --out")
-    write(f, record)
+    if write:
+        atomic_write_json(f, record)
 
 
 def _differences(a, b, prefix: str = "") -> list[str]:
@@ -267,16 +283,20 @@ def train_policy(data: str | Path, out: str | Path, cfg, val: str | Path | None 
         check_policy_table(val_t, str(val))
     else:
         train_t, val_t = split_by_episode(table, tp.val_fraction, cfg.seed)
+    if tp.max_train_rows and len(train_t) > tp.max_train_rows:
+        train_t = train_t.select(range(tp.max_train_rows))
     if len(train_t) == 0:
         raise AQFError(f"dataset '{data}' has no rows left to train on after holding out validation episodes")
     per_device, accum = tp.batch_for(cfg.policy.interface)
-    ensure_writable_dir(out)
     cuda = torch.cuda.is_available()
     record = {"config": to_dict(cfg), "data": str(Path(data).resolve()), "val": str(Path(val).resolve()) if val else None}
     main_process = int(os.environ.get("RANK", "0")) == 0
     if main_process:
-        check_run_record(out, record)
-    model = build_model(cfg, "cuda" if cuda else "cpu")
+        check_run_record(out, record, write=False)
+    model = build_model(cfg, "cuda" if cuda else "cpu")       # a bad backbone fails here, before anything is written
+    if main_process:
+        ensure_writable_dir(out)
+        check_run_record(out, record, write=True)
     builder = SequenceBuilder(model.processor, cfg.backbone)
     args = TrainingArguments(
         output_dir=str(out / "checkpoints"), max_steps=tp.steps, per_device_train_batch_size=per_device,
@@ -294,7 +314,8 @@ def train_policy(data: str | Path, out: str | Path, cfg, val: str | Path | None 
     with tensorboard_dir(out / "logs"):
         trainer = PolicyTrainer(model=model, args=args, train_dataset=PolicyDataset(train_t, builder),
                                 data_collator=PolicyCollator(builder), callbacks=[sched, *(callbacks or [])],
-                                run_cfg=cfg, schedule_callback=sched, grad_norm_every=tp.grad_norm_every)
+                                run_cfg=cfg, schedule_callback=sched, grad_norm_every=tp.grad_norm_every,
+                                action_lr_scale=tp.action_lr_scale)
         result = trainer.train(resume_from_checkpoint=str(last) if last else None)
     train_s = time.time() - t0
     metrics = {"steps": tp.steps, "interface": cfg.policy.interface, "routing": tp.routing,

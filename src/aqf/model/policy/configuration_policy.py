@@ -24,6 +24,10 @@ class DiffusionHeadConfig:
     Actions are normalised before the head: positions divided by ``position_scale`` metres (a chunk
     spans at most 2 m at the robot's limits), headings kept as unit vectors.
     ``progress_weight > 0`` adds the progress-to-go head (masked regression of the (H,) progress).
+    ``noise_draws``: diffusion (noise, step) draws per training sample; the loss averages them. The
+    expected loss is the same as with one draw, with lower variance for the price of a larger head
+    batch only (the backbone and interface run once per sample); measured on the tiny head, 4x the
+    draws per step learnt about as fast as 4x the batch.
     """
 
     horizon: int = 8
@@ -41,6 +45,7 @@ class DiffusionHeadConfig:
     num_samples: int = 8
     position_scale: float = 2.0
     progress_weight: float = 0.0
+    noise_draws: int = 1
 
     def __post_init__(self) -> None:
         p = "policy.head"
@@ -60,4 +65,5 @@ class DiffusionHeadConfig:
                f"{p}.inference_steps must be in [1, train_timesteps = {self.train_timesteps}], got {self.inference_steps}")
         _check(self.num_samples >= 1, f"{p}.num_samples must be >= 1, got {self.num_samples}")
         _check(self.position_scale > 0, f"{p}.position_scale must be > 0, got {self.position_scale}")
+        _check(1 <= self.noise_draws <= 64, f"{p}.noise_draws must be in [1, 64], got {self.noise_draws}")
         _check(self.progress_weight >= 0, f"{p}.progress_weight must be >= 0, got {self.progress_weight}")

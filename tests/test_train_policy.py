@@ -1,0 +1,178 @@
+"""``aqf train policy``: CLI run with TensorBoard logs and a loadable checkpoint, exact resume, refusal
+of a run folder with another config, NaN handling, overfitting 32 samples, and a 2-process CPU
+data-parallel run that matches a single-process step."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from aqf.cli import main
+from aqf.config import load_config
+from aqf.data.generate import generate_split
+from aqf.errors import AQFError
+
+SMALL_DATA = ["sim.camera.width=56", "sim.camera.height=56", "data.dataset.episodes_per_shard=2"]
+# A small action side so that a step takes a fraction of a second.
+SMALL_MODEL = ["policy.direct_fusion.d_model=32", "policy.direct_fusion.num_heads=2", "policy.direct_fusion.num_layers=1",
+               "policy.action_qformer.d_model=32", "policy.action_qformer.num_heads=2",
+               "policy.action_qformer.num_queries=4", "policy.action_qformer.num_layers=2",
+               "policy.head.cond_dim=32", "policy.head.down_dims=[16,32]", "policy.head.step_embed_dim=16",
+               "policy.head.train_timesteps=20", "policy.head.inference_steps=3", "policy.head.num_samples=3",
+               "backbone.max_pixels=3136", "sim.camera.width=56", "sim.camera.height=56",
+               "train.policy.batch_setup.direct_fusion=[2,2]", "train.policy.batch_setup.action_qformer=[2,2]",
+               "train.policy.logging_steps=1", "train.policy.save_steps=3", "train.policy.eval_rows=4",
+               "train.policy.grad_norm_every=2", "train.policy.warmup_ratio=0.0"]
+SCHEDULED = ["train.policy.schedules.r_loss_weight={kind: cosine, start: 0.8, end: 0.2}",
+             "train.policy.schedules.format_weight={kind: linear, start: 0.5, end: 0.1}",
+             "train.policy.schedules.margin_weight={kind: sigmoid, start: 0.2, end: 0.05}"]
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("policy") / "train"
+    generate_split("train", 3, out, load_config("tiny", SMALL_DATA), workers=1, show_progress=False)
+    return out
+
+
+def cfg_of(*extra):
+    return load_config("tiny", SMALL_MODEL + SCHEDULED + list(extra))
+
+
+def losses(run: Path) -> dict[int, float]:
+    state = json.loads(sorted((run / "checkpoints").glob("checkpoint-*"), key=lambda p: int(p.name.split("-")[1]))[-1]
+                       .joinpath("trainer_state.json").read_text())
+    return {h["step"]: h["loss"] for h in state["log_history"] if "loss" in h}
+
+
+def test_cli_trains_direct_fusion_with_logs_and_a_loadable_checkpoint(data_dir, tmp_path, capsys):
+    from aqf.model.checkpoint import load_policy, read_policy_meta
+    out = tmp_path / "df"
+    args = ["train", "policy", "--data", str(data_dir), "--out", str(out), "--interface", "direct_fusion",
+            "--routing", "vision_encoder_frozen", "--steps", "4"] + sum((["--set", s] for s in SMALL_MODEL + SCHEDULED), [])
+    assert main(args) == 0
+    assert "open loop on" in capsys.readouterr().out
+    meta = read_policy_meta(out / "policy")
+    assert meta["interface"] == "direct_fusion" and meta["routing"] == "vision_encoder_frozen" and meta["step"] == 4
+    assert meta["config"]["train"]["policy"]["schedules"]["r_loss_weight"]["kind"] == "cosine"
+    assert meta["code_version"]["package"]
+    pol = load_policy(out / "policy")
+    assert type(pol.model.interface).__name__ == "DirectFusion" and pol.model.routing.name == "vision_encoder_frozen"
+    with pytest.raises(AQFError, match="is a direct_fusion checkpoint, not action_qformer"):
+        load_policy(out / "policy", expect_interface="action_qformer")
+    with pytest.raises(AQFError, match="not a policy checkpoint"):
+        load_policy(out / "policy" / "backbone")
+    # every checkpoint is a policy folder too
+    assert read_policy_meta(out / "checkpoints" / "checkpoint-3")["step"] == 3
+    # TensorBoard: the parts of the loss, r, the scheduled values and the backbone's action-gradient norm
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    ev = EventAccumulator(str(out / "logs"))
+    ev.Reload()
+    tags = set(ev.Tags()["scalars"])
+    for tag in ("train/loss/action", "train/loss/lang", "train/schedule/r_loss_weight", "train/schedule/format_weight",
+                "train/schedule/start_weight", "train/schedule/end_weight", "train/schedule/margin_weight",
+                "train/schedule/margin", "train/grad_norm/backbone_action"):
+        assert tag in tags, tag
+    r = [e.value for e in ev.Scalars("train/schedule/r_loss_weight")]
+    assert r[0] == pytest.approx(0.8) and r[-1] < r[0]               # cosine from 0.8 towards 0.2
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["effective_batch"] == 4 and m["open_loop"]["rows"] == 4
+
+
+def test_bad_names_are_refused_before_training(data_dir, tmp_path, capsys):
+    base = ["train", "policy", "--data", str(data_dir), "--out", str(tmp_path / "x")]
+    assert main(base + ["--interface", "qformer"]) == 2
+    assert "unknown interface 'qformer'" in capsys.readouterr().err
+    assert main(base + ["--routing", "half_update"]) == 2
+    assert "unknown gradient routing 'half_update'" in capsys.readouterr().err
+    assert main(base + ["--set", "train.policy.schedules.r_loss_weight.end=1.5"]) == 2
+    assert "leaves [0, 1]" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_resume_after_interruption_gives_the_same_losses(data_dir, tmp_path):
+    from transformers import TrainerCallback
+    from aqf.train.train_policy import train_policy
+
+    class Interrupt(TrainerCallback):
+        def on_step_end(self, args, state, control, **kw):
+            if state.global_step == 5:                   # checkpoint-3 exists, step 4-5 are lost
+                raise KeyboardInterrupt
+
+    full = tmp_path / "full"
+    train_policy(data_dir, full, cfg_of(), steps=6)
+    cut = tmp_path / "cut"
+    with pytest.raises(KeyboardInterrupt):
+        train_policy(data_dir, cut, cfg_of(), steps=6, callbacks=[Interrupt()])
+    assert not (cut / "policy").exists()
+    m = train_policy(data_dir, cut, cfg_of(), steps=6)
+    assert m["resumed_from"].endswith("checkpoint-3")
+    a, b = losses(full), losses(cut)
+    assert sorted(a) == sorted(b) == [1, 2, 3, 4, 5, 6]
+    for step in a:
+        assert b[step] == pytest.approx(a[step], rel=1e-5, abs=1e-6), step
+    with pytest.raises(AQFError, match="different config or data"):
+        train_policy(data_dir, cut, cfg_of("train.policy.routing=full_update", "train.policy.lr=1e-3"), steps=6)
+
+
+def test_nan_loss_stops_with_the_step_and_keeps_the_last_checkpoint(data_dir, tmp_path):
+    from transformers import TrainerCallback
+    from aqf.model.checkpoint import load_policy
+    from aqf.train.train_policy import TrainingDivergedError, train_policy
+
+    class Poison(TrainerCallback):
+        def on_step_begin(self, args, state, control, model=None, **kw):
+            if state.global_step == 4:
+                with torch.no_grad():
+                    next(model.head.parameters()).fill_(float("nan"))
+
+    out = tmp_path / "nan"
+    with pytest.raises(TrainingDivergedError, match=r"non-finite loss .* at step 5, batch of sample ids \["):
+        train_policy(data_dir, out, cfg_of(), steps=8, callbacks=[Poison()])
+    good = load_policy(out / "checkpoints" / "checkpoint-3")
+    assert all(torch.isfinite(p).all() for p in good.model.head.parameters())
+    assert not (out / "policy").exists()
+
+
+@pytest.mark.parametrize("interface", ["direct_fusion", "action_qformer"])
+def test_each_interface_overfits_32_samples(data_dir, tmp_path, interface):
+    from aqf.train.train_policy import train_policy
+    cfg = cfg_of(f"policy.interface={interface}", "train.policy.max_train_rows=32", "train.policy.lr=2e-3",
+                 "train.policy.batch_setup.direct_fusion=[8,1]", "train.policy.batch_setup.action_qformer=[8,1]",
+                 "train.policy.schedules.r_loss_weight={kind: constant, start: 0.0}", "train.policy.grad_norm_every=0",
+                 "train.policy.save_steps=1000", "train.policy.logging_steps=20", "train.policy.warmup_ratio=0.05",
+                 "train.policy.lr_scheduler=constant_with_warmup",
+                 "policy.head.train_timesteps=100", "policy.head.noise_draws=8")
+    m = train_policy(data_dir, tmp_path / interface, cfg, steps=400)
+    hist = [h["loss/action"] for h in m["log_history"] if "loss/action" in h]      # 20-step means
+    assert hist[-1] < hist[0] / 10, hist
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="gloo multi-process test runs on Linux")
+def test_two_process_data_parallel_run_matches_a_single_process_step(data_dir, tmp_path):
+    from aqf.train.train_policy import train_policy
+    sets = SMALL_MODEL + SCHEDULED + ["train.policy.save_steps=1", "train.policy.grad_norm_every=1"]
+    single = tmp_path / "single"
+    one = cfg_of("train.policy.batch_setup.action_qformer=[4,1]", "train.policy.save_steps=1",
+                 "train.policy.grad_norm_every=1")
+    train_policy(data_dir, single, one, steps=1)
+    ddp = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29533", "-m", "aqf",
+           "train", "policy", "--data", str(data_dir), "--out", str(ddp), "--steps", "1"]
+    cmd += sum((["--set", s] for s in sets + ["train.policy.batch_setup.action_qformer=[2,1]"]), [])
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    m = json.loads((ddp / "metrics.json").read_text())
+    assert m["world_size"] == 2 and m["effective_batch"] == 4
+    a, b = losses(single), losses(ddp)
+    assert b[1] == pytest.approx(a[1], rel=1e-4)
+    from safetensors.torch import load_file
+    wa = load_file(str(single / "policy" / "action.safetensors"))
+    wb = load_file(str(ddp / "policy" / "action.safetensors"))
+    for k in wa:
+        torch.testing.assert_close(wb[k], wa[k], rtol=1e-4, atol=1e-5)
