@@ -48,6 +48,7 @@ bench: setup
 	$(VENV)/bin/aqf sim bench --json
 	$(VENV)/bin/aqf data bench --json
 	$(VENV)/bin/aqf bench backbone --json
+	$(VENV)/bin/aqf bench train --json
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

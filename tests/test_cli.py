@@ -27,6 +27,9 @@ def test_help_lists_commands(capsys):
     (["data", "inspect", "{tmp}/nothing"], "does not exist"),
     (["backbone", "info", "{tmp}/nothing"], "is not a directory"),
     (["train", "backbone", "--data", "{tmp}/nothing", "--out", "{tmp}/o"], "does not exist"),
+    (["train", "policy", "--data", "{tmp}/nothing", "--out", "{tmp}/o"], "does not exist"),
+    (["train", "policy", "--data", "{tmp}/nothing", "--out", "{tmp}/o", "--set", "policy.head.sampler=euler"],
+     "unknown policy.head.sampler 'euler'"),
     (["backbone", "build-random", "--shape", "qwen9", "--out", "{tmp}/o"], "unknown backbone shape 'qwen9'"),
 ])
 def test_bad_input_is_one_line_error(argv, msg, tmp_path, capsys):
@@ -39,6 +42,8 @@ def test_bad_input_is_one_line_error(argv, msg, tmp_path, capsys):
 @pytest.mark.parametrize("argv, msg", [
     (["train", "backbone", "--data", "d", "--out", "o", "--steps", "0"], "argument --steps: must be >= 1, got 0"),
     (["bench", "backbone", "--batch", "two"], "argument --batch: expected an integer, got 'two'"),
+    (["train", "policy", "--data", "d", "--out", "o", "--steps", "0"], "argument --steps: must be >= 1, got 0"),
+    (["bench", "train", "--samples", "0"], "argument --samples: must be >= 1, got 0"),
     (["demo", "--backbone-steps", "-3"], "argument --backbone-steps: must be >= 1, got -3"),
     (["sim", "episodes", "--episodes", "0", "--out", "e.json.gz"], "argument --episodes: must be >= 1, got 0"),
     (["data", "generate", "--split", "train", "--episodes", "0", "--out", "d"], "argument --episodes: must be >= 1"),

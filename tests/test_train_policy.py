@@ -54,6 +54,7 @@ def test_cli_trains_direct_fusion_with_logs_and_a_loadable_checkpoint(data_dir, 
     out = tmp_path / "df"
     args = ["train", "policy", "--data", str(data_dir), "--out", str(out), "--interface", "direct_fusion",
             "--routing", "vision_encoder_frozen", "--steps", "4"] + sum((["--set", s] for s in SMALL_MODEL + SCHEDULED), [])
+    args += ["--set", "policy.head.progress_weight=0.5"]
     assert main(args) == 0
     assert "open loop on" in capsys.readouterr().out
     meta = read_policy_meta(out / "policy")
@@ -75,7 +76,7 @@ def test_cli_trains_direct_fusion_with_logs_and_a_loadable_checkpoint(data_dir, 
     tags = set(ev.Tags()["scalars"])
     for tag in ("train/loss/action", "train/loss/lang", "train/schedule/r_loss_weight", "train/schedule/format_weight",
                 "train/schedule/start_weight", "train/schedule/end_weight", "train/schedule/margin_weight",
-                "train/schedule/margin", "train/grad_norm/backbone_action"):
+                "train/schedule/margin", "train/grad_norm/backbone_action", "train/loss/progress"):
         assert tag in tags, tag
     r = [e.value for e in ev.Scalars("train/schedule/r_loss_weight")]
     assert r[0] == pytest.approx(0.8) and r[-1] < r[0]               # cosine from 0.8 towards 0.2
@@ -176,3 +177,15 @@ def test_two_process_data_parallel_run_matches_a_single_process_step(data_dir, t
     wb = load_file(str(ddp / "policy" / "action.safetensors"))
     for k in wa:
         torch.testing.assert_close(wb[k], wa[k], rtol=1e-4, atol=1e-5)
+
+
+def test_bench_train_reports_both_interfaces(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    sets = [x for s in SMALL_MODEL for x in ("--set", s)]
+    assert main(["bench", "train", "--steps", "1", "--samples", "2", "--json", str(out)] + sets) == 0
+    res = json.loads(out.read_text())
+    for k in ("df_step_s", "aqf_step_s", "df_samples_per_s", "aqf_samples_per_s", "aqf_df_step_ratio",
+              "sample_few_ms", "sample_full_ms", "peak_rss_mb"):
+        assert res[k] > 0, k
+    assert res["sample_full_steps"] == 20 and res["sample_few_steps"] == 3
+    assert "aqf_df_step_ratio" in capsys.readouterr().out

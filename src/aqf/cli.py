@@ -153,7 +153,8 @@ def cmd_sim_bench(args) -> int:
 
 def cmd_demo(args) -> int:
     """The main job so far: episodes per scenario, rollout GIFs, maps, train/shifted data splits with
-    their cards, a short backbone pretraining with its held-out report, benchmark JSON."""
+    their cards, a short backbone pretraining with its held-out report, short direct-fusion and
+    Action QFormer policy trainings with their open-loop reports, benchmark JSON."""
     from tqdm import tqdm
     from aqf.io import atomic_write_json, atomic_write_text, ensure_writable_dir
     from aqf.sim.bench import run_bench
@@ -201,12 +202,22 @@ def cmd_demo(args) -> int:
     bm = pretrain_backbone(out / "data" / "train", out / "backbone", cfg, shifted=out / "data" / "shifted",
                            steps=args.backbone_steps)
     summary["backbone"] = {k: bm[k] for k in ("steps", "train_loss", "train_seconds")} | {"eval": bm["eval"]}
+    from aqf.config import load_config
+    from aqf.train.train_policy import train_policy
+    summary["policy"] = {}
+    for interface in ("direct_fusion", "action_qformer"):
+        print(f"training the {interface} policy for {args.policy_steps} steps ...")
+        pcfg = load_config(args.preset, list(args.overrides) + [f"policy.interface={interface}",
+                                                                f"backbone.source={out / 'backbone' / 'backbone'}"])
+        pm = train_policy(out / "data" / "train", out / "policy" / interface, pcfg, steps=args.policy_steps)
+        summary["policy"][interface] = {k: pm[k] for k in ("steps", "train_loss", "train_seconds")} | \
+            {"open_loop": pm.get("open_loop", {})}
     print("benchmarking the simulator ...")
     bench = run_bench(cfg.sim, frames=200, scenes=8, seed=cfg.seed)
     atomic_write_json(out / "bench.json", bench)
     summary["wall_time_s"] = round(time.time() - t0, 1)
     atomic_write_json(out / "summary.json", summary)
-    lines = ["# Demo (simulator, data and backbone stages)", "", f"preset: `{cfg.preset}`, wall time {summary['wall_time_s']} s", "",
+    lines = ["# Demo (simulator, data, backbone and policy stages)", "", f"preset: `{cfg.preset}`, wall time {summary['wall_time_s']} s", "",
              "| scenario / domain | episodes | expert success | collisions | rejected candidates |", "|---|---|---|---|---|"]
     for key, val in summary["scenarios"].items():
         eps_ = val["episodes"]
@@ -220,6 +231,13 @@ def cmd_demo(args) -> int:
               "| held-out images | rows | grounding accuracy | majority answer | instruction OOD |", "|---|---|---|---|---|"]
     lines += [f"| {k} | {e['rows']} | {100 * e['grounding_accuracy']:.1f}% | {100 * e['grounding_majority_baseline']:.1f}% | "
               f"{100 * e['instruction_ood_rate']:.1f}% |" for k, e in bm["eval"].items()]
+    lines += ["", "| policy (full update) | steps | train s | final loss | open-loop ADE | mean-chunk ADE | direction agreement |",
+              "|---|---|---|---|---|---|---|"]
+    for name, pm in summary["policy"].items():
+        ol = pm["open_loop"]
+        lines.append(f"| [{name}](policy/{name}/metrics.json) | {pm['steps']} | {pm['train_seconds']} | {pm['train_loss']:.3f} | "
+                     f"{ol.get('ade_m', float('nan')):.3f} m | {ol.get('mean_chunk_baseline_ade_m', float('nan')):.3f} m | "
+                     f"{100 * ol.get('direction_agreement', float('nan')):.1f}% |")
     lines += ["", "| benchmark | value |", "|---|---|"]
     lines += [f"| {k} | {v:.2f} |" for k, v in bench.items() if isinstance(v, float)]
     atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
@@ -287,13 +305,14 @@ def build_parser() -> argparse.ArgumentParser:
     register_bench(bnsub)
     register_train_bench(bnsub)
 
-    d = sub.add_parser("demo", help="the main job on the tiny preset (currently: simulator, data and backbone stages)")
+    d = sub.add_parser("demo", help="the main job on the tiny preset (currently: simulator, data, backbone and policy stages)")
     _add_config_args(d)
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--episodes", type=positive_int, default=1, help="episodes per scenario and domain")
     d.add_argument("--data-episodes", type=positive_int, default=8,
                    help="episodes of the demo's train data split (the shifted split gets half)")
     d.add_argument("--backbone-steps", type=positive_int, default=200, help="steps of the demo's backbone pretraining")
+    d.add_argument("--policy-steps", type=positive_int, default=40, help="steps of each of the demo's policy trainings")
     d.set_defaults(func=cmd_demo)
     return p
 

@@ -21,57 +21,54 @@ VISUAL_SOURCES: tuple[str, ...] = ("vision_encoder", "image_latent")
 POOLINGS: tuple[str, ...] = ("mean", "first")
 
 
-def _check_attention(prefix: str, d_model: int, num_heads: int, ffn_mult: int, dropout: float) -> None:
-    _check(d_model >= 8 and d_model % num_heads == 0,
-           f"{prefix}.d_model ({d_model}) must be >= 8 and divisible by num_heads ({num_heads})")
-    _check(num_heads >= 1, f"{prefix}.num_heads must be >= 1, got {num_heads}")
-    _check(ffn_mult >= 1, f"{prefix}.ffn_mult must be >= 1, got {ffn_mult}")
-    _check(0.0 <= dropout < 1.0, f"{prefix}.dropout must be in [0, 1), got {dropout}")
-
-
 @dataclass
-class DirectFusionConfig:
-    """``SelfAttn(Concat(H_I, H_S)) -> Pool -> z``: ``num_layers`` pre-norm transformer layers over
-    the concatenated image and instruction tokens (each projected to ``d_model`` and tagged with a
-    learned type embedding), then masked mean pooling (``pool = mean``) or the first image token."""
+class AttentionStackConfig:
+    """What both interfaces share: width, depth, heads, FFN width multiple, dropout, visual source."""
 
     d_model: int = 256
     num_layers: int = 2
     num_heads: int = 4
     ffn_mult: int = 4
     dropout: float = 0.0
-    pool: str = "mean"
     visual_source: str = "vision_encoder"
 
-    def __post_init__(self) -> None:
-        _check_attention("policy.direct_fusion", self.d_model, self.num_heads, self.ffn_mult, self.dropout)
-        _check(self.num_layers >= 1, f"policy.direct_fusion.num_layers must be >= 1, got {self.num_layers}")
-        _check(self.pool in POOLINGS, f"unknown policy.direct_fusion.pool '{self.pool}' (choose from {', '.join(POOLINGS)})")
-        _check(self.visual_source in VISUAL_SOURCES, f"unknown policy.direct_fusion.visual_source "
-               f"'{self.visual_source}' (choose from {', '.join(VISUAL_SOURCES)})")
+    def _check_stack(self, prefix: str) -> None:
+        _check(self.num_heads >= 1, f"{prefix}.num_heads must be >= 1, got {self.num_heads}")
+        _check(self.d_model >= 8 and self.d_model % self.num_heads == 0,
+               f"{prefix}.d_model ({self.d_model}) must be >= 8 and divisible by num_heads ({self.num_heads})")
+        _check(self.num_layers >= 1, f"{prefix}.num_layers must be >= 1, got {self.num_layers}")
+        _check(self.ffn_mult >= 1, f"{prefix}.ffn_mult must be >= 1, got {self.ffn_mult}")
+        _check(0.0 <= self.dropout < 1.0, f"{prefix}.dropout must be in [0, 1), got {self.dropout}")
+        _check(self.visual_source in VISUAL_SOURCES, f"unknown {prefix}.visual_source '{self.visual_source}' "
+               f"(choose from {', '.join(VISUAL_SOURCES)})")
 
 
 @dataclass
-class ActionQFormerConfig:
+class DirectFusionConfig(AttentionStackConfig):
+    """``SelfAttn(Concat(H_I, H_S)) -> Pool -> z``: ``num_layers`` pre-norm transformer layers over
+    the concatenated image and instruction tokens (each projected to ``d_model`` and tagged with a
+    learned type embedding), then masked mean pooling (``pool = mean``) or the first image token."""
+
+    pool: str = "mean"
+
+    def __post_init__(self) -> None:
+        self._check_stack("policy.direct_fusion")
+        _check(self.pool in POOLINGS, f"unknown policy.direct_fusion.pool '{self.pool}' (choose from {', '.join(POOLINGS)})")
+
+
+@dataclass
+class ActionQFormerConfig(AttentionStackConfig):
     """M learnable queries, K layers; per layer: self-attention over ``[Q; H_S]`` keeping the query
     slice, then cross-attention from the queries to ``H_I``, each as a pre-norm residual block
     followed by a residual FFN. ``z = W [mean(Q_K); mean(H_S)]`` (``W mean(Q_K)`` with ``query_only``)."""
 
-    d_model: int = 256
-    num_queries: int = 16
     num_layers: int = 4
-    num_heads: int = 4
-    ffn_mult: int = 4
-    dropout: float = 0.0
-    visual_source: str = "vision_encoder"
+    num_queries: int = 16
     query_only: bool = False
 
     def __post_init__(self) -> None:
-        _check_attention("policy.action_qformer", self.d_model, self.num_heads, self.ffn_mult, self.dropout)
+        self._check_stack("policy.action_qformer")
         _check(self.num_queries >= 1, f"policy.action_qformer.num_queries must be >= 1, got {self.num_queries}")
-        _check(self.num_layers >= 1, f"policy.action_qformer.num_layers must be >= 1, got {self.num_layers}")
-        _check(self.visual_source in VISUAL_SOURCES, f"unknown policy.action_qformer.visual_source "
-               f"'{self.visual_source}' (choose from {', '.join(VISUAL_SOURCES)})")
 
 
 # The paper's Action QFormer ablations (Supplement B.3) as config overrides. The reduced variants
