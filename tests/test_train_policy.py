@@ -162,7 +162,11 @@ def test_two_process_data_parallel_run_matches_a_single_process_step(data_dir, t
                  "train.policy.grad_norm_every=1")
     train_policy(data_dir, single, one, steps=1)
     ddp = tmp_path / "ddp"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29533", "-m", "aqf",
+    import socket
+    with socket.socket() as sock:                      # a free port for the rendezvous
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(port), "-m", "aqf",
            "train", "policy", "--data", str(data_dir), "--out", str(ddp), "--steps", "1"]
     cmd += sum((["--set", s] for s in sets + ["train.policy.batch_setup.action_qformer=[2,1]"]), [])
     env = {**os.environ, "OMP_NUM_THREADS": "1"}

@@ -27,8 +27,8 @@ def cmd_train_policy(args) -> int:
     args.overrides = list(args.overrides) + _policy_overrides(args)
     cfg = config_from_args(args)
     m = train_policy(args.data, args.out, cfg, val=args.val, steps=args.steps, deepspeed=args.deepspeed)
-    if "open_loop" not in m and "train_seconds" in m and m.get("world_size", 1) > 1:
-        return 0                                             # non-main ranks of a data-parallel run
+    if not m["main_process"]:
+        return 0                                             # the other ranks of a data-parallel run stay quiet
     print(f"trained {m['interface']} ({m['routing']}) for {m['steps']} steps in {m['train_seconds']} s, "
           f"effective batch {m['effective_batch']} ({m['batch_setup'][0]} x {m['batch_setup'][1]} x {m['world_size']} "
           f"process(es)); final loss {m['train_loss']:.4f}; policy saved to {Path(args.out) / 'policy'}")

@@ -323,7 +323,8 @@ def train_policy(data: str | Path, out: str | Path, cfg, val: str | Path | None 
                "effective_batch": per_device * accum * world_size(), "train_loss": float(result.training_loss),
                "train_seconds": round(train_s, 1), "resumed_from": str(last) if last else None,
                "train_rows": len(train_t), "val_rows": len(val_t)}
-    if trainer.is_world_process_zero():
+    metrics["main_process"] = trainer.is_world_process_zero()
+    if metrics["main_process"]:
         model = trainer.accelerator.unwrap_model(trainer.model)
         save_policy(model, out / "policy", cfg, step=tp.steps, extra={"train_seconds": metrics["train_seconds"]})
         if len(val_t):
