@@ -143,7 +143,7 @@ def _make_classes():
             if not torch.isfinite(out.loss):
                 ids = inputs["sample_ids"].tolist()
                 raise TrainingDivergedError(
-                    f"non-finite loss ({float(out.loss)}) at step {self.state.global_step + 1}, batch of sample ids "
+                    f"non-finite loss ({float(out.loss.detach())}) at step {self.state.global_step + 1}, batch of sample ids "
                     f"{ids[:16]}{' ...' if len(ids) > 16 else ''}; training stopped, the last checkpoint under "
                     f"{self.args.output_dir} is intact")
             self._record(out.metrics())
