@@ -105,7 +105,7 @@ def run_bench(cfg, steps: int = 6, samples: int = 8) -> dict:
     gen = torch.Generator().manual_seed(cfg.seed)
     few = cfg.policy.head.inference_steps
     model.sample_actions(pack, samples, gen)
-    res[f"sample_few_ms"] = _median_time(lambda: model.sample_actions(pack, samples, gen), 10) * 1e3
+    res["sample_few_ms"] = _median_time(lambda: model.sample_actions(pack, samples, gen), 10) * 1e3
     res["sample_few_steps"] = few
     res["sample_few_sampler"] = cfg.policy.head.sampler
     full = cfg.policy.head.train_timesteps
