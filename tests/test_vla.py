@@ -152,9 +152,7 @@ def test_noise_is_seeded_per_sample_and_step(bb):
 def test_sampled_actions_are_metres_with_unit_headings(bb):
     model = fresh(bb, "full_update").eval()
     batch = make_batch(bb)
-    out = model.backbone(**{k: batch[k] for k in ("input_ids", "attention_mask", "pixel_values", "image_grid_thw",
-                                                  "mm_token_type_ids")}, output_hidden_states=True)
-    pack = model.parse(batch["input_ids"], out, batch["attention_mask"])
+    pack = model.encode(batch)
     s = model.sample_actions(pack, 3, torch.Generator().manual_seed(0))
     assert s.shape == (2, 3, 8, 4)
     torch.testing.assert_close(s[..., 2:].norm(dim=-1), torch.ones(2, 3, 8))

@@ -118,6 +118,13 @@ class NavVLA(nn.Module):
                                 list(backbone_out.image_outputs.pooler_output), self.ids, attention_mask=attention_mask,
                                 include_boundaries=self.backbone_cfg.include_boundaries, detach=self.routing.detach)
 
+    @torch.no_grad()
+    def encode(self, batch: dict[str, torch.Tensor]) -> ParsePack:
+        """parse_pack of a collated batch whose sequences already hold their instruction (teacher
+        forcing: a labeled or given instruction), without the language-model head."""
+        out = self.backbone(**{k: batch[k] for k in BACKBONE_INPUTS}, output_hidden_states=True, logits_to_keep=1)
+        return self.parse(batch["input_ids"], out, batch["attention_mask"])
+
     def noise_for(self, sample_ids: torch.Tensor | None, batch: int, device) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-sample diffusion noise (B * K, H, A) and steps (B * K,), K = ``head.noise_draws``
         consecutive draws per sample (see the module docstring)."""

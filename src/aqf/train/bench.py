@@ -98,10 +98,7 @@ def run_bench(cfg, steps: int = 6, samples: int = 8) -> dict:
         res["aqf_df_step_ratio_same_micro_batch"] = aqf_same[0] / step_time[("direct_fusion", df_micro, df_accum)]
     model = models["action_qformer"].eval()
     b = _batch(builder, 1, H, W, cfg.seed)
-    with torch.no_grad():
-        out = model.backbone(**{k: b[k] for k in ("input_ids", "attention_mask", "pixel_values", "image_grid_thw",
-                                                  "mm_token_type_ids")}, output_hidden_states=True, logits_to_keep=1)
-        pack = model.parse(b["input_ids"], out, b["attention_mask"])
+    pack = model.encode(b)
     gen = torch.Generator().manual_seed(cfg.seed)
     few = cfg.policy.head.inference_steps
     model.sample_actions(pack, samples, gen)

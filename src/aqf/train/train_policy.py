@@ -222,11 +222,7 @@ def evaluate_open_loop(model, builder: SequenceBuilder, table, rows: int, seed: 
     ade, fde, min_ade, agree, base, counted = [], [], [], [], [], 0
     for s in range(0, n, batch):
         b = coll([ds[i] for i in idx[s:s + batch]])
-        out = model.backbone(input_ids=b["input_ids"], attention_mask=b["attention_mask"], pixel_values=b["pixel_values"],
-                             image_grid_thw=b["image_grid_thw"], mm_token_type_ids=b["mm_token_type_ids"],
-                             output_hidden_states=True, logits_to_keep=1)
-        pack = model.parse(b["input_ids"], out, b["attention_mask"])
-        samples = model.sample_actions(pack, generator=gen)                      # (B, N, H, 4)
+        samples = model.sample_actions(model.encode(b), generator=gen)           # (B, N, H, 4)
         mask = b["action_mask"]
         rep = samples[torch.arange(len(samples)), representative_index(samples, mask)]
         gt = b["actions"]
