@@ -23,7 +23,8 @@ TARGETS: dict = {}
 INSTRUCTION = "move towards the chair on the left"
 
 
-def _timed(fn, repeats: int) -> float:
+def median_time(fn, repeats: int) -> float:
+    """Median wall time of ``repeats`` calls of ``fn`` (seconds; waits for the GPU when there is one)."""
     ts = []
     for _ in range(repeats):
         t = time.perf_counter()
@@ -70,7 +71,7 @@ def run_bench(cfg, shape: str = "tiny", device: str = "cpu", batch: int = 8, ste
 
     for _ in range(2):
         step()
-    t_step = _timed(step, steps)
+    t_step = median_time(step, steps)
     model.eval()
     prompt = builder.collate([builder.encode_prompt(frames[0], "find the fridge")], "left")
     prompt = {k: v.to(device) for k, v in prompt.items()}
@@ -94,8 +95,8 @@ def run_bench(cfg, shape: str = "tiny", device: str = "cpu", batch: int = 8, ste
         "visual_tokens_per_image": int(visual_tokens(bb.processor, H, W)),
         "sequence_length": int(enc["input_ids"].shape[1]),
         "train_step_s": t_step, "train_samples_per_s": batch / t_step,
-        "generate_12_tokens_ms": 1e3 * _timed(with_reuse, 5),
-        "generate_12_tokens_second_pass_ms": 1e3 * _timed(second_pass, 5),
+        "generate_12_tokens_ms": 1e3 * median_time(with_reuse, 5),
+        "generate_12_tokens_second_pass_ms": 1e3 * median_time(second_pass, 5),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "threads": torch.get_num_threads(), "torch": torch.__version__, "python": platform.python_version(),
     }

@@ -17,7 +17,6 @@ from __future__ import annotations
 import copy
 import platform
 import resource
-import statistics
 import time
 
 import numpy as np
@@ -25,15 +24,6 @@ import torch
 
 TARGETS: dict = {"aqf_df_step_ratio": ("<=", 1.15)}
 INSTRUCTIONS = ("move towards the chair on the left", "turn right", "go through the doorway", "follow the hallway")
-
-
-def _median_time(fn, repeats: int) -> float:
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
 
 
 def _batch(builder, n: int, H: int, W: int, seed: int) -> dict:
@@ -50,6 +40,7 @@ def _batch(builder, n: int, H: int, W: int, seed: int) -> dict:
 
 def run_bench(cfg, steps: int = 6, samples: int = 8) -> dict:
     from aqf.model.backbone import backbone_from_config
+    from aqf.model.bench import median_time
     from aqf.model.modeling_vla import NavVLA
     from aqf.model.sequence import SequenceBuilder
     torch.manual_seed(cfg.seed)
@@ -72,8 +63,10 @@ def run_bench(cfg, steps: int = 6, samples: int = 8) -> dict:
         model.r_loss_weight = 0.5
         opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=tp.lr)
         models[name] = model
+        micro, accum = tp.batch_for(name)
         df_micro = tp.batch_for("direct_fusion")[0]
-        for micro, accum in {tp.batch_for(name), (df_micro, tp.batch_for(name)[1] * tp.batch_for(name)[0] // df_micro or 1)}:
+        same_micro = (df_micro, max(1, micro * accum // df_micro))      # this interface at the DF micro-batch
+        for micro, accum in {(micro, accum), same_micro}:
             batches = [_batch(builder, micro, H, W, cfg.seed + i) for i in range(accum)]
 
             def step():
@@ -83,7 +76,7 @@ def run_bench(cfg, steps: int = 6, samples: int = 8) -> dict:
                 torch.nn.utils.clip_grad_norm_(model.parameters(), tp.max_grad_norm)
                 opt.step()
             step()
-            step_time[(name, micro, accum)] = _median_time(step, steps)
+            step_time[(name, micro, accum)] = median_time(step, steps)
         micro, accum = tp.batch_for(name)
         s = step_time[(name, micro, accum)]
         res[f"{short}_batch_setup"] = f"{micro}x{accum}"
@@ -102,7 +95,7 @@ def run_bench(cfg, steps: int = 6, samples: int = 8) -> dict:
     gen = torch.Generator().manual_seed(cfg.seed)
     few = cfg.policy.head.inference_steps
     model.sample_actions(pack, samples, gen)
-    res["sample_few_ms"] = _median_time(lambda: model.sample_actions(pack, samples, gen), 10) * 1e3
+    res["sample_few_ms"] = median_time(lambda: model.sample_actions(pack, samples, gen), 10) * 1e3
     res["sample_few_steps"] = few
     res["sample_few_sampler"] = cfg.policy.head.sampler
     full = cfg.policy.head.train_timesteps
@@ -111,7 +104,7 @@ def run_bench(cfg, steps: int = 6, samples: int = 8) -> dict:
     hc = copy.deepcopy(cfg.policy.head)
     hc.sampler = "ddpm"
     model.head.sample_scheduler = make_schedulers(hc)[1]
-    res["sample_full_ms"] = _median_time(lambda: model.sample_actions(pack, samples, gen, steps=full), 3) * 1e3
+    res["sample_full_ms"] = median_time(lambda: model.sample_actions(pack, samples, gen, steps=full), 3) * 1e3
     res["sample_full_steps"] = full
     model.head.sample_scheduler = sched
     res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
