@@ -300,10 +300,14 @@ def build_parser() -> argparse.ArgumentParser:
                                            "(joint language-action training)")
     register_train(tsub)
     register_policy_train(tsub)
-    bnsub = add_command_group(sub, "bench", "benchmarks that print numbers: backbone, train (sim and data: "
+    bnsub = add_command_group(sub, "bench", "benchmarks that print numbers: backbone, train, inference (sim and data: "
                                             "`aqf sim bench`, `aqf data bench`)")
     register_bench(bnsub)
     register_train_bench(bnsub)
+    from aqf.eval.commands import register as register_eval
+    from aqf.eval.commands import register_bench as register_inference_bench
+    register_inference_bench(bnsub)
+    register_eval(sub)
 
     d = sub.add_parser("demo", help="the main job on the tiny preset (currently: simulator, data, backbone and policy stages)")
     _add_config_args(d)

@@ -21,6 +21,7 @@ import yaml
 
 from aqf.errors import ConfigError
 from aqf.data.configuration_data import DataConfig
+from aqf.eval.configuration_eval import EvalConfig
 from aqf.model.configuration_backbone import BackboneConfig
 from aqf.model.configuration_vla import PolicyConfig
 from aqf.sim.configuration_sim import SimConfig
@@ -38,6 +39,7 @@ class AQFConfig:
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
 
 
 def config_dir() -> Path:

@@ -98,8 +98,9 @@ def _qualified(v: VisibleObject, others: list[VisibleObject], th: MotionThreshol
     return make()
 
 
-def _compatible(template: str, obj_dir: str | None, motion: MotionSemantics) -> bool:
-    """Whether an object template's direction agrees with the chunk's motion."""
+def compatible_direction(template: str, obj_dir: str | None, motion: MotionSemantics) -> bool:
+    """Whether an object template's direction agrees with the chunk's motion (the labeler's rule;
+    the closed-loop direction metrics judge object templates by it too)."""
     if obj_dir is None:
         return False
     if obj_dir == motion.direction:
@@ -137,7 +138,7 @@ class RuleLabeler:
                 return
             instr = Instruction(template, None, target)
             dirn = direction(instr, ctx)
-            if _compatible(template, dirn, motion):
+            if compatible_direction(template, dirn, motion):
                 out.append((instr, dirn))
 
         door = doorway_passed(scene, path, near, cfg.near_field_m)

@@ -42,6 +42,17 @@ def _remaining(world: World, category: str, poses: np.ndarray) -> np.ndarray:
     return world.grid.distances_at(world.goals(category).field, np.asarray(poses)[:, :2])
 
 
+def expert_chunk(world: World, pose: Pose, category: str, sim: SimConfig, horizon: int,
+                 start_distance: float) -> ActionChunk:
+    """What the expert does over the next ``horizon`` steps from ``pose`` (it replans from there):
+    the corrective chunk of a recovery sample, and the oracle's action in closed-loop evaluation.
+    Raises UnreachableGoalError when no goal view point can be reached from ``pose``."""
+    dt = sim.robot.sim_dt
+    fix = run_expert(world, pose, category, max_time=horizon * sim.controller.waypoint_dt + dt)
+    rem = _remaining(world, category, fix.poses)
+    return chunk_at(fix.poses, 0, chunk_stride(sim), horizon, rem, start_distance)
+
+
 def episode_states(world: World, ep: ObjectNavEpisode, sim: SimConfig, cfg: SamplingConfig,
                    rng: np.random.Generator) -> tuple[list[SampleState], ExpertRollout]:
     """Clean and recovery sample states of one episode (clean first, in time order)."""
@@ -61,7 +72,6 @@ def episode_states(world: World, ep: ObjectNavEpisode, sim: SimConfig, cfg: Samp
     n_rec = cfg.recovery_ratio / (1.0 - cfg.recovery_ratio) * len(states)
     n_rec = int(np.floor(n_rec) + (rng.random() < n_rec - np.floor(n_rec)))
     max_w = np.deg2rad(cfg.perturb_turn_deg_s)
-    horizon_s = cfg.horizon * sim.controller.waypoint_dt
     for _ in range(n_rec):
         t = steps[int(rng.integers(max(1, len(steps) - 1)))]
         robot = world.make_robot(Pose(*roll.poses[t]))
@@ -71,10 +81,8 @@ def episode_states(world: World, ep: ObjectNavEpisode, sim: SimConfig, cfg: Samp
             robot.step(v, w)
         p = Pose(robot.pose.x, robot.pose.y, robot.pose.yaw)
         try:
-            fix = run_expert(world, p, ep.object_category, max_time=horizon_s + dt)
+            chunk = expert_chunk(world, p, ep.object_category, sim, cfg.horizon, d0)
         except UnreachableGoalError:
             continue
-        frem = _remaining(world, ep.object_category, fix.poses)
-        states.append(SampleState(ep.episode_id, "recovery", t, t * dt, p,
-                                  chunk_at(fix.poses, 0, stride, cfg.horizon, frem, d0)))
+        states.append(SampleState(ep.episode_id, "recovery", t, t * dt, p, chunk))
     return states, roll

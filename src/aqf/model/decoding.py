@@ -10,6 +10,7 @@ reported as OOD, never raised.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import torch
@@ -63,10 +64,14 @@ def generate_instructions(model, tokenizer, batch: dict[str, torch.Tensor], max_
                           do_sample: bool = False, temperature: float = 1.0, seed: int | None = None,
                           layer: int = -1, include_boundaries: bool = True, build_pack: bool = True,
                           keep_hidden: bool = False, detach: DetachFlags = DetachFlags(),
-                          stop_at_end: bool = True) -> Generation:
+                          stop_at_end: bool = True, timings: dict | None = None) -> Generation:
     """Generates one instruction per row of a left-padded prompt batch (see the module docstring).
 
-    ``stop_at_end=False`` always generates ``max_new_tokens`` tokens (for latency benchmarks)."""
+    ``stop_at_end=False`` always generates ``max_new_tokens`` tokens (for latency benchmarks).
+    ``timings``, when given, receives ``prefill_s``, ``decode_s`` (and ``decode_tokens``) and
+    ``parse_pack_s`` (wall seconds; add a synchronisation on a GPU for exact numbers)."""
+    clock = time.perf_counter
+    t0 = clock()
     ids = token_ids(tokenizer)
     tok_pad = ids.pad
     input_ids, attn = batch["input_ids"], batch["attention_mask"]
@@ -79,6 +84,7 @@ def generate_instructions(model, tokenizer, batch: dict[str, torch.Tensor], max_
     image_features = list(out.image_outputs.pooler_output)
     hs = [out.hidden_states[layer]]
     cache, logits = out.cache, out.logits[:, -1]
+    t1 = clock()
     done = torch.zeros(B, dtype=torch.bool, device=dev)
     new = []
     for _ in range(max_new_tokens):
@@ -93,6 +99,7 @@ def generate_instructions(model, tokenizer, batch: dict[str, torch.Tensor], max_
         cache, logits = out.cache, out.logits[:, -1]
         if bool(done.all()):
             break
+    t2 = clock()
     gen_ids = torch.stack(new, 1) if new else input_ids.new_zeros((B, 0))
     seqs = torch.cat([input_ids, gen_ids], 1)
     hidden = torch.cat(hs, 1)
@@ -112,5 +119,10 @@ def generate_instructions(model, tokenizer, batch: dict[str, torch.Tensor], max_
     if build_pack:
         pack = build_parse_pack(seqs, hidden, image_features, ids, attention_mask=attn,
                                 include_boundaries=include_boundaries, detach=detach, generated_from=T)
+    if timings is not None:
+        timings["prefill_s"] = timings.get("prefill_s", 0.0) + (t1 - t0)
+        timings["decode_s"] = timings.get("decode_s", 0.0) + (t2 - t1)
+        timings["decode_tokens"] = timings.get("decode_tokens", 0) + len(new)
+        timings["parse_pack_s"] = timings.get("parse_pack_s", 0.0) + (clock() - t2)
     return Generation([normalize(t) for t in decoded], instrs, ood, seqs, attn, T, pack,
                       hidden if keep_hidden else None)

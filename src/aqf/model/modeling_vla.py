@@ -184,7 +184,15 @@ class NavVLA(nn.Module):
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
     def sample_actions(self, pack: ParsePack, num_samples: int | None = None, generator: torch.Generator | None = None,
-                       steps: int | None = None) -> torch.Tensor:
-        """(B, N, H, 4) trajectories in metres (local frame) for a parse_pack."""
+                       steps: int | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, N, H, 4) trajectories in metres (local frame) for a parse_pack (``noise``: the
+        optional initial noise, see :meth:`DiffusionPolicyHead.sample`)."""
         z = self.interface(pack).z
-        return self.normalizer.unnormalize(self.head.sample(z, num_samples, generator, steps))
+        return self.sample_from_latent(z, num_samples, generator, steps, noise)
+
+    @torch.no_grad()
+    def sample_from_latent(self, z: torch.Tensor, num_samples: int | None = None,
+                           generator: torch.Generator | None = None, steps: int | None = None,
+                           noise: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, N, H, 4) trajectories in metres from interface latents ``z`` (B, d_model)."""
+        return self.normalizer.unnormalize(self.head.sample(z, num_samples, generator, steps, noise))

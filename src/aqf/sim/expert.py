@@ -73,7 +73,10 @@ def run_expert(world: World, start: Pose, category: str, max_time: float = 300.0
     s_prog = 0.0
     goal_obj = world.closest_goal_object(category, path[-1])
     face = np.asarray(world.scene.objects[goal_obj].center) if goal_obj is not None else path[-1]
-    phase = "drive"
+    # already at a goal view point: only turn to face the object (driving a few centimetres to the
+    # path's end cell would need a turn there and back, a motion the labeler would call a turn)
+    at_goal = world.distance_to_goal(category, start.xy) <= 0.5 * cfg.episode.success_distance
+    phase = "face" if at_goal else "drive"
     called_stop = False
     for _ in range(int(max_time / dt)):
         xy = robot.pose.xy

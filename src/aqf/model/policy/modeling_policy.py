@@ -98,14 +98,24 @@ class DiffusionPolicyHead(nn.Module):
 
     @torch.no_grad()
     def sample(self, z: torch.Tensor, num_samples: int | None = None, generator: torch.Generator | None = None,
-               steps: int | None = None) -> torch.Tensor:
+               steps: int | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
         """(B, N, H, A) normalised chunks, N = ``num_samples`` (default ``cfg.num_samples``), denoised
-        with the configured sampler over ``steps`` (default ``cfg.inference_steps``) steps."""
+        with the configured sampler over ``steps`` (default ``cfg.inference_steps``) steps.
+
+        ``noise`` (B, N, H, A), when given, is the initial noise (so that each row's samples can come
+        from its own generator); otherwise it is drawn from ``generator``. DDIM (eta 0) is then
+        deterministic; DDPM also draws per-step noise from ``generator``."""
         n = int(num_samples or self.cfg.num_samples)
         B = z.shape[0]
         cond = self.projector(z).repeat_interleave(n, 0)
-        x = torch.randn((B * n, self.cfg.horizon, self.cfg.action_dim), generator=generator, device=z.device,
-                        dtype=cond.dtype)
+        shape = (B * n, self.cfg.horizon, self.cfg.action_dim)
+        if noise is not None:
+            if tuple(noise.shape) != (B, n, self.cfg.horizon, self.cfg.action_dim):
+                raise ValueError(f"initial noise must have shape {(B, n, self.cfg.horizon, self.cfg.action_dim)}, "
+                                 f"got {tuple(noise.shape)}")
+            x = noise.reshape(shape).to(device=z.device, dtype=cond.dtype)
+        else:
+            x = torch.randn(shape, generator=generator, device=z.device, dtype=cond.dtype)
         sched = self.sample_scheduler
         sched.set_timesteps(int(steps or self.cfg.inference_steps), device=z.device)
         for t in sched.timesteps:

@@ -1,0 +1,219 @@
+"""Agents the evaluation drives: a trained policy, and scripted reference agents for the tests.
+
+An agent maps a batch of :class:`Observation` to one :class:`Decision` each. Every decision holds
+the conditioning instruction, ``N`` sampled local-frame trajectories (N, H, 4) and the index of the
+representative one. The representative is the **medoid** of the samples
+(:func:`aqf.model.policy.representative_index`): the sample with the smallest summed L2 distance
+to all others over the steps. Unlike the mean it is an actual sample, so a left and a right mode
+never average into a trajectory straight into an obstacle.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from aqf.data.grammar import Instruction, normalize, parse
+
+
+@dataclass
+class Observation:
+    """What an agent gets at one control step.
+
+    ``instruction`` is set in the given-instructions mode (the agent must condition on it);
+    ``seed`` seeds this step's sampling noise; ``oracle`` (an :class:`~aqf.eval.oracle.OracleLabel`
+    or None) is privileged information that only scripted reference agents read."""
+
+    rgb: np.ndarray
+    task: str
+    seed: int
+    instruction: str | None = None
+    oracle: object | None = None
+
+
+@dataclass
+class Decision:
+    instruction: str                     # the conditioning instruction (generated or given)
+    generated: bool
+    ood: bool
+    parsed: Instruction | None
+    samples: np.ndarray                  # (N, H, 4) metres, local frame
+    chosen: int
+    timings: dict = field(default_factory=dict)   # seconds, this observation's share of the batch
+    mask: np.ndarray | None = None       # (H,) valid steps of the chosen trajectory (None: all)
+
+    @property
+    def trajectory(self) -> np.ndarray:
+        return self.samples[self.chosen]
+
+
+class Agent(Protocol):
+    name: str
+
+    def act(self, observations: list[Observation]) -> list[Decision]: ...
+
+
+def medoid(samples: np.ndarray) -> int:
+    """Index of the medoid of (N, H, >=2) samples (see the module docstring)."""
+    from aqf.model.policy import representative_index
+    return int(representative_index(torch.as_tensor(np.asarray(samples, dtype=np.float32))[None])[0])
+
+
+def _vision_module(model: torch.nn.Module) -> torch.nn.Module | None:
+    for name, m in model.named_modules():
+        if name.endswith("visual") and not name.endswith(".visual.visual"):
+            return m
+    return None
+
+
+class PolicyAgent:
+    """A trained :class:`~aqf.model.modeling_vla.NavVLA` (from :func:`aqf.model.checkpoint.load_policy`).
+
+    Generated mode: one prefill over the prompt batch, greedy (or sampled) decoding to E_S, parse_pack
+    from the generation's own hidden states. Given mode: one teacher-forced forward over prompt +
+    given instruction. Then interface -> ``num_samples`` DDIM/DDPM samples per observation, each
+    observation's initial noise drawn from its own seed (so a batch's composition does not change an
+    environment's samples)."""
+
+    def __init__(self, model, cfg, name: str | None = None, num_samples: int = 8, sampling_steps: int | None = None,
+                 max_new_tokens: int = 24, do_sample: bool = False, temperature: float = 1.0) -> None:
+        from aqf.model.sequence import SequenceBuilder
+        self.model = model.eval()
+        self.cfg = cfg
+        self.name = name or cfg.policy.interface
+        self.builder = SequenceBuilder(model.processor, cfg.backbone)
+        self.num_samples = int(num_samples)
+        self.sampling_steps = sampling_steps
+        self.max_new_tokens = int(max_new_tokens)
+        self.do_sample = bool(do_sample)
+        self.temperature = float(temperature)
+        self.device = next(model.parameters()).device
+        self._vision_s = 0.0
+        vis = _vision_module(model.backbone)
+        if vis is not None:                 # time the vision encoder inside the prefill
+            vis.register_forward_pre_hook(self._vision_start)
+            vis.register_forward_hook(self._vision_end)
+
+    def _vision_start(self, *_):
+        self._t_vis = time.perf_counter()
+
+    def _vision_end(self, *_):
+        self._vision_s += time.perf_counter() - self._t_vis
+
+    def act(self, observations: list[Observation]) -> list[Decision]:
+        out: list[Decision | None] = [None] * len(observations)
+        given = [i for i, o in enumerate(observations) if o.instruction is not None]
+        gen = [i for i, o in enumerate(observations) if o.instruction is None]
+        for idx, mode in ((gen, "generated"), (given, "given")):
+            if idx:
+                for i, d in zip(idx, self._act(mode, [observations[i] for i in idx])):
+                    out[i] = d
+        return out
+
+    def _noise(self, observations: list[Observation]) -> torch.Tensor:
+        h = self.model.cfg.head
+        return torch.stack([torch.randn((self.num_samples, h.horizon, h.action_dim),
+                                        generator=torch.Generator().manual_seed(int(o.seed))) for o in observations])
+
+    @torch.no_grad()
+    def _act(self, mode: str, obs: list[Observation]) -> list[Decision]:
+        from aqf.model.decoding import generate_instructions
+        from aqf.model.policy import representative_index
+        clock = time.perf_counter
+        B = len(obs)
+        t: dict[str, float] = {}
+        self._vision_s = 0.0
+        t0 = clock()
+        if mode == "generated":
+            batch = self.builder.collate([self.builder.encode_prompt(o.rgb, o.task) for o in obs], "left")
+            batch = {k: v.to(self.device) for k, v in batch.items()}
+            t["processor"] = clock() - t0
+            g = generate_instructions(
+                self.model.backbone, self.model.processor.tokenizer, batch, max_new_tokens=self.max_new_tokens,
+                do_sample=self.do_sample, temperature=self.temperature, seed=int(obs[0].seed),
+                layer=self.cfg.backbone.hidden_layer, include_boundaries=self.cfg.backbone.include_boundaries,
+                timings=t)
+            pack, texts, parsed, ood = g.pack, g.texts, g.instructions, g.ood
+            t["lm_prefill"] = t.pop("prefill_s") - self._vision_s
+            t["instruction_generation"] = t.pop("decode_s")
+            t["parse_pack"] = t.pop("parse_pack_s")
+            t.pop("decode_tokens", None)
+        else:
+            texts = [normalize(o.instruction) for o in obs]
+            batch = self.builder.collate([self.builder.encode(o.rgb, o.task, o.instruction) for o in obs], "right")
+            batch = {k: v.to(self.device) for k, v in batch.items()}
+            t["processor"] = clock() - t0
+            t1 = clock()
+            pack = self.model.encode(batch)
+            t["lm_prefill"] = clock() - t1 - self._vision_s
+            parsed = [parse(x) for x in texts]
+            ood = [p is None for p in parsed]
+        t["vision_encoder"] = self._vision_s
+        t1 = clock()
+        z = self.model.interface(pack).z
+        t["interface"] = clock() - t1
+        t1 = clock()
+        gen_ddpm = torch.Generator(device=self.device).manual_seed(int(obs[0].seed))
+        samples = self.model.sample_from_latent(z, self.num_samples, gen_ddpm, self.sampling_steps,
+                                                self._noise(obs).to(self.device))
+        chosen = representative_index(samples)
+        t["diffusion_sampling"] = clock() - t1
+        samples = samples.float().cpu().numpy()
+        share = {k: v / B for k, v in t.items()}
+        return [Decision(texts[i], mode == "generated", bool(ood[i]), parsed[i], samples[i], int(chosen[i]), dict(share))
+                for i in range(B)]
+
+
+# --------------------------------------------------------------------------- scripted reference agents
+def unicycle_chunk(v: float, w_deg: float, horizon: int = 8, dt: float = 0.5) -> np.ndarray:
+    """(H, 4) local-frame chunk of constant forward speed ``v`` (m/s) and turn rate ``w_deg`` (deg/s)."""
+    w = np.deg2rad(w_deg)
+    t = dt * np.arange(1, horizon + 1)
+    yaw = w * t
+    if abs(w) < 1e-9:
+        x, y = v * t, np.zeros_like(t)
+    else:
+        x, y = v / w * np.sin(yaw), v / w * (1 - np.cos(yaw))
+    return np.stack([x, y, np.cos(yaw), np.sin(yaw)], axis=1)
+
+
+class OracleAgent:
+    """Follows the oracle: its instruction and the expert's chunk (the upper reference of the runner)."""
+
+    name = "oracle"
+
+    def __init__(self, num_samples: int = 8) -> None:
+        self.num_samples = num_samples
+
+    def act(self, observations: list[Observation]) -> list[Decision]:
+        out = []
+        for o in observations:
+            lab = o.oracle
+            if lab is None:               # no reachable goal: hold still
+                chunk, text = np.tile([0.0, 0.0, 1.0, 0.0], (8, 1)), "stop"
+            else:
+                chunk, text = lab.chunk.actions.astype(np.float64), lab.text
+            text = o.instruction or text
+            out.append(Decision(text, o.instruction is None, False, parse(text),
+                                np.repeat(chunk[None], self.num_samples, 0), 0,
+                                mask=None if lab is None else lab.chunk.mask.astype(bool)))
+        return out
+
+
+class ConstantAgent:
+    """Always says ``instruction`` and drives ``chunk`` (by default: "turn left" on a left arc)."""
+
+    def __init__(self, instruction: str = "turn left", chunk: np.ndarray | None = None, num_samples: int = 8) -> None:
+        self.instruction = instruction
+        self.chunk = unicycle_chunk(0.25, 30.0) if chunk is None else np.asarray(chunk, dtype=np.float64)
+        self.num_samples = num_samples
+        self.name = f"constant:{instruction}"
+
+    def act(self, observations: list[Observation]) -> list[Decision]:
+        return [Decision(o.instruction or self.instruction, o.instruction is None, parse(self.instruction) is None,
+                         parse(o.instruction or self.instruction), np.repeat(self.chunk[None], self.num_samples, 0), 0)
+                for o in observations]

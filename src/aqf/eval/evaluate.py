@@ -1,0 +1,308 @@
+"""Evaluation runs on disk: ``aqf eval closed-loop``, ``aqf eval probes`` and ``aqf eval compare``.
+
+Layout of an evaluation folder ``OUT`` (one policy checkpoint)::
+
+    OUT/eval.json                                what was evaluated (checkpoint, model name, settings)
+    OUT/closed_loop/episodes/{scenario}.json.gz  the episodes (Habitat ObjectNav layout)
+    OUT/closed_loop/{mode}/{scenario}/episodes.json   per-episode outcomes
+    OUT/closed_loop/{mode}/{scenario}/steps.jsonl     per-step logs (pose, instructions, OOD, samples,
+                                                 chosen trajectory, collisions, timings)
+    OUT/probes/samples.jsonl, OUT/probes/items.json
+    OUT/figures/*.png, *.gif
+    OUT/results.json, results.csv, results.md
+
+Each (mode, scenario) block and the probe block is written atomically once complete, and a re-run
+with the same settings skips the completed blocks (an interrupted evaluation resumes); different
+settings in an existing folder are refused (use another ``--out``).
+"""
+
+from __future__ import annotations
+
+import json
+import zlib
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from aqf.errors import AQFError, ConfigError
+from aqf.io import atomic_write_json, atomic_write_text, ensure_writable_dir
+
+MODEL_NAMES = {"direct_fusion": "Direct Fusion", "action_qformer": "Action QFormer"}
+POLICY_INFERENCE_KEYS = {"head.inference_steps", "head.num_samples", "head.sampler"}
+
+
+# --------------------------------------------------------------------------- loading
+def model_name(cfg, meta: dict) -> str:
+    """A readable model name: the interface, its ablation and a non-default routing."""
+    name = MODEL_NAMES.get(meta["interface"], meta["interface"])
+    if meta["interface"] == "action_qformer":
+        q, ref = cfg.policy.action_qformer, type(cfg.policy.action_qformer)()
+        tags = []
+        if q.visual_source != "vision_encoder":
+            tags.append("image latent")
+        if q.query_only:
+            tags.append("query-only")
+        if q.num_layers < 4 and q.num_layers != ref.num_layers:
+            tags.append(f"{q.num_layers} layers")
+        if q.num_queries < 16 and q.num_queries != ref.num_queries:
+            tags.append(f"{q.num_queries} queries")
+        if tags:
+            name += " (" + ", ".join(tags) + ")"
+    if meta.get("routing") and meta["routing"] != "full_update":
+        name += f" [{meta['routing']}]"
+    return name
+
+
+def _flatten(tree: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in tree.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def check_preset_compatible(ckpt_cfg, preset_cfg, preset: str) -> None:
+    """Refuses a preset whose model, backbone or camera differ from the checkpoint's (the policy
+    would see other inputs or not fit); inference-only head settings may differ."""
+    from aqf.config import to_dict
+    a, b = to_dict(ckpt_cfg), to_dict(preset_cfg)
+    bad = []
+    for section in ("policy", "backbone"):
+        fa, fb = _flatten(a[section]), _flatten(b[section])
+        bad += [f"{section}.{k}" for k in sorted(set(fa) | set(fb))
+                if k not in POLICY_INFERENCE_KEYS and k != "source" and fa.get(k) != fb.get(k)]
+    fa, fb = _flatten(a["sim"]["camera"]), _flatten(b["sim"]["camera"])
+    bad += [f"sim.camera.{k}" for k in sorted(fa) if fa.get(k) != fb.get(k)]
+    if bad:
+        shown = ", ".join(f"{k} (checkpoint {_get(a, k)!r}, preset {_get(b, k)!r})" for k in bad[:4])
+        raise ConfigError(f"preset '{preset}' is incompatible with this checkpoint: {shown}"
+                          f"{' and more' if len(bad) > 4 else ''}; evaluate without --preset (the checkpoint's own "
+                          "config) or with the preset it was trained with")
+
+
+def _get(tree: dict, dotted: str):
+    for part in dotted.split("."):
+        tree = tree.get(part, {}) if isinstance(tree, dict) else None
+    return tree
+
+
+def load_for_eval(checkpoint: str, preset: str | None, overrides: list[str], device: str = "cpu"):
+    """(LoadedPolicy, cfg): the policy with the evaluation config (``eval.*`` from ``preset`` or the
+    checkpoint's config, plus ``eval.*`` overrides; other overrides go to the checkpoint config)."""
+    from aqf.config import apply_overrides, from_dict, load_config, to_dict, AQFConfig
+    from aqf.model.checkpoint import load_policy, read_policy_meta
+    read_policy_meta(checkpoint)                      # a clear error before anything heavy
+    eval_over = [o for o in overrides if o.split("=", 1)[0].startswith("eval.")]
+    model_over = [o for o in overrides if o not in eval_over]
+    lp = load_policy(checkpoint, device, overrides=model_over)
+    tree = to_dict(lp.cfg)
+    if preset is not None:
+        pc = load_config(preset, model_over)
+        check_preset_compatible(lp.cfg, pc, preset)
+        tree["eval"] = to_dict(pc)["eval"]
+    cfg = from_dict(AQFConfig, apply_overrides(tree, eval_over))
+    return lp, cfg
+
+
+# --------------------------------------------------------------------------- run folder
+def _identity(kind: str, checkpoint: str, lp, cfg, name: str) -> dict:
+    from aqf.data.store import config_digest
+    return {"checkpoint": str(Path(checkpoint).resolve()), "model": name, "interface": lp.meta["interface"],
+            "routing": lp.meta["routing"], "checkpoint_step": lp.meta.get("step"),
+            "settings": config_digest({"eval": asdict(cfg.eval), "policy_head": asdict(cfg.policy.head), "seed": cfg.seed,
+                                       "sim": asdict(cfg.sim), "labeler": asdict(cfg.data.labeler)})}
+
+
+def prepare_run(out: str | Path, identity: dict) -> Path:
+    out = ensure_writable_dir(out)
+    f = out / "eval.json"
+    if f.exists():
+        try:
+            old = json.loads(f.read_text())
+        except (OSError, json.JSONDecodeError):
+            raise AQFError(f"'{f}' is unreadable; remove it or choose another --out") from None
+        diff = [k for k in identity if old.get(k) != identity[k]]
+        if diff:
+            raise AQFError(f"'{out}' holds an evaluation with other settings ({', '.join(diff)} differ); "
+                           "choose another --out (nothing was changed)")
+    else:
+        atomic_write_json(f, identity)
+    return out
+
+
+def _write_jsonl(path: Path, rows: list[dict]) -> None:
+    atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in rows))
+
+
+def read_jsonl(path: str | Path) -> list[dict]:
+    rows = []
+    with open(path) as fh:
+        for i, line in enumerate(fh, 1):
+            if line.strip():
+                try:
+                    rows.append(json.loads(line))
+                except json.JSONDecodeError:
+                    raise AQFError(f"'{path}' line {i} is not JSON (a truncated log?)") from None
+    return rows
+
+
+def frame_rng(seed: int, episode_id: str):
+    """The sensor-noise stream the runner used for an episode's frames (for figures and replays)."""
+    key = zlib.crc32(episode_id.encode())
+    return lambda step: np.random.default_rng([seed, key, int(step), 2])
+
+
+# --------------------------------------------------------------------------- closed loop
+def evaluate_closed_loop(checkpoint: str, out: str | Path, preset: str | None = None, overrides: list[str] | None = None,
+                         modes: list[str] | None = None, name: str | None = None, device: str = "cpu",
+                         show_progress: bool = True) -> dict:
+    """Runs every configured scenario in every mode; returns the results dict (also written)."""
+    from tqdm import tqdm
+    from aqf.eval.agents import PolicyAgent
+    from aqf.eval.closed_loop import run_closed_loop
+    from aqf.eval.metrics import scenario_metrics
+    from aqf.sim.episodes import save_episodes
+    from aqf.sim.scenarios import CLOSED_LOOP_SCENARIOS, check_scenario, episode_file_meta, generate_episodes, goals_by_category
+    from aqf.sim.domains import get_domain
+    from aqf.eval.configuration_eval import INSTRUCTION_MODES
+    overrides = list(overrides or [])
+    modes = list(modes or INSTRUCTION_MODES)
+    for m in modes:
+        if m not in INSTRUCTION_MODES:
+            raise ConfigError(f"unknown instruction mode '{m}' (choose from {', '.join(INSTRUCTION_MODES)})")
+    lp, cfg = load_for_eval(checkpoint, preset, overrides, device)
+    cc = cfg.eval.closed_loop
+    for sc in cc.scenarios:
+        check_scenario(sc)
+        if sc not in CLOSED_LOOP_SCENARIOS:
+            raise ConfigError(f"scenario '{sc}' is not a closed-loop test scenario "
+                              f"(choose from {', '.join(CLOSED_LOOP_SCENARIOS)})")
+    get_domain(cc.domain)
+    name = name or model_name(cfg, lp.meta)
+    out = prepare_run(out, _identity("closed_loop", checkpoint, lp, cfg, name))
+    agent = PolicyAgent(lp.model, cfg, name, cc.num_samples, cc.sampling_steps, cc.max_new_tokens, cc.do_sample,
+                        cc.temperature)
+    total = len(cc.scenarios) * len(modes) * cc.episodes
+    bar = tqdm(total=total, unit="ep", desc=f"closed loop {name}", disable=not show_progress, dynamic_ncols=True)
+    timings: dict[str, dict] = {}
+    try:
+        for sc in cc.scenarios:
+            todo = [m for m in modes if not (out / "closed_loop" / m / sc / "episodes.json").is_file()]
+            bar.update((len(modes) - len(todo)) * cc.episodes)
+            if not todo:
+                continue
+            eps, worlds, stats = generate_episodes(sc, cc.domain, cc.episodes, cc.episode_seed, cfg.sim)
+            ep_file = out / "closed_loop" / "episodes" / f"{sc}.json.gz"
+            ep_file.parent.mkdir(parents=True, exist_ok=True)
+            save_episodes(ep_file, eps, goals_by_category(eps, worlds), episode_file_meta(cfg.sim, cc.episode_seed, stats))
+            try:
+                for mode in todo:
+                    bar.set_postfix(scenario=sc, mode=mode)
+                    res = run_closed_loop(agent, eps, worlds, cfg, cc, mode, seed=cfg.seed, progress=bar.update)
+                    d = out / "closed_loop" / mode / sc
+                    d.mkdir(parents=True, exist_ok=True)
+                    _write_jsonl(d / "steps.jsonl", res.steps)
+                    _scenario_figures(out, sc, mode, res, worlds, cfg)
+                    timings[f"{mode}/{sc}"] = {"seconds": res.seconds, "control_steps": len(res.steps),
+                                               "stage_seconds": res.timings}
+                    atomic_write_json(d / "timings.json", timings[f"{mode}/{sc}"])
+                    atomic_write_json(d / "episodes.json", {"episodes": res.episodes})   # last: marks the block done
+            finally:
+                for w in worlds.values():
+                    w.close()
+    finally:
+        bar.close()
+    return write_results(out)
+
+
+def _scenario_figures(out: Path, scenario: str, mode: str, res, worlds: dict, cfg) -> None:
+    from aqf.eval.figures import Pinhole, episode_frames, first_person_overlay, save_gif, save_png, side_by_side, \
+        step_caption, topdown_overlay
+    from aqf.sim.robot import Pose
+    cc = cfg.eval.closed_loop
+    fig = out / "figures"
+    by_ep: dict[str, list[dict]] = {}
+    for s in res.steps:
+        by_ep.setdefault(s["episode_id"], []).append(s)
+    for k, ep in enumerate(res.episodes[: max(cc.gif_episodes, 1 if cc.overlay_steps else 0)]):
+        steps = by_ep.get(ep["episode_id"], [])
+        world = worlds.get(ep["scene_id"])
+        if world is None or not steps:
+            continue
+        cam = Pinhole.of(cfg.sim.camera, world.scene.visual)
+        rng = frame_rng(cfg.seed, ep["episode_id"])
+        if k < cc.gif_episodes:
+            frames = episode_frames(world, ep, steps, cam, cfg.seed, rng)
+            if frames:
+                save_gif(frames, fig / f"rollout_{mode}_{scenario}_{k}.gif")
+        if k == 0:
+            trail = np.asarray(ep["trail"], dtype=np.float64).reshape(-1, 3)
+            for j, s in enumerate([s for s in steps if "samples" in s][: cc.overlay_steps]):
+                pose = Pose(*s["pose"])
+                rgb = world.renderer(seed=cfg.seed).rgb(pose.x, pose.y, pose.yaw, rng=rng(s["step"]))
+                samples = np.asarray(s["samples"])
+                fp = first_person_overlay(rgb, samples, s["chosen"], cam)
+                td = topdown_overlay(world.scene, pose, samples, s["chosen"], trail[: s.get("trail_index", 0) + 1],
+                                     world.cfg.robot.radius)
+                save_png(side_by_side(fp, td, step_caption(s)), fig / f"overlay_{mode}_{scenario}_step{s['step']}.png")
+
+
+# --------------------------------------------------------------------------- probes
+def evaluate_probes(checkpoint: str, out: str | Path, preset: str | None = None, overrides: list[str] | None = None,
+                    name: str | None = None, device: str = "cpu", show_progress: bool = True) -> dict:
+    """Scores the policy on every fixed-instruction probe; returns the results dict (also written)."""
+    from tqdm import tqdm
+    from aqf.eval.agents import PolicyAgent
+    from aqf.eval.probes import probe_items, probe_metrics, run_probes
+    lp, cfg = load_for_eval(checkpoint, preset, list(overrides or []), device)
+    pc = cfg.eval.probes
+    n_items = len(probe_items(pc, cfg.sim.robot.radius))        # validates families and domains first
+    name = name or model_name(cfg, lp.meta)
+    out = prepare_run(out, _identity("probes", checkpoint, lp, cfg, name))
+    d = out / "probes"
+    if not (d / "metrics.json").is_file():
+        agent = PolicyAgent(lp.model, cfg, name, pc.num_samples, pc.sampling_steps)
+        with tqdm(total=n_items, unit="pair", desc=f"probes {name}", disable=not show_progress, dynamic_ncols=True) as bar:
+            res = run_probes(agent, cfg, pc, seed=cfg.seed, progress=bar.update)
+        d.mkdir(parents=True, exist_ok=True)
+        _write_jsonl(d / "samples.jsonl", res.samples)
+        atomic_write_json(d / "items.json", {"items": res.items}, indent=None)
+        _probe_figures(out, res, cfg)
+        atomic_write_json(d / "metrics.json", probe_metrics(res.samples, cfg.seed))    # last: marks the block done
+    return write_results(out)
+
+
+def _probe_figures(out: Path, res, cfg) -> None:
+    """Overlays of the first items of each family (first-person frame and top-down map)."""
+    from aqf.eval.figures import Pinhole, first_person_overlay, save_png, side_by_side, topdown_overlay
+    from aqf.sim.probes import build_probe
+    from aqf.sim.render import SceneRenderer
+    from aqf.sim.robot import Pose
+    from aqf.eval.probes import FAMILIES, item_key
+    pc = cfg.eval.probes
+    seen: dict[str, int] = {}
+    for it in res.items:
+        fam = it["family"]
+        if seen.get(fam, 0) >= pc.overlays:
+            continue
+        seen[fam] = seen.get(fam, 0) + 1
+        scene = build_probe(FAMILIES[fam], it["domain"], it["scene_seed"], cfg.sim.robot.radius, pc.views)
+        pose = Pose(*it["pose"])
+        key = item_key(scene.name, it["view"], it["instruction"])
+        with SceneRenderer(scene, cfg.sim.camera, cfg.sim.render, seed=cfg.seed) as r:
+            rgb = r.rgb(pose.x, pose.y, pose.yaw, rng=np.random.default_rng([cfg.seed, key, 1]))
+        samples = np.asarray(it["samples"])
+        ok = sum(s["correct"] for s in it["scores"])
+        fp = first_person_overlay(rgb, samples, it["chosen"], Pinhole.of(cfg.sim.camera, scene.visual))
+        td = topdown_overlay(scene, pose, samples, it["chosen"], None, cfg.sim.robot.radius, scale=40.0)
+        cap = f"{fam} ({it['domain']}): \"{it['instruction']}\" - {ok}/{len(samples)} samples correct"
+        save_png(side_by_side(fp, td, cap), out / "figures" / f"probe_{fam}_{seen[fam] - 1}.png")
+
+
+def write_results(out: str | Path) -> dict:
+    from aqf.eval.results import write_run_results
+    return write_run_results(Path(out))

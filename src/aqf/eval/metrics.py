@@ -1,0 +1,174 @@
+"""Evaluation metrics as pure functions of per-step and per-episode records.
+
+Closed-loop metrics (paper §4.2, Tables "Full perception-to-instruction-to-action results" and its
+raw-count twin), each per scenario:
+
+* **instruction direction**: over control steps with a generated instruction and an oracle label,
+  the share whose direction equals the oracle's. An OOD generation is judged by the longest word
+  prefix that parses (:func:`recovered_direction`) — the paper counts the direction of garbled but
+  readable outputs too — and is wrong when nothing parses;
+* **instruction OOD rate**: over generated steps, the share that fails the grammar (or misses a
+  boundary token);
+* **action direction**: over control steps, whether the chosen trajectory's direction
+  (:func:`aqf.data.semantics.trajectory_direction`) equals the *reference* direction: the
+  conditioning instruction's direction, or the oracle's when that instruction has none;
+* **collisions**: per episode (mean with a bootstrap interval) and the total count;
+* **task success** (Habitat rule: the agent stops within the success distance of a goal view
+  point), **SPL** and the final **distance to goal**.
+
+Rates come with Wilson 95% score intervals, means with percentile-bootstrap 95% intervals.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from aqf.data.grammar import DirectionContext, Instruction, direction, normalize, parse
+from aqf.data.labeler import compatible_direction
+from aqf.data.semantics import MotionSemantics
+from aqf.sim.world import spl  # noqa: F401  (SPL, as Habitat computes it, lives with the success rule)
+
+Z95 = 1.959963984540054
+
+
+@dataclass(frozen=True)
+class Rate:
+    """``k`` of ``n`` with a Wilson interval; ``value`` is NaN when ``n`` is 0."""
+
+    k: int
+    n: int
+    value: float
+    lo: float
+    hi: float
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Mean:
+    """Mean of ``n`` values with a bootstrap interval and their ``total``."""
+
+    n: int
+    value: float
+    lo: float
+    hi: float
+    total: float
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion k / n; (nan, nan) when n = 0."""
+    if n < 0 or k < 0 or k > n:
+        raise ValueError(f"need 0 <= k <= n, got k={k}, n={n}")
+    if n == 0:
+        return float("nan"), float("nan")
+    p = k / n
+    den = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def rate(k: int, n: int, z: float = Z95) -> Rate:
+    lo, hi = wilson_interval(int(k), int(n), z)
+    return Rate(int(k), int(n), (k / n) if n else float("nan"), lo, hi)
+
+
+def bootstrap_mean(values, n_boot: int = 2000, seed: int = 0, level: float = 0.95) -> Mean:
+    """Mean with a percentile-bootstrap interval (resampling the values with replacement)."""
+    x = np.asarray(list(values), dtype=np.float64)
+    if x.size == 0:
+        return Mean(0, float("nan"), float("nan"), float("nan"), 0.0)
+    if x.size == 1 or np.all(x == x[0]):
+        return Mean(int(x.size), float(x.mean()), float(x.mean()), float(x.mean()), float(x.sum()))
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(0, x.size, size=(n_boot, x.size))].mean(axis=1)
+    a = (1.0 - level) / 2
+    return Mean(int(x.size), float(x.mean()), float(np.quantile(means, a)), float(np.quantile(means, 1 - a)),
+                float(x.sum()))
+
+
+def recovered_instruction(text: str) -> Instruction | None:
+    """The instruction a generated text carries: the text itself when it parses, else its longest
+    word prefix that parses (e.g. "turn left turn left turn" -> "turn left"), else None."""
+    words = normalize(text).split()
+    for n in range(len(words), 0, -1):
+        instr = parse(" ".join(words[:n]))
+        if instr is not None:
+            return instr
+    return None
+
+
+def recovered_direction(text: str, context: DirectionContext | None = None) -> str | None:
+    instr = recovered_instruction(text)
+    return None if instr is None else direction(instr, context)
+
+
+def direction_correct(predicted: str | None, reference: str | None) -> bool:
+    """A direction is correct when it is resolved and equals the reference."""
+    return predicted is not None and reference is not None and predicted == reference
+
+
+def reference_direction(instruction_direction: str | None, oracle_direction: str | None) -> str | None:
+    """What the action is judged against: the conditioning instruction's direction, else the oracle's."""
+    return instruction_direction if instruction_direction is not None else oracle_direction
+
+
+def motion_agrees(instr: Instruction | None, instr_direction: str | None, motion: MotionSemantics,
+                  reference: str | None) -> bool:
+    """Whether a trajectory with ``motion`` semantics goes the way it should: for a resolved object
+    template by the labeler's compatibility rule (a straight landmark with a slight veer is fine,
+    see :func:`aqf.data.labeler.compatible_direction`), else its direction equals ``reference``."""
+    if instr is not None and instr.family == "object" and instr_direction is not None:
+        return compatible_direction(instr.template, instr_direction, motion)
+    return direction_correct(motion.direction, reference)
+
+
+def instruction_agrees(instr: Instruction | None, instr_direction: str | None, oracle_direction: str | None,
+                       oracle_motion: MotionSemantics | None) -> bool:
+    """Whether a generated instruction points the way the oracle goes: same direction, or an object
+    template the labeler could have used for the oracle's next motion."""
+    if direction_correct(instr_direction, oracle_direction):
+        return True
+    return (oracle_motion is not None and instr is not None and instr.family == "object"
+            and instr_direction is not None and compatible_direction(instr.template, instr_direction, oracle_motion))
+
+
+# --------------------------------------------------------------------------- aggregation
+def scenario_metrics(episodes: list[dict], steps: list[dict], seed: int = 0) -> dict:
+    """Closed-loop metrics of one group of episodes (usually one model x scenario x mode).
+
+    ``episodes``: per-episode records with ``success``, ``spl``, ``collisions``,
+    ``distance_to_goal``, ``failed``; ``steps``: per-step records with ``generated``, ``ood``,
+    ``instruction_direction_correct`` (None when there is no oracle label) and
+    ``action_direction_correct`` (None when there is no reference), see :mod:`aqf.eval.closed_loop`. Failed (crashed) episodes count as
+    unsuccessful; they are also counted under ``failed``.
+    """
+    gen = [s for s in steps if s.get("generated")]
+    judged = [s for s in gen if s.get("instruction_direction_correct") is not None]
+    instr_ok = sum(bool(s["instruction_direction_correct"]) for s in judged)
+    ood = sum(bool(s.get("ood")) for s in gen)
+    act = [s for s in steps if s.get("action_direction_correct") is not None]
+    act_ok = sum(bool(s["action_direction_correct"]) for s in act)
+    done = list(episodes)
+    return {
+        "episodes": len(done),
+        "failed": sum(bool(e.get("failed")) for e in done),
+        "control_steps": len(steps),
+        "instruction_direction": rate(instr_ok, len(judged)).as_dict(),
+        "instruction_ood": rate(ood, len(gen)).as_dict(),
+        "action_direction": rate(act_ok, len(act)).as_dict(),
+        "collisions": bootstrap_mean([e.get("collisions", 0) for e in done], seed=seed).as_dict(),
+        "success": rate(sum(bool(e.get("success")) for e in done), len(done)).as_dict(),
+        "spl": bootstrap_mean([e.get("spl", 0.0) for e in done], seed=seed + 1).as_dict(),
+        "distance_to_goal": bootstrap_mean([e["distance_to_goal"] for e in done
+                                            if e.get("distance_to_goal") is not None
+                                            and np.isfinite(e["distance_to_goal"])], seed=seed + 2).as_dict(),
+        "stopped": sum(bool(e.get("called_stop")) for e in done),
+    }

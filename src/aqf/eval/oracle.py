@@ -1,0 +1,65 @@
+"""The oracle of closed-loop evaluation: at any state, what the expert would do next and how the
+labeler describes it — the same expert replanning and rule labeler that made the training labels.
+
+Its instruction is the *given* instruction of the given-instructions mode, and its direction is
+the reference of the instruction-direction metric.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from aqf.data.chunks import ActionChunk
+from aqf.data.grammar import DirectionContext, Instruction
+from aqf.data.labeler import LabelInput, make_labeler
+from aqf.data.landmarks import VisibleObject, view_landmarks, visible_objects
+from aqf.data.samples import expert_chunk
+from aqf.errors import UnreachableGoalError
+from aqf.sim.robot import Pose
+from aqf.sim.world import World
+
+
+@dataclass
+class OracleLabel:
+    """The oracle's view of one state. ``direction`` is the label's resolved direction."""
+
+    text: str
+    instruction: Instruction
+    direction: str
+    chunk: ActionChunk
+    visible: list[VisibleObject]
+    context: DirectionContext
+
+
+class Oracle:
+    """Labels states with the expert's next chunk and the configured labeler (``cfg`` is AQFConfig)."""
+
+    def __init__(self, cfg) -> None:
+        self.cfg = cfg
+        self.labeler = make_labeler(cfg.data.labeler, cfg.data.motion)
+        cam = cfg.sim.camera
+        self.min_pixels = max(1, int(cfg.data.labeler.min_pixel_frac * cam.width * cam.height))
+
+    def visible(self, world: World, pose: Pose) -> list[VisibleObject]:
+        ds = self.cfg.data.labeler.segmentation_downscale
+        seg = world.renderer().segmentation(pose.x, pose.y, pose.yaw, ds)
+        return visible_objects(seg, world.scene, pose, self.min_pixels, ds)
+
+    def context(self, world: World, pose: Pose, visible: list[VisibleObject]) -> DirectionContext:
+        """Landmarks for resolving object-template directions at ``pose``."""
+        return DirectionContext(view_landmarks(world.scene, pose, visible), self.cfg.data.motion)
+
+    def label(self, world: World, pose: Pose, category: str, task: str, start_distance: float,
+              rng: np.random.Generator) -> OracleLabel | None:
+        """The oracle at ``pose``; None when no goal view point is reachable from there."""
+        try:
+            chunk = expert_chunk(world, pose, category, self.cfg.sim, self.cfg.data.sampling.horizon, start_distance)
+        except UnreachableGoalError:
+            return None
+        vis = self.visible(world, pose)
+        lab = self.labeler.label(LabelInput(chunk, pose, category, task, vis, world.scene, self.cfg.sim.robot.radius),
+                                 rng)
+        return OracleLabel(lab.text, lab.instruction, lab.direction or lab.motion.direction, chunk, vis,
+                           self.context(world, pose, vis))
