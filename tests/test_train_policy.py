@@ -16,17 +16,8 @@ from aqf.config import load_config
 from aqf.data.generate import generate_split
 from aqf.errors import AQFError
 
-SMALL_DATA = ["sim.camera.width=56", "sim.camera.height=56", "data.dataset.episodes_per_shard=2"]
-# A small action side so that a step takes a fraction of a second.
-SMALL_MODEL = ["policy.direct_fusion.d_model=32", "policy.direct_fusion.num_heads=2", "policy.direct_fusion.num_layers=1",
-               "policy.action_qformer.d_model=32", "policy.action_qformer.num_heads=2",
-               "policy.action_qformer.num_queries=4", "policy.action_qformer.num_layers=2",
-               "policy.head.cond_dim=32", "policy.head.down_dims=[16,32]", "policy.head.step_embed_dim=16",
-               "policy.head.train_timesteps=20", "policy.head.inference_steps=3", "policy.head.num_samples=3",
-               "backbone.max_pixels=3136", "sim.camera.width=56", "sim.camera.height=56",
-               "train.policy.batch_setup.direct_fusion=[2,2]", "train.policy.batch_setup.action_qformer=[2,2]",
-               "train.policy.logging_steps=1", "train.policy.save_steps=3", "train.policy.eval_rows=4",
-               "train.policy.grad_norm_every=2", "train.policy.warmup_ratio=0.0"]
+from small import SMALL_DATA, SMALL_MODEL
+
 SCHEDULED = ["train.policy.schedules.r_loss_weight={kind: cosine, start: 0.8, end: 0.2}",
              "train.policy.schedules.format_weight={kind: linear, start: 0.5, end: 0.1}",
              "train.policy.schedules.margin_weight={kind: sigmoid, start: 0.2, end: 0.05}"]

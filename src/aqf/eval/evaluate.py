@@ -70,13 +70,12 @@ def check_preset_compatible(ckpt_cfg, preset_cfg, preset: str) -> None:
     would see other inputs or not fit); inference-only head settings may differ."""
     from aqf.config import to_dict
     a, b = to_dict(ckpt_cfg), to_dict(preset_cfg)
-    bad = []
-    for section in ("policy", "backbone"):
+    fa, fb = _flatten(a["sim"]["camera"]), _flatten(b["sim"]["camera"])
+    bad = [f"sim.camera.{k}" for k in sorted(fa) if fa.get(k) != fb.get(k)]
+    for section in ("backbone", "policy"):
         fa, fb = _flatten(a[section]), _flatten(b[section])
         bad += [f"{section}.{k}" for k in sorted(set(fa) | set(fb))
                 if k not in POLICY_INFERENCE_KEYS and k != "source" and fa.get(k) != fb.get(k)]
-    fa, fb = _flatten(a["sim"]["camera"]), _flatten(b["sim"]["camera"])
-    bad += [f"sim.camera.{k}" for k in sorted(fa) if fa.get(k) != fb.get(k)]
     if bad:
         shown = ", ".join(f"{k} (checkpoint {_get(a, k)!r}, preset {_get(b, k)!r})" for k in bad[:4])
         raise ConfigError(f"preset '{preset}' is incompatible with this checkpoint: {shown}"
@@ -95,42 +94,49 @@ def load_for_eval(checkpoint: str, preset: str | None, overrides: list[str], dev
     checkpoint's config, plus ``eval.*`` overrides; other overrides go to the checkpoint config)."""
     from aqf.config import apply_overrides, from_dict, load_config, to_dict, AQFConfig
     from aqf.model.checkpoint import load_policy, read_policy_meta
-    read_policy_meta(checkpoint)                      # a clear error before anything heavy
+    meta = read_policy_meta(checkpoint)               # clear errors before anything heavy
     eval_over = [o for o in overrides if o.split("=", 1)[0].startswith("eval.")]
     model_over = [o for o in overrides if o not in eval_over]
-    lp = load_policy(checkpoint, device, overrides=model_over)
-    tree = to_dict(lp.cfg)
+    tree = apply_overrides(meta["config"], model_over)
     if preset is not None:
         pc = load_config(preset, model_over)
-        check_preset_compatible(lp.cfg, pc, preset)
+        check_preset_compatible(from_dict(AQFConfig, tree), pc, preset)
         tree["eval"] = to_dict(pc)["eval"]
     cfg = from_dict(AQFConfig, apply_overrides(tree, eval_over))
+    lp = load_policy(checkpoint, device, overrides=model_over)
     return lp, cfg
 
 
 # --------------------------------------------------------------------------- run folder
 def _identity(kind: str, checkpoint: str, lp, cfg, name: str) -> dict:
+    """What an evaluation folder holds: the checkpoint and model, the settings every block shares
+    (``common``) and the settings of this block kind (``closed_loop`` or ``probes``)."""
     from aqf.data.store import config_digest
+    block = asdict(cfg.eval.closed_loop) if kind == "closed_loop" else asdict(cfg.eval.probes)
     return {"checkpoint": str(Path(checkpoint).resolve()), "model": name, "interface": lp.meta["interface"],
             "routing": lp.meta["routing"], "checkpoint_step": lp.meta.get("step"),
-            "settings": config_digest({"eval": asdict(cfg.eval), "policy_head": asdict(cfg.policy.head), "seed": cfg.seed,
-                                       "sim": asdict(cfg.sim), "labeler": asdict(cfg.data.labeler)})}
+            "common": config_digest({"policy_head": asdict(cfg.policy.head), "seed": cfg.seed, "sim": asdict(cfg.sim),
+                                     "labeler": asdict(cfg.data.labeler), "bootstrap": cfg.eval.bootstrap}),
+            kind: config_digest(block)}
 
 
 def prepare_run(out: str | Path, identity: dict) -> Path:
-    out = ensure_writable_dir(out)
+    """Creates or reopens an evaluation folder; refuses one whose recorded settings differ."""
+    out = Path(out)
     f = out / "eval.json"
+    old = {}
     if f.exists():
         try:
             old = json.loads(f.read_text())
         except (OSError, json.JSONDecodeError):
             raise AQFError(f"'{f}' is unreadable; remove it or choose another --out") from None
-        diff = [k for k in identity if old.get(k) != identity[k]]
+        diff = [k for k in identity if k in old and old[k] != identity[k]]
         if diff:
             raise AQFError(f"'{out}' holds an evaluation with other settings ({', '.join(diff)} differ); "
                            "choose another --out (nothing was changed)")
-    else:
-        atomic_write_json(f, identity)
+    out = ensure_writable_dir(out)
+    if old != {**old, **identity}:
+        atomic_write_json(f, {**old, **identity})
     return out
 
 

@@ -7,8 +7,10 @@ sampled trajectory (H, 4) in the local frame of the view pose and the probe scen
   opposite branch. (A 4 s chunk from the stem rarely reaches a branch, so the direction counts.)
 * **object grounding** (``object_grounding``): the trajectory ends in the target's endpoint region,
   or it *heads into it*: the ray from the view pose through the final waypoint (at least
-  ``MIN_HEADING_M`` away), extended to ``ray_length`` metres, enters the target's region before any
-  other endpoint region; in both cases it must not end in another object's region.
+  ``MIN_HEADING_M`` away), extended to ``ray_length`` metres, enters the target's region, and the
+  target's region centre is angularly the nearest of all endpoint-region centres to that heading
+  (passing in front of a nearer object on the way is fine; aiming between two is not); in both
+  cases it must not end in another object's region.
 * **motion templates** (``hallway``): a template-compatible forward traversal — the trajectory's
   direction is the template's (straight for ``move forward`` / ``follow the hallway``, the side
   for ``veer slightly``) and it advances at least ``min_forward`` metres.
@@ -81,8 +83,13 @@ def reaches_endpoint(pose: Pose, trajectory: np.ndarray, target: str, regions: d
     if dist < MIN_HEADING_M:
         return False
     u = d / dist
-    hit = _ray_entry(pose.xy, u, regions[target], ray_length)
-    return np.isfinite(hit) and all(hit <= _ray_entry(pose.xy, u, regions[k], ray_length) for k in others)
+    if not np.isfinite(_ray_entry(pose.xy, u, regions[target], ray_length)):
+        return False
+
+    def off_heading(region) -> float:
+        c = np.asarray(region, dtype=np.float64).mean(axis=0) - pose.xy
+        return abs(float(np.arctan2(u[0] * c[1] - u[1] * c[0], u @ c)))
+    return all(off_heading(regions[target]) <= off_heading(regions[k]) for k in others)
 
 
 def forward_traversal(trajectory: np.ndarray, expected_direction: str, min_forward: float = 0.5,

@@ -126,7 +126,7 @@ def compare_runs(runs: list[str], out: str | Path) -> dict:
     names = [r["model"] for r in results]
     for i, n in enumerate(names):                 # two runs of the same model: tell them apart
         if names.count(n) > 1:
-            results[i]["model"] = f"{n} ({Path(runs[i]).name})"
+            results[i]["model"] = f"{n} #{i + 1} ({Path(runs[i]).name})"
     out = ensure_writable_dir(out)
     combined = {"runs": [str(Path(r).resolve()) for r in runs], "results": results}
     atomic_write_json(out / "compare.json", combined)

@@ -1,0 +1,115 @@
+"""``aqf eval closed-loop | probes | compare`` and ``aqf bench inference`` on a small untrained
+policy: every output is written and readable, a re-run resumes, bad input is refused clearly."""
+
+import json
+
+import pytest
+from PIL import Image
+
+from aqf.cli import main
+from aqf.config import load_config
+from small import SMALL_MODEL
+
+FAST = ["eval.closed_loop.max_control_steps=2", "eval.closed_loop.max_new_tokens=5", "eval.closed_loop.num_samples=3",
+        "eval.probes.views=1", "eval.probes.scene_seeds=[0]", "eval.probes.num_samples=3"]
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    from aqf.model.checkpoint import save_policy
+    from aqf.train.train_policy import build_model
+    cfg = load_config("tiny", SMALL_MODEL + FAST)
+    out = tmp_path_factory.mktemp("ckpt") / "run" / "policy"
+    save_policy(build_model(cfg).eval(), out, cfg, step=0)
+    return out
+
+
+def _sets(items):
+    return sum((["--set", s] for s in items), [])
+
+
+def test_closed_loop_probes_and_compare_write_every_output(checkpoint, tmp_path, capsys):
+    out = tmp_path / "ev"
+    args = ["eval", "closed-loop", "--checkpoint", str(checkpoint), "--out", str(out), "--scenarios",
+            "door_obstacle,table_sharp_turn", "--episodes", "1", "--no-progress", "--name", "small"]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "| small | Door (obstacle) |" in printed and "Instruction OOD Rate" in printed
+    for mode in ("generated", "given"):
+        for sc in ("door_obstacle", "table_sharp_turn"):
+            d = out / "closed_loop" / mode / sc
+            eps = json.loads((d / "episodes.json").read_text())["episodes"]
+            steps = [json.loads(x) for x in (d / "steps.jsonl").read_text().splitlines()]
+            assert len(eps) == 1 and 1 <= len(steps) <= 2
+            assert {"pose", "instruction", "ood", "trajectory", "samples", "timings_ms", "oracle_instruction"} <= set(steps[0])
+    res = json.loads((out / "results.json").read_text())
+    assert set(res["closed_loop"]) == {"generated", "given"} and res["model"] == "small"
+    md = (out / "results.md").read_text()
+    assert "### Raw counts" in md and "Given: Task Success" in md
+    assert "model,section,mode,group,metric" in (out / "results.csv").read_text()
+    figs = {p.name for p in (out / "figures").iterdir()}
+    assert "bars_success_generated.png" in figs and "rollout_generated_door_obstacle_0.gif" in figs
+    assert any(n.startswith("overlay_given_table_sharp_turn") for n in figs)
+    for n in figs:
+        with Image.open(out / "figures" / n) as im:
+            assert im.size[0] > 100
+
+    # a re-run finds every block complete and changes nothing
+    stamp = (out / "closed_loop" / "given" / "door_obstacle" / "episodes.json").stat().st_mtime_ns
+    assert main(args) == 0
+    assert (out / "closed_loop" / "given" / "door_obstacle" / "episodes.json").stat().st_mtime_ns == stamp
+    # other settings in the same folder are refused
+    assert main([a if a != "1" else "2" for a in args]) == 2
+    assert "other settings" in capsys.readouterr().err
+
+    assert main(["eval", "probes", "--checkpoint", str(checkpoint), "--out", str(out), "--no-progress",
+                 "--name", "small"]) == 0
+    assert "Directional control" in capsys.readouterr().out
+    res = json.loads((out / "results.json").read_text())
+    assert set(res["probes"]["families"]) == {"directional_control", "object_grounding", "motion_templates"}
+    assert "## Fixed-instruction probes" in (out / "results.md").read_text()
+    assert (out / "figures" / "probe_object_grounding_0.png").is_file()
+    assert (out / "figures" / "bars_probe_correctness.png").is_file()
+
+    cmp_dir = tmp_path / "cmp"
+    assert main(["eval", "compare", str(out), str(out), "--out", str(cmp_dir)]) == 0
+    cmp = json.loads((cmp_dir / "compare.json").read_text())
+    assert len(cmp["results"]) == 2 and cmp["results"][0]["model"] != cmp["results"][1]["model"]
+    assert (cmp_dir / "figures" / "compare_bars_success_given.png").is_file()
+    assert "Comparison" in (cmp_dir / "compare.md").read_text()
+
+
+def test_bad_input_is_refused_with_a_clear_message(checkpoint, tmp_path, capsys):
+    base = ["eval", "closed-loop", "--checkpoint", str(checkpoint), "--out", str(tmp_path / "x"), "--no-progress"]
+    assert main(base + ["--scenarios", "kitchen_party"]) == 2
+    assert "unknown scenario 'kitchen_party'" in capsys.readouterr().err
+    assert main(base + ["--scenarios", "objectnav"]) == 2
+    assert "not a closed-loop test scenario" in capsys.readouterr().err
+    assert main(["eval", "closed-loop", "--checkpoint", str(checkpoint / "backbone"), "--no-progress"]) == 2
+    assert "not a policy checkpoint" in capsys.readouterr().err
+    assert main(["eval", "probes", "--checkpoint", str(tmp_path), "--no-progress"]) == 2
+    assert "not a policy checkpoint" in capsys.readouterr().err
+    assert main(base + ["--preset", "paper"]) == 2
+    err = capsys.readouterr().err
+    assert "incompatible with this checkpoint" in err and "sim.camera.width" in err
+    assert main(base + ["--set", "eval.closed_loop.envs=0"]) == 2
+    assert "eval.closed_loop.envs must be >= 1" in capsys.readouterr().err
+    assert main(["eval", "probes", "--checkpoint", str(checkpoint), "--out", str(tmp_path / "y"),
+                 "--families", "juggling", "--no-progress"]) == 2
+    assert "unknown probe family 'juggling'" in capsys.readouterr().err
+    assert main(["eval", "compare", str(tmp_path), "--out", str(tmp_path / "c")]) == 2
+    assert "not an evaluation folder" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()                       # nothing written for refused runs
+
+
+def test_bench_inference_reports_both_interfaces(tmp_path, capsys):
+    out = tmp_path / "b.json"
+    args = ["bench", "inference", "--episodes", "1", "--envs", "1", "--json", str(out)] + _sets(SMALL_MODEL + FAST)
+    assert main(args) == 0
+    res = json.loads(out.read_text())
+    for m in ("df", "aqf"):
+        assert res[f"{m}_control_steps"] >= 1 and res[f"{m}_control_steps_per_s"] > 0
+        assert res[f"{m}_ms_diffusion_sampling"] > 0 and res[f"{m}_ms_lm_prefill"] > 0
+        assert res[f"{m}_trained"] is False
+    assert "aqf_control_steps_per_s" in res["targets_met"]
+    assert "control_steps_per_s" in capsys.readouterr().out

@@ -1,0 +1,142 @@
+"""The closed-loop runner with scripted agents (oracle, always-turn-left), determinism of the
+per-step logs with a real (untrained) policy, crashed environments, and the probe runner."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from aqf.config import load_config
+from aqf.eval.agents import ConstantAgent, Decision, OracleAgent, PolicyAgent
+from aqf.eval.closed_loop import run_closed_loop
+from aqf.eval.metrics import scenario_metrics
+from aqf.eval.probes import probe_metrics, run_probes
+from aqf.sim.scenarios import CLOSED_LOOP_SCENARIOS, generate_episodes
+from small import SMALL_MODEL
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config("tiny", ["sim.camera.width=64", "sim.camera.height=64"])
+
+
+@pytest.fixture(scope="module")
+def suite(cfg):
+    """Three shifted-domain episodes of each closed-loop scenario with their worlds."""
+    eps, worlds = [], {}
+    for sc in CLOSED_LOOP_SCENARIOS:
+        e, w, _ = generate_episodes(sc, "shifted", 3, 500, cfg.sim)
+        eps += e
+        worlds.update(w)
+    yield eps, worlds
+    for w in worlds.values():
+        w.close()
+
+
+def test_oracle_policy_succeeds_without_ood_and_follows_directions(cfg, suite):
+    eps, worlds = suite
+    res = run_closed_loop(OracleAgent(), eps, worlds, cfg, cfg.eval.closed_loop, "generated", seed=0)
+    m = scenario_metrics(res.episodes, res.steps)
+    assert m["episodes"] == len(eps) == 12 and m["failed"] == 0
+    assert m["success"]["value"] >= 0.9                    # ~100%: the labeler's stop rule can fire 0.15 m early
+    assert m["instruction_ood"]["k"] == 0
+    assert m["instruction_direction"]["value"] == 1.0
+    assert m["action_direction"]["value"] >= 0.95
+    assert m["collisions"]["total"] <= 2
+    assert all(s["instruction"] == s["oracle_instruction"] for s in res.steps)
+    stops = [e for e in res.episodes if e["end_reason"] == "stop"]
+    assert len(stops) >= 11 and all(e["spl"] > 0.5 for e in res.episodes if e["success"])
+
+
+def test_always_turn_left_gets_the_expected_direction_scores(cfg, suite):
+    eps, worlds = suite
+    cc = dataclasses.replace(cfg.eval.closed_loop, max_control_steps=6)
+    res = run_closed_loop(ConstantAgent("turn left"), eps[::3], worlds, cfg, cc, "generated", seed=0)
+    m = scenario_metrics(res.episodes, res.steps)
+    left = sum(s["oracle_direction"] == "left" for s in res.steps)
+    assert m["instruction_direction"]["k"] == left and m["instruction_direction"]["n"] == len(res.steps) == 4 * 6
+    assert m["action_direction"]["value"] == 1.0            # it does turn left, as it says
+    assert m["instruction_ood"]["k"] == 0 and m["success"]["k"] == 0
+    assert all(e["end_reason"] == "step_cap" for e in res.episodes)
+
+
+def test_given_mode_feeds_the_oracle_instruction(cfg, suite):
+    eps, worlds = suite
+    cc = dataclasses.replace(cfg.eval.closed_loop, max_control_steps=3)
+    res = run_closed_loop(ConstantAgent("turn left"), eps[:2], worlds, cfg, cc, "given", seed=0)
+    assert res.steps and all(s["instruction"] == s["oracle_instruction"] and not s["generated"] for s in res.steps)
+    m = scenario_metrics(res.episodes, res.steps)
+    assert m["instruction_ood"]["n"] == 0 and m["instruction_direction"]["n"] == 0
+
+
+class _NaNAgent(ConstantAgent):
+    """Returns a NaN trajectory for observations whose task names a chair."""
+
+    def act(self, observations):
+        out = super().act(observations)
+        for o, d in zip(observations, out):
+            if "chair" in o.task:
+                d.samples = np.full_like(d.samples, np.nan)
+        return out
+
+
+def test_a_crashed_environment_fails_its_episode_and_the_run_goes_on(cfg, suite):
+    eps, worlds = suite
+    cc = dataclasses.replace(cfg.eval.closed_loop, max_control_steps=2)
+    inside = eps[0]
+    obj = worlds[inside.scene_id].scene.objects[inside.closest_goal_object_id]
+    bad_start = dataclasses.replace(inside, episode_id=inside.episode_id + "-bad",
+                                    start=(float(obj.center[0]), float(obj.center[1]), 0.0))
+    chosen = [bad_start, eps[1], eps[6], eps[9]]            # eps[6:9] are chair episodes
+    res = run_closed_loop(_NaNAgent(), chosen, worlds, cfg, cc, "generated", seed=0)
+    by_id = {e["episode_id"]: e for e in res.episodes}
+    assert len(by_id) == 4
+    assert by_id[bad_start.episode_id]["failed"] and "overlaps an obstacle" in by_id[bad_start.episode_id]["failure"]
+    assert by_id[eps[6].episode_id]["failed"] and "NaN" in by_id[eps[6].episode_id]["failure"]
+    assert not by_id[eps[1].episode_id]["failed"] and by_id[eps[1].episode_id]["control_steps"] == 2
+    assert scenario_metrics(res.episodes, res.steps)["failed"] == 2
+
+
+@pytest.fixture(scope="module")
+def small_policy():
+    from aqf.train.train_policy import build_model
+    c = load_config("tiny", SMALL_MODEL)
+    return build_model(c).eval(), c
+
+
+def _strip(steps):
+    return [{k: v for k, v in s.items() if k != "timings_ms"} for s in steps]
+
+
+def test_same_seed_gives_identical_per_step_logs(small_policy, suite):
+    model, c = small_policy
+    eps, worlds = suite
+    cc = dataclasses.replace(c.eval.closed_loop, max_control_steps=2, max_new_tokens=6, envs=2)
+    agent = PolicyAgent(model, c, "small", num_samples=3, max_new_tokens=6)
+    runs = [run_closed_loop(agent, eps[:3], worlds, c, cc, "generated", seed=s) for s in (7, 7, 8)]
+    a, b, other = (_strip(r.steps) for r in runs)
+    assert len(a) == 6 and a == b
+    assert [s["samples"] for s in a] != [s["samples"] for s in other]
+    for s in a:
+        assert np.asarray(s["samples"]).shape == (3, 8, 4) and 0 <= s["chosen"] < 3
+        assert isinstance(s["ood"], bool) and "timings_ms" in runs[0].steps[0]
+    t = runs[0].timings
+    for stage in ("render", "oracle", "vision_encoder", "lm_prefill", "instruction_generation", "parse_pack",
+                  "interface", "diffusion_sampling", "simulator"):
+        assert t[stage] > 0, stage
+    # the batch composition does not change an environment's samples
+    c1 = run_closed_loop(agent, eps[:1], worlds, c, dataclasses.replace(cc, envs=1), "generated", seed=7)
+    assert np.allclose(c1.steps[0]["samples"], a[0]["samples"], atol=2e-3)
+
+
+def test_probe_runner_scores_a_scripted_agent(cfg):
+    pc = dataclasses.replace(cfg.eval.probes, scene_seeds=[0], views=2, domains=["train", "shifted"])
+    res = run_probes(ConstantAgent("turn left", num_samples=4), cfg, pc)
+    m = probe_metrics(res.samples)
+    d = m["families"]["directional_control"]
+    assert d["samples"] == 2 * 2 * 4 * 4                  # domains x views x instructions x samples
+    assert d["correctness"]["value"] == 0.5              # right for the two left instructions only
+    assert m["families"]["motion_templates"]["correctness"]["k"] == 0   # a left arc is no forward traversal
+    assert set(d["by_domain"]) == {"train", "shifted"}
+    assert 0 < m["overall"]["quality"]["value"] < 1
+    assert len(res.items) == sum(f["pairs"] for f in m["families"].values())
