@@ -49,6 +49,7 @@ bench: setup
 	$(VENV)/bin/aqf data bench --json
 	$(VENV)/bin/aqf bench backbone --json
 	$(VENV)/bin/aqf bench train --json
+	$(VENV)/bin/aqf bench inference --json
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

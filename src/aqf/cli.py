@@ -154,7 +154,8 @@ def cmd_sim_bench(args) -> int:
 def cmd_demo(args) -> int:
     """The main job so far: episodes per scenario, rollout GIFs, maps, train/shifted data splits with
     their cards, a short backbone pretraining with its held-out report, short direct-fusion and
-    Action QFormer policy trainings with their open-loop reports, benchmark JSON."""
+    Action QFormer policy trainings with their open-loop reports, their closed-loop and probe
+    evaluation with a comparison, benchmark JSON."""
     from tqdm import tqdm
     from aqf.io import atomic_write_json, atomic_write_text, ensure_writable_dir
     from aqf.sim.bench import run_bench
@@ -212,12 +213,22 @@ def cmd_demo(args) -> int:
         pm = train_policy(out / "data" / "train", out / "policy" / interface, pcfg, steps=args.policy_steps)
         summary["policy"][interface] = {k: pm[k] for k in ("steps", "train_loss", "train_seconds")} | \
             {"open_loop": pm.get("open_loop", {})}
+    from aqf.eval.evaluate import evaluate_closed_loop, evaluate_probes
+    from aqf.eval.results import compare_runs
+    from aqf.eval.tables import closed_loop_tables, probe_table
+    ev_over = [f"eval.closed_loop.episodes={args.eval_episodes}", "eval.closed_loop.max_control_steps=20",
+               "eval.probes.views=1", "eval.probes.scene_seeds=[0]"]
+    for interface in ("direct_fusion", "action_qformer"):
+        print(f"evaluating the {interface} policy (closed loop, both instruction modes; probes) ...")
+        evaluate_closed_loop(out / "policy" / interface / "policy", out / "eval" / interface, overrides=ev_over)
+        evaluate_probes(out / "policy" / interface / "policy", out / "eval" / interface, overrides=ev_over)
+    cmp = compare_runs([out / "eval" / i for i in ("direct_fusion", "action_qformer")], out / "eval" / "compare")
     print("benchmarking the simulator ...")
     bench = run_bench(cfg.sim, frames=200, scenes=8, seed=cfg.seed)
     atomic_write_json(out / "bench.json", bench)
     summary["wall_time_s"] = round(time.time() - t0, 1)
     atomic_write_json(out / "summary.json", summary)
-    lines = ["# Demo (simulator, data, backbone and policy stages)", "", f"preset: `{cfg.preset}`, wall time {summary['wall_time_s']} s", "",
+    lines = ["# Demo (simulator, data, backbone, policy and evaluation stages)", "", f"preset: `{cfg.preset}`, wall time {summary['wall_time_s']} s", "",
              "| scenario / domain | episodes | expert success | collisions | rejected candidates |", "|---|---|---|---|---|"]
     for key, val in summary["scenarios"].items():
         eps_ = val["episodes"]
@@ -238,6 +249,10 @@ def cmd_demo(args) -> int:
         lines.append(f"| [{name}](policy/{name}/metrics.json) | {pm['steps']} | {pm['train_seconds']} | {pm['train_loss']:.3f} | "
                      f"{ol.get('ade_m', float('nan')):.3f} m | {ol.get('mean_chunk_baseline_ade_m', float('nan')):.3f} m | "
                      f"{100 * ol.get('direction_agreement', float('nan')):.1f}% |")
+    lines += ["", f"Closed-loop evaluation ({args.eval_episodes} shifted-domain episode(s) per scenario, at most 20 "
+              "control steps; [full tables and figures](eval/compare/compare.md)):", "",
+              closed_loop_tables(cmp["results"])["percent"], "", "Fixed-instruction probes:", "",
+              probe_table(cmp["results"])]
     lines += ["", "| benchmark | value |", "|---|---|"]
     lines += [f"| {k} | {v:.2f} |" for k, v in bench.items() if isinstance(v, float)]
     atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
@@ -309,7 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
     register_inference_bench(bnsub)
     register_eval(sub)
 
-    d = sub.add_parser("demo", help="the main job on the tiny preset (currently: simulator, data, backbone and policy stages)")
+    d = sub.add_parser("demo", help="the main job on the tiny preset (currently: simulator, data, backbone, policy and evaluation stages)")
     _add_config_args(d)
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--episodes", type=positive_int, default=1, help="episodes per scenario and domain")
@@ -317,6 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="episodes of the demo's train data split (the shifted split gets half)")
     d.add_argument("--backbone-steps", type=positive_int, default=200, help="steps of the demo's backbone pretraining")
     d.add_argument("--policy-steps", type=positive_int, default=40, help="steps of each of the demo's policy trainings")
+    d.add_argument("--eval-episodes", type=positive_int, default=1, help="closed-loop episodes per scenario and mode")
     d.set_defaults(func=cmd_demo)
     return p
 

@@ -57,12 +57,6 @@ class Agent(Protocol):
     def act(self, observations: list[Observation]) -> list[Decision]: ...
 
 
-def medoid(samples: np.ndarray) -> int:
-    """Index of the medoid of (N, H, >=2) samples (see the module docstring)."""
-    from aqf.model.policy import representative_index
-    return int(representative_index(torch.as_tensor(np.asarray(samples, dtype=np.float32))[None])[0])
-
-
 def _vision_module(model: torch.nn.Module) -> torch.nn.Module | None:
     for name, m in model.named_modules():
         if name.endswith("visual") and not name.endswith(".visual.visual"):

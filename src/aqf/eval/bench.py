@@ -24,7 +24,6 @@ from __future__ import annotations
 import copy
 import platform
 import resource
-import time
 
 import torch
 

@@ -170,7 +170,6 @@ def evaluate_closed_loop(checkpoint: str, out: str | Path, preset: str | None = 
     from tqdm import tqdm
     from aqf.eval.agents import PolicyAgent
     from aqf.eval.closed_loop import run_closed_loop
-    from aqf.eval.metrics import scenario_metrics
     from aqf.sim.episodes import save_episodes
     from aqf.sim.scenarios import CLOSED_LOOP_SCENARIOS, check_scenario, episode_file_meta, generate_episodes, goals_by_category
     from aqf.sim.domains import get_domain

@@ -95,9 +95,18 @@ def side_by_side(left: np.ndarray, right: np.ndarray, caption: str | None = None
     out = np.concatenate([left, np.asarray(r)], axis=1)
     if caption:
         strip = Image.new("RGB", (out.shape[1], 22), (255, 255, 255))
-        ImageDraw.Draw(strip).text((4, 5), caption[:160], fill=(0, 0, 0))
+        ImageDraw.Draw(strip).text((4, 4), caption[:160], fill=(0, 0, 0), font=_font())
         out = np.concatenate([out, np.asarray(strip)], axis=0)
     return out
+
+
+def _font():
+    """Pillow's scalable default font (>= 10.1), else its bitmap font."""
+    from PIL import ImageFont
+    try:
+        return ImageFont.load_default(size=13)
+    except TypeError:
+        return ImageFont.load_default()
 
 
 def save_png(array: np.ndarray, path: str | Path) -> Path:

@@ -31,7 +31,7 @@ def pct(r: dict | None, ci: bool = True) -> str:
     if r is None or _nan(r.get("value")):
         return "–"
     s = f"{100 * r['value']:.1f}%"
-    return s + f" [{100 * r['lo']:.0f}, {100 * r['hi']:.0f}]" if ci else s
+    return s + f" [{100 * r['lo']:.1f}, {100 * r['hi']:.1f}]" if ci else s
 
 
 def num(m: dict | None, ci: bool = True, nd: int = 2) -> str:
