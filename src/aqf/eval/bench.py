@@ -85,7 +85,7 @@ def run_bench(cfg, checkpoints: list[str] | None = None, episodes: int = 8, envs
             for st in STAGES:
                 res[f"{short}_ms_{st}"] = 1e3 * r.timings.get(st, 0.0) / n
             res[f"{short}_policy_steps_per_s"] = len(r.steps) / max(1e-9, r.seconds - r.timings.get("oracle", 0.0))
-            res[f"{short}_mean_instruction_tokens"] = sum(len(s.get("instruction", "").split()) for s in r.steps) / n
+            res[f"{short}_mean_instruction_words"] = sum(len(s.get("instruction", "").split()) for s in r.steps) / n
             r1 = _run(agent, mcfg, eps[:2], worlds, "generated", 1, 10)
             res[f"{short}_control_steps_per_s_one_env"] = len(r1.steps) / r1.seconds
             if trained and sweep_steps:
