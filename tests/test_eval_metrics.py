@@ -51,6 +51,8 @@ def test_bootstrap_mean_interval():
     assert a.value == 0.5 and a.lo < 0.5 < a.hi
     assert 0.38 < a.lo < 0.47 and 0.53 < a.hi < 0.62                     # ~ 0.5 +- 1.96 * 0.05
     assert math.isnan(bootstrap_mean([]).value)
+    one = bootstrap_mean([3.0])
+    assert one.value == 3.0 and math.isnan(one.lo) and math.isnan(one.hi)        # no interval from one value
 
 
 # --------------------------------------------------------------------------- instructions and directions

@@ -85,8 +85,10 @@ def bootstrap_mean(values, n_boot: int = 2000, seed: int = 0, level: float = 0.9
     x = np.asarray(list(values), dtype=np.float64)
     if x.size == 0:
         return Mean(0, float("nan"), float("nan"), float("nan"), 0.0)
-    if x.size == 1 or np.all(x == x[0]):
-        return Mean(int(x.size), float(x.mean()), float(x.mean()), float(x.mean()), float(x.sum()))
+    if x.size == 1:                       # one value: no interval
+        return Mean(1, float(x[0]), float("nan"), float("nan"), float(x[0]))
+    if np.all(x == x[0]):
+        return Mean(int(x.size), float(x[0]), float(x[0]), float(x[0]), float(x.sum()))
     rng = np.random.default_rng(seed)
     means = x[rng.integers(0, x.size, size=(n_boot, x.size))].mean(axis=1)
     a = (1.0 - level) / 2

@@ -38,7 +38,7 @@ def num(m: dict | None, ci: bool = True, nd: int = 2) -> str:
     if m is None or _nan(m.get("value")):
         return "–"
     s = f"{m['value']:.{nd}f}"
-    return s + f" [{m['lo']:.{nd}f}, {m['hi']:.{nd}f}]" if ci else s
+    return s + f" [{m['lo']:.{nd}f}, {m['hi']:.{nd}f}]" if ci and not _nan(m.get("lo")) else s
 
 
 def frac(r: dict | None) -> str:
