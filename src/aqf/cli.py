@@ -323,6 +323,8 @@ def build_parser() -> argparse.ArgumentParser:
     from aqf.eval.commands import register_bench as register_inference_bench
     register_inference_bench(bnsub)
     register_eval(sub)
+    from aqf.analysis.commands import register as register_analysis
+    register_analysis(sub)
 
     d = sub.add_parser("demo", help="the main job on the tiny preset (currently: simulator, data, backbone, policy and evaluation stages)")
     _add_config_args(d)

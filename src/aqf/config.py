@@ -20,6 +20,7 @@ from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 import yaml
 
 from aqf.errors import ConfigError
+from aqf.analysis.configuration_analysis import AnalysisConfig
 from aqf.data.configuration_data import DataConfig
 from aqf.eval.configuration_eval import EvalConfig
 from aqf.model.configuration_backbone import BackboneConfig
@@ -40,6 +41,7 @@ class AQFConfig:
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    analysis: AnalysisConfig = field(default_factory=AnalysisConfig)
 
 
 def config_dir() -> Path:
