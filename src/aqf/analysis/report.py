@@ -10,7 +10,7 @@ import numpy as np
 
 from aqf.analysis.extract import TOKEN_GROUPS
 from aqf.eval.tables import markdown_table
-from aqf.io import atomic_path, atomic_write_text
+from aqf.io import atomic_write_text
 
 ROUTING_TITLES = {"action_update_blocked": "Action update blocked", "vision_encoder_frozen": "Vision encoder frozen",
                   "lang_backbone_blocked": "Lang. backbone blocked", "full_update": "Full update",
@@ -111,11 +111,8 @@ def _plt():
 
 
 def _save(fig, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
-    _plt().close(fig)
-    return path
+    from aqf.eval.figures import save_figure
+    return save_figure(fig, path)
 
 
 def plots(res: dict, fig_dir: Path, feats, rows, n_dir: int, cfg) -> list[Path]:

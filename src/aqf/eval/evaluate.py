@@ -265,14 +265,14 @@ def evaluate_probes(checkpoint: str, out: str | Path, preset: str | None = None,
     from aqf.eval.probes import probe_items, probe_metrics, run_probes
     lp, cfg = load_for_eval(checkpoint, preset, list(overrides or []), device)
     pc = cfg.eval.probes
-    n_items = len(probe_items(pc, cfg.sim.robot.radius))        # validates families and domains first
+    items = probe_items(pc, cfg.sim.robot.radius)              # validates families and domains first
     name = name or model_name(cfg, lp.meta)
     out = prepare_run(out, _identity("probes", checkpoint, lp, cfg, name))
     d = out / "probes"
     if not (d / "metrics.json").is_file():
         agent = PolicyAgent(lp.model, cfg, name, pc.num_samples, pc.sampling_steps)
-        with tqdm(total=n_items, unit="pair", desc=f"probes {name}", disable=not show_progress, dynamic_ncols=True) as bar:
-            res = run_probes(agent, cfg, pc, seed=cfg.seed, progress=bar.update)
+        with tqdm(total=len(items), unit="pair", desc=f"probes {name}", disable=not show_progress, dynamic_ncols=True) as bar:
+            res = run_probes(agent, cfg, pc, seed=cfg.seed, progress=bar.update, items=items)
         d.mkdir(parents=True, exist_ok=True)
         _write_jsonl(d / "samples.jsonl", res.samples)
         atomic_write_json(d / "items.json", {"items": res.items}, indent=None)

@@ -110,10 +110,22 @@ def _font():
 
 
 def save_png(array: np.ndarray, path: str | Path) -> Path:
+    """Writes an RGB array atomically (:func:`aqf.sim.topdown.save_png`), creating the folder."""
+    from aqf.sim.topdown import save_png as write_png
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_png(array, path)
+    return path
+
+
+def save_figure(fig, path: str | Path) -> Path:
+    """Writes a matplotlib figure as PNG atomically (creating the folder) and closes it."""
+    import matplotlib.pyplot as plt
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
-        Image.fromarray(array).save(tmp, format="PNG")
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
     return path
 
 
@@ -181,9 +193,4 @@ def bar_chart(groups: list[str], series: dict[str, list[dict | None]], title: st
     ax.legend(fontsize=7, loc="upper right")
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

@@ -114,10 +114,11 @@ class ProbeResult:
 
 
 def run_probes(agent: Agent, cfg, pcfg: ProbeConfig, seed: int = 0, batch: int = 8,
-               progress: Callable[[int], None] | None = None) -> ProbeResult:
-    """Scores ``agent`` on every probe item (``cfg``: AQFConfig of camera and thresholds)."""
+               progress: Callable[[int], None] | None = None, items: list[ProbeItem] | None = None) -> ProbeResult:
+    """Scores ``agent`` on every probe item (``cfg``: AQFConfig of camera and thresholds;
+    ``items``: :func:`probe_items` of ``pcfg``, when the caller has built them already)."""
     from aqf.sim.render import SceneRenderer
-    items = probe_items(pcfg, cfg.sim.robot.radius)
+    items = probe_items(pcfg, cfg.sim.robot.radius) if items is None else items
     renderers: dict[str, SceneRenderer] = {}
     samples, records = [], []
     try:
