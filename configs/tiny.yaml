@@ -55,3 +55,19 @@ train:
       end_weight: {kind: constant, start: 1.0}
       margin_weight: {kind: linear, start: 0.2, end: 0.05}
       margin: {kind: linear, start: 1.0, end: 2.0}
+# The scale of `aqf reproduce --preset tiny` (what `make demo` runs), chosen to finish within 30
+# minutes on a 2-core CPU after set-up (measured wall time in the README).
+reproduce:
+  train_episodes: 24
+  val_episodes: 4
+  shifted_episodes: 12
+  backbone_steps: 400
+  policy_steps: 150
+  checkpoints: 2
+  seeds: 1
+  closed_loop_episodes: 8
+  max_control_steps: 20
+  probe_views: 2
+  probe_scene_seeds: [0]
+  notes:
+    - "tiny is the demo scale: 150 policy steps and 400 backbone pretraining steps, so none of the paper's differences is expected to be separated; the study preset is the scale meant to separate them."

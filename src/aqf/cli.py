@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 from aqf import __version__
@@ -151,116 +150,6 @@ def cmd_sim_bench(args) -> int:
                                                           seed=cfg.seed))
 
 
-def cmd_demo(args) -> int:
-    """The main job so far: episodes per scenario, rollout GIFs, maps, train/shifted data splits with
-    their cards, a short backbone pretraining with its held-out report, short direct-fusion and
-    Action QFormer policy trainings with their open-loop reports, their closed-loop and probe
-    evaluation with a comparison, benchmark JSON."""
-    from tqdm import tqdm
-    from aqf.io import atomic_write_json, atomic_write_text, ensure_writable_dir
-    from aqf.sim.bench import run_bench
-    from aqf.sim.episodes import save_episodes
-    from aqf.sim.rollout import render_rollout
-    from aqf.sim.scenarios import CLOSED_LOOP_SCENARIOS, episode_file_meta, generate_episodes, goals_by_category
-    from aqf.sim.topdown import draw_scene, save_png
-    cfg = _cfg(args)
-    out = ensure_writable_dir(args.out)
-    t0 = time.time()
-    summary = {"preset": cfg.preset, "scenarios": {}}
-    plan = [(s, d) for s in CLOSED_LOOP_SCENARIOS for d in ("train", "shifted")]
-    bar = tqdm(total=len(plan) * args.episodes, desc="demo rollouts", unit="ep")
-    for scenario, domain in plan:
-        eps, worlds, stats = generate_episodes(scenario, domain, args.episodes, cfg.seed, cfg.sim)
-        rows = []
-        for ep in eps:
-            r = render_rollout(worlds[ep.scene_id], ep, out / f"{ep.episode_id}.gif", every=5)
-            rows.append({"episode_id": ep.episode_id, "success": r.success, "spl": round(r.spl, 4),
-                         "collisions": r.collisions, "geodesic_distance": round(ep.geodesic_distance, 3)})
-            bar.update(1)
-        first = eps[0]
-        w = worlds[first.scene_id]
-        cv = draw_scene(w.scene, view_points=w.goals(first.object_category).view_points,
-                        path=w.plan_to_goal(first.start[:2], first.object_category).points,
-                        robot=first.start, robot_radius=cfg.sim.robot.radius)
-        save_png(cv.array(), out / f"map_{scenario}_{domain}.png")
-        save_episodes(out / f"episodes_{scenario}_{domain}.json.gz", eps, goals_by_category(eps, worlds),
-                      episode_file_meta(cfg.sim, cfg.seed, stats))
-        summary["scenarios"][f"{scenario}/{domain}"] = {"episodes": rows, "rejected": stats.rejected}
-        for wd in worlds.values():
-            wd.close()
-    bar.close()
-    from aqf.data.card import label_stats
-    from aqf.data.generate import generate_split
-    from aqf.data.store import load_dataset_dir
-    summary["data"] = {}
-    for split, n in (("train", args.data_episodes), ("shifted", max(1, args.data_episodes // 2))):
-        res = generate_split(split, n, out / "data" / split, cfg)
-        st = label_stats(load_dataset_dir(res.root)[0])
-        summary["data"][split] = {"episodes": n, "rows": res.rows, "template": st["template"],
-                                  "direction": st["direction"]}
-    from aqf.train.pretrain_backbone import pretrain_backbone
-    print(f"pretraining the tiny backbone for {args.backbone_steps} steps ...")
-    bm = pretrain_backbone(out / "data" / "train", out / "backbone", cfg, shifted=out / "data" / "shifted",
-                           steps=args.backbone_steps)
-    summary["backbone"] = {k: bm[k] for k in ("steps", "train_loss", "train_seconds")} | {"eval": bm["eval"]}
-    from aqf.config import load_config
-    from aqf.train.train_policy import train_policy
-    summary["policy"] = {}
-    for interface in ("direct_fusion", "action_qformer"):
-        print(f"training the {interface} policy for {args.policy_steps} steps ...")
-        pcfg = load_config(args.preset, list(args.overrides) + [f"policy.interface={interface}",
-                                                                f"backbone.source={out / 'backbone' / 'backbone'}"])
-        pm = train_policy(out / "data" / "train", out / "policy" / interface, pcfg, steps=args.policy_steps)
-        summary["policy"][interface] = {k: pm[k] for k in ("steps", "train_loss", "train_seconds")} | \
-            {"open_loop": pm.get("open_loop", {})}
-    from aqf.eval.evaluate import evaluate_closed_loop, evaluate_probes
-    from aqf.eval.results import compare_runs
-    from aqf.eval.tables import closed_loop_tables, probe_table
-    ev_over = [f"eval.closed_loop.episodes={args.eval_episodes}", "eval.closed_loop.max_control_steps=20",
-               "eval.probes.views=1", "eval.probes.scene_seeds=[0]"]
-    for interface in ("direct_fusion", "action_qformer"):
-        print(f"evaluating the {interface} policy (closed loop, both instruction modes; probes) ...")
-        evaluate_closed_loop(out / "policy" / interface / "policy", out / "eval" / interface, overrides=ev_over)
-        evaluate_probes(out / "policy" / interface / "policy", out / "eval" / interface, overrides=ev_over)
-    cmp = compare_runs([out / "eval" / i for i in ("direct_fusion", "action_qformer")], out / "eval" / "compare")
-    print("benchmarking the simulator ...")
-    bench = run_bench(cfg.sim, frames=200, scenes=8, seed=cfg.seed)
-    atomic_write_json(out / "bench.json", bench)
-    summary["wall_time_s"] = round(time.time() - t0, 1)
-    atomic_write_json(out / "summary.json", summary)
-    lines = ["# Demo (simulator, data, backbone, policy and evaluation stages)", "", f"preset: `{cfg.preset}`, wall time {summary['wall_time_s']} s", "",
-             "| scenario / domain | episodes | expert success | collisions | rejected candidates |", "|---|---|---|---|---|"]
-    for key, val in summary["scenarios"].items():
-        eps_ = val["episodes"]
-        lines.append(f"| {key} | {len(eps_)} | {sum(e['success'] for e in eps_)}/{len(eps_)} | "
-                     f"{sum(e['collisions'] for e in eps_)} | {val['rejected']} |")
-    lines += ["", "| data split | episodes | samples | card |", "|---|---|---|---|"]
-    lines += [f"| {k} | {v['episodes']} | {v['rows']} | [data/{k}/README.md](data/{k}/README.md) |"
-              for k, v in summary["data"].items()]
-    lines += ["", f"Backbone pretraining: {bm['steps']} steps in {bm['train_seconds']} s, final loss "
-              f"{bm['train_loss']:.3f} ([metrics](backbone/metrics.json)).", "",
-              "| held-out images | rows | grounding accuracy | majority answer | instruction OOD |", "|---|---|---|---|---|"]
-    lines += [f"| {k} | {e['rows']} | {100 * e['grounding_accuracy']:.1f}% | {100 * e['grounding_majority_baseline']:.1f}% | "
-              f"{100 * e['instruction_ood_rate']:.1f}% |" for k, e in bm["eval"].items()]
-    lines += ["", "| policy (full update) | steps | train s | final loss | open-loop ADE | mean-chunk ADE | direction agreement |",
-              "|---|---|---|---|---|---|---|"]
-    for name, pm in summary["policy"].items():
-        ol = pm["open_loop"]
-        lines.append(f"| [{name}](policy/{name}/metrics.json) | {pm['steps']} | {pm['train_seconds']} | {pm['train_loss']:.3f} | "
-                     f"{ol.get('ade_m', float('nan')):.3f} m | {ol.get('mean_chunk_baseline_ade_m', float('nan')):.3f} m | "
-                     f"{100 * ol.get('direction_agreement', float('nan')):.1f}% |")
-    lines += ["", f"Closed-loop evaluation ({args.eval_episodes} shifted-domain episode(s) per scenario, at most 20 "
-              "control steps; [full tables and figures](eval/compare/compare.md)):", "",
-              closed_loop_tables(cmp["results"])["percent"], "", "Fixed-instruction probes:", "",
-              probe_table(cmp["results"])]
-    lines += ["", "| benchmark | value |", "|---|---|"]
-    lines += [f"| {k} | {v:.2f} |" for k, v in bench.items() if isinstance(v, float)]
-    atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
-    _print_bench(bench)
-    print(f"demo finished in {summary['wall_time_s']} s; outputs in {out}/")
-    return 0
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="aqf", description="Action QFormer VLA navigation framework.")
     p.add_argument("--version", action="version", version=f"aqf {__version__}")
@@ -326,16 +215,8 @@ def build_parser() -> argparse.ArgumentParser:
     from aqf.analysis.commands import register as register_analysis
     register_analysis(sub)
 
-    d = sub.add_parser("demo", help="the main job on the tiny preset (currently: simulator, data, backbone, policy and evaluation stages)")
-    _add_config_args(d)
-    d.add_argument("--out", default="runs/demo")
-    d.add_argument("--episodes", type=positive_int, default=1, help="episodes per scenario and domain")
-    d.add_argument("--data-episodes", type=positive_int, default=8,
-                   help="episodes of the demo's train data split (the shifted split gets half)")
-    d.add_argument("--backbone-steps", type=positive_int, default=200, help="steps of the demo's backbone pretraining")
-    d.add_argument("--policy-steps", type=positive_int, default=40, help="steps of each of the demo's policy trainings")
-    d.add_argument("--eval-episodes", type=positive_int, default=1, help="closed-loop episodes per scenario and mode")
-    d.set_defaults(func=cmd_demo)
+    from aqf.reproduce.commands import register as register_reproduce
+    register_reproduce(sub)
     return p
 
 

@@ -25,6 +25,7 @@ from aqf.data.configuration_data import DataConfig
 from aqf.eval.configuration_eval import EvalConfig
 from aqf.model.configuration_backbone import BackboneConfig
 from aqf.model.configuration_vla import PolicyConfig
+from aqf.reproduce.configuration_reproduce import ReproduceConfig
 from aqf.sim.configuration_sim import SimConfig
 from aqf.train.configuration_train import TrainConfig
 
@@ -42,6 +43,7 @@ class AQFConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     analysis: AnalysisConfig = field(default_factory=AnalysisConfig)
+    reproduce: ReproduceConfig = field(default_factory=ReproduceConfig)
 
 
 def config_dir() -> Path:
@@ -116,10 +118,33 @@ def _set_dotted(tree: dict, key: str, value: Any) -> None:
     node[parts[-1]] = value
 
 
-def load_config(preset: str = "tiny", overrides: list[str] | None = None) -> AQFConfig:
-    """Loads a preset (name in ``configs/`` or a YAML path) and applies dotted overrides."""
-    path = resolve_preset(preset)
+def merge_trees(base: dict, top: dict) -> dict:
+    """``top`` over ``base``: mappings merge key by key, everything else (lists included) is replaced."""
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = merge_trees(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def read_preset_tree(path: Path, _chain: tuple[Path, ...] = ()) -> dict:
+    """The mapping of a preset file with its ``extends: NAME`` chain resolved (base first)."""
+    path = path.resolve()
+    if path in _chain:
+        raise ConfigError(f"config file '{path}' extends itself (chain: {' -> '.join(p.stem for p in _chain + (path,))})")
     tree = _read_yaml(path)
+    base = tree.pop("extends", None)
+    if base is None:
+        return tree
+    if not isinstance(base, str):
+        raise ConfigError(f"config file '{path}': 'extends' must name a preset, got {base!r}")
+    return merge_trees(read_preset_tree(resolve_preset(base), _chain + (path,)), tree)
+
+
+def load_config(preset: str = "tiny", overrides: list[str] | None = None) -> AQFConfig:
+    """Loads a preset (name in ``configs/`` or a YAML path; ``extends: NAME`` inherits another
+    preset) and applies dotted overrides."""
+    path = resolve_preset(preset)
+    tree = read_preset_tree(path)
     tree.setdefault("preset", path.stem)
     return from_dict(AQFConfig, apply_overrides(tree, overrides))
 
@@ -223,6 +248,18 @@ def _coerce(tp: Any, value: Any, key: str) -> Any:
     raise ConfigError(f"config key '{key}' has unsupported type {_type_name(tp)}")
 
 
+def config_differences(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """``"dotted.key: old -> new"`` for every leaf where two nested config mappings differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += config_differences(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else str(k))
+        return out
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        a, b = list(a), list(b)
+    return [] if a == b else [f"{prefix}: {a!r} -> {b!r}"]
+
+
 def to_dict(cfg: Any) -> dict:
     """Plain nested dict of a config dataclass (for YAML dumps and run records)."""
     return dataclasses.asdict(cfg)
@@ -239,4 +276,4 @@ def dump_yaml(cfg: Any) -> str:
 
 
 __all__ = ["AQFConfig", "apply_overrides", "load_config", "from_dict", "to_dict", "dump_yaml", "list_presets",
-           "parse_override", "config_dir"]
+           "parse_override", "config_dir", "merge_trees", "read_preset_tree", "config_differences"]

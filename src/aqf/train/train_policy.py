@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from aqf.config import config_differences
 from aqf.data.semantics import trajectory_direction
 from aqf.data.store import load_dataset_dir
 from aqf.errors import AQFError
@@ -183,7 +184,7 @@ def check_run_record(out: Path, record: dict, write: bool = True) -> None:
         except (OSError, json.JSONDecodeError) as exc:
             raise AQFError(f"run record '{f}' is unreadable ({exc}); move the folder aside or choose a new --out") from None
         # a longer or shorter run may continue the same one (the LR schedule then follows the new length)
-        diffs = [d for d in _differences(old, record) if not d.startswith("config.train.policy.steps:")]
+        diffs = [d for d in config_differences(old, record) if not d.startswith("config.train.policy.steps:")]
         if diffs:
             raise AQFError(f"'{out}' holds a run with a different config or data ({'; '.join(diffs[:5])}); "
                            "choose a new --out (resuming it would mix two runs)")
@@ -192,17 +193,6 @@ def check_run_record(out: Path, record: dict, write: bool = True) -> None:
         raise AQFError(f"'{out}' has checkpoints but no {RUN_RECORD}; choose a new --out")
     if write:
         atomic_write_json(f, record)
-
-
-def _differences(a, b, prefix: str = "") -> list[str]:
-    if isinstance(a, dict) and isinstance(b, dict):
-        out = []
-        for k in sorted(set(a) | set(b)):
-            out += _differences(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else str(k))
-        return out
-    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
-        a, b = list(a), list(b)
-    return [] if a == b else [f"{prefix}: {a!r} -> {b!r}"]
 
 
 @torch.no_grad()
