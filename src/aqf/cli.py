@@ -217,6 +217,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     from aqf.reproduce.commands import register as register_reproduce
     register_reproduce(sub)
+    from aqf.serve.commands import register as register_serve
+    register_serve(sub)
     return p
 
 

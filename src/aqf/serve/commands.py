@@ -1,0 +1,137 @@
+"""``aqf serve`` and ``aqf client``."""
+
+from __future__ import annotations
+
+import json
+import os
+
+from aqf.cli_args import add_config_args, config_from_args, positive_float, positive_int
+from aqf.errors import AQFError
+
+COMPARED_FIELDS = ("episode_id", "step", "pose", "instruction", "ood", "chosen", "trajectory", "samples")
+
+
+def cmd_serve(args) -> int:
+    import asyncio
+    import logging
+    from aqf.eval.evaluate import load_for_eval
+    from aqf.serve.protocol import ServeLimits
+    from aqf.serve.server import TOKEN_ENV, PolicyServer, check_binding
+    from aqf.serve.service import PolicyService
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    token = args.token or os.environ.get(TOKEN_ENV) or None
+    check_binding(args.host, token)                  # before the model is loaded
+    limits = ServeLimits(max_message_bytes=int(args.max_message_mb * 2 ** 20), queue_size=args.queue_size,
+                         max_clients=args.max_clients)
+    lp, cfg = load_for_eval(args.checkpoint, None, list(args.overrides))
+    server = PolicyServer(PolicyService(lp, cfg, str(args.checkpoint)), args.host, args.port, token, limits)
+    try:
+        asyncio.run(server.serve_forever())
+    except OSError as exc:
+        raise AQFError(f"cannot serve on {args.host}:{args.port}: {exc.strerror or exc}") from None
+    return 0
+
+
+def _run(agent, cfg, scenario: str, episodes: int, mode: str, seed: int):
+    from aqf.eval.closed_loop import run_closed_loop
+    from aqf.sim.scenarios import generate_episodes
+    cc = cfg.eval.closed_loop
+    eps, worlds, _ = generate_episodes(scenario, cc.domain, episodes, cc.episode_seed, cfg.sim)
+    try:
+        return run_closed_loop(agent, eps, worlds, cfg, cc, mode, seed=seed)
+    finally:
+        for w in worlds.values():
+            w.close()
+
+
+def compare_loops(remote, local) -> dict:
+    """Step-by-step comparison of two closed-loop results of the same episodes."""
+    rs = [{k: s.get(k) for k in COMPARED_FIELDS} for s in remote.steps]
+    ls = [{k: s.get(k) for k in COMPARED_FIELDS} for s in local.steps]
+    first = next((i for i, (a, b) in enumerate(zip(rs, ls)) if a != b), None)
+    same_eps = [(a["success"], a["control_steps"]) for a in remote.episodes] == [(b["success"], b["control_steps"]) for b in local.episodes]
+    return {"steps_remote": len(rs), "steps_local": len(ls), "identical": rs == ls and same_eps,
+            "first_difference": first}
+
+
+def cmd_client(args) -> int:
+    from aqf.eval.configuration_eval import INSTRUCTION_MODES
+    from aqf.io import atomic_write_json
+    from aqf.serve.client import PolicyClient, RemoteAgent
+    from aqf.sim.scenarios import check_scenario
+    if args.instructions not in INSTRUCTION_MODES:
+        raise AQFError(f"--instructions must be one of {', '.join(INSTRUCTION_MODES)}")
+    check_scenario(args.scenario)
+    over = list(args.overrides) + ["eval.closed_loop.envs=1", f"eval.closed_loop.max_control_steps={args.max_control_steps}",
+                                   f"eval.closed_loop.domain={args.domain}"]
+    lp = None
+    if args.compare_local:
+        from aqf.eval.evaluate import load_for_eval
+        lp, cfg = load_for_eval(args.compare_local, None, over)
+    else:
+        args.overrides = over
+        cfg = config_from_args(args)
+    with PolicyClient(args.url, args.token, image_encoding=args.image_encoding) as client:
+        meta = client.metadata
+        print(f"connected to {args.url}: {meta.get('model')} (interface {meta.get('interface')}, routing "
+              f"{meta.get('routing')}, step {meta.get('checkpoint_step')})")
+        cam = meta.get("camera", {})
+        if (cam.get("width"), cam.get("height")) != (cfg.sim.camera.width, cfg.sim.camera.height):
+            print(f"warning: the server's model was trained on {cam.get('width')}x{cam.get('height')} frames, "
+                  f"this simulator renders {cfg.sim.camera.width}x{cfg.sim.camera.height}")
+        remote = _run(RemoteAgent(client), cfg, args.scenario, args.episodes, args.instructions, cfg.seed)
+    out = {"url": args.url, "model": meta.get("model"), "scenario": args.scenario, "mode": args.instructions,
+           "episodes": [{k: e[k] for k in ("episode_id", "success", "spl", "control_steps", "collisions", "end_reason") if k in e}
+                        for e in remote.episodes], "control_steps": len(remote.steps), "seconds": round(remote.seconds, 2)}
+    for e in out["episodes"]:
+        print(f"{e['episode_id']}: success={e.get('success')} steps={e.get('control_steps')} collisions={e.get('collisions')}")
+    print(f"{len(remote.steps)} control steps through the server in {remote.seconds:.1f} s "
+          f"({len(remote.steps) / max(remote.seconds, 1e-9):.1f} steps/s)")
+    rc = 0
+    if lp is not None:
+        from aqf.eval.agents import PolicyAgent
+        cc = cfg.eval.closed_loop
+        local = _run(PolicyAgent(lp.model, cfg, None, cc.num_samples, cc.sampling_steps, cc.max_new_tokens,
+                                 cc.do_sample, cc.temperature), cfg, args.scenario, args.episodes, args.instructions, cfg.seed)
+        out["compare_local"] = compare_loops(remote, local)
+        c = out["compare_local"]
+        print(f"remote vs in-process loop: {c['steps_remote']} vs {c['steps_local']} steps; "
+              + ("identical (instructions, poses, all samples, outcomes)" if c["identical"]
+                 else f"DIFFERENT from step {c['first_difference']}"))
+        rc = 0 if c["identical"] else 1
+    if args.out:
+        atomic_write_json(args.out, out)
+        print(f"wrote {args.out}")
+    return rc
+
+
+def register(sub) -> None:
+    s = sub.add_parser("serve", help="serve a trained policy over websockets + msgpack (loopback by default)")
+    add_config_args(s)
+    s.add_argument("--checkpoint", required=True, help="a policy folder (…/policy) written by `aqf train policy`")
+    s.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback; others need --token)")
+    s.add_argument("--port", type=int, default=8000)
+    s.add_argument("--token", default=None, help="shared token every request must carry (default $AQF_SERVE_TOKEN)")
+    s.add_argument("--queue-size", type=positive_int, default=8, help="inference requests that may wait (all clients)")
+    s.add_argument("--max-clients", type=positive_int, default=16)
+    s.add_argument("--max-message-mb", type=positive_float, default=8.0, help="largest accepted message")
+    s.set_defaults(func=cmd_serve)
+
+    c = sub.add_parser("client", help="drive closed-loop episodes in the simulator through a policy server")
+    add_config_args(c)
+    c.add_argument("--url", default="ws://127.0.0.1:8000")
+    c.add_argument("--token", default=None, help="the server's shared token (default $AQF_SERVE_TOKEN)")
+    c.add_argument("--scenario", default="door_obstacle")
+    c.add_argument("--domain", default="shifted")
+    c.add_argument("--episodes", type=positive_int, default=1)
+    c.add_argument("--instructions", default="generated", help="generated or given")
+    c.add_argument("--max-control-steps", type=positive_int, default=20)
+    c.add_argument("--image-encoding", choices=["raw", "png", "jpeg"], default="raw",
+                   help="how frames travel (raw and png are lossless)")
+    c.add_argument("--compare-local", metavar="CKPT", default=None,
+                   help="also run the same episodes in-process with this checkpoint and check the results are identical")
+    c.add_argument("--out", default=None, help="write the episodes (and the comparison) as JSON")
+    c.set_defaults(func=cmd_client)
+
+
+__all__ = ["register", "compare_loops"]

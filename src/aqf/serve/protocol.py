@@ -1,0 +1,198 @@
+"""The policy server's wire protocol: msgpack messages over a websocket (binary frames).
+
+Numpy arrays travel as maps ``{"__ndarray__": True, "data": <bytes>, "dtype": "<f4", "shape": [...]}``
+(the msgpack-numpy convention of current robot-policy servers, e.g. openpi). Messages:
+
+client -> server
+    ``{"type": "health"}``
+    ``{"type": "infer", "image": <ndarray HxWx3 uint8 | PNG/JPEG bytes>, "task": "find the fridge",
+       "instruction": "turn left" (optional: skips generation), "num_samples": 8 (optional),
+       "seed": 0 (optional), "id": <any str/int> (optional, echoed), "token": "..." (when required)}``
+
+server -> client
+    ``{"type": "metadata", ...}`` once, on connect (model, interface, horizon, limits, auth_required)
+    ``{"type": "health", "ok": true, "queue": n, "served": n, "uptime_s": s}``
+    ``{"type": "result", "id", "instruction", "generated", "ood", "trajectory" (H x 4 float32),
+       "samples" (N x H x 4 float32), "chosen", "timings" {stage: seconds}}``
+    ``{"type": "error", "error": "<what was wrong>", "id": ...}``
+"""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from aqf.errors import AQFError
+
+PROTOCOL_VERSION = 1
+IMAGE_FORMATS = ("PNG", "JPEG")
+
+
+class ProtocolError(AQFError):
+    """A message the server (or client) cannot accept; the text is sent back as the error reply."""
+
+
+def _encode(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        if obj.dtype == object:
+            raise TypeError("object arrays cannot be sent")
+        return {"__ndarray__": True, "data": np.ascontiguousarray(obj).tobytes(), "dtype": obj.dtype.str,
+                "shape": list(obj.shape)}
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"cannot encode {type(obj).__name__}")
+
+
+def _decode(obj: dict) -> Any:
+    if obj.get("__ndarray__") is True:
+        try:
+            dtype = np.dtype(obj["dtype"])
+            shape = tuple(int(s) for s in obj["shape"])
+            data = obj["data"]
+            if dtype.hasobject or not isinstance(data, bytes):
+                raise ValueError("bad array payload")
+            if any(s < 0 for s in shape) or int(np.prod(shape, dtype=np.int64)) * dtype.itemsize != len(data):
+                raise ValueError(f"{len(data)} bytes do not hold an array of shape {list(shape)} and dtype {dtype.str}")
+            return np.frombuffer(data, dtype=dtype).reshape(shape)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ProtocolError(f"malformed array: {exc}") from None
+    return obj
+
+
+def packb(obj: Any) -> bytes:
+    return msgpack.packb(obj, default=_encode, use_bin_type=True)
+
+
+def unpackb(data: bytes, max_bytes: int | None = None) -> Any:
+    """Decodes one message; any failure is a :class:`ProtocolError` naming the problem."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise ProtocolError("messages must be binary msgpack frames, got a text frame")
+    if max_bytes is not None and len(data) > max_bytes:
+        raise ProtocolError(f"message of {len(data)} bytes exceeds the limit of {max_bytes} bytes")
+    try:
+        return msgpack.unpackb(data, object_hook=_decode, raw=False, strict_map_key=True)
+    except ProtocolError:
+        raise
+    except Exception as exc:        # msgpack raises several unrelated types on bad input
+        raise ProtocolError(f"malformed msgpack: {type(exc).__name__}: {exc}") from None
+
+
+@dataclass(frozen=True)
+class ServeLimits:
+    """What the server accepts. ``queue_size``: inference requests waiting across all clients (a
+    request beyond it gets a ``busy`` error at once); ``max_clients``: open connections."""
+
+    max_message_bytes: int = 8 * 2 ** 20
+    max_image_side: int = 2048
+    max_text_chars: int = 256
+    max_samples: int = 64
+    queue_size: int = 8
+    max_clients: int = 16
+    send_timeout_s: float = 10.0
+
+    def as_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+@dataclass
+class InferRequest:
+    image: np.ndarray                  # (H, W, 3) uint8
+    task: str
+    instruction: str | None = None
+    num_samples: int | None = None
+    seed: int = 0
+    id: Any = None
+
+
+FIELDS = {"health": {"type", "id", "token"},
+          "infer": {"type", "id", "token", "image", "task", "instruction", "num_samples", "seed"}}
+
+
+def decode_image(value: Any, limits: ServeLimits) -> np.ndarray:
+    """A raw (H, W, 3) uint8 array, or PNG / JPEG bytes decoded to one."""
+    if isinstance(value, (bytes, bytearray)):
+        from PIL import Image, UnidentifiedImageError
+        try:
+            with Image.open(io.BytesIO(value)) as im:
+                if im.format not in IMAGE_FORMATS:
+                    raise ProtocolError(f"image bytes must be PNG or JPEG, got {im.format}")
+                if max(im.size) > limits.max_image_side:
+                    raise ProtocolError(f"image of {im.size[0]}x{im.size[1]} exceeds the limit of "
+                                        f"{limits.max_image_side} pixels per side")
+                arr = np.asarray(im.convert("RGB"))
+        except ProtocolError:
+            raise
+        except (UnidentifiedImageError, OSError, ValueError) as exc:
+            raise ProtocolError(f"image bytes cannot be decoded as PNG or JPEG ({exc})") from None
+        return arr
+    if not isinstance(value, np.ndarray):
+        raise ProtocolError(f"'image' must be a uint8 array (H, W, 3) or PNG/JPEG bytes, got {type(value).__name__}")
+    if value.dtype != np.uint8:
+        raise ProtocolError(f"'image' array must have dtype uint8, got {value.dtype}")
+    if value.ndim != 3 or value.shape[2] != 3:
+        raise ProtocolError(f"'image' array must have shape (H, W, 3), got {list(value.shape)}")
+    if min(value.shape[:2]) < 8 or max(value.shape[:2]) > limits.max_image_side:
+        raise ProtocolError(f"'image' of {value.shape[1]}x{value.shape[0]} is outside 8..{limits.max_image_side} "
+                            "pixels per side")
+    return value
+
+
+def _text(msg: dict, key: str, limits: ServeLimits, required: bool) -> str | None:
+    v = msg.get(key)
+    if v is None:
+        if required:
+            raise ProtocolError(f"'{key}' is required")
+        return None
+    if not isinstance(v, str) or not v.strip():
+        raise ProtocolError(f"'{key}' must be a non-empty string")
+    if len(v) > limits.max_text_chars:
+        raise ProtocolError(f"'{key}' is longer than {limits.max_text_chars} characters")
+    return v
+
+
+def _int(msg: dict, key: str, lo: int, hi: int) -> int | None:
+    v = msg.get(key)
+    if v is None:
+        return None
+    if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+        raise ProtocolError(f"'{key}' must be an integer in [{lo}, {hi}], got {v!r}")
+    return v
+
+
+def parse_request(msg: Any, limits: ServeLimits) -> tuple[str, InferRequest | None]:
+    """Validates a decoded message: ``("health", None)`` or ``("infer", InferRequest)``."""
+    if not isinstance(msg, dict):
+        raise ProtocolError(f"a message must be a map, got {type(msg).__name__}")
+    kind = msg.get("type")
+    if kind not in FIELDS:
+        raise ProtocolError(f"unknown message type {kind!r} (expected one of {', '.join(sorted(FIELDS))})")
+    unknown = sorted(str(k) for k in msg if k not in FIELDS[kind])
+    if unknown:
+        raise ProtocolError(f"unknown field(s) for '{kind}': {', '.join(unknown)}")
+    rid = msg.get("id")
+    if rid is not None and not (isinstance(rid, int) and not isinstance(rid, bool)) and \
+            not (isinstance(rid, str) and len(rid) <= 128):
+        raise ProtocolError("'id' must be an integer or a string of at most 128 characters")
+    if "token" in msg and not isinstance(msg["token"], str):
+        raise ProtocolError("'token' must be a string")
+    if kind == "health":
+        return kind, None
+    if "image" not in msg:
+        raise ProtocolError("'image' is required")
+    req = InferRequest(image=decode_image(msg["image"], limits), task=_text(msg, "task", limits, True),
+                       instruction=_text(msg, "instruction", limits, False),
+                       num_samples=_int(msg, "num_samples", 1, limits.max_samples),
+                       seed=_int(msg, "seed", 0, 2 ** 63 - 1) or 0, id=msg.get("id"))
+    return kind, req
+
+
+def error_reply(text: str, request_id: Any = None) -> dict:
+    return {"type": "error", "error": text, "id": request_id}
+
+
+__all__ = ["PROTOCOL_VERSION", "ProtocolError", "ServeLimits", "InferRequest", "packb", "unpackb", "parse_request",
+           "decode_image", "error_reply", "FIELDS"]

@@ -1,0 +1,228 @@
+"""``aqf serve``: a websocket server answering msgpack requests with policy inferences.
+
+* One inference worker: requests of all clients are served in arrival order from one bounded queue
+  (``limits.queue_size``); a request arriving at a full queue gets a ``busy`` error at once, so a
+  burst never piles up unbounded work or memory.
+* Health requests are answered without queueing.
+* A bad message (malformed msgpack, a text frame, wrong image shape or dtype, unknown fields, ...)
+  gets an error reply naming the problem; the connection and the server go on. A message over
+  ``limits.max_message_bytes`` is refused by the websocket layer with close code 1009 (a clean
+  disconnect). Slow readers are disconnected after ``limits.send_timeout_s``; dropped clients are
+  logged and their queued requests skipped.
+* It binds to loopback by default. Binding anywhere else needs a shared token (``--token`` or
+  ``$AQF_SERVE_TOKEN``) that every request must carry; it is compared in constant time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import hmac
+import ipaddress
+import logging
+import threading
+import time
+
+from aqf.errors import AQFError
+from aqf.serve.protocol import ProtocolError, ServeLimits, error_reply, packb, parse_request, unpackb
+
+log = logging.getLogger("aqf.serve")
+TOKEN_ENV = "AQF_SERVE_TOKEN"
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def check_binding(host: str, token: str | None) -> None:
+    """Refuses a non-loopback address without a token (anyone on the network could drive the robot)."""
+    if not is_loopback(host) and not token:
+        raise AQFError(f"binding to '{host}' (not loopback) requires a shared token: pass --token or set ${TOKEN_ENV}")
+    if token is not None and len(token) < 8:
+        raise AQFError("the token must be at least 8 characters long")
+
+
+class PolicyServer:
+    """``service``: anything with ``metadata(limits, auth_required) -> dict`` and
+    ``infer(InferRequest) -> dict`` (:class:`aqf.serve.service.PolicyService`)."""
+
+    def __init__(self, service, host: str = "127.0.0.1", port: int = 8000, token: str | None = None,
+                 limits: ServeLimits | None = None) -> None:
+        check_binding(host, token)
+        self.service = service
+        self.host, self.port = host, int(port)
+        self.token = token
+        self.limits = limits or ServeLimits()
+        self.stats = {"served": 0, "errors": 0, "busy": 0, "clients": 0, "connections": 0}
+        self._t0 = time.time()
+        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="aqf-infer")
+        self._queue: asyncio.Queue | None = None
+        self._server = None
+
+    # ------------------------------------------------------------------ lifecycle
+    async def start(self) -> int:
+        """Binds and starts serving; returns the bound port (``port=0`` picks a free one)."""
+        from websockets.asyncio.server import serve
+        self._queue = asyncio.Queue(maxsize=self.limits.queue_size)
+        self._worker_task = asyncio.create_task(self._worker())
+        self._server = await serve(self._handle, self.host, self.port, max_size=self.limits.max_message_bytes,
+                                   max_queue=4, ping_interval=20, ping_timeout=20, open_timeout=10, close_timeout=5,
+                                   compression=None)
+        self.port = self._server.sockets[0].getsockname()[1]
+        log.info("serving %s on ws://%s:%d (auth %s, queue %d)", getattr(self.service, "name", "policy"), self.host,
+                 self.port, "on" if self.token else "off", self.limits.queue_size)
+        return self.port
+
+    async def stop(self) -> None:
+        if self._server is not None:
+            self._server.close()
+            await self._server.wait_closed()
+        self._worker_task.cancel()
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+    async def serve_forever(self) -> None:
+        await self.start()
+        try:
+            await self._server.serve_forever()
+        finally:
+            await self.stop()
+
+    # ------------------------------------------------------------------ work
+    async def _worker(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            fut, req = await self._queue.get()
+            if fut.cancelled():                       # the client went away while its request waited
+                continue
+            t0 = time.perf_counter()
+            try:
+                res = await loop.run_in_executor(self._pool, self.service.infer, req)
+                self.stats["served"] += 1
+            except Exception as exc:                  # a model failure is one error reply, not a dead server
+                log.exception("inference failed")
+                self.stats["errors"] += 1
+                res = error_reply(f"inference failed: {type(exc).__name__}: {exc}", req.id)
+            res.setdefault("timings", {})["worker"] = round(time.perf_counter() - t0, 6)
+            if not fut.cancelled():
+                fut.set_result(res)
+
+    def _authorised(self, msg: dict) -> bool:
+        if not self.token:
+            return True
+        tok = msg.get("token")
+        return isinstance(tok, str) and hmac.compare_digest(tok.encode(), self.token.encode())
+
+    async def _reply(self, raw) -> dict:
+        t0 = time.perf_counter()
+        rid = None
+        try:
+            msg = unpackb(raw, self.limits.max_message_bytes)
+            rid = msg.get("id") if isinstance(msg, dict) and isinstance(msg.get("id"), (int, str)) else None
+            kind, req = parse_request(msg, self.limits)
+        except ProtocolError as exc:
+            self.stats["errors"] += 1
+            log.warning("bad request: %s", exc)
+            return error_reply(str(exc), rid)
+        if not self._authorised(msg):
+            self.stats["errors"] += 1
+            log.warning("unauthorised request refused")
+            return error_reply("unauthorised: missing or wrong token", rid)
+        if kind == "health":
+            return {"type": "health", "ok": True, "id": rid, "queue": self._queue.qsize(),
+                    "uptime_s": round(time.time() - self._t0, 1), **self.stats}
+        fut = asyncio.get_running_loop().create_future()
+        try:
+            self._queue.put_nowait((fut, req))
+        except asyncio.QueueFull:
+            self.stats["busy"] += 1
+            return error_reply(f"busy: {self.limits.queue_size} requests are already queued; retry later", rid)
+        try:
+            res = await fut
+        except asyncio.CancelledError:
+            fut.cancel()
+            raise
+        res.setdefault("timings", {})["server_total"] = round(time.perf_counter() - t0, 6)
+        return res
+
+    async def _send(self, ws, obj: dict) -> None:
+        await asyncio.wait_for(ws.send(packb(obj)), self.limits.send_timeout_s)
+
+    async def _handle(self, ws) -> None:
+        from websockets.exceptions import ConnectionClosed
+        peer = ws.remote_address
+        if self.stats["clients"] >= self.limits.max_clients:
+            log.warning("refusing %s: %d clients connected", peer, self.stats["clients"])
+            await ws.close(1013, "server full, retry later")
+            return
+        self.stats["clients"] += 1
+        self.stats["connections"] += 1
+        log.info("client %s connected", peer)
+        try:
+            await self._send(ws, self.service.metadata(self.limits, bool(self.token)))
+            async for raw in ws:
+                await self._send(ws, await self._reply(raw))
+        except ConnectionClosed as exc:
+            log.info("client %s disconnected (%s %s)", peer, exc.rcvd.code if exc.rcvd else "no close frame",
+                     exc.rcvd.reason if exc.rcvd else "")
+        except asyncio.TimeoutError:
+            log.warning("client %s too slow to read its reply; disconnecting", peer)
+            await ws.close(1008, "reply not read in time")
+        finally:
+            self.stats["clients"] -= 1
+
+
+class ServerThread:
+    """Runs a :class:`PolicyServer` on its own event loop in a background thread (tests, notebooks).
+
+        with ServerThread(PolicyServer(service, port=0)) as st:
+            client = PolicyClient(f"ws://127.0.0.1:{st.port}")
+    """
+
+    def __init__(self, server: PolicyServer) -> None:
+        self.server = server
+        self._loop = asyncio.new_event_loop()
+        self._ready = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True, name="aqf-serve")
+        self._error: BaseException | None = None
+
+    def _run(self) -> None:
+        asyncio.set_event_loop(self._loop)
+        try:
+            self._loop.run_until_complete(self.server.start())
+        except BaseException as exc:      # surfaced by start()
+            self._error = exc
+            self._ready.set()
+            return
+        self._ready.set()
+        self._loop.run_forever()
+
+    @property
+    def port(self) -> int:
+        return self.server.port
+
+    def start(self) -> "ServerThread":
+        self._thread.start()
+        self._ready.wait(30)
+        if self._error is not None:
+            raise self._error
+        return self
+
+    def stop(self) -> None:
+        if self._thread.is_alive():
+            asyncio.run_coroutine_threadsafe(self.server.stop(), self._loop).result(10)
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join(10)
+
+    def __enter__(self) -> "ServerThread":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+__all__ = ["PolicyServer", "ServerThread", "check_binding", "is_loopback", "TOKEN_ENV"]

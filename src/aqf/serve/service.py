@@ -1,0 +1,52 @@
+"""One inference per request, the same code path as the in-process evaluation
+(:class:`aqf.eval.agents.PolicyAgent` with a batch of one), so a remote loop and a local loop give
+the same trajectories for the same frames and seeds."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from aqf.eval.agents import Observation, PolicyAgent
+from aqf.serve.protocol import PROTOCOL_VERSION, InferRequest, ServeLimits
+
+
+class PolicyService:
+    """``lp``: a :class:`~aqf.model.checkpoint.LoadedPolicy`; ``cfg``: its config (eval settings
+    give the defaults: samples, DDIM steps, decoding). Not thread-safe: the server calls it from
+    one worker thread."""
+
+    def __init__(self, lp, cfg, checkpoint: str = "") -> None:
+        from aqf.eval.evaluate import model_name
+        cc = cfg.eval.closed_loop
+        self.cfg = cfg
+        self.meta = lp.meta
+        self.name = model_name(cfg, lp.meta)
+        self.checkpoint = checkpoint
+        self.default_samples = cc.num_samples
+        self.agent = PolicyAgent(lp.model, cfg, self.name, cc.num_samples, cc.sampling_steps, cc.max_new_tokens,
+                                 cc.do_sample, cc.temperature)
+
+    def metadata(self, limits: ServeLimits, auth_required: bool) -> dict:
+        h = self.cfg.policy.head
+        cam = self.cfg.sim.camera
+        return {"type": "metadata", "protocol": PROTOCOL_VERSION, "model": self.name, "checkpoint": self.checkpoint,
+                "interface": self.meta.get("interface"), "routing": self.meta.get("routing"),
+                "checkpoint_step": self.meta.get("step"), "horizon": h.horizon, "action_dim": h.action_dim,
+                "action_layout": "local frame (x forward, y left, cos yaw, sin yaw), metres, one step per "
+                                 f"{self.cfg.sim.controller.waypoint_dt} s",
+                "default_num_samples": self.default_samples,
+                "camera": {"width": cam.width, "height": cam.height, "hfov_deg": cam.hfov_deg},
+                "auth_required": auth_required, "limits": limits.as_dict()}
+
+    def infer(self, req: InferRequest) -> dict:
+        t0 = time.perf_counter()
+        self.agent.num_samples = req.num_samples or self.default_samples
+        d = self.agent.act([Observation(rgb=req.image, task=req.task, seed=int(req.seed),
+                                        instruction=req.instruction)])[0]
+        timings = {k: round(float(v), 6) for k, v in d.timings.items()}
+        timings["total_inference"] = round(time.perf_counter() - t0, 6)
+        return {"type": "result", "id": req.id, "instruction": d.instruction, "generated": d.generated,
+                "ood": d.ood, "trajectory": d.trajectory.astype(np.float32), "samples": d.samples.astype(np.float32),
+                "chosen": int(d.chosen), "timings": timings}
