@@ -35,8 +35,9 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PIP) install -q -c constraints.txt -e ".[dev]"
 	@touch $(STAMP)
 
+# The main job: the whole study at the tiny preset (resumable: rerunning continues an interrupted run).
 demo: setup
-	$(VENV)/bin/aqf demo --out $(DEMO_OUT)
+	$(VENV)/bin/aqf reproduce --preset tiny --out $(DEMO_OUT)
 
 test: setup
 	$(VENV)/bin/python -m pytest -n 2 -q
@@ -45,11 +46,7 @@ test-slow: setup
 	$(VENV)/bin/python -m pytest -n 2 -q -m slow
 
 bench: setup
-	$(VENV)/bin/aqf sim bench --json
-	$(VENV)/bin/aqf data bench --json
-	$(VENV)/bin/aqf bench backbone --json
-	$(VENV)/bin/aqf bench train --json
-	$(VENV)/bin/aqf bench inference --json
+	$(VENV)/bin/aqf bench all --json
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

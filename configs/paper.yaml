@@ -54,3 +54,14 @@ train:
       end_weight: {kind: constant, start: 1.0}
       margin_weight: {kind: linear, start: 0.2, end: 0.05}
       margin: {kind: linear, start: 1.0, end: 2.0}
+# The study at paper scale (GPU): the local 3B backbone is used as it is (no in-project VL
+# pretraining), 6000-step policies (train.policy.steps), 32 episodes per scenario, 3 seeds.
+reproduce:
+  train_episodes: 2000
+  val_episodes: 100
+  shifted_episodes: 300
+  backbone_steps: 0
+  checkpoints: 6
+  seeds: 3
+  notes:
+    - "paper is the GPU scale: the local Qwen2.5-VL-3B backbone, 6000 policy steps per run, 32 closed-loop episodes per scenario and mode, 3 seeds."

@@ -61,13 +61,13 @@ reproduce:
   train_episodes: 24
   val_episodes: 4
   shifted_episodes: 12
-  backbone_steps: 400
-  policy_steps: 150
+  backbone_steps: 500
+  policy_steps: 250
   checkpoints: 2
   seeds: 1
-  closed_loop_episodes: 8
+  closed_loop_episodes: 12
   max_control_steps: 20
   probe_views: 2
   probe_scene_seeds: [0]
   notes:
-    - "tiny is the demo scale: 150 policy steps and 400 backbone pretraining steps, so none of the paper's differences is expected to be separated; the study preset is the scale meant to separate them."
+    - "tiny is the demo scale: 250 policy steps and 500 backbone pretraining steps, so none of the paper's differences is expected to be separated; the study preset is the scale meant to separate them."

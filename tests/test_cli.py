@@ -11,7 +11,7 @@ def test_help_lists_commands(capsys):
         main(["--help"])
     assert exc.value.code == 0
     out = capsys.readouterr().out
-    assert "sim" in out and "demo" in out and "config" in out
+    assert all(c in out for c in ("sim", "config", "reproduce", "serve", "client"))
 
 
 @pytest.mark.parametrize("argv, msg", [
@@ -31,6 +31,9 @@ def test_help_lists_commands(capsys):
     (["train", "policy", "--data", "{tmp}/nothing", "--out", "{tmp}/o", "--set", "policy.head.sampler=euler"],
      "unknown policy.head.sampler 'euler'"),
     (["backbone", "build-random", "--shape", "qwen9", "--out", "{tmp}/o"], "unknown backbone shape 'qwen9'"),
+    (["reproduce", "--preset", "nope", "--out", "{tmp}/r"], "unknown preset 'nope'"),
+    (["reproduce", "--out", "{tmp}/r", "--set", "reproduce.analysis_split=moon"], "reproduce.analysis_split must be"),
+    (["serve", "--checkpoint", "{tmp}/nothing"], "nothing' is not a directory"),
 ])
 def test_bad_input_is_one_line_error(argv, msg, tmp_path, capsys):
     rc = main([a.replace("{tmp}", str(tmp_path)) for a in argv])
@@ -44,7 +47,8 @@ def test_bad_input_is_one_line_error(argv, msg, tmp_path, capsys):
     (["bench", "backbone", "--batch", "two"], "argument --batch: expected an integer, got 'two'"),
     (["train", "policy", "--data", "d", "--out", "o", "--steps", "0"], "argument --steps: must be >= 1, got 0"),
     (["bench", "train", "--samples", "0"], "argument --samples: must be >= 1, got 0"),
-    (["demo", "--backbone-steps", "-3"], "argument --backbone-steps: must be >= 1, got -3"),
+    (["reproduce", "--out", "r", "--seeds", "0"], "argument --seeds: must be >= 1, got 0"),
+    (["serve", "--checkpoint", "c", "--queue-size", "0"], "argument --queue-size: must be >= 1, got 0"),
     (["sim", "episodes", "--episodes", "0", "--out", "e.json.gz"], "argument --episodes: must be >= 1, got 0"),
     (["data", "generate", "--split", "train", "--episodes", "0", "--out", "d"], "argument --episodes: must be >= 1"),
 ])

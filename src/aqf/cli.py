@@ -211,6 +211,8 @@ def build_parser() -> argparse.ArgumentParser:
     from aqf.eval.commands import register as register_eval
     from aqf.eval.commands import register_bench as register_inference_bench
     register_inference_bench(bnsub)
+    from aqf.benchmarks import register_bench as register_bench_all
+    register_bench_all(bnsub)
     register_eval(sub)
     from aqf.analysis.commands import register as register_analysis
     register_analysis(sub)

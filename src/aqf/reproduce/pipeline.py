@@ -208,15 +208,16 @@ def _report_stage(study: Study):
 
 
 def plan(study: Study) -> list[Stage]:
-    """The study's stages in order, each with an expected cost (seconds on a 2-core CPU) for the ETA."""
+    """The study's stages in order, each with an expected cost for the ETA (seconds on the 2-core CPU,
+    from the measured tiny study)."""
     cfg, rc = study.cfg, study.cfg.reproduce
     if rc.backbone_steps != 0 and not rc.backbone_steps and not cfg.train.backbone.steps:
         raise AQFError("reproduce.backbone_steps and train.backbone.steps are both unset")
-    stages = [Stage(f"data/{split}", f"generate the {split} data split ({n} episodes)", _data_stage(study, split, n), 3.0 * n)
+    stages = [Stage(f"data/{split}", f"generate the {split} data split ({n} episodes)", _data_stage(study, split, n), 0.5 * n + 3)
               for split, n in (("train", rc.train_episodes), ("val", rc.val_episodes), ("shifted", rc.shifted_episodes))]
     if rc.backbone_steps != 0:
         steps = rc.backbone_steps or cfg.train.backbone.steps
-        stages.append(Stage("backbone", f"VL-pretrain the backbone ({steps} steps)", _backbone_stage(study), 0.4 * steps))
+        stages.append(Stage("backbone", f"VL-pretrain the backbone ({steps} steps)", _backbone_stage(study), 0.25 * steps + 20))
     ev = study.eval_overrides()
     probe_cfg = load_config(study.preset, study.overrides + ev).eval
     cl = probe_cfg.closed_loop
@@ -225,7 +226,7 @@ def plan(study: Study) -> list[Stage]:
     for seed in study.seeds:
         for spec in study.specs:
             stages.append(Stage(f"train/seed{seed}/{spec.name}", f"train {spec.name} (seed {seed}, {study.policy_steps} steps)",
-                                _train_stage(study, seed, spec), 1.0 * study.policy_steps + 15))
+                                _train_stage(study, seed, spec), 0.6 * study.policy_steps + 15))
         for spec in study.evaluated():
             stages.append(Stage(f"closed_loop/seed{seed}/{spec.name}", f"closed-loop evaluation of {spec.name} (seed {seed})",
                                 _closed_loop_stage(study, seed, spec), cl_cost))

@@ -12,13 +12,13 @@ import base64
 import html
 import json
 import os
-import platform
 import re
 from pathlib import Path
 
 from aqf.config import dump_yaml
 from aqf.eval.tables import SCENARIO_TITLES, closed_loop_tables, markdown_table, probe_table
 from aqf.io import atomic_write_text
+from aqf.machine import hardware
 from aqf.reproduce import claims as C
 from aqf.reproduce.aggregate import per_scenario_success, study_numbers
 from aqf.reproduce.pipeline import Study
@@ -27,28 +27,6 @@ from aqf.reproduce.stages import read_state
 SECTIONS = ("Headline: ours against the paper", "Setup", "Backbone pretraining", "Policy training",
             "Closed-loop evaluation", "Fixed-instruction probes", "Mechanistic analysis")
 MODEL_KEYS = {"direct_fusion-full_update": "direct_fusion", "action_qformer-full_update": "action_qformer"}
-
-
-def hardware() -> dict:
-    """CPU model, cores, memory, torch and accelerator of this machine."""
-    import torch
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    mem = None
-    try:
-        kb = int(next(x for x in Path("/proc/meminfo").read_text().splitlines() if x.startswith("MemTotal")).split()[1])
-        mem = round(kb / 2 ** 20, 1)
-    except (OSError, StopIteration, ValueError):
-        pass
-    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
-    return {"cpu": cpu, "cores": os.cpu_count(), "memory_gib": mem, "python": platform.python_version(),
-            "torch": torch.__version__, "accelerator": gpu or "none (CPU)", "platform": platform.platform()}
 
 
 def _json(path: Path) -> dict | None:
@@ -255,7 +233,7 @@ def _closed_loop(doc: _Doc, study: Study, results: dict[str, list[dict]], fig_di
         gifs = [g for mode in ("generated", "given") for g in sorted(figs.glob(f"rollout_{mode}_*.gif"))[:n]]
         for gif in gifs:
             doc.figure(frame_strip(gif, fig_dir / f"frames_{spec.name}_{gif.stem}.png"),
-                       f"Rollout frames of {spec.name}: {gif.stem.removeprefix('rollout_')} (left to right in time).")
+                       f"Rollout frames of {spec.name}: {gif.stem.removeprefix('rollout_')} (in time order, left to right and top to bottom).")
         for png in sorted(figs.glob("overlay_*.png"))[:n]:
             doc.figure(png, f"Trajectory overlay of {spec.name}, {png.stem.removeprefix('overlay_')}: samples thin, medoid "
                             "bold; first person (left) and top down (right).")
@@ -355,4 +333,4 @@ def write_report(study: Study) -> dict[str, Path]:
     return {"markdown": md, "html": page}
 
 
-__all__ = ["SECTIONS", "build_markdown", "render_html", "write_report", "hardware"]
+__all__ = ["SECTIONS", "build_markdown", "render_html", "write_report"]

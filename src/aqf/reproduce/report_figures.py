@@ -47,8 +47,9 @@ def training_curves(runs: dict[str, Path], path: Path) -> Path | None:
     return save_figure(fig, path)
 
 
-def frame_strip(gif: Path, path: Path, frames: int = 5, width: int = 1400) -> Path | None:
-    """``frames`` evenly spaced frames of a rollout GIF side by side, scaled to ``width`` pixels."""
+def frame_strip(gif: Path, path: Path, frames: int = 4, width: int = 1400) -> Path | None:
+    """``frames`` evenly spaced frames of a rollout GIF in time order: one row, or two columns when a
+    frame is already wide (camera view beside the map); scaled to at most ``width`` pixels."""
     if not gif.is_file():
         return None
     with Image.open(gif) as im:
@@ -58,7 +59,11 @@ def frame_strip(gif: Path, path: Path, frames: int = 5, width: int = 1400) -> Pa
         for i in picks:
             im.seek(i)
             tiles.append(np.asarray(im.convert("RGB")))
-    strip = np.concatenate(tiles, axis=1)
+    th, tw = tiles[0].shape[:2]
+    cols = 2 if tw > 1.5 * th else len(tiles)
+    while len(tiles) % cols:
+        tiles.append(np.full_like(tiles[0], 255))
+    strip = np.concatenate([np.concatenate(tiles[r:r + cols], axis=1) for r in range(0, len(tiles), cols)], axis=0)
     h, w = strip.shape[:2]
     if w > width:
         strip = np.asarray(Image.fromarray(strip).resize((width, max(1, round(h * width / w))), Image.LANCZOS))

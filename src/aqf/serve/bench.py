@@ -1,0 +1,76 @@
+"""``aqf bench all``'s serving part: what the websocket hop costs a robot.
+
+For one policy (a checkpoint, or the untrained tiny AQF built here) and one camera frame: the
+in-process inference latency, and the loopback round trip through ``aqf serve`` with raw and PNG
+frames (p50 / p95 ms, message sizes). Given-instruction requests, so the work per request is fixed.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import numpy as np
+
+TARGETS: dict = {}
+
+
+def _pct(xs: list[float], q: float) -> float:
+    xs = sorted(xs)
+    return xs[min(len(xs) - 1, int(round(q * (len(xs) - 1))))]
+
+
+def _frame(cfg) -> np.ndarray:
+    """A real simulator frame (a shifted-domain hallway probe view), so PNG sizes are realistic."""
+    from aqf.sim.probes import build_probe
+    from aqf.sim.render import SceneRenderer
+    scene = build_probe("hallway", "shifted", 0, cfg.sim.robot.radius)
+    x, y, yaw = scene.views[0]
+    with SceneRenderer(scene, cfg.sim.camera, cfg.sim.render, seed=cfg.seed) as r:
+        return r.rgb(x, y, yaw, rng=np.random.default_rng(0))
+
+
+def run_bench(cfg, checkpoint: str | None = None, requests: int = 30) -> dict:
+    from aqf.eval.agents import Observation
+    from aqf.serve.client import PolicyClient
+    from aqf.serve.protocol import packb
+    from aqf.serve.server import PolicyServer, ServerThread
+    from aqf.serve.service import PolicyService
+    if checkpoint:
+        from aqf.eval.evaluate import load_for_eval
+        lp, mcfg = load_for_eval(checkpoint, None, [])
+    else:
+        from aqf.model.checkpoint import LoadedPolicy
+        from aqf.train.train_policy import build_model
+        mcfg = cfg
+        lp = LoadedPolicy(build_model(cfg).eval(), cfg, {"interface": cfg.policy.interface,
+                                                         "routing": cfg.train.policy.routing, "step": 0})
+    svc = PolicyService(lp, mcfg, checkpoint or "untrained")
+    rgb = _frame(mcfg)
+    obs = Observation(rgb, "find the fridge", 0, "turn left")
+    res: dict = {"requests": requests, "trained": bool(checkpoint), "frame": f"{rgb.shape[1]}x{rgb.shape[0]}"}
+    lat: dict[str, list[float]] = {"in_process": [], "raw": [], "png": []}
+    with ServerThread(PolicyServer(svc, port=0)) as st, \
+            PolicyClient(f"ws://127.0.0.1:{st.port}", image_encoding="raw") as raw, \
+            PolicyClient(f"ws://127.0.0.1:{st.port}", image_encoding="png") as png:
+        clients = {"raw": raw, "png": png}
+        for i in range(-1, requests):            # interleaved, so a machine-load drift hits all three alike
+            t = time.perf_counter()
+            svc.agent.act([Observation(rgb, obs.task, max(i, 0), obs.instruction)])
+            if i >= 0:
+                lat["in_process"].append(1e3 * (time.perf_counter() - t))
+            for enc, c in clients.items():
+                t = time.perf_counter()
+                c.infer(rgb, obs.task, obs.instruction, seed=max(i, 0))
+                if i >= 0:
+                    lat[enc].append(1e3 * (time.perf_counter() - t))
+        for enc, c in clients.items():
+            res[f"{enc}_request_bytes"] = len(packb({"type": "infer", "image": c._image(rgb), "task": obs.task,
+                                                     "instruction": obs.instruction, "seed": 0}))
+    res["in_process_ms_p50"] = statistics.median(lat["in_process"])
+    for enc in clients:
+        res[f"{enc}_round_trip_ms_p50"] = statistics.median(lat[enc])
+        res[f"{enc}_round_trip_ms_p95"] = _pct(lat[enc], 0.95)
+    res["raw_overhead_ms_p50"] = res["raw_round_trip_ms_p50"] - res["in_process_ms_p50"]
+    res["targets_met"] = {}
+    return res

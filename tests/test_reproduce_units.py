@@ -1,0 +1,155 @@
+"""The pieces of ``aqf reproduce`` without running a study: preset inheritance, the stage runner,
+the study folder's identity, the run plan, seed aggregation, the claims and the HTML embedding."""
+
+import json
+import math
+
+import pytest
+from scipy import stats
+
+from aqf.config import load_config
+from aqf.errors import AQFError, ConfigError
+from aqf.reproduce import claims as C
+from aqf.reproduce.aggregate import pooled_rate, seed_interval, separated, study_numbers
+from aqf.reproduce.pipeline import MAIN_ROUTING, Study, plan, run_specs
+from aqf.reproduce.report import render_html
+from aqf.reproduce.stages import STATE_FILE, Stage, open_study, read_state, run_stages
+
+
+def test_presets_extend_each_other(tmp_path):
+    (tmp_path / "base.yaml").write_text("extends: tiny\nseed: 4\nreproduce:\n  seeds: 2\n")
+    (tmp_path / "top.yaml").write_text(f"extends: {tmp_path / 'base.yaml'}\nreproduce:\n  policy_steps: 7\n")
+    cfg = load_config(str(tmp_path / "top.yaml"))
+    tiny = load_config("tiny")
+    assert cfg.seed == 4 and cfg.reproduce.seeds == 2 and cfg.reproduce.policy_steps == 7
+    assert cfg.reproduce.train_episodes == tiny.reproduce.train_episodes      # merged key by key, not replaced
+    assert cfg.policy.action_qformer.d_model == tiny.policy.action_qformer.d_model
+    assert cfg.preset == "top"
+    (tmp_path / "loop.yaml").write_text(f"extends: {tmp_path / 'loop.yaml'}\n")
+    with pytest.raises(ConfigError, match="extends itself"):
+        load_config(str(tmp_path / "loop.yaml"))
+    (tmp_path / "bad.yaml").write_text("extends: [tiny]\n")
+    with pytest.raises(ConfigError, match="'extends' must name a preset"):
+        load_config(str(tmp_path / "bad.yaml"))
+    with pytest.raises(ConfigError, match="reproduce.seeds must be >= 1"):
+        load_config("tiny", ["reproduce.seeds=0"])
+
+
+def test_study_and_paper_presets_load_at_their_scale():
+    study, paper = load_config("study"), load_config("paper")
+    assert study.reproduce.seeds == 3 and (study.reproduce.closed_loop_episodes or study.eval.closed_loop.episodes) >= 32
+    assert paper.reproduce.backbone_steps == 0 and paper.backbone.source.endswith("Qwen2.5-VL-3B-Instruct")
+
+
+def test_run_plan_default_and_full():
+    default = run_specs(False)
+    assert [s.name for s in default[:2]] == ["direct_fusion-full_update", "action_qformer-full_update"]
+    assert {s.routing for s in default} == {MAIN_ROUTING, "action_update_blocked"} and len(default) == 4
+    assert [s.name for s in default if s.evaluate] == ["direct_fusion-full_update", "action_qformer-full_update"]
+    full = run_specs(True)
+    assert len(full) == 12 and len({s.name for s in full}) == 12
+    abl = [s for s in full if s.ablation]
+    assert len(abl) == 4 and all(s.evaluate and not s.analyse for s in abl)
+    assert "policy.action_qformer.query_only=true" in next(s for s in abl if s.ablation == "query_only").overrides
+
+
+def test_stage_keys_cover_every_step_of_the_study(tmp_path):
+    study = Study.create("tiny", tmp_path / "s", ["reproduce.seeds=2"])
+    keys = [s.key for s in plan(study)]
+    assert keys[:4] == ["data/train", "data/val", "data/shifted", "backbone"] and keys[-1] == "report"
+    for seed in (0, 1):
+        assert f"train/seed{seed}/action_qformer-full_update" in keys and f"analysis/seed{seed}" in keys
+        assert f"closed_loop/seed{seed}/direct_fusion-full_update" in keys
+        assert f"probes/seed{seed}/action_qformer-full_update" in keys
+    assert not any(k.startswith("closed_loop") and "blocked" in k for k in keys)
+    assert "backbone" not in [s.key for s in plan(Study.create("tiny", tmp_path / "p", ["reproduce.backbone_steps=0"]))]
+    pc = study.policy_config(1, run_specs(False)[1])
+    assert pc.seed == 1 and pc.policy.interface == "action_qformer" and pc.train.policy.steps == study.policy_steps
+    assert pc.backbone.source == str((tmp_path / "s" / "backbone" / "backbone").resolve())
+
+
+def test_stage_runner_skips_complete_stages_and_never_marks_a_failed_one(tmp_path):
+    ran = []
+
+    def ok(name):
+        return lambda: ran.append(name) or {"name": name}
+
+    def boom():
+        raise RuntimeError("killed mid-stage")
+    stages = [Stage("a", "A", ok("a")), Stage("b", "B", boom), Stage("c", "C", ok("c"))]
+    with pytest.raises(RuntimeError):
+        run_stages(tmp_path, stages, echo=lambda s: None)
+    st = read_state(tmp_path)
+    assert ran == ["a"] and list(st["stages"]) == ["a"] and st["stages"]["a"]["summary"] == {"name": "a"}
+    lines = []
+    stages[1] = Stage("b", "B", ok("b"))
+    run_stages(tmp_path, stages, echo=lines.append)
+    assert ran == ["a", "b", "c"] and "1 of 3 stages are complete" in lines[0]
+    assert set(json.loads((tmp_path / STATE_FILE).read_text())["stages"]) == {"a", "b", "c"}
+
+
+def test_a_study_folder_refuses_another_config_unless_forced(tmp_path):
+    root = tmp_path / "run"
+    open_study(root, {"config": {"seed": 0, "x": 1}})
+    (root / "result.txt").write_text("keep me")
+    open_study(root, {"config": {"seed": 0, "x": 1}})                 # same study: reopened
+    with pytest.raises(AQFError, match=r"different config \(config.x: 1 -> 2\).*--force"):
+        open_study(root, {"config": {"seed": 0, "x": 2}})
+    open_study(root, {"config": {"seed": 0, "x": 2}}, force=True)
+    aside = [p for p in tmp_path.iterdir() if p.name.startswith("run.replaced-")]
+    assert len(aside) == 1 and (aside[0] / "result.txt").read_text() == "keep me"    # nothing lost
+    assert json.loads((root / "study.json").read_text())["config"]["x"] == 2 and not (root / "result.txt").exists()
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("x")
+    with pytest.raises(AQFError, match="is not a study folder"):
+        open_study(other, {"config": {}})
+
+
+def test_seed_interval_pooled_rates_and_separation():
+    s = seed_interval([0.2, 0.4, 0.6])
+    h = stats.t.ppf(0.975, 2) * stats.tstd([0.2, 0.4, 0.6]) / math.sqrt(3)
+    assert s["value"] == pytest.approx(0.4) and s["hi"] - s["value"] == pytest.approx(h) and s["seeds"] == 3
+    one = seed_interval([0.5])
+    assert one["value"] == 0.5 and math.isnan(one["lo"])
+    p = pooled_rate([{"k": 3, "n": 10}, {"k": 7, "n": 10}])
+    assert (p["k"], p["n"], p["value"]) == (10, 20, 0.5) and 0.29 < p["lo"] < 0.5 < p["hi"] < 0.71
+    lo, hi = pooled_rate([{"k": 1, "n": 40}]), pooled_rate([{"k": 35, "n": 40}])
+    assert separated(lo, hi) and not separated(lo, pooled_rate([{"k": 3, "n": 40}]))
+
+
+def _result(success_k, ood_k, n=8):
+    rate = lambda k: {"k": k, "n": n, "value": k / n, "lo": 0.0, "hi": 1.0}   # noqa: E731
+    sc = {"success": rate(success_k), "instruction_ood": rate(ood_k), "instruction_direction": rate(4),
+          "action_direction": rate(4)}
+    probes = {"overall": {"correctness": rate(success_k)}, "families": {}}
+    return {"closed_loop": {"generated": {"door_obstacle": sc, "chair_turn_around": sc}, "given": {"door_obstacle": sc}},
+            "probes": probes}
+
+
+def test_claims_are_judged_from_our_numbers():
+    nums = study_numbers({"direct_fusion": [_result(0, 40, 40)], "action_qformer": [_result(30, 0, 40)]})
+    assert nums["action_qformer"]["success_generated"]["k"] == 60 and nums["direct_fusion"]["instruction_ood"]["value"] == 1
+    analyses = [{"distinction": {"direct_fusion/full_update": {"action_repr": {"cosine": 0.99}},
+                                 "action_qformer/full_update": {"action_repr": {"cosine": 0.98}}},
+                 "rewriting": {"direct_fusion/full_update": {"subspace": {"effective_rank": 40.0}, "group_shares": {"boundary": 0.7}},
+                               "action_qformer/full_update": {"subspace": {"effective_rank": 30.0}, "group_shares": {"boundary": 0.8}}}}]
+    rows = {r["key"]: r for r in C.evaluate_claims(nums, analyses)}
+    assert rows["success_generated"]["status"] == C.STATUS_REPRODUCED
+    assert rows["instruction_ood"]["status"] == C.STATUS_REPRODUCED
+    assert rows["instruction_direction"]["status"] == C.STATUS_NOT            # equal: no difference
+    assert rows["action_repr_cosine"]["status"] == C.STATUS_DIRECTION_NO_CI   # lower, but one seed, no interval
+    assert rows["effective_rank"]["status"] == C.STATUS_NOT                   # opposite sign
+    assert rows["boundary_share"]["status"] == C.STATUS_DIRECTION_NO_CI
+    assert rows["success_generated"]["paper"] == {"direct_fusion": 0.188, "action_qformer": 0.563}
+    assert C.evaluate_claims({}, [])[0]["status"] == C.STATUS_MISSING
+    close = study_numbers({"direct_fusion": [_result(3, 0, 40)], "action_qformer": [_result(5, 0, 40)]})
+    assert {r["key"]: r for r in C.evaluate_claims(close, [])}["success_generated"]["status"] == C.STATUS_DIRECTION
+
+
+def test_html_embeds_every_figure(tmp_path):
+    from PIL import Image
+    Image.new("RGB", (4, 4), (255, 0, 0)).save(tmp_path / "a.png")
+    page = render_html("# T\n\n| x | y |\n|---|---|\n| 1 | 2 |\n\n![fig](a.png)\n\n![gone](b.png)\n", tmp_path, "T")
+    assert "<table>" in page and 'src="data:image/png;base64,' in page and "missing figure b.png" in page
+    assert 'src="a.png"' not in page
