@@ -11,3 +11,13 @@ SMALL_MODEL = ["policy.direct_fusion.d_model=32", "policy.direct_fusion.num_head
                "train.policy.batch_setup.direct_fusion=[2,2]", "train.policy.batch_setup.action_qformer=[2,2]",
                "train.policy.logging_steps=1", "train.policy.save_steps=3", "train.policy.eval_rows=4",
                "train.policy.grad_norm_every=2", "train.policy.warmup_ratio=0.0"]
+
+
+def save_small_policy(out, extra: list[str]):
+    """An untrained small Action QFormer policy (SMALL_MODEL + ``extra``) saved at ``out``."""
+    from aqf.config import load_config
+    from aqf.model.checkpoint import save_policy
+    from aqf.train.train_policy import build_model
+    cfg = load_config("tiny", SMALL_MODEL + list(extra))
+    save_policy(build_model(cfg).eval(), out, cfg, step=0)
+    return out

@@ -7,8 +7,7 @@ import pytest
 from PIL import Image
 
 from aqf.cli import main
-from aqf.config import load_config
-from small import SMALL_MODEL
+from small import SMALL_MODEL, save_small_policy
 
 FAST = ["eval.closed_loop.max_control_steps=2", "eval.closed_loop.max_new_tokens=5", "eval.closed_loop.num_samples=3",
         "eval.probes.views=1", "eval.probes.scene_seeds=[0]", "eval.probes.num_samples=3"]
@@ -16,12 +15,7 @@ FAST = ["eval.closed_loop.max_control_steps=2", "eval.closed_loop.max_new_tokens
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    from aqf.model.checkpoint import save_policy
-    from aqf.train.train_policy import build_model
-    cfg = load_config("tiny", SMALL_MODEL + FAST)
-    out = tmp_path_factory.mktemp("ckpt") / "run" / "policy"
-    save_policy(build_model(cfg).eval(), out, cfg, step=0)
-    return out
+    return save_small_policy(tmp_path_factory.mktemp("ckpt") / "run" / "policy", FAST)
 
 
 def _sets(items):

@@ -10,12 +10,11 @@ import numpy as np
 import pytest
 
 from aqf.cli import main
-from aqf.config import load_config
 from aqf.errors import AQFError
 from aqf.serve.client import PolicyClient, ServerError
 from aqf.serve.protocol import ServeLimits, packb, unpackb
 from aqf.serve.server import PolicyServer, ServerThread, check_binding
-from small import SMALL_MODEL
+from small import save_small_policy
 
 FAST = ["eval.closed_loop.max_new_tokens=5", "eval.closed_loop.num_samples=3"]
 RNG = np.random.default_rng(0)
@@ -24,12 +23,7 @@ IMAGE = RNG.integers(0, 255, (56, 56, 3), dtype=np.uint8)
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    from aqf.model.checkpoint import save_policy
-    from aqf.train.train_policy import build_model
-    cfg = load_config("tiny", SMALL_MODEL + FAST)
-    out = tmp_path_factory.mktemp("ckpt") / "run" / "policy"
-    save_policy(build_model(cfg).eval(), out, cfg, step=0)
-    return out
+    return save_small_policy(tmp_path_factory.mktemp("ckpt") / "run" / "policy", FAST)
 
 
 @pytest.fixture(scope="module")

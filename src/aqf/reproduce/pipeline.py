@@ -114,17 +114,13 @@ class Study:
         return load_config(self.preset, self.overrides + spec.overrides + extra)
 
     def eval_overrides(self) -> list[str]:
+        """The ``eval.*`` overrides of the study's scale (values left unset keep the preset's)."""
         rc = self.cfg.reproduce
-        out = []
-        if rc.closed_loop_episodes:
-            out.append(f"eval.closed_loop.episodes={rc.closed_loop_episodes}")
-        if rc.max_control_steps:
-            out.append(f"eval.closed_loop.max_control_steps={rc.max_control_steps}")
-        if rc.probe_views:
-            out.append(f"eval.probes.views={rc.probe_views}")
-        if rc.probe_scene_seeds:
-            out.append(f"eval.probes.scene_seeds=[{', '.join(str(s) for s in rc.probe_scene_seeds)}]")
-        return out
+        seeds = f"[{', '.join(str(s) for s in rc.probe_scene_seeds)}]" if rc.probe_scene_seeds else None
+        pairs = (("eval.closed_loop.episodes", rc.closed_loop_episodes),
+                 ("eval.closed_loop.max_control_steps", rc.max_control_steps),
+                 ("eval.probes.views", rc.probe_views), ("eval.probes.scene_seeds", seeds))
+        return [f"{k}={v}" for k, v in pairs if v]
 
     def evaluated(self) -> list[RunSpec]:
         return [s for s in self.specs if s.evaluate]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 
 from aqf.cli_args import add_config_args, config_from_args, positive_float, positive_int

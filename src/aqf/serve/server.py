@@ -166,6 +166,7 @@ class PolicyServer:
             await self._send(ws, self.service.metadata(self.limits, bool(self.token)))
             async for raw in ws:
                 await self._send(ws, await self._reply(raw))
+            log.info("client %s disconnected", peer)
         except ConnectionClosed as exc:
             log.info("client %s disconnected (%s %s)", peer, exc.rcvd.code if exc.rcvd else "no close frame",
                      exc.rcvd.reason if exc.rcvd else "")
