@@ -102,3 +102,18 @@ def test_rerun_skips_everything_and_a_different_config_is_refused(study, capsys)
     assert main(_args(out) + ["--set", "reproduce.policy_steps=5"]) == 2
     err = capsys.readouterr().err
     assert "different config" in err and "reproduce.policy_steps: 4 -> 5" in err and "--force" in err
+
+
+@pytest.mark.slow
+def test_full_study_over_two_seeds_reports_ablations_and_seed_intervals(tmp_path, capsys):
+    out = tmp_path / "full"
+    assert main(_args(out) + ["--full", "--seeds", "2"]) == 0
+    state = _state(out)
+    assert len(state) == 57 and all(v["complete"] for v in state.values())
+    md = (out / "report.md").read_text()
+    assert "**Across 2 seeds**" in md and "(seeds)" in md
+    for name in ("image latent", "query-only", "Action QFormer (2 layers"):       # the ablations are evaluated
+        assert name in md, name
+    assert "lang. backbone blocked" in md.lower() or "lang_backbone_blocked" in md
+    figs = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
+    assert "report/figures/seed_success_generated.png" in figs and all((out / f).is_file() for f in figs)

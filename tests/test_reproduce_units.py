@@ -118,6 +118,19 @@ def test_seed_interval_pooled_rates_and_separation():
     assert separated(lo, hi) and not separated(lo, pooled_rate([{"k": 3, "n": 40}]))
 
 
+def test_across_seed_intervals_are_never_narrower_than_the_pooled_counts_and_stay_in_0_1(tmp_path):
+    from aqf.reproduce.aggregate import across_seeds
+    from aqf.reproduce.report_figures import seed_success_bars
+    same = across_seeds([{"k": 0, "n": 8}, {"k": 0, "n": 8}, {"k": 0, "n": 8}])
+    assert same["seed"]["lo"] == 0.0 and same["seed"]["hi"] == pytest.approx(same["hi"]) and same["hi"] > 0.1
+    wide = across_seeds([{"k": 0, "n": 8}, {"k": 8, "n": 8}])
+    assert wide["seed"]["lo"] == 0.0 and wide["seed"]["hi"] == 1.0 and wide["seed"]["seeds"] == 2
+    assert across_seeds([None, None]) is None
+    png = seed_success_bars({"DF": {"Door": same, "Chair": wide}, "AQF": {"Door": wide, "Chair": same}}, "given",
+                            tmp_path / "bars.png")
+    assert png.is_file() and png.stat().st_size > 1000
+
+
 def _result(success_k, ood_k, n=8):
     rate = lambda k: {"k": k, "n": n, "value": k / n, "lo": 0.0, "hi": 1.0}   # noqa: E731
     sc = {"success": rate(success_k), "instruction_ood": rate(ood_k), "instruction_direction": rate(4),

@@ -140,6 +140,8 @@ def test_binding_beyond_loopback_needs_a_token_and_requests_must_carry_it(servic
     with pytest.raises(AQFError, match="requires a shared token"):
         PolicyServer(service, host="192.168.1.20")
     check_binding("0.0.0.0", "s3cret-token")
+    with pytest.raises(AQFError, match="queue_size must be > 0"):
+        ServeLimits(queue_size=0)
     with ServerThread(PolicyServer(service, port=0, token="s3cret-token")) as st:
         with PolicyClient(_url(st), token="") as c:
             assert c.metadata["auth_required"] is True

@@ -2,8 +2,8 @@
 
 Two intervals are kept for every pooled rate: the Wilson 95% interval of the pooled counts (it
 knows the episode-level noise only) and, with two or more seeds, the Student-t 95% interval of the
-per-seed rates (it also knows the training-seed noise). The claims use the seed interval when there
-is one.
+per-seed rates (it also knows the training-seed noise), never narrower than the Wilson one. The
+claims use the seed interval when there is one.
 """
 
 from __future__ import annotations
@@ -51,12 +51,20 @@ def probe_rate(result: dict, family: str | None = None) -> dict | None:
 
 
 def across_seeds(per_seed: list[dict | None]) -> dict | None:
-    """Pooled counts over seeds (Wilson) plus the across-seed interval of the per-seed rates."""
+    """Pooled counts over seeds (Wilson) plus the across-seed interval of the per-seed rates.
+
+    The across-seed interval is the Student-t one widened to the pooled Wilson interval where that
+    is wider (seeds that happen to agree, e.g. all 0/8, would otherwise give a zero-width
+    interval), and clipped to [0, 1]."""
     parts = [p for p in per_seed if p]
     if not parts:
         return None
     out = pooled_rate(parts)
-    out["seed"] = seed_interval([p["value"] for p in parts])
+    s = seed_interval([p["k"] / p["n"] for p in parts if p["n"]])
+    if s["seeds"] >= 2 and not math.isnan(out["lo"]):
+        s["lo"] = max(0.0, min(s["lo"], out["lo"]))
+        s["hi"] = min(1.0, max(s["hi"], out["hi"]))
+    out["seed"] = s
     return out
 
 

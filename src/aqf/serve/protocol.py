@@ -94,6 +94,11 @@ class ServeLimits:
     max_clients: int = 16
     send_timeout_s: float = 10.0
 
+    def __post_init__(self) -> None:
+        for k in self.__dataclass_fields__:
+            if not getattr(self, k) > 0:
+                raise AQFError(f"serve limit {k} must be > 0, got {getattr(self, k)}")
+
     def as_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
