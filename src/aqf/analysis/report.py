@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from aqf.analysis.extract import TOKEN_GROUPS
+from aqf.eval.figures import pyplot
 from aqf.eval.tables import markdown_table
 from aqf.io import atomic_write_text
 
@@ -103,20 +104,13 @@ def csv_text(res: dict) -> str:
 
 
 # --------------------------------------------------------------------------- plots
-def _plt():
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
-
-
 def _save(fig, path: Path) -> Path:
     from aqf.eval.figures import save_figure
     return save_figure(fig, path)
 
 
 def plots(res: dict, fig_dir: Path, feats, rows, n_dir: int, cfg) -> list[Path]:
-    plt = _plt()
+    plt = pyplot()
     out = []
     keys = list(res["distinction"])
     # Fisher / cosine bars
@@ -223,7 +217,7 @@ def attention_overlays(res: dict, fig_dir: Path, feats, rows, n_dir: int, n: int
     """Frame | reference map | each compared run's map (head- and layer-averaged) for the first
     attention rows, and a layer x head grid of the first row."""
     from aqf.model.sequence import frame_array
-    plt = _plt()
+    plt = pyplot()
     out = []
     refs = {k.split("/")[0]: k for k in res["runs"] if k.endswith("/action_update_blocked")}
     for iface, ref_key in refs.items():

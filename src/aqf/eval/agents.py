@@ -92,6 +92,12 @@ class PolicyAgent:
             vis.register_forward_pre_hook(self._vision_start)
             vis.register_forward_hook(self._vision_end)
 
+    @classmethod
+    def for_closed_loop(cls, model, cfg, name: str | None = None) -> "PolicyAgent":
+        """The agent with ``cfg.eval.closed_loop``'s sampling and decoding settings."""
+        cc = cfg.eval.closed_loop
+        return cls(model, cfg, name, cc.num_samples, cc.sampling_steps, cc.max_new_tokens, cc.do_sample, cc.temperature)
+
     def _vision_start(self, *_):
         self._t_vis = time.perf_counter()
 

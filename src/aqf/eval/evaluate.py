@@ -189,8 +189,7 @@ def evaluate_closed_loop(checkpoint: str, out: str | Path, preset: str | None = 
     get_domain(cc.domain)
     name = name or model_name(cfg, lp.meta)
     out = prepare_run(out, _identity("closed_loop", checkpoint, lp, cfg, name))
-    agent = PolicyAgent(lp.model, cfg, name, cc.num_samples, cc.sampling_steps, cc.max_new_tokens, cc.do_sample,
-                        cc.temperature)
+    agent = PolicyAgent.for_closed_loop(lp.model, cfg, name)
     total = len(cc.scenarios) * len(modes) * cc.episodes
     bar = tqdm(total=total, unit="ep", desc=f"closed loop {name}", disable=not show_progress, dynamic_ncols=True)
     timings: dict[str, dict] = {}

@@ -118,6 +118,14 @@ def save_png(array: np.ndarray, path: str | Path) -> Path:
     return path
 
 
+def pyplot():
+    """matplotlib.pyplot on the headless Agg backend (every figure writer of the project uses it)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
 def save_figure(fig, path: str | Path) -> Path:
     """Writes a matplotlib figure as PNG atomically (creating the folder) and closes it."""
     import matplotlib.pyplot as plt
@@ -170,9 +178,7 @@ def bar_chart(groups: list[str], series: dict[str, list[dict | None]], title: st
               percent: bool = True) -> Path:
     """Grouped bars with asymmetric 95% error bars. ``series``: model -> one metric dict per group
     (``value``, ``lo``, ``hi``; None for a missing cell)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     k = max(1, len(series))
     width = 0.8 / k
     fig, ax = plt.subplots(figsize=(max(5.0, 1.4 * len(groups) + 1.5), 3.4), dpi=120)

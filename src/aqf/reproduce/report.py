@@ -125,8 +125,8 @@ def _setup(doc: _Doc, study: Study, state: dict) -> None:
             f"Python {hw['python']}, torch {hw['torch']}.",
             f"- **Wall time of the stages**: {_fmt_s(total)} in total (summed over runs of the study, set-up not included).",
             "")
-    tp = study.policy_config(study.seeds[0], study.specs[0]).train.policy
     ev = study.policy_config(study.seeds[0], study.specs[0])
+    tp = ev.train.policy
     from aqf.config import apply_overrides, from_dict, to_dict, AQFConfig
     evc = from_dict(AQFConfig, apply_overrides(to_dict(ev), study.eval_overrides())).eval
     rows = [["camera", f"{cfg.sim.camera.width}x{cfg.sim.camera.height}"],

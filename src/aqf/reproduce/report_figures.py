@@ -10,14 +10,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from aqf.eval.figures import save_figure, save_png
-
-
-def _plt():
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
+from aqf.eval.figures import pyplot, save_figure, save_png
 
 
 def training_curves(runs: dict[str, Path], path: Path) -> Path | None:
@@ -32,7 +25,7 @@ def training_curves(runs: dict[str, Path], path: Path) -> Path | None:
             series[name] = hist
     if not series:
         return None
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
     for name, hist in series.items():
         steps = [h["step"] for h in hist]
@@ -76,7 +69,7 @@ def seed_success_bars(per_model: dict[str, dict[str, dict]], mode: str, path: Pa
     if not models:
         return None
     scen = list(per_model[models[0]])
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(8, 3.6))
     width = 0.8 / len(models)
     for j, m in enumerate(models):

@@ -48,6 +48,13 @@ def _read(path: Path) -> dict:
         raise AQFError(f"'{path}' is unreadable ({exc}); move the study folder aside or choose a new --out") from None
 
 
+def _move_aside(root: Path) -> None:
+    """Renames ``root`` to ``NAME.replaced-<time>`` (``--force``: nothing is deleted)."""
+    aside = root.with_name(f"{root.name}.replaced-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}")
+    shutil.move(str(root), str(aside))
+    print(f"moved the previous folder to {aside}")
+
+
 def open_study(root: str | Path, identity: dict, force: bool = False) -> Path:
     """Creates or reopens a study folder for ``identity`` (``{"config": ..., ...}``).
 
@@ -64,17 +71,12 @@ def open_study(root: str | Path, identity: dict, force: bool = False) -> Path:
             raise AQFError(f"'{root}' holds a study with a different config ({'; '.join(diffs[:4])}"
                            f"{'; ...' if len(diffs) > 4 else ''}); pass --force to move it aside and start anew, "
                            "or choose another --out")
-        stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-        aside = root.with_name(f"{root.name}.replaced-{stamp}")
-        shutil.move(str(root), str(aside))
-        print(f"moved the previous study to {aside}")
+        _move_aside(root)
     elif root.is_dir() and any(root.iterdir()):
         if not force:
             raise AQFError(f"'{root}' exists and is not a study folder (no {STUDY_FILE}); choose another --out "
                            "or pass --force to move it aside")
-        aside = root.with_name(f"{root.name}.replaced-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}")
-        shutil.move(str(root), str(aside))
-        print(f"moved the previous folder to {aside}")
+        _move_aside(root)
     ensure_writable_dir(root)
     atomic_write_json(f, {**identity, "created": _now()})
     return root

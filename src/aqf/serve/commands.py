@@ -89,9 +89,8 @@ def cmd_client(args) -> int:
     rc = 0
     if lp is not None:
         from aqf.eval.agents import PolicyAgent
-        cc = cfg.eval.closed_loop
-        local = _run(PolicyAgent(lp.model, cfg, None, cc.num_samples, cc.sampling_steps, cc.max_new_tokens,
-                                 cc.do_sample, cc.temperature), cfg, args.scenario, args.episodes, args.instructions, cfg.seed)
+        local = _run(PolicyAgent.for_closed_loop(lp.model, cfg), cfg, args.scenario, args.episodes, args.instructions,
+                     cfg.seed)
         out["compare_local"] = compare_loops(remote, local)
         c = out["compare_local"]
         print(f"remote vs in-process loop: {c['steps_remote']} vs {c['steps_local']} steps; "

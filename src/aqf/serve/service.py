@@ -25,8 +25,7 @@ class PolicyService:
         self.name = model_name(cfg, lp.meta)
         self.checkpoint = checkpoint
         self.default_samples = cc.num_samples
-        self.agent = PolicyAgent(lp.model, cfg, self.name, cc.num_samples, cc.sampling_steps, cc.max_new_tokens,
-                                 cc.do_sample, cc.temperature)
+        self.agent = PolicyAgent.for_closed_loop(lp.model, cfg, self.name)
 
     def metadata(self, limits: ServeLimits, auth_required: bool) -> dict:
         h = self.cfg.policy.head
