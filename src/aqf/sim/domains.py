@@ -157,6 +157,29 @@ class VisualParams:
     hfov_offset_deg: float
     noise_std: float
     blur_kernel: int                            # 1 = no blur
+    room_styles: tuple["RoomStyle", ...] = ()   # rooms restyled by a scenario (a visual transition)
+
+
+@dataclass(frozen=True)
+class RoomStyle:
+    """One room drawn with another domain's look: its floor and the inner faces of its walls get that
+    domain's textures, and a light of that domain's tint hangs from its ceiling."""
+
+    room: int
+    domain: str
+    floor_texture: TextureSpec
+    wall_texture: TextureSpec
+    light_rgb: tuple[float, float, float]
+
+
+def room_style(room: int, domain: str, seed: int) -> RoomStyle:
+    """A room's look drawn from ``domain`` (pure function of its arguments)."""
+    spec = get_domain(domain)
+    rng = np.random.default_rng([int(seed), 104729, spec.layout_parity])
+    tint = np.array(spec.light_tints[int(rng.integers(len(spec.light_tints)))])
+    return RoomStyle(int(room), domain, spec.floor_textures[int(rng.integers(len(spec.floor_textures)))],
+                     spec.wall_textures[int(rng.integers(len(spec.wall_textures)))],
+                     tuple(float(v) for v in tint * rng.uniform(*spec.light_intensity)))
 
 
 def _jitter(rng: np.random.Generator, lo_hi: tuple[float, float]) -> float:

@@ -30,6 +30,32 @@ def vertical_fov(cam: CameraConfig, hfov_deg: float) -> float:
     return float(np.rad2deg(2 * np.arctan(np.tan(np.deg2rad(hfov_deg) / 2) * cam.height / cam.width)))
 
 
+def wall_panels(scene: SceneSpec, room_index: int, depth: float = 0.004) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(centre, half extents) of thin visual-only boxes covering the inner faces of a room's walls
+    (the walls already have the doorway gaps, so the panels do too)."""
+    room = scene.rooms[room_index]
+    lo, hi = np.asarray(room.lo), np.asarray(room.hi)
+    out = []
+    for w in scene.walls:
+        if abs(np.sin(w.yaw)) > 1e-3:
+            continue
+        c, h = np.asarray(w.center, dtype=np.float64), np.asarray(w.half, dtype=np.float64)
+        along = 0 if h[0] >= h[1] else 1          # the axis the wall runs along
+        across = 1 - along
+        a0, a1 = max(c[along] - h[along], lo[along]), min(c[along] + h[along], hi[along])
+        if a1 - a0 < 0.05:
+            continue
+        for bound, inward in ((lo[across], 1.0), (hi[across], -1.0)):
+            if abs(c[across] - bound) <= h[across] + 0.02:
+                centre = np.zeros(2)
+                centre[along] = (a0 + a1) / 2
+                centre[across] = c[across] + inward * (h[across] + depth / 2 + 0.001)
+                half = np.zeros(2)
+                half[along], half[across] = (a1 - a0) / 2, depth / 2
+                out.append((centre, half))
+    return out
+
+
 def scene_to_mjcf(scene: SceneSpec, cam: CameraConfig, shadows: bool = False) -> str:
     v = scene.visual
     hfov = cam.hfov_deg + v.hfov_offset_deg
@@ -41,7 +67,9 @@ def scene_to_mjcf(scene: SceneSpec, cam: CameraConfig, shadows: bool = False) ->
               f'{v.wall_texture.repeat}"/>',
               '<material name="ceiling" rgba="0.93 0.93 0.92 1"/>']
     body = []
-    for i, (room, tex) in enumerate(zip(scene.rooms, v.floor_textures)):
+    styles = {st.room: st for st in v.room_styles}
+    floors = [styles[i].floor_texture if i in styles else tex for i, tex in enumerate(v.floor_textures)]
+    for i, (room, tex) in enumerate(zip(scene.rooms, floors)):
         assets.append(_texture(f"floor_tex{i}", tex))
         assets.append(f'<material name="floor{i}" texture="floor_tex{i}" texuniform="true" '
                       f'texrepeat="{tex.repeat} {tex.repeat}"/>')
@@ -59,6 +87,18 @@ def scene_to_mjcf(scene: SceneSpec, cam: CameraConfig, shadows: bool = False) ->
         body.append(f'<geom name="wall_{k}" type="box" pos="{_f([w.center[0], w.center[1], scene.wall_height / 2])}" '
                     f'size="{_f([w.half[0], w.half[1], scene.wall_height / 2])}" euler="0 0 {w.yaw:.5f}" '
                     f'material="wall"/>')
+    lights = []
+    for st in styles.values():
+        assets.append(_texture(f"room_wall_tex{st.room}", st.wall_texture))
+        assets.append(f'<material name="room_wall{st.room}" texture="room_wall_tex{st.room}" texuniform="true" '
+                      f'texrepeat="{st.wall_texture.repeat} {st.wall_texture.repeat}"/>')
+        for k, (pc, ph) in enumerate(wall_panels(scene, st.room)):
+            body.append(f'<geom name="panel_{st.room}_{k}" type="box" pos="{_f([pc[0], pc[1], scene.wall_height / 2])}" '
+                        f'size="{_f([ph[0], ph[1], scene.wall_height / 2])}" material="room_wall{st.room}"/>')
+        rc = scene.rooms[st.room].center
+        lights.append(f'<light name="room_light{st.room}" directional="false" pos="{_f([rc[0], rc[1], scene.wall_height - 0.1])}" '
+                      f'dir="0 0 -1" cutoff="80" exponent="1" attenuation="1 0 0.08" diffuse="{_f(st.light_rgb)}" '
+                      f'specular="0 0 0" castshadow="false"/>')
     for o in scene.objects:
         parts = []
         for k, p in enumerate(o.parts):
@@ -89,6 +129,7 @@ def scene_to_mjcf(scene: SceneSpec, cam: CameraConfig, shadows: bool = False) ->
   <worldbody>
     <light name="sun" directional="true" pos="{_f(light_pos)}" dir="{_f(v.light_dir)}" diffuse="{_f(v.light_rgb)}"
            specular="0.05 0.05 0.05" castshadow="{shadow}"/>
+    {"".join(lights)}
     {"".join(body)}
   </worldbody>
 </mujoco>"""

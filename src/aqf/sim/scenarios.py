@@ -1,16 +1,29 @@
 """Closed-loop test scenarios (the paper's four) as seeded generators of ObjectNav episodes.
 
-* ``fridge_far_target`` — find the fridge, several rooms away: geodesic >= 6 m, start in another room.
+The four headline scenarios follow the paper's descriptions and are short and visually grounded
+(its raw counts: about 3-9 control steps per episode); their geometry lives in
+:mod:`aqf.sim.scenario_geometry`:
+
+* ``fridge_far_target`` — the fridge visible at the start, 4-8 m away, its centre in the outer 25% of
+  the image width (a distant target near the edge of the field of view).
 * ``door_obstacle`` — find the door: an obstacle stands 0.9-1.3 m in front of the goal doorway,
   blocks the straight line from the start, and the expert's path passes within 0.8 m of it.
-* ``chair_turn_around`` — find the chair, which is behind the start: bearing > 135 degrees.
-* ``table_sharp_turn`` — find the table around a corner: out of sight from the start, and the path
-  turns > 70 degrees within its first 4 m.
-* ``objectnav`` — any category, any reachable start (training-style episodes).
+* ``chair_turn_around`` — the chair behind the start or barely visible (<= 2% of the pixels) while a
+  salient distractor (>= 3% of the pixels, within 30 degrees of the heading) is in view ahead.
+* ``table_sharp_turn`` — the table around a corner (out of sight, the path turns > 70 degrees within
+  3 m) in another room whose floor, walls and light come from the other visual domain, entered
+  through a doorway (a sharp turn after an abrupt visual transition).
+
+The long ObjectNav versions of earlier releases stay as extra scenarios, outside the headline tables:
+``fridge_far_target_long`` (geodesic >= 6 m, goal in another room), ``chair_turn_around_long`` (goal
+bearing > 135 degrees), ``table_sharp_turn_long`` (goal out of sight, path turns > 70 degrees within
+4 m); ``objectnav`` is any category from any reachable start.
 
 Each generator walks a deterministic sequence of layout seeds of the requested domain, rejects
 candidate starts that miss the scenario's geometry or whose goal is unreachable, and reports how many
-it rejected. Everything is a pure function of (scenario, domain, n, seed, config).
+it rejected and why. ``category=None`` keeps the scenario's own goal (fridge, door, chair, table);
+training splits pass ``any_category=True`` to draw episodes with the same geometry for every category.
+Everything is a pure function of (scenario, domain, n, seed, config).
 """
 
 from __future__ import annotations
@@ -24,19 +37,23 @@ import numpy as np
 
 from aqf.errors import AQFError, ConfigError, UnreachableGoalError, check_choice
 from aqf.sim.configuration_sim import SimConfig
-from aqf.sim.domains import get_domain, layout_seed
+from aqf.sim import scenario_geometry as geom
+from aqf.sim.domains import get_domain, layout_seed, room_style
 from aqf.sim.episodes import ObjectNavEpisode, goal_entries, goals_key
 from aqf.sim.geometry import densify_polyline, wrap_angle
+from aqf.sim.scenario_geometry import max_turn_within
 from aqf.sim.layout import generate_apartment
 from aqf.sim.objects import SceneObject, build_object
 from aqf.sim.robot import Pose
 from aqf.sim.scene import SceneSpec
 from aqf.sim.world import World
 
-SCENARIOS = ("fridge_far_target", "door_obstacle", "chair_turn_around", "table_sharp_turn", "objectnav")
+CLOSED_LOOP_SCENARIOS = ("fridge_far_target", "door_obstacle", "chair_turn_around", "table_sharp_turn")
+LONG_SCENARIOS = ("fridge_far_target_long", "chair_turn_around_long", "table_sharp_turn_long")
+SCENARIOS = CLOSED_LOOP_SCENARIOS + LONG_SCENARIOS + ("objectnav",)
 SCENARIO_GOAL = {"fridge_far_target": "fridge", "door_obstacle": "door", "chair_turn_around": "chair",
-                 "table_sharp_turn": "table"}
-CLOSED_LOOP_SCENARIOS = SCENARIOS[:4]
+                 "table_sharp_turn": "table", "fridge_far_target_long": "fridge",
+                 "chair_turn_around_long": "chair", "table_sharp_turn_long": "table"}
 SHARP_TURN_DEG, SHARP_TURN_WITHIN_M = 70.0, 4.0
 TURN_AROUND_DEG = 135.0
 FAR_TARGET_M = 6.0
@@ -69,6 +86,13 @@ def apply_scene_edit(scene: SceneSpec, edit: dict) -> SceneSpec:
         return scene
     spec = copy.deepcopy(scene)
     spec._fp = None
+    restyle = edit.get("restyle_room")
+    if restyle:
+        room = int(restyle["room"])
+        if not 0 <= room < len(spec.rooms):
+            raise AQFError(f"scene edit restyles room {room}, but '{scene.name}' has {len(spec.rooms)} rooms")
+        style = room_style(room, str(restyle["domain"]), int(restyle["seed"]))
+        spec.visual = dataclasses.replace(spec.visual, room_styles=spec.visual.room_styles + (style,))
     add = edit.get("add_object")
     if add:
         rng = np.random.default_rng(int(add["shape_seed"]))
@@ -96,20 +120,6 @@ def _sample_start(world: World, rng, goal_field: np.ndarray) -> np.ndarray | Non
 def _bearing(start: np.ndarray, yaw: float, target) -> float:
     d = np.asarray(target) - start
     return float(abs(wrap_angle(np.arctan2(d[1], d[0]) - yaw)))
-
-
-def max_turn_within(points: np.ndarray, within: float) -> float:
-    """Largest heading change (degrees) from the first segment's heading within ``within`` metres."""
-    seg = np.diff(points, axis=0)
-    lengths = np.linalg.norm(seg, axis=1)
-    keep = lengths > 1e-6
-    seg, lengths = seg[keep], lengths[keep]
-    if len(seg) == 0:
-        return 0.0
-    heading = np.arctan2(seg[:, 1], seg[:, 0])
-    start_s = np.concatenate([[0.0], np.cumsum(lengths)[:-1]])
-    inside = start_s <= within
-    return float(np.rad2deg(np.abs(wrap_angle(heading[inside] - heading[0])).max()))
 
 
 def _make_episode(world: World, scenario: str, idx: int, start: np.ndarray, yaw: float, category: str,
@@ -222,10 +232,11 @@ def _cand_door_obstacle(world, rng, stats, category):
     if door.object_index not in goals.object_ids:
         stats.reject("goal door unreachable with obstacle")
         return None
-    # start 2.5-5 m away on the obstacle's side, straight line to the door blocked by the obstacle
+    # start 3.5-6 m away on the obstacle's side, straight line to the door blocked by the obstacle
+    # (2.5-5 m before the short scenarios: the oracle's median episode was 3 control steps)
     for _ in range(20):
         ang = np.arctan2(side * normal[1], side * normal[0]) + rng.uniform(-0.6, 0.6)
-        start = c + np.array([np.cos(ang), np.sin(ang)]) * rng.uniform(2.5, 5.0)
+        start = c + np.array([np.cos(ang), np.sin(ang)]) * rng.uniform(3.5, 6.0)
         if not w2.grid.is_free(start, plan=True) or not np.isfinite(w2.distance_to_goal(category, start)):
             continue
         if w2.closest_goal_object(category, start) != door.object_index:
@@ -250,23 +261,33 @@ def _path_passes(world: World, start: np.ndarray, category: str, owner: int, wit
     return bool(d.size) and float(d.min()) < within
 
 
-_CANDIDATES: dict[str, Callable] = {"fridge_far_target": _cand_far, "door_obstacle": _cand_door_obstacle,
-                                    "chair_turn_around": _cand_turn_around, "table_sharp_turn": _cand_sharp_turn}
-_SALT = {name: i for i, name in enumerate(SCENARIOS)}
+_CANDIDATES: dict[str, Callable] = {"fridge_far_target": geom.candidate_far_visible,
+                                    "door_obstacle": _cand_door_obstacle,
+                                    "chair_turn_around": geom.candidate_turn_around,
+                                    "table_sharp_turn": geom.candidate_sharp_turn,
+                                    "fridge_far_target_long": _cand_far, "chair_turn_around_long": _cand_turn_around,
+                                    "table_sharp_turn_long": _cand_sharp_turn}
+# salts of the earlier scenario names are kept, so the long scenarios draw the episodes they always drew
+_SALT = {"fridge_far_target_long": 0, "door_obstacle": 1, "chair_turn_around_long": 2, "table_sharp_turn_long": 3,
+         "objectnav": 4, "fridge_far_target": 5, "chair_turn_around": 6, "table_sharp_turn": 7}
 
 
 def scene_seeds(scenario: str, domain: str, seed: int) -> Iterator[int]:
     """Layout seeds a scenario generator visits, in order (disjoint between domains by parity)."""
     k = 0
     while True:
-        yield layout_seed(domain, (int(seed) * 5 + _SALT[scenario]) * 100_000 + k)
+        yield layout_seed(domain, (int(seed) * 16 + _SALT[scenario]) * 100_000 + k)
         k += 1
 
 
 def generate_episodes(scenario: str, domain: str, n: int, seed: int, cfg: SimConfig, per_scene: int = 4,
-                      tries_per_scene: int = 40, progress: Callable[[int], None] | None = None
+                      tries_per_scene: int = 40, progress: Callable[[int], None] | None = None,
+                      any_category: bool = False
                       ) -> tuple[list[ObjectNavEpisode], dict[str, World], GenerationStats]:
-    """``n`` episodes of ``scenario`` in ``domain``; returns episodes, their worlds (by scene_id) and stats."""
+    """``n`` episodes of ``scenario`` in ``domain``; returns episodes, their worlds (by scene_id) and stats.
+
+    ``any_category``: draw each candidate's goal category from the scene (the scenario's geometry
+    with any target, as training splits use it); ``door_obstacle`` always targets the door."""
     check_scenario(scenario)
     get_domain(domain)
     if n < 0:
@@ -291,19 +312,22 @@ def generate_episodes(scenario: str, domain: str, n: int, seed: int, cfg: SimCon
             if accepted >= per_scene or len(episodes) >= n:
                 break
             stats.candidates += 1
-            if scenario == "objectnav":
+            if scenario == "objectnav" or (any_category and scenario != "door_obstacle"):
                 category = scene.categories()[int(rng.integers(len(scene.categories())))]
-                got = _cand_generic(world, rng, stats, category)
             else:
                 category = SCENARIO_GOAL[scenario]
-                got = cand_fn(world, rng, stats, category)
+            got = _cand_generic(world, rng, stats, category) if cand_fn is None else cand_fn(world, rng, stats, category)
             if got is None:
                 continue
             start, yaw, extra = got
             w = world
             edit = None
-            if extra is not None:
+            if isinstance(extra, tuple):
                 edit, w = extra
+            elif isinstance(extra, dict):          # a visual-only edit: same geometry, new look
+                edit = extra
+                key = scene_id_for(apply_scene_edit(scene, edit))
+                w = worlds.get(key) or World(apply_scene_edit(scene, edit), cfg)
             try:
                 w.plan_to_goal(start, category)
             except UnreachableGoalError:
