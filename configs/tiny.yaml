@@ -4,6 +4,11 @@ sim:
   camera:
     width: 224
     height: 224
+# Labels: one surface form per template (the tiny backbone cannot afford the lexical variety; every
+# form parses under the same grammar as the paper preset's varied ones).
+data:
+  labeler:
+    canonical: true
 backbone:
   max_pixels: 19600          # 140 x 140 after rounding: 25 visual tokens per image
   min_pixels: 3136
@@ -30,6 +35,10 @@ policy:
     # instead of 1.00 m with one draw at the same wall time order (README).
     noise_draws: 8
 train:
+  backbone:
+    # two instruction-generation examples per row for one caption and one grounding question: the
+    # instruction is what the study needs the backbone to be competent at
+    instruction_repeats: 2
   policy:
     steps: 1000
     lr: 2.0e-4

@@ -38,14 +38,16 @@ def test_oracle_policy_succeeds_without_ood_and_follows_directions(cfg, suite):
     res = run_closed_loop(OracleAgent(), eps, worlds, cfg, cfg.eval.closed_loop, "generated", seed=0)
     m = scenario_metrics(res.episodes, res.steps)
     assert m["episodes"] == len(eps) == 12 and m["failed"] == 0
-    assert m["success"]["value"] >= 0.9                    # ~100%: the labeler's stop rule can fire 0.15 m early
+    assert m["success"]["value"] == 1.0                    # stop is said at the goal, never short of it
+    assert m["stopped_by"] == {"instruction": 12, "still": 0}
     assert m["instruction_ood"]["k"] == 0
     assert m["instruction_direction"]["value"] == 1.0
     assert m["action_direction"]["value"] >= 0.95
     assert m["collisions"]["total"] <= 2
     assert all(s["instruction"] == s["oracle_instruction"] for s in res.steps)
     stops = [e for e in res.episodes if e["end_reason"] == "stop"]
-    assert len(stops) >= 11 and all(e["spl"] > 0.5 for e in res.episodes if e["success"])
+    assert len(stops) == 12 and all(e["spl"] > 0.5 for e in res.episodes if e["success"])
+    assert all(e["stop_rule"] == "instruction" for e in stops) and all(e["agent"] == "oracle" for e in res.episodes)
 
 
 def test_always_turn_left_gets_the_expected_direction_scores(cfg, suite):
@@ -140,3 +142,82 @@ def test_probe_runner_scores_a_scripted_agent(cfg):
     assert set(d["by_domain"]) == {"train", "shifted"}
     assert 0 < m["overall"]["quality"]["value"] < 1
     assert len(res.items) == sum(f["pairs"] for f in m["families"].values())
+
+
+# --------------------------------------------------------------------------- stop rules and baselines
+def _decision(text, traj):
+    from aqf.data.grammar import parse
+    from aqf.eval.agents import Decision
+    return Decision(text, True, parse(text) is None, parse(text), np.asarray(traj, float)[None], 0)
+
+
+def test_stop_rules_prefix_and_still():
+    from aqf.data.semantics import MotionThresholds
+    from aqf.eval.agents import unicycle_chunk
+    from aqf.eval.closed_loop import stop_rule
+    th = MotionThresholds()
+    still = np.tile([0.01, 0.0, 1.0, 0.0], (8, 1))
+    moving = unicycle_chunk(0.4, 0.0)
+    assert stop_rule(_decision("stop", moving), th, 4, True) == "instruction"
+    assert stop_rule(_decision("stop stop turn", moving), th, 4, True) == "instruction"   # garbled, stop prefix
+    assert stop_rule(_decision("turn left", still), th, 4, True) == "still"
+    assert stop_rule(_decision("turn left", still), th, 4, False) is None
+    assert stop_rule(_decision("turn left", moving), th, 4, True) is None
+    # only the label horizon counts: still for 2 s, then moving away
+    late = np.vstack([np.tile([0.0, 0.0, 1.0, 0.0], (4, 1)), unicycle_chunk(0.5, 0.0)[:4]])
+    assert stop_rule(_decision("move forward", late), th, 4, True) == "still"
+    assert stop_rule(_decision("move forward", late), th, None, True) is None
+
+
+def test_still_trajectory_stops_an_episode_and_the_logs_say_so(cfg, suite):
+    eps, worlds = suite
+    agent = ConstantAgent("move forward", np.tile([0.0, 0.0, 1.0, 0.0], (8, 1)))
+    res = run_closed_loop(agent, eps[::3], worlds, cfg, cfg.eval.closed_loop, "generated", seed=0)
+    assert all(e["end_reason"] == "stop" and e["stop_rule"] == "still" and e["control_steps"] == 1
+               for e in res.episodes)
+    assert [s["stop_rule"] for s in res.steps] == ["still"] * 4
+    cc = dataclasses.replace(cfg.eval.closed_loop, stop_on_still=False, max_control_steps=2)
+    res = run_closed_loop(agent, eps[::3], worlds, cfg, cc, "generated", seed=0)
+    assert all(e["end_reason"] == "step_cap" and e["stop_rule"] is None for e in res.episodes)
+
+
+def test_visible_goal_rule_turns_towards_a_seen_goal_and_stops_next_to_it():
+    from aqf.data.grammar import DirectionContext
+    from aqf.data.landmarks import VisibleObject
+    from aqf.data.semantics import motion_semantics
+    from aqf.eval.agents import Observation, VisibleGoalAgent
+    from aqf.eval.oracle import OracleLabel
+
+    def obs(visible):
+        lab = OracleLabel("x", None, "left", None, visible, DirectionContext())
+        return Observation(np.zeros((8, 8, 3), np.uint8), "find the fridge", 0, None, lab)
+
+    fridge = lambda b, d: VisibleObject(3, "fridge", "white", (0, 0, 1, 1), 400, d, np.radians(b))   # noqa: E731
+    agent = VisibleGoalAgent()
+    left, right, ahead, near = agent.act([obs([fridge(30, 3.0)]), obs([fridge(-30, 3.0)]), obs([fridge(2, 3.0)]),
+                                          obs([fridge(30, 0.5)])])
+    assert left.instruction == "move towards the fridge" and motion_semantics(left.trajectory).direction == "left"
+    assert motion_semantics(right.trajectory).direction == "right"
+    assert motion_semantics(ahead.trajectory).direction == "straight"
+    assert near.instruction == "stop"
+    none, chair = agent.act([obs([]), obs([VisibleObject(1, "chair", "red", (0, 0, 1, 1), 400, 2.0, 0.5)])])
+    assert none.instruction == chair.instruction == "move forward"
+
+
+def test_baselines_bracket_the_closed_loop_tables(tmp_path):
+    from aqf.eval.evaluate import evaluate_baselines
+    from aqf.eval.tables import closed_loop_tables
+    over = ["sim.camera.width=64", "sim.camera.height=64", "eval.closed_loop.scenarios=[fridge_far_target]",
+            "eval.closed_loop.episodes=3", "eval.closed_loop.max_control_steps=12"]
+    res = evaluate_baselines(tmp_path / "bl", "tiny", over, ["given"], show_progress=False)
+    base = res["baselines"]
+    assert set(base) == {"oracle", "always turn left", "visible-goal rule"}
+    assert base["oracle"]["given"]["fridge_far_target"]["success"]["value"] == 1.0
+    assert base["always turn left"]["given"]["fridge_far_target"]["success"]["k"] == 0
+    table = closed_loop_tables([res])["percent"]
+    rows = [r for r in table.splitlines() if "Fridge" in r]
+    assert [r.split("|")[1].strip() for r in rows] == ["Baseline: oracle", "Baseline: always turn left",
+                                                       "Baseline: visible-goal rule"]
+    again = evaluate_baselines(tmp_path / "bl", "tiny", over, ["given"], show_progress=False)   # resumes: no rerun
+    import json
+    assert json.dumps(again["baselines"], sort_keys=True) == json.dumps(base, sort_keys=True)   # NaN-safe

@@ -73,20 +73,22 @@ CASES = {
 @pytest.mark.parametrize("template", list(CASES))
 def test_hand_built_scenes_give_each_object_template(scene, template):
     pose, path, seen = CASES[template]
-    lab = RuleLabeler(LabelerConfig(object_prob=1.0, detail_prob=0.0))
+    # the hand-built paths span the whole 8-step chunk, so the label describes all of it
+    lab = RuleLabeler(LabelerConfig(object_prob=1.0, detail_prob=0.0, horizon_steps=None))
     x = LabelInput(_chunk_through(pose, path), pose, "fridge", "find the fridge", _seen(scene, pose, seen), scene)
     for seed in range(5):
         out = lab.label(x, np.random.default_rng(seed))
         assert out.instruction.template == template, out
         assert parse(out.text) == out.instruction and out.direction == "straight"
     # with object templates switched off the same chunk gets its motion template
-    motion = RuleLabeler(LabelerConfig(object_prob=0.0)).label(x, np.random.default_rng(0))
+    motion = RuleLabeler(LabelerConfig(object_prob=0.0, goal_object_prob=0.0, horizon_steps=None)).label(
+        x, np.random.default_rng(0))
     assert motion.instruction.family == "motion" and motion.instruction.template in ("move_forward", "veer")
 
 
 def test_no_object_template_for_sharp_motion_or_without_a_scene(scene):
     pose = Pose(4.0, 0.0, 0.0)
-    lab = RuleLabeler(LabelerConfig(object_prob=1.0))
+    lab = RuleLabeler(LabelerConfig(object_prob=1.0, horizon_steps=None))
     turn = np.array([[0.0, 0.0, np.cos(a), np.sin(a)] for a in np.linspace(0.4, np.pi, 8)], np.float32)
     x = LabelInput(ActionChunk(turn, np.ones(8, bool), np.zeros(8, np.float32)), pose, "fridge", "t",
                    _seen(scene, pose, [0]), scene)
@@ -211,3 +213,55 @@ def test_rule_labeler_is_mirror_symmetric():
         assert l1.instruction.template == l2.instruction.template
         assert l2.instruction.side == swap.get(l1.instruction.side, l1.instruction.side)
         assert l2.direction == swap.get(l1.direction, l1.direction)
+
+
+# ----------------------------------------------------------------------------- labeling version 2 levers
+def test_label_describes_only_the_first_horizon_steps(scene):
+    """Straight for 2 s, then a hard left: the 4-step label says "move forward", the 8-step one turns."""
+    pose = Pose(1.0, 0.0, 0.0)
+    path = [(1.25, 0.0), (1.5, 0.0), (1.75, 0.0), (2.0, 0.0), (2.0, 0.25), (2.0, 0.5), (2.0, 0.75), (2.0, 1.0)]
+    x = LabelInput(_chunk_through(pose, path), pose, "bed", "find the bed")
+    near = RuleLabeler(LabelerConfig(object_prob=0.0, horizon_steps=4)).label(x, np.random.default_rng(0))
+    whole = RuleLabeler(LabelerConfig(object_prob=0.0, horizon_steps=None)).label(x, np.random.default_rng(0))
+    assert near.instruction.template == "move_forward" and near.direction == "straight"
+    assert whole.direction == "left" and whole.instruction.template in ("sharp_turn", "turn", "arc")
+
+
+def test_a_visible_approached_goal_is_named_even_far_away(scene):
+    """The fridge 3 m ahead is approached: with goal_object_prob 1 it is always named (never a motion
+    template), and beyond the landmark near field when goal_near_field_m allows it."""
+    pose, path, seen = CASES["move_towards"]
+    x = LabelInput(_chunk_through(pose, path), pose, "fridge", "find the fridge", _seen(scene, pose, seen), scene)
+    lab = RuleLabeler(LabelerConfig(object_prob=0.0, goal_object_prob=1.0, detail_prob=0.0))
+    assert {lab.label(x, np.random.default_rng(s)).instruction.template for s in range(20)} == {"move_towards"}
+    never = RuleLabeler(LabelerConfig(object_prob=0.0, goal_object_prob=0.0))
+    assert {never.label(x, np.random.default_rng(s)).instruction.family for s in range(20)} == {"motion"}
+    short = RuleLabeler(LabelerConfig(object_prob=0.0, near_field_m=1.0, goal_near_field_m=None))
+    far = RuleLabeler(LabelerConfig(object_prob=0.0, near_field_m=1.0, goal_near_field_m=8.0, detail_prob=0.0))
+    assert short.label(x, np.random.default_rng(0)).instruction.family == "motion"
+    assert far.label(x, np.random.default_rng(0)).instruction.template == "move_towards"
+
+
+def test_canonical_phrasing_uses_one_surface_form_per_instruction(scene):
+    pose, path, seen = CASES["move_towards"]
+    x = LabelInput(_chunk_through(pose, path), pose, "fridge", "t", _seen(scene, pose, seen), scene)
+    varied = RuleLabeler(LabelerConfig(canonical=False, detail_prob=0.0))
+    canon = RuleLabeler(LabelerConfig(canonical=True, detail_prob=0.0))
+    assert len({varied.label(x, np.random.default_rng(s)).text for s in range(40)}) > 1
+    texts = {canon.label(x, np.random.default_rng(s)).text for s in range(40)}
+    assert texts == {"move towards the fridge"}
+
+
+def test_stop_is_said_at_the_goal_and_never_short_of_it():
+    pose = Pose(0.0, 0.0, 0.0)
+    creep = np.array([[0.01 * (k + 1), 0.0, 1.0, 0.0] for k in range(8)], np.float32)    # 4 cm in 2 s
+    x = LabelInput(ActionChunk(creep, np.ones(8, bool), np.zeros(8, np.float32)), pose, "bed", "t")
+    lab = RuleLabeler(LabelerConfig(object_prob=0.0))
+    assert lab.label(x, np.random.default_rng(0)).instruction.template == "stop"          # unknown: by motion
+    x.at_goal = False
+    assert lab.label(x, np.random.default_rng(0)).instruction.template == "move_forward"  # creeps on
+    x.at_goal = True
+    assert lab.label(x, np.random.default_rng(0)).instruction.template == "stop"
+    moving = np.array([[0.25 * (k + 1), 0.0, 1.0, 0.0] for k in range(8)], np.float32)
+    x = LabelInput(ActionChunk(moving, np.ones(8, bool), np.zeros(8, np.float32)), pose, "bed", "t", at_goal=True)
+    assert lab.label(x, np.random.default_rng(0)).direction == "stop"

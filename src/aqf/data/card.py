@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
+from aqf.data.evidence import evidence_stats, format_share
 from aqf.data.grammar import FAMILIES, TEMPLATES
 from aqf.data.semantics import DIRECTIONS
 from aqf.io import atomic_path, atomic_write_text
@@ -52,6 +53,8 @@ def label_stats(table) -> dict:
         "label_source": dict(Counter(cols["label_source"])),
         "valid_step_fraction": float(masks.mean()) if n else 0.0,
         "fully_padded": int((~masks.any(axis=1)).sum()) if n else 0,
+        "evidence": evidence_stats(table) if n and "visible_objects" in table.column_names else None,
+        "scenario": dict(Counter(table["scenario"])) if n and "scenario" in table.column_names else {},
     }
 
 
@@ -64,6 +67,20 @@ def _table(rows: list[tuple], header: tuple[str, ...]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
     return "\n".join(lines)
+
+
+def _evidence_section(stats: dict) -> str:
+    ev = stats.get("evidence")
+    if not ev:
+        return ""
+    scen = ", ".join(f"{k} {v}" for k, v in sorted(stats.get("scenario", {}).items()))
+    return f"""## What the frame explains
+
+- rows by scenario generator: {scen or 'n/a'}
+- goal visible in the frame (an instance of the task's category, >= `labeler.min_pixel_frac`): {format_share(ev['goal_visible_share'])} of the rows ({ev['goal_visible_rows']})
+- label / evidence agreement: of the {ev['lateral_goal_visible_rows']} goal-visible rows whose label and goal side are both left / right / straight, {format_share(ev['label_evidence_agreement'])} have the label's direction equal to the goal's side
+- majority direction: `{ev['majority_direction']}` ({format_share(ev['majority_direction_share'])} of the rows; the baseline of the backbone's direction accuracy)
+"""
 
 
 def card_markdown(stats: dict, identity: dict, extra: dict | None = None, grid_name: str = "samples.png") -> str:
@@ -109,6 +126,7 @@ future trajectory `actions[8, 4]` = (x forward, y left, cos dyaw, sin dyaw) with
 - label sources: {dict(sorted(stats['label_source'].items()))}
 - valid action steps: {100 * stats['valid_step_fraction']:.1f}%; rows with no valid step (stop at the end): {stats['fully_padded']}
 {extra_txt}
+{_evidence_section(stats)}
 ## Labels by template
 
 {_table(t_rows, ('template', 'family', 'rows', 'share'))}

@@ -28,7 +28,10 @@ from aqf.data.samples import episode_states
 from aqf.data.tasks import task_text
 from aqf.errors import ConfigError, UnreachableGoalError, check_choice
 from aqf.sim.episodes import ObjectNavEpisode, load_episodes, save_episodes
-from aqf.sim.scenarios import episode_file_meta, generate_episodes, goals_by_category, scene_for_episode
+from aqf.data.configuration_data import EpisodeMixConfig
+from aqf.data.provenance import labeling_identity
+from aqf.sim.scenarios import (GenerationStats, episode_file_meta, generate_episodes, goals_by_category,
+                               scene_for_episode)
 from aqf.sim.world import World
 
 # split -> (visual domain, generator-seed offset). Offsets keep the layout seeds of train and val
@@ -62,7 +65,7 @@ class GenerateResult:
 def split_identity(split: str, n_episodes: int, cfg: AQFConfig, seed: int) -> dict:
     """What makes two generations the same dataset."""
     return {"split": split, "domain": SPLITS[split][0], "episodes": int(n_episodes), "seed": int(seed),
-            "horizon": cfg.data.sampling.horizon, "episodes_per_shard": cfg.data.dataset.episodes_per_shard,
+            "labeling": labeling_identity(cfg.data), "horizon": cfg.data.sampling.horizon, "episodes_per_shard": cfg.data.dataset.episodes_per_shard,
             "config_digest": store.config_digest({"sim": dataclasses.asdict(cfg.sim),
                                                   "data": dataclasses.asdict(cfg.data) | {"dataset": {
                                                       k: v for k, v in dataclasses.asdict(cfg.data.dataset).items()
@@ -138,7 +141,8 @@ def shard_rows(episodes: list[ObjectNavEpisode], cfg: AQFConfig, split: str, see
             seg = renderer.segmentation(s.pose.x, s.pose.y, s.pose.yaw, ds_)
             vis = visible_objects(seg, world.scene, s.pose, min_px, ds_)
             lab = labeler.label(LabelInput(s.chunk, s.pose, ep.object_category, task, vis, world.scene,
-                                           cfg.sim.robot.radius), srng)
+                                           cfg.sim.robot.radius,
+                                           at_goal=world.is_success(ep.object_category, s.pose.xy)), srng)
             cands.append((ep, e, k, s, vis, lab, task))
         if progress:
             progress(1, len(states))
@@ -250,7 +254,7 @@ def _split_episodes(root: Path, manifest: dict | None, split: str, n_episodes: i
     domain, offset = SPLITS[split]
     ep_path = root / "episodes.json.gz"
     if manifest is None or not ep_path.exists():
-        eps, worlds, gstats = generate_episodes("objectnav", domain, n_episodes, seed + offset, cfg.sim)
+        eps, worlds, gstats = mixed_episodes(cfg.data.episodes, domain, n_episodes, seed + offset, cfg.sim)
         save_episodes(ep_path, eps, goals_by_category(eps, worlds), episode_file_meta(cfg.sim, seed + offset, gstats))
         for w in worlds.values():
             w.close()
@@ -259,6 +263,35 @@ def _split_episodes(root: Path, manifest: dict | None, split: str, n_episodes: i
     if len(eps) != n_episodes:
         raise store.DatasetFileError(f"'{ep_path}' holds {len(eps)} episodes, the dataset needs {n_episodes}")
     return eps, manifest.get("episode_generation", {})
+
+
+def mixed_episodes(mix: EpisodeMixConfig, domain: str, n: int, seed: int, sim) -> tuple[list[ObjectNavEpisode],
+                                                                                     dict[str, World], GenerationStats]:
+    """``n`` episodes drawn from the mix's scenario generators, interleaved round-robin (so every
+    shard holds every kind) and numbered 0..n-1 in that order; the generators' stats are summed, with
+    each rejection reason prefixed by its scenario."""
+    per: list[list[ObjectNavEpisode]] = []
+    worlds: dict[str, World] = {}
+    total = GenerationStats()
+    for scenario, count in mix.counts(n).items():
+        if count == 0:
+            continue
+        eps, ws, st = generate_episodes(scenario, domain, count, seed, sim, any_category=mix.any_category)
+        per.append(eps)
+        worlds.update(ws)
+        total.scenes += st.scenes
+        total.candidates += st.candidates
+        total.rejected += st.rejected
+        total.unreachable += st.unreachable
+        for reason, k in st.reasons.items():
+            total.reasons[f"{scenario}: {reason}"] = total.reasons.get(f"{scenario}: {reason}", 0) + k
+    out = []
+    for i in range(max((len(p) for p in per), default=0)):
+        for p in per:
+            if i < len(p):
+                ep = p[i]
+                out.append(dataclasses.replace(ep, episode_id=f"{ep.scenario}-{domain}-{len(out):05d}"))
+    return out, worlds, total
 
 
 def finalize_dataset(root: Path, n_shards: int, identity: dict, horizon: int, stats: dict) -> int:

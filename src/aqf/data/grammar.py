@@ -189,6 +189,18 @@ def parse(text: str) -> Instruction | None:
     return None
 
 
+def longest_parsing_prefix(text: str) -> Instruction | None:
+    """The instruction a generated text carries: the text itself when it parses, else its longest
+    word prefix that parses (e.g. "turn left turn left turn" -> "turn left"), else None. The
+    closed-loop stop call and every direction metric read generated text through this rule."""
+    words = normalize(text).split()
+    for n in range(len(words), 0, -1):
+        instr = parse(" ".join(words[:n]))
+        if instr is not None:
+            return instr
+    return None
+
+
 def is_ood(text: str) -> bool:
     return parse(text) is None
 

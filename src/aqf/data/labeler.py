@@ -20,6 +20,7 @@ Rule labeler, per sample:
 from __future__ import annotations
 
 import base64
+import dataclasses
 import io
 import json
 import os
@@ -57,6 +58,9 @@ class LabelInput:
     scene: SceneSpec | None = None
     robot_radius: float = 0.18
     image: np.ndarray | None = None
+    # whether the pose already meets the success rule (privileged; None when unknown, e.g. imported
+    # data): "stop" then means "you are there", not "the next seconds move little"
+    at_goal: bool | None = None
 
 
 @dataclass
@@ -70,6 +74,15 @@ class Label:
 
 class Labeler(Protocol):
     def label(self, x: LabelInput, rng: np.random.Generator) -> Label: ...
+
+
+def described_chunk(chunk: ActionChunk, horizon_steps: int | None) -> ActionChunk:
+    """The part of ``chunk`` an instruction describes: its first ``horizon_steps`` steps (all when
+    None). The policy still predicts the whole chunk; only the label looks nearer."""
+    if horizon_steps is None or horizon_steps >= chunk.horizon:
+        return chunk
+    return ActionChunk(chunk.actions[:horizon_steps], chunk.mask[:horizon_steps], chunk.progress[:horizon_steps],
+                       chunk.progress_now)
 
 
 def path_world(x: LabelInput) -> np.ndarray:
@@ -113,6 +126,21 @@ def compatible_direction(template: str, obj_dir: str | None, motion: MotionSeman
     return motion.template in ("move_forward", "veer") and obj_dir in ("straight", motion.side)
 
 
+def label_motion(x: LabelInput, th: MotionThresholds) -> MotionSemantics:
+    """The motion semantics a label describes. With ``x.at_goal`` known, ``stop`` is said exactly at
+    the goal: there always, and elsewhere a chunk that moves less than the stop threshold is described
+    by its remaining motion (usually "move forward"), so the agent creeps on instead of stopping short."""
+    motion = motion_semantics(x.chunk.actions, x.chunk.mask, th)
+    if x.at_goal:
+        return MotionSemantics("stop", None, "stop", motion.features)
+    if x.at_goal is False and motion.template == "stop":
+        moving = motion_semantics(x.chunk.actions, x.chunk.mask, dataclasses.replace(th, stop_distance=0.0,
+                                                                                       stop_turn_deg=0.0))
+        return moving if moving.template != "stop" else MotionSemantics("move_forward", None, "straight",
+                                                                         motion.features)
+    return motion
+
+
 class RuleLabeler:
     """The offline labeler (see the module docstring)."""
 
@@ -153,21 +181,28 @@ class RuleLabeler:
                                         lambda **kw: object_target(obst.category, **kw), rng, cfg.detail_prob))
         if pathway_followed(scene, x.pose, path) is not None:
             add("follow", pathway_target(PATHWAY_NOUNS[int(rng.integers(2))]))
-        for goal in goal_approached(x.pose, path, near, x.goal_category, scene, cfg.near_field_m)[:1]:
+        goal_near = cfg.near_field_m if cfg.goal_near_field_m is None else cfg.goal_near_field_m
+        seen = [v for v in x.visible if v.distance <= goal_near]
+        for goal in goal_approached(x.pose, path, seen, x.goal_category, scene, goal_near)[:1]:
             others = [v for v in x.visible if v.category == goal.category and v.object_id != goal.object_id]
             add("move_towards", _qualified(goal, others, self.th,
                                            lambda **kw: object_target(goal.category, **kw), rng, cfg.detail_prob))
         return out
 
     def label(self, x: LabelInput, rng: np.random.Generator) -> Label:
-        motion = motion_semantics(x.chunk.actions, x.chunk.mask, self.th)
+        x = dataclasses.replace(x, chunk=described_chunk(x.chunk, self.cfg.horizon_steps))
+        motion = label_motion(x, self.th)
         cands = self.object_candidates(x, motion, rng)
-        if cands and rng.random() < self.cfg.object_prob:
+        goal = [c for c in cands if c[0].template == "move_towards"]
+        u = rng.random()
+        if goal and u < self.cfg.goal_object_prob:
+            instr, dirn = goal[0]          # the visible goal explains the motion: name it
+        elif cands and u < self.cfg.object_prob:
             instr, dirn = cands[int(rng.integers(len(cands)))]
         else:
             instr = Instruction(motion.template, motion.side)
             dirn = motion.direction
-        text = realize(instr, rng)
+        text = realize(instr, None if self.cfg.canonical else rng)
         if parse(text) != instr:       # the grammar is the contract: never emit what it rejects
             raise AQFError(f"labeler produced '{text}', which does not parse back to {instr}")
         return Label(text, instr, motion, dirn, "rule")

@@ -45,7 +45,7 @@ SIDED_TEMPLATES: tuple[str, ...] = ("veer", "turn", "sharp_turn", "arc")
 class MotionThresholds:
     """Thresholds of the trajectory-interpretation rules (metres, degrees)."""
 
-    stop_distance: float = 0.15
+    stop_distance: float = 0.05       # m: "standing still" (0.15 before labeling version 2 stopped agents short of the 0.1 m success radius)
     stop_turn_deg: float = 20.0
     turn_around_deg: float = 135.0
     backward_distance: float = 0.3

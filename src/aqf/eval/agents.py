@@ -217,3 +217,48 @@ class ConstantAgent:
         return [Decision(o.instruction or self.instruction, o.instruction is None, parse(self.instruction) is None,
                          parse(o.instruction or self.instruction), np.repeat(self.chunk[None], self.num_samples, 0), 0)
                 for o in observations]
+
+
+class VisibleGoalAgent:
+    """The visible-goal rule: when an instance of the task's goal category is segmented in view
+    (privileged, from the oracle's segmentation), turn towards it ("move towards the {goal}", a unicycle
+    arc whose turn rate closes the bearing in 2 s), and call stop once it is within ``stop_distance``
+    metres; otherwise "move forward". A floor that reads the frame perfectly but plans nothing."""
+
+    name = "visible-goal rule"
+
+    def __init__(self, stop_distance: float = 0.9, straight_deg: float = 10.0, num_samples: int = 8,
+                 horizon: int = 8, dt: float = 0.5) -> None:
+        self.stop_distance, self.straight_deg = float(stop_distance), float(straight_deg)
+        self.num_samples, self.horizon, self.dt = num_samples, horizon, dt
+
+    def decide(self, o: Observation) -> tuple[str, np.ndarray]:
+        from aqf.data.grammar import OBJECT_NOUNS
+        from aqf.data.tasks import parse_task
+        category = parse_task(o.task)
+        seen = [v for v in (getattr(o.oracle, "visible", None) or []) if v.category == category]
+        if not seen:
+            return "move forward", unicycle_chunk(0.5, 0.0, self.horizon, self.dt)
+        goal = min(seen, key=lambda v: v.distance)
+        if goal.distance <= self.stop_distance:
+            return "stop", np.tile([0.0, 0.0, 1.0, 0.0], (self.horizon, 1))
+        deg = float(np.rad2deg(goal.bearing))
+        rate = 0.0 if abs(deg) <= self.straight_deg else float(np.clip(deg / 2.0, -90.0, 90.0))
+        return f"move towards the {OBJECT_NOUNS[category][0]}", unicycle_chunk(0.4, rate, self.horizon, self.dt)
+
+    def act(self, observations: list[Observation]) -> list[Decision]:
+        out = []
+        for o in observations:
+            text, chunk = self.decide(o)
+            text = o.instruction or text
+            out.append(Decision(text, o.instruction is None, False, parse(text),
+                                np.repeat(chunk[None], self.num_samples, 0), 0))
+        return out
+
+
+def baseline_agents(num_samples: int = 8, horizon: int = 8, dt: float = 0.5) -> list:
+    """The reference agents every closed-loop table shows beside the policies: the ceiling (the
+    oracle), an image-blind floor (always "turn left" on a left arc) and the visible-goal rule."""
+    left = ConstantAgent("turn left", unicycle_chunk(0.25, 30.0, horizon, dt), num_samples)
+    left.name = "always turn left"
+    return [OracleAgent(num_samples), left, VisibleGoalAgent(num_samples=num_samples, horizon=horizon, dt=dt)]

@@ -7,8 +7,11 @@ Per control step of every running episode:
 2. label the state with the :class:`~aqf.eval.oracle.Oracle` (reference direction; the given
    instruction in the given mode);
 3. the agent returns the conditioning instruction and N trajectories; the medoid is chosen;
-4. if the conditioning instruction is ``stop`` the agent has called stop and the episode ends;
-   otherwise the controller executes the first ``execute_steps`` waypoints (stopping early at a
+4. the agent calls stop, and the episode ends, when the conditioning instruction's longest parsing
+   prefix is ``stop`` (rule ``instruction``; the prefix rule of the direction metrics), or when
+   ``stop_on_still`` is on and the chosen trajectory's motion over the label horizon is under the
+   labeler's stop threshold (rule ``still``); the logs record which rule stopped each episode.
+   Otherwise the controller executes the first ``execute_steps`` waypoints (stopping early at a
    collision, which is counted);
 5. the episode also ends after ``max_control_steps`` steps or ``max_episode_s`` simulated seconds
    (without a stop call, i.e. unsuccessfully).
@@ -27,7 +30,7 @@ from typing import Callable
 
 import numpy as np
 
-from aqf.data.grammar import direction
+from aqf.data.grammar import direction, longest_parsing_prefix
 from aqf.data.semantics import MotionThresholds, motion_semantics
 from aqf.data.tasks import task_text
 from aqf.eval.agents import Agent, Decision, Observation
@@ -54,6 +57,7 @@ class _Env:
     step: int = 0
     sim_time: float = 0.0
     called_stop: bool = False
+    stop_rule: str | None = None
     trail: list = field(default_factory=list)
     end_reason: str | None = None
     failure: str | None = None
@@ -72,8 +76,10 @@ def _round(a, nd: int = 4):
 
 
 def step_record(env: _Env, pose: Pose, d: Decision | None, oracle: OracleLabel | None, timings: dict,
-                th: MotionThresholds) -> dict:
-    """The per-step log entry (pose before acting, instructions, OOD, directions, trajectories)."""
+                th: MotionThresholds, horizon_steps: int | None = None) -> dict:
+    """The per-step log entry (pose before acting, instructions, OOD, directions, trajectories).
+    Trajectories are judged over their first ``horizon_steps`` steps, the part an instruction
+    describes (``data.labeler.horizon_steps``; all when None)."""
     rec = {"episode_id": env.ep.episode_id, "scenario": env.ep.scenario, "mode": env.mode, "step": env.step,
            "time_s": round(env.sim_time, 3), "pose": _round([pose.x, pose.y, pose.yaw]),
            "oracle_instruction": None if oracle is None else oracle.text,
@@ -82,12 +88,13 @@ def step_record(env: _Env, pose: Pose, d: Decision | None, oracle: OracleLabel |
         instr = d.parsed if d.parsed is not None else recovered_instruction(d.instruction)
         ctx = oracle.context if oracle is not None else None
         instr_dir = None if instr is None else direction(instr, ctx)
-        motion = motion_semantics(d.trajectory[:, :4], d.mask, th)
+        k = len(d.trajectory) if horizon_steps is None else int(horizon_steps)
+        motion = motion_semantics(d.trajectory[:k, :4], None if d.mask is None else d.mask[:k], th)
         ref = reference_direction(instr_dir, rec["oracle_direction"])
         instr_ok = None
         if d.generated and oracle is not None:
             instr_ok = instruction_agrees(instr, instr_dir, oracle.direction,
-                                          motion_semantics(oracle.chunk.actions, oracle.chunk.mask, th))
+                                          motion_semantics(oracle.chunk.actions[:k], oracle.chunk.mask[:k], th))
         rec.update({"instruction": d.instruction, "generated": d.generated, "ood": d.ood,
                     "instruction_direction": instr_dir, "instruction_direction_correct": instr_ok,
                     "trajectory_direction": motion.direction, "trajectory_template": motion.template,
@@ -99,8 +106,21 @@ def step_record(env: _Env, pose: Pose, d: Decision | None, oracle: OracleLabel |
     return rec
 
 
-def _is_stop(d: Decision) -> bool:
-    return d.parsed is not None and d.parsed.template == "stop"
+def stop_rule(d: Decision, th: MotionThresholds, horizon_steps: int | None, stop_on_still: bool) -> str | None:
+    """Which stop rule ``d`` triggers: ``instruction`` (its longest parsing prefix is ``stop``),
+    ``still`` (the chosen trajectory's first ``horizon_steps`` steps move less than the stop
+    threshold; only with ``stop_on_still``), or None."""
+    instr = longest_parsing_prefix(d.instruction)
+    if instr is not None and instr.template == "stop":
+        return "instruction"
+    if stop_on_still:
+        # the motion the controller would execute: padded steps repeat the last pose, so the mask is
+        # not needed (an expert chunk whose motion ends within its first step is fully masked)
+        traj = np.asarray(d.trajectory)[:, :4]
+        k = len(traj) if horizon_steps is None else int(horizon_steps)
+        if motion_semantics(traj[:k], None, th).template == "stop":
+            return "still"
+    return None
 
 
 def _end_record(env: _Env, scenario_index: int) -> dict:
@@ -115,7 +135,7 @@ def _end_record(env: _Env, scenario_index: int) -> dict:
             "spl": spl(success, ep.geodesic_distance, travelled), "collisions": int(env.robot.collisions) if env.robot else 0,
             "distance_to_goal": d_goal if np.isfinite(d_goal) else None, "start_distance": ep.geodesic_distance,
             "path_length": travelled, "control_steps": env.step, "sim_time_s": round(env.sim_time, 3),
-            "called_stop": env.called_stop, "end_reason": env.end_reason, "failed": env.failure is not None,
+            "called_stop": env.called_stop, "stop_rule": env.stop_rule, "end_reason": env.end_reason, "failed": env.failure is not None,
             "failure": env.failure, "trail": _round(env.trail, 3)}
 
 
@@ -196,9 +216,11 @@ def run_closed_loop(agent: Agent, episodes: list[ObjectNavEpisode], worlds: dict
             if not d.timings:
                 add_time("agent", t_agent / max(1, len(obs)), tm)
             try:
-                if _is_stop(d):
-                    env.called_stop = True
-                    steps.append(step_record(env, p, d, lab, tm, cfg.data.motion) | {"trail_index": len(env.trail) - 1})
+                rule = stop_rule(d, cfg.data.motion, cfg.data.labeler.horizon_steps, ccfg.stop_on_still)
+                if rule is not None:
+                    env.called_stop, env.stop_rule = True, rule
+                    steps.append(step_record(env, p, d, lab, tm, cfg.data.motion, cfg.data.labeler.horizon_steps)
+                                 | {"trail_index": len(env.trail) - 1, "stop_rule": rule})
                     env.step += 1
                     finish(i, env, "stop")
                     continue
@@ -208,7 +230,7 @@ def run_closed_loop(agent: Agent, episodes: list[ObjectNavEpisode], worlds: dict
                 add_time("simulator", clock() - t0, tm)
                 env.sim_time += res.sim_steps * sim.robot.sim_dt
                 env.trail.extend(res.reached)
-                rec = step_record(env, p, d, lab, tm, cfg.data.motion)
+                rec = step_record(env, p, d, lab, tm, cfg.data.motion, cfg.data.labeler.horizon_steps)
                 rec.update({"trail_index": trail_index, "collided": bool(res.collided), "collisions": int(env.robot.collisions),
                             "executed": _round(res.poses[-1], 4)})
                 steps.append(rec)
@@ -222,4 +244,6 @@ def run_closed_loop(agent: Agent, episodes: list[ObjectNavEpisode], worlds: dict
             except Exception as exc:  # noqa: BLE001
                 finish(i, env, failure=f"{type(exc).__name__}: {exc}")
         running = still
-    return ClosedLoopResult([r for r in ep_records if r is not None], steps, time.perf_counter() - t_start, totals)
+    name = getattr(agent, "name", type(agent).__name__)
+    return ClosedLoopResult([dict(r, agent=name) for r in ep_records if r is not None], steps,
+                            time.perf_counter() - t_start, totals)

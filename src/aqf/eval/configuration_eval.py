@@ -17,8 +17,11 @@ class ClosedLoopConfig:
     Per control step the policy sees one frame, produces an instruction (``generated``) or gets the
     oracle's (``given``), samples ``num_samples`` trajectories, the medoid is chosen and the
     controller executes its first ``execute_steps`` waypoints (``waypoint_dt`` each) before the next
-    observation. An episode ends when the conditioning instruction is ``stop`` (the agent calls
-    stop), after ``max_control_steps`` control steps or ``max_episode_s`` simulated seconds.
+    observation. An episode ends when the agent calls stop — the conditioning instruction's longest
+    parsing prefix is ``stop``, or (``stop_on_still``) the chosen trajectory moves less than the
+    labeler's stop threshold — or after ``max_control_steps`` control steps or ``max_episode_s``
+    simulated seconds. ``baselines`` also runs the oracle, an always-"turn left" agent and the
+    visible-goal rule on the same episodes, so every table shows its floor and ceiling.
     """
 
     scenarios: list[str] = field(default_factory=lambda: ["fridge_far_target", "door_obstacle",
@@ -31,6 +34,8 @@ class ClosedLoopConfig:
     execute_steps: int = 4             # waypoints executed per control step (2 s at waypoint_dt 0.5 s)
     max_control_steps: int = 40
     max_episode_s: float = 120.0
+    stop_on_still: bool = True
+    baselines: bool = True
     num_samples: int = 8
     sampling_steps: int | None = None  # None: policy.head.inference_steps
     max_new_tokens: int = 24

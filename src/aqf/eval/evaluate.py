@@ -167,36 +167,79 @@ def evaluate_closed_loop(checkpoint: str, out: str | Path, preset: str | None = 
                          modes: list[str] | None = None, name: str | None = None, device: str = "cpu",
                          show_progress: bool = True) -> dict:
     """Runs every configured scenario in every mode; returns the results dict (also written)."""
-    from tqdm import tqdm
     from aqf.eval.agents import PolicyAgent
-    from aqf.eval.closed_loop import run_closed_loop
-    from aqf.sim.episodes import save_episodes
-    from aqf.sim.scenarios import CLOSED_LOOP_SCENARIOS, check_scenario, episode_file_meta, generate_episodes, goals_by_category
-    from aqf.sim.domains import get_domain
-    from aqf.eval.configuration_eval import INSTRUCTION_MODES
     overrides = list(overrides or [])
+    modes = _check_modes(modes)
+    lp, cfg = load_for_eval(checkpoint, preset, overrides, device)
+    check_closed_loop_config(cfg)
+    name = name or model_name(cfg, lp.meta)
+    out = prepare_run(out, _identity("closed_loop", checkpoint, lp, cfg, name))
+    run_closed_loop_blocks(out, cfg, PolicyAgent.for_closed_loop(lp.model, cfg, name), modes, show_progress)
+    return write_results(out)
+
+
+def evaluate_baselines(out: str | Path, preset: str = "tiny", overrides: list[str] | None = None,
+                       modes: list[str] | None = None, show_progress: bool = True) -> dict:
+    """Runs only the reference agents (oracle, always "turn left", visible-goal rule) on the configured
+    scenarios: the floor and ceiling of a benchmark without any policy (``aqf eval baselines``)."""
+    from aqf.config import load_config
+    from aqf.data.store import config_digest
+    cfg = load_config(preset, list(overrides or []) + ["eval.closed_loop.baselines=true"])
+    modes = _check_modes(modes)
+    check_closed_loop_config(cfg)
+    ident = {"checkpoint": None, "model": "baselines", "interface": None, "routing": None, "checkpoint_step": None,
+             "common": config_digest({"seed": cfg.seed, "sim": asdict(cfg.sim), "labeler": asdict(cfg.data.labeler),
+                                      "bootstrap": cfg.eval.bootstrap}),
+             "closed_loop": config_digest(asdict(cfg.eval.closed_loop))}
+    out = prepare_run(out, ident)
+    run_closed_loop_blocks(out, cfg, None, modes, show_progress)
+    return write_results(out)
+
+
+def _check_modes(modes: list[str] | None) -> list[str]:
+    from aqf.eval.configuration_eval import INSTRUCTION_MODES
     modes = list(modes or INSTRUCTION_MODES)
     for m in modes:
         if m not in INSTRUCTION_MODES:
             raise ConfigError(f"unknown instruction mode '{m}' (choose from {', '.join(INSTRUCTION_MODES)})")
-    lp, cfg = load_for_eval(checkpoint, preset, overrides, device)
+    return modes
+
+
+def check_closed_loop_config(cfg) -> None:
+    from aqf.sim.domains import get_domain
+    from aqf.sim.scenarios import CLOSED_LOOP_SCENARIOS, LONG_SCENARIOS, check_scenario
     cc = cfg.eval.closed_loop
     for sc in cc.scenarios:
         check_scenario(sc)
-        if sc not in CLOSED_LOOP_SCENARIOS:
+        if sc not in CLOSED_LOOP_SCENARIOS + LONG_SCENARIOS:
             raise ConfigError(f"scenario '{sc}' is not a closed-loop test scenario "
-                              f"(choose from {', '.join(CLOSED_LOOP_SCENARIOS)})")
+                              f"(choose from {', '.join(CLOSED_LOOP_SCENARIOS + LONG_SCENARIOS)})")
     get_domain(cc.domain)
-    name = name or model_name(cfg, lp.meta)
-    out = prepare_run(out, _identity("closed_loop", checkpoint, lp, cfg, name))
-    agent = PolicyAgent.for_closed_loop(lp.model, cfg, name)
-    total = len(cc.scenarios) * len(modes) * cc.episodes
-    bar = tqdm(total=total, unit="ep", desc=f"closed loop {name}", disable=not show_progress, dynamic_ncols=True)
-    timings: dict[str, dict] = {}
+
+
+def run_closed_loop_blocks(out: Path, cfg, agent, modes: list[str], show_progress: bool = True) -> None:
+    """Every (agent, mode, scenario) block not yet on disk: ``agent`` (a policy, or None) and, with
+    ``eval.closed_loop.baselines``, the reference agents under ``closed_loop/baselines/NAME``. The
+    episodes of a scenario are generated once and shared by every agent."""
+    from tqdm import tqdm
+    from aqf.eval.agents import baseline_agents
+    from aqf.eval.closed_loop import run_closed_loop
+    from aqf.sim.episodes import save_episodes
+    from aqf.sim.scenarios import episode_file_meta, generate_episodes, goals_by_category
+    cc = cfg.eval.closed_loop
+    modes = _check_modes(modes)
+    baselines = baseline_agents(cc.num_samples, cfg.data.sampling.horizon, cfg.sim.controller.waypoint_dt) \
+        if cc.baselines else []
+    blocks = ([(agent, out / "closed_loop")] if agent is not None else []) + \
+        [(b, out / "closed_loop" / "baselines" / baseline_slug(b.name)) for b in baselines]
+    total = len(cc.scenarios) * len(modes) * cc.episodes * len(blocks)
+    desc = f"closed loop {agent.name if agent is not None else 'baselines'}"
+    bar = tqdm(total=total, unit="ep", desc=desc, disable=not show_progress, dynamic_ncols=True)
     try:
         for sc in cc.scenarios:
-            todo = [m for m in modes if not (out / "closed_loop" / m / sc / "episodes.json").is_file()]
-            bar.update((len(modes) - len(todo)) * cc.episodes)
+            todo = [(a, root, m) for a, root in blocks for m in modes
+                    if not (root / m / sc / "episodes.json").is_file()]
+            bar.update((len(blocks) * len(modes) - len(todo)) * cc.episodes)
             if not todo:
                 continue
             eps, worlds, stats = generate_episodes(sc, cc.domain, cc.episodes, cc.episode_seed, cfg.sim)
@@ -204,23 +247,27 @@ def evaluate_closed_loop(checkpoint: str, out: str | Path, preset: str | None = 
             ep_file.parent.mkdir(parents=True, exist_ok=True)
             save_episodes(ep_file, eps, goals_by_category(eps, worlds), episode_file_meta(cfg.sim, cc.episode_seed, stats))
             try:
-                for mode in todo:
-                    bar.set_postfix(scenario=sc, mode=mode)
-                    res = run_closed_loop(agent, eps, worlds, cfg, cc, mode, seed=cfg.seed, progress=bar.update)
-                    d = out / "closed_loop" / mode / sc
+                for a, root, mode in todo:
+                    bar.set_postfix(scenario=sc, mode=mode, agent=a.name)
+                    res = run_closed_loop(a, eps, worlds, cfg, cc, mode, seed=cfg.seed, progress=bar.update)
+                    d = root / mode / sc
                     d.mkdir(parents=True, exist_ok=True)
                     _write_jsonl(d / "steps.jsonl", res.steps)
-                    _scenario_figures(out, sc, mode, res, worlds, cfg)
-                    timings[f"{mode}/{sc}"] = {"seconds": res.seconds, "control_steps": len(res.steps),
-                                               "stage_seconds": res.timings}
-                    atomic_write_json(d / "timings.json", timings[f"{mode}/{sc}"])
+                    if a is agent:
+                        _scenario_figures(out, sc, mode, res, worlds, cfg)
+                        atomic_write_json(d / "timings.json", {"seconds": res.seconds, "control_steps": len(res.steps),
+                                                               "stage_seconds": res.timings})
                     atomic_write_json(d / "episodes.json", {"episodes": res.episodes})   # last: marks the block done
             finally:
                 for w in worlds.values():
                     w.close()
     finally:
         bar.close()
-    return write_results(out)
+
+
+def baseline_slug(name: str) -> str:
+    """A baseline agent's folder name under ``closed_loop/baselines``."""
+    return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_")
 
 
 def _scenario_figures(out: Path, scenario: str, mode: str, res, worlds: dict, cfg) -> None:

@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from aqf.data.grammar import DirectionContext, Instruction, direction, normalize, parse
+from aqf.data.grammar import DirectionContext, Instruction, direction, longest_parsing_prefix, normalize, parse
 from aqf.data.labeler import compatible_direction
 from aqf.data.semantics import MotionSemantics
 from aqf.sim.world import spl  # noqa: F401  (SPL, as Habitat computes it, lives with the success rule)
@@ -97,14 +97,8 @@ def bootstrap_mean(values, n_boot: int = 2000, seed: int = 0, level: float = 0.9
 
 
 def recovered_instruction(text: str) -> Instruction | None:
-    """The instruction a generated text carries: the text itself when it parses, else its longest
-    word prefix that parses (e.g. "turn left turn left turn" -> "turn left"), else None."""
-    words = normalize(text).split()
-    for n in range(len(words), 0, -1):
-        instr = parse(" ".join(words[:n]))
-        if instr is not None:
-            return instr
-    return None
+    """The instruction a generated text carries (:func:`aqf.data.grammar.longest_parsing_prefix`)."""
+    return longest_parsing_prefix(text)
 
 
 def recovered_direction(text: str, context: DirectionContext | None = None) -> str | None:
@@ -173,4 +167,6 @@ def scenario_metrics(episodes: list[dict], steps: list[dict], seed: int = 0) -> 
                                             if e.get("distance_to_goal") is not None
                                             and np.isfinite(e["distance_to_goal"])], seed=seed + 2).as_dict(),
         "stopped": sum(bool(e.get("called_stop")) for e in done),
+        "stopped_by": {rule: sum(e.get("stop_rule") == rule for e in done) for rule in ("instruction", "still")},
+        "median_control_steps": float(np.median([e.get("control_steps", 0) for e in done])) if done else float("nan"),
     }

@@ -59,7 +59,7 @@ class Oracle:
         except UnreachableGoalError:
             return None
         vis = self.visible(world, pose)
-        lab = self.labeler.label(LabelInput(chunk, pose, category, task, vis, world.scene, self.cfg.sim.robot.radius),
-                                 rng)
+        lab = self.labeler.label(LabelInput(chunk, pose, category, task, vis, world.scene, self.cfg.sim.robot.radius,
+                                            at_goal=world.is_success(category, pose.xy)), rng)
         return OracleLabel(lab.text, lab.instruction, lab.direction or lab.motion.direction, chunk, vis,
                            self.context(world, pose, vis))

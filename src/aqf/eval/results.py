@@ -40,6 +40,13 @@ def collect_results(out: Path) -> dict:
             t = d.parent / "timings.json"
             if t.is_file():
                 timing[f"{mode}/{sc}"] = _read_json(t)
+    base = cl / "baselines"
+    for bdir in sorted(base.iterdir()) if base.is_dir() else []:
+        for d in sorted(bdir.glob("*/*/episodes.json")):
+            meta = _read_json(d)
+            name = (meta["episodes"][0].get("agent") if meta["episodes"] else None) or bdir.name.replace("_", " ")
+            res.setdefault("baselines", {}).setdefault(name, {}).setdefault(d.parent.parent.name, {})[d.parent.name] = \
+                scenario_metrics(meta["episodes"], read_jsonl(d.parent / "steps.jsonl"))
     order = list(SCENARIO_TITLES)
     for mode in res["closed_loop"]:
         res["closed_loop"][mode] = dict(sorted(res["closed_loop"][mode].items(),
@@ -65,6 +72,8 @@ def bar_charts(results: list[dict], fig_dir: Path, prefix: str = "") -> list[Pat
     """Bar charts with 95% intervals: closed-loop success (both modes), instruction-side and
     action-side rates per scenario, probe correctness per family; one series per model."""
     from aqf.eval.figures import bar_chart
+    from aqf.eval.tables import with_baselines
+    results = with_baselines(results)
     paths = []
     scen = []
     for r in results:

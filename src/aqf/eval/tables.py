@@ -18,7 +18,8 @@ import math
 
 SCENARIO_TITLES = {"fridge_far_target": "Fridge (far target)", "door_obstacle": "Door (obstacle)",
                    "chair_turn_around": "Chair (turn-around)", "table_sharp_turn": "Table (sharp turn)",
-                   "objectnav": "ObjectNav (any)"}
+                   "fridge_far_target_long": "Fridge (long ObjectNav)", "chair_turn_around_long": "Chair (long ObjectNav)",
+                   "table_sharp_turn_long": "Table (long ObjectNav)", "objectnav": "ObjectNav (any)"}
 PROBE_TITLES = {"directional_control": "Directional control", "object_grounding": "Object grounding",
                 "motion_templates": "Motion templates", "overall": "Overall"}
 
@@ -57,16 +58,28 @@ def _scenarios(results: list[dict]) -> list[str]:
         for mode in res.get("closed_loop", {}).values():
             for sc in mode:
                 seen[sc] = None
-    return list(seen)
+    order = list(SCENARIO_TITLES)
+    return sorted(seen, key=lambda sc: order.index(sc) if sc in order else len(order))
+
+
+def with_baselines(results: list[dict]) -> list[dict]:
+    """``results`` followed by the reference agents of the first run that has them (runs evaluated on
+    the same episodes share them), each as a pseudo-run named "Baseline: ..."."""
+    base = next((r["baselines"] for r in results if r.get("baselines")), {})
+    order = ("oracle", "always turn left", "visible-goal rule")
+    names = sorted(base, key=lambda n: (order.index(n) if n in order else len(order), n))
+    return [r for r in results if r.get("closed_loop") or r.get("probes")] + \
+        [{"model": f"Baseline: {name}", "closed_loop": base[name], "baseline": True} for name in names]
 
 
 def closed_loop_tables(results: list[dict]) -> dict[str, str]:
-    """Markdown tables ``percent``, ``raw`` and ``extended`` (empty dict without closed-loop results)."""
-    scen = _scenarios(results)
+    """Markdown tables ``percent``, ``raw`` and ``extended`` (empty dict without closed-loop results);
+    the baselines (oracle, always "turn left", visible-goal rule) follow the models."""
+    scen = _scenarios(with_baselines(results))
     if not scen:
         return {}
     pct_rows, raw_rows, ext_rows = [], [], []
-    for res in results:
+    for res in with_baselines(results):
         cl = res.get("closed_loop", {})
         gen, giv = cl.get("generated", {}), cl.get("given", {})
         for sc in scen:
@@ -84,18 +97,26 @@ def closed_loop_tables(results: list[dict]) -> dict[str, str]:
                              frac(gg.get("action_direction")), coll(g), frac(gg.get("success")), coll(v),
                              frac(vv.get("success"))])
             ext_rows.append([res["model"], title, num(gg.get("spl")), num(gg.get("distance_to_goal")),
-                             str(gg.get("failed", "–")), str(gg.get("control_steps", "–")), pct(vv.get("action_direction")),
+                             str(gg.get("failed", "–")), str(gg.get("control_steps", "–")), _stops(gg),
+                             pct(vv.get("action_direction")),
                              num(vv.get("spl")), num(vv.get("distance_to_goal")), str(vv.get("failed", "–")),
-                             str(vv.get("control_steps", "–"))])
+                             str(vv.get("control_steps", "–")), _stops(vv)])
     h_pct = ["Model", "Scenario", "Instruction Direction ↑", "Instruction OOD Rate ↓", "Action Direction ↑",
              "Average Collisions ↓", "Task Success ↑", "Given: Average Collisions ↓", "Given: Task Success ↑"]
     h_raw = ["Model", "Scenario", "Instruction Direction ↑", "Instruction OOD Rate ↓", "Action Direction ↑",
              "Number of Collisions ↓", "Task Success ↑", "Given: Number of Collisions ↓", "Given: Task Success ↑"]
     h_ext = ["Model", "Scenario", "SPL ↑", "Distance to goal (m) ↓", "Failed episodes", "Control steps",
-             "Given: Action Direction ↑", "Given: SPL ↑", "Given: Distance to goal (m) ↓", "Given: Failed episodes",
-             "Given: Control steps"]
+             "Stops (instruction / still)", "Given: Action Direction ↑", "Given: SPL ↑",
+             "Given: Distance to goal (m) ↓", "Given: Failed episodes", "Given: Control steps",
+             "Given: Stops (instruction / still)"]
     return {"percent": markdown_table(h_pct, pct_rows), "raw": markdown_table(h_raw, raw_rows),
             "extended": markdown_table(h_ext, ext_rows)}
+
+
+def _stops(m: dict) -> str:
+    """Which rule stopped the episodes: "k_instruction / k_still"."""
+    by = m.get("stopped_by") if m else None
+    return "–" if not by else f"{by.get('instruction', 0)} / {by.get('still', 0)}"
 
 
 def probe_table(results: list[dict]) -> str:

@@ -24,9 +24,11 @@ class PretrainConfig:
     eval_rows: int = 400               # held-out rows per domain for the accuracy / OOD report
     val_fraction: float = 0.1          # of --data episodes held out when no --val is given
     format_weight: float = 0.0
+    # copies of the instruction-generation example per row (caption and grounding get one each)
+    instruction_repeats: int = 1
 
     def __post_init__(self) -> None:
-        for name in ("steps", "batch_size", "save_steps", "logging_steps", "eval_rows"):
+        for name in ("steps", "batch_size", "save_steps", "logging_steps", "eval_rows", "instruction_repeats"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"train.backbone.{name} must be >= 1, got {getattr(self, name)}")
         if not 0 < self.vision_lr_scale <= 10:

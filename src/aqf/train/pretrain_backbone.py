@@ -20,6 +20,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from aqf.data.evidence import direction_scores, row_context
+from aqf.data.grammar import direction, longest_parsing_prefix
+from aqf.data.provenance import check_labeling
 from aqf.data.store import load_dataset_dir
 from aqf.data.vl_tasks import GROUNDING_ANSWERS, TASK_KINDS, examples_for_row
 from aqf.errors import AQFError, ConfigError
@@ -34,18 +37,23 @@ from aqf.train.hf import last_checkpoint, tensorboard_dir
 
 
 class VLTaskDataset(Dataset):
-    """Row i // 3 of a sample dataset, task kind i % 3, encoded for the backbone."""
+    """Item i is row i // K of a sample dataset as task ``kinds[i % K]``, encoded for the backbone;
+    the kinds are caption, grounding and ``instruction_repeats`` copies of instruction generation."""
 
-    def __init__(self, table, builder: SequenceBuilder, seed: int = 0) -> None:
+    def __init__(self, table, builder: SequenceBuilder, seed: int = 0, instruction_repeats: int = 1) -> None:
         self.table, self.builder, self.seed = table, builder, seed
+        self.kinds = TASK_KINDS[:-1] + (TASK_KINDS[-1],) * int(instruction_repeats)
 
     def __len__(self) -> int:
-        return len(self.table) * len(TASK_KINDS)
+        return len(self.table) * len(self.kinds)
+
+    def example_of(self, row_index: int, kind: str):
+        row = self.table[row_index]
+        ex = examples_for_row(row, np.random.default_rng([self.seed, row_index]))[TASK_KINDS.index(kind)]
+        return row, ex
 
     def example(self, i: int):
-        row = self.table[i // len(TASK_KINDS)]
-        ex = examples_for_row(row, np.random.default_rng([self.seed, i // len(TASK_KINDS)]))[i % len(TASK_KINDS)]
-        return row, ex
+        return self.example_of(i // len(self.kinds), self.kinds[i % len(self.kinds)])
 
     def __getitem__(self, i: int):
         row, ex = self.example(i)
@@ -110,10 +118,8 @@ def evaluate_backbone(bb: Backbone, builder: SequenceBuilder, table, rows: int, 
     idx = np.random.default_rng(seed).choice(len(table), size=n, replace=False) if n < len(table) else np.arange(n)
     ground, instr = [], []
     for r in idx.tolist():
-        row, ex = ds.example(r * len(TASK_KINDS) + 1)
-        ground.append((row, ex))
-        row, ex = ds.example(r * len(TASK_KINDS) + 2)
-        instr.append((row, ex))
+        ground.append(ds.example_of(r, "grounding"))
+        instr.append(ds.example_of(r, "instruction"))
     answers, by_form = [], {"category": [], "colour and category": []}
     for s in range(0, n, batch):
         part = ground[s:s + batch]
@@ -126,19 +132,37 @@ def evaluate_backbone(bb: Backbone, builder: SequenceBuilder, table, rows: int, 
             answers.append(ex.answer)
             by_form["colour and category" if ex.names_color else "category"].append(text == ex.answer)
     majority = Counter(answers).most_common(1)[0][1] if answers else 0
-    ood, exact = 0, 0
-    for s in range(0, n, batch):
-        part = instr[s:s + batch]
-        b = builder.collate([builder.encode_prompt(frame_array(r["image"]), ex.prompt) for r, ex in part], "left")
-        g = generate_instructions(model, tok, b, max_new_tokens=builder.cfg.max_new_tokens, build_pack=False)
-        ood += sum(g.ood)
-        exact += sum(int(t == ex.answer) for t, (r, ex) in zip(g.texts, part))
+    competence = instruction_competence(model, tok, builder, [r for r, _ in instr], batch)
     correct = sum(sum(hits) for hits in by_form.values())
     return {"rows": int(n), "grounding_accuracy": correct / max(1, n), "grounding_majority_baseline": majority / max(1, n),
             "grounding_answers": dict(Counter(answers)),
             "grounding_accuracy_by_question": {k: float(np.mean(v)) for k, v in by_form.items() if v},
-            "instruction_ood_rate": ood / max(1, n),
-            "instruction_exact_match": exact / max(1, n)}
+            "instruction_ood_rate": competence["ood_rate"],
+            "instruction_exact_match": competence["exact_match"], "instruction": competence}
+
+
+@torch.no_grad()
+def instruction_competence(model, tok, builder: SequenceBuilder, rows: list, batch: int = 16) -> dict:
+    """Greedy instructions generated for ``rows`` (frame + task): direction accuracy against each
+    row's label with the majority-direction baseline, OOD rate, confusion matrix, exact match and the
+    most common generated strings. A generated text is read by the longest-parsing-prefix rule and
+    an object template resolved through the objects visible in the row's frame."""
+    label_dirs, predicted, ood, texts, exact = [], [], [], Counter(), 0
+    for s in range(0, len(rows), batch):
+        part = rows[s:s + batch]
+        b = builder.collate([builder.encode_prompt(frame_array(r["image"]), r["task"]) for r in part], "left")
+        g = generate_instructions(model, tok, b, max_new_tokens=builder.cfg.max_new_tokens, build_pack=False)
+        for r, text, bad in zip(part, g.texts, g.ood):
+            instr = longest_parsing_prefix(text)
+            label_dirs.append(r["direction"])
+            predicted.append(None if instr is None else direction(instr, row_context(r["visible_objects"])))
+            ood.append(bool(bad))
+            texts[text] += 1
+            exact += int(text == r["instruction"])
+    out = direction_scores(label_dirs, predicted, ood)
+    out["exact_match"] = exact / max(1, len(rows))
+    out["top_generated"] = dict(texts.most_common(8))
+    return out
 
 
 def pretrain_backbone(data: str | Path, out: str | Path, cfg, val: str | Path | None = None,
@@ -147,14 +171,21 @@ def pretrain_backbone(data: str | Path, out: str | Path, cfg, val: str | Path | 
     from transformers import TrainingArguments
     pc: PretrainConfig = cfg.train.backbone
     out = Path(out)
-    table, _ = load_dataset_dir(data)
+    t_all = time.time()
+    loaded = {}
+    for role, path in (("data", data), ("val", val), ("shifted", shifted)):
+        if path is not None:
+            t, manifest = load_dataset_dir(path)
+            check_labeling(manifest, cfg.data, str(path))
+            loaded[role] = t
+    table = loaded["data"]
     if val is not None:
-        train_t, val_t = table, load_dataset_dir(val)[0]
+        train_t, val_t = table, loaded["val"]
     else:
         train_t, val_t = split_by_episode(table, pc.val_fraction, cfg.seed)
     if len(train_t) == 0:
         raise AQFError(f"dataset '{data}' has no rows to train on")
-    shifted_t = load_dataset_dir(shifted)[0] if shifted is not None else None
+    shifted_t = loaded.get("shifted")
     ensure_writable_dir(out)
     bb = backbone_from_config(cfg.backbone, seed=cfg.seed)
     builder = SequenceBuilder(bb.processor, cfg.backbone)
@@ -172,7 +203,7 @@ def pretrain_backbone(data: str | Path, out: str | Path, cfg, val: str | Path | 
     t0 = time.time()
     with tensorboard_dir(out / "logs"):       # read by the TensorBoard callback when the Trainer is built
         trainer = _make_trainer_class()(
-            model=bb.model, args=args, train_dataset=VLTaskDataset(train_t, builder, cfg.seed),
+            model=bb.model, args=args, train_dataset=VLTaskDataset(train_t, builder, cfg.seed, pc.instruction_repeats),
             data_collator=lambda xs: builder.collate(xs, "right"),
             loss_weights=LanguageLossWeights(format_weight=pc.format_weight), boundary_ids=(ids.instr_start, ids.instr_end),
             vision_lr_scale=pc.vision_lr_scale)
@@ -180,14 +211,25 @@ def pretrain_backbone(data: str | Path, out: str | Path, cfg, val: str | Path | 
     train_s = time.time() - t0
     bb.model = trainer.model
     save_backbone(bb, out / "backbone")
-    metrics = {"steps": n_steps, "train_loss": float(result.training_loss), "train_seconds": round(train_s, 1),
+    metrics = {"command": command_line(), "steps": n_steps, "train_loss": float(result.training_loss),
+               "train_seconds": round(train_s, 1),
                "resumed_from": str(last) if last else None, "train_rows": len(train_t),
                "config": {**asdict(pc), "steps": n_steps}, "eval": {}}
-    for name, t in (("train_domain_heldout", val_t), ("shifted", shifted_t)):
+    metrics["instruction"] = {}
+    for name, key, t in (("train_domain_heldout", "val", val_t), ("shifted", "shifted", shifted_t)):
         if t is not None and len(t):
             metrics["eval"][name] = evaluate_backbone(bb, builder, t, pc.eval_rows, cfg.seed)
+            metrics["instruction"][key] = metrics["eval"][name].pop("instruction")
+    metrics["wall_seconds"] = round(time.time() - t_all, 1)
     atomic_write_json(out / "metrics.json", metrics)
     return metrics
+
+
+def command_line() -> str:
+    """How this process was started (recorded next to the numbers it made)."""
+    import shlex
+    import sys
+    return " ".join(shlex.quote(a) for a in [Path(sys.argv[0]).name] + sys.argv[1:])
 
 
 __all__ = ["PretrainConfig", "pretrain_backbone", "evaluate_backbone", "VLTaskDataset", "GROUNDING_ANSWERS"]

@@ -22,6 +22,7 @@ import torch
 
 from aqf.config import config_differences
 from aqf.data.semantics import trajectory_direction
+from aqf.data.provenance import check_labeling
 from aqf.data.store import load_dataset_dir
 from aqf.errors import AQFError
 from aqf.io import atomic_write_json, ensure_writable_dir
@@ -262,10 +263,13 @@ def train_policy(data: str | Path, out: str | Path, cfg, val: str | Path | None 
             raise AQFError(f"steps must be >= 1, got {steps}")
         tp.steps = int(steps)
     out = Path(out)
-    table, _ = load_dataset_dir(data)
+    table, manifest = load_dataset_dir(data)
+    check_labeling(manifest, cfg.data, str(data))
     check_policy_table(table, str(data))
     if val is not None:
-        train_t, val_t = table, load_dataset_dir(val)[0]
+        val_t, val_manifest = load_dataset_dir(val)
+        check_labeling(val_manifest, cfg.data, str(val))
+        train_t = table
         check_policy_table(val_t, str(val))
     else:
         train_t, val_t = split_by_episode(table, tp.val_fraction, cfg.seed)
