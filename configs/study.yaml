@@ -1,12 +1,13 @@
 # CPU study scale: the `tiny` model and pipeline at a scale whose intervals can separate the two
 # interfaces: 32 closed-loop episodes per scenario and mode, 3 training seeds, 1000-step policies,
-# a 1500-step VL pretraining. A few hours on a 2-core CPU (estimate in the README).
+# a 9000-step VL pretraining on 240 short episodes (the run in docs/results/backbone-study: 47 min
+# on one core of this 2-core machine). A few hours on a 2-core CPU (estimate in the README).
 extends: tiny
 reproduce:
-  train_episodes: 84
-  val_episodes: 8
-  shifted_episodes: 24
-  backbone_steps: 1500
+  train_episodes: 240
+  val_episodes: 32
+  shifted_episodes: 32
+  backbone_steps: 9000
   policy_steps: 1000
   checkpoints: 4
   seeds: 3

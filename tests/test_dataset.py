@@ -65,6 +65,15 @@ def test_generated_dataset_loads_and_is_labelled(reference):
     assert "## Labels by template" in card and "move_forward" in card and "rows:" in card
     m = json.loads((reference / "aqf_dataset.json").read_text())
     assert m["state"] == "complete" and m["rows"] == len(ds)
+    # labeling version 2: episodes from the four short scenario generators, the labeling recorded
+    from aqf.data.configuration_data import LABELING_VERSION
+    from aqf.data.evidence import evidence_stats
+    assert m["identity"]["labeling"]["version"] == LABELING_VERSION
+    assert set(ds["scenario"]) <= {"fridge_far_target", "door_obstacle", "chair_turn_around", "table_sharp_turn"}
+    assert len(set(ds["scenario"])) >= 3
+    ev = evidence_stats(ds)
+    assert "## What the frame explains" in card and f"{100 * ev['goal_visible_share']:.1f}%" in card
+    assert 0.0 < ev["goal_visible_share"] <= 1.0
 
 
 def test_rerun_of_a_complete_dataset_is_a_no_op(reference):

@@ -21,6 +21,16 @@ def _vis(category, bearing_deg, pixels=500, distance=2.0, color="white", object_
             "distance": distance, "color": color, "object_id": object_id}
 
 
+def test_perception_rule_by_hand():
+    from aqf.data.evidence import perception_rule
+    rows = [_row("stop", [_vis("fridge", 0, distance=0.8)]),        # near: stop (hit)
+            _row("left", [_vis("fridge", 30, distance=3.0)]),        # visible on the left (hit)
+            _row("straight", [_vis("fridge", 30, distance=3.0)]),    # visible on the left (miss)
+            _row("left", []), _row("left", []), _row("right", [])]  # not in view: the most common, left
+    r = perception_rule(rows)
+    assert r["default"] == "left" and r["accuracy"] == pytest.approx(4 / 6)
+
+
 def test_evidence_stats_by_hand():
     rows = [_row("left", [_vis("fridge", 30)]),                       # visible, agrees
             _row("right", [_vis("fridge", 30)]),                      # visible, disagrees
@@ -62,8 +72,8 @@ def test_dataset_labeled_otherwise_is_refused_naming_the_difference():
     check_labeling({"identity": {"source": "/habitat/rec"}}, cfg.data, "D")  # imported: its own labels
     with pytest.raises(LabelingMismatchError, match="labeling version 1"):
         check_labeling({"identity": {"split": "train"}}, cfg.data, "D")
-    other = load_config("tiny", ["data.labeler.horizon_steps=null", "data.episodes.scenarios={objectnav: 1}"])
-    with pytest.raises(LabelingMismatchError, match=r"episodes\.scenarios .*labeler\.horizon_steps \(dataset None, run 4\)"):
+    other = load_config("tiny", ["data.labeler.horizon_steps=4", "data.episodes.scenarios={objectnav: 1}"])
+    with pytest.raises(LabelingMismatchError, match=r"episodes\.scenarios .*labeler\.horizon_steps \(dataset 4, run None\)"):
         check_labeling({"identity": {"labeling": labeling_identity(other.data)}}, cfg.data, "D")
 
 

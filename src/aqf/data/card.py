@@ -80,6 +80,7 @@ def _evidence_section(stats: dict) -> str:
 - goal visible in the frame (an instance of the task's category, >= `labeler.min_pixel_frac`): {format_share(ev['goal_visible_share'])} of the rows ({ev['goal_visible_rows']})
 - label / evidence agreement: of the {ev['lateral_goal_visible_rows']} goal-visible rows whose label and goal side are both left / right / straight, {format_share(ev['label_evidence_agreement'])} have the label's direction equal to the goal's side
 - majority direction: `{ev['majority_direction']}` ({format_share(ev['majority_direction_share'])} of the rows; the baseline of the backbone's direction accuracy)
+- perception rule (a perfect perceiver of the goal: visible within 1.5 m -> stop, visible -> its side, not in view -> `{ev['perception_rule_default']}`): {format_share(ev['perception_rule_accuracy'])} direction accuracy, i.e. {100 * (ev['perception_rule_accuracy'] - ev['majority_direction_share']):+.1f} points over the majority
 """
 
 

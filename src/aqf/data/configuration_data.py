@@ -96,9 +96,10 @@ class LabelerConfig:
     min_pixel_frac: float = 0.004     # of the frame, for an object to count as visible
     segmentation_downscale: int = 2   # visibility is read from a segmentation this many times smaller
     detail_prob: float = 0.25         # chance of an optional colour / qualifier on an unambiguous target
-    # What the instruction describes: the first ``horizon_steps`` steps of the action chunk (4 = the
-    # 2 s a closed-loop control step executes; null = the whole chunk, as before labeling version 2).
-    horizon_steps: int | None = 4
+    # What the instruction describes: the first ``horizon_steps`` steps of the action chunk (null =
+    # the whole chunk). Measured on a 32-episode val split: a perception-only rule beats the majority
+    # direction by 34 points with the whole chunk, 33 with 6 steps, 21 with 4 and 12 with 2 (README).
+    horizon_steps: int | None = None
     # When the goal itself is visible in the near field and the path approaches it, say so
     # ("move towards the fridge") with this probability instead of ``object_prob``.
     goal_object_prob: float = 1.0

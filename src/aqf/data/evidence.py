@@ -44,11 +44,37 @@ def evidence_stats(rows, th: MotionThresholds | None = None) -> dict:
             lateral += 1
             agree += int(r["direction"] == side)
     majority = directions.most_common(1)[0] if directions else ("none", 0)
+    rule = perception_rule(cols, th)
     return {"rows": n, "goal_visible_share": visible / max(1, n),
+            "perception_rule_accuracy": rule["accuracy"], "perception_rule_default": rule["default"],
             "goal_visible_rows": visible, "lateral_goal_visible_rows": lateral,
             "label_evidence_agreement": agree / lateral if lateral else float("nan"),
             "direction_shares": {k: v / max(1, n) for k, v in sorted(directions.items())},
             "majority_direction": majority[0], "majority_direction_share": majority[1] / max(1, n)}
+
+
+STOP_NEAR_M = 1.5        # perception rule: a visible goal this near (footprint distance) means stop
+
+
+def perception_rule(rows, th: MotionThresholds | None = None) -> dict:
+    """How much of the label directions a perfect perceiver of the goal could get from the frame alone:
+    a visible goal within ``STOP_NEAR_M`` -> stop, a visible goal -> its side, no goal in view -> the
+    most common direction of such rows (fitted on ``rows``). A diagnostic of the labels, not of a model:
+    a backbone that only reads the goal from the image tops out near it."""
+    rows = list(rows)
+    blind = Counter(r["direction"] for r in rows if goal_side(r["visible_objects"], r["object_category"], th) is None)
+    default = blind.most_common(1)[0][0] if blind else "straight"
+    hits = 0
+    for r in rows:
+        goal = [v for v in r["visible_objects"] if v["category"] == r["object_category"]]
+        if not goal:
+            pred = default
+        elif min(v["distance"] for v in goal) <= STOP_NEAR_M:
+            pred = "stop"
+        else:
+            pred = goal_side(goal, r["object_category"], th)
+        hits += int(pred == r["direction"])
+    return {"accuracy": hits / max(1, len(rows)), "default": default}
 
 
 def format_share(x: float) -> str:
@@ -94,3 +120,17 @@ def direction_scores(label_dirs: list[str], predicted: list[str | None], ood: li
             "unresolved_rate": sum(p is None for p in predicted) / max(1, n),
             "per_direction_accuracy": {d: confusion[d][d] / max(1, counts[d]) for d in sorted(counts)},
             "confusion": confusion}
+
+
+def name_the_goal_baseline(rows) -> float:
+    """Direction accuracy of an image-blind answer that reads only the task: always "move towards
+    the {goal}", its direction resolved through the row's visible objects (unresolved, hence wrong,
+    when the goal is not in view). Because object templates take their direction from the frame, this
+    text-only answer is the baseline a backbone must beat to show it reads the image."""
+    from aqf.data.grammar import Instruction, direction, object_target
+    hits = n = 0
+    for r in rows:
+        n += 1
+        instr = Instruction("move_towards", None, object_target(r["object_category"]))
+        hits += int(direction(instr, row_context(r["visible_objects"])) == r["direction"])
+    return hits / max(1, n)

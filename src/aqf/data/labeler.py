@@ -216,8 +216,8 @@ def system_prompt(th: MotionThresholds) -> str:
     return (
         "You translate the current view of an indoor robot and its future trajectory into exactly one "
         "concise navigation command.\n"
-        "Trajectory: 8 waypoints (x forward, y left, metres; heading change in degrees) in the robot's "
-        "current frame, one every 0.5 s.\n"
+        "Trajectory: the next waypoints (x forward, y left, metres; heading change in degrees) in the "
+        "robot's current frame, one every 0.5 s.\n"
         "Rules: a total heading change of at least "
         f"{th.turn_around_deg:g} degrees or a final point behind the robot means turn around; almost no "
         f"motion (< {th.stop_distance:g} m) means stop; a heading change of at least {th.sharp_turn_deg:g} "
@@ -283,7 +283,8 @@ class ChatCompletionsLabeler:
         return str(reply["choices"][0]["message"]["content"])
 
     def label(self, x: LabelInput, rng: np.random.Generator) -> Label:
-        motion = motion_semantics(x.chunk.actions, x.chunk.mask, self.th)
+        x = dataclasses.replace(x, chunk=described_chunk(x.chunk, self.cfg.horizon_steps))
+        motion = label_motion(x, self.th)
         try:
             text = self._post(self.request(x), int(rng.integers(1 << 31)))
         except (urllib.error.URLError, OSError, ValueError, KeyError, IndexError, TypeError):

@@ -76,6 +76,25 @@ def cmd_train_backbone(args) -> int:
         forms = ", ".join(f"{k} {100 * v:.1f}%" for k, v in e.get("grounding_accuracy_by_question", {}).items())
         if forms:
             print(f"  {'':22s} grounding by question: {forms}")
+    _print_competence(m)
+    return 0
+
+
+def _print_competence(report: dict) -> None:
+    for key, m in report.get("instruction", {}).items():
+        print(f"{key}: direction accuracy {100 * m['direction_accuracy']:.1f}% on {m['rows']} rows "
+              f"(majority direction '{m['majority_direction']}' {100 * m['majority_direction_baseline']:.1f}%, "
+              f"name-the-goal {100 * m['name_the_goal_baseline']:.1f}%), OOD {100 * m['ood_rate']:.1f}%")
+
+
+def cmd_evaluate(args) -> int:
+    from aqf.cli_args import config_from_args
+    from aqf.train.pretrain_backbone import evaluate_saved_backbone
+    cfg = config_from_args(args)
+    r = evaluate_saved_backbone(args.path, cfg, args.val, args.shifted, args.out)
+    _print_competence(r)
+    if args.out:
+        print(f"report in {args.out}")
     return 0
 
 
@@ -87,7 +106,7 @@ def cmd_bench_backbone(args) -> int:
 
 
 def register(sub) -> None:
-    bsub = add_command_group(sub, "backbone", "the Qwen2.5-VL backbone: build-tiny, build-random, info")
+    bsub = add_command_group(sub, "backbone", "the Qwen2.5-VL backbone: build-tiny, build-random, info, evaluate")
     s = bsub.add_parser("build-tiny", help="write a randomly initialised tiny Qwen2.5-VL as an HF checkpoint")
     add_config_args(s)
     s.add_argument("--out", required=True)
@@ -103,6 +122,14 @@ def register(sub) -> None:
     add_config_args(s)
     s.add_argument("path")
     s.set_defaults(func=cmd_info)
+    s = bsub.add_parser("evaluate", help="instruction competence (direction accuracy vs the majority direction, "
+                                         "OOD, confusion) and grounding of a saved backbone on held-out splits")
+    add_config_args(s)
+    s.add_argument("path", help="a backbone folder (RUN/backbone from `aqf train backbone`)")
+    s.add_argument("--val", required=True, help="a held-out train-domain split made by `aqf data generate`")
+    s.add_argument("--shifted", default=None, help="a shifted-domain split")
+    s.add_argument("--out", default=None, help="write the report to this JSON file")
+    s.set_defaults(func=cmd_evaluate)
 
 
 def register_train(tsub) -> None:

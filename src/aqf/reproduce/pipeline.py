@@ -147,7 +147,10 @@ def _backbone_stage(study: Study):
         from aqf.train.pretrain_backbone import pretrain_backbone
         m = pretrain_backbone(study.data("train"), study.root / "backbone", study.cfg, val=study.data("val"),
                               shifted=study.data("shifted"), steps=study.cfg.reproduce.backbone_steps)
-        return {k: m[k] for k in ("steps", "train_loss", "train_seconds", "train_rows")} | {"eval": m["eval"]}
+        return {k: m[k] for k in ("steps", "train_loss", "train_seconds", "train_rows")} | {
+            "eval": m["eval"], "instruction": {k: {s: v[s] for s in ("direction_accuracy", "majority_direction_baseline",
+                                                                      "name_the_goal_baseline", "ood_rate")}
+                                               for k, v in m.get("instruction", {}).items()}}
     return run
 
 
@@ -163,8 +166,11 @@ def _train_stage(study: Study, seed: int, spec: RunSpec):
 def _closed_loop_stage(study: Study, seed: int, spec: RunSpec):
     def run() -> dict:
         from aqf.eval.evaluate import evaluate_closed_loop
+        # the reference agents run once, beside the first evaluated policy of the first seed (same
+        # episodes for every policy); the tables take them from there
+        first = seed == study.seeds[0] and spec == study.evaluated()[0]
         res = evaluate_closed_loop(str(study.train_dir(seed, spec) / "policy"), study.eval_dir(seed, spec),
-                                   overrides=study.eval_overrides())
+                                   overrides=study.eval_overrides() + [f"eval.closed_loop.baselines={str(first).lower()}"])
         return {"timing": res.get("timing"), "episodes_per_scenario": res.get("episodes_per_scenario")}
     return run
 

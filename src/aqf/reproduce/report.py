@@ -175,6 +175,29 @@ def _backbone(doc: _Doc, study: Study) -> None:
                            [[k, str(e["rows"]), f"{100 * e['grounding_accuracy']:.1f}%",
                              f"{100 * e['grounding_majority_baseline']:.1f}%", f"{100 * e['instruction_ood_rate']:.1f}%"]
                             for k, e in m["eval"].items()]), "")
+    if m.get("instruction"):
+        doc.add("Instruction competence: greedy instructions for held-out frames, their direction (object templates "
+                "resolved through the frame's visible objects) against the label's. *Majority* always answers the most "
+                "common label direction; *name the goal* always says \"move towards the {goal}\" (it reads only the "
+                "task, but its direction comes from the frame).", "", competence_markdown(m["instruction"]), "")
+
+
+def competence_markdown(instruction: dict) -> str:
+    """The competence table (one row per held-out split) and each split's confusion matrix."""
+    from aqf.data.evidence import DIRECTIONS
+    rows = [[k, str(m["rows"]), f"{100 * m['direction_accuracy']:.1f}%",
+             f"{100 * m['majority_direction_baseline']:.1f}% ({m['majority_direction']})",
+             f"{100 * m.get('name_the_goal_baseline', float('nan')):.1f}%", f"{100 * m['ood_rate']:.1f}%",
+             f"{100 * m['unresolved_rate']:.1f}%"] for k, m in instruction.items()]
+    parts = [markdown_table(["Held-out split", "Rows", "Direction accuracy", "Majority direction", "Name the goal",
+                             "OOD", "Unresolved"], rows)]
+    for k, m in instruction.items():
+        cols = list(DIRECTIONS) + ["none"]
+        conf = [[d] + [str(m["confusion"][d].get(c, 0)) for c in cols] for d in m["confusion"]
+                if sum(m["confusion"][d].values())]
+        parts += ["", f"Confusion, {k} (rows: label direction; columns: generated):", "",
+                  markdown_table(["label \\ generated"] + cols, conf)]
+    return "\n".join(parts)
 
 
 def _training(doc: _Doc, study: Study, fig_dir: Path) -> None:

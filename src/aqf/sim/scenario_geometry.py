@@ -105,6 +105,34 @@ def _valid_start(world, stats, category: str, start: np.ndarray, goal: int) -> b
     return True
 
 
+def start_at_geodesic(world, rng, stats, category: str, lo: float, hi: float, what: str):
+    """(start, goal index) drawn among free cells ``lo``-``hi`` m (geodesic) from the nearest
+    ``category`` view point, or None (reason recorded)."""
+    if not _reachable_instances(world, stats, category):
+        return None
+    cells = _free_cells(world, category)
+    geo = world.grid.distances_at(world.goals(category).field, world.grid.centers[cells])
+    cells = cells[(geo >= lo) & (geo <= hi)]
+    if len(cells) == 0:
+        stats.reject(f"no free cell at {what} distance")
+        return None
+    start = _jittered(world, rng, int(cells[int(rng.integers(len(cells)))]))
+    goal = world.closest_goal_object(category, start)
+    if goal is None or not _valid_start(world, stats, category, start, goal):
+        return None
+    return start, goal
+
+
+def planned_path(world, stats, start: np.ndarray, category: str) -> np.ndarray | None:
+    """The planner's path to the nearest goal view point, or None (counted as unreachable)."""
+    try:
+        return world.plan_to_goal(start, category).points
+    except UnreachableGoalError:
+        stats.unreachable += 1
+        stats.reject("goal unreachable")
+        return None
+
+
 def candidate_far_visible(world, rng, stats, category: str):
     """``fridge_far_target``: the target 4-8 m away, visible, its centre in the outer image band."""
     ids = _reachable_instances(world, stats, category)
@@ -140,19 +168,10 @@ def candidate_far_visible(world, rng, stats, category: str):
 
 def candidate_turn_around(world, rng, stats, category: str):
     """``chair_turn_around``: the target behind or barely visible, a salient distractor ahead."""
-    ids = _reachable_instances(world, stats, category)
-    if not ids:
+    got = start_at_geodesic(world, rng, stats, category, *TURN_AROUND_GEODESIC_M, "turn-around")
+    if got is None:
         return None
-    cells = _free_cells(world, category)
-    geo = world.grid.distances_at(world.goals(category).field, world.grid.centers[cells])
-    cells = cells[(geo >= TURN_AROUND_GEODESIC_M[0]) & (geo <= TURN_AROUND_GEODESIC_M[1])]
-    if len(cells) == 0:
-        stats.reject("no free cell at turn-around distance")
-        return None
-    start = _jittered(world, rng, int(cells[int(rng.integers(len(cells)))]))
-    goal = world.closest_goal_object(category, start)
-    if goal is None or not _valid_start(world, stats, category, start, goal):
-        return None
+    start, goal = got
     away = np.arctan2(*(np.asarray(world.scene.objects[goal].center) - start)[::-1]) + np.pi
     # face a distractor roughly opposite the target: another category's object in front
     others = [o for o in world.scene.objects if o.category not in (category, "door")
@@ -208,29 +227,17 @@ def crossed_doorway(world, points: np.ndarray, room: int):
 def candidate_sharp_turn(world, rng, stats, category: str):
     """``table_sharp_turn``: the target around a corner (out of sight, the path turns > 70 degrees
     within 3 m) in another room, entered through a doorway; ``extra`` restyles that room."""
-    ids = _reachable_instances(world, stats, category)
-    if not ids:
+    got = start_at_geodesic(world, rng, stats, category, 2.0, SHARP_TURN_MAX_GEODESIC_M, "sharp-turn")
+    if got is None:
         return None
-    cells = _free_cells(world, category)
-    geo = world.grid.distances_at(world.goals(category).field, world.grid.centers[cells])
-    cells = cells[(geo >= 2.0) & (geo <= SHARP_TURN_MAX_GEODESIC_M)]
-    if len(cells) == 0:
-        stats.reject("no free cell at sharp-turn distance")
-        return None
-    start = _jittered(world, rng, int(cells[int(rng.integers(len(cells)))]))
-    goal = world.closest_goal_object(category, start)
-    if goal is None or not _valid_start(world, stats, category, start, goal):
-        return None
+    start, goal = got
     obj = world.scene.objects[goal]
     room = world.scene.room_at(start)
     if obj.room < 0 or room is None or room.index == obj.room:
         stats.reject("target in the start room")
         return None
-    try:
-        path = world.plan_to_goal(start, category).points
-    except UnreachableGoalError:
-        stats.unreachable += 1
-        stats.reject("goal unreachable")
+    path = planned_path(world, stats, start, category)
+    if path is None:
         return None
     if max_turn_within(path, SHORT_SHARP_TURN_WITHIN_M) <= SHORT_SHARP_TURN_DEG:
         stats.reject("no sharp turn within 3 m")

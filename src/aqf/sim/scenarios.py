@@ -188,11 +188,8 @@ def _cand_sharp_turn(world, rng, stats, category):
     if owner[0] == goal.index:
         stats.reject("target visible from the start")
         return None
-    try:
-        path = world.plan_to_goal(start, category).points
-    except UnreachableGoalError:
-        stats.unreachable += 1
-        stats.reject("goal unreachable")
+    path = geom.planned_path(world, stats, start, category)
+    if path is None:
         return None
     if max_turn_within(path, SHARP_TURN_WITHIN_M) <= SHARP_TURN_DEG:
         stats.reject("no sharp turn")

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from aqf.data.evidence import direction_scores, row_context
+from aqf.data.evidence import direction_scores, name_the_goal_baseline, row_context
 from aqf.data.grammar import direction, longest_parsing_prefix
 from aqf.data.provenance import check_labeling
 from aqf.data.store import load_dataset_dir
@@ -148,6 +148,7 @@ def instruction_competence(model, tok, builder: SequenceBuilder, rows: list, bat
     most common generated strings. A generated text is read by the longest-parsing-prefix rule and
     an object template resolved through the objects visible in the row's frame."""
     label_dirs, predicted, ood, texts, exact = [], [], [], Counter(), 0
+    towards = named = 0
     for s in range(0, len(rows), batch):
         part = rows[s:s + batch]
         b = builder.collate([builder.encode_prompt(frame_array(r["image"]), r["task"]) for r in part], "left")
@@ -158,8 +159,14 @@ def instruction_competence(model, tok, builder: SequenceBuilder, rows: list, bat
             predicted.append(None if instr is None else direction(instr, row_context(r["visible_objects"])))
             ood.append(bool(bad))
             texts[text] += 1
+            if instr is not None and instr.template == "move_towards":
+                towards += 1
+                named += int(instr.target.category == r["object_category"])
             exact += int(text == r["instruction"])
     out = direction_scores(label_dirs, predicted, ood)
+    out["name_the_goal_baseline"] = name_the_goal_baseline(rows)
+    # of the generated "move towards X", the share whose X is the task's goal (the noun copied from the task)
+    out["move_towards_names_task_goal"] = named / towards if towards else float("nan")
     out["exact_match"] = exact / max(1, len(rows))
     out["top_generated"] = dict(texts.most_common(8))
     return out
@@ -215,14 +222,43 @@ def pretrain_backbone(data: str | Path, out: str | Path, cfg, val: str | Path | 
                "train_seconds": round(train_s, 1),
                "resumed_from": str(last) if last else None, "train_rows": len(train_t),
                "config": {**asdict(pc), "steps": n_steps}, "eval": {}}
-    metrics["instruction"] = {}
-    for name, key, t in (("train_domain_heldout", "val", val_t), ("shifted", "shifted", shifted_t)):
-        if t is not None and len(t):
-            metrics["eval"][name] = evaluate_backbone(bb, builder, t, pc.eval_rows, cfg.seed)
-            metrics["instruction"][key] = metrics["eval"][name].pop("instruction")
+    metrics.update(held_out_report(bb, builder, val_t, shifted_t, pc.eval_rows, cfg.seed))
     metrics["wall_seconds"] = round(time.time() - t_all, 1)
     atomic_write_json(out / "metrics.json", metrics)
     return metrics
+
+
+def held_out_report(bb: Backbone, builder: SequenceBuilder, val_t, shifted_t, rows: int, seed: int) -> dict:
+    """``eval`` (grounding, per domain) and ``instruction`` (competence: ``val`` = held-out train
+    domain, ``shifted``) of a backbone on its held-out splits."""
+    out: dict = {"eval": {}, "instruction": {}}
+    for name, key, t in (("train_domain_heldout", "val", val_t), ("shifted", "shifted", shifted_t)):
+        if t is not None and len(t):
+            out["eval"][name] = evaluate_backbone(bb, builder, t, rows, seed)
+            out["instruction"][key] = out["eval"][name].pop("instruction")
+    return out
+
+
+def evaluate_saved_backbone(path: str | Path, cfg, val: str | Path, shifted: str | Path | None = None,
+                            out: str | Path | None = None) -> dict:
+    """The held-out report of a saved backbone folder (``aqf backbone evaluate``); written to ``out``
+    (a JSON file) when given."""
+    from aqf.model.backbone import load_backbone
+    tables = {}
+    for role, p in (("val", val), ("shifted", shifted)):
+        if p is not None:
+            t, manifest = load_dataset_dir(p)
+            check_labeling(manifest, cfg.data, str(p))
+            tables[role] = t
+    bb = load_backbone(path, cfg.backbone)
+    t0 = time.time()
+    report = held_out_report(bb, SequenceBuilder(bb.processor, cfg.backbone), tables.get("val"), tables.get("shifted"),
+                             cfg.train.backbone.eval_rows, cfg.seed)
+    report = {"command": command_line(), "backbone": str(Path(path).resolve()), **report,
+              "eval_seconds": round(time.time() - t0, 1)}
+    if out is not None:
+        atomic_write_json(out, report)
+    return report
 
 
 def command_line() -> str:
