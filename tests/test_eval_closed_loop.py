@@ -221,3 +221,10 @@ def test_baselines_bracket_the_closed_loop_tables(tmp_path):
     again = evaluate_baselines(tmp_path / "bl", "tiny", over, ["given"], show_progress=False)   # resumes: no rerun
     import json
     assert json.dumps(again["baselines"], sort_keys=True) == json.dumps(base, sort_keys=True)   # NaN-safe
+
+
+def test_baselines_cli_refuses_a_bad_scenario(tmp_path, capsys):
+    from aqf.cli import main
+    assert main(["eval", "baselines", "--out", str(tmp_path / "b"), "--scenarios", "fridge_far", "--no-progress"]) == 2
+    assert "unknown scenario 'fridge_far'" in capsys.readouterr().err
+    assert not (tmp_path / "b").exists()

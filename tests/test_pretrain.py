@@ -35,11 +35,39 @@ def test_train_backbone_cli_smoke_and_resume(data_dir, tmp_path, capsys):
     ev = m["eval"]["train_domain_heldout"]
     assert 0.0 <= ev["grounding_accuracy"] <= 1.0 and 0.0 <= ev["instruction_ood_rate"] <= 1.0
     assert "grounding accuracy" in capsys.readouterr().out
+    _check_competence(m["instruction"]["val"])
+    assert m["command"].startswith("aqf train backbone") and m["wall_seconds"] >= m["train_seconds"]
     assert load_backbone(out / "backbone").model.config.model_type == "qwen2_5_vl"
     assert any((out / "logs").rglob("events.out.tfevents*"))               # TensorBoard logs
     assert main(args + ["--steps", "5"]) == 0                             # resumes from checkpoint-3
     m2 = json.loads((out / "metrics.json").read_text())
     assert m2["resumed_from"].endswith("checkpoint-3") and m2["steps"] == 5
+
+
+def _check_competence(c: dict) -> None:
+    """The competence report is consistent with its own confusion matrix."""
+    conf = c["confusion"]
+    labels = {d: sum(row.values()) for d, row in conf.items()}
+    assert sum(labels.values()) == c["rows"] >= 1
+    assert c["majority_direction_baseline"] == pytest.approx(max(labels.values()) / c["rows"])
+    assert c["direction_accuracy"] == pytest.approx(sum(conf[d].get(d, 0) for d in conf) / c["rows"])
+    assert 0.0 <= c["ood_rate"] <= 1.0 and 0.0 <= c["name_the_goal_baseline"] <= 1.0
+
+
+def test_backbone_evaluate_reports_the_competence_of_a_saved_backbone(data_dir, tmp_path, capsys):
+    ck = tmp_path / "ck"
+    assert main(["backbone", "build-tiny", "--out", str(ck)]) == 0
+    rep = tmp_path / "competence.json"
+    assert main(["backbone", "evaluate", str(ck), "--val", str(data_dir), "--shifted", str(data_dir), "--out", str(rep),
+                 "--set", "train.backbone.eval_rows=6"]) == 0
+    r = json.loads(rep.read_text())
+    assert set(r["instruction"]) == {"val", "shifted"} and r["instruction"]["val"]["rows"] == 6
+    _check_competence(r["instruction"]["val"])
+    assert "majority direction" in capsys.readouterr().out
+    # a dataset labeled otherwise than the configuration is refused, and nothing is written
+    assert main(["backbone", "evaluate", str(ck), "--val", str(data_dir), "--out", str(tmp_path / "x.json"),
+                 "--set", "data.labeler.horizon_steps=4"]) == 2
+    assert "labeled differently" in capsys.readouterr().err and not (tmp_path / "x.json").exists()
 
 
 def test_train_backbone_from_a_local_checkpoint_folder(data_dir, tmp_path):

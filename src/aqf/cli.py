@@ -225,8 +225,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import shlex
     parser = build_parser()
     args = parser.parse_args(argv)
+    # how this command was called, for the results files that record the command that made them
+    args.command_line = "aqf " + shlex.join(sys.argv[1:] if argv is None else list(argv))
     try:
         return int(args.func(args) or 0)
     except AQFError as exc:

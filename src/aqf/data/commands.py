@@ -44,6 +44,12 @@ def cmd_inspect(args) -> int:
         c = st["direction"].get(d, 0)
         if c or d in DIRECTIONS:
             print(f"{d:14s} {c:6d} {100 * c / n:6.1f}%")
+    ev = st.get("evidence")
+    if ev:
+        print(f"\ngoal visible in {100 * ev['goal_visible_share']:.1f}% of the rows; label/evidence agreement "
+              f"{100 * ev['label_evidence_agreement']:.1f}% ({ev['lateral_goal_visible_rows']} rows); majority direction "
+              f"{ev['majority_direction']} {100 * ev['majority_direction_share']:.1f}%; perception rule "
+              f"{100 * ev['perception_rule_accuracy']:.1f}%")
     rare = rare_templates(st)
     if rare:
         print("\ntemplates under 3%: " + ", ".join(f"{t} ({100 * s:.1f}%)" for t, s in rare))

@@ -65,7 +65,8 @@ def cmd_info(args) -> int:
 def cmd_train_backbone(args) -> int:
     from aqf.train.pretrain_backbone import pretrain_backbone
     cfg = config_from_args(args)
-    m = pretrain_backbone(args.data, args.out, cfg, val=args.val, shifted=args.shifted, steps=args.steps)
+    m = pretrain_backbone(args.data, args.out, cfg, val=args.val, shifted=args.shifted, steps=args.steps,
+                          command=getattr(args, "command_line", None))
     print(f"trained {m['steps']} steps in {m['train_seconds']} s (final loss {m['train_loss']:.3f}); "
           f"backbone saved to {Path(args.out) / 'backbone'}")
     for name, e in m["eval"].items():
@@ -91,7 +92,7 @@ def cmd_evaluate(args) -> int:
     from aqf.cli_args import config_from_args
     from aqf.train.pretrain_backbone import evaluate_saved_backbone
     cfg = config_from_args(args)
-    r = evaluate_saved_backbone(args.path, cfg, args.val, args.shifted, args.out)
+    r = evaluate_saved_backbone(args.path, cfg, args.val, args.shifted, args.out, getattr(args, "command_line", None))
     _print_competence(r)
     if args.out:
         print(f"report in {args.out}")

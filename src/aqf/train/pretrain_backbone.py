@@ -173,7 +173,7 @@ def instruction_competence(model, tok, builder: SequenceBuilder, rows: list, bat
 
 
 def pretrain_backbone(data: str | Path, out: str | Path, cfg, val: str | Path | None = None,
-                      shifted: str | Path | None = None, steps: int | None = None) -> dict:
+                      shifted: str | Path | None = None, steps: int | None = None, command: str | None = None) -> dict:
     """Runs the pretraining stage (see the module docstring); returns the metrics it wrote."""
     from transformers import TrainingArguments
     pc: PretrainConfig = cfg.train.backbone
@@ -218,7 +218,7 @@ def pretrain_backbone(data: str | Path, out: str | Path, cfg, val: str | Path | 
     train_s = time.time() - t0
     bb.model = trainer.model
     save_backbone(bb, out / "backbone")
-    metrics = {"command": command_line(), "steps": n_steps, "train_loss": float(result.training_loss),
+    metrics = {"command": command or command_line(), "steps": n_steps, "train_loss": float(result.training_loss),
                "train_seconds": round(train_s, 1),
                "resumed_from": str(last) if last else None, "train_rows": len(train_t),
                "config": {**asdict(pc), "steps": n_steps}, "eval": {}}
@@ -240,7 +240,7 @@ def held_out_report(bb: Backbone, builder: SequenceBuilder, val_t, shifted_t, ro
 
 
 def evaluate_saved_backbone(path: str | Path, cfg, val: str | Path, shifted: str | Path | None = None,
-                            out: str | Path | None = None) -> dict:
+                            out: str | Path | None = None, command: str | None = None) -> dict:
     """The held-out report of a saved backbone folder (``aqf backbone evaluate``); written to ``out``
     (a JSON file) when given."""
     from aqf.model.backbone import load_backbone
@@ -254,7 +254,7 @@ def evaluate_saved_backbone(path: str | Path, cfg, val: str | Path, shifted: str
     t0 = time.time()
     report = held_out_report(bb, SequenceBuilder(bb.processor, cfg.backbone), tables.get("val"), tables.get("shifted"),
                              cfg.train.backbone.eval_rows, cfg.seed)
-    report = {"command": command_line(), "backbone": str(Path(path).resolve()), **report,
+    report = {"command": command or command_line(), "backbone": str(Path(path).resolve()), **report,
               "eval_seconds": round(time.time() - t0, 1)}
     if out is not None:
         atomic_write_json(out, report)
@@ -262,7 +262,8 @@ def evaluate_saved_backbone(path: str | Path, cfg, val: str | Path, shifted: str
 
 
 def command_line() -> str:
-    """How this process was started (recorded next to the numbers it made)."""
+    """How this process was started (recorded next to the numbers it made, when the caller does not
+    say; the CLI passes the ``aqf ...`` command itself)."""
     import shlex
     import sys
     return " ".join(shlex.quote(a) for a in [Path(sys.argv[0]).name] + sys.argv[1:])
