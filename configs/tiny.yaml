@@ -67,8 +67,9 @@ train:
 # The scale of `aqf reproduce --preset tiny` (what `make demo` runs), chosen to finish within 30
 # minutes on a 2-core CPU after set-up (measured wall time in the README).
 reproduce:
-  train_episodes: 24
-  val_episodes: 4
+  # the short scenario-like episodes give ~11 rows each (the long ObjectNav ones ~25)
+  train_episodes: 48
+  val_episodes: 8
   shifted_episodes: 12
   backbone_steps: 500
   policy_steps: 250

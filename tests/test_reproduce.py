@@ -81,7 +81,9 @@ def test_report_has_every_section_and_is_self_contained(study):
     for i, title in enumerate(SECTIONS, 1):
         assert f"## {i}. {title}" in md
     for needle in ("Paper DF", "Plain statement", "Wall time per stage", "Task Success", "Correctness",
-                   "Left-right distinction", "Rewriting subspace", "preset `tiny`", "Hardware"):
+                   "Left-right distinction", "Rewriting subspace", "preset `tiny`", "Hardware",
+                   "Instruction competence", "Majority direction", "Baseline: oracle", "Baseline: always turn left",
+                   "Baseline: visible-goal rule"):
         assert needle in md, needle
     figs = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
     assert len(figs) >= 8 and all((out / f).is_file() for f in figs)
