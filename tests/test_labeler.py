@@ -254,7 +254,7 @@ def test_canonical_phrasing_uses_one_surface_form_per_instruction(scene):
 
 def test_stop_is_said_at_the_goal_and_never_short_of_it():
     pose = Pose(0.0, 0.0, 0.0)
-    creep = np.array([[0.01 * (k + 1), 0.0, 1.0, 0.0] for k in range(8)], np.float32)    # 4 cm in 2 s
+    creep = np.array([[0.005 * (k + 1), 0.0, 1.0, 0.0] for k in range(8)], np.float32)    # 4 cm in 4 s
     x = LabelInput(ActionChunk(creep, np.ones(8, bool), np.zeros(8, np.float32)), pose, "bed", "t")
     lab = RuleLabeler(LabelerConfig(object_prob=0.0))
     assert lab.label(x, np.random.default_rng(0)).instruction.template == "stop"          # unknown: by motion

@@ -47,6 +47,7 @@ def collect_results(out: Path) -> dict:
             name = (meta["episodes"][0].get("agent") if meta["episodes"] else None) or bdir.name.replace("_", " ")
             res.setdefault("baselines", {}).setdefault(name, {}).setdefault(d.parent.parent.name, {})[d.parent.name] = \
                 scenario_metrics(meta["episodes"], read_jsonl(d.parent / "steps.jsonl"))
+            res.setdefault("episodes_per_scenario", len(meta["episodes"]))
     order = list(SCENARIO_TITLES)
     for mode in res["closed_loop"]:
         res["closed_loop"][mode] = dict(sorted(res["closed_loop"][mode].items(),
