@@ -132,6 +132,7 @@ def test_nan_loss_stops_with_the_step_and_keeps_the_last_checkpoint(data_dir, tm
 
 @pytest.mark.parametrize("interface", ["direct_fusion", "action_qformer"])
 def test_each_interface_overfits_32_samples(data_dir, tmp_path, interface):
+    # 600 steps: on the short-scenario episodes of labeling version 2, 400 steps gave an 8.6x drop
     from aqf.train.train_policy import train_policy
     cfg = cfg_of(f"policy.interface={interface}", "train.policy.max_train_rows=32", "train.policy.lr=2e-3",
                  "train.policy.batch_setup.direct_fusion=[8,1]", "train.policy.batch_setup.action_qformer=[8,1]",
@@ -139,7 +140,7 @@ def test_each_interface_overfits_32_samples(data_dir, tmp_path, interface):
                  "train.policy.save_steps=1000", "train.policy.logging_steps=20", "train.policy.warmup_ratio=0.05",
                  "train.policy.lr_scheduler=constant_with_warmup",
                  "policy.head.train_timesteps=100", "policy.head.noise_draws=8")
-    m = train_policy(data_dir, tmp_path / interface, cfg, steps=400)
+    m = train_policy(data_dir, tmp_path / interface, cfg, steps=600)
     hist = [h["loss/action"] for h in m["log_history"] if "loss/action" in h]      # 20-step means
     assert hist[-1] < hist[0] / 10, hist
 
