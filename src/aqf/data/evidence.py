@@ -14,7 +14,7 @@ from collections import Counter
 
 import numpy as np
 
-from aqf.data.semantics import MotionThresholds, bearing_direction
+from aqf.data.semantics import DIRECTIONS, MotionThresholds, bearing_direction
 
 LATERAL = ("left", "right", "straight")
 
@@ -30,7 +30,9 @@ def goal_side(visible: list[dict], category: str, th: MotionThresholds | None = 
 def evidence_stats(rows, th: MotionThresholds | None = None) -> dict:
     """Goal-visible share, label/evidence agreement and direction shares of ``rows`` (a table or a
     list of dicts with ``visible_objects``, ``object_category`` and ``direction``)."""
-    cols = rows.select_columns(["visible_objects", "object_category", "direction"]) if hasattr(rows, "select_columns") else rows
+    if hasattr(rows, "select_columns"):       # a datasets table: decode the three columns once
+        rows = rows.select_columns(["visible_objects", "object_category", "direction"])
+    cols = list(rows)
     n = visible = lateral = agree = 0
     directions: Counter = Counter()
     for r in cols:
@@ -62,11 +64,11 @@ def perception_rule(rows, th: MotionThresholds | None = None) -> dict:
     most common direction of such rows (fitted on ``rows``). A diagnostic of the labels, not of a model:
     a backbone that only reads the goal from the image tops out near it."""
     rows = list(rows)
-    blind = Counter(r["direction"] for r in rows if goal_side(r["visible_objects"], r["object_category"], th) is None)
+    seen = [[v for v in r["visible_objects"] if v["category"] == r["object_category"]] for r in rows]
+    blind = Counter(r["direction"] for r, goal in zip(rows, seen) if not goal)
     default = blind.most_common(1)[0][0] if blind else "straight"
     hits = 0
-    for r in rows:
-        goal = [v for v in r["visible_objects"] if v["category"] == r["object_category"]]
+    for r, goal in zip(rows, seen):
         if not goal:
             pred = default
         elif min(v["distance"] for v in goal) <= STOP_NEAR_M:
@@ -98,8 +100,6 @@ def row_context(visible: list[dict], th: MotionThresholds | None = None):
     lms.append(Landmark("pathway", None, 0.0, 0.0))
     return DirectionContext(lms, th or MotionThresholds())
 
-
-DIRECTIONS = ("left", "right", "straight", "back", "stop")
 
 
 def direction_scores(label_dirs: list[str], predicted: list[str | None], ood: list[bool]) -> dict:

@@ -60,3 +60,12 @@ def check_labeling(manifest: dict | None, data: DataConfig, where: str) -> None:
         more = f" and {len(diff) - 6} more" if len(diff) > 6 else ""
         raise LabelingMismatchError(f"dataset '{where}' was labeled differently from this run's configuration: "
                                     f"{shown}{more}; regenerate it or pass the matching --set data.* overrides")
+
+
+def load_labeled_dataset(path, data: DataConfig):
+    """(table, manifest) of the dataset folder ``path`` after :func:`check_labeling` against ``data``:
+    how the trainers and evaluators open data."""
+    from aqf.data.store import load_dataset_dir
+    table, manifest = load_dataset_dir(path)
+    check_labeling(manifest, data, str(path))
+    return table, manifest

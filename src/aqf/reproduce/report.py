@@ -184,7 +184,7 @@ def _backbone(doc: _Doc, study: Study) -> None:
 
 def competence_markdown(instruction: dict) -> str:
     """The competence table (one row per held-out split) and each split's confusion matrix."""
-    from aqf.data.evidence import DIRECTIONS
+    from aqf.data.semantics import DIRECTIONS
     rows = [[k, str(m["rows"]), f"{100 * m['direction_accuracy']:.1f}%",
              f"{100 * m['majority_direction_baseline']:.1f}% ({m['majority_direction']})",
              f"{100 * m.get('name_the_goal_baseline', float('nan')):.1f}%", f"{100 * m['ood_rate']:.1f}%",

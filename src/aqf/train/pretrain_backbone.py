@@ -22,8 +22,7 @@ from torch.utils.data import Dataset
 
 from aqf.data.evidence import direction_scores, name_the_goal_baseline, row_context
 from aqf.data.grammar import direction, longest_parsing_prefix
-from aqf.data.provenance import check_labeling
-from aqf.data.store import load_dataset_dir
+from aqf.data.provenance import load_labeled_dataset
 from aqf.data.vl_tasks import GROUNDING_ANSWERS, TASK_KINDS, examples_for_row
 from aqf.errors import AQFError, ConfigError
 from aqf.io import atomic_write_json, ensure_writable_dir
@@ -179,12 +178,8 @@ def pretrain_backbone(data: str | Path, out: str | Path, cfg, val: str | Path | 
     pc: PretrainConfig = cfg.train.backbone
     out = Path(out)
     t_all = time.time()
-    loaded = {}
-    for role, path in (("data", data), ("val", val), ("shifted", shifted)):
-        if path is not None:
-            t, manifest = load_dataset_dir(path)
-            check_labeling(manifest, cfg.data, str(path))
-            loaded[role] = t
+    loaded = {role: load_labeled_dataset(path, cfg.data)[0]
+              for role, path in (("data", data), ("val", val), ("shifted", shifted)) if path is not None}
     table = loaded["data"]
     if val is not None:
         train_t, val_t = table, loaded["val"]
@@ -244,12 +239,8 @@ def evaluate_saved_backbone(path: str | Path, cfg, val: str | Path, shifted: str
     """The held-out report of a saved backbone folder (``aqf backbone evaluate``); written to ``out``
     (a JSON file) when given."""
     from aqf.model.backbone import load_backbone
-    tables = {}
-    for role, p in (("val", val), ("shifted", shifted)):
-        if p is not None:
-            t, manifest = load_dataset_dir(p)
-            check_labeling(manifest, cfg.data, str(p))
-            tables[role] = t
+    tables = {role: load_labeled_dataset(p, cfg.data)[0] for role, p in (("val", val), ("shifted", shifted))
+              if p is not None}
     bb = load_backbone(path, cfg.backbone)
     t0 = time.time()
     report = held_out_report(bb, SequenceBuilder(bb.processor, cfg.backbone), tables.get("val"), tables.get("shifted"),

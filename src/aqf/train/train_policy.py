@@ -22,8 +22,7 @@ import torch
 
 from aqf.config import config_differences
 from aqf.data.semantics import trajectory_direction
-from aqf.data.provenance import check_labeling
-from aqf.data.store import load_dataset_dir
+from aqf.data.provenance import load_labeled_dataset
 from aqf.errors import AQFError
 from aqf.io import atomic_write_json, ensure_writable_dir
 from aqf.model.checkpoint import load_action_weights, load_backbone_weights, save_policy
@@ -263,12 +262,10 @@ def train_policy(data: str | Path, out: str | Path, cfg, val: str | Path | None 
             raise AQFError(f"steps must be >= 1, got {steps}")
         tp.steps = int(steps)
     out = Path(out)
-    table, manifest = load_dataset_dir(data)
-    check_labeling(manifest, cfg.data, str(data))
+    table, _ = load_labeled_dataset(data, cfg.data)
     check_policy_table(table, str(data))
     if val is not None:
-        val_t, val_manifest = load_dataset_dir(val)
-        check_labeling(val_manifest, cfg.data, str(val))
+        val_t, _ = load_labeled_dataset(val, cfg.data)
         train_t = table
         check_policy_table(val_t, str(val))
     else:
