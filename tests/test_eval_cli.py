@@ -98,12 +98,59 @@ def test_bad_input_is_refused_with_a_clear_message(checkpoint, tmp_path, capsys)
 
 def test_bench_inference_reports_both_interfaces(tmp_path, capsys):
     out = tmp_path / "b.json"
-    args = ["bench", "inference", "--episodes", "1", "--envs", "1", "--json", str(out)] + _sets(SMALL_MODEL + FAST)
+    args = ["bench", "inference", "--episodes", "1", "--envs", "1", "--single-env-steps", "3", "--no-variants",
+            "--json", str(out)] + _sets(SMALL_MODEL + FAST)
     assert main(args) == 0
     res = json.loads(out.read_text())
     for m in ("df", "aqf"):
         assert res[f"{m}_control_steps"] >= 1 and res[f"{m}_control_steps_per_s"] > 0
         assert res[f"{m}_ms_diffusion_sampling"] > 0 and res[f"{m}_ms_lm_prefill"] > 0
         assert res[f"{m}_trained"] is False
-    assert "aqf_control_steps_per_s" in res["targets_met"]
+        # one robot's loop: no oracle in its stages
+        assert res[f"{m}_single_env_control_steps_per_s"] > 0 and "oracle" not in res[f"{m}_single_env_ms"]
+        assert res[f"{m}_single_env_ms"]["diffusion_sampling"] > 0
+    assert res["single_env_control_steps_per_s"] == min(res["df_single_env_control_steps_per_s"],
+                                                        res["aqf_single_env_control_steps_per_s"])
+    assert {"aqf_control_steps_per_s", "single_env_control_steps_per_s"} <= set(res["targets_met"])
     assert "control_steps_per_s" in capsys.readouterr().out
+
+
+def test_sampler_sweep_writes_a_point_per_setting_and_resumes(checkpoint, tmp_path, capsys):
+    out = tmp_path / "sweep"
+    args = ["eval", "sampler-sweep", "--checkpoint", str(checkpoint), "--out", str(out), "--steps", "2,1",
+            "--samples", "1,2", "--scenarios", "door_obstacle,chair_turn_around", "--episodes", "1", "--no-progress"]
+    assert main(args) == 0
+    assert "| DDIM steps | samples | success |" in capsys.readouterr().out
+    res = json.loads((out / "sweep.json").read_text())
+    assert [(p["ddim_steps"], p["samples"]) for p in res["points"]] == [(1, 1), (1, 2), (2, 1), (2, 2)]
+    for p in res["points"]:
+        assert p["episodes"] == 2 and p["success"]["n"] == 2 and set(p["by_scenario"]) == {"door_obstacle",
+                                                                                         "chair_turn_around"}
+        assert p["action_direction"]["n"] == p["control_steps"] >= 2          # given mode: every step judged
+        assert p["ms_diffusion_sampling_per_control_step"] > 0
+    assert (out / "sweep.md").read_text().count("\n| ") == 5                   # header + 4 points
+    with Image.open(out / "sweep.png") as im:
+        assert im.size[0] > 300
+    # a re-run finds every point done and rewrites only the summary
+    stamp = (out / "points" / "steps2_samples2.json").stat().st_mtime_ns
+    assert main(args) == 0
+    assert (out / "points" / "steps2_samples2.json").stat().st_mtime_ns == stamp
+    # an interrupted point reruns only its missing scenario block
+    pt = out / "points" / "steps1_samples1"
+    (out / "points" / "steps1_samples1.json").unlink()
+    (pt / "door_obstacle.json").unlink()
+    kept = (pt / "chair_turn_around.json").stat().st_mtime_ns
+    assert main(args) == 0
+    assert (pt / "door_obstacle.json").is_file() and (pt / "chair_turn_around.json").stat().st_mtime_ns == kept
+    again = json.loads((out / "sweep.json").read_text())["points"][0]
+    timing = ("seconds", "ms_diffusion_sampling_per_control_step")
+    assert {k: v for k, v in again.items() if k not in timing} == {k: v for k, v in res["points"][0].items()
+                                                                   if k not in timing}     # deterministic
+    # another checkpoint's sweep in the same folder, or a bad grid, is refused; nothing is written
+    other = save_small_policy(tmp_path / "other" / "policy", FAST + ["policy.interface=direct_fusion"])
+    assert main([a if a != str(checkpoint) else str(other) for a in args]) == 2
+    assert "other settings" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([a if a != "2,1" else "0,2" for a in args])
+    assert "must be >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "other" / "sampler-sweep").exists()

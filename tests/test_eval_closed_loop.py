@@ -62,6 +62,21 @@ def test_always_turn_left_gets_the_expected_direction_scores(cfg, suite):
     assert all(e["end_reason"] == "step_cap" for e in res.episodes)
 
 
+def test_an_unscored_run_skips_the_oracle_and_moves_the_same(cfg, suite):
+    from aqf.eval.configuration_eval import ClosedLoopConfig
+    eps, worlds = suite
+    cc = dataclasses.replace(cfg.eval.closed_loop, max_control_steps=3)
+    scored = run_closed_loop(ConstantAgent("turn left"), eps[:2], worlds, cfg, cc, "generated", seed=0)
+    bare = run_closed_loop(ConstantAgent("turn left"), eps[:2], worlds, cfg, dataclasses.replace(cc, score=False),
+                           "generated", seed=0)
+    assert "oracle" in scored.timings and "oracle" not in bare.timings
+    assert all(s["oracle_direction"] is None and s["instruction_direction_correct"] is None for s in bare.steps)
+    assert [s["pose"] for s in bare.steps] == [s["pose"] for s in scored.steps]
+    assert [e["distance_to_goal"] for e in bare.episodes] == [e["distance_to_goal"] for e in scored.episodes]
+    with pytest.raises(Exception, match="score=false needs instructions=generated"):
+        ClosedLoopConfig(score=False, instructions="given")
+
+
 def test_given_mode_feeds_the_oracle_instruction(cfg, suite):
     eps, worlds = suite
     cc = dataclasses.replace(cfg.eval.closed_loop, max_control_steps=3)

@@ -93,3 +93,26 @@ def test_bad_head_settings_are_refused():
         DiffusionHeadConfig(train_timesteps=10, inference_steps=20)
     with pytest.raises(ConfigError, match="divisible"):
         DiffusionHeadConfig(horizon=6, down_dims=(8, 16, 32))
+
+
+def test_small_sampling_batches_use_native_convolutions_with_the_same_result():
+    from aqf.model.policy.modeling_policy import conv_backend
+    head = DiffusionPolicyHead(DiffusionHeadConfig(cond_dim=16, down_dims=(8, 16), step_embed_dim=8,
+                                                   train_timesteps=20, inference_steps=4), d_z=12).eval()
+    z = torch.randn(2, 12)
+    noise = torch.randn(2, 3, 8, 4)
+    before = torch.backends.mkldnn.enabled
+    seen = []
+    hook = head.denoiser.register_forward_pre_hook(lambda *_: seen.append(torch.backends.mkldnn.enabled))
+    native = head.sample(z, 3, noise=noise)                    # 6 rows < onednn_min_rows = 32
+    head.cfg.onednn_min_rows = 0
+    onednn = head.sample(z, 3, noise=noise)
+    hook.remove()
+    assert torch.allclose(native, onednn, atol=1e-5)
+    if torch.backends.mkldnn.is_available():
+        assert seen == [False] * 4 + [before] * 4              # native for the 4 small steps, then the default
+    assert torch.backends.mkldnn.enabled == before             # the switch is scoped
+    with conv_backend(64, 32, "cpu"):                          # a large batch keeps the default
+        assert torch.backends.mkldnn.enabled == before
+    with pytest.raises(Exception, match="onednn_min_rows"):
+        DiffusionHeadConfig(onednn_min_rows=-1)

@@ -37,7 +37,8 @@ def _runner(part: str, cfg, checkpoints: list[str], quick: bool):
         return lambda: run_bench(cfg, steps=2 if quick else 6)
     if part == "inference":
         from aqf.eval.bench import run_bench
-        return lambda: run_bench(cfg, checkpoints, episodes=2 if quick else 8, envs=2 if quick else 8)
+        return lambda: run_bench(cfg, checkpoints, episodes=2 if quick else 8, envs=2 if quick else 8,
+                                 single_env_steps=8 if quick else 40, variants=not quick)
     from aqf.serve.bench import run_bench
     return lambda: run_bench(cfg, checkpoints[-1] if checkpoints else None, requests=5 if quick else 30)
 

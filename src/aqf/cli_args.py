@@ -84,3 +84,11 @@ def positive_float(text: str) -> float:
     if not v > 0:
         raise argparse.ArgumentTypeError(f"must be > 0, got {v}")
     return v
+
+
+def positive_int_list(text: str) -> list[int]:
+    """argparse ``type`` for a comma list of counts, e.g. ``1,2,4,10``."""
+    items = [x.strip() for x in text.split(",") if x.strip()]
+    if not items:
+        raise argparse.ArgumentTypeError(f"expected a comma list of integers, got '{text}'")
+    return [positive_int(x) for x in items]

@@ -14,20 +14,28 @@ shifted domain run with generated instructions and ``envs`` environments per bat
   ``diffusion_sampling`` (DDIM steps for all samples + medoid), ``simulator`` (controller and
   collision checks), ``oracle`` (evaluation only: expert replanning + labeler);
 * ``{df,aqf}_policy_steps_per_s``: the same without the oracle (what a deployed robot would run);
-* ``{df,aqf}_control_steps_per_s_one_env``: one environment at a time (no batching);
-* with ``sweep_steps`` and checkpoints: given-instruction success and action-direction correctness
-  against the number of DDIM sampling steps.
+* ``{df,aqf}_single_env_control_steps_per_s``: one environment, generated instructions, no
+  oracle - one robot's loop - and its stage breakdown ``{df,aqf}_single_env_ms``;
+  ``single_env_control_steps_per_s`` is the slower of the models (target >= 15);
+* ``{df,aqf}_single_env_variants``: the same loop with one change at a time (threads, the U-Net's
+  convolution path, fewer DDIM steps, fewer samples, a ``torch.compile``-d denoiser, the oracle
+  switched on), each as control steps/s and as a ratio to the configured loop of the same run.
+
+Closed-loop quality against the sampler's cost is ``aqf eval sampler-sweep``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import platform
 import resource
+import time
 
 import torch
 
-TARGETS: dict = {"aqf_control_steps_per_s": (">=", 10.0), "df_control_steps_per_s": (">=", 10.0)}
+TARGETS: dict = {"aqf_control_steps_per_s": (">=", 10.0), "df_control_steps_per_s": (">=", 10.0),
+                 "single_env_control_steps_per_s": (">=", 15.0)}
 STAGES = ("render", "processor", "vision_encoder", "lm_prefill", "instruction_generation", "parse_pack", "interface",
           "diffusion_sampling", "simulator", "oracle")
 
@@ -53,31 +61,83 @@ def _models(cfg, checkpoints: list[str]):
     return out
 
 
-def _run(agent, cfg, episodes, worlds, mode: str, envs: int, max_steps: int | None = None):
+def _run(agent, cfg, episodes, worlds, mode: str, envs: int, max_steps: int | None = None, score: bool = True):
     from aqf.eval.closed_loop import run_closed_loop
     cc = copy.deepcopy(cfg.eval.closed_loop)
-    cc.envs = envs
+    cc.envs, cc.score = envs, score
     if max_steps is not None:
         cc.max_control_steps = max_steps
     return run_closed_loop(agent, episodes, worlds, cfg, cc, mode, seed=cfg.seed)
 
 
+def single_env_rate(agent, cfg, episodes, worlds, control_steps: int, score: bool = False) -> tuple[float, dict]:
+    """(control steps/s, mean ms per stage) of one environment with generated instructions: what one
+    robot runs (``score`` False: no oracle). Episodes are run one after another, cycling, until
+    ``control_steps`` steps are timed, so a policy that stops early still gives enough steps; the
+    scene renderers are built before timing (scene set-up, not a control step)."""
+    for w in worlds.values():
+        w.renderer(seed=cfg.seed)
+    n, seconds, stages, i = 0, 0.0, {}, 0
+    while n < control_steps:
+        r = _run(agent, cfg, [episodes[i % len(episodes)]], worlds, "generated", 1, control_steps - n, score)
+        n, seconds, i = n + len(r.steps), seconds + r.seconds, i + 1
+        for k, v in r.timings.items():
+            stages[k] = stages.get(k, 0.0) + v
+    return n / seconds, {k: 1e3 * v / n for k, v in stages.items()}
+
+
+@contextlib.contextmanager
+def _variant(agent, model, name: str):
+    """One change against the configured single-environment loop (restored on exit)."""
+    threads, steps, samples = torch.get_num_threads(), agent.sampling_steps, agent.num_samples
+    head_cfg = model.head.cfg
+    rows = head_cfg.onednn_min_rows
+    denoiser = model.head.denoiser
+    try:
+        key, _, value = name.partition("=")
+        if key == "threads":
+            torch.set_num_threads(int(value))
+        elif key == "ddim_steps":
+            agent.sampling_steps = int(value)
+        elif key == "samples":
+            agent.num_samples = int(value)
+        elif key == "conv":
+            head_cfg.onednn_min_rows = 0 if value == "onednn" else 1 << 30
+        elif key == "compiled_denoiser":
+            model.head.denoiser = torch.compile(denoiser, dynamic=False)
+        elif key not in ("as_configured", "oracle"):
+            raise ValueError(f"unknown latency variant '{name}'")
+        yield
+    finally:
+        torch.set_num_threads(threads)
+        agent.sampling_steps, agent.num_samples = steps, samples
+        head_cfg.onednn_min_rows = rows
+        model.head.denoiser = denoiser
+
+
+# one change at a time against the configured loop; "oracle" adds the evaluation-only labeling
+VARIANTS = ("as_configured", "oracle", "threads=1", "threads=2", "conv=onednn", "conv=native", "ddim_steps=4",
+            "ddim_steps=2", "samples=4", "samples=1", "compiled_denoiser")
+
+
 def run_bench(cfg, checkpoints: list[str] | None = None, episodes: int = 8, envs: int = 8,
-              sweep_steps: list[int] | None = None, sweep_episodes: int = 8) -> dict:
+              single_env_steps: int = 40, variants: bool = True) -> dict:
     from aqf.eval.agents import PolicyAgent
-    from aqf.eval.metrics import scenario_metrics
     from aqf.sim.scenarios import generate_episodes
     torch.manual_seed(cfg.seed)
     res: dict = {"preset": cfg.preset, "torch_threads": torch.get_num_threads(), "machine": platform.machine(),
                  "episodes": episodes, "envs": envs, "scenario": "door_obstacle", "domain": "shifted"}
-    eps, worlds, _ = generate_episodes("door_obstacle", "shifted", max(episodes, sweep_episodes), cfg.eval.closed_loop.episode_seed,
-                                       cfg.sim)
+    eps, worlds, _ = generate_episodes("door_obstacle", "shifted", episodes, cfg.eval.closed_loop.episode_seed, cfg.sim)
     try:
         for short, model, mcfg, trained in _models(cfg, list(checkpoints or [])):
             res[f"{short}_trained"] = trained
             cc = mcfg.eval.closed_loop
             agent = PolicyAgent(model, mcfg, short, cc.num_samples, cc.sampling_steps, cc.max_new_tokens)
+            res[f"{short}_ddim_steps"] = int(cc.sampling_steps or mcfg.policy.head.inference_steps)
+            res[f"{short}_samples"] = int(cc.num_samples)
+            t0 = time.perf_counter()
             _run(agent, mcfg, eps[:1], worlds, "generated", 1, 2)              # warm-up (GL, allocator)
+            res["scene_setup_s"] = time.perf_counter() - t0
             r = _run(agent, mcfg, eps[:episodes], worlds, "generated", envs)
             n = max(1, len(r.steps))
             res[f"{short}_control_steps"] = len(r.steps)
@@ -86,23 +146,26 @@ def run_bench(cfg, checkpoints: list[str] | None = None, episodes: int = 8, envs
                 res[f"{short}_ms_{st}"] = 1e3 * r.timings.get(st, 0.0) / n
             res[f"{short}_policy_steps_per_s"] = len(r.steps) / max(1e-9, r.seconds - r.timings.get("oracle", 0.0))
             res[f"{short}_mean_instruction_words"] = sum(len(s.get("instruction", "").split()) for s in r.steps) / n
-            r1 = _run(agent, mcfg, eps[:2], worlds, "generated", 1, 10)
-            res[f"{short}_control_steps_per_s_one_env"] = len(r1.steps) / r1.seconds
-            if trained and sweep_steps:
-                sweep = {}
-                for k in sweep_steps:
-                    agent.sampling_steps = int(k)
-                    rs = _run(agent, mcfg, eps[:sweep_episodes], worlds, "given", envs)
-                    m = scenario_metrics(rs.episodes, rs.steps)
-                    sweep[str(k)] = {"success": m["success"], "action_direction": m["action_direction"],
-                                     "control_steps_per_s": len(rs.steps) / rs.seconds,
-                                     "ms_diffusion_sampling": 1e3 * rs.timings.get("diffusion_sampling", 0.0)
-                                     / max(1, len(rs.steps))}
-                    res[f"{short}_success_ddim{k}"] = m["success"]["value"]
-                res[f"{short}_sampling_steps_sweep"] = sweep
+            rate, stages = single_env_rate(agent, mcfg, eps, worlds, single_env_steps)
+            res[f"{short}_single_env_control_steps_per_s"] = rate
+            res[f"{short}_single_env_ms"] = {k: round(v, 2) for k, v in stages.items()}
+            if variants:
+                table = {}
+                for v in VARIANTS:
+                    try:
+                        with _variant(agent, model, v):
+                            single_env_rate(agent, mcfg, eps, worlds, 2)       # warm-up (and compilation)
+                            rv, sv = single_env_rate(agent, mcfg, eps, worlds, single_env_steps, score=v == "oracle")
+                    except Exception as exc:  # noqa: BLE001 — e.g. torch.compile without a C compiler
+                        table[v] = {"failed": f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"}
+                        continue
+                    table[v] = {"control_steps_per_s": rv, "ratio": rv / table["as_configured"]["control_steps_per_s"]
+                                if table else 1.0, "ms_diffusion_sampling": sv.get("diffusion_sampling", 0.0)}
+                res[f"{short}_single_env_variants"] = table
     finally:
         for w in worlds.values():
             w.close()
+    res["single_env_control_steps_per_s"] = min(v for k, v in res.items() if k.endswith("_single_env_control_steps_per_s"))
     res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     res["targets_met"] = {k: (res[k] >= v if op == ">=" else res[k] <= v) for k, (op, v) in TARGETS.items() if k in res}
     return res

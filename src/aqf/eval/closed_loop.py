@@ -5,7 +5,7 @@ Per control step of every running episode:
 
 1. render the first-person frame (sensor noise seeded by (seed, episode, step));
 2. label the state with the :class:`~aqf.eval.oracle.Oracle` (reference direction; the given
-   instruction in the given mode);
+   instruction in the given mode; skipped in a generated run with ``score`` off);
 3. the agent returns the conditioning instruction and N trajectories; the medoid is chosen;
 4. the agent calls stop, and the episode ends, when the conditioning instruction's longest parsing
    prefix is ``stop`` (rule ``instruction``; the prefix rule of the direction metrics), or when
@@ -145,6 +145,9 @@ def run_closed_loop(agent: Agent, episodes: list[ObjectNavEpisode], worlds: dict
     """Runs ``episodes`` (scenes in ``worlds`` by scene id) with ``agent`` in ``mode`` (generated |
     given); ``cfg`` is the AQFConfig of the simulator and labeler. ``progress(n)`` is called as
     episodes finish."""
+    # the oracle labels states for the metrics (and gives the given-mode instruction); an unscored
+    # generated run (ccfg.score false) is what a deployed robot runs
+    score = ccfg.score or mode == "given"
     oracle = Oracle(cfg)
     sim = cfg.sim
     queue = list(enumerate(episodes))
@@ -192,10 +195,12 @@ def run_closed_loop(agent: Agent, episodes: list[ObjectNavEpisode], worlds: dict
                 rgb = env.world.renderer(seed=seed).rgb(p.x, p.y, p.yaw, rng=np.random.default_rng(
                     [seed, episode_key(env.ep), env.step, 2]))
                 add_time("render", clock() - t0, tm)
-                t0 = clock()
-                lab = oracle.label(env.world, p, env.ep.object_category, env.task, env.ep.geodesic_distance,
-                                   np.random.default_rng([seed, episode_key(env.ep), env.step, 3]))
-                add_time("oracle", clock() - t0, tm)
+                lab = None
+                if score:
+                    t0 = clock()
+                    lab = oracle.label(env.world, p, env.ep.object_category, env.task, env.ep.geodesic_distance,
+                                       np.random.default_rng([seed, episode_key(env.ep), env.step, 3]))
+                    add_time("oracle", clock() - t0, tm)
                 if mode == "given" and lab is None:
                     raise RuntimeError("the oracle has no instruction: no goal view point is reachable from here")
                 instr = lab.text if mode == "given" else None

@@ -1,10 +1,10 @@
-"""``aqf eval closed-loop | probes | compare`` and ``aqf bench inference``."""
+"""``aqf eval closed-loop | baselines | probes | sampler-sweep | compare`` and ``aqf bench inference``."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from aqf.cli_args import add_command_group, add_json_arg, bench_command, positive_int
+from aqf.cli_args import add_command_group, add_json_arg, bench_command, positive_int, positive_int_list
 
 
 def _default_out(checkpoint: str) -> str:
@@ -94,6 +94,17 @@ def cmd_probes(args) -> int:
     return 0
 
 
+def cmd_sampler_sweep(args) -> int:
+    from aqf.eval.sampler_sweep import run_sampler_sweep, sweep_table
+    over = _closed_loop_overrides(args)
+    out = args.out or str(Path(_default_out(args.checkpoint)).with_name("sampler-sweep"))
+    res = run_sampler_sweep(args.checkpoint, out, args.steps, args.samples, args.preset, over, args.device,
+                            not args.no_progress)
+    print(sweep_table(res))
+    print(f"results in {out}/sweep.md (json, png)")
+    return 0
+
+
 def cmd_compare(args) -> int:
     from aqf.eval.results import compare_runs
     from aqf.eval.tables import closed_loop_tables, probe_table
@@ -112,10 +123,9 @@ def cmd_bench_inference(args) -> int:
     from aqf.cli_args import config_from_args
     from aqf.eval.bench import TARGETS, run_bench
     cfg = config_from_args(args)
-    steps = [int(x) for x in args.sampling_steps.split(",")] if args.sampling_steps else []
     return bench_command(args, TARGETS, lambda: run_bench(cfg, args.checkpoint, episodes=args.episodes,
-                                                          envs=args.envs, sweep_steps=steps,
-                                                          sweep_episodes=args.sweep_episodes))
+                                                          envs=args.envs, single_env_steps=args.single_env_steps,
+                                                          variants=not args.no_variants))
 
 
 def register(sub) -> None:
@@ -138,6 +148,18 @@ def register(sub) -> None:
     s.add_argument("--families", default=None, help="comma list of directional_control, object_grounding, "
                                                     "motion_templates (default all)")
     s.set_defaults(func=cmd_probes)
+    s = esub.add_parser("sampler-sweep", help="given-instruction success and action direction against DDIM steps x "
+                                              "samples per observation (table, plot; resumable)")
+    _eval_args(s)
+    s.add_argument("--steps", type=positive_int_list, default=[1, 2, 4, 10], metavar="LIST",
+                   help="comma list of DDIM step counts (default 1,2,4,10)")
+    s.add_argument("--samples", type=positive_int_list, default=[1, 4, 8], metavar="LIST",
+                   help="comma list of samples per observation (default 1,4,8)")
+    s.add_argument("--scenarios", default=None, help="'all' (default: the preset's) or a comma list of scenarios")
+    s.add_argument("--episodes", type=positive_int, default=None, help="episodes per scenario and point")
+    s.add_argument("--domain", default=None, help="visual domain of the scenes: shifted (default) or train")
+    s.add_argument("--envs", type=positive_int, default=None, help="environments stepped together")
+    s.set_defaults(func=cmd_sampler_sweep)
     s = esub.add_parser("compare", help="side-by-side tables and bar charts of several evaluation folders")
     s.add_argument("runs", nargs="+", help="evaluation folders")
     s.add_argument("--out", required=True, help="output folder")
@@ -147,14 +169,16 @@ def register(sub) -> None:
 def register_bench(bsub) -> None:
     from aqf.cli_args import add_config_args
     s = bsub.add_parser("inference", help="closed-loop control steps/s and the per-step latency breakdown for DF and "
-                                          "AQF; success vs diffusion sampling steps")
+                                          "AQF, batched and single-environment (success vs sampler cost: "
+                                          "aqf eval sampler-sweep)")
     add_config_args(s)
     s.add_argument("--checkpoint", action="append", default=[], metavar="CKPT",
                    help="a trained policy to time (repeatable; default: untrained tiny DF and AQF built here)")
     s.add_argument("--episodes", type=positive_int, default=8, help="episodes per model (door_obstacle, shifted)")
     s.add_argument("--envs", type=positive_int, default=8, help="environments stepped together")
-    s.add_argument("--sampling-steps", default=None, metavar="LIST",
-                   help="comma list of DDIM step counts for the success sweep (needs --checkpoint), e.g. 2,5,10")
-    s.add_argument("--sweep-episodes", type=positive_int, default=8, help="given-instruction episodes per sweep point")
+    s.add_argument("--single-env-steps", type=positive_int, default=40,
+                   help="control steps of each single-environment latency measurement")
+    s.add_argument("--no-variants", action="store_true",
+                   help="skip the one-change-at-a-time single-environment variants (threads, sampler, conv path)")
     add_json_arg(s, "runs/bench/inference_bench.json")
     s.set_defaults(func=cmd_bench_inference)

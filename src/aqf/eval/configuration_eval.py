@@ -20,7 +20,9 @@ class ClosedLoopConfig:
     observation. An episode ends when the agent calls stop — the conditioning instruction's longest
     parsing prefix is ``stop``, or (``stop_on_still``) the chosen trajectory moves less than the
     labeler's stop threshold — or after ``max_control_steps`` control steps or ``max_episode_s``
-    simulated seconds. ``baselines`` also runs the oracle, an always-"turn left" agent and the
+    simulated seconds. ``score`` labels every state with the oracle (the reference of the direction
+    metrics, and the given instruction); off, a generated-mode run skips it and measures what a
+    deployed robot runs (its steps then have no reference directions). ``baselines`` also runs the oracle, an always-"turn left" agent and the
     visible-goal rule on the same episodes, so every table shows its floor and ceiling.
     """
 
@@ -35,6 +37,7 @@ class ClosedLoopConfig:
     max_control_steps: int = 40
     max_episode_s: float = 120.0
     stop_on_still: bool = True
+    score: bool = True
     baselines: bool = True
     num_samples: int = 8
     sampling_steps: int | None = None  # None: policy.head.inference_steps
@@ -49,6 +52,8 @@ class ClosedLoopConfig:
         _check(self.episodes >= 1, f"eval.closed_loop.episodes must be >= 1, got {self.episodes}")
         _check(self.instructions in INSTRUCTION_MODES,
                f"eval.closed_loop.instructions must be generated or given, got {self.instructions!r}")
+        _check(self.score or self.instructions == "generated",
+               "eval.closed_loop.score=false needs instructions=generated (the given instruction is the oracle's)")
         _check(self.envs >= 1, f"eval.closed_loop.envs must be >= 1, got {self.envs}")
         _check(self.execute_steps >= 1, f"eval.closed_loop.execute_steps must be >= 1, got {self.execute_steps}")
         _check(self.max_control_steps >= 1, f"eval.closed_loop.max_control_steps must be >= 1, got {self.max_control_steps}")

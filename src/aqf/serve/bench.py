@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-TARGETS: dict = {}
+TARGETS: dict = {"raw_overhead_ms_p50": ("<=", 5.0)}     # the hop a robot pays over in-process inference
 
 
 def _pct(xs: list[float], q: float) -> float:
@@ -68,9 +68,10 @@ def run_bench(cfg, checkpoint: str | None = None, requests: int = 30) -> dict:
             res[f"{enc}_request_bytes"] = len(packb({"type": "infer", "image": c._image(rgb), "task": obs.task,
                                                      "instruction": obs.instruction, "seed": 0}))
     res["in_process_ms_p50"] = statistics.median(lat["in_process"])
+    res["in_process_ms_p95"] = _pct(lat["in_process"], 0.95)
     for enc in clients:
         res[f"{enc}_round_trip_ms_p50"] = statistics.median(lat[enc])
         res[f"{enc}_round_trip_ms_p95"] = _pct(lat[enc], 0.95)
-    res["raw_overhead_ms_p50"] = res["raw_round_trip_ms_p50"] - res["in_process_ms_p50"]
-    res["targets_met"] = {}
+        res[f"{enc}_overhead_ms_p50"] = res[f"{enc}_round_trip_ms_p50"] - res["in_process_ms_p50"]
+    res["targets_met"] = {k: (res[k] >= v if op == ">=" else res[k] <= v) for k, (op, v) in TARGETS.items()}
     return res

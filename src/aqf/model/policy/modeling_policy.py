@@ -7,6 +7,7 @@ Actions here are normalised (:class:`~aqf.model.policy.processor_policy.ActionNo
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -42,6 +43,16 @@ def make_schedulers(cfg: DiffusionHeadConfig):
     sample = DDIMScheduler(**common, set_alpha_to_one=True, steps_offset=0) if cfg.sampler == "ddim" \
         else DDPMScheduler(**common, variance_type="fixed_small")
     return train, sample
+
+
+def conv_backend(rows: int, onednn_min_rows: int, device) -> contextlib.AbstractContextManager:
+    """The convolution path of one sampling call: native CPU kernels below ``onednn_min_rows`` rows
+    (see :class:`DiffusionHeadConfig`), else the default. The switch is torch's own scoped context
+    manager; it restores the previous setting on exit."""
+    if torch.device(device).type == "cpu" and rows < onednn_min_rows and torch.backends.mkldnn.is_available():
+        # only the enabled flag: the other flags left as they are (setting allow_tf32 warns on CPU builds)
+        return torch.backends.mkldnn.flags(enabled=False, deterministic=None, allow_tf32=None, fp32_precision=None)
+    return contextlib.nullcontext()
 
 
 @dataclass
@@ -118,9 +129,10 @@ class DiffusionPolicyHead(nn.Module):
             x = torch.randn(shape, generator=generator, device=z.device, dtype=cond.dtype)
         sched = self.sample_scheduler
         sched.set_timesteps(int(steps or self.cfg.inference_steps), device=z.device)
-        for t in sched.timesteps:
-            eps = self.denoiser(x, t.expand(B * n).to(z.device), cond)
-            x = sched.step(eps, t, x, generator=generator).prev_sample
+        with conv_backend(B * n, self.cfg.onednn_min_rows, z.device):
+            for t in sched.timesteps:
+                eps = self.denoiser(x, t.expand(B * n).to(z.device), cond)
+                x = sched.step(eps, t, x, generator=generator).prev_sample
         return x.view(B, n, self.cfg.horizon, self.cfg.action_dim)
 
     @torch.no_grad()
