@@ -98,7 +98,7 @@ def test_bad_input_is_refused_with_a_clear_message(checkpoint, tmp_path, capsys)
 
 def test_bench_inference_reports_both_interfaces(tmp_path, capsys):
     out = tmp_path / "b.json"
-    args = ["bench", "inference", "--episodes", "1", "--envs", "1", "--single-env-steps", "3", "--no-variants",
+    args = ["bench", "inference", "--episodes", "1", "--envs", "1", "--single-env-steps", "3", "--no-variants", "--eager",
             "--json", str(out)] + _sets(SMALL_MODEL + FAST)
     assert main(args) == 0
     res = json.loads(out.read_text())

@@ -243,3 +243,31 @@ def test_baselines_cli_refuses_a_bad_scenario(tmp_path, capsys):
     assert main(["eval", "baselines", "--out", str(tmp_path / "b"), "--scenarios", "fridge_far", "--no-progress"]) == 2
     assert "unknown scenario 'fridge_far'" in capsys.readouterr().err
     assert not (tmp_path / "b").exists()
+
+
+def test_compiled_single_observation_path_matches_eager_and_falls_back(small_policy, suite, monkeypatch):
+    import torch
+
+    from aqf.eval.agents import Observation
+    model, c = small_policy
+    eps, worlds = suite
+    rgb = worlds[eps[0].scene_id].renderer(seed=0).rgb(*eps[0].start, rng=np.random.default_rng(0))
+    obs = [Observation(rgb, "find the chair", 3, "turn left")]
+    eager = PolicyAgent(model, c, "eager", num_samples=3).act(obs)[0]
+    compiled = PolicyAgent(model, c, "compiled", num_samples=3, compile=True)
+    got = compiled.act(obs)[0]
+    assert compiled._compiled is not None and compiled.compile          # the compiled pair was used
+    np.testing.assert_allclose(got.samples, eager.samples, atol=1e-4)
+    assert got.chosen == eager.chosen
+    two = PolicyAgent(model, c, "batched", num_samples=3, compile=True)
+    two.act(obs * 2)
+    assert two._compiled is None                                        # batches stay eager
+
+    def broken(*_, **__):
+        return lambda *a, **k: (_ for _ in ()).throw(RuntimeError("no C++ compiler"))
+    monkeypatch.setattr(torch, "compile", broken)
+    fallback = PolicyAgent(model, c, "fallback", num_samples=3, compile=True)
+    with pytest.warns(RuntimeWarning, match="no C\\+\\+ compiler"):
+        d = fallback.act(obs)[0]
+    assert not fallback.compile
+    np.testing.assert_allclose(d.samples, eager.samples, atol=1e-6)

@@ -95,24 +95,38 @@ def test_bad_head_settings_are_refused():
         DiffusionHeadConfig(horizon=6, down_dims=(8, 16, 32))
 
 
-def test_small_sampling_batches_use_native_convolutions_with_the_same_result():
-    from aqf.model.policy.modeling_policy import conv_backend
+def test_small_gradient_free_batches_take_the_matmul_convolution_with_the_same_result():
+    from aqf.model.policy.denoiser import Conv1d
+    torch.manual_seed(0)
     head = DiffusionPolicyHead(DiffusionHeadConfig(cond_dim=16, down_dims=(8, 16), step_embed_dim=8,
                                                    train_timesteps=20, inference_steps=4), d_z=12).eval()
-    z = torch.randn(2, 12)
-    noise = torch.randn(2, 3, 8, 4)
-    before = torch.backends.mkldnn.enabled
-    seen = []
-    hook = head.denoiser.register_forward_pre_hook(lambda *_: seen.append(torch.backends.mkldnn.enabled))
-    native = head.sample(z, 3, noise=noise)                    # 6 rows < onednn_min_rows = 32
-    head.cfg.onednn_min_rows = 0
-    onednn = head.sample(z, 3, noise=noise)
-    hook.remove()
-    assert torch.allclose(native, onednn, atol=1e-5)
-    if torch.backends.mkldnn.is_available():
-        assert seen == [False] * 4 + [before] * 4              # native for the 4 small steps, then the default
-    assert torch.backends.mkldnn.enabled == before             # the switch is scoped
-    with conv_backend(64, 32, "cpu"):                          # a large batch keeps the default
-        assert torch.backends.mkldnn.enabled == before
-    with pytest.raises(Exception, match="onednn_min_rows"):
-        DiffusionHeadConfig(onednn_min_rows=-1)
+    convs = [m for m in head.denoiser.modules() if isinstance(m, Conv1d)]
+    assert convs and all(m.matmul_below == 32 for m in convs)
+    calls = {"conv": 0}
+    orig = torch.nn.Conv1d.forward                  # counts the calls that reach torch's kernels
+    z, noise = torch.randn(2, 12), torch.randn(2, 3, 8, 4)
+    torch.nn.Conv1d.forward = lambda self, x: (calls.__setitem__("conv", calls["conv"] + 1), orig(self, x))[1]
+    try:
+        fast = head.sample(z, 3, noise=noise)                          # 6 rows < 32: the matmul path
+        assert calls["conv"] == 0
+        for m in convs:
+            m.matmul_below = 0
+        ref = head.sample(z, 3, noise=noise)                           # torch's kernels
+        assert calls["conv"] == 4 * len(convs)
+    finally:
+        torch.nn.Conv1d.forward = orig
+    assert torch.allclose(fast, ref, atol=1e-5)
+    # strided, 1x1 and bias-free convolutions agree too; gradients always take torch's kernels
+    for kw in ({"kernel_size": 3, "stride": 2, "padding": 1}, {"kernel_size": 1},
+               {"kernel_size": 3, "padding": 1, "bias": False}):
+        c = Conv1d(5, 7, matmul_below=64, **kw)
+        x = torch.randn(4, 5, 8)
+        with torch.no_grad():
+            got = c(x)
+        torch.testing.assert_close(got, torch.nn.functional.conv1d(x, c.weight, c.bias, c.stride, c.padding),
+                                   atol=1e-5, rtol=1e-5)
+    x.requires_grad_(True)
+    c(x).sum().backward()
+    assert x.grad is not None
+    with pytest.raises(Exception, match="matmul_conv_below"):
+        DiffusionHeadConfig(matmul_conv_below=-1)

@@ -38,9 +38,10 @@ def _runner(part: str, cfg, checkpoints: list[str], quick: bool):
     if part == "inference":
         from aqf.eval.bench import run_bench
         return lambda: run_bench(cfg, checkpoints, episodes=2 if quick else 8, envs=2 if quick else 8,
-                                 single_env_steps=8 if quick else 40, variants=not quick)
+                                 single_env_steps=8 if quick else 40, variants=not quick, compile=not quick)
     from aqf.serve.bench import run_bench
-    return lambda: run_bench(cfg, checkpoints[-1] if checkpoints else None, requests=5 if quick else 30)
+    return lambda: run_bench(cfg, checkpoints[-1] if checkpoints else None, requests=5 if quick else 30,
+                             compile=not quick)
 
 
 def run_all(cfg, parts: list[str] | None = None, checkpoints: list[str] | None = None, quick: bool = False,

@@ -11,6 +11,7 @@ never average into a trajectory straight into an obstacle.
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -71,10 +72,17 @@ class PolicyAgent:
     from the generation's own hidden states. Given mode: one teacher-forced forward over prompt +
     given instruction. Then interface -> ``num_samples`` DDIM/DDPM samples per observation, each
     observation's initial noise drawn from its own seed (so a batch's composition does not change an
-    environment's samples)."""
+    environment's samples).
+
+    ``compile``: calls with one observation (a robot; ``aqf serve``) run the interface and the
+    denoiser through ``torch.compile`` (1.4x per control step on a 2-core CPU, measured with ``aqf
+    bench inference``; the first calls compile for ~10-20 s, results agree with eager to ~1e-6).
+    Batched calls stay eager: a compiled graph would recompile for every batch size. Where
+    compilation fails (e.g. no C++ compiler) the agent warns once and stays eager."""
 
     def __init__(self, model, cfg, name: str | None = None, num_samples: int = 8, sampling_steps: int | None = None,
-                 max_new_tokens: int = 24, do_sample: bool = False, temperature: float = 1.0) -> None:
+                 max_new_tokens: int = 24, do_sample: bool = False, temperature: float = 1.0,
+                 compile: bool = False) -> None:
         from aqf.model.sequence import SequenceBuilder
         self.model = model.eval()
         self.cfg = cfg
@@ -86,6 +94,8 @@ class PolicyAgent:
         self.do_sample = bool(do_sample)
         self.temperature = float(temperature)
         self.device = next(model.parameters()).device
+        self.compile = bool(compile)
+        self._compiled: tuple | None = None        # (interface, denoiser), built on the first single call
         self._vision_s = 0.0
         vis = _vision_module(model.backbone)
         if vis is not None:                 # time the vision encoder inside the prefill
@@ -93,10 +103,43 @@ class PolicyAgent:
             vis.register_forward_hook(self._vision_end)
 
     @classmethod
-    def for_closed_loop(cls, model, cfg, name: str | None = None) -> "PolicyAgent":
+    def for_closed_loop(cls, model, cfg, name: str | None = None, compile: bool = False) -> "PolicyAgent":
         """The agent with ``cfg.eval.closed_loop``'s sampling and decoding settings."""
         cc = cfg.eval.closed_loop
-        return cls(model, cfg, name, cc.num_samples, cc.sampling_steps, cc.max_new_tokens, cc.do_sample, cc.temperature)
+        return cls(model, cfg, name, cc.num_samples, cc.sampling_steps, cc.max_new_tokens, cc.do_sample, cc.temperature,
+                   compile)
+
+    def _interface_and_sampler(self, batch: int):
+        """(interface, denoiser or None) for a call of ``batch`` observations: the compiled pair for a
+        single observation when ``compile`` is on, else the model's own (None: the head's denoiser)."""
+        if not (self.compile and batch == 1):
+            return self.model.interface, None
+        if self._compiled is None:
+            self._compiled = (torch.compile(self.model.interface, dynamic=None),
+                              torch.compile(self.model.head.denoiser, dynamic=None))
+        return self._compiled
+
+    def _sample(self, pack, obs: list[Observation]):
+        """(z-conditioned samples (B, N, H, 4), chosen (B,), interface seconds) on the compiled path
+        when it applies; a compilation failure falls back to eager once and for all."""
+        from aqf.model.policy import representative_index
+        clock = time.perf_counter
+        interface, denoiser = self._interface_and_sampler(len(obs))
+        try:
+            t1 = clock()
+            z = interface(pack).z
+            t_interface = clock() - t1
+            gen_ddpm = torch.Generator(device=self.device).manual_seed(int(obs[0].seed))
+            samples = self.model.sample_from_latent(z, self.num_samples, gen_ddpm, self.sampling_steps,
+                                                    self._noise(obs).to(self.device), denoiser)
+        except Exception as exc:  # noqa: BLE001 — torch.compile errors surface at the first call
+            if denoiser is None:
+                raise
+            warnings.warn(f"torch.compile failed ({type(exc).__name__}: {str(exc).splitlines()[0][:160]}); "
+                          "running eager", RuntimeWarning, stacklevel=2)
+            self.compile, self._compiled = False, None
+            return self._sample(pack, obs)
+        return samples, representative_index(samples), t_interface
 
     def _vision_start(self, *_):
         self._t_vis = time.perf_counter()
@@ -122,7 +165,6 @@ class PolicyAgent:
     @torch.no_grad()
     def _act(self, mode: str, obs: list[Observation]) -> list[Decision]:
         from aqf.model.decoding import generate_instructions
-        from aqf.model.policy import representative_index
         clock = time.perf_counter
         B = len(obs)
         t: dict[str, float] = {}
@@ -154,14 +196,8 @@ class PolicyAgent:
             ood = [p is None for p in parsed]
         t["vision_encoder"] = self._vision_s
         t1 = clock()
-        z = self.model.interface(pack).z
-        t["interface"] = clock() - t1
-        t1 = clock()
-        gen_ddpm = torch.Generator(device=self.device).manual_seed(int(obs[0].seed))
-        samples = self.model.sample_from_latent(z, self.num_samples, gen_ddpm, self.sampling_steps,
-                                                self._noise(obs).to(self.device))
-        chosen = representative_index(samples)
-        t["diffusion_sampling"] = clock() - t1
+        samples, chosen, t["interface"] = self._sample(pack, obs)
+        t["diffusion_sampling"] = clock() - t1 - t["interface"]
         samples = samples.float().cpu().numpy()
         share = {k: v / B for k, v in t.items()}
         return [Decision(texts[i], mode == "generated", bool(ood[i]), parsed[i], samples[i], int(chosen[i]), dict(share))

@@ -15,10 +15,12 @@ shifted domain run with generated instructions and ``envs`` environments per bat
   collision checks), ``oracle`` (evaluation only: expert replanning + labeler);
 * ``{df,aqf}_policy_steps_per_s``: the same without the oracle (what a deployed robot would run);
 * ``{df,aqf}_single_env_control_steps_per_s``: one environment, generated instructions, no
-  oracle - one robot's loop - and its stage breakdown ``{df,aqf}_single_env_ms``;
+  oracle - one robot's loop, as ``aqf serve`` runs it (``torch.compile``-d interface and denoiser
+  unless ``compile`` is off; the compilation is in ``{df,aqf}_single_env_warmup_s``) - and its
+  stage breakdown ``{df,aqf}_single_env_ms``;
   ``single_env_control_steps_per_s`` is the slower of the models (target >= 15);
 * ``{df,aqf}_single_env_variants``: the same loop with one change at a time (threads, the U-Net's
-  convolution path, fewer DDIM steps, fewer samples, a ``torch.compile``-d denoiser, the oracle
+  convolution path, eager instead of compiled, fewer DDIM steps, fewer samples, the oracle
   switched on), each as control steps/s and as a ratio to the configured loop of the same run.
 
 Closed-loop quality against the sampler's cost is ``aqf eval sampler-sweep``.
@@ -89,10 +91,9 @@ def single_env_rate(agent, cfg, episodes, worlds, control_steps: int, score: boo
 @contextlib.contextmanager
 def _variant(agent, model, name: str):
     """One change against the configured single-environment loop (restored on exit)."""
-    threads, steps, samples = torch.get_num_threads(), agent.sampling_steps, agent.num_samples
-    head_cfg = model.head.cfg
-    rows = head_cfg.onednn_min_rows
-    denoiser = model.head.denoiser
+    from aqf.model.policy.denoiser import Conv1d
+    threads, steps, samples, compiled = torch.get_num_threads(), agent.sampling_steps, agent.num_samples, agent.compile
+    convs = [(m, m.matmul_below) for m in model.head.denoiser.modules() if isinstance(m, Conv1d)]
     try:
         key, _, value = name.partition("=")
         if key == "threads":
@@ -101,27 +102,30 @@ def _variant(agent, model, name: str):
             agent.sampling_steps = int(value)
         elif key == "samples":
             agent.num_samples = int(value)
-        elif key == "conv":
-            head_cfg.onednn_min_rows = 0 if value == "onednn" else 1 << 30
-        elif key == "compiled_denoiser":
-            model.head.denoiser = torch.compile(denoiser, dynamic=False)
+        elif key == "conv":                  # torch's convolution kernels for every batch, eager (a compiled
+            agent.compile = False            # graph keeps the path it was traced with): compare with "eager"
+            for m, _ in convs:
+                m.matmul_below = 0
+        elif key == "eager":
+            agent.compile = False
         elif key not in ("as_configured", "oracle"):
             raise ValueError(f"unknown latency variant '{name}'")
         yield
     finally:
         torch.set_num_threads(threads)
         agent.sampling_steps, agent.num_samples = steps, samples
-        head_cfg.onednn_min_rows = rows
-        model.head.denoiser = denoiser
+        for m, below in convs:
+            m.matmul_below = below
+        agent.compile = compiled
 
 
 # one change at a time against the configured loop; "oracle" adds the evaluation-only labeling
-VARIANTS = ("as_configured", "oracle", "threads=1", "threads=2", "conv=onednn", "conv=native", "ddim_steps=4",
-            "ddim_steps=2", "samples=4", "samples=1", "compiled_denoiser")
+VARIANTS = ("as_configured", "oracle", "eager", "conv=torch", "threads=1", "threads=2", "ddim_steps=4",
+            "ddim_steps=2", "samples=4", "samples=1")
 
 
 def run_bench(cfg, checkpoints: list[str] | None = None, episodes: int = 8, envs: int = 8,
-              single_env_steps: int = 40, variants: bool = True) -> dict:
+              single_env_steps: int = 40, variants: bool = True, compile: bool = True) -> dict:
     from aqf.eval.agents import PolicyAgent
     from aqf.sim.scenarios import generate_episodes
     torch.manual_seed(cfg.seed)
@@ -146,16 +150,23 @@ def run_bench(cfg, checkpoints: list[str] | None = None, episodes: int = 8, envs
                 res[f"{short}_ms_{st}"] = 1e3 * r.timings.get(st, 0.0) / n
             res[f"{short}_policy_steps_per_s"] = len(r.steps) / max(1e-9, r.seconds - r.timings.get("oracle", 0.0))
             res[f"{short}_mean_instruction_words"] = sum(len(s.get("instruction", "").split()) for s in r.steps) / n
-            rate, stages = single_env_rate(agent, mcfg, eps, worlds, single_env_steps)
+            # one robot's agent, as `aqf serve` runs it (compiled single-observation path)
+            robot = PolicyAgent(model, mcfg, short, cc.num_samples, cc.sampling_steps, cc.max_new_tokens,
+                                compile=compile)
+            t0 = time.perf_counter()
+            single_env_rate(robot, mcfg, eps, worlds, 4)                       # warm-up (and compilation)
+            res[f"{short}_single_env_warmup_s"] = time.perf_counter() - t0
+            rate, stages = single_env_rate(robot, mcfg, eps, worlds, single_env_steps)
+            res[f"{short}_single_env_compiled"] = robot.compile
             res[f"{short}_single_env_control_steps_per_s"] = rate
             res[f"{short}_single_env_ms"] = {k: round(v, 2) for k, v in stages.items()}
             if variants:
                 table = {}
                 for v in VARIANTS:
                     try:
-                        with _variant(agent, model, v):
-                            single_env_rate(agent, mcfg, eps, worlds, 2)       # warm-up (and compilation)
-                            rv, sv = single_env_rate(agent, mcfg, eps, worlds, single_env_steps, score=v == "oracle")
+                        with _variant(robot, model, v):
+                            single_env_rate(robot, mcfg, eps, worlds, 2)       # warm-up (and compilation)
+                            rv, sv = single_env_rate(robot, mcfg, eps, worlds, single_env_steps, score=v == "oracle")
                     except Exception as exc:  # noqa: BLE001 — e.g. torch.compile without a C compiler
                         table[v] = {"failed": f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"}
                         continue

@@ -125,7 +125,7 @@ def cmd_bench_inference(args) -> int:
     cfg = config_from_args(args)
     return bench_command(args, TARGETS, lambda: run_bench(cfg, args.checkpoint, episodes=args.episodes,
                                                           envs=args.envs, single_env_steps=args.single_env_steps,
-                                                          variants=not args.no_variants))
+                                                          variants=not args.no_variants, compile=not args.eager))
 
 
 def register(sub) -> None:
@@ -178,6 +178,8 @@ def register_bench(bsub) -> None:
     s.add_argument("--envs", type=positive_int, default=8, help="environments stepped together")
     s.add_argument("--single-env-steps", type=positive_int, default=40,
                    help="control steps of each single-environment latency measurement")
+    s.add_argument("--eager", action="store_true",
+                   help="time the single-environment loop eager (default: compiled, as `aqf serve` runs it)")
     s.add_argument("--no-variants", action="store_true",
                    help="skip the one-change-at-a-time single-environment variants (threads, sampler, conv path)")
     add_json_arg(s, "runs/bench/inference_bench.json")

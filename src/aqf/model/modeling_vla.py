@@ -193,6 +193,7 @@ class NavVLA(nn.Module):
     @torch.no_grad()
     def sample_from_latent(self, z: torch.Tensor, num_samples: int | None = None,
                            generator: torch.Generator | None = None, steps: int | None = None,
-                           noise: torch.Tensor | None = None) -> torch.Tensor:
-        """(B, N, H, 4) trajectories in metres from interface latents ``z`` (B, d_model)."""
-        return self.normalizer.unnormalize(self.head.sample(z, num_samples, generator, steps, noise))
+                           noise: torch.Tensor | None = None, denoiser=None) -> torch.Tensor:
+        """(B, N, H, 4) trajectories in metres from interface latents ``z`` (B, d_model); ``denoiser``
+        optionally replaces the head's (see :meth:`DiffusionPolicyHead.sample`)."""
+        return self.normalizer.unnormalize(self.head.sample(z, num_samples, generator, steps, noise, denoiser))

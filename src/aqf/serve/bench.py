@@ -30,7 +30,7 @@ def _frame(cfg) -> np.ndarray:
         return r.rgb(x, y, yaw, rng=np.random.default_rng(0))
 
 
-def run_bench(cfg, checkpoint: str | None = None, requests: int = 30) -> dict:
+def run_bench(cfg, checkpoint: str | None = None, requests: int = 30, compile: bool = True) -> dict:
     from aqf.eval.agents import Observation
     from aqf.serve.client import PolicyClient
     from aqf.serve.protocol import packb
@@ -45,15 +45,18 @@ def run_bench(cfg, checkpoint: str | None = None, requests: int = 30) -> dict:
         mcfg = cfg
         lp = LoadedPolicy(build_model(cfg).eval(), cfg, {"interface": cfg.policy.interface,
                                                          "routing": cfg.train.policy.routing, "step": 0})
-    svc = PolicyService(lp, mcfg, checkpoint or "untrained")
+    svc = PolicyService(lp, mcfg, checkpoint or "untrained", compile=compile)
     rgb = _frame(mcfg)
     obs = Observation(rgb, "find the fridge", 0, "turn left")
-    res: dict = {"requests": requests, "trained": bool(checkpoint), "frame": f"{rgb.shape[1]}x{rgb.shape[0]}"}
+    res: dict = {"requests": requests, "trained": bool(checkpoint), "compiled": compile,
+                 "frame": f"{rgb.shape[1]}x{rgb.shape[0]}"}
     lat: dict[str, list[float]] = {"in_process": [], "raw": [], "png": []}
     with ServerThread(PolicyServer(svc, port=0)) as st, \
             PolicyClient(f"ws://127.0.0.1:{st.port}", image_encoding="raw") as raw, \
             PolicyClient(f"ws://127.0.0.1:{st.port}", image_encoding="png") as png:
         clients = {"raw": raw, "png": png}
+        for _ in range(3):                       # warm-up (and compilation) on the server's path
+            raw.infer(rgb, obs.task, obs.instruction, seed=0)
         for i in range(-1, requests):            # interleaved, so a machine-load drift hits all three alike
             t = time.perf_counter()
             svc.agent.act([Observation(rgb, obs.task, max(i, 0), obs.instruction)])

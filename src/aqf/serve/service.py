@@ -14,10 +14,11 @@ from aqf.serve.protocol import PROTOCOL_VERSION, InferRequest, ServeLimits
 
 class PolicyService:
     """``lp``: a :class:`~aqf.model.checkpoint.LoadedPolicy`; ``cfg``: its config (eval settings
-    give the defaults: samples, DDIM steps, decoding). Not thread-safe: the server calls it from
-    one worker thread."""
+    give the defaults: samples, DDIM steps, decoding); ``compile``: the agent's single-observation
+    ``torch.compile`` path (see :class:`~aqf.eval.agents.PolicyAgent`). Not thread-safe: the server
+    calls it from one worker thread."""
 
-    def __init__(self, lp, cfg, checkpoint: str = "") -> None:
+    def __init__(self, lp, cfg, checkpoint: str = "", compile: bool = False) -> None:
         from aqf.eval.evaluate import model_name
         cc = cfg.eval.closed_loop
         self.cfg = cfg
@@ -25,7 +26,7 @@ class PolicyService:
         self.name = model_name(cfg, lp.meta)
         self.checkpoint = checkpoint
         self.default_samples = cc.num_samples
-        self.agent = PolicyAgent.for_closed_loop(lp.model, cfg, self.name)
+        self.agent = PolicyAgent.for_closed_loop(lp.model, cfg, self.name, compile)
 
     def metadata(self, limits: ServeLimits, auth_required: bool) -> dict:
         h = self.cfg.policy.head
@@ -35,7 +36,7 @@ class PolicyService:
                 "checkpoint_step": self.meta.get("step"), "horizon": h.horizon, "action_dim": h.action_dim,
                 "action_layout": "local frame (x forward, y left, cos yaw, sin yaw), metres, one step per "
                                  f"{self.cfg.sim.controller.waypoint_dt} s",
-                "default_num_samples": self.default_samples,
+                "default_num_samples": self.default_samples, "compiled": self.agent.compile,
                 "camera": {"width": cam.width, "height": cam.height, "hfov_deg": cam.hfov_deg},
                 "auth_required": auth_required, "limits": limits.as_dict()}
 

@@ -28,11 +28,10 @@ class DiffusionHeadConfig:
     expected loss is the same as with one draw, with lower variance for the price of a larger head
     batch only (the backbone and interface run once per sample); measured on the tiny head, 4x the
     draws per step learnt about as fast as 4x the batch.
-    ``onednn_min_rows``: sampling batches of fewer rows (observations x samples) run the U-Net's
-    convolutions on PyTorch's native CPU kernels instead of oneDNN, whose fixed cost per call
-    (~70 us on a 2-core CPU for a length-8 conv) dominates one robot's 8-sample batch; larger batches
-    (training, many environments) keep oneDNN, which is faster there. Results agree to ~1e-6
-    (``aqf bench inference`` measures both paths; 0 = always oneDNN).
+    ``matmul_conv_below``: gradient-free CPU batches of fewer rows (observations x samples) compute
+    the U-Net's 1-D convolutions as one matrix multiply each (:class:`~.denoiser.Conv1d`): torch's
+    kernels have a fixed cost per call that dominates one robot's 8-sample batch. Training and
+    larger batches keep torch's kernels; 0 = always torch's (``aqf bench inference`` measures both).
     """
 
     horizon: int = 8
@@ -51,7 +50,7 @@ class DiffusionHeadConfig:
     position_scale: float = 2.0
     progress_weight: float = 0.0
     noise_draws: int = 1
-    onednn_min_rows: int = 32
+    matmul_conv_below: int = 32
 
     def __post_init__(self) -> None:
         p = "policy.head"
@@ -72,5 +71,5 @@ class DiffusionHeadConfig:
         _check(self.num_samples >= 1, f"{p}.num_samples must be >= 1, got {self.num_samples}")
         _check(self.position_scale > 0, f"{p}.position_scale must be > 0, got {self.position_scale}")
         _check(1 <= self.noise_draws <= 64, f"{p}.noise_draws must be in [1, 64], got {self.noise_draws}")
-        _check(self.onednn_min_rows >= 0, f"{p}.onednn_min_rows must be >= 0, got {self.onednn_min_rows}")
+        _check(self.matmul_conv_below >= 0, f"{p}.matmul_conv_below must be >= 0, got {self.matmul_conv_below}")
         _check(self.progress_weight >= 0, f"{p}.progress_weight must be >= 0, got {self.progress_weight}")

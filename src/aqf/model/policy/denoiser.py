@@ -21,22 +21,50 @@ class SinusoidalStepEmbedding(nn.Module):
         return torch.cat([arg.sin(), arg.cos()], -1)
 
 
+class Conv1d(nn.Conv1d):
+    """``nn.Conv1d`` (same parameters and state-dict keys) that computes small gradient-free CPU
+    batches - one robot's 8 samples - as one matrix multiply (unfold + addmm). On a 2-core CPU torch's
+    convolution kernels cost 30-200 us per call at these sizes (length <= 8), mostly fixed cost; the
+    multiply is 1.3-3x faster per call and agrees to ~1e-6. Training (gradients on) and batches of
+    ``matmul_below`` rows or more take the standard kernels. ``aqf bench inference`` measures both
+    (variant ``conv=torch``)."""
+
+    def __init__(self, *args, matmul_below: int = 0, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.matmul_below = int(matmul_below)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if (x.shape[0] >= self.matmul_below or torch.is_grad_enabled() or x.device.type != "cpu"
+                or self.groups != 1 or self.dilation[0] != 1 or self.padding_mode != "zeros"):
+            return super().forward(x)
+        B, C, _ = x.shape
+        O, _, K = self.weight.shape
+        p = int(self.padding[0])
+        cols = nn.functional.pad(x, (p, p)).unfold(2, K, self.stride[0])      # (B, C, L_out, K), a view
+        L_out = cols.shape[2]
+        cols = cols.permute(0, 2, 1, 3).reshape(B * L_out, C * K)
+        w = self.weight.reshape(O, C * K).t()
+        y = torch.addmm(self.bias, cols, w) if self.bias is not None else cols @ w
+        return y.view(B, L_out, O).permute(0, 2, 1)
+
+
 class Conv1dBlock(nn.Sequential):
     """Conv1d -> GroupNorm -> Mish, length preserving."""
 
-    def __init__(self, c_in: int, c_out: int, kernel: int, groups: int) -> None:
-        super().__init__(nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2), nn.GroupNorm(groups, c_out), nn.Mish())
+    def __init__(self, c_in: int, c_out: int, kernel: int, groups: int, matmul_below: int = 0) -> None:
+        super().__init__(Conv1d(c_in, c_out, kernel, padding=kernel // 2, matmul_below=matmul_below),
+                         nn.GroupNorm(groups, c_out), nn.Mish())
 
 
 class FiLMResidualBlock(nn.Module):
     """Two conv blocks; the condition sets a per-channel scale and bias between them (FiLM)."""
 
-    def __init__(self, c_in: int, c_out: int, cond_dim: int, kernel: int, groups: int) -> None:
+    def __init__(self, c_in: int, c_out: int, cond_dim: int, kernel: int, groups: int, matmul_below: int = 0) -> None:
         super().__init__()
-        self.block0 = Conv1dBlock(c_in, c_out, kernel, groups)
-        self.block1 = Conv1dBlock(c_out, c_out, kernel, groups)
+        self.block0 = Conv1dBlock(c_in, c_out, kernel, groups, matmul_below)
+        self.block1 = Conv1dBlock(c_out, c_out, kernel, groups, matmul_below)
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
-        self.residual = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+        self.residual = Conv1d(c_in, c_out, 1, matmul_below=matmul_below) if c_in != c_out else nn.Identity()
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         out = self.block0(x)
@@ -48,28 +76,34 @@ class FiLMResidualBlock(nn.Module):
 class ConditionalUnet1D(nn.Module):
     """``eps = f(x_tau, tau, c)``: x (B, H, A) noised chunk, tau (B,) diffusion steps, c (B, cond_dim).
 
-    Levels ``down_dims``; every level but the last halves the time axis."""
+    Levels ``down_dims``; every level but the last halves the time axis. ``matmul_below``: see
+    :class:`Conv1d` (0 = torch's convolution kernels always)."""
 
     def __init__(self, action_dim: int, cond_dim: int, down_dims: tuple[int, ...] = (64, 128, 256),
-                 kernel: int = 3, groups: int = 8, step_embed_dim: int = 64) -> None:
+                 kernel: int = 3, groups: int = 8, step_embed_dim: int = 64, matmul_below: int = 0) -> None:
         super().__init__()
         self.step_embed = nn.Sequential(SinusoidalStepEmbedding(step_embed_dim), nn.Linear(step_embed_dim, 4 * step_embed_dim),
                                         nn.Mish(), nn.Linear(4 * step_embed_dim, step_embed_dim))
         c = step_embed_dim + cond_dim
+        mb = matmul_below
         dims = [action_dim, *down_dims]
         pairs = list(zip(dims[:-1], dims[1:]))
         self.down = nn.ModuleList()
         for i, (a, b) in enumerate(pairs):
             last = i == len(pairs) - 1
-            self.down.append(nn.ModuleList([FiLMResidualBlock(a, b, c, kernel, groups), FiLMResidualBlock(b, b, c, kernel, groups),
-                                            nn.Identity() if last else nn.Conv1d(b, b, 3, stride=2, padding=1)]))
+            self.down.append(nn.ModuleList([
+                FiLMResidualBlock(a, b, c, kernel, groups, mb), FiLMResidualBlock(b, b, c, kernel, groups, mb),
+                nn.Identity() if last else Conv1d(b, b, 3, stride=2, padding=1, matmul_below=mb)]))
         mid = down_dims[-1]
-        self.mid = nn.ModuleList([FiLMResidualBlock(mid, mid, c, kernel, groups), FiLMResidualBlock(mid, mid, c, kernel, groups)])
+        self.mid = nn.ModuleList([FiLMResidualBlock(mid, mid, c, kernel, groups, mb),
+                                  FiLMResidualBlock(mid, mid, c, kernel, groups, mb)])
         self.up = nn.ModuleList()
         for i, (a, b) in enumerate(reversed(pairs[1:])):
-            self.up.append(nn.ModuleList([FiLMResidualBlock(2 * b, a, c, kernel, groups), FiLMResidualBlock(a, a, c, kernel, groups),
-                                          nn.ConvTranspose1d(a, a, 4, stride=2, padding=1)]))
-        self.final = nn.Sequential(Conv1dBlock(down_dims[0], down_dims[0], kernel, groups), nn.Conv1d(down_dims[0], action_dim, 1))
+            self.up.append(nn.ModuleList([
+                FiLMResidualBlock(2 * b, a, c, kernel, groups, mb), FiLMResidualBlock(a, a, c, kernel, groups, mb),
+                nn.ConvTranspose1d(a, a, 4, stride=2, padding=1)]))
+        self.final = nn.Sequential(Conv1dBlock(down_dims[0], down_dims[0], kernel, groups, mb),
+                                   Conv1d(down_dims[0], action_dim, 1, matmul_below=mb))
 
     def forward(self, x: torch.Tensor, timesteps: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         g = torch.cat([self.step_embed(timesteps), cond], -1)

@@ -7,7 +7,6 @@ Actions here are normalised (:class:`~aqf.model.policy.processor_policy.ActionNo
 
 from __future__ import annotations
 
-import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -45,16 +44,6 @@ def make_schedulers(cfg: DiffusionHeadConfig):
     return train, sample
 
 
-def conv_backend(rows: int, onednn_min_rows: int, device) -> contextlib.AbstractContextManager:
-    """The convolution path of one sampling call: native CPU kernels below ``onednn_min_rows`` rows
-    (see :class:`DiffusionHeadConfig`), else the default. The switch is torch's own scoped context
-    manager; it restores the previous setting on exit."""
-    if torch.device(device).type == "cpu" and rows < onednn_min_rows and torch.backends.mkldnn.is_available():
-        # only the enabled flag: the other flags left as they are (setting allow_tf32 warns on CPU builds)
-        return torch.backends.mkldnn.flags(enabled=False, deterministic=None, allow_tf32=None, fp32_precision=None)
-    return contextlib.nullcontext()
-
-
 @dataclass
 class HeadLoss:
     total: torch.Tensor        # action + progress_weight * progress
@@ -75,7 +64,7 @@ class DiffusionPolicyHead(nn.Module):
         self.projector = nn.Sequential(nn.LayerNorm(d_z), nn.Linear(d_z, cfg.cond_dim), nn.GELU(),
                                        nn.Linear(cfg.cond_dim, cfg.cond_dim))
         self.denoiser = ConditionalUnet1D(cfg.action_dim, cfg.cond_dim, tuple(cfg.down_dims), cfg.kernel_size,
-                                          cfg.n_groups, cfg.step_embed_dim)
+                                          cfg.n_groups, cfg.step_embed_dim, cfg.matmul_conv_below)
         self.progress_head = (nn.Sequential(nn.Linear(cfg.cond_dim, cfg.cond_dim), nn.GELU(),
                                             nn.Linear(cfg.cond_dim, cfg.horizon)) if cfg.progress_weight > 0 else None)
         self.train_scheduler, self.sample_scheduler = make_schedulers(cfg)
@@ -109,13 +98,14 @@ class DiffusionPolicyHead(nn.Module):
 
     @torch.no_grad()
     def sample(self, z: torch.Tensor, num_samples: int | None = None, generator: torch.Generator | None = None,
-               steps: int | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
+               steps: int | None = None, noise: torch.Tensor | None = None, denoiser=None) -> torch.Tensor:
         """(B, N, H, A) normalised chunks, N = ``num_samples`` (default ``cfg.num_samples``), denoised
         with the configured sampler over ``steps`` (default ``cfg.inference_steps``) steps.
 
         ``noise`` (B, N, H, A), when given, is the initial noise (so that each row's samples can come
         from its own generator); otherwise it is drawn from ``generator``. DDIM (eta 0) is then
-        deterministic; DDPM also draws per-step noise from ``generator``."""
+        deterministic; DDPM also draws per-step noise from ``generator``. ``denoiser``: a callable to
+        use instead of ``self.denoiser`` (e.g. a ``torch.compile``-d copy of it)."""
         n = int(num_samples or self.cfg.num_samples)
         B = z.shape[0]
         cond = self.projector(z).repeat_interleave(n, 0)
@@ -129,10 +119,10 @@ class DiffusionPolicyHead(nn.Module):
             x = torch.randn(shape, generator=generator, device=z.device, dtype=cond.dtype)
         sched = self.sample_scheduler
         sched.set_timesteps(int(steps or self.cfg.inference_steps), device=z.device)
-        with conv_backend(B * n, self.cfg.onednn_min_rows, z.device):
-            for t in sched.timesteps:
-                eps = self.denoiser(x, t.expand(B * n).to(z.device), cond)
-                x = sched.step(eps, t, x, generator=generator).prev_sample
+        denoiser = self.denoiser if denoiser is None else denoiser
+        for t in sched.timesteps:
+            eps = denoiser(x, t.expand(B * n).to(z.device), cond)
+            x = sched.step(eps, t, x, generator=generator).prev_sample
         return x.view(B, n, self.cfg.horizon, self.cfg.action_dim)
 
     @torch.no_grad()
