@@ -17,8 +17,9 @@ def test_bench_all_writes_one_json_with_every_requested_part(tmp_path, capsys):
     s = res["serve"]
     assert s["requests"] == 5 and 0 < s["in_process_ms_p50"] and s["raw_round_trip_ms_p95"] >= s["raw_round_trip_ms_p50"]
     assert s["png_request_bytes"] < s["raw_request_bytes"]          # a real frame compresses
-    assert s["raw_overhead_ms_p50"] == s["raw_round_trip_ms_p50"] - s["in_process_ms_p50"]
-    assert set(s["targets_met"]) == {"raw_overhead_ms_p50"}
+    # the hop is the round trip minus the server's own inference time, both measured per request
+    assert 0 < s["server_inference_ms_p50"] and s["raw_overhead_ms_p50"] < s["raw_round_trip_ms_p50"]
+    assert s["compiled"] is False and set(s["targets_met"]) == {"raw_overhead_ms_p50"}
     text = capsys.readouterr().out
     assert "serve" in text and "raw_round_trip_ms_p50" in text and "wrote" in text
 

@@ -243,6 +243,20 @@ def test_remote_loop_equals_the_in_process_loop(server, checkpoint, tmp_path, ca
     assert res["compare_local"]["identical"] and res["compare_local"]["steps_remote"] >= 2
 
 
+def test_server_worker_sets_its_torch_threads(service):
+    import torch
+    before = torch.get_num_threads()
+    try:
+        with ServerThread(PolicyServer(service, port=0, torch_threads=1)) as st, \
+                PolicyClient(f"ws://127.0.0.1:{st.port}") as c:
+            assert c.infer(IMAGE, "find the chair", "turn left")["type"] == "result"
+            assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+    with pytest.raises(AQFError, match="torch_threads must be >= 1"):
+        PolicyServer(service, port=0, torch_threads=0)
+
+
 def test_serve_and_client_refuse_bad_arguments(checkpoint, capsys):
     assert main(["serve", "--checkpoint", str(checkpoint), "--host", "0.0.0.0"]) == 2
     assert "requires a shared token" in capsys.readouterr().err

@@ -24,7 +24,7 @@ def cmd_serve(args) -> int:
                          max_clients=args.max_clients)
     lp, cfg = load_for_eval(args.checkpoint, None, list(args.overrides))
     server = PolicyServer(PolicyService(lp, cfg, str(args.checkpoint), compile=args.compile), args.host,
-                          args.port, token, limits)
+                          args.port, token, limits, torch_threads=args.torch_threads)
     try:
         asyncio.run(server.serve_forever())
     except OSError as exc:
@@ -115,6 +115,9 @@ def register(sub) -> None:
     s.add_argument("--queue-size", type=positive_int, default=8, help="inference requests that may wait (all clients)")
     s.add_argument("--max-clients", type=positive_int, default=16)
     s.add_argument("--max-message-mb", type=positive_float, default=8.0, help="largest accepted message")
+    s.add_argument("--torch-threads", type=positive_int, default=1,
+                   help="torch threads of the inference worker (default 1: on a 2-core CPU a worker thread at 2 "
+                        "OpenMP threads served ~2.5x slower)")
     s.add_argument("--compile", action="store_true",
                    help="torch.compile the interface and denoiser (1.4x per request on a 2-core CPU; the first "
                         "requests compile for up to a minute)")

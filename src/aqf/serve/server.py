@@ -52,15 +52,22 @@ class PolicyServer:
     ``infer(InferRequest) -> dict`` (:class:`aqf.serve.service.PolicyService`)."""
 
     def __init__(self, service, host: str = "127.0.0.1", port: int = 8000, token: str | None = None,
-                 limits: ServeLimits | None = None) -> None:
+                 limits: ServeLimits | None = None, torch_threads: int | None = None) -> None:
         check_binding(host, token)
+        if torch_threads is not None and torch_threads < 1:
+            raise AQFError(f"torch_threads must be >= 1, got {torch_threads}")
         self.service = service
         self.host, self.port = host, int(port)
         self.token = token
         self.limits = limits or ServeLimits()
         self.stats = {"served": 0, "errors": 0, "busy": 0, "clients": 0, "connections": 0}
         self._t0 = time.time()
-        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="aqf-infer")
+        # torch runs on this one worker thread. ``torch_threads`` sets the process's torch threads
+        # from it (None: unchanged): on a 2-core CPU, OpenMP teams driven from a second OS thread
+        # ran a request ~2.5x slower at 2 threads than at 1 (``aqf bench all`` serve part).
+        init = None if torch_threads is None else (lambda n=int(torch_threads): _set_torch_threads(n))
+        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="aqf-infer",
+                                                           initializer=init)
         self._queue: asyncio.Queue | None = None
         self._server = None
 
@@ -175,6 +182,11 @@ class PolicyServer:
             await ws.close(1008, "reply not read in time")
         finally:
             self.stats["clients"] -= 1
+
+
+def _set_torch_threads(n: int) -> None:
+    import torch
+    torch.set_num_threads(n)
 
 
 class ServerThread:
