@@ -271,3 +271,27 @@ def test_compiled_single_observation_path_matches_eager_and_falls_back(small_pol
         d = fallback.act(obs)[0]
     assert not fallback.compile
     np.testing.assert_allclose(d.samples, eager.samples, atol=1e-6)
+
+
+def test_latency_variants_change_one_thing_and_restore_it(small_policy):
+    import torch
+
+    from aqf.eval.bench import VARIANTS, _variant
+    from aqf.model.policy.denoiser import Conv1d
+    model, c = small_policy
+    agent = PolicyAgent(model, c, "v", num_samples=3, compile=True)
+    convs = [m for m in model.head.denoiser.modules() if isinstance(m, Conv1d)]
+    state = lambda: (torch.get_num_threads(), agent.sampling_steps, agent.num_samples, agent.compile,
+                     [m.matmul_below for m in convs])
+    before = state()
+    seen = {}
+    for v in VARIANTS:
+        with _variant(agent, model, v):
+            seen[v] = state()
+        assert state() == before, v
+    assert seen["ddim_steps=4"][1] == 4 and seen["samples=1"][2] == 1 and seen["threads=1"][0] == 1
+    assert seen["eager"][3] is False and seen["conv=torch"][4] == [0] * len(convs)
+    assert seen["as_configured"] == before
+    with pytest.raises(ValueError, match="unknown latency variant"):
+        with _variant(agent, model, "warp=9"):
+            pass

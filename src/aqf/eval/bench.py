@@ -132,6 +132,10 @@ def run_bench(cfg, checkpoints: list[str] | None = None, episodes: int = 8, envs
     res: dict = {"preset": cfg.preset, "torch_threads": torch.get_num_threads(), "machine": platform.machine(),
                  "episodes": episodes, "envs": envs, "scenario": "door_obstacle", "domain": "shifted"}
     eps, worlds, _ = generate_episodes("door_obstacle", "shifted", episodes, cfg.eval.closed_loop.episode_seed, cfg.sim)
+    t0 = time.perf_counter()
+    for w in worlds.values():                 # scene set-up (GL context, compiled model), not a control step
+        w.renderer(seed=cfg.seed)
+    res["scene_setup_s"] = time.perf_counter() - t0
     try:
         for short, model, mcfg, trained in _models(cfg, list(checkpoints or [])):
             res[f"{short}_trained"] = trained
@@ -139,9 +143,7 @@ def run_bench(cfg, checkpoints: list[str] | None = None, episodes: int = 8, envs
             agent = PolicyAgent(model, mcfg, short, cc.num_samples, cc.sampling_steps, cc.max_new_tokens)
             res[f"{short}_ddim_steps"] = int(cc.sampling_steps or mcfg.policy.head.inference_steps)
             res[f"{short}_samples"] = int(cc.num_samples)
-            t0 = time.perf_counter()
-            _run(agent, mcfg, eps[:1], worlds, "generated", 1, 2)              # warm-up (GL, allocator)
-            res["scene_setup_s"] = time.perf_counter() - t0
+            _run(agent, mcfg, eps[:1], worlds, "generated", 1, 2)              # warm-up (allocator)
             r = _run(agent, mcfg, eps[:episodes], worlds, "generated", envs)
             n = max(1, len(r.steps))
             res[f"{short}_control_steps"] = len(r.steps)
