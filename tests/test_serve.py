@@ -245,14 +245,24 @@ def test_remote_loop_equals_the_in_process_loop(server, checkpoint, tmp_path, ca
 
 def test_server_worker_sets_its_torch_threads(service):
     import torch
+
+    class Recording:                        # the service, noting the torch threads it runs with
+        def __init__(self, inner):
+            self.inner, self.threads = inner, []
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+        def infer(self, req):
+            self.threads.append(torch.get_num_threads())
+            return self.inner.infer(req)
+
+    rec = Recording(service)
     before = torch.get_num_threads()
-    try:
-        with ServerThread(PolicyServer(service, port=0, torch_threads=1)) as st, \
-                PolicyClient(f"ws://127.0.0.1:{st.port}") as c:
-            assert c.infer(IMAGE, "find the chair", "turn left")["type"] == "result"
-            assert torch.get_num_threads() == 1
-    finally:
-        torch.set_num_threads(before)
+    with ServerThread(PolicyServer(rec, port=0, torch_threads=1)) as st, PolicyClient(f"ws://127.0.0.1:{st.port}") as c:
+        assert c.infer(IMAGE, "find the chair", "turn left")["type"] == "result"
+    assert rec.threads == [1]
+    assert torch.get_num_threads() == before           # a per-thread setting: this thread keeps its own
     with pytest.raises(AQFError, match="torch_threads must be >= 1"):
         PolicyServer(service, port=0, torch_threads=0)
 

@@ -15,7 +15,6 @@ import statistics
 import time
 
 import numpy as np
-import torch
 
 TARGETS: dict = {"raw_overhead_ms_p50": ("<=", 5.0)}     # the hop a robot pays over in-process inference
 
@@ -66,7 +65,6 @@ def run_bench(cfg, checkpoint: str | None = None, requests: int = 30, compile: b
         if i >= 0:
             lat["in_process"].append(1e3 * (time.perf_counter() - t))
     hop: dict[str, list[float]] = {"raw": [], "png": []}
-    threads = torch.get_num_threads()           # the server's worker sets the process's; restored below
     with ServerThread(PolicyServer(svc, port=0, torch_threads=torch_threads)) as st, \
             PolicyClient(f"ws://127.0.0.1:{st.port}", image_encoding="raw") as raw, \
             PolicyClient(f"ws://127.0.0.1:{st.port}", image_encoding="png") as png:
@@ -79,7 +77,6 @@ def run_bench(cfg, checkpoint: str | None = None, requests: int = 30, compile: b
                     lat[enc].append(1e3 * (time.perf_counter() - t))
                     hop[enc].append(lat[enc][-1] - 1e3 * reply["timings"]["total_inference"])
                     lat.setdefault("server_inference", []).append(1e3 * reply["timings"]["total_inference"])
-        torch.set_num_threads(threads)
         for enc, c in clients.items():
             res[f"{enc}_request_bytes"] = len(packb({"type": "infer", "image": c._image(rgb), "task": obs.task,
                                                      "instruction": obs.instruction, "seed": 0}))

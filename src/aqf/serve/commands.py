@@ -117,7 +117,7 @@ def register(sub) -> None:
     s.add_argument("--max-message-mb", type=positive_float, default=8.0, help="largest accepted message")
     s.add_argument("--torch-threads", type=positive_int, default=1,
                    help="torch threads of the inference worker (default 1: on a 2-core CPU a worker thread at 2 "
-                        "OpenMP threads served ~2.5x slower)")
+                        "OpenMP threads served ~3x slower)")
     s.add_argument("--compile", action="store_true",
                    help="torch.compile the interface and denoiser (1.4x per request on a 2-core CPU; the first "
                         "requests compile for up to a minute)")

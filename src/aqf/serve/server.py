@@ -62,9 +62,9 @@ class PolicyServer:
         self.limits = limits or ServeLimits()
         self.stats = {"served": 0, "errors": 0, "busy": 0, "clients": 0, "connections": 0}
         self._t0 = time.time()
-        # torch runs on this one worker thread. ``torch_threads`` sets the process's torch threads
-        # from it (None: unchanged): on a 2-core CPU, OpenMP teams driven from a second OS thread
-        # ran a request ~2.5x slower at 2 threads than at 1 (``aqf bench all`` serve part).
+        # torch runs on this one worker thread; ``torch_threads`` sets that thread's torch threads
+        # (a per-thread setting; None: the default): on a 2-core CPU, a worker thread at 2 OpenMP
+        # threads served a request in 214-244 ms instead of 60-90 ms at 1 (README).
         init = None if torch_threads is None else (lambda n=int(torch_threads): _set_torch_threads(n))
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="aqf-infer",
                                                            initializer=init)
