@@ -75,8 +75,8 @@ class PolicyAgent:
     environment's samples).
 
     ``compile``: calls with one observation (a robot; ``aqf serve``) run the interface and the
-    denoiser through ``torch.compile`` (1.4x per control step on a 2-core CPU, measured with ``aqf
-    bench inference``; the first calls compile for ~10-20 s, results agree with eager to ~1e-6).
+    denoiser through ``torch.compile`` (1.15-1.25x per control step over eager on a 2-core CPU,
+    ``aqf bench inference``; the first calls compile, results agree with eager to ~1e-6).
     Batched calls stay eager: a compiled graph would recompile for every batch size. Where
     compilation fails (e.g. no C++ compiler) the agent warns once and stays eager."""
 
@@ -120,8 +120,8 @@ class PolicyAgent:
         return self._compiled
 
     def _sample(self, pack, obs: list[Observation]):
-        """(z-conditioned samples (B, N, H, 4), chosen (B,), interface seconds) on the compiled path
-        when it applies; a compilation failure falls back to eager once and for all."""
+        """(trajectories (B, N, H, 4) in metres, medoid indices (B,), interface seconds), on the
+        compiled path when it applies; a compilation failure falls back to eager once and for all."""
         from aqf.model.policy import representative_index
         clock = time.perf_counter
         interface, denoiser = self._interface_and_sampler(len(obs))

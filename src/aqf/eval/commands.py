@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from aqf.cli_args import add_command_group, add_json_arg, bench_command, positive_int, positive_int_list
+from aqf.eval.sampler_sweep import DEFAULT_SAMPLES, DEFAULT_STEPS
 
 
 def _default_out(checkpoint: str) -> str:
@@ -151,10 +152,10 @@ def register(sub) -> None:
     s = esub.add_parser("sampler-sweep", help="given-instruction success and action direction against DDIM steps x "
                                               "samples per observation (table, plot; resumable)")
     _eval_args(s)
-    s.add_argument("--steps", type=positive_int_list, default=[1, 2, 4, 10], metavar="LIST",
-                   help="comma list of DDIM step counts (default 1,2,4,10)")
-    s.add_argument("--samples", type=positive_int_list, default=[1, 4, 8], metavar="LIST",
-                   help="comma list of samples per observation (default 1,4,8)")
+    s.add_argument("--steps", type=positive_int_list, default=list(DEFAULT_STEPS), metavar="LIST",
+                   help=f"comma list of DDIM step counts (default {','.join(map(str, DEFAULT_STEPS))})")
+    s.add_argument("--samples", type=positive_int_list, default=list(DEFAULT_SAMPLES), metavar="LIST",
+                   help=f"comma list of samples per observation (default {','.join(map(str, DEFAULT_SAMPLES))})")
     s.add_argument("--scenarios", default=None, help="'all' (default: the preset's) or a comma list of scenarios")
     s.add_argument("--episodes", type=positive_int, default=None, help="episodes per scenario and point")
     s.add_argument("--domain", default=None, help="visual domain of the scenes: shifted (default) or train")

@@ -22,8 +22,9 @@ class ClosedLoopConfig:
     labeler's stop threshold — or after ``max_control_steps`` control steps or ``max_episode_s``
     simulated seconds. ``score`` labels every state with the oracle (the reference of the direction
     metrics, and the given instruction); off, a generated-mode run skips it and measures what a
-    deployed robot runs (its steps then have no reference directions). ``baselines`` also runs the oracle, an always-"turn left" agent and the
-    visible-goal rule on the same episodes, so every table shows its floor and ceiling.
+    deployed robot runs (its steps then have no reference directions). ``baselines`` also runs the
+    oracle, an always-"turn left" agent and the visible-goal rule on the same episodes, so every
+    table shows its floor and ceiling.
     """
 
     scenarios: list[str] = field(default_factory=lambda: ["fridge_far_target", "door_obstacle",

@@ -9,7 +9,8 @@ difference between points is the sampler's.
 
 The folder is resumable: each (point, scenario) block is written atomically
 (``points/steps{K}_samples{N}/{scenario}.json``), then the point's summary
-(``points/steps{K}_samples{N}.json``); finished blocks and points are skipped on a re-run; a folder made for another checkpoint or other settings is refused.
+(``points/steps{K}_samples{N}.json``); finished blocks and points are skipped on a re-run; a
+folder made for another checkpoint or other settings is refused.
 ``sweep.json`` / ``sweep.md`` / ``sweep.png`` are rewritten from the points at the end.
 """
 
