@@ -119,7 +119,7 @@ def register(sub) -> None:
                    help="torch threads of the inference worker (default 1: on a 2-core CPU a worker thread at 2 "
                         "OpenMP threads served ~3x slower)")
     s.add_argument("--compile", action="store_true",
-                   help="torch.compile the interface and denoiser (1.4x per request on a 2-core CPU; the first "
+                   help="torch.compile the interface and denoiser (1.15-1.25x per control step here; the first "
                         "requests compile for up to a minute)")
     s.set_defaults(func=cmd_serve)
 
