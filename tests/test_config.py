@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import pytest
 
 from aqf.config import dump_yaml, load_config
@@ -63,3 +65,19 @@ def test_presets_enable_the_main_instruction_training_configuration():
     iface = build_interface(paper.policy.action_qformer, 2048, 2048)
     head = DiffusionPolicyHead(paper.policy.head, paper.policy.action_qformer.d_model)
     assert iface.queries.shape == (16, 1024) and head.projector[1].in_features == 1024
+
+
+def test_shipped_presets_and_deepspeed_configs_resolve_from_the_package(tmp_path):
+    import aqf
+    from aqf.config import config_dir, list_presets
+    from aqf.errors import AQFError
+    from aqf.train.commands import resolve_deepspeed
+    assert config_dir().is_relative_to(Path(aqf.__file__).parent)
+    assert {"tiny", "study", "paper"} <= set(list_presets())
+    shipped = Path(resolve_deepspeed("zero2"))
+    assert shipped.is_file() and shipped.is_relative_to(Path(aqf.__file__).parent)
+    own = tmp_path / "ds.json"
+    own.write_text("{}")
+    assert resolve_deepspeed(str(own)) == str(own)
+    with pytest.raises(AQFError, match="shipped: zero2"):
+        resolve_deepspeed("zero9")

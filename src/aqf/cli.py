@@ -1,4 +1,4 @@
-"""``aqf`` command line. Every command takes ``--preset`` (a YAML in configs/ or a path) and any
+"""``aqf`` command line. Every command takes ``--preset`` (a preset shipped in aqf/configs/ or a YAML path) and any
 number of ``--set key.path=value`` overrides; errors are one line on stderr with exit code 2."""
 
 from __future__ import annotations
@@ -25,6 +25,14 @@ def _add_source_args(p: argparse.ArgumentParser) -> None:
 
 
 # ---------------------------------------------------------------------------- commands
+def cmd_config_list(args) -> int:
+    from aqf.config import config_dir, list_presets
+    print(f"presets in {config_dir()}:")
+    for name in list_presets():
+        print(f"  {name}")
+    return 0
+
+
 def cmd_config_show(args) -> int:
     from aqf.config import dump_yaml
     print(dump_yaml(_cfg(args)), end="")
@@ -160,6 +168,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = csub.add_parser("show", help="print the resolved config (preset + overrides) as YAML")
     _add_config_args(s)
     s.set_defaults(func=cmd_config_show)
+    s = csub.add_parser("list", help="list the presets that --preset NAME finds")
+    s.set_defaults(func=cmd_config_list)
 
     ssub = add_command_group(sub, "sim", "the MuJoCo ObjectNav simulator: render, rollout, episodes, bench")
     s = ssub.add_parser("render", help="first-person PNG and top-down map of a scene or episode")

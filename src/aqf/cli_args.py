@@ -8,7 +8,7 @@ from pathlib import Path
 
 
 def add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="tiny", help="config preset name (configs/NAME.yaml) or a YAML path")
+    p.add_argument("--preset", default="tiny", help="a shipped preset name (tiny, study, paper; see aqf config list) or a YAML path")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set sim.camera.width=128 (repeatable)")
     p.add_argument("--backbone", default=None, metavar="PATH",

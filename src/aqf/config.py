@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import importlib.resources
 import os
 import types
 from dataclasses import dataclass, field
@@ -47,11 +48,23 @@ class AQFConfig:
 
 
 def config_dir() -> Path:
-    """Directory holding the YAML presets (``configs/`` at the repository root, or $AQF_CONFIG_DIR)."""
+    """Directory holding the YAML presets: ``$AQF_CONFIG_DIR`` when set, else the presets shipped inside
+    the package (``aqf/configs``, read with :mod:`importlib.resources`, so a wheel install finds them)."""
     env = os.environ.get("AQF_CONFIG_DIR")
     if env:
         return Path(env)
-    return Path(__file__).resolve().parents[2] / "configs"
+    return packaged_path("configs")
+
+
+def packaged_path(name: str) -> Path:
+    """A data file or folder shipped inside the ``aqf`` package, as a filesystem path.
+
+    Raises :class:`ConfigError` when the package is installed somewhere that has no filesystem
+    (e.g. a zip import), which this package does not support."""
+    resource = importlib.resources.files("aqf").joinpath(name)
+    if not isinstance(resource, Path):
+        raise ConfigError(f"the aqf package is not installed on a filesystem ({resource!r}); reinstall it with pip")
+    return resource
 
 
 def list_presets() -> list[str]:
@@ -141,7 +154,7 @@ def read_preset_tree(path: Path, _chain: tuple[Path, ...] = ()) -> dict:
 
 
 def load_config(preset: str = "tiny", overrides: list[str] | None = None) -> AQFConfig:
-    """Loads a preset (name in ``configs/`` or a YAML path; ``extends: NAME`` inherits another
+    """Loads a preset (a name shipped in ``aqf/configs/`` or a YAML path; ``extends: NAME`` inherits another
     preset) and applies dotted overrides."""
     path = resolve_preset(preset)
     tree = read_preset_tree(path)
@@ -276,4 +289,4 @@ def dump_yaml(cfg: Any) -> str:
 
 
 __all__ = ["AQFConfig", "apply_overrides", "load_config", "from_dict", "to_dict", "dump_yaml", "list_presets",
-           "parse_override", "config_dir", "merge_trees", "read_preset_tree", "config_differences"]
+           "parse_override", "config_dir", "packaged_path", "merge_trees", "read_preset_tree", "config_differences"]

@@ -22,11 +22,28 @@ def _policy_overrides(args) -> list[str]:
     return extra
 
 
+def resolve_deepspeed(name_or_path: str) -> str:
+    """A DeepSpeed config: an existing JSON path, or the name of one shipped with the package
+    (``zero2`` -> ``aqf/configs/deepspeed/zero2.json``)."""
+    from aqf.config import packaged_path
+    from aqf.errors import AQFError
+    if Path(name_or_path).is_file():
+        return name_or_path
+    shipped = packaged_path("configs") / "deepspeed"
+    candidate = shipped / f"{name_or_path}.json"
+    if candidate.is_file():
+        return str(candidate)
+    names = sorted(p.stem for p in shipped.glob("*.json"))
+    raise AQFError(f"DeepSpeed config '{name_or_path}' is neither a file nor a shipped config "
+                   f"(shipped: {', '.join(names) or 'none'})")
+
+
 def cmd_train_policy(args) -> int:
     from aqf.train.train_policy import train_policy
     args.overrides = list(args.overrides) + _policy_overrides(args)
     cfg = config_from_args(args)
-    m = train_policy(args.data, args.out, cfg, val=args.val, steps=args.steps, deepspeed=args.deepspeed)
+    deepspeed = resolve_deepspeed(args.deepspeed) if args.deepspeed else None
+    m = train_policy(args.data, args.out, cfg, val=args.val, steps=args.steps, deepspeed=deepspeed)
     if not m["main_process"]:
         return 0                                             # the other ranks of a data-parallel run stay quiet
     print(f"trained {m['interface']} ({m['routing']}) for {m['steps']} steps in {m['train_seconds']} s, "
@@ -59,7 +76,7 @@ def register_train(tsub) -> None:
                                                    "vision_encoder_frozen, full_update, block_image_route, "
                                                    "block_instruction_route")
     s.add_argument("--steps", type=positive_int, default=None, help="optimizer steps (default train.policy.steps)")
-    s.add_argument("--deepspeed", default=None, metavar="JSON", help="a DeepSpeed config (e.g. configs/deepspeed/zero2.json; GPU)")
+    s.add_argument("--deepspeed", default=None, metavar="JSON", help="a DeepSpeed config: a JSON path or a shipped name (zero2; GPU)")
     s.add_argument("--out", required=True, help="run folder (re-running resumes from its last checkpoint)")
     s.set_defaults(func=cmd_train_policy)
 
