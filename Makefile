@@ -9,7 +9,7 @@ STAMP := $(VENV)/.stamp-install
 GL_DEBS := libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6
 DEMO_OUT ?= runs/demo
 
-.PHONY: setup system-deps demo test test-slow bench clean
+.PHONY: setup system-deps demo test test-slow test-openpi bench clean
 
 setup: system-deps $(STAMP)
 
@@ -44,6 +44,10 @@ test: setup
 
 test-slow: setup
 	$(VENV)/bin/python -m pytest -n 2 -q -m slow
+
+# The real openpi-client (0.1.2, from the registry, pins numpy<2) against aqf serve, in a throwaway venv.
+test-openpi: setup
+	$(VENV)/bin/python -m pytest -q -m slow tests/test_serve_openpi.py
 
 bench: setup
 	$(VENV)/bin/aqf bench all --json

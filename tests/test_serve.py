@@ -48,7 +48,7 @@ def test_round_trip_metadata_health_and_inference(server, service):
     from aqf.eval.agents import Observation
     with PolicyClient(_url(server)) as c:
         m = c.metadata
-        assert m["protocol"] == 1 and m["interface"] == "action_qformer" and m["horizon"] == 8
+        assert m["protocol"] == 2 and m["interface"] == "action_qformer" and m["horizon"] == 8
         assert m["auth_required"] is False and m["limits"]["max_message_bytes"] == 2 ** 20
         h = c.health()
         assert h["ok"] is True and h["queue"] == 0

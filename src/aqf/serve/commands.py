@@ -24,7 +24,8 @@ def cmd_serve(args) -> int:
                          max_clients=args.max_clients)
     lp, cfg = load_for_eval(args.checkpoint, None, list(args.overrides))
     server = PolicyServer(PolicyService(lp, cfg, str(args.checkpoint), compile=args.compile), args.host,
-                          args.port, token, limits, torch_threads=args.torch_threads)
+                          args.port, token, limits, torch_threads=args.torch_threads,
+                          openpi_compat=not args.no_openpi_compat)
     try:
         asyncio.run(server.serve_forever())
     except OSError as exc:
@@ -111,7 +112,10 @@ def register(sub) -> None:
     s.add_argument("--checkpoint", required=True, help="a policy folder (…/policy) written by `aqf train policy`")
     s.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback; others need --token)")
     s.add_argument("--port", type=int, default=8000)
-    s.add_argument("--token", default=None, help="shared token every request must carry (default $AQF_SERVE_TOKEN)")
+    s.add_argument("--token", default=None, help="shared token every request must carry, or a client sends once as "
+                                                 "an 'Authorization: Api-Key <token>' header (default $AQF_SERVE_TOKEN)")
+    s.add_argument("--no-openpi-compat", action="store_true",
+                   help="refuse messages without 'type' instead of reading them as openpi observations")
     s.add_argument("--queue-size", type=positive_int, default=8, help="inference requests that may wait (all clients)")
     s.add_argument("--max-clients", type=positive_int, default=16)
     s.add_argument("--max-message-mb", type=positive_float, default=8.0, help="largest accepted message")

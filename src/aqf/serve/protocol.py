@@ -1,7 +1,9 @@
 """The policy server's wire protocol: msgpack messages over a websocket (binary frames).
 
-Numpy arrays travel as maps ``{"__ndarray__": True, "data": <bytes>, "dtype": "<f4", "shape": [...]}``
-(the msgpack-numpy convention of current robot-policy servers, e.g. openpi). Messages:
+Numpy arrays travel as maps ``{b"__ndarray__": True, b"data": <bytes>, b"dtype": "<f4", b"shape": [...]}``
+and numpy scalars as ``{b"__npgeneric__": True, b"data": <value>, b"dtype": "<f4"}``, with **bytes** keys:
+openpi's ``msgpack_numpy`` rules, so an openpi client decodes our replies. Decoding also accepts the
+same maps with str keys (what this package sent before protocol 2). Messages:
 
 client -> server
     ``{"type": "health"}``
@@ -15,6 +17,8 @@ server -> client
     ``{"type": "result", "id", "instruction", "generated", "ood", "trajectory" (H x 4 float32),
        "samples" (N x H x 4 float32), "chosen", "timings" {stage: seconds}}``
     ``{"type": "error", "error": "<what was wrong>", "id": ...}``
+
+A message without ``type`` is an openpi observation (:mod:`aqf.serve.openpi_compat`).
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ import numpy as np
 
 from aqf.errors import AQFError
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 IMAGE_FORMATS = ("PNG", "JPEG")
 
 
@@ -36,31 +40,46 @@ class ProtocolError(AQFError):
     """A message the server (or client) cannot accept; the text is sent back as the error reply."""
 
 
+UNSUPPORTED_KINDS = ("V", "O", "c")           # structured, object and complex: refused like openpi does
+
+
 def _encode(obj: Any) -> Any:
+    if isinstance(obj, (np.ndarray, np.generic)) and obj.dtype.kind in UNSUPPORTED_KINDS:
+        raise TypeError(f"arrays of dtype {obj.dtype} cannot be sent")
     if isinstance(obj, np.ndarray):
-        if obj.dtype == object:
-            raise TypeError("object arrays cannot be sent")
-        return {"__ndarray__": True, "data": np.ascontiguousarray(obj).tobytes(), "dtype": obj.dtype.str,
-                "shape": list(obj.shape)}
+        return {b"__ndarray__": True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str,
+                b"shape": list(obj.shape)}
     if isinstance(obj, np.generic):
-        return obj.item()
+        return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
     raise TypeError(f"cannot encode {type(obj).__name__}")
 
 
+def _field(obj: dict, name: str, keys: str) -> Any:
+    return obj[name.encode() if keys == "bytes" else name]
+
+
 def _decode(obj: dict) -> Any:
-    if obj.get("__ndarray__") is True:
-        try:
-            dtype = np.dtype(obj["dtype"])
-            shape = tuple(int(s) for s in obj["shape"])
-            data = obj["data"]
-            if dtype.hasobject or not isinstance(data, bytes):
-                raise ValueError("bad array payload")
-            if any(s < 0 for s in shape) or int(np.prod(shape, dtype=np.int64)) * dtype.itemsize != len(data):
-                raise ValueError(f"{len(data)} bytes do not hold an array of shape {list(shape)} and dtype {dtype.str}")
-            return np.frombuffer(data, dtype=dtype).reshape(shape)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ProtocolError(f"malformed array: {exc}") from None
-    return obj
+    for marker in (b"__ndarray__", "__ndarray__", b"__npgeneric__", "__npgeneric__"):
+        if obj.get(marker) is True:
+            break
+    else:
+        return obj
+    keys = "bytes" if isinstance(marker, bytes) else "str"
+    try:
+        dtype = np.dtype(_field(obj, "dtype", keys))
+        if dtype.kind in UNSUPPORTED_KINDS:
+            raise ValueError(f"dtype {dtype} is not accepted")
+        data = _field(obj, "data", keys)
+        if "npgeneric" in str(marker):
+            return dtype.type(data)
+        shape = tuple(int(s) for s in _field(obj, "shape", keys))
+        if not isinstance(data, bytes):
+            raise ValueError("bad array payload")
+        if any(s < 0 for s in shape) or int(np.prod(shape, dtype=np.int64)) * dtype.itemsize != len(data):
+            raise ValueError(f"{len(data)} bytes do not hold an array of shape {list(shape)} and dtype {dtype.str}")
+        return np.frombuffer(data, dtype=dtype).reshape(shape)
+    except (KeyError, TypeError, ValueError, OverflowError) as exc:
+        raise ProtocolError(f"malformed array: {exc}") from None
 
 
 def packb(obj: Any) -> bytes:
@@ -146,7 +165,7 @@ def decode_image(value: Any, limits: ServeLimits) -> np.ndarray:
     return value
 
 
-def _text(msg: dict, key: str, limits: ServeLimits, required: bool) -> str | None:
+def request_text(msg: dict, key: str, limits: ServeLimits, required: bool) -> str | None:
     v = msg.get(key)
     if v is None:
         if required:
@@ -159,7 +178,7 @@ def _text(msg: dict, key: str, limits: ServeLimits, required: bool) -> str | Non
     return v
 
 
-def _int(msg: dict, key: str, lo: int, hi: int) -> int | None:
+def request_int(msg: dict, key: str, lo: int, hi: int) -> int | None:
     v = msg.get(key)
     if v is None:
         return None
@@ -168,30 +187,45 @@ def _int(msg: dict, key: str, lo: int, hi: int) -> int | None:
     return v
 
 
-def parse_request(msg: Any, limits: ServeLimits) -> tuple[str, InferRequest | None]:
-    """Validates a decoded message: ``("health", None)`` or ``("infer", InferRequest)``."""
-    if not isinstance(msg, dict):
-        raise ProtocolError(f"a message must be a map, got {type(msg).__name__}")
-    kind = msg.get("type")
-    if kind not in FIELDS:
-        raise ProtocolError(f"unknown message type {kind!r} (expected one of {', '.join(sorted(FIELDS))})")
-    unknown = sorted(str(k) for k in msg if k not in FIELDS[kind])
-    if unknown:
-        raise ProtocolError(f"unknown field(s) for '{kind}': {', '.join(unknown)}")
+def is_openpi_observation(msg: Any) -> bool:
+    """A map without ``type``: what an openpi client sends (see :mod:`aqf.serve.openpi_compat`)."""
+    return isinstance(msg, dict) and "type" not in msg
+
+
+def _check_id_and_token(msg: dict) -> None:
     rid = msg.get("id")
     if rid is not None and not (isinstance(rid, int) and not isinstance(rid, bool)) and \
             not (isinstance(rid, str) and len(rid) <= 128):
         raise ProtocolError("'id' must be an integer or a string of at most 128 characters")
     if "token" in msg and not isinstance(msg["token"], str):
         raise ProtocolError("'token' must be a string")
+
+
+def parse_request(msg: Any, limits: ServeLimits, openpi: bool = False) -> tuple[str, InferRequest | None]:
+    """Validates a decoded message: ``("health", None)`` or ``("infer", InferRequest)``. With
+    ``openpi``, a map without ``type`` is read as an openpi observation."""
+    if not isinstance(msg, dict):
+        raise ProtocolError(f"a message must be a map, got {type(msg).__name__}")
+    if openpi and is_openpi_observation(msg):
+        from aqf.serve.openpi_compat import parse_observation
+        _check_id_and_token(msg)
+        return "infer", parse_observation(msg, limits)
+    kind = msg.get("type")
+    if kind not in FIELDS:
+        hint = "" if openpi or "type" in msg else " (openpi-style observations need the server's openpi mode)"
+        raise ProtocolError(f"unknown message type {kind!r} (expected one of {', '.join(sorted(FIELDS))}){hint}")
+    unknown = sorted(str(k) for k in msg if k not in FIELDS[kind])
+    if unknown:
+        raise ProtocolError(f"unknown field(s) for '{kind}': {', '.join(unknown)}")
+    _check_id_and_token(msg)
     if kind == "health":
         return kind, None
     if "image" not in msg:
         raise ProtocolError("'image' is required")
-    req = InferRequest(image=decode_image(msg["image"], limits), task=_text(msg, "task", limits, True),
-                       instruction=_text(msg, "instruction", limits, False),
-                       num_samples=_int(msg, "num_samples", 1, limits.max_samples),
-                       seed=_int(msg, "seed", 0, 2 ** 63 - 1) or 0, id=msg.get("id"))
+    req = InferRequest(image=decode_image(msg["image"], limits), task=request_text(msg, "task", limits, True),
+                       instruction=request_text(msg, "instruction", limits, False),
+                       num_samples=request_int(msg, "num_samples", 1, limits.max_samples),
+                       seed=request_int(msg, "seed", 0, 2 ** 63 - 1) or 0, id=msg.get("id"))
     return kind, req
 
 
@@ -200,4 +234,4 @@ def error_reply(text: str, request_id: Any = None) -> dict:
 
 
 __all__ = ["PROTOCOL_VERSION", "ProtocolError", "ServeLimits", "InferRequest", "packb", "unpackb", "parse_request",
-           "decode_image", "error_reply", "FIELDS"]
+           "decode_image", "error_reply", "FIELDS", "is_openpi_observation", "request_text", "request_int"]

@@ -10,7 +10,12 @@
   disconnect). Slow readers are disconnected after ``limits.send_timeout_s``; dropped clients are
   logged and their queued requests skipped.
 * It binds to loopback by default. Binding anywhere else needs a shared token (``--token`` or
-  ``$AQF_SERVE_TOKEN``) that every request must carry; it is compared in constant time.
+  ``$AQF_SERVE_TOKEN``): every request carries it, or the connection sent it once at the handshake as
+  an ``Authorization: Api-Key <token>`` header (openpi's client does); a wrong header is refused with
+  HTTP 401 before the websocket opens. Tokens are compared in constant time.
+* openpi compatibility (on by default, ``openpi_compat``): a message without ``type`` is an openpi
+  observation (:mod:`aqf.serve.openpi_compat`), answered with ``actions`` added, and its errors come
+  back as text frames, as openpi's client expects. ``GET /healthz`` answers 200 ``OK``.
 """
 
 from __future__ import annotations
@@ -18,16 +23,32 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import hmac
+import http
 import ipaddress
 import logging
 import threading
 import time
 
 from aqf.errors import AQFError
-from aqf.serve.protocol import ProtocolError, ServeLimits, error_reply, packb, parse_request, unpackb
+from aqf.serve.protocol import (ProtocolError, ServeLimits, error_reply, is_openpi_observation, packb, parse_request,
+                                unpackb)
 
 log = logging.getLogger("aqf.serve")
 TOKEN_ENV = "AQF_SERVE_TOKEN"
+HEALTH_PATH = "/healthz"
+API_KEY_SCHEME = "Api-Key"
+UNAUTHORISED = "unauthorised: missing or wrong token"
+
+
+def header_token(authorization: str | None) -> str | None:
+    """The token of an ``Authorization: Api-Key <token>`` header (None when there is no header);
+    another scheme is a :class:`ProtocolError`."""
+    if authorization is None:
+        return None
+    scheme, _, value = authorization.strip().partition(" ")
+    if scheme != API_KEY_SCHEME or not value.strip():
+        raise ProtocolError(f"the Authorization header must read '{API_KEY_SCHEME} <token>'")
+    return value.strip()
 
 
 def is_loopback(host: str) -> bool:
@@ -52,13 +73,15 @@ class PolicyServer:
     ``infer(InferRequest) -> dict`` (:class:`aqf.serve.service.PolicyService`)."""
 
     def __init__(self, service, host: str = "127.0.0.1", port: int = 8000, token: str | None = None,
-                 limits: ServeLimits | None = None, torch_threads: int | None = None) -> None:
+                 limits: ServeLimits | None = None, torch_threads: int | None = None,
+                 openpi_compat: bool = True) -> None:
         check_binding(host, token)
         if torch_threads is not None and torch_threads < 1:
             raise AQFError(f"torch_threads must be >= 1, got {torch_threads}")
         self.service = service
         self.host, self.port = host, int(port)
         self.token = token
+        self.openpi_compat = bool(openpi_compat)
         self.limits = limits or ServeLimits()
         self.stats = {"served": 0, "errors": 0, "busy": 0, "clients": 0, "connections": 0}
         self._t0 = time.time()
@@ -79,7 +102,7 @@ class PolicyServer:
         self._worker_task = asyncio.create_task(self._worker())
         self._server = await serve(self._handle, self.host, self.port, max_size=self.limits.max_message_bytes,
                                    max_queue=4, ping_interval=20, ping_timeout=20, open_timeout=10, close_timeout=5,
-                                   compression=None)
+                                   compression=None, process_request=self._process_request)
         self.port = self._server.sockets[0].getsockname()[1]
         log.info("serving %s on ws://%s:%d (auth %s, queue %d)", getattr(self.service, "name", "policy"), self.host,
                  self.port, "on" if self.token else "off", self.limits.queue_size)
@@ -118,46 +141,71 @@ class PolicyServer:
             if not fut.cancelled():
                 fut.set_result(res)
 
-    def _authorised(self, msg: dict) -> bool:
-        if not self.token:
-            return True
-        tok = msg.get("token")
+    def _token_ok(self, tok) -> bool:
         return isinstance(tok, str) and hmac.compare_digest(tok.encode(), self.token.encode())
 
-    async def _reply(self, raw) -> dict:
+    def _authorised(self, msg: dict, connection_authorised: bool) -> bool:
+        return not self.token or connection_authorised or self._token_ok(msg.get("token"))
+
+    def _process_request(self, connection, request):
+        """Before the websocket opens: ``GET /healthz``, and a wrong ``Authorization`` header refused."""
+        if request.path == HEALTH_PATH:
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if not self.token:                       # an open server ignores any key a client sends
+            return None
+        try:
+            tok = header_token(request.headers.get("Authorization"))
+        except ProtocolError as exc:
+            log.warning("refusing %s: %s", connection.remote_address, exc)
+            return connection.respond(http.HTTPStatus.UNAUTHORIZED, f"{exc}\n")
+        if tok is not None and not self._token_ok(tok):
+            log.warning("refusing %s: wrong key in the Authorization header", connection.remote_address)
+            return connection.respond(http.HTTPStatus.UNAUTHORIZED, f"{UNAUTHORISED}\n")
+        return None
+
+    async def _reply(self, raw, connection_authorised: bool = False) -> tuple[dict, bool]:
+        """The reply to one message, and whether it is an openpi observation's (whose errors go back
+        as text frames)."""
         t0 = time.perf_counter()
         rid = None
+        openpi = False
         try:
             msg = unpackb(raw, self.limits.max_message_bytes)
             rid = msg.get("id") if isinstance(msg, dict) and isinstance(msg.get("id"), (int, str)) else None
-            kind, req = parse_request(msg, self.limits)
+            openpi = self.openpi_compat and is_openpi_observation(msg)
+            kind, req = parse_request(msg, self.limits, openpi=self.openpi_compat)
         except ProtocolError as exc:
             self.stats["errors"] += 1
             log.warning("bad request: %s", exc)
-            return error_reply(str(exc), rid)
-        if not self._authorised(msg):
+            return error_reply(str(exc), rid), openpi
+        if not self._authorised(msg, connection_authorised):
             self.stats["errors"] += 1
             log.warning("unauthorised request refused")
-            return error_reply("unauthorised: missing or wrong token", rid)
+            return error_reply(UNAUTHORISED, rid), openpi
         if kind == "health":
             return {"type": "health", "ok": True, "id": rid, "queue": self._queue.qsize(),
-                    "uptime_s": round(time.time() - self._t0, 1), **self.stats}
+                    "uptime_s": round(time.time() - self._t0, 1), **self.stats}, openpi
         fut = asyncio.get_running_loop().create_future()
         try:
             self._queue.put_nowait((fut, req))
         except asyncio.QueueFull:
             self.stats["busy"] += 1
-            return error_reply(f"busy: {self.limits.queue_size} requests are already queued; retry later", rid)
+            return error_reply(f"busy: {self.limits.queue_size} requests are already queued; retry later", rid), openpi
         try:
             res = await fut
         except asyncio.CancelledError:
             fut.cancel()
             raise
         res.setdefault("timings", {})["server_total"] = round(time.perf_counter() - t0, 6)
-        return res
+        if openpi:
+            from aqf.serve.openpi_compat import openpi_reply
+            res = openpi_reply(res)
+        return res, openpi
 
-    async def _send(self, ws, obj: dict) -> None:
-        await asyncio.wait_for(ws.send(packb(obj)), self.limits.send_timeout_s)
+    async def _send(self, ws, obj: dict, openpi: bool = False) -> None:
+        """An openpi observation's error goes back as a text frame: openpi's client raises it."""
+        frame = f"aqf serve: {obj['error']}" if openpi and obj.get("type") == "error" else packb(obj)
+        await asyncio.wait_for(ws.send(frame), self.limits.send_timeout_s)
 
     async def _handle(self, ws) -> None:
         from websockets.exceptions import ConnectionClosed
@@ -168,11 +216,14 @@ class PolicyServer:
             return
         self.stats["clients"] += 1
         self.stats["connections"] += 1
-        log.info("client %s connected", peer)
+        # a wrong header never gets here (_process_request refuses it); a right one authorises the connection
+        header_ok = bool(self.token) and ws.request is not None and \
+            _header_present(ws.request.headers.get("Authorization"))
+        log.info("client %s connected%s", peer, " (authorised by header)" if header_ok else "")
         try:
             await self._send(ws, self.service.metadata(self.limits, bool(self.token)))
             async for raw in ws:
-                await self._send(ws, await self._reply(raw))
+                await self._send(ws, *(await self._reply(raw, header_ok)))
             log.info("client %s disconnected", peer)
         except ConnectionClosed as exc:
             log.info("client %s disconnected (%s %s)", peer, exc.rcvd.code if exc.rcvd else "no close frame",
@@ -182,6 +233,13 @@ class PolicyServer:
             await ws.close(1008, "reply not read in time")
         finally:
             self.stats["clients"] -= 1
+
+
+def _header_present(authorization: str | None) -> bool:
+    try:
+        return header_token(authorization) is not None
+    except ProtocolError:
+        return False
 
 
 def _set_torch_threads(n: int) -> None:
@@ -238,4 +296,4 @@ class ServerThread:
         self.stop()
 
 
-__all__ = ["PolicyServer", "ServerThread", "check_binding", "is_loopback", "TOKEN_ENV"]
+__all__ = ["PolicyServer", "ServerThread", "check_binding", "is_loopback", "header_token", "TOKEN_ENV", "HEALTH_PATH"]
