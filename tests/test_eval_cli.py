@@ -64,6 +64,13 @@ def test_closed_loop_probes_and_compare_write_every_output(checkpoint, tmp_path,
     assert "## Fixed-instruction probes" in (out / "results.md").read_text()
     assert (out / "figures" / "probe_object_grounding_0.png").is_file()
     assert (out / "figures" / "bars_probe_correctness.png").is_file()
+    # the summary numbers went to the default tracker (TensorBoard) as well
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    ev = EventAccumulator(str(out / "logs" / "summary"))
+    ev.Reload()
+    tags = ev.Tags()["scalars"]
+    assert any(t.startswith("closed_loop/given/door_obstacle/success") for t in tags), tags
+    assert any(t.startswith("probes/overall/correctness") for t in tags), tags
 
     cmp_dir = tmp_path / "cmp"
     assert main(["eval", "compare", str(out), str(out), "--out", str(cmp_dir)]) == 0

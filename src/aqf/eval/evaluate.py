@@ -27,6 +27,7 @@ import numpy as np
 
 from aqf.errors import AQFError, ConfigError
 from aqf.io import atomic_write_json, atomic_write_text, ensure_writable_dir
+from aqf.tracking import check_installed
 
 MODEL_NAMES = {"direct_fusion": "Direct Fusion", "action_qformer": "Action QFormer"}
 POLICY_INFERENCE_KEYS = {"head.inference_steps", "head.num_samples", "head.sampler"}
@@ -172,10 +173,11 @@ def evaluate_closed_loop(checkpoint: str, out: str | Path, preset: str | None = 
     modes = _check_modes(modes)
     lp, cfg = load_for_eval(checkpoint, preset, overrides, device)
     check_closed_loop_config(cfg)
+    check_installed(cfg.train.report_to)
     name = name or model_name(cfg, lp.meta)
     out = prepare_run(out, _identity("closed_loop", checkpoint, lp, cfg, name))
     run_closed_loop_blocks(out, cfg, PolicyAgent.for_closed_loop(lp.model, cfg, name), modes, show_progress)
-    return write_results(out)
+    return write_results(out, cfg.train.report_to)
 
 
 def evaluate_baselines(out: str | Path, preset: str = "tiny", overrides: list[str] | None = None,
@@ -187,13 +189,14 @@ def evaluate_baselines(out: str | Path, preset: str = "tiny", overrides: list[st
     cfg = load_config(preset, list(overrides or []) + ["eval.closed_loop.baselines=true"])
     modes = _check_modes(modes)
     check_closed_loop_config(cfg)
+    check_installed(cfg.train.report_to)
     ident = {"checkpoint": None, "model": "baselines", "interface": None, "routing": None, "checkpoint_step": None,
              "common": config_digest({"seed": cfg.seed, "sim": asdict(cfg.sim), "labeler": asdict(cfg.data.labeler),
                                       "bootstrap": cfg.eval.bootstrap}),
              "closed_loop": config_digest(asdict(cfg.eval.closed_loop))}
     out = prepare_run(out, ident)
     run_closed_loop_blocks(out, cfg, None, modes, show_progress)
-    return write_results(out)
+    return write_results(out, cfg.train.report_to)
 
 
 def _check_modes(modes: list[str] | None) -> list[str]:
@@ -312,6 +315,7 @@ def evaluate_probes(checkpoint: str, out: str | Path, preset: str | None = None,
     lp, cfg = load_for_eval(checkpoint, preset, list(overrides or []), device)
     pc = cfg.eval.probes
     items = probe_items(pc, cfg.sim.robot.radius)              # validates families and domains first
+    check_installed(cfg.train.report_to)
     name = name or model_name(cfg, lp.meta)
     out = prepare_run(out, _identity("probes", checkpoint, lp, cfg, name))
     d = out / "probes"
@@ -324,7 +328,7 @@ def evaluate_probes(checkpoint: str, out: str | Path, preset: str | None = None,
         atomic_write_json(d / "items.json", {"items": res.items}, indent=None)
         _probe_figures(out, res, cfg)
         atomic_write_json(d / "metrics.json", probe_metrics(res.samples, cfg.seed))    # last: marks the block done
-    return write_results(out)
+    return write_results(out, cfg.train.report_to)
 
 
 def _probe_figures(out: Path, res, cfg) -> None:
@@ -354,6 +358,14 @@ def _probe_figures(out: Path, res, cfg) -> None:
         save_png(side_by_side(fp, td, cap), out / "figures" / f"probe_{fam}_{seen[fam] - 1}.png")
 
 
-def write_results(out: str | Path) -> dict:
+def write_results(out: str | Path, report_to: list[str] | None = None) -> dict:
+    """Writes the folder's results; their numbers also go to the trackers of ``report_to``
+    (``train.report_to``, :func:`aqf.tracking.log_summary`)."""
     from aqf.eval.results import write_run_results
-    return write_run_results(Path(out))
+    from aqf.tracking import log_summary
+    res = write_run_results(Path(out))
+    if report_to:
+        log_summary(report_to, out, f"eval:{Path(out).name}", {k: res[k] for k in ("closed_loop", "probes", "baselines",
+                                                                                   "timing") if k in res},
+                    step=int(res.get("checkpoint_step") or 0))
+    return res

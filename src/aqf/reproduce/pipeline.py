@@ -22,6 +22,7 @@ from aqf.errors import AQFError
 from aqf.model.interfaces.configuration_interfaces import ABLATIONS
 from aqf.model.routing import PAPER_ROUTINGS, REFERENCE_ROUTING
 from aqf.reproduce.stages import Stage
+from aqf.tracking import check_installed
 
 MAIN_ROUTING = "full_update"
 INTERFACES = ("direct_fusion", "action_qformer")
@@ -203,8 +204,10 @@ def _analysis_stage(study: Study, seed: int):
 
 def _report_stage(study: Study):
     def run() -> dict:
-        from aqf.reproduce.report import write_report
+        from aqf.reproduce.report import summary_numbers, write_report
+        from aqf.tracking import log_summary
         paths = write_report(study)
+        log_summary(study.cfg.train.report_to, study.root, f"reproduce:{study.root.name}", summary_numbers(study))
         return {k: str(v) for k, v in paths.items()}
     return run
 
@@ -213,6 +216,7 @@ def plan(study: Study) -> list[Stage]:
     """The study's stages in order, each with an expected cost for the ETA (seconds on the 2-core CPU,
     from the measured tiny study)."""
     cfg, rc = study.cfg, study.cfg.reproduce
+    check_installed(cfg.train.report_to)                     # a missing tracker fails before any stage
     if rc.backbone_steps != 0 and not rc.backbone_steps and not cfg.train.backbone.steps:
         raise AQFError("reproduce.backbone_steps and train.backbone.steps are both unset")
     stages = [Stage(f"data/{split}", f"generate the {split} data split ({n} episodes)", _data_stage(study, split, n), 0.5 * n + 3)

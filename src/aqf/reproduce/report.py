@@ -299,6 +299,11 @@ def _analysis(doc: _Doc, study: Study, analyses: list[dict]) -> None:
         doc.figure(png, f"Attention overlay ({png.stem.removeprefix('attention_overlay_')}).")
 
 
+def summary_numbers(study: Study) -> dict:
+    """The study's headline numbers per model (what the trackers receive)."""
+    return study_numbers(_results(study))
+
+
 def build_markdown(study: Study) -> str:
     state = read_state(study.root)
     fig_dir = study.root / "report" / "figures"
@@ -356,4 +361,4 @@ def write_report(study: Study) -> dict[str, Path]:
     return {"markdown": md, "html": page}
 
 
-__all__ = ["SECTIONS", "build_markdown", "render_html", "write_report"]
+__all__ = ["SECTIONS", "build_markdown", "render_html", "summary_numbers", "write_report"]

@@ -113,5 +113,13 @@ class PolicyTrainConfig:
 
 @dataclass
 class TrainConfig:
+    """``report_to``: the experiment trackers of both trainers, evaluation and reproduce
+    (:mod:`aqf.tracking`: tensorboard, wandb, mlflow; ``[none]`` for none)."""
+
     backbone: PretrainConfig = field(default_factory=PretrainConfig)
     policy: PolicyTrainConfig = field(default_factory=PolicyTrainConfig)
+    report_to: list[str] = field(default_factory=lambda: ["tensorboard"])
+
+    def __post_init__(self) -> None:
+        from aqf.tracking import check_names
+        check_names(self.report_to)

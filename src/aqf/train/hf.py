@@ -2,24 +2,8 @@
 
 from __future__ import annotations
 
-import contextlib
 import os
 from pathlib import Path
-from typing import Iterator
-
-
-@contextlib.contextmanager
-def tensorboard_dir(path: str | Path) -> Iterator[None]:
-    """Points the Trainer's TensorBoard callback at ``path`` for the duration of the block."""
-    previous = os.environ.get("TENSORBOARD_LOGGING_DIR")
-    os.environ["TENSORBOARD_LOGGING_DIR"] = str(path)
-    try:
-        yield
-    finally:
-        if previous is None:
-            os.environ.pop("TENSORBOARD_LOGGING_DIR", None)
-        else:
-            os.environ["TENSORBOARD_LOGGING_DIR"] = previous
 
 
 def last_checkpoint(d: Path) -> Path | None:

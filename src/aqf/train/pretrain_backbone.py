@@ -32,7 +32,8 @@ from aqf.model.losses import LanguageLossWeights, language_loss
 from aqf.model.sequence import SequenceBuilder, frame_array
 from aqf.model.tokenizer import IM_END
 from aqf.train.configuration_train import PretrainConfig
-from aqf.train.hf import last_checkpoint, tensorboard_dir
+from aqf.tracking import check_installed, tracker_env
+from aqf.train.hf import last_checkpoint
 
 
 class VLTaskDataset(Dataset):
@@ -176,6 +177,7 @@ def pretrain_backbone(data: str | Path, out: str | Path, cfg, val: str | Path | 
     """Runs the pretraining stage (see the module docstring); returns the metrics it wrote."""
     from transformers import TrainingArguments
     pc: PretrainConfig = cfg.train.backbone
+    trackers = check_installed(cfg.train.report_to)          # before any work
     out = Path(out)
     t_all = time.time()
     loaded = {role: load_labeled_dataset(path, cfg.data)[0]
@@ -199,11 +201,11 @@ def pretrain_backbone(data: str | Path, out: str | Path, cfg, val: str | Path | 
         output_dir=str(out / "checkpoints"), max_steps=n_steps, per_device_train_batch_size=pc.batch_size,
         learning_rate=pc.lr, lr_scheduler_type="cosine", warmup_steps=pc.warmup_ratio, weight_decay=pc.weight_decay,
         max_grad_norm=pc.max_grad_norm, logging_steps=pc.logging_steps, save_steps=pc.save_steps, save_total_limit=2,
-        report_to=["tensorboard"], remove_unused_columns=False, seed=cfg.seed,
+        report_to=trackers or "none", run_name=out.name, remove_unused_columns=False, seed=cfg.seed,
         data_seed=cfg.seed, dataloader_num_workers=0, use_cpu=not torch.cuda.is_available(), disable_tqdm=False)
     last = last_checkpoint(out / "checkpoints")
     t0 = time.time()
-    with tensorboard_dir(out / "logs"):       # read by the TensorBoard callback when the Trainer is built
+    with tracker_env(trackers, out):       # read by the trackers' callbacks when the Trainer is built
         trainer = _make_trainer_class()(
             model=bb.model, args=args, train_dataset=VLTaskDataset(train_t, builder, cfg.seed, pc.instruction_repeats),
             data_collator=lambda xs: builder.collate(xs, "right"),

@@ -29,7 +29,8 @@ from aqf.model.checkpoint import load_action_weights, load_backbone_weights, sav
 from aqf.model.losses import LanguageLossWeights
 from aqf.model.policy import representative_index
 from aqf.model.sequence import SequenceBuilder
-from aqf.train.hf import last_checkpoint, tensorboard_dir, world_size
+from aqf.tracking import check_installed, tracker_env
+from aqf.train.hf import last_checkpoint, world_size
 from aqf.train.policy_data import PolicyCollator, PolicyDataset, check_policy_table
 from aqf.train.pretrain_backbone import split_by_episode
 from aqf.train.schedules import LossSchedules, ScheduleConfig
@@ -257,6 +258,7 @@ def train_policy(data: str | Path, out: str | Path, cfg, val: str | Path | None 
     from transformers import TrainingArguments
     from aqf.config import to_dict
     tp = cfg.train.policy
+    trackers = check_installed(cfg.train.report_to)          # before any work
     if steps is not None:
         if int(steps) < 1:
             raise AQFError(f"steps must be >= 1, got {steps}")
@@ -290,7 +292,7 @@ def train_policy(data: str | Path, out: str | Path, cfg, val: str | Path | None 
         gradient_accumulation_steps=accum, learning_rate=tp.lr, lr_scheduler_type=tp.lr_scheduler,
         warmup_steps=tp.warmup_ratio, weight_decay=tp.weight_decay, max_grad_norm=tp.max_grad_norm,
         logging_steps=tp.logging_steps, save_steps=tp.save_steps, save_total_limit=tp.save_total_limit,
-        report_to=["tensorboard"], remove_unused_columns=False, seed=cfg.seed, data_seed=cfg.seed,
+        report_to=trackers or "none", run_name=out.name, remove_unused_columns=False, seed=cfg.seed, data_seed=cfg.seed,
         dataloader_num_workers=0, use_cpu=not cuda, bf16=cuda and cfg.backbone.dtype in ("auto", "bfloat16"),
         ddp_backend="gloo" if (world_size() > 1 and not cuda) else None, ddp_find_unused_parameters=True, deepspeed=deepspeed,
         disable_tqdm=False)
@@ -298,7 +300,7 @@ def train_policy(data: str | Path, out: str | Path, cfg, val: str | Path | None 
     sched = LossScheduleCallback(tp.schedules, tp.steps)
     last = last_checkpoint(out / "checkpoints")
     t0 = time.time()
-    with tensorboard_dir(out / "logs"):
+    with tracker_env(trackers, out):
         trainer = PolicyTrainer(model=model, args=args, train_dataset=PolicyDataset(train_t, builder),
                                 data_collator=PolicyCollator(builder), callbacks=[sched, *(callbacks or [])],
                                 run_cfg=cfg, schedule_callback=sched, grad_norm_every=tp.grad_norm_every,
