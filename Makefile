@@ -9,7 +9,7 @@ STAMP := $(VENV)/.stamp-install
 GL_DEBS := libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6
 DEMO_OUT ?= runs/demo
 
-.PHONY: setup system-deps demo test test-slow test-openpi bench clean
+.PHONY: setup system-deps demo test test-slow test-openpi bench docs clean
 
 setup: system-deps $(STAMP)
 
@@ -49,8 +49,12 @@ test-slow: setup
 test-openpi: setup
 	$(VENV)/bin/python -m pytest -q -m slow tests/test_serve_openpi.py
 
+# The documentation site (guides + API reference from the docstrings), offline, warnings are errors.
+docs: setup
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --site-dir site
+
 bench: setup
 	$(VENV)/bin/aqf bench all --json
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) runs .pytest_cache site
