@@ -93,6 +93,11 @@ def test_report_has_every_section_and_is_self_contained(study):
     html = (out / "report.html").read_text()
     srcs = re.findall(r'<img[^>]*src="([^"]+)"', html)
     assert len(srcs) == len(figs) and all(s.startswith("data:image/") for s in srcs)
+    # the study's headline numbers went to the default tracker (TensorBoard) too
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    ev = EventAccumulator(str(out / "logs" / "summary"))
+    ev.Reload()
+    assert any(t.startswith("action_qformer/success_given") for t in ev.Tags()["scalars"]), ev.Tags()["scalars"]
     assert "<table>" in html and "missing figure" not in html
 
 
