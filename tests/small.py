@@ -21,3 +21,16 @@ def save_small_policy(out, extra: list[str]):
     cfg = load_config("tiny", SMALL_MODEL + list(extra))
     save_policy(build_model(cfg).eval(), out, cfg, step=0)
     return out
+
+
+SERVE_FAST = ["eval.closed_loop.max_new_tokens=5", "eval.closed_loop.num_samples=3"]
+
+
+def small_policy_service(tmp_dir):
+    """A small saved policy (``tmp_dir/run/policy``) and the server-side service loaded from it."""
+    from aqf.eval.evaluate import load_for_eval
+    from aqf.serve.service import PolicyService
+    checkpoint = save_small_policy(tmp_dir / "run" / "policy", SERVE_FAST)
+    lp, cfg = load_for_eval(str(checkpoint), None, [])
+    return checkpoint, PolicyService(lp, cfg, str(checkpoint))
+

@@ -14,24 +14,25 @@ from aqf.errors import AQFError
 from aqf.serve.client import PolicyClient, ServerError
 from aqf.serve.protocol import ServeLimits, packb, unpackb
 from aqf.serve.server import PolicyServer, ServerThread, check_binding
-from small import save_small_policy
+from small import small_policy_service
 
-FAST = ["eval.closed_loop.max_new_tokens=5", "eval.closed_loop.num_samples=3"]
 RNG = np.random.default_rng(0)
 IMAGE = RNG.integers(0, 255, (56, 56, 3), dtype=np.uint8)
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    return save_small_policy(tmp_path_factory.mktemp("ckpt") / "run" / "policy", FAST)
+def served(tmp_path_factory):
+    return small_policy_service(tmp_path_factory.mktemp("ckpt"))
 
 
 @pytest.fixture(scope="module")
-def service(checkpoint):
-    from aqf.eval.evaluate import load_for_eval
-    from aqf.serve.service import PolicyService
-    lp, cfg = load_for_eval(str(checkpoint), None, [])
-    return PolicyService(lp, cfg, str(checkpoint))
+def checkpoint(served):
+    return served[0]
+
+
+@pytest.fixture(scope="module")
+def service(served):
+    return served[1]
 
 
 @pytest.fixture(scope="module")

@@ -23,9 +23,8 @@ from aqf.serve.openpi_compat import IMAGE_KEYS
 from aqf.serve.protocol import ServeLimits, packb, unpackb
 from aqf.serve.server import PolicyServer, ServerThread, header_token
 from aqf.errors import AQFError
-from small import save_small_policy
+from test_serve import checkpoint, served, service  # noqa: F401  (the shared small policy and its service)
 
-FAST = ["eval.closed_loop.max_new_tokens=5", "eval.closed_loop.num_samples=3"]
 IMAGE = np.random.default_rng(0).integers(0, 255, (56, 56, 3), dtype=np.uint8)
 TOKEN = "s3cret-token"
 
@@ -72,19 +71,6 @@ class OpenpiStyleClient:
 
     def close(self) -> None:
         self.ws.close()
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    return save_small_policy(tmp_path_factory.mktemp("ckpt") / "run" / "policy", FAST)
-
-
-@pytest.fixture(scope="module")
-def service(checkpoint):
-    from aqf.eval.evaluate import load_for_eval
-    from aqf.serve.service import PolicyService
-    lp, cfg = load_for_eval(str(checkpoint), None, [])
-    return PolicyService(lp, cfg, str(checkpoint))
 
 
 @pytest.fixture(scope="module")
