@@ -89,7 +89,7 @@ def _ask(ws, payload) -> dict:
     ("a text frame", "binary msgpack frames"),
     (packb([1, 2, 3]), "must be a map"),
     (packb({"type": "dance"}), "unknown message type"),
-    (packb({"type": "health", "colour": "red"}), "unknown field(s) for 'health': colour"),
+    (packb({"type": "health", "colour": "red"}), "unknown field(s) for 'health': 'colour'"),
     (packb({"type": "infer", "task": "find the bed"}), "'image' is required"),
     (packb({"type": "infer", "image": IMAGE.astype(np.float32), "task": "x"}), "dtype uint8"),
     (packb({"type": "infer", "image": IMAGE[..., 0], "task": "x"}), "shape (H, W, 3)"),

@@ -15,13 +15,14 @@ def cmd_serve(args) -> int:
     import logging
     from aqf.eval.evaluate import load_for_eval
     from aqf.serve.protocol import ServeLimits
-    from aqf.serve.server import TOKEN_ENV, PolicyServer, check_binding
+    from aqf.serve.server import PolicyServer, check_binding
     from aqf.serve.service import PolicyService
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    token = args.token or os.environ.get(TOKEN_ENV) or None
+    token = resolve_token(args.token, args.token_file)
     check_binding(args.host, token)                  # before the model is loaded
     limits = ServeLimits(max_message_bytes=int(args.max_message_mb * 2 ** 20), queue_size=args.queue_size,
-                         max_clients=args.max_clients)
+                         max_clients=args.max_clients, auth_timeout_s=args.auth_timeout_s,
+                         idle_timeout_s=args.idle_timeout_s, max_connections_per_ip=args.max_connections_per_ip)
     lp, cfg = load_for_eval(args.checkpoint, None, list(args.overrides))
     server = PolicyServer(PolicyService(lp, cfg, str(args.checkpoint), compile=args.compile), args.host,
                           args.port, token, limits, torch_threads=args.torch_threads,
@@ -31,6 +32,40 @@ def cmd_serve(args) -> int:
     except OSError as exc:
         raise AQFError(f"cannot serve on {args.host}:{args.port}: {exc.strerror or exc}") from None
     return 0
+
+
+def read_token_file(path: str) -> str:
+    """The token in ``path`` (surrounding whitespace stripped); warns when others may read the file."""
+    import stat
+    import sys
+    from pathlib import Path
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+        mode = p.stat().st_mode
+    except (OSError, UnicodeDecodeError) as exc:
+        raise AQFError(f"--token-file '{path}' cannot be read: {getattr(exc, 'strerror', None) or exc}") from None
+    token = text.strip()
+    if not token or "\n" in token:
+        raise AQFError(f"--token-file '{path}' must hold the token on one line")
+    if mode & (stat.S_IRGRP | stat.S_IROTH):
+        print(f"warning: --token-file '{path}' is readable by other users (chmod 600 it)", file=sys.stderr)
+    return token
+
+
+def resolve_token(token: str | None, token_file: str | None) -> str | None:
+    """``--token-file`` (preferred), else ``--token`` (visible in ``ps``: warned), else ``$AQF_SERVE_TOKEN``."""
+    import sys
+    from aqf.serve.server import TOKEN_ENV
+    if token and token_file:
+        raise AQFError("give either --token or --token-file, not both")
+    if token_file:
+        return read_token_file(token_file)
+    if token:
+        print("warning: --token is visible to other users in `ps`; prefer --token-file or $AQF_SERVE_TOKEN",
+              file=sys.stderr)
+        return token
+    return os.environ.get(TOKEN_ENV) or None
 
 
 def _run(agent, cfg, scenario: str, episodes: int, mode: str, seed: int):
@@ -112,12 +147,20 @@ def register(sub) -> None:
     s.add_argument("--checkpoint", required=True, help="a policy folder (…/policy) written by `aqf train policy`")
     s.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback; others need --token)")
     s.add_argument("--port", type=int, default=8000)
-    s.add_argument("--token", default=None, help="shared token every request must carry, or a client sends once as "
-                                                 "an 'Authorization: Api-Key <token>' header (default $AQF_SERVE_TOKEN)")
+    s.add_argument("--token-file", default=None, metavar="PATH",
+                   help="a file holding the shared token (preferred: unlike --token it is not visible in ps)")
+    s.add_argument("--token", default=None, help="the shared token a client sends in its first message or as an "
+                                                 "'Authorization: Api-Key <token>' header (default $AQF_SERVE_TOKEN)")
     s.add_argument("--no-openpi-compat", action="store_true",
                    help="refuse messages without 'type' instead of reading them as openpi observations")
     s.add_argument("--queue-size", type=positive_int, default=8, help="inference requests that may wait (all clients)")
-    s.add_argument("--max-clients", type=positive_int, default=16)
+    s.add_argument("--max-clients", type=positive_int, default=16, help="authenticated connections at once")
+    s.add_argument("--max-connections-per-ip", type=positive_int, default=32,
+                   help="open connections from one address, authenticated or not")
+    s.add_argument("--auth-timeout-s", type=positive_float, default=10.0,
+                   help="with a token: seconds a new connection has to send it before it is closed")
+    s.add_argument("--idle-timeout-s", type=positive_float, default=600.0,
+                   help="an authenticated connection silent this long is closed")
     s.add_argument("--max-message-mb", type=positive_float, default=8.0, help="largest accepted message")
     s.add_argument("--torch-threads", type=positive_int, default=1,
                    help="torch threads of the inference worker (default 1: on a 2-core CPU a worker thread at 2 "
@@ -144,4 +187,4 @@ def register(sub) -> None:
     c.set_defaults(func=cmd_client)
 
 
-__all__ = ["register", "compare_loops"]
+__all__ = ["register", "compare_loops", "read_token_file", "resolve_token"]

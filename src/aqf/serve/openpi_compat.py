@@ -31,7 +31,8 @@ from typing import Any
 
 import numpy as np
 
-from aqf.serve.protocol import InferRequest, ProtocolError, ServeLimits, decode_image, request_text, request_int
+from aqf.serve.protocol import (InferRequest, ProtocolError, ServeLimits, decode_image, names_shown, request_int,
+                                request_text)
 
 IMAGE_KEYS = ("observation/image", "image", "observation/exterior_image_1_left")
 TASK_KEY = "prompt"
@@ -65,8 +66,7 @@ def parse_observation(msg: dict, limits: ServeLimits) -> InferRequest:
     keys = [str(k) for k in msg]
     unknown = sorted(k for k in keys if k not in ACCEPTED_KEYS)
     if unknown:
-        shown = ", ".join(repr(k[:64]) for k in unknown[:8])
-        raise ProtocolError(f"unknown observation key(s) {shown}; accepted {_accepted()}")
+        raise ProtocolError(f"unknown observation key(s) {names_shown(unknown)}; accepted {_accepted()}")
     images = [k for k in IMAGE_KEYS if k in msg]
     if not images:
         raise ProtocolError(f"the observation has no image; accepted {_accepted()}")

@@ -40,6 +40,34 @@ class ProtocolError(AQFError):
     """A message the server (or client) cannot accept; the text is sent back as the error reply."""
 
 
+MAX_ERROR_CHARS = 800          # an error reply or log line never exceeds this (client input in it is cut shorter)
+MAX_NAMES_SHOWN = 4            # unknown field names listed in an error, each cut to NAME_CHARS
+NAME_CHARS = 48
+
+
+def bounded(text: str, limit: int = MAX_ERROR_CHARS) -> str:
+    """``text`` with control characters escaped (a field name holding a newline cannot forge a log
+    line) and cut to ``limit`` characters."""
+    import unicodedata
+    out = []
+    n = 0
+    for ch in str(text):
+        piece = ch if unicodedata.category(ch) not in ("Cc", "Cf", "Zl", "Zp") else ch.encode("unicode_escape").decode()
+        out.append(piece)
+        n += len(piece)
+        if n > limit:
+            break
+    joined = "".join(out)
+    return joined if len(joined) <= limit else joined[: limit - 1] + "…"
+
+
+def names_shown(names) -> str:
+    """At most :data:`MAX_NAMES_SHOWN` client-supplied names, each bounded, for an error text."""
+    names = [str(k) for k in names]
+    shown = ", ".join(f"'{bounded(k, NAME_CHARS)}'" for k in names[:MAX_NAMES_SHOWN])
+    return shown + (f" and {len(names) - MAX_NAMES_SHOWN} more" if len(names) > MAX_NAMES_SHOWN else "")
+
+
 UNSUPPORTED_KINDS = ("V", "O", "c")           # structured, object and complex: refused like openpi does
 
 
@@ -103,7 +131,9 @@ def unpackb(data: bytes, max_bytes: int | None = None) -> Any:
 @dataclass(frozen=True)
 class ServeLimits:
     """What the server accepts. ``queue_size``: inference requests waiting across all clients (a
-    request beyond it gets a ``busy`` error at once); ``max_clients``: open connections."""
+    request beyond it gets a ``busy`` error at once); ``max_clients``: authenticated connections (an
+    unauthenticated one counts only against ``max_pending`` and ``max_connections_per_ip`` until its
+    token arrives, within ``auth_timeout_s``)."""
 
     max_message_bytes: int = 8 * 2 ** 20
     max_image_side: int = 2048
@@ -112,6 +142,10 @@ class ServeLimits:
     queue_size: int = 8
     max_clients: int = 16
     send_timeout_s: float = 10.0
+    auth_timeout_s: float = 10.0          # an unauthenticated connection must send a valid token by then
+    idle_timeout_s: float = 600.0         # an authenticated connection silent this long is closed
+    max_connections_per_ip: int = 32      # open connections (authenticated or not) from one address
+    max_pending: int = 256                # unauthenticated connections in all
 
     def __post_init__(self) -> None:
         for k in self.__dataclass_fields__:
@@ -213,10 +247,11 @@ def parse_request(msg: Any, limits: ServeLimits, openpi: bool = False) -> tuple[
     kind = msg.get("type")
     if kind not in FIELDS:
         hint = "" if openpi or "type" in msg else " (openpi-style observations need the server's openpi mode)"
-        raise ProtocolError(f"unknown message type {kind!r} (expected one of {', '.join(sorted(FIELDS))}){hint}")
+        raise ProtocolError(f"unknown message type {bounded(repr(kind), NAME_CHARS)} "
+                            f"(expected one of {', '.join(sorted(FIELDS))}){hint}")
     unknown = sorted(str(k) for k in msg if k not in FIELDS[kind])
     if unknown:
-        raise ProtocolError(f"unknown field(s) for '{kind}': {', '.join(unknown)}")
+        raise ProtocolError(f"unknown field(s) for '{kind}': {names_shown(unknown)}")
     _check_id_and_token(msg)
     if kind == "health":
         return kind, None
@@ -230,8 +265,8 @@ def parse_request(msg: Any, limits: ServeLimits, openpi: bool = False) -> tuple[
 
 
 def error_reply(text: str, request_id: Any = None) -> dict:
-    return {"type": "error", "error": text, "id": request_id}
+    return {"type": "error", "error": bounded(text), "id": request_id}
 
 
-__all__ = ["PROTOCOL_VERSION", "ProtocolError", "ServeLimits", "InferRequest", "packb", "unpackb", "parse_request",
+__all__ = ["PROTOCOL_VERSION", "ProtocolError", "bounded", "names_shown", "ServeLimits", "InferRequest", "packb", "unpackb", "parse_request",
            "decode_image", "error_reply", "FIELDS", "is_openpi_observation", "request_text", "request_int"]

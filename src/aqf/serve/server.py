@@ -9,10 +9,14 @@
   ``limits.max_message_bytes`` is refused by the websocket layer with close code 1009 (a clean
   disconnect). Slow readers are disconnected after ``limits.send_timeout_s``; dropped clients are
   logged and their queued requests skipped.
-* It binds to loopback by default. Binding anywhere else needs a shared token (``--token`` or
-  ``$AQF_SERVE_TOKEN``): every request carries it, or the connection sent it once at the handshake as
-  an ``Authorization: Api-Key <token>`` header (openpi's client does); a wrong header is refused with
-  HTTP 401 before the websocket opens. Tokens are compared in constant time.
+* It binds to loopback by default. Binding anywhere else needs a shared token (``--token-file``,
+  ``--token`` or ``$AQF_SERVE_TOKEN``). A connection authenticates once: with an
+  ``Authorization: Api-Key <token>`` header at the handshake (openpi's client does; a wrong one is
+  refused with HTTP 401 before the websocket opens) or with ``token`` in a message, which must come
+  within ``limits.auth_timeout_s``. Until then it counts only against ``max_pending`` and the
+  per-address cap, not ``max_clients``, and its messages get ``unauthorised`` before any field is
+  validated or image decoded. Tokens are compared in constant time. Error texts are bounded and
+  control characters escaped, in replies and in the log.
 * openpi compatibility (on by default, ``openpi_compat``): a message without ``type`` is an openpi
   observation (:mod:`aqf.serve.openpi_compat`), answered with ``actions`` added, and its errors come
   back as text frames, as openpi's client expects. ``GET /healthz`` answers 200 ``OK``.
@@ -21,6 +25,7 @@
 from __future__ import annotations
 
 import asyncio
+import collections
 import concurrent.futures
 import hmac
 import http
@@ -30,8 +35,8 @@ import threading
 import time
 
 from aqf.errors import AQFError
-from aqf.serve.protocol import (ProtocolError, ServeLimits, error_reply, is_openpi_observation, packb, parse_request,
-                                unpackb)
+from aqf.serve.protocol import (ProtocolError, ServeLimits, bounded, error_reply, is_openpi_observation, packb,
+                                parse_request, unpackb)
 
 log = logging.getLogger("aqf.serve")
 TOKEN_ENV = "AQF_SERVE_TOKEN"
@@ -83,7 +88,8 @@ class PolicyServer:
         self.token = token
         self.openpi_compat = bool(openpi_compat)
         self.limits = limits or ServeLimits()
-        self.stats = {"served": 0, "errors": 0, "busy": 0, "clients": 0, "connections": 0}
+        self.stats = {"served": 0, "errors": 0, "busy": 0, "clients": 0, "pending": 0, "connections": 0}
+        self._per_ip: collections.Counter = collections.Counter()
         self._t0 = time.time()
         # torch runs on this one worker thread; ``torch_threads`` sets that thread's torch threads
         # (a per-thread setting; None: the default): on a 2-core CPU, a worker thread at 2 OpenMP
@@ -163,34 +169,38 @@ class PolicyServer:
             return connection.respond(http.HTTPStatus.UNAUTHORIZED, f"{UNAUTHORISED}\n")
         return None
 
-    async def _reply(self, raw, connection_authorised: bool = False) -> tuple[dict, bool]:
-        """The reply to one message, and whether it is an openpi observation's (whose errors go back
-        as text frames)."""
+    async def _reply(self, raw, connection_authorised: bool = False) -> tuple[dict, bool, bool]:
+        """The reply to one message, whether it is an openpi observation's (whose errors go back as
+        text frames), and whether the message was authorised. The token is checked right after the
+        msgpack decoding, before any field is validated or image decoded."""
         t0 = time.perf_counter()
         rid = None
         openpi = False
+        authorised = connection_authorised
         try:
             msg = unpackb(raw, self.limits.max_message_bytes)
             rid = msg.get("id") if isinstance(msg, dict) and isinstance(msg.get("id"), (int, str)) else None
             openpi = self.openpi_compat and is_openpi_observation(msg)
+            if not self._authorised(msg if isinstance(msg, dict) else {}, connection_authorised):
+                self.stats["errors"] += 1
+                log.warning("unauthorised request refused")
+                return error_reply(UNAUTHORISED, rid), openpi, False
+            authorised = True
             kind, req = parse_request(msg, self.limits, openpi=self.openpi_compat)
         except ProtocolError as exc:
             self.stats["errors"] += 1
-            log.warning("bad request: %s", exc)
-            return error_reply(str(exc), rid), openpi
-        if not self._authorised(msg, connection_authorised):
-            self.stats["errors"] += 1
-            log.warning("unauthorised request refused")
-            return error_reply(UNAUTHORISED, rid), openpi
+            log.warning("bad request: %s", bounded(str(exc)))
+            return error_reply(str(exc), rid), openpi, authorised
         if kind == "health":
             return {"type": "health", "ok": True, "id": rid, "queue": self._queue.qsize(),
-                    "uptime_s": round(time.time() - self._t0, 1), **self.stats}, openpi
+                    "uptime_s": round(time.time() - self._t0, 1), **self.stats}, openpi, True
         fut = asyncio.get_running_loop().create_future()
         try:
             self._queue.put_nowait((fut, req))
         except asyncio.QueueFull:
             self.stats["busy"] += 1
-            return error_reply(f"busy: {self.limits.queue_size} requests are already queued; retry later", rid), openpi
+            return (error_reply(f"busy: {self.limits.queue_size} requests are already queued; retry later", rid),
+                    openpi, True)
         try:
             res = await fut
         except asyncio.CancelledError:
@@ -200,7 +210,7 @@ class PolicyServer:
         if openpi:
             from aqf.serve.openpi_compat import openpi_reply
             res = openpi_reply(res)
-        return res, openpi
+        return res, openpi, True
 
     async def _send(self, ws, obj: dict, openpi: bool = False) -> None:
         """An openpi observation's error goes back as a text frame: openpi's client raises it."""
@@ -208,31 +218,80 @@ class PolicyServer:
         await asyncio.wait_for(ws.send(frame), self.limits.send_timeout_s)
 
     async def _handle(self, ws) -> None:
+        """One connection: refused at once beyond the per-address cap; an unauthenticated one has
+        ``auth_timeout_s`` to send a valid token and counts against ``max_clients`` only from then
+        on; an authenticated one is closed after ``idle_timeout_s`` of silence."""
         from websockets.exceptions import ConnectionClosed
         peer = ws.remote_address
-        if self.stats["clients"] >= self.limits.max_clients:
-            log.warning("refusing %s: %d clients connected", peer, self.stats["clients"])
+        ip = peer[0] if peer else "?"
+        lim = self.limits
+        if self._per_ip[ip] >= lim.max_connections_per_ip:
+            log.warning("refusing %s: %d connections from this address", peer, self._per_ip[ip])
+            await ws.close(1013, "too many connections from your address, retry later")
+            return
+        # a wrong header never gets here (_process_request refuses it); a right one authorises the connection
+        authorised = not self.token or (ws.request is not None and
+                                        _header_present(ws.request.headers.get("Authorization")))
+        if not authorised and self.stats["pending"] >= lim.max_pending:
+            log.warning("refusing %s: %d unauthenticated connections", peer, self.stats["pending"])
+            await ws.close(1013, "server busy, retry later")
+            return
+        if authorised and not self._admit(peer):
             await ws.close(1013, "server full, retry later")
             return
-        self.stats["clients"] += 1
+        admitted = authorised
+        self._per_ip[ip] += 1
         self.stats["connections"] += 1
-        # a wrong header never gets here (_process_request refuses it); a right one authorises the connection
-        header_ok = bool(self.token) and ws.request is not None and \
-            _header_present(ws.request.headers.get("Authorization"))
-        log.info("client %s connected%s", peer, " (authorised by header)" if header_ok else "")
+        if not admitted:
+            self.stats["pending"] += 1
+        log.info("client %s connected%s", peer, "" if not self.token else
+                 (" (authorised by header)" if authorised else " (waiting for its token)"))
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + lim.auth_timeout_s
         try:
-            await self._send(ws, self.service.metadata(self.limits, bool(self.token)))
-            async for raw in ws:
-                await self._send(ws, *(await self._reply(raw, header_ok)))
-            log.info("client %s disconnected", peer)
+            await self._send(ws, self.service.metadata(lim, bool(self.token)))
+            while True:
+                wait = lim.idle_timeout_s if admitted else deadline - loop.time()
+                try:
+                    raw = await asyncio.wait_for(ws.recv(), max(wait, 0.0))
+                except asyncio.TimeoutError:
+                    reason = (f"idle for {lim.idle_timeout_s:g} s" if admitted
+                              else f"no valid token within {lim.auth_timeout_s:g} s")
+                    log.info("closing %s: %s", peer, reason)
+                    await ws.close(1008 if not admitted else 1000, reason)
+                    return
+                reply, openpi, ok = await self._reply(raw, admitted)
+                if ok and not admitted:
+                    self.stats["pending"] -= 1
+                    if not self._admit(peer):
+                        self.stats["pending"] += 1          # undone below, in finally
+                        await self._send(ws, error_reply("server full, retry later", reply.get("id")), openpi)
+                        await ws.close(1013, "server full, retry later")
+                        return
+                    admitted = True
+                await self._send(ws, reply, openpi)
         except ConnectionClosed as exc:
             log.info("client %s disconnected (%s %s)", peer, exc.rcvd.code if exc.rcvd else "no close frame",
-                     exc.rcvd.reason if exc.rcvd else "")
+                     bounded(exc.rcvd.reason, 120) if exc.rcvd else "")
         except asyncio.TimeoutError:
             log.warning("client %s too slow to read its reply; disconnecting", peer)
             await ws.close(1008, "reply not read in time")
         finally:
-            self.stats["clients"] -= 1
+            self._per_ip[ip] -= 1
+            if self._per_ip[ip] <= 0:
+                del self._per_ip[ip]
+            if admitted:
+                self.stats["clients"] -= 1
+            else:
+                self.stats["pending"] -= 1
+
+    def _admit(self, peer) -> bool:
+        """Counts an authenticated connection against ``max_clients`` (False: full)."""
+        if self.stats["clients"] >= self.limits.max_clients:
+            log.warning("refusing %s: %d clients connected", peer, self.stats["clients"])
+            return False
+        self.stats["clients"] += 1
+        return True
 
 
 def _header_present(authorization: str | None) -> bool:

@@ -5,11 +5,18 @@ the same trajectories for the same frames and seeds."""
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
 
 from aqf.eval.agents import Observation, PolicyAgent
 from aqf.serve.protocol import PROTOCOL_VERSION, InferRequest, ServeLimits
+
+
+def checkpoint_label(checkpoint: str) -> str:
+    """``.../action_qformer-full_update/policy`` -> ``action_qformer-full_update/policy`` (no filesystem path)."""
+    p = Path(checkpoint)
+    return f"{p.parent.name}/{p.name}" if p.name == "policy" and p.parent.name else p.name
 
 
 class PolicyService:
@@ -31,7 +38,9 @@ class PolicyService:
     def metadata(self, limits: ServeLimits, auth_required: bool) -> dict:
         h = self.cfg.policy.head
         cam = self.cfg.sim.camera
-        return {"type": "metadata", "protocol": PROTOCOL_VERSION, "model": self.name, "checkpoint": self.checkpoint,
+        # the run's name only: metadata goes to every connection before it authenticates, so no path
+        return {"type": "metadata", "protocol": PROTOCOL_VERSION, "model": self.name,
+                "checkpoint": checkpoint_label(self.checkpoint),
                 "interface": self.meta.get("interface"), "routing": self.meta.get("routing"),
                 "checkpoint_step": self.meta.get("step"), "horizon": h.horizon, "action_dim": h.action_dim,
                 "action_layout": "local frame (x forward, y left, cos yaw, sin yaw), metres, one step per "
