@@ -179,7 +179,23 @@ def load_checked(path: Path, horizon: int, what: str, rows: int | None = None):
         raise DatasetFileError(f"{what} '{path}' does not match the sample schema: {detail}")
     if rows is not None and len(table) != rows:
         raise DatasetFileError(f"{what} '{path}' has {len(table)} rows, its record says {rows}")
+    check_prompt_columns(table, f"{what} '{path}'")
     return table
+
+
+PROMPT_COLUMNS = ("task", "instruction")      # the text a row puts into the model's prompt and target
+
+
+def check_prompt_columns(table, where: str) -> None:
+    """Refuses rows whose task or instruction holds a special token (:mod:`aqf.text_rules`)."""
+    from aqf.text_rules import SpecialTokenError, check_plain_text, special_token_in
+    for col in PROMPT_COLUMNS:
+        for i, text in enumerate(table[col]):
+            if text and special_token_in(text) is not None:
+                try:
+                    check_plain_text(text, f"row {i} column '{col}'")
+                except SpecialTokenError as exc:
+                    raise DatasetFileError(f"{where}: {exc}") from None
 
 
 def shard_meta(root: Path, index: int) -> dict:

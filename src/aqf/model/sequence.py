@@ -22,6 +22,7 @@ from aqf.errors import AQFError
 from aqf.model.configuration_backbone import BackboneConfig
 from aqf.model.processor import check_image
 from aqf.model.tokenizer import IM_END, INSTR_END, INSTR_START, token_ids
+from aqf.text_rules import check_plain_text
 
 IGNORE = -100
 
@@ -45,6 +46,7 @@ class SequenceBuilder:
         self.ids = token_ids(processor.tokenizer)
 
     def prompt_text(self, prompt: str) -> str:
+        check_plain_text(prompt, "the task text")
         msgs = []
         if self.cfg.system_prompt:
             msgs.append({"role": "system", "content": self.cfg.system_prompt})
@@ -54,6 +56,7 @@ class SequenceBuilder:
 
     @staticmethod
     def instruction_target(instruction: str) -> str:
+        check_plain_text(instruction, "the instruction")
         return f"{INSTR_START}{instruction}{INSTR_END}"
 
     def _run(self, text: str, image) -> dict:

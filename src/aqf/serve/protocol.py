@@ -209,7 +209,11 @@ def request_text(msg: dict, key: str, limits: ServeLimits, required: bool) -> st
         raise ProtocolError(f"'{key}' must be a non-empty string")
     if len(v) > limits.max_text_chars:
         raise ProtocolError(f"'{key}' is longer than {limits.max_text_chars} characters")
-    return v
+    from aqf.text_rules import SpecialTokenError, check_plain_text
+    try:
+        return check_plain_text(v, f"'{key}'")
+    except SpecialTokenError as exc:
+        raise ProtocolError(str(exc)) from None
 
 
 def request_int(msg: dict, key: str, lo: int, hi: int) -> int | None:
