@@ -10,7 +10,7 @@ from pathlib import Path
 from aqf import __version__
 from aqf.cli_args import add_config_args as _add_config_args
 from aqf.cli_args import config_from_args as _cfg
-from aqf.cli_args import add_command_group, add_json_arg, bench_command, positive_int, print_bench
+from aqf.cli_args import add_command_group, add_json_arg, bench_command, positive_int, print_bench, seed_int
 from aqf.errors import AQFError
 
 
@@ -21,7 +21,7 @@ def _add_source_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--probe", help="probe scene (bifurcation, object_grounding, hallway)")
     g.add_argument("--scene-index", type=int, help="plain apartment: index into the domain's layout seeds")
     p.add_argument("--domain", default="train", help="visual domain: train or shifted (default train)")
-    p.add_argument("--seed", type=int, default=None, help="generator seed (default: config seed)")
+    p.add_argument("--seed", type=seed_int, default=None, help="generator seed (default: config seed)")
 
 
 # ---------------------------------------------------------------------------- commands
@@ -182,7 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(s)
     s.add_argument("--scenario", required=True, help="scenario name")
     s.add_argument("--domain", default="train")
-    s.add_argument("--seed", type=int, default=None)
+    s.add_argument("--seed", type=seed_int, default=None)
     s.add_argument("--episodes", type=positive_int, default=1)
     s.add_argument("--format", choices=["gif", "mp4"], default="gif")
     s.add_argument("--every", type=positive_int, default=4, help="render every Nth simulation step")
@@ -192,7 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(s)
     s.add_argument("--scenario", required=True)
     s.add_argument("--domain", default="train")
-    s.add_argument("--seed", type=int, default=None)
+    s.add_argument("--seed", type=seed_int, default=None)
     s.add_argument("--episodes", type=positive_int, default=10)
     s.add_argument("--out", required=True, help="output file (.json.gz)")
     s.set_defaults(func=cmd_sim_episodes)

@@ -83,6 +83,49 @@ def positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
     if not v > 0:
         raise argparse.ArgumentTypeError(f"must be > 0, got {v}")
+    if v == float("inf"):
+        raise argparse.ArgumentTypeError("must be a finite number, got inf")
+    return v
+
+
+MAX_SEED = 2 ** 32 - 1          # numpy's SeedSequence entropy range the generators are built from
+
+
+def seed_int(text: str) -> int:
+    """argparse ``type`` for a generator seed: an integer in 0..2**32-1."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer seed, got '{text}'") from None
+    if not 0 <= v <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"must be a seed in 0..{MAX_SEED}, got {v}")
+    return v
+
+
+def torch_device(text: str) -> str:
+    """argparse ``type`` for ``--device``: ``cpu``, ``cuda`` or ``cuda:N``, checked against this machine."""
+    import re
+    if text == "cpu":
+        return text
+    m = re.fullmatch(r"cuda(?::(\d+))?", text)
+    if not m:
+        raise argparse.ArgumentTypeError(f"expected cpu, cuda or cuda:N, got '{text}'")
+    import torch
+    if not torch.cuda.is_available():
+        raise argparse.ArgumentTypeError(f"'{text}' was asked for but this machine has no CUDA device (use cpu)")
+    if m.group(1) is not None and int(m.group(1)) >= torch.cuda.device_count():
+        raise argparse.ArgumentTypeError(f"'{text}': this machine has {torch.cuda.device_count()} CUDA device(s)")
+    return text
+
+
+def port_number(text: str) -> int:
+    """argparse ``type`` for a TCP port: 0 (any free port) to 65535."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number, got '{text}'") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"must be a port in 0..65535, got {v}")
     return v
 
 

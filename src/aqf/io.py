@@ -27,6 +27,22 @@ def ensure_writable_dir(path: str | os.PathLike) -> Path:
     return p
 
 
+def check_writable_file(path: str | os.PathLike) -> Path:
+    """Checks, before any work, that a file can later be written at ``path``: its folder is created
+    and a probe file written and removed there (``os.access`` says yes to root even on ``/proc``)."""
+    target = Path(path)
+    if target.is_dir():
+        raise AQFError(f"output file '{target}' is a directory")
+    parent = ensure_writable_dir(target.parent)
+    try:
+        fd, probe = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".probe", dir=parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise AQFError(f"output file '{target}' cannot be written: {exc.strerror or exc}") from None
+    return target
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yields a temporary path next to ``path``; renames it over ``path`` only if the block succeeds.

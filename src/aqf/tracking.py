@@ -38,6 +38,8 @@ def check_names(report_to: list[str]) -> list[str]:
     names = [str(n) for n in report_to]
     if names == ["none"]:
         return []
+    if "none" in names:
+        raise TrackerError(f"train.report_to: 'none' cannot be combined with trackers, got {names}")
     bad = [n for n in names if n not in TRACKERS]
     if bad:
         raise TrackerError(f"train.report_to has unknown tracker(s) {', '.join(bad)} "

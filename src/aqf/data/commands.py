@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from aqf.cli_args import (add_command_group, add_config_args, add_json_arg, bench_command, config_from_args,
-                          positive_float, positive_int)
+                          positive_float, positive_int, seed_int)
 
 
 def cmd_generate(args) -> int:
@@ -89,7 +89,7 @@ def register(sub) -> None:
     s.add_argument("--split", required=True, help="train, val (train domain, other scenes) or shifted")
     s.add_argument("--episodes", type=positive_int, required=True, help="ObjectNav episodes to sample")
     s.add_argument("--workers", type=positive_int, default=None, help="processes (default data.dataset.workers)")
-    s.add_argument("--seed", type=int, default=None, help="generator seed (default: config seed)")
+    s.add_argument("--seed", type=seed_int, default=None, help="generator seed (default: config seed)")
     s.add_argument("--out", required=True, help="dataset directory (re-running resumes it)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_generate)
@@ -98,7 +98,7 @@ def register(sub) -> None:
     s.add_argument("dir", help="dataset directory")
     s.add_argument("--out", default=None, help="grid PNG path (default DIR/inspect-samples.png)")
     s.add_argument("--samples", type=positive_int, default=12)
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=seed_int, default=0)
     s.set_defaults(func=cmd_inspect)
 
     s = dsub.add_parser("import-habitat", help="convert recorded Habitat ObjectNav trajectories into a dataset")

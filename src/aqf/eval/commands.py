@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from aqf.cli_args import add_command_group, add_json_arg, bench_command, positive_int, positive_int_list
+from aqf.cli_args import add_command_group, add_json_arg, bench_command, positive_int, positive_int_list, torch_device
 from aqf.eval.sampler_sweep import DEFAULT_SAMPLES, DEFAULT_STEPS
 
 
@@ -23,7 +23,7 @@ def _eval_args(s) -> None:
                                                   "checkpoint; default: the checkpoint's own config)")
     s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a setting, e.g. --set eval.closed_loop.envs=4 (repeatable)")
-    s.add_argument("--device", default="cpu")
+    s.add_argument("--device", type=torch_device, default="cpu")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

@@ -173,7 +173,13 @@ def load_backbone(path: str | Path, cfg: BackboneConfig | None = None, device: s
         tok.chat_template = CHAT_TEMPLATE
     check_tokenizer(tok)
     dtype, attn = _device_defaults(cfg, device)
-    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(str(path), dtype=dtype, attn_implementation=attn)
+    try:
+        model = Qwen2_5_VLForConditionalGeneration.from_pretrained(str(path), dtype=dtype, attn_implementation=attn)
+    except Exception as exc:            # a truncated model.safetensors raises safetensors' own error type
+        if "safetensor" not in type(exc).__name__.lower() and not isinstance(exc, (OSError, EOFError)):
+            raise
+        raise AQFError(f"backbone '{path}': its weights cannot be read ({type(exc).__name__}: {str(exc)[:200]}); "
+                       "the file is corrupt or truncated") from None
     for name, want in (("image_token_id", IMAGE_PAD), ("vision_start_token_id", VISION_START),
                        ("vision_end_token_id", VISION_END)):
         if getattr(model.config, name) != tok.convert_tokens_to_ids(want):

@@ -112,7 +112,11 @@ def load_action_weights(model, path: str | Path) -> None:
     f = Path(path) / ACTION_WEIGHTS
     if not f.is_file():
         raise AQFError(f"policy checkpoint '{path}' has no {ACTION_WEIGHTS}")
-    sd = load_file(str(f))
+    try:
+        sd = load_file(str(f))
+    except Exception as exc:            # safetensors raises its own error type (and OSError) on a bad file
+        raise AQFError(f"'{f}' is corrupt or truncated ({type(exc).__name__}: {str(exc)[:200]}); "
+                       "re-save the policy or train it again") from None
     want = _action_state(model)
     missing = sorted(set(want) - set(sd))
     unexpected = sorted(set(sd) - set(want))

@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from aqf.cli_args import (add_command_group, add_config_args, add_json_arg, bench_command, config_from_args,
-                          positive_int)
+                          positive_int, torch_device)
 
 
 def _fresh_dir(path: str) -> Path:
@@ -115,7 +115,7 @@ def register(sub) -> None:
     s = bsub.add_parser("build-random", help="write a randomly initialised model of a given shape (e.g. the real 3B)")
     add_config_args(s)
     s.add_argument("--shape", default="qwen2.5-vl-3b", help="tiny or qwen2.5-vl-3b")
-    s.add_argument("--device", default="cpu")
+    s.add_argument("--device", type=torch_device, default="cpu")
     s.add_argument("--dtype", choices=["bfloat16", "float32"], default="bfloat16")
     s.add_argument("--out", required=True)
     s.set_defaults(func=cmd_build_random)
@@ -148,7 +148,7 @@ def register_bench(bsub) -> None:
     s = bsub.add_parser("backbone", help="forward+backward samples/s, visual tokens, generation latency, peak RSS")
     add_config_args(s)
     s.add_argument("--shape", default="tiny", help="tiny (default) or qwen2.5-vl-3b (random weights; GPU)")
-    s.add_argument("--device", default="cpu")
+    s.add_argument("--device", type=torch_device, default="cpu")
     s.add_argument("--batch", type=positive_int, default=8)
     s.add_argument("--steps", type=positive_int, default=10, help="timed training steps")
     add_json_arg(s, "runs/bench/backbone_bench.json")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 
-from aqf.cli_args import add_config_args, config_from_args, positive_float, positive_int
+from aqf.cli_args import add_config_args, config_from_args, port_number, positive_float, positive_int
 from aqf.errors import AQFError
 
 COMPARED_FIELDS = ("episode_id", "step", "pose", "instruction", "ood", "chosen", "trajectory", "samples")
@@ -98,6 +98,9 @@ def cmd_client(args) -> int:
     if args.instructions not in INSTRUCTION_MODES:
         raise AQFError(f"--instructions must be one of {', '.join(INSTRUCTION_MODES)}")
     check_scenario(args.scenario)
+    if args.out:
+        from aqf.io import check_writable_file
+        check_writable_file(args.out)                # before the remote run, not after it
     over = list(args.overrides) + ["eval.closed_loop.envs=1", f"eval.closed_loop.max_control_steps={args.max_control_steps}",
                                    f"eval.closed_loop.domain={args.domain}"]
     lp = None
@@ -146,7 +149,7 @@ def register(sub) -> None:
     add_config_args(s)
     s.add_argument("--checkpoint", required=True, help="a policy folder (…/policy) written by `aqf train policy`")
     s.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback; others need --token)")
-    s.add_argument("--port", type=int, default=8000)
+    s.add_argument("--port", type=port_number, default=8000, help="TCP port (0: any free one)")
     s.add_argument("--token-file", default=None, metavar="PATH",
                    help="a file holding the shared token (preferred: unlike --token it is not visible in ps)")
     s.add_argument("--token", default=None, help="the shared token a client sends in its first message or as an "

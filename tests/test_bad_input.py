@@ -1,0 +1,119 @@
+"""The catalogue of bad input: each case goes through the real CLI entry point and must end with a
+non-zero exit code, one error line naming the problem (no traceback), and no output left behind that
+would block a corrected re-run. Add a case here whenever a bad input is found."""
+
+from __future__ import annotations
+
+import importlib.util
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import pytest
+
+from aqf.cli import main
+from small import save_small_policy
+
+
+@dataclass(frozen=True)
+class Case:
+    name: str
+    argv: Callable[[dict], list[str]]      # built from the fixture paths
+    message: str                            # what the error line must say
+    leaves_nothing: str | None = None       # a path key that must not exist afterwards
+
+
+CASES = [
+    Case("port out of range", lambda p: ["serve", "--checkpoint", p["policy"], "--port", "99999"],
+         "must be a port in 0..65535"),
+    Case("infinite message size", lambda p: ["serve", "--checkpoint", p["policy"], "--max-message-mb", "inf"],
+         "must be a finite number"),
+    Case("truncated action weights (serve)", lambda p: ["serve", "--checkpoint", p["bad_action"]],
+         "action.safetensors' is corrupt or truncated"),
+    Case("truncated backbone weights (serve)", lambda p: ["serve", "--checkpoint", p["bad_backbone"]],
+         "its weights cannot be read"),
+    Case("truncated action weights (eval)", lambda p: ["eval", "closed-loop", "--checkpoint", p["bad_action"],
+                                                       "--out", p["out"]],
+         "is corrupt or truncated", "out"),
+    Case("client output folder cannot be made", lambda p: ["client", "--out", "/proc/aqf-test/x.json", "--url",
+                                                           "ws://127.0.0.1:1"], "'/proc/aqf-test' cannot be created"),
+    Case("client output not writable", lambda p: ["client", "--out", "/proc/aqf-test.json", "--url",
+                                                  "ws://127.0.0.1:1"], "'/proc/aqf-test.json' cannot be written"),
+    Case("client output is a folder", lambda p: ["client", "--out", p["tmp"], "--url", "ws://127.0.0.1:1"],
+         "is a directory"),
+    Case("token file missing", lambda p: ["serve", "--checkpoint", p["policy"], "--token-file", p["missing"]],
+         "cannot be read"),
+    Case("token and token file", lambda p: ["serve", "--checkpoint", p["policy"], "--token-file", p["token"],
+                                            "--token", "s3cret-token"], "not both"),
+    Case("public address without token", lambda p: ["serve", "--checkpoint", p["policy"], "--host", "0.0.0.0"],
+         "requires a shared token"),
+    Case("zero torch threads", lambda p: ["serve", "--checkpoint", p["policy"], "--torch-threads", "0"], "must be"),
+    Case("client url scheme", lambda p: ["client", "--url", "http://localhost:1"], "must start with ws://"),
+    Case("negative seed", lambda p: ["sim", "render", "--seed", "-5", "--out", p["out"]],
+         "must be a seed in 0..4294967295", "out"),
+    Case("cuda without cuda", lambda p: ["eval", "closed-loop", "--checkpoint", p["policy"], "--out", p["out"],
+                                         "--device", "cuda"], "no CUDA device", "out"),
+    Case("unknown device", lambda p: ["eval", "closed-loop", "--checkpoint", p["policy"], "--out", p["out"],
+                                      "--device", "tpu"], "expected cpu, cuda or cuda:N", "out"),
+    Case("duplicate YAML key", lambda p: ["config", "show", "--preset", p["dup_yaml"]], "key 'seed' appears twice"),
+    Case("non-UTF-8 YAML", lambda p: ["config", "show", "--preset", p["latin_yaml"]], "is not UTF-8 text"),
+    Case("broken YAML", lambda p: ["config", "show", "--preset", p["broken_yaml"]], "is not valid YAML"),
+    Case("unknown preset", lambda p: ["config", "show", "--preset", "tinyy"], "did you mean 'tiny'"),
+    Case("unknown config key", lambda p: ["config", "show", "--set", "sim.nonsense=1"], "nonsense"),
+    Case("unknown tracker", lambda p: ["config", "show", "--set", "train.report_to=[comet]"], "unknown tracker"),
+    Case("unknown DeepSpeed config", lambda p: ["train", "policy", "--data", p["tmp"], "--out", p["out"],
+                                                "--deepspeed", "zero9"], "shipped: zero2", "out"),
+    Case("tracker named twice", lambda p: ["config", "show", "--set", "train.report_to=[tensorboard, tensorboard]"],
+         "names a tracker twice"),
+    Case("none beside a tracker", lambda p: ["config", "show", "--set", "train.report_to=[none, tensorboard]"],
+         "'none' cannot be combined"),
+]
+if importlib.util.find_spec("wandb") is None:
+    CASES.append(Case("tracker not installed", lambda p: ["train", "policy", "--data", p["tmp"], "--out", p["out"],
+                                                          "--set", "train.report_to=[wandb]"],
+                      "wandb, which is not installed", "out"))
+
+
+@pytest.fixture(scope="module")
+def paths(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bad")
+    policy = save_small_policy(root / "run" / "policy", [])
+    bad_action = root / "bad_action" / "policy"
+    shutil.copytree(policy, bad_action)
+    with open(bad_action / "action.safetensors", "r+b") as f:
+        f.truncate(1000)
+    bad_backbone = root / "bad_backbone" / "policy"
+    shutil.copytree(policy, bad_backbone)
+    with open(bad_backbone / "backbone" / "model.safetensors", "r+b") as f:
+        f.truncate(5000)
+    (root / "tok.txt").write_text("s3cret-token\n")
+    (root / "dup.yaml").write_text("seed: 1\nseed: 2\n")
+    (root / "latin.yaml").write_bytes(b"seed: 1\n# caf\xe9\n")
+    (root / "broken.yaml").write_text("a: [1, 2\n")
+    return {"policy": str(policy), "bad_action": str(bad_action), "bad_backbone": str(bad_backbone),
+            "token": str(root / "tok.txt"), "missing": str(root / "missing.txt"), "dup_yaml": str(root / "dup.yaml"),
+            "latin_yaml": str(root / "latin.yaml"), "broken_yaml": str(root / "broken.yaml"), "tmp": str(root),
+            "root": root}
+
+
+def _run(argv: list[str]) -> int:
+    try:
+        return main(argv)
+    except SystemExit as exc:                      # argparse's own refusals
+        return int(exc.code or 0)
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
+def test_bad_input_is_one_clear_error_and_leaves_nothing_behind(case, paths, tmp_path, capsys):
+    p = {**paths, "out": str(tmp_path / "out")}
+    rc = _run(case.argv(p))
+    err = capsys.readouterr().err
+    assert rc != 0, err
+    assert "Traceback" not in err, err
+    error_lines = [line for line in err.splitlines() if "error:" in line]
+    assert len(error_lines) == 1, err
+    assert case.message in error_lines[0], err
+    if case.leaves_nothing:
+        assert not Path(p[case.leaves_nothing]).exists(), f"{case.leaves_nothing} was left behind"
+
