@@ -13,7 +13,9 @@ from typing import Callable
 import pytest
 
 from aqf.cli import main
-from small import save_small_policy
+from aqf.config import load_config
+from aqf.data.generate import generate_split
+from small import SMALL_DATA, SMALL_MODEL, save_small_policy
 
 
 @dataclass(frozen=True)
@@ -62,6 +64,10 @@ CASES = [
     Case("unknown preset", lambda p: ["config", "show", "--preset", "tinyy"], "did you mean 'tiny'"),
     Case("unknown config key", lambda p: ["config", "show", "--set", "sim.nonsense=1"], "nonsense"),
     Case("unknown tracker", lambda p: ["config", "show", "--set", "train.report_to=[comet]"], "unknown tracker"),
+    Case("hidden layer beyond the backbone", lambda p: ["train", "policy", "--data", p["data"], "--out", p["out"],
+                                                        "--steps", "1", "--set", "backbone.hidden_layer=99",
+                                                        *p["small_model"]],
+         "backbone.hidden_layer = 99 does not exist", "out"),
     Case("unknown DeepSpeed config", lambda p: ["train", "policy", "--data", p["tmp"], "--out", p["out"],
                                                 "--deepspeed", "zero9"], "shipped: zero2", "out"),
     Case("tracker named twice", lambda p: ["config", "show", "--set", "train.report_to=[tensorboard, tensorboard]"],
@@ -91,7 +97,10 @@ def paths(tmp_path_factory):
     (root / "dup.yaml").write_text("seed: 1\nseed: 2\n")
     (root / "latin.yaml").write_bytes(b"seed: 1\n# caf\xe9\n")
     (root / "broken.yaml").write_text("a: [1, 2\n")
-    return {"policy": str(policy), "bad_action": str(bad_action), "bad_backbone": str(bad_backbone),
+    data = root / "data"
+    generate_split("train", 2, data, load_config("tiny", SMALL_DATA), workers=1, show_progress=False)
+    small_model = [a for kv in SMALL_MODEL for a in ("--set", kv)]
+    return {"data": str(data), "small_model": small_model, "policy": str(policy), "bad_action": str(bad_action), "bad_backbone": str(bad_backbone),
             "token": str(root / "tok.txt"), "missing": str(root / "missing.txt"), "dup_yaml": str(root / "dup.yaml"),
             "latin_yaml": str(root / "latin.yaml"), "broken_yaml": str(root / "broken.yaml"), "tmp": str(root),
             "root": root}

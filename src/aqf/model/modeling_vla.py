@@ -67,6 +67,13 @@ def sample_noise_seed(seed: int, step: int, sample_id: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(step), int(sample_id)]).generate_state(1)[0])
 
 
+def check_hidden_layer(layer: int, num_layers: int) -> None:
+    """``backbone.hidden_layer`` indexes the ``num_layers + 1`` hidden states (embeddings first)."""
+    if not -(num_layers + 1) <= layer <= num_layers:
+        raise AQFError(f"backbone.hidden_layer = {layer} does not exist: this backbone has {num_layers} layers, so "
+                       f"it must be in {-(num_layers + 1)}..{num_layers} (0 = the embeddings, -1 = the last layer)")
+
+
 class NavVLA(nn.Module):
     """Backbone + interface + policy head (see the module docstring).
 
@@ -87,6 +94,7 @@ class NavVLA(nn.Module):
         self.ids = token_ids(backbone.processor.tokenizer)
         self.routing = routing if isinstance(routing, GradientRouting) else GradientRouting.from_name(routing)
         c = self.backbone.config
+        check_hidden_layer(self.backbone_cfg.hidden_layer, int(c.text_config.num_hidden_layers))
         d_text = int(c.text_config.hidden_size)
         icfg = cfg.interface_config
         d_image = d_text if icfg.visual_source == "image_latent" else int(c.vision_config.out_hidden_size)
