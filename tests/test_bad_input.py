@@ -24,6 +24,7 @@ class Case:
     argv: Callable[[dict], list[str]]      # built from the fixture paths
     message: str                            # what the error line must say
     leaves_nothing: str | None = None       # a path key that must not exist afterwards
+    untouched: str | None = None            # a path key whose folder listing must not change
 
 
 CASES = [
@@ -68,6 +69,13 @@ CASES = [
                                                         "--steps", "1", "--set", "backbone.hidden_layer=99",
                                                         *p["small_model"]],
          "backbone.hidden_layer = 99 does not exist", "out"),
+    Case("training run into a dataset folder", lambda p: ["train", "policy", "--data", p["data"], "--out", p["data"],
+                                                          "--steps", "1", *p["small_model"]],
+         "holds a dataset, not a training run", untouched="data"),
+    Case("data generate into an impossible path", lambda p: ["data", "generate", "--split", "train", "--episodes", "1",
+                                                             "--out", "/proc/aqf-test-data"], "cannot be created"),
+    Case("build-tiny onto a file", lambda p: ["backbone", "build-tiny", "--out", p["token"]],
+         "exists and is not a directory"),
     Case("unknown DeepSpeed config", lambda p: ["train", "policy", "--data", p["tmp"], "--out", p["out"],
                                                 "--deepspeed", "zero9"], "shipped: zero2", "out"),
     Case("tracker named twice", lambda p: ["config", "show", "--set", "train.report_to=[tensorboard, tensorboard]"],
@@ -116,6 +124,7 @@ def _run(argv: list[str]) -> int:
 @pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
 def test_bad_input_is_one_clear_error_and_leaves_nothing_behind(case, paths, tmp_path, capsys):
     p = {**paths, "out": str(tmp_path / "out")}
+    before = sorted(x.name for x in Path(p[case.untouched]).iterdir()) if case.untouched else None
     rc = _run(case.argv(p))
     err = capsys.readouterr().err
     assert rc != 0, err
@@ -125,4 +134,6 @@ def test_bad_input_is_one_clear_error_and_leaves_nothing_behind(case, paths, tmp
     assert case.message in error_lines[0], err
     if case.leaves_nothing:
         assert not Path(p[case.leaves_nothing]).exists(), f"{case.leaves_nothing} was left behind"
+    if case.untouched:
+        assert sorted(x.name for x in Path(p[case.untouched]).iterdir()) == before, f"{case.untouched} was changed"
 

@@ -27,6 +27,7 @@ from aqf.data.landmarks import visible_objects
 from aqf.data.samples import episode_states
 from aqf.data.tasks import task_text
 from aqf.errors import ConfigError, UnreachableGoalError, check_choice
+from aqf.io import ensure_writable_dir
 from aqf.sim.episodes import ObjectNavEpisode, load_episodes, save_episodes
 from aqf.data.configuration_data import EpisodeMixConfig
 from aqf.data.provenance import labeling_identity
@@ -224,7 +225,7 @@ def generate_split(split: str, n_episodes: int, out: str | Path, cfg: AQFConfig,
     if manifest is not None and manifest.get("state") == "complete":
         store.load_dataset_dir(root, cfg.data.sampling.horizon)     # validates what is there
         return GenerateResult(root, int(manifest.get("rows", 0)), 0, 0, 0.0, already_complete=True)
-    root.mkdir(parents=True, exist_ok=True)
+    ensure_writable_dir(root)                    # a path that cannot be made is one error line, before any work
     with contextlib.ExitStack() as stack:
         pool = queue = None
         if workers > 1:

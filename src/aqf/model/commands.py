@@ -13,6 +13,8 @@ def _fresh_dir(path: str) -> Path:
     from aqf.errors import AQFError
     from aqf.io import ensure_writable_dir
     p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise AQFError(f"output '{p}' exists and is not a directory; choose a new one")
     if p.exists() and any(p.iterdir()):
         raise AQFError(f"output directory '{p}' is not empty; choose a new one")
     return ensure_writable_dir(p)

@@ -178,6 +178,8 @@ def check_run_record(out: Path, record: dict, write: bool = True) -> None:
     """A run folder belongs to one config and data set; resuming it with another is refused.
     ``write`` records ``record`` in a folder that has none yet."""
     f = out / RUN_RECORD
+    if (out / "aqf_dataset.json").is_file() or (out / "state.json").is_file() and not f.is_file():
+        raise AQFError(f"'{out}' holds a dataset, not a training run; choose a new --out (nothing was written)")
     if f.is_file():
         import json
         try:
