@@ -44,6 +44,36 @@ def test_train_backbone_cli_smoke_and_resume(data_dir, tmp_path, capsys):
     assert m2["resumed_from"].endswith("checkpoint-3") and m2["steps"] == 5
 
 
+def test_backbone_resume_after_interruption_is_exact(data_dir, tmp_path):
+    """The Trainer's own resume loaded none of the Qwen2.5-VL weights (transformers 5 saves the original
+    key names), so a resumed run silently restarted from the initial weights; now it continues."""
+    from safetensors.torch import load_file
+    from transformers import TrainerCallback
+    from aqf.train.pretrain_backbone import pretrain_backbone
+
+    class Interrupt(TrainerCallback):
+        def on_step_end(self, args, state, control, **kw):
+            if state.global_step == 5:                   # checkpoint-3 exists, steps 4-5 are lost
+                raise KeyboardInterrupt
+
+    cfg = lambda: load_config("tiny", SMALL + ["train.backbone.eval_rows=2", "train.backbone.save_steps=3",
+                                               "train.backbone.logging_steps=1", "backbone.max_pixels=3136"])
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    m_full = pretrain_backbone(data_dir, full, cfg(), steps=6)
+    with pytest.raises(KeyboardInterrupt):
+        pretrain_backbone(data_dir, cut, cfg(), steps=6, callbacks=[Interrupt()])
+    m_cut = pretrain_backbone(data_dir, cut, cfg(), steps=6)
+    assert m_cut["resumed_from"].endswith("checkpoint-3")
+
+    def step_losses(run):
+        state = json.loads((run / "checkpoints" / "checkpoint-6" / "trainer_state.json").read_text())
+        return {h["step"]: h["loss"] for h in state["log_history"] if "loss" in h}
+    assert step_losses(full) == step_losses(cut) and sorted(step_losses(full)) == [1, 2, 3, 4, 5, 6]
+    assert m_cut["train_loss"] == m_full["train_loss"]          # the whole run, not the resumed part
+    a, b = load_file(full / "backbone" / "model.safetensors"), load_file(cut / "backbone" / "model.safetensors")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
 def _check_competence(c: dict) -> None:
     """The competence report is consistent with its own confusion matrix."""
     conf = c["confusion"]

@@ -96,13 +96,14 @@ def test_resume_after_interruption_gives_the_same_losses(data_dir, tmp_path):
                 raise KeyboardInterrupt
 
     full = tmp_path / "full"
-    train_policy(data_dir, full, cfg_of(), steps=6)
+    m_full = train_policy(data_dir, full, cfg_of(), steps=6)
     cut = tmp_path / "cut"
     with pytest.raises(KeyboardInterrupt):
         train_policy(data_dir, cut, cfg_of(), steps=6, callbacks=[Interrupt()])
     assert not (cut / "policy").exists()
     m = train_policy(data_dir, cut, cfg_of(), steps=6)
     assert m["resumed_from"].endswith("checkpoint-3")
+    assert m["train_loss"] == pytest.approx(m_full["train_loss"], rel=1e-5)     # the whole run's mean
     a, b = losses(full), losses(cut)
     assert sorted(a) == sorted(b) == [1, 2, 3, 4, 5, 6]
     for step in a:

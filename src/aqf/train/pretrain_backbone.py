@@ -33,7 +33,7 @@ from aqf.model.sequence import SequenceBuilder, frame_array
 from aqf.model.tokenizer import IM_END
 from aqf.train.configuration_train import PretrainConfig
 from aqf.tracking import check_installed, tracker_env
-from aqf.train.hf import last_checkpoint
+from aqf.train.hf import last_checkpoint, whole_run_loss
 
 
 class VLTaskDataset(Dataset):
@@ -99,6 +99,17 @@ def _make_trainer_class():
                                    "weight_decay": decay})
                 self.optimizer = torch.optim.AdamW(groups, lr=self.args.learning_rate)
             return self.optimizer
+
+        def _load_from_checkpoint(self, resume_from_checkpoint, model=None):
+            """Resume with the checkpoint's weights. transformers 5 saves Qwen2.5-VL under its original
+            key names (``model.layers.*``, ``visual.*``), which the Trainer's own ``load_state_dict(...,
+            strict=False)`` silently skips, so a resumed run restarted from the initial weights (with the
+            trained optimizer state). ``from_pretrained`` maps the names; every key must then match."""
+            from transformers import Qwen2_5_VLForConditionalGeneration
+            model = model if model is not None else self.model
+            dtype = next(model.parameters()).dtype
+            src = Qwen2_5_VLForConditionalGeneration.from_pretrained(resume_from_checkpoint, dtype=dtype)
+            model.load_state_dict(src.state_dict(), strict=True)
 
         def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
             labels = inputs.pop("labels")
@@ -173,8 +184,10 @@ def instruction_competence(model, tok, builder: SequenceBuilder, rows: list, bat
 
 
 def pretrain_backbone(data: str | Path, out: str | Path, cfg, val: str | Path | None = None,
-                      shifted: str | Path | None = None, steps: int | None = None, command: str | None = None) -> dict:
-    """Runs the pretraining stage (see the module docstring); returns the metrics it wrote."""
+                      shifted: str | Path | None = None, steps: int | None = None, command: str | None = None,
+                      callbacks: list | None = None) -> dict:
+    """Runs the pretraining stage (see the module docstring); returns the metrics it wrote.
+    ``callbacks``: extra ``TrainerCallback`` objects (tests use them to interrupt a run)."""
     from transformers import TrainingArguments
     pc: PretrainConfig = cfg.train.backbone
     trackers = check_installed(cfg.train.report_to)          # before any work
@@ -210,12 +223,13 @@ def pretrain_backbone(data: str | Path, out: str | Path, cfg, val: str | Path | 
             model=bb.model, args=args, train_dataset=VLTaskDataset(train_t, builder, cfg.seed, pc.instruction_repeats),
             data_collator=lambda xs: builder.collate(xs, "right"),
             loss_weights=LanguageLossWeights(format_weight=pc.format_weight), boundary_ids=(ids.instr_start, ids.instr_end),
-            vision_lr_scale=pc.vision_lr_scale)
+            vision_lr_scale=pc.vision_lr_scale, callbacks=list(callbacks or []))
         result = trainer.train(resume_from_checkpoint=str(last) if last else None)
     train_s = time.time() - t0
     bb.model = trainer.model
     save_backbone(bb, out / "backbone")
-    metrics = {"command": command or command_line(), "steps": n_steps, "train_loss": float(result.training_loss),
+    metrics = {"command": command or command_line(), "steps": n_steps,
+               "train_loss": whole_run_loss(trainer.state.log_history, result.training_loss),
                "train_seconds": round(train_s, 1),
                "resumed_from": str(last) if last else None, "train_rows": len(train_t),
                "config": {**asdict(pc), "steps": n_steps}, "eval": {}}
