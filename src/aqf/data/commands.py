@@ -22,6 +22,22 @@ def cmd_generate(args) -> int:
     return 0
 
 
+def cmd_verify(args) -> int:
+    """Every check a dataset can have: recorded checksums, schema, actions in range, every image decoded."""
+    from tqdm import tqdm
+    from aqf.data.integrity import check_images
+    from aqf.data.store import load_dataset_dir
+    table, manifest = load_dataset_dir(args.dir, max_abs_action=args.max_abs_action)
+    sums = (manifest or {}).get("checksums")
+    with tqdm(total=len(table), unit="img", desc="decode images", disable=args.no_progress) as bar:
+        n = check_images(table, f"dataset '{args.dir}'", progress=bar.update)
+    print(f"dataset {args.dir}: OK - {n} rows; checksums of {len(sums)} data file(s) verified" if sums else
+          f"dataset {args.dir}: OK - {n} rows; no checksums recorded (written before they existed), schema, "
+          "actions and images checked")
+    print(f"  schema matches, actions within [-{args.max_abs_action:g}, {args.max_abs_action:g}], every image decodes")
+    return 0
+
+
 def cmd_inspect(args) -> int:
     from aqf.data.card import label_stats, rare_templates, save_grid
     from aqf.data.grammar import TEMPLATES
@@ -82,7 +98,7 @@ def cmd_bench(args) -> int:
 
 
 def register(sub) -> None:
-    dsub = add_command_group(sub, "data", "training data: generate, inspect, import-habitat, bench")
+    dsub = add_command_group(sub, "data", "training data: generate, inspect, verify, import-habitat, bench")
 
     s = dsub.add_parser("generate", help="generate a sample dataset (Hugging Face datasets, sharded, resumable)")
     add_config_args(s)
@@ -100,6 +116,13 @@ def register(sub) -> None:
     s.add_argument("--samples", type=positive_int, default=12)
     s.add_argument("--seed", type=seed_int, default=0)
     s.set_defaults(func=cmd_inspect)
+
+    s = dsub.add_parser("verify", help="check a dataset: checksums, schema, action ranges, every image")
+    s.add_argument("dir", help="dataset directory")
+    s.add_argument("--max-abs-action", type=positive_float, default=10.0,
+                   help="largest accepted |action value| in metres (default 10)")
+    s.add_argument("--no-progress", action="store_true")
+    s.set_defaults(func=cmd_verify)
 
     s = dsub.add_parser("import-habitat", help="convert recorded Habitat ObjectNav trajectories into a dataset")
     add_config_args(s)

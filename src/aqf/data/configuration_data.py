@@ -140,8 +140,10 @@ class DatasetConfig:
     jpeg_quality: int = 95
     max_template_share: float = 0.3   # templates above this share of a shard are subsampled down to it
     workers: int = 2
+    max_abs_action: float = 10.0      # metres: a row whose action chunk leaves [-x, x] is refused at load
 
     def __post_init__(self) -> None:
+        _check(0.0 < self.max_abs_action <= 1e4, f"max_abs_action must be in (0, 1e4], got {self.max_abs_action}")
         _check(1 <= self.episodes_per_shard <= 10_000,
                f"episodes_per_shard must be in [1, 10000], got {self.episodes_per_shard}")
         _check(50 <= self.jpeg_quality <= 100, f"jpeg_quality must be in [50, 100], got {self.jpeg_quality}")

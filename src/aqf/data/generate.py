@@ -27,6 +27,7 @@ from aqf.data.landmarks import visible_objects
 from aqf.data.samples import episode_states
 from aqf.data.tasks import task_text
 from aqf.errors import ConfigError, UnreachableGoalError, check_choice
+from aqf.data.integrity import file_checksums, writer_lock
 from aqf.io import ensure_writable_dir
 from aqf.sim.episodes import ObjectNavEpisode, load_episodes, save_episodes
 from aqf.data.configuration_data import EpisodeMixConfig
@@ -227,6 +228,7 @@ def generate_split(split: str, n_episodes: int, out: str | Path, cfg: AQFConfig,
         return GenerateResult(root, int(manifest.get("rows", 0)), 0, 0, 0.0, already_complete=True)
     ensure_writable_dir(root)                    # a path that cannot be made is one error line, before any work
     with contextlib.ExitStack() as stack:
+        stack.enter_context(writer_lock(root))   # a second `data generate` into this folder is refused at once
         pool = queue = None
         if workers > 1:
             # started first, so that the workers' imports and GL start overlap episode generation here
@@ -309,7 +311,8 @@ def finalize_dataset(root: Path, n_shards: int, identity: dict, horizon: int, st
             skipped[k] = skipped.get(k, 0) + v
     stats = dict(stats, skipped_episodes=skipped, candidates=candidates)
     write_card(root, table, identity, stats)
-    store.write_manifest(root, identity, state="complete", n_shards=n_shards, rows=len(table), **stats)
+    store.write_manifest(root, identity, state="complete", n_shards=n_shards, rows=len(table), **stats,
+                         checksums=file_checksums(root))
     store.remove_shards(root)
     return len(table)
 

@@ -34,6 +34,7 @@ from aqf.data.chunks import chunk_at_time
 from aqf.data.generate import finalize_dataset
 from aqf.data.labeler import LabelInput, RuleLabeler
 from aqf.data.tasks import task_text
+from aqf.data.integrity import writer_lock
 from aqf.errors import AQFError
 from aqf.sim.episodes import from_habitat_position, habitat_quat_to_yaw, load_episodes
 from aqf.sim.robot import Pose
@@ -129,29 +130,30 @@ def import_habitat(src: str | Path, out: str | Path, cfg: AQFConfig, split: str 
         table, _ = store.load_dataset_dir(root, cfg.data.sampling.horizon)
         return len(table), {"already_complete": True}
     root.mkdir(parents=True, exist_ok=True)
-    per = cfg.data.dataset.episodes_per_shard
-    shards = [present[i:i + per] for i in range(0, len(present), per)]
-    store.write_manifest(root, identity, state="generating", n_shards=len(shards))
-    store.clean_partial_shards(root)
-    H = cfg.data.sampling.horizon
-    dt = cfg.sim.controller.waypoint_dt
-    labeler = RuleLabeler(cfg.data.labeler, cfg.data.motion)
-    t0 = time.time()
-    with tqdm(total=len(present), unit="ep", desc="import", disable=not show_progress) as bar:
-        for si, eps in enumerate(shards):
-            if store.finished_shard(root, si, H) is not None:
-                bar.update(len(eps))
-                continue
-            rows: dict[str, list] = {k: [] for k in store.features(H)}
-            for ep in eps:
-                _import_episode(ep, tdir / ep.episode_id, rows, labeler, cfg, split, step_dt, dt)
-                bar.update(1)
-            store.write_shard(root, si, rows, H, {"episodes": [e.episode_id for e in eps],
-                                                  "candidates": len(rows["task"])})
-    stats = {"source_episodes": len(ep_file), "episodes_without_trajectory": len(ep_file) - len(present),
-             "seconds": round(time.time() - t0, 2)}
-    n = finalize_dataset(root, len(shards), identity, H, stats)
-    return n, stats
+    with writer_lock(root):                   # one writer per output folder
+        per = cfg.data.dataset.episodes_per_shard
+        shards = [present[i:i + per] for i in range(0, len(present), per)]
+        store.write_manifest(root, identity, state="generating", n_shards=len(shards))
+        store.clean_partial_shards(root)
+        H = cfg.data.sampling.horizon
+        dt = cfg.sim.controller.waypoint_dt
+        labeler = RuleLabeler(cfg.data.labeler, cfg.data.motion)
+        t0 = time.time()
+        with tqdm(total=len(present), unit="ep", desc="import", disable=not show_progress) as bar:
+            for si, eps in enumerate(shards):
+                if store.finished_shard(root, si, H) is not None:
+                    bar.update(len(eps))
+                    continue
+                rows: dict[str, list] = {k: [] for k in store.features(H)}
+                for ep in eps:
+                    _import_episode(ep, tdir / ep.episode_id, rows, labeler, cfg, split, step_dt, dt)
+                    bar.update(1)
+                store.write_shard(root, si, rows, H, {"episodes": [e.episode_id for e in eps],
+                                                      "candidates": len(rows["task"])})
+        stats = {"source_episodes": len(ep_file), "episodes_without_trajectory": len(ep_file) - len(present),
+                 "seconds": round(time.time() - t0, 2)}
+        n = finalize_dataset(root, len(shards), identity, H, stats)
+        return n, stats
 
 
 def _import_episode(ep, folder: Path, rows: dict, labeler: RuleLabeler, cfg: AQFConfig, split: str,

@@ -66,6 +66,6 @@ def load_labeled_dataset(path, data: DataConfig):
     """(table, manifest) of the dataset folder ``path`` after :func:`check_labeling` against ``data``:
     how the trainers and evaluators open data."""
     from aqf.data.store import load_dataset_dir
-    table, manifest = load_dataset_dir(path)
+    table, manifest = load_dataset_dir(path, max_abs_action=data.dataset.max_abs_action)
     check_labeling(manifest, data, str(path))
     return table, manifest

@@ -26,6 +26,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from aqf.data.integrity import LOCK_FILE, DataIntegrityError, check_actions, file_checksums, verify_checksums
 from aqf.errors import AQFError
 from aqf.io import atomic_write_json
 
@@ -107,7 +108,7 @@ def prepare_output(root: Path, identity: dict) -> dict | None:
         raise DatasetFileError(f"output '{root}' exists and is not a directory")
     m = read_manifest(root) if root.exists() else None
     if m is None:
-        if root.exists() and any(p.name != ".gitkeep" for p in root.iterdir()):
+        if root.exists() and any(p.name not in (".gitkeep", LOCK_FILE) for p in root.iterdir()):
             raise DatasetFileError(f"output directory '{root}' is not empty and holds no {MANIFEST}; "
                                    "choose an empty or new directory")
         return None
@@ -140,7 +141,8 @@ def write_shard(root: Path, index: int, rows: dict[str, list], horizon: int, met
     try:
         table = ds.Dataset.from_dict(rows, features=features(horizon))
         table.save_to_disk(str(tmp))
-        atomic_write_json(tmp / "aqf_shard.json", {"index": index, "rows": len(table), **meta})
+        atomic_write_json(tmp / "aqf_shard.json", {"index": index, "rows": len(table), **meta,
+                                                   "checksums": file_checksums(tmp)})
         os.replace(tmp, final)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -213,12 +215,14 @@ def finished_shard(root: Path, index: int, horizon: int):
     if not d.exists():
         return None
     try:
-        rows = int(shard_meta(root, index)["rows"])
+        meta = shard_meta(root, index)
+        rows = int(meta["rows"])
     except (DatasetFileError, KeyError, TypeError, ValueError) as exc:
         raise DatasetFileError(f"shard '{d}' has no valid record ({exc}); delete it to regenerate that shard") from None
     try:
+        verify_checksums(d, meta.get("checksums"), f"shard '{d}'")
         return load_checked(d, horizon, "shard", rows)
-    except DatasetFileError as exc:
+    except (DatasetFileError, DataIntegrityError) as exc:
         raise DatasetFileError(f"{exc}; delete '{d}' to regenerate that shard") from None
 
 
@@ -258,8 +262,9 @@ def remove_shards(root: Path) -> None:
         shutil.rmtree(Path(root) / "shards")
 
 
-def load_dataset_dir(root: str | os.PathLike, horizon: int | None = None):
-    """Loads a finished dataset directory with schema checks; errors name the file and the problem."""
+def load_dataset_dir(root: str | os.PathLike, horizon: int | None = None, max_abs_action: float = 10.0):
+    """Loads a finished dataset directory with schema checks, its recorded checksums verified and its
+    actions range-checked (:mod:`aqf.data.integrity`); errors name the file or row and the problem."""
     root = Path(root)
     if not root.is_dir():
         raise DatasetFileError(f"dataset directory '{root}' does not exist")
@@ -271,4 +276,7 @@ def load_dataset_dir(root: str | os.PathLike, horizon: int | None = None):
         raise DatasetFileError(f"'{root}' holds no assembled dataset (state.json is missing)")
     if horizon is None:
         horizon = int((m or {}).get("identity", {}).get("horizon", 8))
-    return load_checked(root, horizon, "dataset", (m or {}).get("rows")), m
+    verify_checksums(root, (m or {}).get("checksums"), f"dataset '{root}'")
+    table = load_checked(root, horizon, "dataset", (m or {}).get("rows"))
+    check_actions(table, f"dataset '{root}'", max_abs_action)
+    return table, m
