@@ -64,15 +64,20 @@ def bench_command(args, targets: dict, run) -> int:
     return 0
 
 
-def positive_int(text: str) -> int:
-    """argparse ``type`` for counts: an integer >= 1 (argparse names the option in its error)."""
+def _int_in(text: str, lo: int, hi: int | None, what: str, bounds: str) -> int:
+    """``text`` as an integer in ``lo..hi`` (``hi`` None: unbounded), else an argparse error."""
     try:
         v = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got '{text}'") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+        raise argparse.ArgumentTypeError(f"expected {what}, got '{text}'") from None
+    if v < lo or (hi is not None and v > hi):
+        raise argparse.ArgumentTypeError(f"must be {bounds}, got {v}")
     return v
+
+
+def positive_int(text: str) -> int:
+    """argparse ``type`` for counts: an integer >= 1 (argparse names the option in its error)."""
+    return _int_in(text, 1, None, "an integer", ">= 1")
 
 
 def positive_float(text: str) -> float:
@@ -93,13 +98,7 @@ MAX_SEED = 2 ** 32 - 1          # numpy's SeedSequence entropy range the generat
 
 def seed_int(text: str) -> int:
     """argparse ``type`` for a generator seed: an integer in 0..2**32-1."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer seed, got '{text}'") from None
-    if not 0 <= v <= MAX_SEED:
-        raise argparse.ArgumentTypeError(f"must be a seed in 0..{MAX_SEED}, got {v}")
-    return v
+    return _int_in(text, 0, MAX_SEED, "an integer seed", f"a seed in 0..{MAX_SEED}")
 
 
 def torch_device(text: str) -> str:
@@ -120,13 +119,7 @@ def torch_device(text: str) -> str:
 
 def port_number(text: str) -> int:
     """argparse ``type`` for a TCP port: 0 (any free port) to 65535."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a port number, got '{text}'") from None
-    if not 0 <= v <= 65535:
-        raise argparse.ArgumentTypeError(f"must be a port in 0..65535, got {v}")
-    return v
+    return _int_in(text, 0, 65535, "a port number", "a port in 0..65535")
 
 
 def positive_int_list(text: str) -> list[int]:
