@@ -190,14 +190,13 @@ PROMPT_COLUMNS = ("task", "instruction")      # the text a row puts into the mod
 
 def check_prompt_columns(table, where: str) -> None:
     """Refuses rows whose task or instruction holds a special token (:mod:`aqf.text_rules`)."""
-    from aqf.text_rules import SpecialTokenError, check_plain_text, special_token_in
+    from aqf.text_rules import SpecialTokenError, check_plain_text
     for col in PROMPT_COLUMNS:
         for i, text in enumerate(table[col]):
-            if text and special_token_in(text) is not None:
-                try:
-                    check_plain_text(text, f"row {i} column '{col}'")
-                except SpecialTokenError as exc:
-                    raise DatasetFileError(f"{where}: {exc}") from None
+            try:
+                check_plain_text(text or "", f"row {i} column '{col}'")
+            except SpecialTokenError as exc:
+                raise DatasetFileError(f"{where}: {exc}") from None
 
 
 def shard_meta(root: Path, index: int) -> dict:

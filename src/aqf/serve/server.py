@@ -262,12 +262,11 @@ class PolicyServer:
                     return
                 reply, openpi, ok = await self._reply(raw, admitted)
                 if ok and not admitted:
-                    self.stats["pending"] -= 1
                     if not self._admit(peer):
-                        self.stats["pending"] += 1          # undone below, in finally
                         await self._send(ws, error_reply("server full, retry later", reply.get("id")), openpi)
                         await ws.close(1013, "server full, retry later")
                         return
+                    self.stats["pending"] -= 1
                     admitted = True
                 await self._send(ws, reply, openpi)
         except ConnectionClosed as exc:
