@@ -7,8 +7,8 @@ and a writer lock on an output folder.
   differs. Datasets written before checksums existed load as before (nothing to verify).
 * **Rows**: :func:`check_actions` refuses non-finite actions and any value beyond
   ``data.dataset.max_abs_action`` (10 m by default), naming the row and its episode. Image decoding of
-  every row costs about 1 ms per frame, so it runs in ``aqf data verify`` (and after assembling a
-  generated or imported dataset), not on every load.
+  every row costs about 1 ms per frame, so it runs in ``aqf data verify``, not on every load (the
+  Habitat import checks each source frame as it reads it).
 * **Lock**: :func:`writer_lock` holds an exclusive ``flock`` on ``.aqf-write.lock`` in the output
   folder; a second writer is refused at once, naming the folder.
 """
@@ -73,8 +73,8 @@ def check_actions(table, where: str, max_abs: float) -> None:
     if len(table) == 0:
         return
     acts = np.asarray(table.with_format("numpy")["actions"], dtype=np.float64)
-    bad = ~np.isfinite(acts).all(axis=(1, 2)) | (np.abs(np.nan_to_num(acts, nan=0.0, posinf=np.inf,
-                                                                        neginf=-np.inf)) > max_abs).any(axis=(1, 2))
+    with np.errstate(invalid="ignore"):          # NaN compares False here; isfinite catches it
+        bad = ~np.isfinite(acts).all(axis=(1, 2)) | (np.abs(acts) > max_abs).any(axis=(1, 2))
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         row = acts[i]

@@ -181,7 +181,6 @@ def load_checked(path: Path, horizon: int, what: str, rows: int | None = None):
         raise DatasetFileError(f"{what} '{path}' does not match the sample schema: {detail}")
     if rows is not None and len(table) != rows:
         raise DatasetFileError(f"{what} '{path}' has {len(table)} rows, its record says {rows}")
-    check_prompt_columns(table, f"{what} '{path}'")
     return table
 
 
@@ -262,8 +261,10 @@ def remove_shards(root: Path) -> None:
 
 
 def load_dataset_dir(root: str | os.PathLike, horizon: int | None = None, max_abs_action: float = 10.0):
-    """Loads a finished dataset directory with schema checks, its recorded checksums verified and its
-    actions range-checked (:mod:`aqf.data.integrity`); errors name the file or row and the problem."""
+    """Loads a finished dataset directory with schema checks, its recorded checksums verified, its
+    actions range-checked (:mod:`aqf.data.integrity`) and its prompt texts checked
+    (:mod:`aqf.text_rules`); errors name the file or row and the problem. Shards get only the file
+    checks: their rows are checked once, in the assembled dataset."""
     root = Path(root)
     if not root.is_dir():
         raise DatasetFileError(f"dataset directory '{root}' does not exist")
@@ -278,4 +279,5 @@ def load_dataset_dir(root: str | os.PathLike, horizon: int | None = None, max_ab
     verify_checksums(root, (m or {}).get("checksums"), f"dataset '{root}'")
     table = load_checked(root, horizon, "dataset", (m or {}).get("rows"))
     check_actions(table, f"dataset '{root}'", max_abs_action)
+    check_prompt_columns(table, f"dataset '{root}'")
     return table, m
