@@ -103,12 +103,13 @@ def test_kill_then_resume_gives_the_same_dataset(reference, tmp_path):
         time.sleep(0.02)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    done = sorted(p.name for p in (out / "shards").iterdir() if not p.name.startswith("."))
+    done = sorted(p.name for p in (out / "shards").glob("shard-*"))
     assert 2 <= len(done) < N_EP and not (out / "state.json").exists()
     killed = tmp_path / "killed-copy"
     shutil.copytree(out, killed)
     assert subprocess.run(cmd, capture_output=True).returncode == 0
     assert arrow_table(out).equals(arrow_table(reference))
+    assert _episode_file(out) == _episode_file(reference)      # the replayed episodes, in order
 
     # a finished shard corrupted on disk: a clear error naming it, and nothing is deleted
     arrow = next((killed / "shards" / "shard-00000").glob("*.arrow"))
@@ -117,6 +118,50 @@ def test_kill_then_resume_gives_the_same_dataset(reference, tmp_path):
     with pytest.raises(store.DatasetFileError, match="shard-00000.*(corrupt|truncated)"):
         generate_split("train", N_EP, killed, small_cfg(), workers=1, show_progress=False)
     assert sorted(str(p.relative_to(killed)) for p in killed.rglob("*")) == before
+
+
+def _episode_file(root: Path) -> dict:
+    import gzip
+    return json.loads(gzip.decompress((root / "episodes.json.gz").read_bytes()))
+
+
+def test_generation_streams_shard_by_shard(tmp_path, monkeypatch):
+    """The first shard is built after drawing only its own episodes, and only the current layouts'
+    worlds are alive, however many episodes are asked for (10**7 here)."""
+    import gc
+    import weakref
+    import aqf.data.generate as gen
+    import aqf.sim.world as world_mod
+    drawn, alive = [0], weakref.WeakSet()
+    real_iter, real_init = gen.EpisodeStream._episodes, world_mod.World.__init__
+
+    def counting_iter(self):
+        for item in real_iter(self):
+            drawn[0] += 1
+            yield item
+
+    def tracked_init(self, *a, **k):
+        real_init(self, *a, **k)
+        alive.add(self)
+
+    class FirstShard(Exception):
+        pass
+
+    def first_shard(root, index, episodes, *a, **k):
+        gc.collect()
+        raise FirstShard(index, len(episodes), drawn[0], len(alive))
+
+    monkeypatch.setattr(gen.EpisodeStream, "_episodes", counting_iter)
+    monkeypatch.setattr(world_mod.World, "__init__", tracked_init)
+    monkeypatch.setattr(gen, "_build_shard", first_shard)
+    cfg = load_config("tiny", SMALL[:2] + ["data.dataset.episodes_per_shard=6"])
+    with pytest.raises(FirstShard) as got:
+        generate_split("train", 10**7, tmp_path / "big", cfg, workers=1, show_progress=False)
+    index, n_eps, n_drawn, n_alive = got.value.args
+    assert (index, n_eps) == (0, 6)
+    assert n_drawn <= 6 + 3          # its 6, plus at most one more per other scenario of the round
+    assert 1 <= n_alive <= 8         # four scenario generators, each a layout and its edited copy
+    assert (tmp_path / "big" / "shards" / "episodes-00000.json.gz").exists()
 
 
 def test_output_holding_another_dataset_is_refused(reference, tmp_path, capsys):

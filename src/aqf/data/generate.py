@@ -29,17 +29,19 @@ from aqf.data.tasks import task_text
 from aqf.errors import ConfigError, UnreachableGoalError, check_choice
 from aqf.data.integrity import file_checksums, writer_lock
 from aqf.io import ensure_writable_dir
-from aqf.sim.episodes import ObjectNavEpisode, load_episodes, save_episodes
-from aqf.data.configuration_data import EpisodeMixConfig
+from aqf.sim.episodes import ObjectNavEpisode
+from aqf.data.episode_stream import EpisodeStream, merge_episode_files, save_shard_episodes, shard_episode_file
 from aqf.data.provenance import labeling_identity
-from aqf.sim.scenarios import (GenerationStats, episode_file_meta, generate_episodes, goals_by_category,
-                               scene_for_episode)
+from aqf.sim.scenarios import scene_for_episode
 from aqf.sim.world import World
 
 # split -> (visual domain, generator-seed offset). Offsets keep the layout seeds of train and val
 # disjoint (see aqf.sim.scenarios.scene_seeds); shifted differs from both by domain.
 SPLITS: dict[str, tuple[str, int]] = {"train": ("train", 0), "val": ("train", 1000), "shifted": ("shifted", 0)}
 _SPLIT_SALT = {"train": 11, "val": 12, "shifted": 13}
+# generation streams, so memory does not limit a split; the bound keeps the episode mix's counts
+# exact in float64 and names a split far beyond what a machine renders (~4 episodes/s per core)
+MAX_SPLIT_EPISODES = 10**7
 
 
 def check_split(name: str) -> str:
@@ -213,8 +215,8 @@ def generate_split(split: str, n_episodes: int, out: str | Path, cfg: AQFConfig,
                    seed: int | None = None, show_progress: bool = True) -> GenerateResult:
     """Generates (or resumes) the dataset of ``split`` with ``n_episodes`` episodes into ``out``."""
     check_split(split)
-    if n_episodes < 1:
-        raise ConfigError(f"number of episodes must be >= 1, got {n_episodes}")
+    if not 1 <= n_episodes <= MAX_SPLIT_EPISODES:
+        raise ConfigError(f"number of episodes must be in 1..{MAX_SPLIT_EPISODES}, got {n_episodes}")
     workers = cfg.data.dataset.workers if workers is None else int(workers)
     if workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
@@ -238,63 +240,18 @@ def generate_split(split: str, n_episodes: int, out: str | Path, cfg: AQFConfig,
                                                            initializer=_init_worker, initargs=(queue,)))
             for _ in range(workers):
                 pool.submit(_warm_up)
-        eps, gen_stats = _split_episodes(root, manifest, split, n_episodes, seed, cfg)
+        domain, offset = SPLITS[split]
         per = cfg.data.dataset.episodes_per_shard
-        shards = [eps[i:i + per] for i in range(0, len(eps), per)]
-        store.write_manifest(root, identity, state="generating", n_shards=len(shards), episode_generation=gen_stats)
+        n_shards = -(-n_episodes // per)
+        stream = EpisodeStream(cfg.data.episodes, domain, n_episodes, seed + offset, cfg.sim, per)
+        store.write_manifest(root, identity, state="generating", n_shards=n_shards)
         store.clean_partial_shards(root)
-        todo = [i for i in range(len(shards)) if store.finished_shard(root, i, cfg.data.sampling.horizon) is None]
-        done_eps = sum(len(shards[i]) for i in range(len(shards)) if i not in todo)
-        reports = _run_shards(root, todo, shards, cfg, split, seed, pool, queue, done_eps, len(eps), show_progress)
-    rows = finalize_dataset(root, len(shards), identity, cfg.data.sampling.horizon,
+        written, skipped = _run_shards(root, stream, cfg, split, seed, pool, queue, workers, show_progress)
+        gen_stats = vars(stream.stats)
+        merge_episode_files(root, n_shards, stream.file_meta())
+    rows = finalize_dataset(root, n_shards, identity, cfg.data.sampling.horizon,
                             {"episode_generation": gen_stats})
-    return GenerateResult(root, rows, len(reports), len(shards) - len(todo), time.time() - t0)
-
-
-def _split_episodes(root: Path, manifest: dict | None, split: str, n_episodes: int, seed: int,
-                    cfg: AQFConfig) -> tuple[list[ObjectNavEpisode], dict]:
-    """The split's episodes: generated and saved on the first run, read back when resuming."""
-    domain, offset = SPLITS[split]
-    ep_path = root / "episodes.json.gz"
-    if manifest is None or not ep_path.exists():
-        eps, worlds, gstats = mixed_episodes(cfg.data.episodes, domain, n_episodes, seed + offset, cfg.sim)
-        save_episodes(ep_path, eps, goals_by_category(eps, worlds), episode_file_meta(cfg.sim, seed + offset, gstats))
-        for w in worlds.values():
-            w.close()
-        return eps, vars(gstats)
-    eps = load_episodes(ep_path).episodes
-    if len(eps) != n_episodes:
-        raise store.DatasetFileError(f"'{ep_path}' holds {len(eps)} episodes, the dataset needs {n_episodes}")
-    return eps, manifest.get("episode_generation", {})
-
-
-def mixed_episodes(mix: EpisodeMixConfig, domain: str, n: int, seed: int, sim) -> tuple[list[ObjectNavEpisode],
-                                                                                     dict[str, World], GenerationStats]:
-    """``n`` episodes drawn from the mix's scenario generators, interleaved round-robin (so every
-    shard holds every kind) and numbered 0..n-1 in that order; the generators' stats are summed, with
-    each rejection reason prefixed by its scenario."""
-    per: list[list[ObjectNavEpisode]] = []
-    worlds: dict[str, World] = {}
-    total = GenerationStats()
-    for scenario, count in mix.counts(n).items():
-        if count == 0:
-            continue
-        eps, ws, st = generate_episodes(scenario, domain, count, seed, sim, any_category=mix.any_category)
-        per.append(eps)
-        worlds.update(ws)
-        total.scenes += st.scenes
-        total.candidates += st.candidates
-        total.rejected += st.rejected
-        total.unreachable += st.unreachable
-        for reason, k in st.reasons.items():
-            total.reasons[f"{scenario}: {reason}"] = total.reasons.get(f"{scenario}: {reason}", 0) + k
-    out = []
-    for i in range(max((len(p) for p in per), default=0)):
-        for p in per:
-            if i < len(p):
-                ep = p[i]
-                out.append(dataclasses.replace(ep, episode_id=f"{ep.scenario}-{domain}-{len(out):05d}"))
-    return out, worlds, total
+    return GenerateResult(root, rows, written, skipped, time.time() - t0)
 
 
 def finalize_dataset(root: Path, n_shards: int, identity: dict, horizon: int, stats: dict) -> int:
@@ -317,12 +274,16 @@ def finalize_dataset(root: Path, n_shards: int, identity: dict, horizon: int, st
     return len(table)
 
 
-def _run_shards(root: Path, todo: list[int], shards, cfg, split, seed, pool, queue, done_eps, total_eps,
-                show_progress: bool) -> list[ShardReport]:
-    """Builds the shards in ``todo``: in ``pool`` (progress through ``queue``) or here when it is None."""
+def _run_shards(root: Path, stream: EpisodeStream, cfg, split, seed, pool, queue, workers: int,
+                show_progress: bool) -> tuple[int, int]:
+    """Builds every unfinished shard of ``stream``, in ``pool`` (progress through ``queue``) or here
+    when it is None; at most ``workers + 1`` shards wait in the pool, so the next shard's episodes
+    are drawn while the workers render and memory does not grow with the split. Returns (shards
+    written, shards that were already finished)."""
+    from concurrent.futures import FIRST_COMPLETED, wait
     from tqdm import tqdm
-    bar = tqdm(total=total_eps, initial=done_eps, unit="ep", desc=f"{split} samples", disable=not show_progress,
-               dynamic_ncols=True)
+    horizon = cfg.data.sampling.horizon
+    bar = tqdm(total=stream.n, unit="ep", desc=f"{split} samples", disable=not show_progress, dynamic_ncols=True)
     samples = 0
     start = time.time()
 
@@ -333,24 +294,49 @@ def _run_shards(root: Path, todo: list[int], shards, cfg, split, seed, pool, que
         bar.set_postfix(samples=samples, per_s=f"{samples / max(time.time() - start, 1e-9):.1f}")
 
     def drain() -> None:
-        while not queue.empty():
+        while queue is not None and not queue.empty():
             tick(*queue.get())
 
-    reports = []
-    try:
-        if pool is None:
-            for i in todo:
-                reports.append(_build_shard(str(root), i, shards[i], cfg, split, seed, tick))
-            return reports
-        pending = {pool.submit(_build_shard, str(root), i, shards[i], cfg, split, seed) for i in todo}
-        while pending:
+    def settle(pending: set, keep: int) -> set:
+        while len(pending) > keep:
+            done, pending = wait(pending, timeout=0.05, return_when=FIRST_COMPLETED)
             drain()
-            for f in [f for f in pending if f.done()]:
-                pending.discard(f)
-                reports.append(f.result())      # re-raises a worker's error here
-            if pending:
-                time.sleep(0.05)
+            for f in done:
+                f.result()                      # re-raises a worker's error here
+        return pending
+
+    written = skipped = 0
+    pending: set = set()
+    try:
+        for index, (episodes, goals) in enumerate(stream):
+            if store.finished_shard(root, index, horizon) is not None:
+                _check_replayed(root, index, episodes)
+                if not shard_episode_file(root, index).exists():
+                    save_shard_episodes(root, index, episodes, goals)
+                skipped += 1
+                tick(len(episodes), 0)
+                continue
+            save_shard_episodes(root, index, episodes, goals)
+            written += 1
+            if pool is None:
+                _build_shard(str(root), index, episodes, cfg, split, seed, tick)
+                continue
+            pending.add(pool.submit(_build_shard, str(root), index, episodes, cfg, split, seed))
+            pending = settle(pending, workers)
+            drain()
+        settle(pending, 0)
         drain()
     finally:
         bar.close()
-    return reports
+    return written, skipped
+
+
+def _check_replayed(root: Path, index: int, episodes: list[ObjectNavEpisode]) -> None:
+    """A finished shard must have been made from the episodes the replayed stream gives it."""
+    recorded = store.shard_meta(root, index).get("episodes")
+    replayed = [e.episode_id for e in episodes]
+    if recorded is not None and list(recorded) != replayed:
+        raise store.DatasetFileError(
+            f"shard '{store.shard_dir(root, index)}' was made from other episodes than this generation gives it "
+            f"({len(recorded)} recorded, first '{recorded[0] if recorded else None}'; replayed first "
+            f"'{replayed[0]}'); delete it to regenerate that shard")

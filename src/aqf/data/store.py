@@ -5,6 +5,9 @@ Layout of a dataset directory ``DIR``::
     DIR/aqf_dataset.json        manifest: what the dataset is (split, seed, config digest, ...) and its state
     DIR/episodes.json.gz        the episodes it was made from (Habitat ObjectNav layout)
     DIR/shards/shard-00003/     one finished shard (a `datasets` save_to_disk folder), renamed into place
+    DIR/shards/episodes-00003.json.gz
+                                that shard's episodes, written before it is built (generation streams
+                                shard by shard; see :mod:`aqf.data.episode_stream`)
     DIR/data-*.arrow, state.json, dataset_info.json
                                 the assembled dataset, written when every shard is done
                                 (``datasets.load_from_disk(DIR)`` loads it)

@@ -285,28 +285,48 @@ def generate_episodes(scenario: str, domain: str, n: int, seed: int, cfg: SimCon
 
     ``any_category``: draw each candidate's goal category from the scene (the scenario's geometry
     with any target, as training splits use it); ``door_obstacle`` always targets the door."""
+    stats = GenerationStats()
+    episodes: list[ObjectNavEpisode] = []
+    worlds: dict[str, World] = {}
+    for ep, world in iter_episodes(scenario, domain, n, seed, cfg, stats, per_scene, tries_per_scene,
+                                   any_category, close_finished=False):
+        episodes.append(ep)
+        worlds[ep.scene_id] = world
+        if progress:
+            progress(1)
+    return episodes, worlds, stats
+
+
+def iter_episodes(scenario: str, domain: str, n: int, seed: int, cfg: SimConfig, stats: GenerationStats,
+                  per_scene: int = 4, tries_per_scene: int = 40, any_category: bool = False,
+                  close_finished: bool = True) -> Iterator[tuple[ObjectNavEpisode, World]]:
+    """The episodes of :func:`generate_episodes`, one at a time, with the world each one lives in;
+    ``stats`` accumulates as they come.
+
+    With ``close_finished`` the worlds of a layout are closed when the generator moves on to the next
+    layout (use each yielded world before asking for the next episode), so memory does not grow with
+    ``n``; otherwise every world stays open for the caller."""
     check_scenario(scenario)
     get_domain(domain)
     if n < 0:
         raise ConfigError(f"number of episodes must be >= 0, got {n}")
-    stats = GenerationStats()
-    episodes: list[ObjectNavEpisode] = []
-    worlds: dict[str, World] = {}
     cand_fn = _CANDIDATES.get(scenario)
     limit = cfg.episode.max_resamples * max(1, n)
+    made = 0
     for sseed in scene_seeds(scenario, domain, seed):
-        if len(episodes) >= n:
+        if made >= n:
             break
         if stats.candidates > limit:
-            raise AQFError(f"scenario '{scenario}' produced only {len(episodes)}/{n} episodes after "
+            raise AQFError(f"scenario '{scenario}' produced only {made}/{n} episodes after "
                            f"{stats.rejected} rejected candidates ({stats.reasons})")
         scene = generate_apartment(sseed, domain, cfg.scene, cfg.robot.radius, cfg.planner.clearance)
         world = World(scene, cfg)
         stats.scenes += 1
         rng = np.random.default_rng([int(seed), int(sseed), _SALT[scenario]])
+        layout_worlds: dict[str, World] = {scene_id_for(scene): world}     # the layout and its edited copies
         accepted = 0
         for _ in range(tries_per_scene):
-            if accepted >= per_scene or len(episodes) >= n:
+            if accepted >= per_scene or made >= n:
                 break
             stats.candidates += 1
             if scenario == "objectnav" or (any_category and scenario != "door_obstacle"):
@@ -324,20 +344,22 @@ def generate_episodes(scenario: str, domain: str, n: int, seed: int, cfg: SimCon
             elif isinstance(extra, dict):          # a visual-only edit: same geometry, new look
                 edit = extra
                 key = scene_id_for(apply_scene_edit(scene, edit))
-                w = worlds.get(key) or World(apply_scene_edit(scene, edit), cfg)
+                w = layout_worlds.get(key) or World(apply_scene_edit(scene, edit), cfg)
+            layout_worlds.setdefault(scene_id_for(w.scene), w)
             try:
                 w.plan_to_goal(start, category)
             except UnreachableGoalError:
                 stats.unreachable += 1
                 stats.reject("goal unreachable")
                 continue
-            ep = _make_episode(w, scenario, len(episodes), start, yaw, category, edit)
-            episodes.append(ep)
-            worlds[ep.scene_id] = w
+            ep = _make_episode(w, scenario, made, start, yaw, category, edit)
+            layout_worlds[ep.scene_id] = w
+            made += 1
             accepted += 1
-            if progress:
-                progress(1)
-    return episodes, worlds, stats
+            yield ep, w
+        if close_finished:
+            for w in {id(w): w for w in layout_worlds.values()}.values():
+                w.close()
 
 
 def goals_by_category(episodes: list[ObjectNavEpisode], worlds: dict[str, World]) -> dict[str, list[dict]]:
