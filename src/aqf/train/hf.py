@@ -2,16 +2,35 @@
 
 from __future__ import annotations
 
+import json
+import logging
 import os
+import shutil
 from pathlib import Path
 
+log = logging.getLogger(__name__)
 
-def last_checkpoint(d: Path) -> Path | None:
-    """The ``checkpoint-N`` folder with the largest N under ``d`` (None when there is none)."""
+
+def checkpoint_is_complete(ck: Path) -> bool:
+    """The Trainer writes ``trainer_state.json`` after the weights, optimizer and RNG states, so a
+    checkpoint whose state file is missing or unreadable was cut by a kill while it was saved."""
+    try:
+        return "global_step" in json.loads((ck / "trainer_state.json").read_text())
+    except (OSError, ValueError, TypeError):
+        return False
+
+
+def resumable_checkpoint(d: Path) -> Path | None:
+    """The newest complete ``checkpoint-N`` folder under ``d`` (None when there is none). Newer
+    incomplete ones (a kill during a save) are removed, so the resumed run rewrites them whole."""
     if not d.is_dir():
         return None
     cks = sorted((p for p in d.glob("checkpoint-*") if p.name.split("-")[-1].isdigit()),
                  key=lambda p: int(p.name.split("-")[-1]))
+    while cks and not checkpoint_is_complete(cks[-1]):
+        cut = cks.pop()
+        log.warning("removing '%s': it was cut while being saved (no readable trainer_state.json)", cut)
+        shutil.rmtree(cut)
     return cks[-1] if cks else None
 
 

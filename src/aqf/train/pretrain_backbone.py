@@ -33,7 +33,7 @@ from aqf.model.sequence import SequenceBuilder, frame_array
 from aqf.model.tokenizer import IM_END
 from aqf.train.configuration_train import PretrainConfig
 from aqf.tracking import check_installed, tracker_env
-from aqf.train.hf import last_checkpoint, whole_run_loss
+from aqf.train.hf import resumable_checkpoint, whole_run_loss
 
 
 class VLTaskDataset(Dataset):
@@ -216,7 +216,7 @@ def pretrain_backbone(data: str | Path, out: str | Path, cfg, val: str | Path | 
         max_grad_norm=pc.max_grad_norm, logging_steps=pc.logging_steps, save_steps=pc.save_steps, save_total_limit=2,
         report_to=trackers or "none", run_name=out.name, remove_unused_columns=False, seed=cfg.seed,
         data_seed=cfg.seed, dataloader_num_workers=0, use_cpu=not torch.cuda.is_available(), disable_tqdm=False)
-    last = last_checkpoint(out / "checkpoints")
+    last = resumable_checkpoint(out / "checkpoints")
     t0 = time.time()
     with tracker_env(trackers, out):       # read by the trackers' callbacks when the Trainer is built
         trainer = _make_trainer_class()(

@@ -30,7 +30,7 @@ from aqf.model.losses import LanguageLossWeights
 from aqf.model.policy import representative_index
 from aqf.model.sequence import SequenceBuilder
 from aqf.tracking import check_installed, tracker_env
-from aqf.train.hf import last_checkpoint, whole_run_loss, world_size
+from aqf.train.hf import resumable_checkpoint, whole_run_loss, world_size
 from aqf.train.policy_data import PolicyCollator, PolicyDataset, check_policy_table
 from aqf.train.pretrain_backbone import split_by_episode
 from aqf.train.schedules import LossSchedules, ScheduleConfig
@@ -300,7 +300,7 @@ def train_policy(data: str | Path, out: str | Path, cfg, val: str | Path | None 
         disable_tqdm=False)
     LossScheduleCallback, PolicyTrainer = _make_classes()
     sched = LossScheduleCallback(tp.schedules, tp.steps)
-    last = last_checkpoint(out / "checkpoints")
+    last = resumable_checkpoint(out / "checkpoints")
     t0 = time.time()
     with tracker_env(trackers, out):
         trainer = PolicyTrainer(model=model, args=args, train_dataset=PolicyDataset(train_t, builder),
