@@ -1,4 +1,4 @@
-"""End to end: a tiny ``aqf reproduce`` study, killed in the middle of a stage and resumed, produces
+"""End to end: a tiny ``aqf reproduce`` study, killed (SIGKILL) inside every stage type and resumed, equals an uninterrupted one and produces
 a report with every section; a different config in the same folder is refused."""
 
 import json
@@ -7,7 +7,6 @@ import re
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -23,7 +22,6 @@ SMOKE = SMALL_MODEL + [
     "reproduce.report_figures=1", "train.backbone.eval_rows=8", "train.backbone.batch_size=2",
     "eval.closed_loop.max_new_tokens=5", "eval.closed_loop.num_samples=3", "eval.probes.num_samples=3",
     "analysis.max_per_class=8", "analysis.attention_rows=4", "analysis.num_samples=3"]
-KILL_AFTER = "train/seed0/direct_fusion-full_update"
 
 
 def _args(out: Path) -> list[str]:
@@ -43,36 +41,125 @@ def _state(out: Path) -> dict:
         return {}
 
 
+def _cmd(out: Path, kill_in: str | None = None, delay: float = 0.0) -> list[str]:
+    if kill_in is None:
+        return [sys.executable, "-m", "aqf"] + _args(out)
+    return [sys.executable, str(Path(__file__).with_name("kill_in_stage.py")), kill_in, f"{delay:.2f}"] + _args(out)
+
+
+def _aqf(cmd: list[str]) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=900)
+
+
 @pytest.fixture(scope="module")
-def study(tmp_path_factory):
-    """Runs the study once, killing it (SIGKILL) right after KILL_AFTER completes, i.e. inside the
-    next stage, then resumes it to the end. Returns (folder, state at the kill, resumed stdout)."""
+def reference(tmp_path_factory):
+    """The same study, uninterrupted."""
+    out = tmp_path_factory.mktemp("repro-ref") / "study"
+    done = _aqf(_cmd(out))
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return out
+
+
+def _kill_targets(out: Path) -> list[str]:
+    """The first stage of each stage type (data, backbone, train, closed_loop, probes, compare,
+    analysis, report), in plan order."""
+    from aqf.reproduce.pipeline import Study, plan
+    keys = [st.key for st in plan(Study.create("tiny", out, SMOKE))]
+    firsts: dict[str, str] = {}
+    for k in keys:
+        firsts.setdefault(k.split("/")[0], k)
+    return list(firsts.values())
+
+
+@pytest.fixture(scope="module")
+def study(reference, tmp_path_factory):
+    """The study killed with SIGKILL inside the first stage of every stage type in turn (half-way
+    through it, by the uninterrupted run's stage times) and re-run each time; the last re-run
+    finishes it. Returns (folder, {target: state at its kill}, the stdouts of the re-runs)."""
     out = tmp_path_factory.mktemp("repro") / "study"
-    cmd = [sys.executable, "-m", "aqf"] + _args(out)
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=_env(), start_new_session=True)
-    deadline = time.time() + 600
-    while time.time() < deadline and proc.poll() is None and KILL_AFTER not in _state(out):
-        time.sleep(0.05)
-    assert proc.poll() is None, proc.stdout.read().decode()[-3000:]
-    time.sleep(1.0)                                      # inside the next stage (a model is being built/trained)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait(30)
-    at_kill = _state(out)
-    resumed = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=900)
+    seconds = {k: v["seconds"] for k, v in _state(reference).items()}
+    at_kill, stdouts = {}, []
+    for target in _kill_targets(out):
+        killed = _aqf(_cmd(out, target, max(0.05, seconds[target] / 2)))
+        assert killed.returncode == -signal.SIGKILL, killed.stdout[-3000:] + killed.stderr[-3000:]
+        at_kill[target] = _state(out)
+        stdouts.append(killed.stdout)
+    resumed = _aqf(_cmd(out))
     assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-3000:]
-    return out, at_kill, resumed.stdout
+    return out, at_kill, stdouts + [resumed.stdout]
 
 
 def test_killed_run_resumes_where_it_stopped(study):
-    out, at_kill, stdout = study
-    assert KILL_AFTER in at_kill and "report" not in at_kill
-    m = re.search(r"resuming: (\d+) of (\d+) stages are complete and skipped", stdout)
-    assert m and int(m.group(1)) == len(at_kill) and int(m.group(2)) > len(at_kill)
+    out, at_kill, stdouts = study
+    assert [t.split("/")[0] for t in at_kill] == ["data", "backbone", "train", "closed_loop", "probes", "compare",
+                                                  "analysis", "report"]
     final = _state(out)
-    assert "report" in final and all(v["complete"] for v in final.values())
-    for key, rec in at_kill.items():                     # stages done before the kill were not run again
-        assert final[key]["finished"] == rec["finished"]
+    assert all(v["complete"] for v in final.values())
+    states = list(at_kill.values())
+    for i, (target, state) in enumerate(at_kill.items()):
+        assert target not in state                       # killed inside it, before it was recorded
+        if i and states[i - 1]:                          # the re-run skipped what was complete
+            m = re.search(r"resuming: (\d+) of (\d+) stages are complete and skipped", stdouts[i])
+            assert m and int(m.group(1)) == len(states[i - 1]), stdouts[i][-2000:]
+        for key, rec in state.items():                   # stages done before a kill were not run again
+            assert final[key]["finished"] == rec["finished"]
     assert (out / "seed0" / "train" / "action_qformer-full_update" / "policy").is_dir()
+
+
+def test_killed_run_equals_the_uninterrupted_one(study, reference):
+    """Weights bit-identical, per-step losses equal, every result file equal up to timings and paths."""
+    from safetensors.torch import load_file
+    import torch
+    out, _, _ = study
+    weights = sorted(str(p.relative_to(reference)) for p in reference.rglob("*.safetensors")
+                     if "checkpoints" not in p.parts)
+    assert weights == sorted(str(p.relative_to(out)) for p in out.rglob("*.safetensors") if "checkpoints" not in p.parts)
+    assert any(w.startswith("backbone/") for w in weights) and sum("/policy/" in w for w in weights) >= 4
+    for rel in weights:
+        a, b = load_file(reference / rel), load_file(out / rel)
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), rel
+    for run in (reference / "seed0" / "train").iterdir():
+        assert _step_losses(run) == _step_losses(out / "seed0" / "train" / run.name), run.name
+    ref, got = _result_files(reference), _result_files(out)
+    assert ref.keys() == got.keys() and len(ref) > 50
+    assert [k for k in ref if ref[k] != got[k]] == []
+
+
+def _step_losses(run: Path) -> dict[int, float]:
+    last = max(run.glob("checkpoints/checkpoint-*"), key=lambda p: int(p.name.split("-")[1]))
+    state = json.loads((last / "trainer_state.json").read_text())
+    return {h["step"]: h["loss"] for h in state["log_history"] if "loss" in h}
+
+
+# what may differ between two runs of the same study: wall times, the command line, the code's state
+_RUN_SPECIFIC = {"timings_ms", "timing", "train_seconds", "wall_seconds", "seconds", "command", "code_version",
+                 "resumed_from",
+                 "train_runtime", "train_samples_per_second", "train_steps_per_second"}
+
+
+def _normal(obj, root: Path):
+    if isinstance(obj, dict):
+        return {k: _normal(v, root) for k, v in obj.items() if k not in _RUN_SPECIFIC}
+    if isinstance(obj, list):
+        return [_normal(v, root) for v in obj]
+    if isinstance(obj, float) and obj != obj:
+        return "nan"
+    if isinstance(obj, str):
+        return obj.replace(str(root), "<root>")
+    return obj
+
+
+def _result_files(root: Path) -> dict[str, object]:
+    """Every JSON / JSON-lines result of a study (not its data, checkpoints, state or timings)."""
+    out = {}
+    for f in sorted(root.rglob("*.json")) + sorted(root.rglob("*.jsonl")):
+        rel = f.relative_to(root)
+        if rel.parts[0] in ("data", "stages.json", "study.json") or "checkpoints" in rel.parts or f.name == "timings.json":
+            continue
+        text = f.read_text()
+        value = [json.loads(line) for line in text.splitlines() if line.strip()] if f.suffix == ".jsonl" else json.loads(text)
+        out[str(rel)] = _normal(value, root)
+    return out
 
 
 def test_report_has_every_section_and_is_self_contained(study):

@@ -235,7 +235,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import os
     import shlex
+    # offline from the start (rule: nothing is downloaded at run time), before any command imports
+    # huggingface_hub, which reads these once: set later, a saved tokenizer config would record
+    # local_files_only differently depending on which stage a process happened to start with
+    for var in ("HF_HUB_OFFLINE", "HF_DATASETS_OFFLINE"):
+        os.environ.setdefault(var, "1")
     parser = build_parser()
     args = parser.parse_args(argv)
     # how this command was called, for the results files that record the command that made them
@@ -245,6 +251,13 @@ def main(argv: list[str] | None = None) -> int:
     except AQFError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except Exception as exc:
+        from aqf.errors import disk_error_message
+        message = disk_error_message(exc)
+        if message is None:
+            raise
+        print(f"error: {message}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

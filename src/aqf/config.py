@@ -46,6 +46,11 @@ class AQFConfig:
     analysis: AnalysisConfig = field(default_factory=AnalysisConfig)
     reproduce: ReproduceConfig = field(default_factory=ReproduceConfig)
 
+    def __post_init__(self) -> None:
+        # numpy and torch seeds are unsigned 32-bit; a negative one fails deep inside a generator
+        if not 0 <= self.seed <= 2**32 - 1:
+            raise ConfigError(f"seed must be in 0..{2**32 - 1}, got {self.seed}")
+
 
 def config_dir() -> Path:
     """Directory holding the YAML presets: ``$AQF_CONFIG_DIR`` when set, else the presets shipped inside

@@ -65,6 +65,25 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
+@contextlib.contextmanager
+def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
+    """Yields a temporary folder next to ``path`` (which must be absent or an empty folder) and
+    renames it to ``path`` only if the block succeeds; otherwise it is removed, so a failed write
+    (a full disk, a crash) leaves nothing that blocks a re-run."""
+    import shutil
+    target = Path(path)
+    ensure_writable_dir(target.parent)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
+    try:
+        yield tmp
+        if target.is_dir():
+            target.rmdir()                  # empty (checked by the caller); rename needs it gone or empty
+        os.replace(tmp, target)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)

@@ -50,6 +50,9 @@ class ClosedLoopConfig:
 
     def __post_init__(self) -> None:
         _check(len(self.scenarios) >= 1, "eval.closed_loop.scenarios must name at least one scenario")
+        from aqf.sim.domains import DOMAIN_NAMES
+        _check(self.domain in DOMAIN_NAMES,
+               f"eval.closed_loop.domain must be one of {', '.join(DOMAIN_NAMES)}, got '{self.domain}'")
         _check(self.episodes >= 1, f"eval.closed_loop.episodes must be >= 1, got {self.episodes}")
         _check(self.instructions in INSTRUCTION_MODES,
                f"eval.closed_loop.instructions must be generated or given, got {self.instructions!r}")
@@ -87,6 +90,9 @@ class ProbeConfig:
     def __post_init__(self) -> None:
         _check(len(self.families) >= 1, "eval.probes.families must name at least one family")
         _check(len(self.domains) >= 1, "eval.probes.domains must name at least one domain")
+        from aqf.sim.domains import DOMAIN_NAMES
+        bad = [d for d in self.domains if d not in DOMAIN_NAMES]
+        _check(not bad, f"eval.probes.domains: unknown domain(s) {bad} (choose from {', '.join(DOMAIN_NAMES)})")
         _check(len(self.scene_seeds) >= 1, "eval.probes.scene_seeds must hold at least one seed")
         _check(self.views >= 1, f"eval.probes.views must be >= 1, got {self.views}")
         _check(self.num_samples >= 1, f"eval.probes.num_samples must be >= 1, got {self.num_samples}")

@@ -10,6 +10,7 @@ from aqf.cli_args import (add_command_group, add_config_args, add_json_arg, benc
 
 
 def _fresh_dir(path: str) -> Path:
+    """``path`` checked to be absent or an empty folder, its parent writable (nothing is made yet)."""
     from aqf.errors import AQFError
     from aqf.io import ensure_writable_dir
     p = Path(path)
@@ -17,15 +18,18 @@ def _fresh_dir(path: str) -> Path:
         raise AQFError(f"output '{p}' exists and is not a directory; choose a new one")
     if p.exists() and any(p.iterdir()):
         raise AQFError(f"output directory '{p}' is not empty; choose a new one")
-    return ensure_writable_dir(p)
+    ensure_writable_dir(p.parent)
+    return p
 
 
 def cmd_build_tiny(args) -> int:
     from aqf.model.backbone import build_tiny, save_backbone
     cfg = config_from_args(args)
+    from aqf.io import atomic_dir
     out = _fresh_dir(args.out)
     bb = build_tiny(cfg.backbone, seed=cfg.seed)
-    save_backbone(bb, out)
+    with atomic_dir(out) as tmp:          # a full disk leaves no weightless folder behind
+        save_backbone(bb, tmp)
     n = sum(p.numel() for p in bb.model.parameters())
     print(f"wrote a tiny Qwen2.5-VL ({n / 1e6:.2f} M parameters, vocabulary {len(bb.tokenizer)}) to {out}")
     return 0
@@ -37,6 +41,7 @@ def cmd_build_random(args) -> int:
     from aqf.model.backbone import SHAPES, Backbone, build_random, save_backbone
     from aqf.model.processor import build_processor
     from aqf.model.tokenizer import train_tokenizer
+    from aqf.io import atomic_dir
     cfg = config_from_args(args)
     if args.shape not in SHAPES:
         raise AQFError(f"unknown backbone shape '{args.shape}' (choose from {', '.join(SHAPES)})")
@@ -46,7 +51,8 @@ def cmd_build_random(args) -> int:
     torch.manual_seed(cfg.seed)
     dtype = {"bfloat16": torch.bfloat16, "float32": torch.float32}[args.dtype]
     model = build_random(args.shape, tok, device=args.device, dtype=dtype)
-    save_backbone(Backbone(model, proc, "random"), out)
+    with atomic_dir(out) as tmp:
+        save_backbone(Backbone(model, proc, "random"), tmp)
     n = sum(p.numel() for p in model.parameters())
     print(f"wrote a randomly initialised {args.shape} ({n / 1e9:.3f} B parameters, {args.dtype}) to {out}")
     return 0

@@ -45,3 +45,14 @@ def whole_run_loss(log_history: list[dict], fallback: float) -> float:
     losses = [float(h["loss"]) for h in log_history if "loss" in h]
     return sum(losses) / len(losses) if losses else float(fallback)
 
+
+def settle_whole_run_loss(log_history: list[dict], fallback: float) -> float:
+    """:func:`whole_run_loss`, also written into the history's end-of-training ``train_loss`` entry
+    (which the Trainer fills with the current session's mean), so a resumed run's history reads like
+    an uninterrupted one's."""
+    loss = whole_run_loss(log_history, fallback)
+    for h in log_history:
+        if "train_loss" in h:
+            h["train_loss"] = loss
+    return loss
+

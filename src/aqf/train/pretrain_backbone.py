@@ -33,7 +33,7 @@ from aqf.model.sequence import SequenceBuilder, frame_array
 from aqf.model.tokenizer import IM_END
 from aqf.train.configuration_train import PretrainConfig
 from aqf.tracking import check_installed, tracker_env
-from aqf.train.hf import resumable_checkpoint, whole_run_loss
+from aqf.train.hf import resumable_checkpoint, settle_whole_run_loss
 
 
 class VLTaskDataset(Dataset):
@@ -229,7 +229,7 @@ def pretrain_backbone(data: str | Path, out: str | Path, cfg, val: str | Path | 
     bb.model = trainer.model
     save_backbone(bb, out / "backbone")
     metrics = {"command": command or command_line(), "steps": n_steps,
-               "train_loss": whole_run_loss(trainer.state.log_history, result.training_loss),
+               "train_loss": settle_whole_run_loss(trainer.state.log_history, result.training_loss),
                "train_seconds": round(train_s, 1),
                "resumed_from": str(last) if last else None, "train_rows": len(train_t),
                "config": {**asdict(pc), "steps": n_steps}, "eval": {}}

@@ -30,7 +30,7 @@ from aqf.model.losses import LanguageLossWeights
 from aqf.model.policy import representative_index
 from aqf.model.sequence import SequenceBuilder
 from aqf.tracking import check_installed, tracker_env
-from aqf.train.hf import resumable_checkpoint, whole_run_loss, world_size
+from aqf.train.hf import resumable_checkpoint, settle_whole_run_loss, world_size
 from aqf.train.policy_data import PolicyCollator, PolicyDataset, check_policy_table
 from aqf.train.pretrain_backbone import split_by_episode
 from aqf.train.schedules import LossSchedules, ScheduleConfig
@@ -312,7 +312,7 @@ def train_policy(data: str | Path, out: str | Path, cfg, val: str | Path | None 
     metrics = {"steps": tp.steps, "interface": cfg.policy.interface, "routing": tp.routing,
                "batch_setup": [per_device, accum], "world_size": world_size(),
                "effective_batch": per_device * accum * world_size(),
-               "train_loss": whole_run_loss(trainer.state.log_history, result.training_loss),
+               "train_loss": settle_whole_run_loss(trainer.state.log_history, result.training_loss),
                "train_seconds": round(train_s, 1), "resumed_from": str(last) if last else None,
                "train_rows": len(train_t), "val_rows": len(val_t)}
     metrics["main_process"] = trainer.is_world_process_zero()
