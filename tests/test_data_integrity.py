@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -51,7 +52,7 @@ def test_a_changed_data_file_is_refused_by_every_loader(dataset, tmp_path, capsy
     assert not (tmp_path / "run").exists()
 
 
-def _resaved(dataset, tmp_path, edit) -> "Path":
+def _resaved(dataset, tmp_path, edit) -> Path:
     """The dataset with ``edit`` applied to its rows, saved as a folder with no recorded checksums
     (what a dataset written before checksums, or by another tool, looks like)."""
     table, _ = store.load_dataset_dir(dataset)

@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from aqf.data.grammar import DirectionContext, Instruction, direction, longest_parsing_prefix, normalize, parse
+from aqf.data.grammar import DirectionContext, Instruction, direction, longest_parsing_prefix
 from aqf.data.labeler import compatible_direction
 from aqf.data.semantics import MotionSemantics
 from aqf.sim.world import spl  # noqa: F401  (SPL, as Habitat computes it, lives with the success rule)
