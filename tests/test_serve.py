@@ -275,3 +275,15 @@ def test_serve_and_client_refuse_bad_arguments(checkpoint, capsys):
     assert "must start with ws://" in capsys.readouterr().err
     assert main(["client", "--url", "ws://127.0.0.1:1", "--episodes", "1"]) == 2
     assert "cannot connect" in capsys.readouterr().err
+
+
+def test_client_imports_without_torch():
+    """A robot-side process (``PolicyClient``, ``RemoteAgent``, ``Observation``/``Decision``) needs
+    msgpack, numpy, pillow and websockets, not torch."""
+    import subprocess
+    import sys
+    code = ("import sys, aqf.serve.client, aqf.eval.decision; "
+            "bad = [m for m in ('torch', 'transformers', 'aqf.eval.agents') if m in sys.modules]; "
+            "sys.exit(f'imported {bad}' if bad else 0)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr

@@ -12,50 +12,12 @@ from __future__ import annotations
 
 import time
 import warnings
-from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 import torch
 
-from aqf.data.grammar import Instruction, normalize, parse
-
-
-@dataclass
-class Observation:
-    """What an agent gets at one control step.
-
-    ``instruction`` is set in the given-instructions mode (the agent must condition on it);
-    ``seed`` seeds this step's sampling noise; ``oracle`` (an :class:`~aqf.eval.oracle.OracleLabel`
-    or None) is privileged information that only scripted reference agents read."""
-
-    rgb: np.ndarray
-    task: str
-    seed: int
-    instruction: str | None = None
-    oracle: object | None = None
-
-
-@dataclass
-class Decision:
-    instruction: str                     # the conditioning instruction (generated or given)
-    generated: bool
-    ood: bool
-    parsed: Instruction | None
-    samples: np.ndarray                  # (N, H, 4) metres, local frame
-    chosen: int
-    timings: dict = field(default_factory=dict)   # seconds, this observation's share of the batch
-    mask: np.ndarray | None = None       # (H,) valid steps of the chosen trajectory (None: all)
-
-    @property
-    def trajectory(self) -> np.ndarray:
-        return self.samples[self.chosen]
-
-
-class Agent(Protocol):
-    name: str
-
-    def act(self, observations: list[Observation]) -> list[Decision]: ...
+from aqf.data.grammar import normalize, parse
+from aqf.eval.decision import Decision, Observation
 
 
 def _vision_module(model: torch.nn.Module) -> torch.nn.Module | None:

@@ -33,7 +33,7 @@ import numpy as np
 from aqf.data.grammar import direction, longest_parsing_prefix
 from aqf.data.semantics import MotionThresholds, motion_semantics
 from aqf.data.tasks import task_text
-from aqf.eval.agents import Agent, Decision, Observation
+from aqf.eval.decision import Agent, Decision, Observation
 from aqf.eval.configuration_eval import ClosedLoopConfig
 from aqf.eval.metrics import instruction_agrees, motion_agrees, recovered_instruction, reference_direction
 from aqf.eval.oracle import Oracle, OracleLabel

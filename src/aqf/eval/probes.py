@@ -26,7 +26,7 @@ from aqf.data.grammar import Instruction, object_target, pathway_target, realize
 from aqf.data.tasks import task_text
 from aqf.errors import check_choice
 from aqf.eval import probe_rules as rules
-from aqf.eval.agents import Agent, Observation
+from aqf.eval.decision import Agent, Observation
 from aqf.eval.configuration_eval import ProbeConfig
 from aqf.eval.metrics import bootstrap_mean, rate
 from aqf.sim.domains import get_domain
