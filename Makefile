@@ -9,7 +9,7 @@ STAMP := $(VENV)/.stamp-install
 GL_DEBS := libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6
 DEMO_OUT ?= runs/demo
 
-.PHONY: setup system-deps demo test test-slow test-openpi bench docs clean
+.PHONY: setup system-deps demo test test-slow test-openpi lint format bench docs clean
 
 setup: system-deps $(STAMP)
 
@@ -48,6 +48,15 @@ test-slow: setup
 # The real openpi-client (0.1.2, from the registry, pins numpy<2) against aqf serve, in a throwaway venv.
 test-openpi: setup
 	$(VENV)/bin/python -m pytest -q -m slow tests/test_serve_openpi.py
+
+# ruff: lint (pyflakes, pycodestyle, import order) and the formatter's check; `make format` rewrites.
+lint: setup
+	$(VENV)/bin/ruff check src tests
+	$(VENV)/bin/ruff format --check src tests
+
+format: setup
+	$(VENV)/bin/ruff check --fix src tests
+	$(VENV)/bin/ruff format src tests
 
 # The documentation site (guides + API reference from the docstrings), offline, warnings are errors.
 docs: setup

@@ -21,7 +21,8 @@ def killed_in(body):
     def run():
         threading.Timer(delay, lambda: os.kill(os.getpid(), signal.SIGKILL)).start()
         body()
-        os.kill(os.getpid(), signal.SIGKILL)             # the stage ended first: die before it is recorded
+        os.kill(os.getpid(), signal.SIGKILL)  # the stage ended first: die before it is recorded
+
     return run
 
 

@@ -2,15 +2,31 @@
 
 SMALL_DATA = ["sim.camera.width=56", "sim.camera.height=56", "data.dataset.episodes_per_shard=2"]
 # A small action side so that a step takes a fraction of a second.
-SMALL_MODEL = ["policy.direct_fusion.d_model=32", "policy.direct_fusion.num_heads=2", "policy.direct_fusion.num_layers=1",
-               "policy.action_qformer.d_model=32", "policy.action_qformer.num_heads=2",
-               "policy.action_qformer.num_queries=4", "policy.action_qformer.num_layers=2",
-               "policy.head.cond_dim=32", "policy.head.down_dims=[16,32]", "policy.head.step_embed_dim=16",
-               "policy.head.train_timesteps=20", "policy.head.inference_steps=3", "policy.head.num_samples=3",
-               "backbone.max_pixels=3136", "sim.camera.width=56", "sim.camera.height=56",
-               "train.policy.batch_setup.direct_fusion=[2,2]", "train.policy.batch_setup.action_qformer=[2,2]",
-               "train.policy.logging_steps=1", "train.policy.save_steps=3", "train.policy.eval_rows=4",
-               "train.policy.grad_norm_every=2", "train.policy.warmup_ratio=0.0"]
+SMALL_MODEL = [
+    "policy.direct_fusion.d_model=32",
+    "policy.direct_fusion.num_heads=2",
+    "policy.direct_fusion.num_layers=1",
+    "policy.action_qformer.d_model=32",
+    "policy.action_qformer.num_heads=2",
+    "policy.action_qformer.num_queries=4",
+    "policy.action_qformer.num_layers=2",
+    "policy.head.cond_dim=32",
+    "policy.head.down_dims=[16,32]",
+    "policy.head.step_embed_dim=16",
+    "policy.head.train_timesteps=20",
+    "policy.head.inference_steps=3",
+    "policy.head.num_samples=3",
+    "backbone.max_pixels=3136",
+    "sim.camera.width=56",
+    "sim.camera.height=56",
+    "train.policy.batch_setup.direct_fusion=[2,2]",
+    "train.policy.batch_setup.action_qformer=[2,2]",
+    "train.policy.logging_steps=1",
+    "train.policy.save_steps=3",
+    "train.policy.eval_rows=4",
+    "train.policy.grad_norm_every=2",
+    "train.policy.warmup_ratio=0.0",
+]
 
 
 def save_small_policy(out, extra: list[str]):
@@ -18,6 +34,7 @@ def save_small_policy(out, extra: list[str]):
     from aqf.config import load_config
     from aqf.model.checkpoint import save_policy
     from aqf.train.train_policy import build_model
+
     cfg = load_config("tiny", SMALL_MODEL + list(extra))
     save_policy(build_model(cfg).eval(), out, cfg, step=0)
     return out
@@ -30,7 +47,7 @@ def small_policy_service(tmp_dir):
     """A small saved policy (``tmp_dir/run/policy``) and the server-side service loaded from it."""
     from aqf.eval.evaluate import load_for_eval
     from aqf.serve.service import PolicyService
+
     checkpoint = save_small_policy(tmp_dir / "run" / "policy", SERVE_FAST)
     lp, cfg = load_for_eval(str(checkpoint), None, [])
     return checkpoint, PolicyService(lp, cfg, str(checkpoint))
-

@@ -22,7 +22,7 @@ def test_fisher_score_of_known_gaussian_classes():
     b = rng.normal(0, sigma, (20000, d))
     b[:, 0] += delta
     # ||mu_a - mu_b||^2 / (tr S_a + tr S_b) = delta^2 / (2 d sigma^2)
-    assert M.fisher_score(a, b) == pytest.approx(delta ** 2 / (2 * d * sigma ** 2), rel=0.03)
+    assert M.fisher_score(a, b) == pytest.approx(delta**2 / (2 * d * sigma**2), rel=0.03)
     assert M.fisher_score(a, a + 0.0) == pytest.approx(0.0, abs=1e-12)
     with pytest.raises(ValueError):
         M.fisher_score(a[:1], b)
@@ -42,7 +42,7 @@ def test_token_drift_measures():
     assert np.all(M.drift_energy(h, h) == 0) and np.all(M.active_dim_fraction(h, h) == 0)
     assert np.allclose(M.cosine_distance(h, h), 0) and np.allclose(M.l2_distance(h, h), 0)
     e = np.eye(4)
-    assert np.allclose(M.cosine_distance(e[:2], e[2:]), 1.0)             # orthogonal -> distance 1
+    assert np.allclose(M.cosine_distance(e[:2], e[2:]), 1.0)  # orthogonal -> distance 1
     assert np.allclose(M.cosine_distance(e[:2], -e[:2]), 2.0)
     # one token moved by 3 in 2 of its 16 dimensions
     h2 = h.copy()
@@ -57,8 +57,8 @@ def test_token_drift_measures():
 def test_subspace_stats_of_rank_k_drift():
     rng = np.random.default_rng(2)
     for k in (1, 3, 6):
-        basis = np.linalg.qr(rng.normal(size=(64, k)))[0].T             # k orthonormal directions
-        coef = rng.choice([-1.0, 1.0], size=(400, k))                   # equal power in each
+        basis = np.linalg.qr(rng.normal(size=(64, k)))[0].T  # k orthonormal directions
+        coef = rng.choice([-1.0, 1.0], size=(400, k))  # equal power in each
         s = M.subspace_stats(coef @ basis)
         assert s["effective_rank"] == pytest.approx(k, rel=0.08)
         assert s["top5_share"] == pytest.approx(min(1.0, 5 / k), abs=0.05)
@@ -70,24 +70,25 @@ def test_subspace_stats_of_rank_k_drift():
 
 
 def test_group_shares():
-    s = M.group_shares([1.0, 3.0, 0.0, 4.0], ["boundary", "control", "other", "control"], ["boundary", "control",
-                                                                                         "spatial", "other"])
+    s = M.group_shares(
+        [1.0, 3.0, 0.0, 4.0], ["boundary", "control", "other", "control"], ["boundary", "control", "spatial", "other"]
+    )
     assert s == {"boundary": 0.125, "control": 0.875, "spatial": 0.0, "other": 0.0}
 
 
 def test_attention_stability_with_known_overlap():
     grid = (4, 5)
     r = np.zeros(20)
-    r[[0, 1]] = 0.5                                                     # top 10% = 2 tokens: 0 and 1
+    r[[0, 1]] = 0.5  # top 10% = 2 tokens: 0 and 1
     same = M.attention_stability(r, r, grid)
     assert same["reference_region_mass"] == 1.0 and same["topk_iou"] == 1.0 and same["recall"] == 1.0
     assert same["centre_shift"] == pytest.approx(0.0) and same["correlation"] == pytest.approx(1.0)
     p = np.zeros(20)
-    p[[1, 2]] = 0.5                                                     # overlaps in token 1
+    p[[1, 2]] = 0.5  # overlaps in token 1
     m = M.attention_stability(p, r, grid)
     assert m["reference_region_mass"] == pytest.approx(0.5) and m["non_reference_mass"] == pytest.approx(0.5)
     assert m["topk_iou"] == pytest.approx(1 / 3) and m["recall"] == pytest.approx(0.5)
-    assert m["centre_shift"] == pytest.approx(1.0)                      # centre moved one patch right
+    assert m["centre_shift"] == pytest.approx(1.0)  # centre moved one patch right
     far = np.zeros(20)
     far[[18, 19]] = 0.5
     f = M.attention_stability(far, r, grid)
@@ -112,13 +113,14 @@ def tiny_runs(tmp_path_factory):
     from aqf.data.generate import generate_split
     from aqf.model.checkpoint import save_policy
     from aqf.train.train_policy import build_model
+
     root = tmp_path_factory.mktemp("analysis")
     cfg = load_config("tiny", SMALL_MODEL)
     runs = {}
     for routing in ("action_update_blocked", "full_update"):
         model = build_model(cfg).eval()
         model.routing = type(model.routing).from_name(routing)
-        if routing == "full_update":                    # stands in for training: rewrite the backbone a little
+        if routing == "full_update":  # stands in for training: rewrite the backbone a little
             g = torch.Generator().manual_seed(5)
             with torch.no_grad():
                 for n, p in model.backbone.named_parameters():
@@ -126,9 +128,16 @@ def tiny_runs(tmp_path_factory):
                         p.add_(0.02 * torch.randn(p.shape, generator=g))
         save_policy(model, root / routing / "policy", cfg, step=4)
         save_policy(model, root / routing / "checkpoints" / "checkpoint-2", cfg, step=2)
-        (root / routing / "metrics.json").write_text(json.dumps({"log_history": [
-            {"step": s, "grad_norm/backbone_action": 0.0 if routing == "action_update_blocked" else 0.1 * s}
-            for s in (1, 2, 3, 4)]}))
+        (root / routing / "metrics.json").write_text(
+            json.dumps(
+                {
+                    "log_history": [
+                        {"step": s, "grad_norm/backbone_action": 0.0 if routing == "action_update_blocked" else 0.1 * s}
+                        for s in (1, 2, 3, 4)
+                    ]
+                }
+            )
+        )
         runs[routing] = root / routing
     data = root / "data"
     generate_split("shifted", 4, data, load_config("tiny", SMALL_DATA), workers=1, show_progress=False)
@@ -138,10 +147,24 @@ def tiny_runs(tmp_path_factory):
 def test_analyze_writes_every_table_and_plot(tiny_runs, capsys):
     runs, data, root = tiny_runs
     out = root / "out"
-    args = ["analyze", "--run", str(runs["action_update_blocked"]), "--run", str(runs["full_update"]), "--data",
-            str(data), "--out", str(out), "--no-progress", "--set", "analysis.max_per_class=6",
-            "--set", "analysis.attention_rows=4", "--set", "analysis.num_samples=2"] + \
-        sum((["--set", s] for s in SMALL_MODEL), [])
+    args = [
+        "analyze",
+        "--run",
+        str(runs["action_update_blocked"]),
+        "--run",
+        str(runs["full_update"]),
+        "--data",
+        str(data),
+        "--out",
+        str(out),
+        "--no-progress",
+        "--set",
+        "analysis.max_per_class=6",
+        "--set",
+        "analysis.attention_rows=4",
+        "--set",
+        "analysis.num_samples=2",
+    ] + sum((["--set", s] for s in SMALL_MODEL), [])
     assert main(args) == 0
     assert "Fisher Action Repr." in capsys.readouterr().out
     res = json.loads((out / "analysis.json").read_text())
@@ -155,24 +178,39 @@ def test_analyze_writes_every_table_and_plot(tiny_runs, capsys):
     assert sum(rw["group_shares"].values()) == pytest.approx(1.0)
     assert rw["subspace"]["effective_rank"] > 1
     assert ref not in res["rewriting"]
-    assert res["runs"][ref]["eager_max_abs_diff"] < 1e-3          # eager attention = the default outputs
+    assert res["runs"][ref]["eager_max_abs_diff"] < 1e-3  # eager attention = the default outputs
     md = (out / "analysis.md").read_text()
-    for title in ("Left-right distinction", "gradient norm", "Token rewriting", "Rewriting subspace",
-                  "Rewrite share by token group", "attention stability"):
+    for title in (
+        "Left-right distinction",
+        "gradient norm",
+        "Token rewriting",
+        "Rewriting subspace",
+        "Rewrite share by token group",
+        "attention stability",
+    ):
         assert title in md
     figs = {p.name for p in (out / "figures").iterdir()}
-    assert {"distinction_bars.png", "grad_norm_and_training.png", "drift_scatter_cdf_spectrum.png",
-            "rewrite_share_and_dims.png"} <= figs
+    assert {
+        "distinction_bars.png",
+        "grad_norm_and_training.png",
+        "drift_scatter_cdf_spectrum.png",
+        "rewrite_share_and_dims.png",
+    } <= figs
     assert res["rows"]["attention"] > 0 and res["attention"][full]["rows"] == res["rows"]["attention"]
     assert 0 <= res["attention"][full]["mean"]["reference_region_mass"] <= 1
-    assert {"attention_stability.png", "attention_heads_action_qformer.png", "attention_overlay_action_qformer_0.png",
-            "control_spatial_token_rewriting.png"} <= figs
+    assert {
+        "attention_stability.png",
+        "attention_heads_action_qformer.png",
+        "attention_overlay_action_qformer_0.png",
+        "control_spatial_token_rewriting.png",
+    } <= figs
     assert "distinction,action_qformer,full_update" in (out / "analysis.csv").read_text()
 
 
 def test_analyze_bad_input(tiny_runs, tmp_path, capsys):
     from aqf.model.checkpoint import save_policy
     from aqf.train.train_policy import build_model
+
     runs, data, root = tiny_runs
     base = ["analyze", "--data", str(data), "--out", str(tmp_path / "o"), "--no-progress"]
     assert main(base + ["--run", str(runs["full_update"])]) == 2
@@ -188,6 +226,9 @@ def test_analyze_bad_input(tiny_runs, tmp_path, capsys):
     # a split without explicit left / right instructions
     from aqf.analysis.analyze import select_rows
     from aqf.errors import AQFError
+
     with pytest.raises(AQFError, match="explicit-left"):
-        select_rows([{"template": "move_forward", "direction": "straight", "instruction": "move forward"}] * 3,
-                    load_config("tiny"))
+        select_rows(
+            [{"template": "move_forward", "direction": "straight", "instruction": "move forward"}] * 3,
+            load_config("tiny"),
+        )

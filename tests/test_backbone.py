@@ -34,6 +34,7 @@ def frames(n, size=96, seed=0):
 
 def test_boundary_tokens_are_single_ids_and_survive_save_load(bb, saved):
     from transformers import AutoTokenizer
+
     tok2 = AutoTokenizer.from_pretrained(str(saved))
     for t in SPECIAL_TOKENS:
         assert len(bb.tokenizer.encode(t, add_special_tokens=False)) == 1
@@ -46,10 +47,17 @@ def test_boundary_tokens_are_single_ids_and_survive_save_load(bb, saved):
 def test_tokenizer_without_boundary_tokens_is_refused():
     from tokenizers import Tokenizer, models, pre_tokenizers, trainers
     from transformers import PreTrainedTokenizerFast
+
     t = Tokenizer(models.BPE())
     t.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
-    t.train_from_iterator(["turn left"], trainers.BpeTrainer(vocab_size=300, special_tokens=list(SPECIAL_TOKENS[:7]),
-                                                             initial_alphabet=pre_tokenizers.ByteLevel.alphabet()))
+    t.train_from_iterator(
+        ["turn left"],
+        trainers.BpeTrainer(
+            vocab_size=300,
+            special_tokens=list(SPECIAL_TOKENS[:7]),
+            initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
+        ),
+    )
     fast = PreTrainedTokenizerFast(tokenizer_object=t, pad_token="<|endoftext|>")
     with pytest.raises(AQFError, match="instruction boundary token <\\|instr_start\\|>"):
         check_tokenizer(fast)
@@ -85,7 +93,7 @@ def test_labels_cover_exactly_the_instruction_span(bb):
     ids = bb.ids
     assert int(e.input_ids[sup[0]]) == ids.instr_start and int(e.input_ids[sup[-1]]) == ids.instr_end
     assert bb.tokenizer.decode(e.input_ids[sup]) == f"{INSTR_START}veer slightly left{INSTR_END}"
-    assert (sup == torch.arange(sup[0], sup[-1] + 1)).all()          # one contiguous span
+    assert (sup == torch.arange(sup[0], sup[-1] + 1)).all()  # one contiguous span
     assert torch.equal(e.labels[sup], e.input_ids[sup])
     cap = sb.encode(frames(1)[0], "what do you see?", "a sofa ahead", kind="caption")
     assert bb.tokenizer.decode(cap.input_ids[cap.labels != IGNORE]) == "a sofa ahead<|im_end|>"
@@ -96,6 +104,7 @@ def test_sequence_and_image_errors(bb):
     with pytest.raises(AQFError, match="exceeds backbone.max_length = 40"):
         sb.encode(frames(1, size=224)[0], "find the fridge", "turn left")
     from PIL import Image
+
     with pytest.raises(AQFError, match="must be RGB, got mode L"):
         sb.encode_prompt(Image.new("L", (64, 64)), "find the fridge")
     with pytest.raises(AQFError, match="shape \\(H, W, 3\\)"):
@@ -105,10 +114,34 @@ def test_sequence_and_image_errors(bb):
 # ----------------------------------------------------------------------------- parse_pack
 def _hand_built(ids, pad_left: bool):
     """Two sequences of different length; hidden state at position t of row b = 100 b + t."""
-    a = [ids.im_start, 20, ids.vision_start, ids.image, ids.image, ids.image, ids.vision_end, 21, 22,
-         ids.instr_start, 30, 31, ids.instr_end, ids.im_end]
-    b = [ids.im_start, ids.vision_start, ids.image, ids.image, ids.image, ids.vision_end, 23,
-         ids.instr_start, 32, ids.instr_end]
+    a = [
+        ids.im_start,
+        20,
+        ids.vision_start,
+        ids.image,
+        ids.image,
+        ids.image,
+        ids.vision_end,
+        21,
+        22,
+        ids.instr_start,
+        30,
+        31,
+        ids.instr_end,
+        ids.im_end,
+    ]
+    b = [
+        ids.im_start,
+        ids.vision_start,
+        ids.image,
+        ids.image,
+        ids.image,
+        ids.vision_end,
+        23,
+        ids.instr_start,
+        32,
+        ids.instr_end,
+    ]
     T = len(a)
     rows, masks = [], []
     for seq in (a, b):
@@ -143,7 +176,9 @@ def test_parse_pack_selects_the_expected_positions(bb, pad_left, boundaries):
 def test_parse_pack_without_end_marker_runs_to_the_last_token(bb):
     ids = bb.ids
     x = torch.tensor([[ids.vision_start, ids.image, ids.vision_end, ids.instr_start, 30, 31, ids.pad]])
-    p = build_parse_pack(x, torch.randn(1, 7, 4), [torch.zeros(1, 4)], ids, attention_mask=torch.tensor([[1] * 6 + [0]]))
+    p = build_parse_pack(
+        x, torch.randn(1, 7, 4), [torch.zeros(1, 4)], ids, attention_mask=torch.tensor([[1] * 6 + [0]])
+    )
     assert p.instruction_positions[0].tolist() == [3, 4, 5] and not bool(p.has_end[0])
 
 
@@ -155,12 +190,18 @@ def test_detach_flags_stop_gradient_to_the_flagged_parts(bb):
     p = build_parse_pack(x, hidden, feats, ids, attention_mask=mask, detach=DetachFlags(instruction=True))
     (p.instruction.sum() + p.image_latent.sum() + p.image_tokens.sum()).backward()
     g = hidden.grad[0, :, 0]
-    assert g[[3, 4, 5]].tolist() == [1.0, 1.0, 1.0]          # image latent still gets gradient
-    assert g[[9, 10, 11, 12]].abs().sum() == 0                # the detached instruction side does not
+    assert g[[3, 4, 5]].tolist() == [1.0, 1.0, 1.0]  # image latent still gets gradient
+    assert g[[9, 10, 11, 12]].abs().sum() == 0  # the detached instruction side does not
     assert feats[0].grad.abs().sum() > 0
     feats2 = [f.detach().clone().requires_grad_(True) for f in feats]
-    p2 = build_parse_pack(x, hidden.detach().clone().requires_grad_(True), feats2, ids, attention_mask=mask,
-                          detach=DetachFlags(image=True))
+    p2 = build_parse_pack(
+        x,
+        hidden.detach().clone().requires_grad_(True),
+        feats2,
+        ids,
+        attention_mask=mask,
+        detach=DetachFlags(image=True),
+    )
     assert not p2.image_tokens.requires_grad and p2.instruction.requires_grad
 
 
@@ -175,8 +216,14 @@ def test_detached_image_tokens_leave_the_vision_tower_without_gradient(bb):
     for flags, expect_grad in ((DetachFlags(image=True, image_latent=True), False), (DetachFlags(), True)):
         model.zero_grad(set_to_none=True)
         out = model(**batch, output_hidden_states=True)
-        p = build_parse_pack(batch["input_ids"], out.hidden_states[-1], list(out.image_outputs.pooler_output), bb.ids,
-                             attention_mask=batch["attention_mask"], detach=flags)
+        p = build_parse_pack(
+            batch["input_ids"],
+            out.hidden_states[-1],
+            list(out.image_outputs.pooler_output),
+            bb.ids,
+            attention_mask=batch["attention_mask"],
+            detach=flags,
+        )
         (p.image_tokens.sum() + p.image_latent.sum() + 0.0 * p.instruction.sum()).backward()
         has = any(q.grad is not None and q.grad.abs().sum() > 0 for q in model.model.visual.parameters())
         assert has == expect_grad
@@ -185,20 +232,32 @@ def test_detached_image_tokens_leave_the_vision_tower_without_gradient(bb):
 # ----------------------------------------------------------------------------- decoding
 def test_hidden_states_from_generation_match_a_teacher_forced_forward(bb):
     sb = SequenceBuilder(bb.processor, CFG)
-    batch = sb.collate([sb.encode_prompt(f, p) for f, p in zip(frames(2, seed=1), ["find the fridge",
-                                                                                   "go to the chair on the left"])],
-                       padding_side="left")
+    batch = sb.collate(
+        [sb.encode_prompt(f, p) for f, p in zip(frames(2, seed=1), ["find the fridge", "go to the chair on the left"])],
+        padding_side="left",
+    )
     g = generate_instructions(bb.model, bb.tokenizer, batch, max_new_tokens=6, keep_hidden=True, stop_at_end=False)
     assert g.generated.shape == (2, 6) and len(g.texts) == 2
-    assert all(isinstance(o, bool) for o in g.ood)                         # random model: OOD, no crash
+    assert all(isinstance(o, bool) for o in g.ood)  # random model: OOD, no crash
     with torch.no_grad():
-        out = bb.model(input_ids=g.sequences, attention_mask=g.attention_mask, pixel_values=batch["pixel_values"],
-                       image_grid_thw=batch["image_grid_thw"], mm_token_type_ids=(g.sequences == bb.ids.image).long(),
-                       output_hidden_states=True)
+        out = bb.model(
+            input_ids=g.sequences,
+            attention_mask=g.attention_mask,
+            pixel_values=batch["pixel_values"],
+            image_grid_thw=batch["image_grid_thw"],
+            mm_token_type_ids=(g.sequences == bb.ids.image).long(),
+            output_hidden_states=True,
+        )
     m = g.attention_mask.bool()
     torch.testing.assert_close(g.hidden[m], out.hidden_states[-1][m], atol=1e-4, rtol=1e-4)
-    ref = build_parse_pack(g.sequences, out.hidden_states[-1], list(out.image_outputs.pooler_output), bb.ids,
-                           attention_mask=g.attention_mask, generated_from=g.prompt_length)
+    ref = build_parse_pack(
+        g.sequences,
+        out.hidden_states[-1],
+        list(out.image_outputs.pooler_output),
+        bb.ids,
+        attention_mask=g.attention_mask,
+        generated_from=g.prompt_length,
+    )
     torch.testing.assert_close(g.pack.instruction, ref.instruction, atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(g.pack.image_tokens, ref.image_tokens)
 
@@ -208,10 +267,10 @@ def test_format_and_margin_terms():
     V, ids = 12, (7, 8)
     labels = torch.tensor([[-100, -100, 7, 3, 8]])
     logits = torch.zeros(1, 5, V)
-    logits[0, 1, 7] = 10.0                      # B_S predicted with a big margin
+    logits[0, 1, 7] = 10.0  # B_S predicted with a big margin
     low = language_loss(logits, labels, *ids, LanguageLossWeights(margin_weight=1.0, margin=2.0))
     assert low.margin.item() == 0.0
-    logits[0, 1, 5] = 9.5                       # a competitor within the margin
+    logits[0, 1, 5] = 9.5  # a competitor within the margin
     high = language_loss(logits, labels, *ids, LanguageLossWeights(margin_weight=1.0, margin=2.0))
     assert high.margin.item() == pytest.approx(1.5)
     fmt = language_loss(logits, labels, *ids, LanguageLossWeights(format_weight=1.0, start_weight=1.0, end_weight=0.0))
@@ -224,19 +283,21 @@ def test_format_and_margin_terms():
 # ----------------------------------------------------------------------------- shapes and LoRA
 def test_real_3b_shapes_without_weights(bb):
     from transformers import Qwen2_5_VLForConditionalGeneration
+
     cfg = qwen_config(bb.tokenizer, "qwen2.5-vl-3b")
     assert cfg.text_config.hidden_size == 2048 and cfg.vision_config.depth == 32
     with torch.device("meta"):
         m = Qwen2_5_VLForConditionalGeneration(cfg)
     n = sum(p.numel() for p in m.parameters())
-    assert 3.6e9 < n < 3.9e9, n                                   # Qwen2.5-VL-3B: 3.75 B parameters
+    assert 3.6e9 < n < 3.9e9, n  # Qwen2.5-VL-3B: 3.75 B parameters
     assert QWEN25_VL_3B["text"]["num_hidden_layers"] == 36
-    assert cfg.text_config.rope_parameters["rope_theta"] == 1e6                 # the real model's theta
+    assert cfg.text_config.rope_parameters["rope_theta"] == 1e6  # the real model's theta
 
 
 def test_tiny_shape_sets_the_mrope_theta(bb):
     """The tiny preset's low theta (see TinyShape.rope_theta) reaches the HF config; bad values are refused."""
     from aqf.model.configuration_backbone import TinyShape
+
     assert qwen_config(bb.tokenizer, TinyShape(rope_theta=50.0)).text_config.rope_parameters["rope_theta"] == 50.0
     assert bb.model.config.text_config.rope_parameters["rope_theta"] == TinyShape().rope_theta
     with pytest.raises(AQFError, match="rope_theta must be > 1"):
@@ -246,6 +307,7 @@ def test_tiny_shape_sets_the_mrope_theta(bb):
 def test_lora_adapts_only_the_language_model(bb):
     from aqf.model.backbone import apply_lora
     from aqf.model.configuration_backbone import LoRAConfig
+
     model = build_tiny(CFG, seed=1).model
     peft_model = apply_lora(model, BackboneConfig(lora=LoRAConfig(enabled=True, r=4)))
     trainable = [n for n, p in peft_model.named_parameters() if p.requires_grad]

@@ -15,8 +15,10 @@ def test_bench_all_writes_one_json_with_every_requested_part(tmp_path, capsys):
     assert res["machine"]["cores"] >= 1 and "accelerator" in res["machine"]
     assert res["sim"]["render_fps_224"] > 0 or res["sim"]["render_fps_128"] > 0
     s = res["serve"]
-    assert s["requests"] == 5 and 0 < s["in_process_ms_p50"] and s["raw_round_trip_ms_p95"] >= s["raw_round_trip_ms_p50"]
-    assert s["png_request_bytes"] < s["raw_request_bytes"]          # a real frame compresses
+    assert (
+        s["requests"] == 5 and 0 < s["in_process_ms_p50"] and s["raw_round_trip_ms_p95"] >= s["raw_round_trip_ms_p50"]
+    )
+    assert s["png_request_bytes"] < s["raw_request_bytes"]  # a real frame compresses
     # the hop is the round trip minus the server's own inference time, both measured per request
     assert 0 < s["server_inference_ms_p50"] and s["raw_overhead_ms_p50"] < s["raw_round_trip_ms_p50"]
     assert s["compiled"] is False and set(s["targets_met"]) == {"raw_overhead_ms_p50"}

@@ -18,13 +18,16 @@ def test_unknown_key_is_named_with_suggestion():
         load_config("tiny", ["sim.camera.widht=3"])
 
 
-@pytest.mark.parametrize("override, pattern", [
-    ("sim.camera.width=abc", r"sim.camera.width' expects int"),
-    ("sim.robot.radius=true", r"sim.robot.radius' expects float"),
-    ("sim.render.backend=vulkan", r"sim.render.backend' must be one of"),
-    ("sim.scene.width_range=[3]", r"sim.scene.width_range' expects 2 values"),
-    ("sim.camera=5", r"'sim.camera' must be a mapping"),
-])
+@pytest.mark.parametrize(
+    "override, pattern",
+    [
+        ("sim.camera.width=abc", r"sim.camera.width' expects int"),
+        ("sim.robot.radius=true", r"sim.robot.radius' expects float"),
+        ("sim.render.backend=vulkan", r"sim.render.backend' must be one of"),
+        ("sim.scene.width_range=[3]", r"sim.scene.width_range' expects 2 values"),
+        ("sim.camera=5", r"'sim.camera' must be a mapping"),
+    ],
+)
 def test_wrong_types_name_the_key(override, pattern):
     with pytest.raises(ConfigError, match=pattern):
         load_config("tiny", [override])
@@ -50,16 +53,21 @@ def test_exponent_floats_without_a_dot_are_floats():
 def test_presets_enable_the_main_instruction_training_configuration():
     from aqf.model.interfaces import build_interface
     from aqf.model.policy import DiffusionPolicyHead
+
     for name in ("tiny", "paper"):
         tp = load_config(name).train.policy
         s = tp.schedules
-        assert s.r_loss_weight.kind == "cosine" and s.r_loss_weight.start > s.r_loss_weight.stop   # high -> low
+        assert s.r_loss_weight.kind == "cosine" and s.r_loss_weight.start > s.r_loss_weight.stop  # high -> low
         assert s.format_weight.start > 0 and s.margin_weight.start > 0
         df, aqf = tp.batch_for("direct_fusion"), tp.batch_for("action_qformer")
-        assert df[0] * df[1] == aqf[0] * aqf[1]                                                    # same effective batch
+        assert df[0] * df[1] == aqf[0] * aqf[1]  # same effective batch
     paper = load_config("paper")
-    assert paper.train.policy.batch_for("direct_fusion") == (16, 4) and paper.train.policy.batch_for("action_qformer") == (8, 8)
-    assert paper.train.policy.steps == 6000 and paper.backbone.max_pixels == 200_000 and paper.backbone.dtype == "bfloat16"
+    assert paper.train.policy.batch_for("direct_fusion") == (16, 4) and paper.train.policy.batch_for(
+        "action_qformer"
+    ) == (8, 8)
+    assert (
+        paper.train.policy.steps == 6000 and paper.backbone.max_pixels == 200_000 and paper.backbone.dtype == "bfloat16"
+    )
     assert paper.policy.action_qformer.num_queries == 16 and paper.policy.action_qformer.num_layers == 4
     # the paper's action side builds at the 3B backbone's width (2048)
     iface = build_interface(paper.policy.action_qformer, 2048, 2048)
@@ -72,6 +80,7 @@ def test_shipped_presets_and_deepspeed_configs_resolve_from_the_package(tmp_path
     from aqf.config import config_dir, list_presets
     from aqf.errors import AQFError
     from aqf.train.commands import resolve_deepspeed
+
     assert config_dir().is_relative_to(Path(aqf.__file__).parent)
     assert {"tiny", "study", "paper"} <= set(list_presets())
     shipped = Path(resolve_deepspeed("zero2"))

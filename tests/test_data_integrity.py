@@ -41,12 +41,15 @@ def test_a_changed_data_file_is_refused_by_every_loader(dataset, tmp_path, capsy
     d = _copy(dataset, tmp_path / "d")
     arrow = sorted(d.glob("data-*.arrow"))[0]
     raw = bytearray(arrow.read_bytes())
-    raw[len(raw) // 2] ^= 0xFF                       # one flipped byte, somewhere inside an image
+    raw[len(raw) // 2] ^= 0xFF  # one flipped byte, somewhere inside an image
     arrow.write_bytes(bytes(raw))
     with pytest.raises(DataIntegrityError, match=f"'{arrow.name}' does not match its recorded checksum"):
         store.load_dataset_dir(d)
-    for argv in (["data", "verify", str(d)], ["data", "inspect", str(d)],
-                 ["train", "policy", "--data", str(d), "--out", str(tmp_path / "run"), "--steps", "1"]):
+    for argv in (
+        ["data", "verify", str(d)],
+        ["data", "inspect", str(d)],
+        ["train", "policy", "--data", str(d), "--out", str(tmp_path / "run"), "--steps", "1"],
+    ):
         assert main(argv) == 2
         assert "does not match its recorded checksum" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
@@ -70,18 +73,20 @@ def test_actions_beyond_the_bound_are_refused_naming_the_row(dataset, tmp_path, 
         if i == 3:
             row["actions"] = (np.asarray(row["actions"]) * 0 + 1e30).tolist()
         return row
+
     d = _resaved(dataset, tmp_path, blow_up)
     with pytest.raises(DataIntegrityError, match=r"row 3 \(episode .*\) has actions outside \[-10, 10\]"):
         store.load_dataset_dir(d)
     assert main(["data", "verify", str(d)]) == 2 and "row 3" in capsys.readouterr().err
     table, _ = store.load_dataset_dir(dataset)
-    check_actions(table, "ok", 10.0)                              # the real data are within the bound
+    check_actions(table, "ok", 10.0)  # the real data are within the bound
     with pytest.raises(DataIntegrityError, match="outside"):
         check_actions(table, "tight", 1e-6)
 
 
 def test_undecodable_images_are_found_by_verify_naming_the_row(dataset, tmp_path, capsys):
     from datasets import Image as ImageFeature
+
     table, _ = store.load_dataset_dir(dataset)
     raw = table.cast_column("image", ImageFeature(decode=False))
 
@@ -89,6 +94,7 @@ def test_undecodable_images_are_found_by_verify_naming_the_row(dataset, tmp_path
         if i in (2, 5):
             row["image"] = {"bytes": b"\x89PNG\r\n\x1a\n garbage", "path": None}
         return row
+
     bad = raw.map(garble, with_indices=True, features=raw.features)
     with pytest.raises(DataIntegrityError, match=r"row 2 \(episode .*\) has an image that cannot be decoded"):
         check_images(bad, "dataset 'x'")

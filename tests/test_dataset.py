@@ -49,17 +49,19 @@ def reference(tmp_path_factory):
 
 def test_generated_dataset_loads_and_is_labelled(reference):
     import datasets
+
     ds = datasets.load_from_disk(str(reference))
     assert ds.features == store.features(8) and len(ds) > 20
     row = ds[0]
     assert np.asarray(row["actions"]).shape == (8, 4) and len(row["mask"]) == 8 and row["image"].size == (64, 64)
-    assert all(parse(t) is not None for t in ds["instruction"])                # every label parses
+    assert all(parse(t) is not None for t in ds["instruction"])  # every label parses
     assert set(ds["sample_kind"]) == {"expert", "recovery"}
     assert set(ds["split"]) == {"train"} and set(ds["domain"]) == {"train"}
     masks = np.asarray(ds["mask"])
-    assert (masks[:, :-1] >= masks[:, 1:]).all()                               # padding only at the end
-    assert {"README.md", "samples.png", "episodes.json.gz", "aqf_dataset.json", "state.json"} <= \
-        {p.name for p in reference.iterdir()}
+    assert (masks[:, :-1] >= masks[:, 1:]).all()  # padding only at the end
+    assert {"README.md", "samples.png", "episodes.json.gz", "aqf_dataset.json", "state.json"} <= {
+        p.name for p in reference.iterdir()
+    }
     assert not (reference / "shards").exists()
     card = (reference / "README.md").read_text()
     assert "## Labels by template" in card and "move_forward" in card and "rows:" in card
@@ -68,6 +70,7 @@ def test_generated_dataset_loads_and_is_labelled(reference):
     # labeling version 2: episodes from the four short scenario generators, the labeling recorded
     from aqf.data.configuration_data import LABELING_VERSION
     from aqf.data.evidence import evidence_stats
+
     assert m["identity"]["labeling"]["version"] == LABELING_VERSION
     assert set(ds["scenario"]) <= {"fridge_far_target", "door_obstacle", "chair_turn_around", "table_sharp_turn"}
     assert len(set(ds["scenario"])) >= 3
@@ -93,8 +96,20 @@ def _cli(*args):
 
 def test_kill_then_resume_gives_the_same_dataset(reference, tmp_path):
     out = tmp_path / "ds"
-    cmd = _cli("data", "generate", "--split", "train", "--episodes", str(N_EP), "--workers", "1", "--quiet",
-               "--out", str(out), *sum((["--set", s] for s in SMALL), []))
+    cmd = _cli(
+        "data",
+        "generate",
+        "--split",
+        "train",
+        "--episodes",
+        str(N_EP),
+        "--workers",
+        "1",
+        "--quiet",
+        "--out",
+        str(out),
+        *sum((["--set", s] for s in SMALL), []),
+    )
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline and not (out / "shards" / "shard-00001").exists():
@@ -109,7 +124,7 @@ def test_kill_then_resume_gives_the_same_dataset(reference, tmp_path):
     shutil.copytree(out, killed)
     assert subprocess.run(cmd, capture_output=True).returncode == 0
     assert arrow_table(out).equals(arrow_table(reference))
-    assert _episode_file(out) == _episode_file(reference)      # the replayed episodes, in order
+    assert _episode_file(out) == _episode_file(reference)  # the replayed episodes, in order
 
     # a finished shard corrupted on disk: a clear error naming it, and nothing is deleted
     arrow = next((killed / "shards" / "shard-00000").glob("*.arrow"))
@@ -122,6 +137,7 @@ def test_kill_then_resume_gives_the_same_dataset(reference, tmp_path):
 
 def _episode_file(root: Path) -> dict:
     import gzip
+
     return json.loads(gzip.decompress((root / "episodes.json.gz").read_bytes()))
 
 
@@ -130,8 +146,10 @@ def test_generation_streams_shard_by_shard(tmp_path, monkeypatch):
     worlds are alive, however many episodes are asked for (10**7 here)."""
     import gc
     import weakref
+
     import aqf.data.generate as gen
     import aqf.sim.world as world_mod
+
     drawn, alive = [0], weakref.WeakSet()
     real_iter, real_init = gen.EpisodeStream._episodes, world_mod.World.__init__
 
@@ -159,8 +177,8 @@ def test_generation_streams_shard_by_shard(tmp_path, monkeypatch):
         generate_split("train", 10**7, tmp_path / "big", cfg, workers=1, show_progress=False)
     index, n_eps, n_drawn, n_alive = got.value.args
     assert (index, n_eps) == (0, 6)
-    assert n_drawn <= 6 + 3          # its 6, plus at most one more per other scenario of the round
-    assert 1 <= n_alive <= 8         # four scenario generators, each a layout and its edited copy
+    assert n_drawn <= 6 + 3  # its 6, plus at most one more per other scenario of the round
+    assert 1 <= n_alive <= 8  # four scenario generators, each a layout and its edited copy
     assert (tmp_path / "big" / "shards" / "episodes-00000.json.gz").exists()
 
 
@@ -178,6 +196,7 @@ def test_output_holding_another_dataset_is_refused(reference, tmp_path, capsys):
 
 def test_schema_mismatch_and_missing_dataset_are_clear_errors(tmp_path):
     import datasets
+
     datasets.Dataset.from_dict({"image": [1], "task": ["x"]}).save_to_disk(str(tmp_path / "bad"))
     with pytest.raises(store.DatasetFileError, match="does not match the sample schema: missing columns"):
         store.load_dataset_dir(tmp_path / "bad")
@@ -190,6 +209,7 @@ def test_inspect_prints_stats_and_writes_a_grid(reference, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "template" in out and "direction" in out and "rows" in out
     from PIL import Image
+
     assert Image.open(tmp_path / "g.png").size[0] > 0
 
 
@@ -202,20 +222,28 @@ def _habitat_dir(root: Path, cfg, nan_at: int | None = None):
     for ep in eps:
         w = worlds[ep.scene_id]
         roll = run_expert(w, Pose(*ep.start), ep.object_category)
-        poses = roll.poses[::10]                          # every 0.5 s (sim_dt 0.05)
+        poses = roll.poses[::10]  # every 0.5 s (sim_dt 0.05)
         d = root / "trajectories" / ep.episode_id / "rgb"
         d.mkdir(parents=True)
         r = w.renderer()
         from PIL import Image
+
         for i, p in enumerate(poses):
             Image.fromarray(r.rgb(*p)).save(d / f"{i:05d}.png")
         geo = w.grid.distances_at(w.goals(ep.object_category).field, poses[:, :2])
         pos = [to_habitat_position(x, y) for x, y, _ in poses]
         if nan_at is not None:
             pos[nan_at][2] = float("nan")
-        (d.parent / "poses.json").write_text(json.dumps({
-            "position": pos, "rotation": [yaw_to_habitat_quat(p[2]) for p in poses],
-            "time_s": (0.5 * np.arange(len(poses))).tolist(), "geodesic_distance": geo.tolist()}))
+        (d.parent / "poses.json").write_text(
+            json.dumps(
+                {
+                    "position": pos,
+                    "rotation": [yaw_to_habitat_quat(p[2]) for p in poses],
+                    "time_s": (0.5 * np.arange(len(poses))).tolist(),
+                    "geodesic_distance": geo.tolist(),
+                }
+            )
+        )
         truth[ep.episode_id] = (poses, geo)
         w.close()
     return truth

@@ -20,12 +20,18 @@ MKDOCS = shutil.which("mkdocs", path=str(Path(sys.executable).parent))
 def test_site_builds_strictly_with_the_api_reference(tmp_path):
     site = tmp_path / "site"
     env = {**os.environ, "NO_MKDOCS_2_WARNING": "1"}
-    run = subprocess.run([MKDOCS, "build", "--strict", "--site-dir", str(site), "--config-file",
-                          str(REPO / "mkdocs.yml")], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    run = subprocess.run(
+        [MKDOCS, "build", "--strict", "--site-dir", str(site), "--config-file", str(REPO / "mkdocs.yml")],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     assert not re.search(r"^WARNING", run.stderr, flags=re.M), run.stderr[-3000:]
     serve_api = (site / "api" / "serve" / "index.html").read_text()
-    assert "parse_observation" in serve_api and "PolicyServer" in serve_api        # from the docstrings
+    assert "parse_observation" in serve_api and "PolicyServer" in serve_api  # from the docstrings
     assert "log_summary" in (site / "api" / "tracking" / "index.html").read_text()
     for page in ("guide/serving", "guide/tracking", "getting-started", "measured", "tests"):
         assert (site / page / "index.html").is_file(), page

@@ -7,10 +7,18 @@ import pytest
 from aqf.errors import ConfigError, EpisodeFileError, UnreachableGoalError
 from aqf.sim.episodes import goals_key, habitat_quat_to_yaw, load_episodes, save_episodes, yaw_to_habitat_quat
 from aqf.sim.expert import run_expert
-from aqf.sim.probes import PROBES, build_probe
 from aqf.sim.geometry import point_in_polygon
-from aqf.sim.scenarios import (CLOSED_LOOP_SCENARIOS, LONG_SCENARIOS, episode_file_meta, goals_by_category,
-                               generate_episodes, max_turn_within, scene_for_episode, start_pose)
+from aqf.sim.probes import PROBES, build_probe
+from aqf.sim.scenarios import (
+    CLOSED_LOOP_SCENARIOS,
+    LONG_SCENARIOS,
+    episode_file_meta,
+    generate_episodes,
+    goals_by_category,
+    max_turn_within,
+    scene_for_episode,
+    start_pose,
+)
 from aqf.sim.world import World, spl
 
 
@@ -58,7 +66,7 @@ def test_unknown_scenario_and_unreachable_goal(sim_cfg):
     eps, worlds, _ = generate_episodes("objectnav", "train", 1, 0, sim_cfg)
     w = worlds[eps[0].scene_id]
     with pytest.raises(UnreachableGoalError):
-        w.grid.plan(eps[0].start[:2], np.array([0]))      # the corner cell outside the walls
+        w.grid.plan(eps[0].start[:2], np.array([0]))  # the corner cell outside the walls
 
 
 def _bearing_deg(start, yaw, target) -> float:
@@ -83,25 +91,42 @@ def _scenario_geometry_ok(scenario, ep, world, rollout) -> bool:
         hfov = world.cfg.camera.hfov_deg + world.scene.visual.hfov_offset_deg
         u = 0.5 - 0.5 * np.tan(np.radians(_bearing_deg(s, ep.start[2], goal.center))) / np.tan(np.radians(hfov / 2))
         dist = np.linalg.norm(np.asarray(goal.center) - s)
-        return 4.0 <= dist <= 8.0 and (0.0 <= u <= 0.25 or 0.75 <= u <= 1.0) and _pixels(world, ep).get(goal.index, 0) >= 0.004 * frame
+        return (
+            4.0 <= dist <= 8.0
+            and (0.0 <= u <= 0.25 or 0.75 <= u <= 1.0)
+            and _pixels(world, ep).get(goal.index, 0) >= 0.004 * frame
+        )
     if scenario == "chair_turn_around":
         px = _pixels(world, ep)
         goal_px = sum(px.get(o.index, 0) for o in world.scene.objects_of("chair"))
-        distractor = [o for o in world.scene.objects if o.category not in ("chair", "door")
-                      and px.get(o.index, 0) >= 0.03 * frame and abs(_bearing_deg(s, ep.start[2], o.center)) <= 30]
+        distractor = [
+            o
+            for o in world.scene.objects
+            if o.category not in ("chair", "door")
+            and px.get(o.index, 0) >= 0.03 * frame
+            and abs(_bearing_deg(s, ep.start[2], o.center)) <= 30
+        ]
         return goal_px <= 0.02 * frame and bool(distractor)
     if scenario == "table_sharp_turn":
         styles = world.scene.visual.room_styles
         restyled = [st.room for st in styles if st.domain != world.scene.domain]
-        enters = any(world.scene.rooms[goal.room].contains(p) for p in rollout.poses[:, :2]) \
-            and not world.scene.rooms[goal.room].contains(s)
-        return (max_turn_within(rollout.path.points, 3.0) > 70.0 and restyled == [goal.room] and enters
-                and sum(_pixels(world, ep).get(o.index, 0) for o in world.scene.objects_of("table")) == 0)
+        enters = any(world.scene.rooms[goal.room].contains(p) for p in rollout.poses[:, :2]) and not world.scene.rooms[
+            goal.room
+        ].contains(s)
+        return (
+            max_turn_within(rollout.path.points, 3.0) > 70.0
+            and restyled == [goal.room]
+            and enters
+            and sum(_pixels(world, ep).get(o.index, 0) for o in world.scene.objects_of("table")) == 0
+        )
     if scenario == "door_obstacle":
         obst = world.scene.objects[-1]
         near_door = np.linalg.norm(np.asarray(obst.center) - np.asarray(goal.center)) < 1.6
         t, owner = world.footprints.sweep(s, np.asarray(goal.center), world.cfg.robot.radius)
-        path_near = world.footprints.shape_distances(rollout.poses[:, :2])[:, world.footprints.owners() == obst.index].min() < 1.0
+        path_near = (
+            world.footprints.shape_distances(rollout.poses[:, :2])[:, world.footprints.owners() == obst.index].min()
+            < 1.0
+        )
         return near_door and owner == obst.index and path_near
     if scenario == "chair_turn_around_long":
         return abs(_bearing_deg(s, ep.start[2], goal.center)) > 135.0
@@ -130,7 +155,7 @@ def test_expert_solves_scenarios_without_collision(scenario, domain, sim_cfg):
         control_steps.append(np.ceil((len(r.poses) - 1) * sim_cfg.robot.sim_dt / 2.0) + 1)
     assert ok >= 0.99 * n, f"expert succeeded collision-free in {ok}/{n}"
     assert geometry_ok == n
-    if scenario in CLOSED_LOOP_SCENARIOS:                 # short, as the paper's episodes
+    if scenario in CLOSED_LOOP_SCENARIOS:  # short, as the paper's episodes
         assert 4 <= np.median(control_steps) <= 12, np.median(control_steps)
 
 
@@ -145,12 +170,17 @@ def test_scenario_goal_categories_and_any_category(sim_cfg):
 
 def test_a_scenario_that_cannot_meet_its_geometry_names_the_rejections(sim_cfg):
     import dataclasses
+
     from aqf.errors import AQFError
+
     # one candidate per episode is not enough for the sharp-turn geometry: the generator gives up
     # and says how many candidates it rejected, by reason
     strict = dataclasses.replace(sim_cfg, episode=dataclasses.replace(sim_cfg.episode, max_resamples=1))
-    with pytest.raises(AQFError, match=r"'table_sharp_turn' produced only \d+/40 episodes after \d+ rejected "
-                                       r"candidates \(\{'.*': \d+"):
+    with pytest.raises(
+        AQFError,
+        match=r"'table_sharp_turn' produced only \d+/40 episodes after \d+ rejected "
+        r"candidates \(\{'.*': \d+",
+    ):
         generate_episodes("table_sharp_turn", "train", 40, 0, strict)
 
 
@@ -160,6 +190,7 @@ def test_restyled_room_is_drawn_with_the_other_domain(sim_cfg):
     scene = scene_for_episode(ep, sim_cfg)
     assert scene.visual.room_styles[0].domain == "train"
     from aqf.sim.domains import TRAIN
+
     assert scene.visual.room_styles[0].floor_texture in TRAIN.floor_textures
     plain = World(scene_for_episode(dataclasses_replace_edit(ep), sim_cfg), sim_cfg)
     goal = scene.objects[ep.closest_goal_object_id]
@@ -174,6 +205,7 @@ def test_restyled_room_is_drawn_with_the_other_domain(sim_cfg):
 
 def dataclasses_replace_edit(ep):
     import dataclasses
+
     return dataclasses.replace(ep, scene_edit={})
 
 
@@ -191,11 +223,13 @@ def test_spl_and_success_rule(sim_cfg):
 def test_probe_scenes(probe, sim_cfg):
     for domain in ("train", "shifted"):
         sc = build_probe(probe, domain, 0, sim_cfg.robot.radius)
-        assert sc == build_probe(probe, domain, 0, sim_cfg.robot.radius) or \
-            sc.geom_signature() == build_probe(probe, domain, 0, sim_cfg.robot.radius).geom_signature()
+        assert (
+            sc == build_probe(probe, domain, 0, sim_cfg.robot.radius)
+            or sc.geom_signature() == build_probe(probe, domain, 0, sim_cfg.robot.radius).geom_signature()
+        )
         assert sc.forbidden and sc.regions and sc.views
         w = World(sc, sim_cfg)
-        for v in sc.views:                                   # views are free and outside forbidden areas
+        for v in sc.views:  # views are free and outside forbidden areas
             assert w.grid.is_free(v[:2])
             assert not any(point_in_polygon(np.array([v[:2]]), np.array(p))[0] for p in sc.forbidden)
         # every wall lies inside some forbidden polygon

@@ -9,8 +9,14 @@ from PIL import Image
 from aqf.cli import main
 from small import SMALL_MODEL, save_small_policy
 
-FAST = ["eval.closed_loop.max_control_steps=2", "eval.closed_loop.max_new_tokens=5", "eval.closed_loop.num_samples=3",
-        "eval.probes.views=1", "eval.probes.scene_seeds=[0]", "eval.probes.num_samples=3"]
+FAST = [
+    "eval.closed_loop.max_control_steps=2",
+    "eval.closed_loop.max_new_tokens=5",
+    "eval.closed_loop.num_samples=3",
+    "eval.probes.views=1",
+    "eval.probes.scene_seeds=[0]",
+    "eval.probes.num_samples=3",
+]
 
 
 @pytest.fixture(scope="module")
@@ -24,8 +30,21 @@ def _sets(items):
 
 def test_closed_loop_probes_and_compare_write_every_output(checkpoint, tmp_path, capsys):
     out = tmp_path / "ev"
-    args = ["eval", "closed-loop", "--checkpoint", str(checkpoint), "--out", str(out), "--scenarios",
-            "door_obstacle,table_sharp_turn", "--episodes", "1", "--no-progress", "--name", "small"]
+    args = [
+        "eval",
+        "closed-loop",
+        "--checkpoint",
+        str(checkpoint),
+        "--out",
+        str(out),
+        "--scenarios",
+        "door_obstacle,table_sharp_turn",
+        "--episodes",
+        "1",
+        "--no-progress",
+        "--name",
+        "small",
+    ]
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "| small | Door (obstacle) |" in printed and "Instruction OOD Rate" in printed
@@ -35,7 +54,9 @@ def test_closed_loop_probes_and_compare_write_every_output(checkpoint, tmp_path,
             eps = json.loads((d / "episodes.json").read_text())["episodes"]
             steps = [json.loads(x) for x in (d / "steps.jsonl").read_text().splitlines()]
             assert len(eps) == 1 and 1 <= len(steps) <= 2
-            assert {"pose", "instruction", "ood", "trajectory", "samples", "timings_ms", "oracle_instruction"} <= set(steps[0])
+            assert {"pose", "instruction", "ood", "trajectory", "samples", "timings_ms", "oracle_instruction"} <= set(
+                steps[0]
+            )
     res = json.loads((out / "results.json").read_text())
     assert set(res["closed_loop"]) == {"generated", "given"} and res["model"] == "small"
     md = (out / "results.md").read_text()
@@ -56,8 +77,10 @@ def test_closed_loop_probes_and_compare_write_every_output(checkpoint, tmp_path,
     assert main([a if a != "1" else "2" for a in args]) == 2
     assert "other settings" in capsys.readouterr().err
 
-    assert main(["eval", "probes", "--checkpoint", str(checkpoint), "--out", str(out), "--no-progress",
-                 "--name", "small"]) == 0
+    assert (
+        main(["eval", "probes", "--checkpoint", str(checkpoint), "--out", str(out), "--no-progress", "--name", "small"])
+        == 0
+    )
     assert "Directional control" in capsys.readouterr().out
     res = json.loads((out / "results.json").read_text())
     assert set(res["probes"]["families"]) == {"directional_control", "object_grounding", "motion_templates"}
@@ -66,6 +89,7 @@ def test_closed_loop_probes_and_compare_write_every_output(checkpoint, tmp_path,
     assert (out / "figures" / "bars_probe_correctness.png").is_file()
     # the summary numbers went to the default tracker (TensorBoard) as well
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
     ev = EventAccumulator(str(out / "logs" / "summary"))
     ev.Reload()
     tags = ev.Tags()["scalars"]
@@ -95,18 +119,44 @@ def test_bad_input_is_refused_with_a_clear_message(checkpoint, tmp_path, capsys)
     assert "incompatible with this checkpoint" in err and "sim.camera.width" in err
     assert main(base + ["--set", "eval.closed_loop.envs=0"]) == 2
     assert "eval.closed_loop.envs must be >= 1" in capsys.readouterr().err
-    assert main(["eval", "probes", "--checkpoint", str(checkpoint), "--out", str(tmp_path / "y"),
-                 "--families", "juggling", "--no-progress"]) == 2
+    assert (
+        main(
+            [
+                "eval",
+                "probes",
+                "--checkpoint",
+                str(checkpoint),
+                "--out",
+                str(tmp_path / "y"),
+                "--families",
+                "juggling",
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
     assert "unknown probe family 'juggling'" in capsys.readouterr().err
     assert main(["eval", "compare", str(tmp_path), "--out", str(tmp_path / "c")]) == 2
     assert "not an evaluation folder" in capsys.readouterr().err
-    assert not (tmp_path / "x").exists()                       # nothing written for refused runs
+    assert not (tmp_path / "x").exists()  # nothing written for refused runs
 
 
 def test_bench_inference_reports_both_interfaces(tmp_path, capsys):
     out = tmp_path / "b.json"
-    args = ["bench", "inference", "--episodes", "1", "--envs", "1", "--single-env-steps", "3", "--no-variants", "--eager",
-            "--json", str(out)] + _sets(SMALL_MODEL + FAST)
+    args = [
+        "bench",
+        "inference",
+        "--episodes",
+        "1",
+        "--envs",
+        "1",
+        "--single-env-steps",
+        "3",
+        "--no-variants",
+        "--eager",
+        "--json",
+        str(out),
+    ] + _sets(SMALL_MODEL + FAST)
     assert main(args) == 0
     res = json.loads(out.read_text())
     for m in ("df", "aqf"):
@@ -116,26 +166,45 @@ def test_bench_inference_reports_both_interfaces(tmp_path, capsys):
         # one robot's loop: no oracle in its stages
         assert res[f"{m}_single_env_control_steps_per_s"] > 0 and "oracle" not in res[f"{m}_single_env_ms"]
         assert res[f"{m}_single_env_ms"]["diffusion_sampling"] > 0
-    assert res["single_env_control_steps_per_s"] == min(res["df_single_env_control_steps_per_s"],
-                                                        res["aqf_single_env_control_steps_per_s"])
+    assert res["single_env_control_steps_per_s"] == min(
+        res["df_single_env_control_steps_per_s"], res["aqf_single_env_control_steps_per_s"]
+    )
     assert {"aqf_control_steps_per_s", "single_env_control_steps_per_s"} <= set(res["targets_met"])
     assert "control_steps_per_s" in capsys.readouterr().out
 
 
 def test_sampler_sweep_writes_a_point_per_setting_and_resumes(checkpoint, tmp_path, capsys):
     out = tmp_path / "sweep"
-    args = ["eval", "sampler-sweep", "--checkpoint", str(checkpoint), "--out", str(out), "--steps", "2,1",
-            "--samples", "1,2", "--scenarios", "door_obstacle,chair_turn_around", "--episodes", "1", "--no-progress"]
+    args = [
+        "eval",
+        "sampler-sweep",
+        "--checkpoint",
+        str(checkpoint),
+        "--out",
+        str(out),
+        "--steps",
+        "2,1",
+        "--samples",
+        "1,2",
+        "--scenarios",
+        "door_obstacle,chair_turn_around",
+        "--episodes",
+        "1",
+        "--no-progress",
+    ]
     assert main(args) == 0
     assert "| DDIM steps | samples | success |" in capsys.readouterr().out
     res = json.loads((out / "sweep.json").read_text())
     assert [(p["ddim_steps"], p["samples"]) for p in res["points"]] == [(1, 1), (1, 2), (2, 1), (2, 2)]
     for p in res["points"]:
-        assert p["episodes"] == 2 and p["success"]["n"] == 2 and set(p["by_scenario"]) == {"door_obstacle",
-                                                                                         "chair_turn_around"}
-        assert p["action_direction"]["n"] == p["control_steps"] >= 2          # given mode: every step judged
+        assert (
+            p["episodes"] == 2
+            and p["success"]["n"] == 2
+            and set(p["by_scenario"]) == {"door_obstacle", "chair_turn_around"}
+        )
+        assert p["action_direction"]["n"] == p["control_steps"] >= 2  # given mode: every step judged
         assert p["ms_diffusion_sampling_per_control_step"] > 0
-    assert (out / "sweep.md").read_text().count("\n| ") == 5                   # header + 4 points
+    assert (out / "sweep.md").read_text().count("\n| ") == 5  # header + 4 points
     with Image.open(out / "sweep.png") as im:
         assert im.size[0] > 300
     # a re-run finds every point done and rewrites only the summary
@@ -151,8 +220,9 @@ def test_sampler_sweep_writes_a_point_per_setting_and_resumes(checkpoint, tmp_pa
     assert (pt / "door_obstacle.json").is_file() and (pt / "chair_turn_around.json").stat().st_mtime_ns == kept
     again = json.loads((out / "sweep.json").read_text())["points"][0]
     timing = ("seconds", "ms_diffusion_sampling_per_control_step")
-    assert {k: v for k, v in again.items() if k not in timing} == {k: v for k, v in res["points"][0].items()
-                                                                   if k not in timing}     # deterministic
+    assert {k: v for k, v in again.items() if k not in timing} == {
+        k: v for k, v in res["points"][0].items() if k not in timing
+    }  # deterministic
     # another checkpoint's sweep in the same folder, or a bad grid, is refused; nothing is written
     other = save_small_policy(tmp_path / "other" / "policy", FAST + ["policy.interface=direct_fusion"])
     assert main([a if a != str(checkpoint) else str(other) for a in args]) == 2

@@ -38,7 +38,7 @@ def test_oracle_policy_succeeds_without_ood_and_follows_directions(cfg, suite):
     res = run_closed_loop(OracleAgent(), eps, worlds, cfg, cfg.eval.closed_loop, "generated", seed=0)
     m = scenario_metrics(res.episodes, res.steps)
     assert m["episodes"] == len(eps) == 12 and m["failed"] == 0
-    assert m["success"]["value"] == 1.0                    # stop is said at the goal, never short of it
+    assert m["success"]["value"] == 1.0  # stop is said at the goal, never short of it
     assert m["stopped_by"] == {"instruction": 12, "still": 0}
     assert m["instruction_ood"]["k"] == 0
     assert m["instruction_direction"]["value"] == 1.0
@@ -57,18 +57,20 @@ def test_always_turn_left_gets_the_expected_direction_scores(cfg, suite):
     m = scenario_metrics(res.episodes, res.steps)
     left = sum(s["oracle_direction"] == "left" for s in res.steps)
     assert m["instruction_direction"]["k"] == left and m["instruction_direction"]["n"] == len(res.steps) == 4 * 6
-    assert m["action_direction"]["value"] == 1.0            # it does turn left, as it says
+    assert m["action_direction"]["value"] == 1.0  # it does turn left, as it says
     assert m["instruction_ood"]["k"] == 0 and m["success"]["k"] == 0
     assert all(e["end_reason"] == "step_cap" for e in res.episodes)
 
 
 def test_an_unscored_run_skips_the_oracle_and_moves_the_same(cfg, suite):
     from aqf.eval.configuration_eval import ClosedLoopConfig
+
     eps, worlds = suite
     cc = dataclasses.replace(cfg.eval.closed_loop, max_control_steps=3)
     scored = run_closed_loop(ConstantAgent("turn left"), eps[:2], worlds, cfg, cc, "generated", seed=0)
-    bare = run_closed_loop(ConstantAgent("turn left"), eps[:2], worlds, cfg, dataclasses.replace(cc, score=False),
-                           "generated", seed=0)
+    bare = run_closed_loop(
+        ConstantAgent("turn left"), eps[:2], worlds, cfg, dataclasses.replace(cc, score=False), "generated", seed=0
+    )
     assert "oracle" in scored.timings and "oracle" not in bare.timings
     assert all(s["oracle_direction"] is None and s["instruction_direction_correct"] is None for s in bare.steps)
     assert [s["pose"] for s in bare.steps] == [s["pose"] for s in scored.steps]
@@ -102,9 +104,10 @@ def test_a_crashed_environment_fails_its_episode_and_the_run_goes_on(cfg, suite)
     cc = dataclasses.replace(cfg.eval.closed_loop, max_control_steps=2)
     inside = eps[0]
     obj = worlds[inside.scene_id].scene.objects[inside.closest_goal_object_id]
-    bad_start = dataclasses.replace(inside, episode_id=inside.episode_id + "-bad",
-                                    start=(float(obj.center[0]), float(obj.center[1]), 0.0))
-    chosen = [bad_start, eps[1], eps[6], eps[9]]            # eps[6:9] are chair episodes
+    bad_start = dataclasses.replace(
+        inside, episode_id=inside.episode_id + "-bad", start=(float(obj.center[0]), float(obj.center[1]), 0.0)
+    )
+    chosen = [bad_start, eps[1], eps[6], eps[9]]  # eps[6:9] are chair episodes
     res = run_closed_loop(_NaNAgent(), chosen, worlds, cfg, cc, "generated", seed=0)
     by_id = {e["episode_id"]: e for e in res.episodes}
     assert len(by_id) == 4
@@ -117,6 +120,7 @@ def test_a_crashed_environment_fails_its_episode_and_the_run_goes_on(cfg, suite)
 @pytest.fixture(scope="module")
 def small_policy():
     from aqf.train.train_policy import build_model
+
     c = load_config("tiny", SMALL_MODEL)
     return build_model(c).eval(), c
 
@@ -138,8 +142,17 @@ def test_same_seed_gives_identical_per_step_logs(small_policy, suite):
         assert np.asarray(s["samples"]).shape == (3, 8, 4) and 0 <= s["chosen"] < 3
         assert isinstance(s["ood"], bool) and "timings_ms" in runs[0].steps[0]
     t = runs[0].timings
-    for stage in ("render", "oracle", "vision_encoder", "lm_prefill", "instruction_generation", "parse_pack",
-                  "interface", "diffusion_sampling", "simulator"):
+    for stage in (
+        "render",
+        "oracle",
+        "vision_encoder",
+        "lm_prefill",
+        "instruction_generation",
+        "parse_pack",
+        "interface",
+        "diffusion_sampling",
+        "simulator",
+    ):
         assert t[stage] > 0, stage
     # the batch composition does not change an environment's samples
     c1 = run_closed_loop(agent, eps[:1], worlds, c, dataclasses.replace(cc, envs=1), "generated", seed=7)
@@ -151,9 +164,9 @@ def test_probe_runner_scores_a_scripted_agent(cfg):
     res = run_probes(ConstantAgent("turn left", num_samples=4), cfg, pc)
     m = probe_metrics(res.samples)
     d = m["families"]["directional_control"]
-    assert d["samples"] == 2 * 2 * 4 * 4                  # domains x views x instructions x samples
-    assert d["correctness"]["value"] == 0.5              # right for the two left instructions only
-    assert m["families"]["motion_templates"]["correctness"]["k"] == 0   # a left arc is no forward traversal
+    assert d["samples"] == 2 * 2 * 4 * 4  # domains x views x instructions x samples
+    assert d["correctness"]["value"] == 0.5  # right for the two left instructions only
+    assert m["families"]["motion_templates"]["correctness"]["k"] == 0  # a left arc is no forward traversal
     assert set(d["by_domain"]) == {"train", "shifted"}
     assert 0 < m["overall"]["quality"]["value"] < 1
     assert len(res.items) == sum(f["pairs"] for f in m["families"].values())
@@ -163,6 +176,7 @@ def test_probe_runner_scores_a_scripted_agent(cfg):
 def _decision(text, traj):
     from aqf.data.grammar import parse
     from aqf.eval.agents import Decision
+
     return Decision(text, True, parse(text) is None, parse(text), np.asarray(traj, float)[None], 0)
 
 
@@ -170,11 +184,12 @@ def test_stop_rules_prefix_and_still():
     from aqf.data.semantics import MotionThresholds
     from aqf.eval.agents import unicycle_chunk
     from aqf.eval.closed_loop import stop_rule
+
     th = MotionThresholds()
     still = np.tile([0.01, 0.0, 1.0, 0.0], (8, 1))
     moving = unicycle_chunk(0.4, 0.0)
     assert stop_rule(_decision("stop", moving), th, 4, True) == "instruction"
-    assert stop_rule(_decision("stop stop turn", moving), th, 4, True) == "instruction"   # garbled, stop prefix
+    assert stop_rule(_decision("stop stop turn", moving), th, 4, True) == "instruction"  # garbled, stop prefix
     assert stop_rule(_decision("turn left", still), th, 4, True) == "still"
     assert stop_rule(_decision("turn left", still), th, 4, False) is None
     assert stop_rule(_decision("turn left", moving), th, 4, True) is None
@@ -188,8 +203,9 @@ def test_still_trajectory_stops_an_episode_and_the_logs_say_so(cfg, suite):
     eps, worlds = suite
     agent = ConstantAgent("move forward", np.tile([0.0, 0.0, 1.0, 0.0], (8, 1)))
     res = run_closed_loop(agent, eps[::3], worlds, cfg, cfg.eval.closed_loop, "generated", seed=0)
-    assert all(e["end_reason"] == "stop" and e["stop_rule"] == "still" and e["control_steps"] == 1
-               for e in res.episodes)
+    assert all(
+        e["end_reason"] == "stop" and e["stop_rule"] == "still" and e["control_steps"] == 1 for e in res.episodes
+    )
     assert [s["stop_rule"] for s in res.steps] == ["still"] * 4
     cc = dataclasses.replace(cfg.eval.closed_loop, stop_on_still=False, max_control_steps=2)
     res = run_closed_loop(agent, eps[::3], worlds, cfg, cc, "generated", seed=0)
@@ -207,10 +223,11 @@ def test_visible_goal_rule_turns_towards_a_seen_goal_and_stops_next_to_it():
         lab = OracleLabel("x", None, "left", None, visible, DirectionContext())
         return Observation(np.zeros((8, 8, 3), np.uint8), "find the fridge", 0, None, lab)
 
-    fridge = lambda b, d: VisibleObject(3, "fridge", "white", (0, 0, 1, 1), 400, d, np.radians(b))   # noqa: E731
+    fridge = lambda b, d: VisibleObject(3, "fridge", "white", (0, 0, 1, 1), 400, d, np.radians(b))  # noqa: E731
     agent = VisibleGoalAgent()
-    left, right, ahead, near = agent.act([obs([fridge(30, 3.0)]), obs([fridge(-30, 3.0)]), obs([fridge(2, 3.0)]),
-                                          obs([fridge(30, 0.5)])])
+    left, right, ahead, near = agent.act(
+        [obs([fridge(30, 3.0)]), obs([fridge(-30, 3.0)]), obs([fridge(2, 3.0)]), obs([fridge(30, 0.5)])]
+    )
     assert left.instruction == "move towards the fridge" and motion_semantics(left.trajectory).direction == "left"
     assert motion_semantics(right.trajectory).direction == "right"
     assert motion_semantics(ahead.trajectory).direction == "straight"
@@ -222,8 +239,14 @@ def test_visible_goal_rule_turns_towards_a_seen_goal_and_stops_next_to_it():
 def test_baselines_bracket_the_closed_loop_tables(tmp_path):
     from aqf.eval.evaluate import evaluate_baselines
     from aqf.eval.tables import closed_loop_tables
-    over = ["sim.camera.width=64", "sim.camera.height=64", "eval.closed_loop.scenarios=[fridge_far_target]",
-            "eval.closed_loop.episodes=3", "eval.closed_loop.max_control_steps=12"]
+
+    over = [
+        "sim.camera.width=64",
+        "sim.camera.height=64",
+        "eval.closed_loop.scenarios=[fridge_far_target]",
+        "eval.closed_loop.episodes=3",
+        "eval.closed_loop.max_control_steps=12",
+    ]
     res = evaluate_baselines(tmp_path / "bl", "tiny", over, ["given"], show_progress=False)
     base = res["baselines"]
     assert set(base) == {"oracle", "always turn left", "visible-goal rule"}
@@ -231,15 +254,20 @@ def test_baselines_bracket_the_closed_loop_tables(tmp_path):
     assert base["always turn left"]["given"]["fridge_far_target"]["success"]["k"] == 0
     table = closed_loop_tables([res])["percent"]
     rows = [r for r in table.splitlines() if "Fridge" in r]
-    assert [r.split("|")[1].strip() for r in rows] == ["Baseline: oracle", "Baseline: always turn left",
-                                                       "Baseline: visible-goal rule"]
-    again = evaluate_baselines(tmp_path / "bl", "tiny", over, ["given"], show_progress=False)   # resumes: no rerun
+    assert [r.split("|")[1].strip() for r in rows] == [
+        "Baseline: oracle",
+        "Baseline: always turn left",
+        "Baseline: visible-goal rule",
+    ]
+    again = evaluate_baselines(tmp_path / "bl", "tiny", over, ["given"], show_progress=False)  # resumes: no rerun
     import json
-    assert json.dumps(again["baselines"], sort_keys=True) == json.dumps(base, sort_keys=True)   # NaN-safe
+
+    assert json.dumps(again["baselines"], sort_keys=True) == json.dumps(base, sort_keys=True)  # NaN-safe
 
 
 def test_baselines_cli_refuses_a_bad_scenario(tmp_path, capsys):
     from aqf.cli import main
+
     assert main(["eval", "baselines", "--out", str(tmp_path / "b"), "--scenarios", "fridge_far", "--no-progress"]) == 2
     assert "unknown scenario 'fridge_far'" in capsys.readouterr().err
     assert not (tmp_path / "b").exists()
@@ -249,6 +277,7 @@ def test_compiled_single_observation_path_matches_eager_and_falls_back(small_pol
     import torch
 
     from aqf.eval.agents import Observation
+
     model, c = small_policy
     eps, worlds = suite
     rgb = worlds[eps[0].scene_id].renderer(seed=0).rgb(*eps[0].start, rng=np.random.default_rng(0))
@@ -256,15 +285,16 @@ def test_compiled_single_observation_path_matches_eager_and_falls_back(small_pol
     eager = PolicyAgent(model, c, "eager", num_samples=3).act(obs)[0]
     compiled = PolicyAgent(model, c, "compiled", num_samples=3, compile=True)
     got = compiled.act(obs)[0]
-    assert compiled._compiled is not None and compiled.compile          # the compiled pair was used
+    assert compiled._compiled is not None and compiled.compile  # the compiled pair was used
     np.testing.assert_allclose(got.samples, eager.samples, atol=1e-4)
     assert got.chosen == eager.chosen
     two = PolicyAgent(model, c, "batched", num_samples=3, compile=True)
     two.act(obs * 2)
-    assert two._compiled is None                                        # batches stay eager
+    assert two._compiled is None  # batches stay eager
 
     def broken(*_, **__):
         return lambda *a, **k: (_ for _ in ()).throw(RuntimeError("no C++ compiler"))
+
     monkeypatch.setattr(torch, "compile", broken)
     fallback = PolicyAgent(model, c, "fallback", num_samples=3, compile=True)
     with pytest.warns(RuntimeWarning, match="no C\\+\\+ compiler"):
@@ -278,11 +308,17 @@ def test_latency_variants_change_one_thing_and_restore_it(small_policy):
 
     from aqf.eval.bench import VARIANTS, _variant
     from aqf.model.policy.denoiser import Conv1d
+
     model, c = small_policy
     agent = PolicyAgent(model, c, "v", num_samples=3, compile=True)
     convs = [m for m in model.head.denoiser.modules() if isinstance(m, Conv1d)]
-    state = lambda: (torch.get_num_threads(), agent.sampling_steps, agent.num_samples, agent.compile,
-                     [m.matmul_below for m in convs])
+    state = lambda: (
+        torch.get_num_threads(),
+        agent.sampling_steps,
+        agent.num_samples,
+        agent.compile,
+        [m.matmul_below for m in convs],
+    )
     before = state()
     seen = {}
     for v in VARIANTS:

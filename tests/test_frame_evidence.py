@@ -17,27 +17,40 @@ def _row(direction_, visible, category="fridge"):
 
 
 def _vis(category, bearing_deg, pixels=500, distance=2.0, color="white", object_id=1):
-    return {"category": category, "bearing": float(np.radians(bearing_deg)), "pixels": pixels,
-            "distance": distance, "color": color, "object_id": object_id}
+    return {
+        "category": category,
+        "bearing": float(np.radians(bearing_deg)),
+        "pixels": pixels,
+        "distance": distance,
+        "color": color,
+        "object_id": object_id,
+    }
 
 
 def test_perception_rule_by_hand():
     from aqf.data.evidence import perception_rule
-    rows = [_row("stop", [_vis("fridge", 0, distance=0.8)]),        # near: stop (hit)
-            _row("left", [_vis("fridge", 30, distance=3.0)]),        # visible on the left (hit)
-            _row("straight", [_vis("fridge", 30, distance=3.0)]),    # visible on the left (miss)
-            _row("left", []), _row("left", []), _row("right", [])]  # not in view: the most common, left
+
+    rows = [
+        _row("stop", [_vis("fridge", 0, distance=0.8)]),  # near: stop (hit)
+        _row("left", [_vis("fridge", 30, distance=3.0)]),  # visible on the left (hit)
+        _row("straight", [_vis("fridge", 30, distance=3.0)]),  # visible on the left (miss)
+        _row("left", []),
+        _row("left", []),
+        _row("right", []),
+    ]  # not in view: the most common, left
     r = perception_rule(rows)
     assert r["default"] == "left" and r["accuracy"] == pytest.approx(4 / 6)
 
 
 def test_evidence_stats_by_hand():
-    rows = [_row("left", [_vis("fridge", 30)]),                       # visible, agrees
-            _row("right", [_vis("fridge", 30)]),                      # visible, disagrees
-            _row("straight", [_vis("fridge", 5), _vis("fridge", -40, pixels=100, object_id=2)]),  # largest: ahead
-            _row("stop", [_vis("fridge", 0)]),                        # visible, not lateral
-            _row("left", [_vis("chair", 30)]),                        # goal not visible
-            _row("straight", [])]
+    rows = [
+        _row("left", [_vis("fridge", 30)]),  # visible, agrees
+        _row("right", [_vis("fridge", 30)]),  # visible, disagrees
+        _row("straight", [_vis("fridge", 5), _vis("fridge", -40, pixels=100, object_id=2)]),  # largest: ahead
+        _row("stop", [_vis("fridge", 0)]),  # visible, not lateral
+        _row("left", [_vis("chair", 30)]),  # goal not visible
+        _row("straight", []),
+    ]
     s = evidence_stats(rows)
     assert s["rows"] == 6 and s["goal_visible_rows"] == 4 and s["goal_visible_share"] == pytest.approx(4 / 6)
     assert s["lateral_goal_visible_rows"] == 3 and s["label_evidence_agreement"] == pytest.approx(2 / 3)
@@ -62,18 +75,20 @@ def test_object_templates_resolve_through_the_rows_visible_objects():
     assert direction(parse("move towards the fridge"), ctx) == "left"
     assert direction(parse("go through the doorway"), ctx) == "right"
     assert direction(parse("follow the hallway"), ctx) == "straight"
-    assert direction(parse("move towards the bed"), ctx) is None          # not in view: unresolved
+    assert direction(parse("move towards the bed"), ctx) is None  # not in view: unresolved
 
 
 def test_dataset_labeled_otherwise_is_refused_naming_the_difference():
     cfg = load_config("tiny")
     same = {"identity": {"labeling": labeling_identity(cfg.data)}}
-    check_labeling(same, cfg.data, "D")                                    # the same labeling: accepted
+    check_labeling(same, cfg.data, "D")  # the same labeling: accepted
     check_labeling({"identity": {"source": "/habitat/rec"}}, cfg.data, "D")  # imported: its own labels
     with pytest.raises(LabelingMismatchError, match="labeling version 1"):
         check_labeling({"identity": {"split": "train"}}, cfg.data, "D")
     other = load_config("tiny", ["data.labeler.horizon_steps=4", "data.episodes.scenarios={objectnav: 1}"])
-    with pytest.raises(LabelingMismatchError, match=r"episodes\.scenarios .*labeler\.horizon_steps \(dataset 4, run None\)"):
+    with pytest.raises(
+        LabelingMismatchError, match=r"episodes\.scenarios .*labeler\.horizon_steps \(dataset 4, run None\)"
+    ):
         check_labeling({"identity": {"labeling": labeling_identity(other.data)}}, cfg.data, "D")
 
 
@@ -82,10 +97,11 @@ def test_policy_and_backbone_runs_refuse_old_data_before_writing(tmp_path):
     from aqf.train.pretrain_backbone import pretrain_backbone
     from aqf.train.train_policy import train_policy
     from small import SMALL_DATA, SMALL_MODEL
+
     data = tmp_path / "data"
     generate_split("train", 1, data, load_config("tiny", SMALL_DATA), workers=1, show_progress=False)
     m = json.loads((data / "aqf_dataset.json").read_text())
-    del m["identity"]["labeling"]                                          # as written before labeling version 2
+    del m["identity"]["labeling"]  # as written before labeling version 2
     (data / "aqf_dataset.json").write_text(json.dumps(m))
     cfg = load_config("tiny", SMALL_MODEL)
     with pytest.raises(LabelingMismatchError, match="labeling version 1"):

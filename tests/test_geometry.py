@@ -10,7 +10,7 @@ def wall(x=2.0, half_thick=0.005):
 
 @pytest.mark.parametrize("length", [0.5, 5.0, 1e3, 1e6])
 def test_no_tunnelling_through_a_thin_wall_at_any_speed(length):
-    fp = wall()                                # 1 cm thick
+    fp = wall()  # 1 cm thick
     t, owner = fp.sweep([0.0, 0.0], [length, 0.0], 0.2) if length > 1.0 else fp.sweep([1.5, 0], [1.5 + length, 0], 0.2)
     start = 0.0 if length > 1.0 else 1.5
     assert owner == -1
@@ -33,8 +33,15 @@ def test_corner_contact_is_exact():
 
 
 def test_rotated_box_and_circle_distances():
-    fp = Footprints(box_center=[[0, 0]], box_half=[[1.0, 0.1]], box_yaw=[np.pi / 2], box_owner=[0],
-                    circle_center=[[5, 0]], circle_radius=[0.5], circle_owner=[1])
+    fp = Footprints(
+        box_center=[[0, 0]],
+        box_half=[[1.0, 0.1]],
+        box_yaw=[np.pi / 2],
+        box_owner=[0],
+        circle_center=[[5, 0]],
+        circle_radius=[0.5],
+        circle_owner=[1],
+    )
     d = fp.shape_distances(np.array([[0.0, 2.0], [0.5, 0.0], [5.0, 1.0], [0.0, 0.0]]))
     assert d[0, 0] == pytest.approx(1.0) and d[1, 0] == pytest.approx(0.4)
     assert d[2, 1] == pytest.approx(0.5) and d[3, 0] == pytest.approx(-0.1)
@@ -42,10 +49,15 @@ def test_rotated_box_and_circle_distances():
 
 def test_sweep_agrees_with_dense_sampling():
     rng = np.random.default_rng(0)
-    fp = Footprints(box_center=rng.uniform(-3, 3, (8, 2)), box_half=rng.uniform(0.05, 0.6, (8, 2)),
-                    box_yaw=rng.uniform(-np.pi, np.pi, 8), box_owner=np.arange(8),
-                    circle_center=rng.uniform(-3, 3, (3, 2)), circle_radius=rng.uniform(0.1, 0.4, 3),
-                    circle_owner=np.arange(8, 11))
+    fp = Footprints(
+        box_center=rng.uniform(-3, 3, (8, 2)),
+        box_half=rng.uniform(0.05, 0.6, (8, 2)),
+        box_yaw=rng.uniform(-np.pi, np.pi, 8),
+        box_owner=np.arange(8),
+        circle_center=rng.uniform(-3, 3, (3, 2)),
+        circle_radius=rng.uniform(0.1, 0.4, 3),
+        circle_owner=np.arange(8, 11),
+    )
     checked = 0
     for _ in range(200):
         p0, p1 = rng.uniform(-4, 4, 2), rng.uniform(-4, 4, 2)

@@ -20,21 +20,38 @@ def fake_pack(B=2, n_img=6, n_ins=(4, 2), seed=0) -> ParsePack:
     for b, k in enumerate(n_ins):
         ins_mask[b, :k] = True
         ins[b, k:] = 0
-    return ParsePack(img, lat, torch.ones(B, n_img, dtype=torch.bool), ins, ins_mask,
-                     torch.ones(B, dtype=torch.bool), torch.ones(B, dtype=torch.bool))
+    return ParsePack(
+        img,
+        lat,
+        torch.ones(B, n_img, dtype=torch.bool),
+        ins,
+        ins_mask,
+        torch.ones(B, dtype=torch.bool),
+        torch.ones(B, dtype=torch.bool),
+    )
 
 
 def aqf(**kw) -> ActionQFormer:
     torch.manual_seed(0)
-    return ActionQFormer(ActionQFormerConfig(d_model=16, num_heads=2, num_queries=kw.pop("num_queries", 5),
-                                             num_layers=kw.pop("num_layers", 2), ffn_mult=2, **kw), D, D).eval()
+    return ActionQFormer(
+        ActionQFormerConfig(
+            d_model=16,
+            num_heads=2,
+            num_queries=kw.pop("num_queries", 5),
+            num_layers=kw.pop("num_layers", 2),
+            ffn_mult=2,
+            **kw,
+        ),
+        D,
+        D,
+    ).eval()
 
 
 def test_shapes_of_both_interfaces():
     pack = fake_pack()
     out = aqf()(pack, need_weights=True)
     assert out.z.shape == (2, 16) and out.tokens.shape == (2, 5, 16)
-    assert out.cross_attention.shape == (2, 2, 5, 6)                 # (B, K, M, N_I)
+    assert out.cross_attention.shape == (2, 2, 5, 6)  # (B, K, M, N_I)
     torch.testing.assert_close(out.cross_attention.sum(-1), torch.ones(2, 2, 5))
     df = DirectFusion(DirectFusionConfig(d_model=16, num_heads=2, num_layers=1, ffn_mult=2), D, D).eval()
     o = df(pack)
@@ -46,7 +63,7 @@ def test_padding_of_the_instruction_does_not_change_the_output():
     m = aqf()
     z = m(pack).z
     padded = fake_pack(n_ins=(4, 2))
-    padded.instruction[1, 2:] = 123.0                                 # garbage in padded slots
+    padded.instruction[1, 2:] = 123.0  # garbage in padded slots
     torch.testing.assert_close(m(padded).z, z)
     df = DirectFusion(DirectFusionConfig(d_model=16, num_heads=2, num_layers=2, ffn_mult=2), D, D).eval()
     torch.testing.assert_close(df(padded).z, df(pack).z)
@@ -62,11 +79,13 @@ def test_qformer_layer_keeps_only_the_query_slice_and_reads_the_original_instruc
     ins = m.instruction_in(pack.instruction)
     M = m.cfg.num_queries
     assert out.tokens.shape[1] == M
-    for x in seen:                                                    # self-attention output is [Q; H_S] ...
+    for x in seen:  # self-attention output is [Q; H_S] ...
         assert x.shape[1] == M + pack.instruction.shape[1]
     # ... and the second layer's self-attention saw the *projected inherited* H_S, not an updated one
     captured = []
-    h = m.layers[1].self_attn.register_forward_hook(lambda mod, args, kwargs, out: captured.append(args[0]), with_kwargs=True)
+    h = m.layers[1].self_attn.register_forward_hook(
+        lambda mod, args, kwargs, out: captured.append(args[0]), with_kwargs=True
+    )
     m(pack)
     h.remove()
     torch.testing.assert_close(captured[0][:, M:], ins)
@@ -77,13 +96,15 @@ def test_cross_attention_keys_are_the_chosen_visual_source(source):
     m = aqf(visual_source=source)
     pack = fake_pack()
     keys = []
-    m.layers[0].cross_attn.attn.register_forward_hook(lambda mod, args, kwargs, out: keys.append(args[1]), with_kwargs=True)
+    m.layers[0].cross_attn.attn.register_forward_hook(
+        lambda mod, args, kwargs, out: keys.append(args[1]), with_kwargs=True
+    )
     z = m(pack).z
     want = m.layers[0].cross_attn.norm_kv(m.image_in(pack.image(source)))
     torch.testing.assert_close(keys[0], want)
     other = fake_pack()
     if source == "vision_encoder":
-        other.image_latent = other.image_latent + 5.0                 # the unused source does not matter
+        other.image_latent = other.image_latent + 5.0  # the unused source does not matter
     else:
         other.image_tokens = other.image_tokens + 5.0
     torch.testing.assert_close(m(other).z, z)
@@ -93,7 +114,7 @@ def test_query_only_readout_ignores_the_instruction_representation():
     q = torch.randn(2, 5, 16)
     a, b = torch.randn(2, 16), torch.randn(2, 16)
     qo = aqf(query_only=True)
-    torch.testing.assert_close(qo.combine(q, a), qo.combine(q, b))      # fixed queries -> independent of H_S
+    torch.testing.assert_close(qo.combine(q, a), qo.combine(q, b))  # fixed queries -> independent of H_S
     full = aqf()
     assert not torch.allclose(full.combine(q, a), full.combine(q, b))
     assert qo.readout.in_features == 16 and full.readout.in_features == 32
@@ -119,6 +140,7 @@ def test_direct_fusion_uses_image_and_instruction():
 
 def test_bad_interface_settings_are_refused():
     from aqf.errors import ConfigError
+
     with pytest.raises(ConfigError, match="visual_source"):
         ActionQFormerConfig(visual_source="pixels")
     with pytest.raises(ConfigError, match="divisible"):

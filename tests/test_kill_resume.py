@@ -21,9 +21,21 @@ from small import SMALL_DATA, SMALL_MODEL
 
 STEPS = 9
 TRAINERS = {
-    "backbone": ["train", "backbone", "--steps", str(STEPS), "--set", "train.backbone.eval_rows=2",
-                 "--set", "train.backbone.save_steps=3", "--set", "train.backbone.logging_steps=1",
-                 "--set", "backbone.max_pixels=3136", *sum((["--set", s] for s in SMALL_DATA), [])],
+    "backbone": [
+        "train",
+        "backbone",
+        "--steps",
+        str(STEPS),
+        "--set",
+        "train.backbone.eval_rows=2",
+        "--set",
+        "train.backbone.save_steps=3",
+        "--set",
+        "train.backbone.logging_steps=1",
+        "--set",
+        "backbone.max_pixels=3136",
+        *sum((["--set", s] for s in SMALL_DATA), []),
+    ],
     "policy": ["train", "policy", "--steps", str(STEPS), *sum((["--set", s] for s in SMALL_MODEL), [])],
 }
 
@@ -36,8 +48,17 @@ def data_dir(tmp_path_factory):
 
 
 def _cmd(trainer: str, data: Path, out: Path) -> list[str]:
-    return [sys.executable, "-m", "aqf", *TRAINERS[trainer][:2], "--data", str(data), "--out", str(out),
-            *TRAINERS[trainer][2:]]
+    return [
+        sys.executable,
+        "-m",
+        "aqf",
+        *TRAINERS[trainer][:2],
+        "--data",
+        str(data),
+        "--out",
+        str(out),
+        *TRAINERS[trainer][2:],
+    ]
 
 
 def _env() -> dict:
@@ -51,7 +72,7 @@ def _run(cmd: list[str]) -> None:
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
 
 
-FINAL = {"backbone": "backbone", "policy": "policy"}           # the folder a finished run saves
+FINAL = {"backbone": "backbone", "policy": "policy"}  # the folder a finished run saves
 
 
 def _weights(run: Path, trainer: str) -> dict[str, torch.Tensor]:
@@ -78,7 +99,7 @@ def _same_run(a: Path, b: Path, trainer: str) -> None:
     la, lb = _step_losses(a), _step_losses(b)
     assert sorted(la) == list(range(1, STEPS + 1)) and la == lb
     ma, mb = (json.loads((r / "metrics.json").read_text()) for r in (a, b))
-    assert ma["train_loss"] == mb["train_loss"]                 # the whole run, not the resumed part
+    assert ma["train_loss"] == mb["train_loss"]  # the whole run, not the resumed part
 
 
 @pytest.fixture(scope="module")
@@ -95,14 +116,15 @@ def uninterrupted(data_dir, tmp_path_factory):
 def test_sigkill_then_rerun_is_bit_identical(trainer, data_dir, uninterrupted, tmp_path):
     out = tmp_path / "run"
     cmd = _cmd(trainer, data_dir, out)
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env(),
-                            start_new_session=True)
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env(), start_new_session=True
+    )
     saved = out / "checkpoints" / "checkpoint-3" / "trainer_state.json"
     deadline = time.time() + 300
     while time.time() < deadline and proc.poll() is None and not saved.exists():
         time.sleep(0.01)
     assert proc.poll() is None, "the run ended before it could be killed"
-    os.killpg(proc.pid, signal.SIGKILL)                        # somewhere in steps 4-9, no clean-up runs
+    os.killpg(proc.pid, signal.SIGKILL)  # somewhere in steps 4-9, no clean-up runs
     proc.wait(30)
     assert not (out / "metrics.json").exists()
     _run(cmd)
@@ -117,6 +139,7 @@ def test_checkpoint_cut_while_saving_is_discarded(trainer, data_dir, uninterrupt
     writes that last): the re-run resumes from checkpoint-6, rewrites checkpoint-9 and ends
     bit-identical."""
     import shutil
+
     out = tmp_path / "run"
     shutil.copytree(uninterrupted[trainer], out)
     shutil.rmtree(out / FINAL[trainer])

@@ -21,21 +21,41 @@ from aqf.sim.scene import Doorway, Room, SceneSpec
 
 
 def _box_object(index, category, center, half, color="red"):
-    return SceneObject(index=index, category=category, variant=0, color=color, center=center, yaw=0.0,
-                       size=(2 * half[0], 2 * half[1], 1.0), parts=[], footprint=[Shape("box", (0.0, 0.0), half)])
+    return SceneObject(
+        index=index,
+        category=category,
+        variant=0,
+        color=color,
+        center=center,
+        yaw=0.0,
+        size=(2 * half[0], 2 * half[1], 1.0),
+        parts=[],
+        footprint=[Shape("box", (0.0, 0.0), half)],
+    )
 
 
 @pytest.fixture(scope="module")
 def scene():
     """A living room (x 0-5) opening through a doorway at x = 5 onto a corridor (x 5-12)."""
-    objects = [_box_object(0, "door", (5.0, 0.62), (0.05, 0.1), "oak"),
-               _box_object(1, "fridge", (3.5, 0.0), (0.35, 0.35), "white"),
-               _box_object(2, "chair", (1.5, -1.5), (0.25, 0.25), "red")]
-    return SceneSpec(name="hand-built", kind="apartment", domain="train", seed=0, lo=(0.0, -2.0), hi=(12.0, 2.0),
-                     wall_height=2.5,
-                     rooms=[Room(0, "living", (0.0, -2.0), (5.0, 2.0)), Room(1, "corridor", (5.0, -0.8), (12.0, 0.8))],
-                     doors=[Doorway(0, (5.0, 0.0), "y", 1.0, (0, 1), object_index=0)], walls=[], objects=objects,
-                     visual=sample_visual_params("train", 0, 2))
+    objects = [
+        _box_object(0, "door", (5.0, 0.62), (0.05, 0.1), "oak"),
+        _box_object(1, "fridge", (3.5, 0.0), (0.35, 0.35), "white"),
+        _box_object(2, "chair", (1.5, -1.5), (0.25, 0.25), "red"),
+    ]
+    return SceneSpec(
+        name="hand-built",
+        kind="apartment",
+        domain="train",
+        seed=0,
+        lo=(0.0, -2.0),
+        hi=(12.0, 2.0),
+        wall_height=2.5,
+        rooms=[Room(0, "living", (0.0, -2.0), (5.0, 2.0)), Room(1, "corridor", (5.0, -0.8), (12.0, 0.8))],
+        doors=[Doorway(0, (5.0, 0.0), "y", 1.0, (0, 1), object_index=0)],
+        walls=[],
+        objects=objects,
+        visual=sample_visual_params("train", 0, 2),
+    )
 
 
 def _chunk_through(pose: Pose, world_xy: list[tuple[float, float]]) -> ActionChunk:
@@ -52,8 +72,17 @@ def _seen(scene, pose, ids):
     for i in ids:
         o = scene.objects[i]
         loc = world_to_local(pose, np.asarray(o.center)[None])[0]
-        out.append(VisibleObject(i, o.category, o.color, (0, 0, 10, 10), 500,
-                                 float(np.hypot(*loc)) - 0.3, float(np.arctan2(loc[1], loc[0]))))
+        out.append(
+            VisibleObject(
+                i,
+                o.category,
+                o.color,
+                (0, 0, 10, 10),
+                500,
+                float(np.hypot(*loc)) - 0.3,
+                float(np.arctan2(loc[1], loc[0])),
+            )
+        )
     return out
 
 
@@ -65,8 +94,11 @@ CASES = {
     # straight at the fridge
     "move_towards": (Pose(0.5, 0.1, 0.0), [(0.5 + 0.2 * k, 0.1) for k in range(1, 9)], [1]),
     # bending around the chair
-    "go_around": (Pose(0.3, -1.5, 0.0), [(0.6, -1.42), (0.9, -1.2), (1.2, -0.95), (1.5, -0.9), (1.8, -0.95),
-                                         (2.1, -1.2), (2.4, -1.42), (2.7, -1.5)], [2]),
+    "go_around": (
+        Pose(0.3, -1.5, 0.0),
+        [(0.6, -1.42), (0.9, -1.2), (1.2, -0.95), (1.5, -0.9), (1.8, -0.95), (2.1, -1.2), (2.4, -1.42), (2.7, -1.5)],
+        [2],
+    ),
 }
 
 
@@ -82,7 +114,8 @@ def test_hand_built_scenes_give_each_object_template(scene, template):
         assert parse(out.text) == out.instruction and out.direction == "straight"
     # with object templates switched off the same chunk gets its motion template
     motion = RuleLabeler(LabelerConfig(object_prob=0.0, goal_object_prob=0.0, horizon_steps=None)).label(
-        x, np.random.default_rng(0))
+        x, np.random.default_rng(0)
+    )
     assert motion.instruction.family == "motion" and motion.instruction.template in ("move_forward", "veer")
 
 
@@ -90,11 +123,17 @@ def test_no_object_template_for_sharp_motion_or_without_a_scene(scene):
     pose = Pose(4.0, 0.0, 0.0)
     lab = RuleLabeler(LabelerConfig(object_prob=1.0, horizon_steps=None))
     turn = np.array([[0.0, 0.0, np.cos(a), np.sin(a)] for a in np.linspace(0.4, np.pi, 8)], np.float32)
-    x = LabelInput(ActionChunk(turn, np.ones(8, bool), np.zeros(8, np.float32)), pose, "fridge", "t",
-                   _seen(scene, pose, [0]), scene)
+    x = LabelInput(
+        ActionChunk(turn, np.ones(8, bool), np.zeros(8, np.float32)),
+        pose,
+        "fridge",
+        "t",
+        _seen(scene, pose, [0]),
+        scene,
+    )
     assert lab.label(x, np.random.default_rng(0)).instruction.template == "turn_around"
     pose, path, seen = CASES["go_through"]
-    x = LabelInput(_chunk_through(pose, path), pose, "fridge", "t")       # imported data: no scene
+    x = LabelInput(_chunk_through(pose, path), pose, "fridge", "t")  # imported data: no scene
     assert lab.label(x, np.random.default_rng(0)).instruction.template == "move_forward"
 
 
@@ -112,12 +151,12 @@ def test_ambiguous_instances_need_a_qualifier(scene):
 
 # ----------------------------------------------------------------------------- chunks
 def test_terminal_padding_mask_and_progress():
-    poses = np.array([[0.1 * k, 0.0, 0.0] for k in range(31)])          # 31 poses, stride 10 -> 3 real steps
+    poses = np.array([[0.1 * k, 0.0, 0.0] for k in range(31)])  # 31 poses, stride 10 -> 3 real steps
     rem = np.linspace(3.0, 0.0, 31)
     c = chunk_at(poses, 0, stride=10, horizon=8, remaining=rem, start_distance=3.0)
     assert c.mask.tolist() == [True] * 3 + [False] * 5
     np.testing.assert_allclose(c.actions[:3, 0], [1.0, 2.0, 3.0], atol=1e-6)
-    np.testing.assert_allclose(c.actions[3:], np.tile(c.actions[2], (5, 1)))   # padding repeats the last pose
+    np.testing.assert_allclose(c.actions[3:], np.tile(c.actions[2], (5, 1)))  # padding repeats the last pose
     np.testing.assert_allclose(c.progress, [2 / 3, 1 / 3, 0, 0, 0, 0, 0, 0], atol=1e-6)
     assert c.progress_now == pytest.approx(1.0)
     last = chunk_at(poses, 30, stride=10, remaining=rem, start_distance=3.0)
@@ -177,12 +216,12 @@ def chat_server():
 def test_chat_labeler_uses_parsable_replies_and_falls_back(chat_server):
     _FakeChat.replies[:] = ["Turn left.", "I would suggest heading to the left a bit"]
     _FakeChat.bodies.clear()
-    cfg = LabelerConfig(kind="openai", endpoint=f"http://127.0.0.1:{chat_server.server_port}/v1", model="m",
-                        timeout_s=5)
+    cfg = LabelerConfig(
+        kind="openai", endpoint=f"http://127.0.0.1:{chat_server.server_port}/v1", model="m", timeout_s=5
+    )
     lab = ChatCompletionsLabeler(cfg)
     pose, path, _ = CASES["follow"]
-    x = LabelInput(_chunk_through(pose, path), pose, "fridge", "find the fridge",
-                   image=np.zeros((8, 8, 3), np.uint8))
+    x = LabelInput(_chunk_through(pose, path), pose, "fridge", "find the fridge", image=np.zeros((8, 8, 3), np.uint8))
     first = lab.label(x, np.random.default_rng(0))
     assert first.source == "openai" and first.text == "turn left" and first.instruction.template == "turn"
     second = lab.label(x, np.random.default_rng(0))
@@ -192,8 +231,9 @@ def test_chat_labeler_uses_parsable_replies_and_falls_back(chat_server):
     user = body["messages"][1]["content"]
     assert "x=+0.25" in user[0]["text"] and user[1]["image_url"]["url"].startswith("data:image/png;base64,")
     assert "turn around" in body["messages"][0]["content"]
-    dead = ChatCompletionsLabeler(LabelerConfig(kind="openai", endpoint="http://127.0.0.1:9/v1", model="m",
-                                                timeout_s=2))
+    dead = ChatCompletionsLabeler(
+        LabelerConfig(kind="openai", endpoint="http://127.0.0.1:9/v1", model="m", timeout_s=2)
+    )
     assert dead.label(x, np.random.default_rng(0)).source == "fallback" and dead.stats["failed"] == 1
     assert lab.stats == {"ok": 1, "unparsable": 1, "failed": 0}
 
@@ -201,13 +241,18 @@ def test_chat_labeler_uses_parsable_replies_and_falls_back(chat_server):
 def test_rule_labeler_is_mirror_symmetric():
     """Mirroring a chunk left-right mirrors the motion instruction (same generator state)."""
     from test_semantics_grammar import HAND_BUILT, mirror, unicycle
+
     lab = RuleLabeler()
     swap = {"left": "right", "right": "left"}
     rng = np.random.default_rng(3)
     chunks = list(HAND_BUILT.values()) + [unicycle(rng.uniform(0, 0.5), rng.uniform(-1.5, 1.5)) for _ in range(50)]
     for a in chunks:
-        mk = lambda arr: LabelInput(ActionChunk(arr.astype(np.float32), np.ones(8, bool), np.zeros(8, np.float32)),  # noqa: E731
-                                    Pose(0.0, 0.0, 0.0), "chair", "find the chair")
+        mk = lambda arr: LabelInput(
+            ActionChunk(arr.astype(np.float32), np.ones(8, bool), np.zeros(8, np.float32)),
+            Pose(0.0, 0.0, 0.0),
+            "chair",
+            "find the chair",
+        )
         l1 = lab.label(mk(a), np.random.default_rng(7))
         l2 = lab.label(mk(mirror(a)), np.random.default_rng(7))
         assert l1.instruction.template == l2.instruction.template
@@ -254,10 +299,10 @@ def test_canonical_phrasing_uses_one_surface_form_per_instruction(scene):
 
 def test_stop_is_said_at_the_goal_and_never_short_of_it():
     pose = Pose(0.0, 0.0, 0.0)
-    creep = np.array([[0.005 * (k + 1), 0.0, 1.0, 0.0] for k in range(8)], np.float32)    # 4 cm in 4 s
+    creep = np.array([[0.005 * (k + 1), 0.0, 1.0, 0.0] for k in range(8)], np.float32)  # 4 cm in 4 s
     x = LabelInput(ActionChunk(creep, np.ones(8, bool), np.zeros(8, np.float32)), pose, "bed", "t")
     lab = RuleLabeler(LabelerConfig(object_prob=0.0))
-    assert lab.label(x, np.random.default_rng(0)).instruction.template == "stop"          # unknown: by motion
+    assert lab.label(x, np.random.default_rng(0)).instruction.template == "stop"  # unknown: by motion
     x.at_goal = False
     assert lab.label(x, np.random.default_rng(0)).instruction.template == "move_forward"  # creeps on
     x.at_goal = True

@@ -28,8 +28,13 @@ def _build_wheel(tmp: Path) -> Path:
         shutil.copy2(REPO / name, src / name)
     shutil.copytree(REPO / "src", src / "src", ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
     dist = tmp / "dist"
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(dist),
-                    str(src)], check=True, capture_output=True, text=True, timeout=300)
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(dist), str(src)],
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     wheels = sorted(dist.glob("action_qformer-*.whl"))
     assert len(wheels) == 1, wheels
     return wheels[0]
@@ -39,9 +44,14 @@ def _fresh_venv(tmp: Path, borrow_deps: bool) -> Path:
     env_dir = tmp / "venv"
     venv.EnvBuilder(with_pip=True).create(env_dir)
     if borrow_deps:
-        site = Path(subprocess.run([str(env_dir / "bin" / "python"), "-c", "import sysconfig;"
-                                    "print(sysconfig.get_paths()['purelib'])"], check=True, capture_output=True,
-                                   text=True).stdout.strip())
+        site = Path(
+            subprocess.run(
+                [str(env_dir / "bin" / "python"), "-c", "import sysconfig;print(sysconfig.get_paths()['purelib'])"],
+                check=True,
+                capture_output=True,
+                text=True,
+            ).stdout.strip()
+        )
         (site / "_borrowed_deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
     return env_dir
 
@@ -53,8 +63,15 @@ def _run(env_dir: Path, args: list[str], cwd: Path, timeout: int = 300) -> subpr
 
 
 def _check_installed_aqf(env_dir: Path, work: Path) -> None:
-    where = _run(env_dir, [str(env_dir / "bin" / "python"), "-c", "import aqf, aqf.config as c; "
-                           "print(aqf.__file__); print(c.config_dir())"], work)
+    where = _run(
+        env_dir,
+        [
+            str(env_dir / "bin" / "python"),
+            "-c",
+            "import aqf, aqf.config as c; print(aqf.__file__); print(c.config_dir())",
+        ],
+        work,
+    )
     assert where.returncode == 0, where.stderr
     module_file, presets = where.stdout.split()
     assert Path(module_file).is_relative_to(env_dir), f"aqf imported from {module_file}, not the wheel"
@@ -68,8 +85,25 @@ def _check_installed_aqf(env_dir: Path, work: Path) -> None:
     assert shown.returncode == 0, shown.stderr
     assert "preset: tiny" in shown.stdout
 
-    rendered = _run(env_dir, [str(env_dir / "bin" / "aqf"), "sim", "render", "--preset", "tiny", "--scene-index", "0",
-                              "--set", "sim.camera.width=64", "--set", "sim.camera.height=64", "--out", "render"], work)
+    rendered = _run(
+        env_dir,
+        [
+            str(env_dir / "bin" / "aqf"),
+            "sim",
+            "render",
+            "--preset",
+            "tiny",
+            "--scene-index",
+            "0",
+            "--set",
+            "sim.camera.width=64",
+            "--set",
+            "sim.camera.height=64",
+            "--out",
+            "render",
+        ],
+        work,
+    )
     assert rendered.returncode == 0, rendered.stderr
     assert list((work / "render").glob("*.png")), "sim render wrote no PNG"
 
@@ -77,8 +111,9 @@ def _check_installed_aqf(env_dir: Path, work: Path) -> None:
 def test_wheel_installed_outside_the_repo_runs_with_shipped_presets(tmp_path):
     wheel = _build_wheel(tmp_path)
     env_dir = _fresh_venv(tmp_path, borrow_deps=True)
-    inst = _run(env_dir, [str(env_dir / "bin" / "pip"), "install", "-q", "--no-deps", "--no-index", str(wheel)],
-                tmp_path)
+    inst = _run(
+        env_dir, [str(env_dir / "bin" / "pip"), "install", "-q", "--no-deps", "--no-index", str(wheel)], tmp_path
+    )
     assert inst.returncode == 0, inst.stderr
     work = tmp_path / "elsewhere"
     work.mkdir()
@@ -90,8 +125,12 @@ def test_wheel_with_its_dependencies_in_a_fresh_venv(tmp_path):
     """The quick start from the wheel: ``pip install -c constraints.txt action_qformer-*.whl``."""
     wheel = _build_wheel(tmp_path)
     env_dir = _fresh_venv(tmp_path, borrow_deps=False)
-    inst = _run(env_dir, [str(env_dir / "bin" / "pip"), "install", "-q", "-c", str(REPO / "constraints.txt"),
-                          str(wheel)], tmp_path, timeout=1800)
+    inst = _run(
+        env_dir,
+        [str(env_dir / "bin" / "pip"), "install", "-q", "-c", str(REPO / "constraints.txt"), str(wheel)],
+        tmp_path,
+        timeout=1800,
+    )
     assert inst.returncode == 0, inst.stderr[-2000:]
     work = tmp_path / "elsewhere"
     work.mkdir()

@@ -4,15 +4,19 @@ normalisation and the representative sample."""
 import pytest
 import torch
 
-from aqf.model.policy import (ActionNormalizer, DiffusionHeadConfig, DiffusionPolicyHead, masked_mse,
-                              representative_index)
+from aqf.model.policy import (
+    ActionNormalizer,
+    DiffusionHeadConfig,
+    DiffusionPolicyHead,
+    masked_mse,
+    representative_index,
+)
 
 SMALL = dict(cond_dim=32, down_dims=(16, 32), step_embed_dim=16, train_timesteps=20, inference_steps=4)
 
 
 def test_masked_mse_equals_a_hand_computation():
-    pred = torch.tensor([[[1.0, 0.0], [2.0, 2.0], [9.0, 9.0]],
-                         [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]])
+    pred = torch.tensor([[[1.0, 0.0], [2.0, 2.0], [9.0, 9.0]], [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]])
     target = torch.zeros(2, 3, 2)
     mask = torch.tensor([[True, True, False], [False, False, False]])
     # sample 0: step errors 0.5 and 4.0, third masked -> 2.25; sample 1: no valid step -> 0
@@ -57,11 +61,11 @@ def test_sampling_draws_n_trajectories_in_one_batched_call(sampler):
     z = torch.randn(3, 8)
     s = h.sample(z, 8, torch.Generator().manual_seed(0))
     assert s.shape == (3, 8, 8, 4)
-    assert calls == [24] * 4                                       # inference_steps calls over B * N rows
-    torch.testing.assert_close(h.sample(z, 8, torch.Generator().manual_seed(0)), s)     # seeded
+    assert calls == [24] * 4  # inference_steps calls over B * N rows
+    torch.testing.assert_close(h.sample(z, 8, torch.Generator().manual_seed(0)), s)  # seeded
     assert not torch.allclose(h.sample(z, 8, torch.Generator().manual_seed(1)), s)
     calls.clear()
-    h.sample(z[:1], 2, torch.Generator().manual_seed(0), steps=20)                    # the full chain
+    h.sample(z[:1], 2, torch.Generator().manual_seed(0), steps=20)  # the full chain
     assert len(calls) == 20
 
 
@@ -76,17 +80,18 @@ def test_normalizer_round_trip_and_unit_headings():
 
 def test_representative_is_the_medoid():
     base = torch.zeros(1, 5, 8, 4)
-    for i, y in enumerate([1.0, 0.1, 0.0, -0.1, -0.2]):   # a far-left outlier and a cluster around 0
+    for i, y in enumerate([1.0, 0.1, 0.0, -0.1, -0.2]):  # a far-left outlier and a cluster around 0
         base[0, i, :, 1] = y
     assert representative_index(base).tolist() == [2]
     mask = torch.zeros(1, 8, dtype=torch.bool)
     mask[0, :2] = True
-    base[0, 0, 2:, 1] = -50.0                             # masked steps do not count
+    base[0, 0, 2:, 1] = -50.0  # masked steps do not count
     assert representative_index(base, mask).tolist() == [2]
 
 
 def test_bad_head_settings_are_refused():
     from aqf.errors import ConfigError
+
     with pytest.raises(ConfigError, match="sampler"):
         DiffusionHeadConfig(sampler="euler")
     with pytest.raises(ConfigError, match="inference_steps"):
@@ -97,34 +102,41 @@ def test_bad_head_settings_are_refused():
 
 def test_small_gradient_free_batches_take_the_matmul_convolution_with_the_same_result():
     from aqf.model.policy.denoiser import Conv1d
+
     torch.manual_seed(0)
-    head = DiffusionPolicyHead(DiffusionHeadConfig(cond_dim=16, down_dims=(8, 16), step_embed_dim=8,
-                                                   train_timesteps=20, inference_steps=4), d_z=12).eval()
+    head = DiffusionPolicyHead(
+        DiffusionHeadConfig(cond_dim=16, down_dims=(8, 16), step_embed_dim=8, train_timesteps=20, inference_steps=4),
+        d_z=12,
+    ).eval()
     convs = [m for m in head.denoiser.modules() if isinstance(m, Conv1d)]
     assert convs and all(m.matmul_below == 32 for m in convs)
     calls = {"conv": 0}
-    orig = torch.nn.Conv1d.forward                  # counts the calls that reach torch's kernels
+    orig = torch.nn.Conv1d.forward  # counts the calls that reach torch's kernels
     z, noise = torch.randn(2, 12), torch.randn(2, 3, 8, 4)
     torch.nn.Conv1d.forward = lambda self, x: (calls.__setitem__("conv", calls["conv"] + 1), orig(self, x))[1]
     try:
-        fast = head.sample(z, 3, noise=noise)                          # 6 rows < 32: the matmul path
+        fast = head.sample(z, 3, noise=noise)  # 6 rows < 32: the matmul path
         assert calls["conv"] == 0
         for m in convs:
             m.matmul_below = 0
-        ref = head.sample(z, 3, noise=noise)                           # torch's kernels
+        ref = head.sample(z, 3, noise=noise)  # torch's kernels
         assert calls["conv"] == 4 * len(convs)
     finally:
         torch.nn.Conv1d.forward = orig
     assert torch.allclose(fast, ref, atol=1e-5)
     # strided, 1x1 and bias-free convolutions agree too; gradients always take torch's kernels
-    for kw in ({"kernel_size": 3, "stride": 2, "padding": 1}, {"kernel_size": 1},
-               {"kernel_size": 3, "padding": 1, "bias": False}):
+    for kw in (
+        {"kernel_size": 3, "stride": 2, "padding": 1},
+        {"kernel_size": 1},
+        {"kernel_size": 3, "padding": 1, "bias": False},
+    ):
         c = Conv1d(5, 7, matmul_below=64, **kw)
         x = torch.randn(4, 5, 8)
         with torch.no_grad():
             got = c(x)
-        torch.testing.assert_close(got, torch.nn.functional.conv1d(x, c.weight, c.bias, c.stride, c.padding),
-                                   atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(
+            got, torch.nn.functional.conv1d(x, c.weight, c.bias, c.stride, c.padding), atol=1e-5, rtol=1e-5
+        )
     x.requires_grad_(True)
     c(x).sum().backward()
     assert x.grad is not None

@@ -27,8 +27,20 @@ def data_dir(tmp_path_factory):
 
 def test_train_backbone_cli_smoke_and_resume(data_dir, tmp_path, capsys):
     out = tmp_path / "run"
-    args = ["train", "backbone", "--data", str(data_dir), "--out", str(out), "--set", "train.backbone.eval_rows=4",
-            "--set", "train.backbone.save_steps=3", "--set", "train.backbone.logging_steps=1"]
+    args = [
+        "train",
+        "backbone",
+        "--data",
+        str(data_dir),
+        "--out",
+        str(out),
+        "--set",
+        "train.backbone.eval_rows=4",
+        "--set",
+        "train.backbone.save_steps=3",
+        "--set",
+        "train.backbone.logging_steps=1",
+    ]
     assert main(args + ["--steps", "3"]) == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m["steps"] == 3 and m["resumed_from"] is None and np.isfinite(m["train_loss"])
@@ -38,8 +50,8 @@ def test_train_backbone_cli_smoke_and_resume(data_dir, tmp_path, capsys):
     _check_competence(m["instruction"]["val"])
     assert m["command"].startswith("aqf train backbone") and m["wall_seconds"] >= m["train_seconds"]
     assert load_backbone(out / "backbone").model.config.model_type == "qwen2_5_vl"
-    assert any((out / "logs").rglob("events.out.tfevents*"))               # TensorBoard logs
-    assert main(args + ["--steps", "5"]) == 0                             # resumes from checkpoint-3
+    assert any((out / "logs").rglob("events.out.tfevents*"))  # TensorBoard logs
+    assert main(args + ["--steps", "5"]) == 0  # resumes from checkpoint-3
     m2 = json.loads((out / "metrics.json").read_text())
     assert m2["resumed_from"].endswith("checkpoint-3") and m2["steps"] == 5
 
@@ -49,15 +61,24 @@ def test_backbone_resume_after_interruption_is_exact(data_dir, tmp_path):
     key names), so a resumed run silently restarted from the initial weights; now it continues."""
     from safetensors.torch import load_file
     from transformers import TrainerCallback
+
     from aqf.train.pretrain_backbone import pretrain_backbone
 
     class Interrupt(TrainerCallback):
         def on_step_end(self, args, state, control, **kw):
-            if state.global_step == 5:                   # checkpoint-3 exists, steps 4-5 are lost
+            if state.global_step == 5:  # checkpoint-3 exists, steps 4-5 are lost
                 raise KeyboardInterrupt
 
-    cfg = lambda: load_config("tiny", SMALL + ["train.backbone.eval_rows=2", "train.backbone.save_steps=3",
-                                               "train.backbone.logging_steps=1", "backbone.max_pixels=3136"])
+    cfg = lambda: load_config(
+        "tiny",
+        SMALL
+        + [
+            "train.backbone.eval_rows=2",
+            "train.backbone.save_steps=3",
+            "train.backbone.logging_steps=1",
+            "backbone.max_pixels=3136",
+        ],
+    )
     full, cut = tmp_path / "full", tmp_path / "cut"
     m_full = pretrain_backbone(data_dir, full, cfg(), steps=6)
     with pytest.raises(KeyboardInterrupt):
@@ -68,8 +89,9 @@ def test_backbone_resume_after_interruption_is_exact(data_dir, tmp_path):
     def step_losses(run):
         state = json.loads((run / "checkpoints" / "checkpoint-6" / "trainer_state.json").read_text())
         return {h["step"]: h["loss"] for h in state["log_history"] if "loss" in h}
+
     assert step_losses(full) == step_losses(cut) and sorted(step_losses(full)) == [1, 2, 3, 4, 5, 6]
-    assert m_cut["train_loss"] == m_full["train_loss"]          # the whole run, not the resumed part
+    assert m_cut["train_loss"] == m_full["train_loss"]  # the whole run, not the resumed part
     a, b = load_file(full / "backbone" / "model.safetensors"), load_file(cut / "backbone" / "model.safetensors")
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
@@ -88,15 +110,45 @@ def test_backbone_evaluate_reports_the_competence_of_a_saved_backbone(data_dir, 
     ck = tmp_path / "ck"
     assert main(["backbone", "build-tiny", "--out", str(ck)]) == 0
     rep = tmp_path / "competence.json"
-    assert main(["backbone", "evaluate", str(ck), "--val", str(data_dir), "--shifted", str(data_dir), "--out", str(rep),
-                 "--set", "train.backbone.eval_rows=6"]) == 0
+    assert (
+        main(
+            [
+                "backbone",
+                "evaluate",
+                str(ck),
+                "--val",
+                str(data_dir),
+                "--shifted",
+                str(data_dir),
+                "--out",
+                str(rep),
+                "--set",
+                "train.backbone.eval_rows=6",
+            ]
+        )
+        == 0
+    )
     r = json.loads(rep.read_text())
     assert set(r["instruction"]) == {"val", "shifted"} and r["instruction"]["val"]["rows"] == 6
     _check_competence(r["instruction"]["val"])
     assert "majority direction" in capsys.readouterr().out
     # a dataset labeled otherwise than the configuration is refused, and nothing is written
-    assert main(["backbone", "evaluate", str(ck), "--val", str(data_dir), "--out", str(tmp_path / "x.json"),
-                 "--set", "data.labeler.horizon_steps=4"]) == 2
+    assert (
+        main(
+            [
+                "backbone",
+                "evaluate",
+                str(ck),
+                "--val",
+                str(data_dir),
+                "--out",
+                str(tmp_path / "x.json"),
+                "--set",
+                "data.labeler.horizon_steps=4",
+            ]
+        )
+        == 2
+    )
     assert "labeled differently" in capsys.readouterr().err and not (tmp_path / "x.json").exists()
 
 
@@ -105,20 +157,41 @@ def test_train_backbone_from_a_local_checkpoint_folder(data_dir, tmp_path):
     ck = tmp_path / "ck"
     assert main(["backbone", "build-tiny", "--out", str(ck)]) == 0
     out = tmp_path / "run"
-    assert main(["train", "backbone", "--backbone", str(ck), "--data", str(data_dir), "--out", str(out), "--steps", "2",
-                 "--set", "train.backbone.eval_rows=2"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "backbone",
+                "--backbone",
+                str(ck),
+                "--data",
+                str(data_dir),
+                "--out",
+                str(out),
+                "--steps",
+                "2",
+                "--set",
+                "train.backbone.eval_rows=2",
+            ]
+        )
+        == 0
+    )
     trained = load_backbone(out / "backbone")
     fresh = load_backbone(ck)
     assert trained.ids == fresh.ids
-    moved = [n for (n, a), (_, b) in zip(trained.model.named_parameters(), fresh.model.named_parameters())
-             if not torch.equal(a, b)]
-    assert moved                                                           # training started from ck and changed it
+    moved = [
+        n
+        for (n, a), (_, b) in zip(trained.model.named_parameters(), fresh.model.named_parameters())
+        if not torch.equal(a, b)
+    ]
+    assert moved  # training started from ck and changed it
 
 
 def test_a_learnt_instruction_decodes_and_parses():
     """Overfitting one (image, task) -> instruction pair: greedy decoding reproduces it between the
     boundary tokens, and the grammar parses it (not OOD)."""
     from aqf.model.configuration_backbone import BackboneConfig
+
     cfg = BackboneConfig(min_pixels=3136, max_pixels=19600)
     bb = build_tiny(cfg, seed=0)
     sb = SequenceBuilder(bb.processor, cfg)
@@ -146,7 +219,8 @@ def test_pretraining_raises_grounding_accuracy_well_above_the_majority_answer(tm
     evaluated on 400 rows of 84 episodes from other layouts (seed 0). Measured: 51.2% against a
     majority answer of 37.2%; a 1500-step run stays at the majority rate."""
     from aqf.train.pretrain_backbone import pretrain_backbone
-    cfg = load_config("tiny")                                          # eval_rows 400, as measured
+
+    cfg = load_config("tiny")  # eval_rows 400, as measured
     generate_split("train", 320, tmp_path / "pretrain", cfg, seed=7, show_progress=False)
     generate_split("train", 84, tmp_path / "val", cfg, seed=0, show_progress=False)
     m = pretrain_backbone(tmp_path / "pretrain", tmp_path / "run", cfg, val=tmp_path / "val", steps=6000)

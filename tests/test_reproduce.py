@@ -1,5 +1,6 @@
-"""End to end: a tiny ``aqf reproduce`` study, killed (SIGKILL) inside every stage type and resumed, equals an uninterrupted one and produces
-a report with every section; a different config in the same folder is refused."""
+"""End to end: a tiny ``aqf reproduce`` study, killed (SIGKILL) inside every stage type and resumed,
+equals an uninterrupted one and produces a report with every section; a different config in the
+same folder is refused."""
 
 import json
 import os
@@ -16,12 +17,26 @@ from aqf.reproduce.report import SECTIONS
 from small import SMALL_MODEL
 
 SMOKE = SMALL_MODEL + [
-    "data.dataset.workers=1", "reproduce.train_episodes=3", "reproduce.val_episodes=1", "reproduce.shifted_episodes=4",
-    "reproduce.backbone_steps=3", "reproduce.policy_steps=4", "reproduce.closed_loop_episodes=1",
-    "reproduce.max_control_steps=2", "reproduce.probe_views=1", "reproduce.probe_scene_seeds=[0]",
-    "reproduce.report_figures=1", "train.backbone.eval_rows=8", "train.backbone.batch_size=2",
-    "eval.closed_loop.max_new_tokens=5", "eval.closed_loop.num_samples=3", "eval.probes.num_samples=3",
-    "analysis.max_per_class=8", "analysis.attention_rows=4", "analysis.num_samples=3"]
+    "data.dataset.workers=1",
+    "reproduce.train_episodes=3",
+    "reproduce.val_episodes=1",
+    "reproduce.shifted_episodes=4",
+    "reproduce.backbone_steps=3",
+    "reproduce.policy_steps=4",
+    "reproduce.closed_loop_episodes=1",
+    "reproduce.max_control_steps=2",
+    "reproduce.probe_views=1",
+    "reproduce.probe_scene_seeds=[0]",
+    "reproduce.report_figures=1",
+    "train.backbone.eval_rows=8",
+    "train.backbone.batch_size=2",
+    "eval.closed_loop.max_new_tokens=5",
+    "eval.closed_loop.num_samples=3",
+    "eval.probes.num_samples=3",
+    "analysis.max_per_class=8",
+    "analysis.attention_rows=4",
+    "analysis.num_samples=3",
+]
 
 
 def _args(out: Path) -> list[str]:
@@ -64,6 +79,7 @@ def _kill_targets(out: Path) -> list[str]:
     """The first stage of each stage type (data, backbone, train, closed_loop, probes, compare,
     analysis, report), in plan order."""
     from aqf.reproduce.pipeline import Study, plan
+
     keys = [st.key for st in plan(Study.create("tiny", out, SMOKE))]
     firsts: dict[str, str] = {}
     for k in keys:
@@ -91,29 +107,41 @@ def study(reference, tmp_path_factory):
 
 def test_killed_run_resumes_where_it_stopped(study):
     out, at_kill, stdouts = study
-    assert [t.split("/")[0] for t in at_kill] == ["data", "backbone", "train", "closed_loop", "probes", "compare",
-                                                  "analysis", "report"]
+    assert [t.split("/")[0] for t in at_kill] == [
+        "data",
+        "backbone",
+        "train",
+        "closed_loop",
+        "probes",
+        "compare",
+        "analysis",
+        "report",
+    ]
     final = _state(out)
     assert all(v["complete"] for v in final.values())
     states = list(at_kill.values())
     for i, (target, state) in enumerate(at_kill.items()):
-        assert target not in state                       # killed inside it, before it was recorded
-        if i and states[i - 1]:                          # the re-run skipped what was complete
+        assert target not in state  # killed inside it, before it was recorded
+        if i and states[i - 1]:  # the re-run skipped what was complete
             m = re.search(r"resuming: (\d+) of (\d+) stages are complete and skipped", stdouts[i])
             assert m and int(m.group(1)) == len(states[i - 1]), stdouts[i][-2000:]
-        for key, rec in state.items():                   # stages done before a kill were not run again
+        for key, rec in state.items():  # stages done before a kill were not run again
             assert final[key]["finished"] == rec["finished"]
     assert (out / "seed0" / "train" / "action_qformer-full_update" / "policy").is_dir()
 
 
 def test_killed_run_equals_the_uninterrupted_one(study, reference):
     """Weights bit-identical, per-step losses equal, every result file equal up to timings and paths."""
-    from safetensors.torch import load_file
     import torch
+    from safetensors.torch import load_file
+
     out, _, _ = study
-    weights = sorted(str(p.relative_to(reference)) for p in reference.rglob("*.safetensors")
-                     if "checkpoints" not in p.parts)
-    assert weights == sorted(str(p.relative_to(out)) for p in out.rglob("*.safetensors") if "checkpoints" not in p.parts)
+    weights = sorted(
+        str(p.relative_to(reference)) for p in reference.rglob("*.safetensors") if "checkpoints" not in p.parts
+    )
+    assert weights == sorted(
+        str(p.relative_to(out)) for p in out.rglob("*.safetensors") if "checkpoints" not in p.parts
+    )
     assert any(w.startswith("backbone/") for w in weights) and sum("/policy/" in w for w in weights) >= 4
     for rel in weights:
         a, b = load_file(reference / rel), load_file(out / rel)
@@ -132,9 +160,19 @@ def _step_losses(run: Path) -> dict[int, float]:
 
 
 # what may differ between two runs of the same study: wall times, the command line, the code's state
-_RUN_SPECIFIC = {"timings_ms", "timing", "train_seconds", "wall_seconds", "seconds", "command", "code_version",
-                 "resumed_from",
-                 "train_runtime", "train_samples_per_second", "train_steps_per_second"}
+_RUN_SPECIFIC = {
+    "timings_ms",
+    "timing",
+    "train_seconds",
+    "wall_seconds",
+    "seconds",
+    "command",
+    "code_version",
+    "resumed_from",
+    "train_runtime",
+    "train_samples_per_second",
+    "train_steps_per_second",
+}
 
 
 def _normal(obj, root: Path):
@@ -154,10 +192,18 @@ def _result_files(root: Path) -> dict[str, object]:
     out = {}
     for f in sorted(root.rglob("*.json")) + sorted(root.rglob("*.jsonl")):
         rel = f.relative_to(root)
-        if rel.parts[0] in ("data", "stages.json", "study.json") or "checkpoints" in rel.parts or f.name == "timings.json":
+        if (
+            rel.parts[0] in ("data", "stages.json", "study.json")
+            or "checkpoints" in rel.parts
+            or f.name == "timings.json"
+        ):
             continue
         text = f.read_text()
-        value = [json.loads(line) for line in text.splitlines() if line.strip()] if f.suffix == ".jsonl" else json.loads(text)
+        value = (
+            [json.loads(line) for line in text.splitlines() if line.strip()]
+            if f.suffix == ".jsonl"
+            else json.loads(text)
+        )
         out[str(rel)] = _normal(value, root)
     return out
 
@@ -167,21 +213,42 @@ def test_report_has_every_section_and_is_self_contained(study):
     md = (out / "report.md").read_text()
     for i, title in enumerate(SECTIONS, 1):
         assert f"## {i}. {title}" in md
-    for needle in ("Paper DF", "Plain statement", "Wall time per stage", "Task Success", "Correctness",
-                   "Left-right distinction", "Rewriting subspace", "preset `tiny`", "Hardware",
-                   "Instruction competence", "Majority direction", "Baseline: oracle", "Baseline: always turn left",
-                   "Baseline: visible-goal rule"):
+    for needle in (
+        "Paper DF",
+        "Plain statement",
+        "Wall time per stage",
+        "Task Success",
+        "Correctness",
+        "Left-right distinction",
+        "Rewriting subspace",
+        "preset `tiny`",
+        "Hardware",
+        "Instruction competence",
+        "Majority direction",
+        "Baseline: oracle",
+        "Baseline: always turn left",
+        "Baseline: visible-goal rule",
+    ):
         assert needle in md, needle
     figs = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
     assert len(figs) >= 8 and all((out / f).is_file() for f in figs)
     kinds = " ".join(figs)
-    for k in ("frames_", "overlay_", "probe_", "distinction_bars", "drift_scatter", "attention_overlay", "compare_bars"):
+    for k in (
+        "frames_",
+        "overlay_",
+        "probe_",
+        "distinction_bars",
+        "drift_scatter",
+        "attention_overlay",
+        "compare_bars",
+    ):
         assert k in kinds, k
     html = (out / "report.html").read_text()
     srcs = re.findall(r'<img[^>]*src="([^"]+)"', html)
     assert len(srcs) == len(figs) and all(s.startswith("data:image/") for s in srcs)
     # the study's headline numbers went to the default tracker (TensorBoard) too
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
     ev = EventAccumulator(str(out / "logs" / "summary"))
     ev.Reload()
     assert any(t.startswith("action_qformer/success_given") for t in ev.Tags()["scalars"]), ev.Tags()["scalars"]
@@ -206,7 +273,7 @@ def test_full_study_over_two_seeds_reports_ablations_and_seed_intervals(tmp_path
     assert len(state) == 57 and all(v["complete"] for v in state.values())
     md = (out / "report.md").read_text()
     assert "**Across 2 seeds**" in md and "(seeds)" in md
-    for name in ("image latent", "query-only", "Action QFormer (2 layers"):       # the ablations are evaluated
+    for name in ("image latent", "query-only", "Action QFormer (2 layers"):  # the ablations are evaluated
         assert name in md, name
     assert "lang. backbone blocked" in md.lower() or "lang_backbone_blocked" in md
     figs = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)

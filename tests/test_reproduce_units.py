@@ -22,7 +22,7 @@ def test_presets_extend_each_other(tmp_path):
     cfg = load_config(str(tmp_path / "top.yaml"))
     tiny = load_config("tiny")
     assert cfg.seed == 4 and cfg.reproduce.seeds == 2 and cfg.reproduce.policy_steps == 7
-    assert cfg.reproduce.train_episodes == tiny.reproduce.train_episodes      # merged key by key, not replaced
+    assert cfg.reproduce.train_episodes == tiny.reproduce.train_episodes  # merged key by key, not replaced
     assert cfg.policy.action_qformer.d_model == tiny.policy.action_qformer.d_model
     assert cfg.preset == "top"
     (tmp_path / "loop.yaml").write_text(f"extends: {tmp_path / 'loop.yaml'}\n")
@@ -37,7 +37,9 @@ def test_presets_extend_each_other(tmp_path):
 
 def test_study_and_paper_presets_load_at_their_scale():
     study, paper = load_config("study"), load_config("paper")
-    assert study.reproduce.seeds == 3 and (study.reproduce.closed_loop_episodes or study.eval.closed_loop.episodes) >= 32
+    assert (
+        study.reproduce.seeds == 3 and (study.reproduce.closed_loop_episodes or study.eval.closed_loop.episodes) >= 32
+    )
     assert paper.reproduce.backbone_steps == 0 and paper.backbone.source.endswith("Qwen2.5-VL-3B-Instruct")
 
 
@@ -76,6 +78,7 @@ def test_stage_runner_skips_complete_stages_and_never_marks_a_failed_one(tmp_pat
 
     def boom():
         raise RuntimeError("killed mid-stage")
+
     stages = [Stage("a", "A", ok("a")), Stage("b", "B", boom), Stage("c", "C", ok("c"))]
     with pytest.raises(RuntimeError):
         run_stages(tmp_path, stages, echo=lambda s: None)
@@ -92,12 +95,12 @@ def test_a_study_folder_refuses_another_config_unless_forced(tmp_path):
     root = tmp_path / "run"
     open_study(root, {"config": {"seed": 0, "x": 1}})
     (root / "result.txt").write_text("keep me")
-    open_study(root, {"config": {"seed": 0, "x": 1}})                 # same study: reopened
+    open_study(root, {"config": {"seed": 0, "x": 1}})  # same study: reopened
     with pytest.raises(AQFError, match=r"different config \(config.x: 1 -> 2\).*--force"):
         open_study(root, {"config": {"seed": 0, "x": 2}})
     open_study(root, {"config": {"seed": 0, "x": 2}}, force=True)
     aside = [p for p in tmp_path.iterdir() if p.name.startswith("run.replaced-")]
-    assert len(aside) == 1 and (aside[0] / "result.txt").read_text() == "keep me"    # nothing lost
+    assert len(aside) == 1 and (aside[0] / "result.txt").read_text() == "keep me"  # nothing lost
     assert json.loads((root / "study.json").read_text())["config"]["x"] == 2 and not (root / "result.txt").exists()
     other = tmp_path / "other"
     other.mkdir()
@@ -121,38 +124,57 @@ def test_seed_interval_pooled_rates_and_separation():
 def test_across_seed_intervals_are_never_narrower_than_the_pooled_counts_and_stay_in_0_1(tmp_path):
     from aqf.reproduce.aggregate import across_seeds
     from aqf.reproduce.report_figures import seed_success_bars
+
     same = across_seeds([{"k": 0, "n": 8}, {"k": 0, "n": 8}, {"k": 0, "n": 8}])
     assert same["seed"]["lo"] == 0.0 and same["seed"]["hi"] == pytest.approx(same["hi"]) and same["hi"] > 0.1
     wide = across_seeds([{"k": 0, "n": 8}, {"k": 8, "n": 8}])
     assert wide["seed"]["lo"] == 0.0 and wide["seed"]["hi"] == 1.0 and wide["seed"]["seeds"] == 2
     assert across_seeds([None, None]) is None
-    png = seed_success_bars({"DF": {"Door": same, "Chair": wide}, "AQF": {"Door": wide, "Chair": same}}, "given",
-                            tmp_path / "bars.png")
+    png = seed_success_bars(
+        {"DF": {"Door": same, "Chair": wide}, "AQF": {"Door": wide, "Chair": same}}, "given", tmp_path / "bars.png"
+    )
     assert png.is_file() and png.stat().st_size > 1000
 
 
 def _result(success_k, ood_k, n=8):
-    rate = lambda k: {"k": k, "n": n, "value": k / n, "lo": 0.0, "hi": 1.0}   # noqa: E731
-    sc = {"success": rate(success_k), "instruction_ood": rate(ood_k), "instruction_direction": rate(4),
-          "action_direction": rate(4)}
+    rate = lambda k: {"k": k, "n": n, "value": k / n, "lo": 0.0, "hi": 1.0}  # noqa: E731
+    sc = {
+        "success": rate(success_k),
+        "instruction_ood": rate(ood_k),
+        "instruction_direction": rate(4),
+        "action_direction": rate(4),
+    }
     probes = {"overall": {"correctness": rate(success_k)}, "families": {}}
-    return {"closed_loop": {"generated": {"door_obstacle": sc, "chair_turn_around": sc}, "given": {"door_obstacle": sc}},
-            "probes": probes}
+    return {
+        "closed_loop": {"generated": {"door_obstacle": sc, "chair_turn_around": sc}, "given": {"door_obstacle": sc}},
+        "probes": probes,
+    }
 
 
 def test_claims_are_judged_from_our_numbers():
     nums = study_numbers({"direct_fusion": [_result(0, 40, 40)], "action_qformer": [_result(30, 0, 40)]})
-    assert nums["action_qformer"]["success_generated"]["k"] == 60 and nums["direct_fusion"]["instruction_ood"]["value"] == 1
-    analyses = [{"distinction": {"direct_fusion/full_update": {"action_repr": {"cosine": 0.99}},
-                                 "action_qformer/full_update": {"action_repr": {"cosine": 0.98}}},
-                 "rewriting": {"direct_fusion/full_update": {"subspace": {"effective_rank": 40.0}, "group_shares": {"boundary": 0.7}},
-                               "action_qformer/full_update": {"subspace": {"effective_rank": 30.0}, "group_shares": {"boundary": 0.8}}}}]
+    assert (
+        nums["action_qformer"]["success_generated"]["k"] == 60
+        and nums["direct_fusion"]["instruction_ood"]["value"] == 1
+    )
+    analyses = [
+        {
+            "distinction": {
+                "direct_fusion/full_update": {"action_repr": {"cosine": 0.99}},
+                "action_qformer/full_update": {"action_repr": {"cosine": 0.98}},
+            },
+            "rewriting": {
+                "direct_fusion/full_update": {"subspace": {"effective_rank": 40.0}, "group_shares": {"boundary": 0.7}},
+                "action_qformer/full_update": {"subspace": {"effective_rank": 30.0}, "group_shares": {"boundary": 0.8}},
+            },
+        }
+    ]
     rows = {r["key"]: r for r in C.evaluate_claims(nums, analyses)}
     assert rows["success_generated"]["status"] == C.STATUS_REPRODUCED
     assert rows["instruction_ood"]["status"] == C.STATUS_REPRODUCED
-    assert rows["instruction_direction"]["status"] == C.STATUS_NOT            # equal: no difference
-    assert rows["action_repr_cosine"]["status"] == C.STATUS_DIRECTION_NO_CI   # lower, but one seed, no interval
-    assert rows["effective_rank"]["status"] == C.STATUS_NOT                   # opposite sign
+    assert rows["instruction_direction"]["status"] == C.STATUS_NOT  # equal: no difference
+    assert rows["action_repr_cosine"]["status"] == C.STATUS_DIRECTION_NO_CI  # lower, but one seed, no interval
+    assert rows["effective_rank"]["status"] == C.STATUS_NOT  # opposite sign
     assert rows["boundary_share"]["status"] == C.STATUS_DIRECTION_NO_CI
     assert rows["success_generated"]["paper"] == {"direct_fusion": 0.188, "action_qformer": 0.563}
     assert C.evaluate_claims({}, [])[0]["status"] == C.STATUS_MISSING
@@ -162,6 +184,7 @@ def test_claims_are_judged_from_our_numbers():
 
 def test_html_embeds_every_figure(tmp_path):
     from PIL import Image
+
     Image.new("RGB", (4, 4), (255, 0, 0)).save(tmp_path / "a.png")
     page = render_html("# T\n\n| x | y |\n|---|---|\n| 1 | 2 |\n\n![fig](a.png)\n\n![gone](b.png)\n", tmp_path, "T")
     assert "<table>" in page and 'src="data:image/png;base64,' in page and "missing figure b.png" in page

@@ -14,7 +14,9 @@ def test_each_kind_equals_its_formula(step):
     p = min(step / T, 1.0)
     assert ScheduleConfig("constant", a).value(step, T) == a
     assert ScheduleConfig("linear", a, b).value(step, T) == pytest.approx(a + (b - a) * p)
-    assert ScheduleConfig("cosine", a, b).value(step, T) == pytest.approx(b + (a - b) * 0.5 * (1 + math.cos(math.pi * p)))
+    assert ScheduleConfig("cosine", a, b).value(step, T) == pytest.approx(
+        b + (a - b) * 0.5 * (1 + math.cos(math.pi * p))
+    )
     k = 10.0
     s = lambda x: 1 / (1 + math.exp(-x))  # noqa: E731
     want = a + (b - a) * (s(k * (p - 0.5)) - s(-k / 2)) / (s(k / 2) - s(-k / 2))
@@ -23,11 +25,17 @@ def test_each_kind_equals_its_formula(step):
 
 def test_endpoints_midpoints_and_own_horizon():
     cos = ScheduleConfig("cosine", 1.0, 0.0)
-    assert cos.value(0, 10) == 1.0 and cos.value(10, 10) == pytest.approx(0.0) and cos.value(5, 10) == pytest.approx(0.5)
+    assert (
+        cos.value(0, 10) == 1.0 and cos.value(10, 10) == pytest.approx(0.0) and cos.value(5, 10) == pytest.approx(0.5)
+    )
     sig = ScheduleConfig("sigmoid", 0.0, 1.0)
-    assert sig.value(0, 8) == pytest.approx(0.0) and sig.value(4, 8) == pytest.approx(0.5) and sig.value(8, 8) == pytest.approx(1.0)
+    assert (
+        sig.value(0, 8) == pytest.approx(0.0)
+        and sig.value(4, 8) == pytest.approx(0.5)
+        and sig.value(8, 8) == pytest.approx(1.0)
+    )
     own = ScheduleConfig("linear", 0.0, 1.0, total_steps=4)
-    assert own.value(2, 1000) == 0.5 and own.value(9, 1000) == 1.0   # its own horizon, then held
+    assert own.value(2, 1000) == 0.5 and own.value(9, 1000) == 1.0  # its own horizon, then held
 
 
 def test_values_leaving_their_bounds_are_refused():

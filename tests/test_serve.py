@@ -37,7 +37,7 @@ def service(served):
 
 @pytest.fixture(scope="module")
 def server(service):
-    with ServerThread(PolicyServer(service, port=0, limits=ServeLimits(max_message_bytes=2 ** 20))) as st:
+    with ServerThread(PolicyServer(service, port=0, limits=ServeLimits(max_message_bytes=2**20))) as st:
         yield st
 
 
@@ -47,10 +47,11 @@ def _url(st) -> str:
 
 def test_round_trip_metadata_health_and_inference(server, service):
     from aqf.eval.agents import Observation
+
     with PolicyClient(_url(server)) as c:
         m = c.metadata
         assert m["protocol"] == 2 and m["interface"] == "action_qformer" and m["horizon"] == 8
-        assert m["auth_required"] is False and m["limits"]["max_message_bytes"] == 2 ** 20
+        assert m["auth_required"] is False and m["limits"]["max_message_bytes"] == 2**20
         h = c.health()
         assert h["ok"] is True and h["queue"] == 0
         r = c.infer(IMAGE, "find the fridge", instruction="turn left", seed=7, request_id="a1")
@@ -74,7 +75,8 @@ def test_round_trip_metadata_health_and_inference(server, service):
 
 def _raw(server):
     from websockets.sync.client import connect
-    ws = connect(_url(server), max_size=None).__enter__()     # entered: the non-deprecated way
+
+    ws = connect(_url(server), max_size=None).__enter__()  # entered: the non-deprecated way
     assert unpackb(ws.recv(timeout=10))["type"] == "metadata"
     return ws
 
@@ -84,52 +86,64 @@ def _ask(ws, payload) -> dict:
     return unpackb(ws.recv(timeout=30))
 
 
-@pytest.mark.parametrize("payload, message", [
-    (b"\xc1\xff\x00garbage", "malformed msgpack"),
-    ("a text frame", "binary msgpack frames"),
-    (packb([1, 2, 3]), "must be a map"),
-    (packb({"type": "dance"}), "unknown message type"),
-    (packb({"type": "health", "colour": "red"}), "unknown field(s) for 'health': 'colour'"),
-    (packb({"type": "infer", "task": "find the bed"}), "'image' is required"),
-    (packb({"type": "infer", "image": IMAGE.astype(np.float32), "task": "x"}), "dtype uint8"),
-    (packb({"type": "infer", "image": IMAGE[..., 0], "task": "x"}), "shape (H, W, 3)"),
-    (packb({"type": "infer", "image": np.zeros((4, 4, 3), np.uint8), "task": "x"}), "pixels per side"),
-    (packb({"type": "infer", "image": b"not a png", "task": "x"}), "cannot be decoded"),
-    (packb({"type": "infer", "image": IMAGE}), "'task' is required"),
-    (packb({"type": "infer", "image": IMAGE, "task": "x", "num_samples": 0}), "'num_samples' must be an integer"),
-    (packb({"type": "infer", "image": IMAGE, "task": "x", "seed": -1}), "'seed' must be an integer"),
-    (packb({"type": "infer", "image": IMAGE, "task": 5}), "'task' must be a non-empty string"),
-    (msgpack.packb({"type": "infer", "task": "x", "image": {"__ndarray__": True, "data": b"\x00" * 10,
-                                                          "dtype": "|u1", "shape": [56, 56, 3]}}), "malformed array"),
-])
+@pytest.mark.parametrize(
+    "payload, message",
+    [
+        (b"\xc1\xff\x00garbage", "malformed msgpack"),
+        ("a text frame", "binary msgpack frames"),
+        (packb([1, 2, 3]), "must be a map"),
+        (packb({"type": "dance"}), "unknown message type"),
+        (packb({"type": "health", "colour": "red"}), "unknown field(s) for 'health': 'colour'"),
+        (packb({"type": "infer", "task": "find the bed"}), "'image' is required"),
+        (packb({"type": "infer", "image": IMAGE.astype(np.float32), "task": "x"}), "dtype uint8"),
+        (packb({"type": "infer", "image": IMAGE[..., 0], "task": "x"}), "shape (H, W, 3)"),
+        (packb({"type": "infer", "image": np.zeros((4, 4, 3), np.uint8), "task": "x"}), "pixels per side"),
+        (packb({"type": "infer", "image": b"not a png", "task": "x"}), "cannot be decoded"),
+        (packb({"type": "infer", "image": IMAGE}), "'task' is required"),
+        (packb({"type": "infer", "image": IMAGE, "task": "x", "num_samples": 0}), "'num_samples' must be an integer"),
+        (packb({"type": "infer", "image": IMAGE, "task": "x", "seed": -1}), "'seed' must be an integer"),
+        (packb({"type": "infer", "image": IMAGE, "task": 5}), "'task' must be a non-empty string"),
+        (
+            msgpack.packb(
+                {
+                    "type": "infer",
+                    "task": "x",
+                    "image": {"__ndarray__": True, "data": b"\x00" * 10, "dtype": "|u1", "shape": [56, 56, 3]},
+                }
+            ),
+            "malformed array",
+        ),
+    ],
+)
 def test_bad_requests_get_an_error_reply_and_the_server_keeps_serving(server, payload, message):
     ws = _raw(server)
     try:
         r = _ask(ws, payload)
         assert r["type"] == "error" and message in r["error"], r
         ok = _ask(ws, packb({"type": "infer", "image": IMAGE, "task": "find the bed", "instruction": "stop"}))
-        assert ok["type"] == "result"             # same connection, still served
+        assert ok["type"] == "result"  # same connection, still served
     finally:
         ws.close()
 
 
 def test_oversized_message_is_a_clean_disconnect_and_others_go_on(server):
     from websockets.exceptions import ConnectionClosed
+
     ws = _raw(server)
-    big = np.zeros((700, 700, 3), np.uint8)       # 1.47 MB > the fixture's 1 MiB limit
+    big = np.zeros((700, 700, 3), np.uint8)  # 1.47 MB > the fixture's 1 MiB limit
     ws.send(packb({"type": "infer", "image": big, "task": "x"}))
     with pytest.raises(ConnectionClosed) as exc:
         ws.recv(timeout=10)
     assert exc.value.rcvd is not None and exc.value.rcvd.code == 1009
-    with PolicyClient(_url(server)) as c:          # the server is fine
+    with PolicyClient(_url(server)) as c:  # the server is fine
         assert c.health()["ok"]
 
 
 def test_dropped_and_idle_clients_do_not_stop_the_server(server):
-    idle = _raw(server)                            # connected, never sends
+    idle = _raw(server)  # connected, never sends
     ws = _raw(server)
     ws.send(packb({"type": "infer", "image": IMAGE, "task": "find the bed"}))
-    ws.close()                                     # gone before its reply
+    ws.close()  # gone before its reply
     with PolicyClient(_url(server)) as c:
         assert c.infer(IMAGE, "find the sofa", instruction="stop")["type"] == "result"
     idle.close()
@@ -181,6 +195,7 @@ def test_a_full_queue_answers_busy_at_once_and_serves_in_order():
                     out = ("busy" if "busy" in str(exc) else "error", i, time.time())
             with lock:
                 replies.append(out)
+
         threads = [threading.Thread(target=one, args=(i,)) for i in range(6)]
         for t in threads:
             t.start()
@@ -188,7 +203,7 @@ def test_a_full_queue_answers_busy_at_once_and_serves_in_order():
             t.join(30)
         kinds = [r[0] for r in replies]
         assert len(replies) == 6 and "error" not in kinds
-        assert kinds.count("busy") >= 1 and kinds.count("ok") >= 2      # 1 running + 1 queued at least
+        assert kinds.count("busy") >= 1 and kinds.count("ok") >= 2  # 1 running + 1 queued at least
         with PolicyClient(_url(st)) as c:
             h = c.health()
             assert h["busy"] == kinds.count("busy") and h["served"] == kinds.count("ok")
@@ -197,7 +212,8 @@ def test_a_full_queue_answers_busy_at_once_and_serves_in_order():
 def _rss_mb() -> float:
     pages = int(Path("/proc/self/statm").read_text().split()[1])
     import os
-    return pages * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
 def test_load_500_requests_from_4_clients_without_errors_or_memory_growth(server):
@@ -211,7 +227,7 @@ def test_load_500_requests_from_4_clients_without_errors_or_memory_growth(server
                     r = c.infer(IMAGE, "find the chair", instruction=instr, num_samples=2, seed=i, request_id=i)
                     assert r["id"] == i and r["trajectory"].shape == (8, 4)
                     counts[k] += 1
-        except Exception as exc:     # noqa: BLE001 — collected and asserted below
+        except Exception as exc:  # noqa: BLE001 — collected and asserted below
             errors.append(repr(exc))
 
     def burst(n: int):
@@ -221,7 +237,7 @@ def test_load_500_requests_from_4_clients_without_errors_or_memory_growth(server
         for t in threads:
             t.join(300)
 
-    burst(10)                                      # warm-up: allocator pools, caches
+    burst(10)  # warm-up: allocator pools, caches
     before = _rss_mb()
     counts[:] = [0] * 4
     burst(125)
@@ -234,12 +250,30 @@ def test_load_500_requests_from_4_clients_without_errors_or_memory_growth(server
 @pytest.mark.parametrize("mode", ["generated", "given"])
 def test_remote_loop_equals_the_in_process_loop(server, checkpoint, tmp_path, capsys, mode):
     out = tmp_path / "client.json"
-    rc = main(["client", "--url", _url(server), "--compare-local", str(checkpoint), "--scenario", "door_obstacle",
-               "--episodes", "2", "--max-control-steps", "3", "--instructions", mode, "--out", str(out)])
+    rc = main(
+        [
+            "client",
+            "--url",
+            _url(server),
+            "--compare-local",
+            str(checkpoint),
+            "--scenario",
+            "door_obstacle",
+            "--episodes",
+            "2",
+            "--max-control-steps",
+            "3",
+            "--instructions",
+            mode,
+            "--out",
+            str(out),
+        ]
+    )
     text = capsys.readouterr().out
     assert rc == 0, text
     assert "identical" in text
     import json
+
     res = json.loads(out.read_text())
     assert res["compare_local"]["identical"] and res["compare_local"]["steps_remote"] >= 2
 
@@ -247,7 +281,7 @@ def test_remote_loop_equals_the_in_process_loop(server, checkpoint, tmp_path, ca
 def test_server_worker_sets_its_torch_threads(service):
     import torch
 
-    class Recording:                        # the service, noting the torch threads it runs with
+    class Recording:  # the service, noting the torch threads it runs with
         def __init__(self, inner):
             self.inner, self.threads = inner, []
 
@@ -263,7 +297,7 @@ def test_server_worker_sets_its_torch_threads(service):
     with ServerThread(PolicyServer(rec, port=0, torch_threads=1)) as st, PolicyClient(f"ws://127.0.0.1:{st.port}") as c:
         assert c.infer(IMAGE, "find the chair", "turn left")["type"] == "result"
     assert rec.threads == [1]
-    assert torch.get_num_threads() == before           # a per-thread setting: this thread keeps its own
+    assert torch.get_num_threads() == before  # a per-thread setting: this thread keeps its own
     with pytest.raises(AQFError, match="torch_threads must be >= 1"):
         PolicyServer(service, port=0, torch_threads=0)
 
@@ -282,8 +316,11 @@ def test_client_imports_without_torch():
     msgpack, numpy, pillow and websockets, not torch."""
     import subprocess
     import sys
-    code = ("import sys, aqf.serve.client, aqf.eval.decision; "
-            "bad = [m for m in ('torch', 'transformers', 'aqf.eval.agents') if m in sys.modules]; "
-            "sys.exit(f'imported {bad}' if bad else 0)")
+
+    code = (
+        "import sys, aqf.serve.client, aqf.eval.decision; "
+        "bad = [m for m in ('torch', 'transformers', 'aqf.eval.agents') if m in sys.modules]; "
+        "sys.exit(f'imported {bad}' if bad else 0)"
+    )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr

@@ -38,6 +38,7 @@ def _url(st) -> str:
 
 def _connect(st, **kw):
     from websockets.sync.client import connect
+
     ws = connect(_url(st), open_timeout=10, **kw).__enter__()
     assert unpackb(ws.recv(timeout=10))["type"] == "metadata"
     return ws
@@ -45,6 +46,7 @@ def _connect(st, **kw):
 
 def _closed_with(ws, timeout: float = 10.0):
     from websockets.exceptions import ConnectionClosed
+
     with pytest.raises(ConnectionClosed) as exc:
         ws.recv(timeout=timeout)
     return exc.value.rcvd
@@ -53,7 +55,7 @@ def _closed_with(ws, timeout: float = 10.0):
 def test_idle_unauthenticated_sockets_cannot_lock_out_a_token_holder():
     limits = ServeLimits(max_clients=16, auth_timeout_s=60.0)
     with ServerThread(PolicyServer(_StubService(), port=0, token=TOKEN, limits=limits)) as st:
-        idle = [_connect(st) for _ in range(limits.max_clients)]          # connected, never authenticate
+        idle = [_connect(st) for _ in range(limits.max_clients)]  # connected, never authenticate
         try:
             assert st.server.stats["pending"] == 16 and st.server.stats["clients"] == 0
             t0 = time.perf_counter()
@@ -75,9 +77,9 @@ def test_unauthenticated_connections_are_closed_at_the_deadline_and_may_retry_be
         ws = _connect(st)
         ws.send(packb({"type": "health"}))
         assert "unauthorised" in unpackb(ws.recv(timeout=10))["error"]
-        ws.send(packb({"type": "health", "token": TOKEN}))                # a second try, in time
+        ws.send(packb({"type": "health", "token": TOKEN}))  # a second try, in time
         assert unpackb(ws.recv(timeout=10))["ok"] is True
-        time.sleep(0.8)                                                   # past the deadline: admitted now
+        time.sleep(0.8)  # past the deadline: admitted now
         ws.send(packb({"type": "health"}))
         assert unpackb(ws.recv(timeout=10))["ok"] is True
         ws.close()
@@ -88,7 +90,8 @@ def test_authenticated_idle_connections_time_out_and_full_servers_say_so():
     with ServerThread(PolicyServer(_StubService(), port=0, limits=limits)) as st:
         ws = _connect(st)
         from websockets.sync.client import connect
-        second = connect(_url(st), open_timeout=10).__enter__()          # beyond max_clients
+
+        second = connect(_url(st), open_timeout=10).__enter__()  # beyond max_clients
         rcvd = _closed_with(second)
         assert rcvd.code == 1013 and "server full" in rcvd.reason
         rcvd = _closed_with(ws)
@@ -99,13 +102,14 @@ def test_per_address_connection_cap():
     limits = ServeLimits(max_connections_per_ip=3)
     with ServerThread(PolicyServer(_StubService(), port=0, limits=limits)) as st:
         from websockets.sync.client import connect
+
         held = [_connect(st) for _ in range(3)]
         extra = connect(_url(st), open_timeout=10).__enter__()
         rcvd = _closed_with(extra)
         assert rcvd.code == 1013 and "too many connections from your address" in rcvd.reason
         held[0].close()
         time.sleep(0.2)
-        again = _connect(st)                                              # a slot freed
+        again = _connect(st)  # a slot freed
         again.close()
         for ws in held[1:]:
             ws.close()
@@ -113,6 +117,7 @@ def test_per_address_connection_cap():
 
 def test_the_token_is_checked_before_any_image_is_decoded(monkeypatch):
     import aqf.serve.protocol as protocol
+
     calls = []
     real = protocol.decode_image
     monkeypatch.setattr(protocol, "decode_image", lambda *a, **k: calls.append(1) or real(*a, **k))
@@ -167,9 +172,10 @@ def test_token_file_is_read_and_checked_before_the_model_loads(checkpoint, tmp_p
     assert main(["serve", "--checkpoint", str(checkpoint), "--token-file", str(both), "--token", TOKEN]) == 2
     assert "not both" in capsys.readouterr().err
     from aqf.serve.commands import resolve_token
+
     both.chmod(0o600)
     assert resolve_token(None, str(both)) == TOKEN
-    assert capsys.readouterr().err == ""                          # a private file: no warning
+    assert capsys.readouterr().err == ""  # a private file: no warning
     both.chmod(0o644)
     assert resolve_token(None, str(both)) == TOKEN and "readable by other users" in capsys.readouterr().err
     assert resolve_token(TOKEN, None) == TOKEN and "visible to other users" in capsys.readouterr().err

@@ -18,11 +18,11 @@ import msgpack
 import numpy as np
 import pytest
 
+from aqf.errors import AQFError
 from aqf.serve.client import PolicyClient
 from aqf.serve.openpi_compat import IMAGE_KEYS
 from aqf.serve.protocol import ServeLimits, packb, unpackb
 from aqf.serve.server import PolicyServer, ServerThread, header_token
-from aqf.errors import AQFError
 from test_serve import checkpoint, served, service  # noqa: F401  (the shared small policy and its service)
 
 IMAGE = np.random.default_rng(0).integers(0, 255, (56, 56, 3), dtype=np.uint8)
@@ -57,6 +57,7 @@ class OpenpiStyleClient:
 
     def __init__(self, url: str, api_key: str | None = None) -> None:
         from websockets.sync.client import connect
+
         headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
         # entered: websockets 17 deprecates a bare connect() (openpi's own client still calls it bare)
         self.ws = connect(url, compression=None, max_size=None, additional_headers=headers).__enter__()
@@ -74,8 +75,8 @@ class OpenpiStyleClient:
 
 
 @pytest.fixture(scope="module")
-def server(service):
-    with ServerThread(PolicyServer(service, port=0, token=TOKEN, limits=ServeLimits(max_message_bytes=2 ** 20))) as st:
+def server(service):  # noqa: F811 (the fixture)
+    with ServerThread(PolicyServer(service, port=0, token=TOKEN, limits=ServeLimits(max_message_bytes=2**20))) as st:
         yield st
 
 
@@ -90,13 +91,13 @@ def _ours(server, **kw) -> dict:
 
 def test_arrays_and_scalars_follow_openpi_msgpack_numpy_both_ways():
     msg = {"a": np.arange(6, dtype=np.float32).reshape(2, 3), "s": np.float32(1.5), "i": np.int64(3)}
-    theirs = openpi_unpackb(packb(msg))               # openpi decodes what we send
+    theirs = openpi_unpackb(packb(msg))  # openpi decodes what we send
     assert np.array_equal(theirs["a"], msg["a"]) and theirs["a"].dtype == np.float32
     assert theirs["s"] == np.float32(1.5) and isinstance(theirs["s"], np.float32)
-    ours = unpackb(openpi_packb(msg))                 # we decode what openpi sends
+    ours = unpackb(openpi_packb(msg))  # we decode what openpi sends
     assert np.array_equal(ours["a"], msg["a"]) and ours["i"] == 3 and isinstance(ours["i"], np.int64)
     old = msgpack.packb({"__ndarray__": True, "data": b"\x01\x02", "dtype": "|u1", "shape": [2]})
-    assert np.array_equal(unpackb(old), [1, 2])       # str-keyed maps (protocol 1) still decode
+    assert np.array_equal(unpackb(old), [1, 2])  # str-keyed maps (protocol 1) still decode
 
 
 def test_openpi_style_observation_gets_the_same_trajectory_as_our_client(server):
@@ -104,16 +105,35 @@ def test_openpi_style_observation_gets_the_same_trajectory_as_our_client(server)
     c = OpenpiStyleClient(_url(server), api_key=TOKEN)
     try:
         assert c.metadata["type"] == "metadata" and c.metadata["horizon"] == 8
-        r = c.infer({"observation/image": IMAGE, "prompt": "find the fridge", "instruction": "turn left", "seed": 7,
-                     "observation/state": np.zeros(7, np.float32)})
+        r = c.infer(
+            {
+                "observation/image": IMAGE,
+                "prompt": "find the fridge",
+                "instruction": "turn left",
+                "seed": 7,
+                "observation/state": np.zeros(7, np.float32),
+            }
+        )
         assert r["actions"].shape == (8, 4) and r["actions"].dtype == np.float32
         assert np.array_equal(r["actions"], ours["trajectory"]) and np.array_equal(r["samples"], ours["samples"])
         assert r["policy_timing"]["infer_ms"] > 0
         # openpi's image conventions: channel-first and float in [0, 1] give the same frame
-        chw = c.infer({"image": np.transpose(IMAGE, (2, 0, 1)), "prompt": "find the fridge",
-                       "instruction": "turn left", "seed": 7})
-        flt = c.infer({"observation/image": IMAGE.astype(np.float32) / 255.0, "prompt": "find the fridge",
-                       "instruction": "turn left", "seed": 7})
+        chw = c.infer(
+            {
+                "image": np.transpose(IMAGE, (2, 0, 1)),
+                "prompt": "find the fridge",
+                "instruction": "turn left",
+                "seed": 7,
+            }
+        )
+        flt = c.infer(
+            {
+                "observation/image": IMAGE.astype(np.float32) / 255.0,
+                "prompt": "find the fridge",
+                "instruction": "turn left",
+                "seed": 7,
+            }
+        )
         assert np.array_equal(chw["actions"], ours["trajectory"]) and np.array_equal(flt["actions"], ours["trajectory"])
         gen = c.infer({"observation/image": IMAGE, "prompt": "find the fridge", "seed": 7})
         assert gen["generated"] and np.array_equal(gen["actions"], _ours(server)["trajectory"])
@@ -132,32 +152,39 @@ def test_healthz_answers_200_without_auth(server):
 def test_header_key_authorises_a_connection_and_a_wrong_one_is_refused(server):
     from websockets.exceptions import InvalidStatus
     from websockets.sync.client import connect
+
     for bad in ("Api-Key wrong-token!", "Bearer " + TOKEN, "Api-Key"):
         with pytest.raises(InvalidStatus) as exc:
             connect(_url(server), additional_headers={"Authorization": bad}, open_timeout=10)
         assert exc.value.response.status_code == 401
-    c = OpenpiStyleClient(_url(server))              # no key at all: each request is refused like a wrong token
+    c = OpenpiStyleClient(_url(server))  # no key at all: each request is refused like a wrong token
     try:
         with pytest.raises(RuntimeError, match="unauthorised: missing or wrong token"):
             c.infer({"observation/image": IMAGE, "prompt": "find the fridge"})
         r = c.infer({"observation/image": IMAGE, "prompt": "find the fridge", "token": TOKEN, "instruction": "stop"})
-        assert r["type"] == "result"                # the message token still works
+        assert r["type"] == "result"  # the message token still works
     finally:
         c.close()
-    with PolicyClient(_url(server), token="wrong-token!") as ours:   # our own clients: unchanged
+    with PolicyClient(_url(server), token="wrong-token!") as ours:  # our own clients: unchanged
         with pytest.raises(AQFError, match="unauthorised"):
             ours.health()
     assert header_token(None) is None and header_token("Api-Key abc") == "abc"
 
 
-@pytest.mark.parametrize("obs, message", [
-    ({"prompt": "find the fridge"}, "has no image"),
-    ({"observation/cam_high": IMAGE, "prompt": "find the fridge"}, "unknown observation key(s) 'observation/cam_high'"),
-    ({"observation/image": IMAGE}, "'prompt' is required"),
-    ({"observation/image": IMAGE, "image": IMAGE, "prompt": "x"}, "has 2 images"),
-    ({"observation/image": IMAGE.astype(np.float32) * 2, "prompt": "x"}, "values in [0, 1]"),
-    ({"observation/image": IMAGE[..., 0], "prompt": "x"}, "shape (H, W, 3)"),
-])
+@pytest.mark.parametrize(
+    "obs, message",
+    [
+        ({"prompt": "find the fridge"}, "has no image"),
+        (
+            {"observation/cam_high": IMAGE, "prompt": "find the fridge"},
+            "unknown observation key(s) 'observation/cam_high'",
+        ),
+        ({"observation/image": IMAGE}, "'prompt' is required"),
+        ({"observation/image": IMAGE, "image": IMAGE, "prompt": "x"}, "has 2 images"),
+        ({"observation/image": IMAGE.astype(np.float32) * 2, "prompt": "x"}, "values in [0, 1]"),
+        ({"observation/image": IMAGE[..., 0], "prompt": "x"}, "shape (H, W, 3)"),
+    ],
+)
 def test_bad_openpi_observations_get_text_errors_naming_the_accepted_keys(server, obs, message):
     c = OpenpiStyleClient(_url(server), api_key=TOKEN)
     try:
@@ -171,9 +198,10 @@ def test_bad_openpi_observations_get_text_errors_naming_the_accepted_keys(server
         c.close()
 
 
-def test_openpi_mode_off_refuses_bare_observations(service):
+def test_openpi_mode_off_refuses_bare_observations(service):  # noqa: F811 (the fixture)
     with ServerThread(PolicyServer(service, port=0, openpi_compat=False)) as st:
         from websockets.sync.client import connect
+
         with connect(_url(st)) as ws:
             ws.recv(timeout=10)
             ws.send(packb({"observation/image": IMAGE, "prompt": "x"}))
@@ -200,16 +228,24 @@ def test_the_real_openpi_client_gets_the_same_trajectory(server, tmp_path):
     venv.EnvBuilder(with_pip=True).create(env_dir)
     py = str(env_dir / "bin" / "python")
     # openpi-client 0.1.2 imports typing_extensions without declaring it
-    subprocess.run([py, "-m", "pip", "install", "-q", "openpi-client==0.1.2", "typing_extensions"], check=True,
-                   capture_output=True, timeout=900)
+    subprocess.run(
+        [py, "-m", "pip", "install", "-q", "openpi-client==0.1.2", "typing_extensions"],
+        check=True,
+        capture_output=True,
+        timeout=900,
+    )
     np.save(tmp_path / "frame.npy", IMAGE)
     (tmp_path / "client.py").write_text(OPENPI_SCRIPT)
     out = tmp_path / "reply.json"
-    run = subprocess.run([py, str(tmp_path / "client.py"), str(server.port), TOKEN, str(tmp_path / "frame.npy"),
-                          str(out)], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    run = subprocess.run(
+        [py, str(tmp_path / "client.py"), str(server.port), TOKEN, str(tmp_path / "frame.npy"), str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
     assert run.returncode == 0, run.stderr[-2000:]
     got = json.loads(out.read_text())
     ours = _ours(server, instruction="turn left")
     assert got["dtype"] == "float32"
     assert np.array_equal(np.asarray(got["actions"], dtype=np.float32), ours["trajectory"])
-

@@ -28,11 +28,12 @@ def test_the_sequence_builder_refuses_injected_task_and_instruction():
     from aqf.config import load_config
     from aqf.model.backbone import backbone_from_config
     from aqf.model.sequence import SequenceBuilder
+
     cfg = load_config("tiny", ["backbone.max_pixels=3136"])
     bb = backbone_from_config(cfg.backbone, seed=0)
     b = SequenceBuilder(bb.processor, cfg.backbone)
     img = np.zeros((56, 56, 3), np.uint8)
-    b.encode(img, "find the fridge", "turn left")                       # plain text: fine
+    b.encode(img, "find the fridge", "turn left")  # plain text: fine
     with pytest.raises(SpecialTokenError, match="the instruction contains the special token '<\\|instr_end\\|>'"):
         b.encode(img, "find the fridge", INJECTED)
     with pytest.raises(SpecialTokenError, match="the task text contains"):
@@ -41,6 +42,7 @@ def test_the_sequence_builder_refuses_injected_task_and_instruction():
 
 def test_the_server_refuses_it_before_queueing():
     from aqf.serve.protocol import ProtocolError, ServeLimits, parse_request
+
     img = np.zeros((56, 56, 3), np.uint8)
     with pytest.raises(ProtocolError, match="'instruction' contains the special token '<\\|instr_end\\|>'"):
         parse_request({"type": "infer", "image": img, "task": "find the bed", "instruction": INJECTED}, ServeLimits())
@@ -50,7 +52,9 @@ def test_the_server_refuses_it_before_queueing():
 
 def test_the_dataset_loader_names_the_row():
     import datasets
+
     from aqf.data.store import DatasetFileError, check_prompt_columns
+
     table = datasets.Dataset.from_dict({"task": ["find the bed", "find the bed"], "instruction": ["stop", INJECTED]})
     with pytest.raises(DatasetFileError, match="row 1 column 'instruction' contains the special token"):
         check_prompt_columns(table, "dataset 'd'")

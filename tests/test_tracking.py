@@ -12,8 +12,10 @@ from aqf.config import load_config
 from aqf.errors import ConfigError
 from aqf.tracking import check_installed, check_names, flatten_numbers, log_summary, offline_defaults, tracker_env
 
-METRICS = {"closed_loop": {"given": {"door": {"success": 0.25, "n": 8, "ok": True, "name": "x"}}},
-           "probes": {"overall": {"correctness": 0.5, "bad": float("nan")}}}
+METRICS = {
+    "closed_loop": {"given": {"door": {"success": 0.25, "n": 8, "ok": True, "name": "x"}}},
+    "probes": {"overall": {"correctness": 0.5, "bad": float("nan")}},
+}
 
 
 def test_names_are_checked_when_the_config_loads():
@@ -26,22 +28,29 @@ def test_names_are_checked_when_the_config_loads():
     assert check_names(["none"]) == [] and check_names([]) == []
 
 
-@pytest.mark.skipif("wandb" in sys.modules or __import__("importlib").util.find_spec("wandb") is not None,
-                    reason="wandb is installed here")
+@pytest.mark.skipif(
+    "wandb" in sys.modules or __import__("importlib").util.find_spec("wandb") is not None,
+    reason="wandb is installed here",
+)
 def test_a_tracker_that_is_not_installed_is_refused_before_training(tmp_path, capsys):
     from aqf.cli import main
+
     with pytest.raises(ConfigError, match="pip install wandb"):
         check_installed(["tensorboard", "wandb"])
     out = tmp_path / "run"
-    rc = main(["train", "policy", "--data", str(tmp_path / "no-data"), "--out", str(out),
-               "--set", "train.report_to=[wandb]"])
+    rc = main(
+        ["train", "policy", "--data", str(tmp_path / "no-data"), "--out", str(out), "--set", "train.report_to=[wandb]"]
+    )
     assert rc != 0 and "wandb, which is not installed" in capsys.readouterr().err
     assert not out.exists()
 
 
 def test_flatten_keeps_finite_numbers_only():
-    assert flatten_numbers(METRICS) == {"closed_loop/given/door/success": 0.25, "closed_loop/given/door/n": 8.0,
-                                        "probes/overall/correctness": 0.5}
+    assert flatten_numbers(METRICS) == {
+        "closed_loop/given/door/success": 0.25,
+        "closed_loop/given/door/n": 8.0,
+        "probes/overall/correctness": 0.5,
+    }
 
 
 def test_offline_defaults_respect_what_the_user_set(tmp_path, monkeypatch):
@@ -56,12 +65,14 @@ def test_offline_defaults_respect_what_the_user_set(tmp_path, monkeypatch):
     assert "WANDB_MODE" not in d and "MLFLOW_TRACKING_URI" not in d
     with tracker_env(["wandb"], tmp_path):
         import os
+
         assert os.environ["WANDB_MODE"] == "online" and os.environ["WANDB_PROJECT"] == "action-qformer"
-    assert "WANDB_PROJECT" not in __import__("os").environ        # restored afterwards
+    assert "WANDB_PROJECT" not in __import__("os").environ  # restored afterwards
 
 
 def test_summary_goes_to_tensorboard(tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
     assert log_summary(["tensorboard"], tmp_path, "eval:x", METRICS, step=7) == ["tensorboard"]
     ev = EventAccumulator(str(tmp_path / "logs" / "summary"))
     ev.Reload()

@@ -15,12 +15,13 @@ from aqf.cli import main
 from aqf.config import load_config
 from aqf.data.generate import generate_split
 from aqf.errors import AQFError
-
 from small import SMALL_DATA, SMALL_MODEL
 
-SCHEDULED = ["train.policy.schedules.r_loss_weight={kind: cosine, start: 0.8, end: 0.2}",
-             "train.policy.schedules.format_weight={kind: linear, start: 0.5, end: 0.1}",
-             "train.policy.schedules.margin_weight={kind: sigmoid, start: 0.2, end: 0.05}"]
+SCHEDULED = [
+    "train.policy.schedules.r_loss_weight={kind: cosine, start: 0.8, end: 0.2}",
+    "train.policy.schedules.format_weight={kind: linear, start: 0.5, end: 0.1}",
+    "train.policy.schedules.margin_weight={kind: sigmoid, start: 0.2, end: 0.05}",
+]
 
 
 @pytest.fixture(scope="module")
@@ -35,16 +36,32 @@ def cfg_of(*extra):
 
 
 def losses(run: Path) -> dict[int, float]:
-    state = json.loads(sorted((run / "checkpoints").glob("checkpoint-*"), key=lambda p: int(p.name.split("-")[1]))[-1]
-                       .joinpath("trainer_state.json").read_text())
+    state = json.loads(
+        sorted((run / "checkpoints").glob("checkpoint-*"), key=lambda p: int(p.name.split("-")[1]))[-1]
+        .joinpath("trainer_state.json")
+        .read_text()
+    )
     return {h["step"]: h["loss"] for h in state["log_history"] if "loss" in h}
 
 
 def test_cli_trains_direct_fusion_with_logs_and_a_loadable_checkpoint(data_dir, tmp_path, capsys):
     from aqf.model.checkpoint import load_policy, read_policy_meta
+
     out = tmp_path / "df"
-    args = ["train", "policy", "--data", str(data_dir), "--out", str(out), "--interface", "direct_fusion",
-            "--routing", "vision_encoder_frozen", "--steps", "4"] + sum((["--set", s] for s in SMALL_MODEL + SCHEDULED), [])
+    args = [
+        "train",
+        "policy",
+        "--data",
+        str(data_dir),
+        "--out",
+        str(out),
+        "--interface",
+        "direct_fusion",
+        "--routing",
+        "vision_encoder_frozen",
+        "--steps",
+        "4",
+    ] + sum((["--set", s] for s in SMALL_MODEL + SCHEDULED), [])
     args += ["--set", "policy.head.progress_weight=0.5"]
     assert main(args) == 0
     assert "open loop on" in capsys.readouterr().out
@@ -62,15 +79,25 @@ def test_cli_trains_direct_fusion_with_logs_and_a_loadable_checkpoint(data_dir, 
     assert read_policy_meta(out / "checkpoints" / "checkpoint-3")["step"] == 3
     # TensorBoard: the parts of the loss, r, the scheduled values and the backbone's action-gradient norm
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
     ev = EventAccumulator(str(out / "logs"))
     ev.Reload()
     tags = set(ev.Tags()["scalars"])
-    for tag in ("train/loss/action", "train/loss/lang", "train/schedule/r_loss_weight", "train/schedule/format_weight",
-                "train/schedule/start_weight", "train/schedule/end_weight", "train/schedule/margin_weight",
-                "train/schedule/margin", "train/grad_norm/backbone_action", "train/loss/progress"):
+    for tag in (
+        "train/loss/action",
+        "train/loss/lang",
+        "train/schedule/r_loss_weight",
+        "train/schedule/format_weight",
+        "train/schedule/start_weight",
+        "train/schedule/end_weight",
+        "train/schedule/margin_weight",
+        "train/schedule/margin",
+        "train/grad_norm/backbone_action",
+        "train/loss/progress",
+    ):
         assert tag in tags, tag
     r = [e.value for e in ev.Scalars("train/schedule/r_loss_weight")]
-    assert r[0] == pytest.approx(0.8) and r[-1] < r[0]               # cosine from 0.8 towards 0.2
+    assert r[0] == pytest.approx(0.8) and r[-1] < r[0]  # cosine from 0.8 towards 0.2
     m = json.loads((out / "metrics.json").read_text())
     assert m["effective_batch"] == 4 and m["open_loop"]["rows"] == 4
 
@@ -88,11 +115,12 @@ def test_bad_names_are_refused_before_training(data_dir, tmp_path, capsys):
 
 def test_resume_after_interruption_gives_the_same_losses(data_dir, tmp_path):
     from transformers import TrainerCallback
+
     from aqf.train.train_policy import train_policy
 
     class Interrupt(TrainerCallback):
         def on_step_end(self, args, state, control, **kw):
-            if state.global_step == 5:                   # checkpoint-3 exists, step 4-5 are lost
+            if state.global_step == 5:  # checkpoint-3 exists, step 4-5 are lost
                 raise KeyboardInterrupt
 
     full = tmp_path / "full"
@@ -103,7 +131,7 @@ def test_resume_after_interruption_gives_the_same_losses(data_dir, tmp_path):
     assert not (cut / "policy").exists()
     m = train_policy(data_dir, cut, cfg_of(), steps=6)
     assert m["resumed_from"].endswith("checkpoint-3")
-    assert m["train_loss"] == pytest.approx(m_full["train_loss"], rel=1e-5)     # the whole run's mean
+    assert m["train_loss"] == pytest.approx(m_full["train_loss"], rel=1e-5)  # the whole run's mean
     a, b = losses(full), losses(cut)
     assert sorted(a) == sorted(b) == [1, 2, 3, 4, 5, 6]
     for step in a:
@@ -114,6 +142,7 @@ def test_resume_after_interruption_gives_the_same_losses(data_dir, tmp_path):
 
 def test_nan_loss_stops_with_the_step_and_keeps_the_last_checkpoint(data_dir, tmp_path):
     from transformers import TrainerCallback
+
     from aqf.model.checkpoint import load_policy
     from aqf.train.train_policy import TrainingDivergedError, train_policy
 
@@ -135,32 +164,62 @@ def test_nan_loss_stops_with_the_step_and_keeps_the_last_checkpoint(data_dir, tm
 def test_each_interface_overfits_32_samples(data_dir, tmp_path, interface):
     # 600 steps: on the short-scenario episodes of labeling version 2, 400 steps gave an 8.6x drop
     from aqf.train.train_policy import train_policy
-    cfg = cfg_of(f"policy.interface={interface}", "train.policy.max_train_rows=32", "train.policy.lr=2e-3",
-                 "train.policy.batch_setup.direct_fusion=[8,1]", "train.policy.batch_setup.action_qformer=[8,1]",
-                 "train.policy.schedules.r_loss_weight={kind: constant, start: 0.0}", "train.policy.grad_norm_every=0",
-                 "train.policy.save_steps=1000", "train.policy.logging_steps=20", "train.policy.warmup_ratio=0.05",
-                 "train.policy.lr_scheduler=constant_with_warmup",
-                 "policy.head.train_timesteps=100", "policy.head.noise_draws=8")
+
+    cfg = cfg_of(
+        f"policy.interface={interface}",
+        "train.policy.max_train_rows=32",
+        "train.policy.lr=2e-3",
+        "train.policy.batch_setup.direct_fusion=[8,1]",
+        "train.policy.batch_setup.action_qformer=[8,1]",
+        "train.policy.schedules.r_loss_weight={kind: constant, start: 0.0}",
+        "train.policy.grad_norm_every=0",
+        "train.policy.save_steps=1000",
+        "train.policy.logging_steps=20",
+        "train.policy.warmup_ratio=0.05",
+        "train.policy.lr_scheduler=constant_with_warmup",
+        "policy.head.train_timesteps=100",
+        "policy.head.noise_draws=8",
+    )
     m = train_policy(data_dir, tmp_path / interface, cfg, steps=600)
-    hist = [h["loss/action"] for h in m["log_history"] if "loss/action" in h]      # 20-step means
+    hist = [h["loss/action"] for h in m["log_history"] if "loss/action" in h]  # 20-step means
     assert hist[-1] < hist[0] / 10, hist
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="gloo multi-process test runs on Linux")
 def test_two_process_data_parallel_run_matches_a_single_process_step(data_dir, tmp_path):
     from aqf.train.train_policy import train_policy
+
     sets = SMALL_MODEL + SCHEDULED + ["train.policy.save_steps=1", "train.policy.grad_norm_every=1"]
     single = tmp_path / "single"
-    one = cfg_of("train.policy.batch_setup.action_qformer=[4,1]", "train.policy.save_steps=1",
-                 "train.policy.grad_norm_every=1")
+    one = cfg_of(
+        "train.policy.batch_setup.action_qformer=[4,1]", "train.policy.save_steps=1", "train.policy.grad_norm_every=1"
+    )
     train_policy(data_dir, single, one, steps=1)
     ddp = tmp_path / "ddp"
     import socket
-    with socket.socket() as sock:                      # a free port for the rendezvous
+
+    with socket.socket() as sock:  # a free port for the rendezvous
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(port), "-m", "aqf",
-           "train", "policy", "--data", str(data_dir), "--out", str(ddp), "--steps", "1"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node",
+        "2",
+        "--master_port",
+        str(port),
+        "-m",
+        "aqf",
+        "train",
+        "policy",
+        "--data",
+        str(data_dir),
+        "--out",
+        str(ddp),
+        "--steps",
+        "1",
+    ]
     cmd += sum((["--set", s] for s in sets + ["train.policy.batch_setup.action_qformer=[2,1]"]), [])
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
@@ -170,6 +229,7 @@ def test_two_process_data_parallel_run_matches_a_single_process_step(data_dir, t
     a, b = losses(single), losses(ddp)
     assert b[1] == pytest.approx(a[1], rel=1e-4)
     from safetensors.torch import load_file
+
     wa = load_file(str(single / "policy" / "action.safetensors"))
     wb = load_file(str(ddp / "policy" / "action.safetensors"))
     for k in wa:
@@ -181,8 +241,16 @@ def test_bench_train_reports_both_interfaces(tmp_path, capsys):
     sets = [x for s in SMALL_MODEL for x in ("--set", s)]
     assert main(["bench", "train", "--steps", "1", "--samples", "2", "--json", str(out)] + sets) == 0
     res = json.loads(out.read_text())
-    for k in ("df_step_s", "aqf_step_s", "df_samples_per_s", "aqf_samples_per_s", "aqf_df_step_ratio",
-              "sample_few_ms", "sample_full_ms", "peak_rss_mb"):
+    for k in (
+        "df_step_s",
+        "aqf_step_s",
+        "df_samples_per_s",
+        "aqf_samples_per_s",
+        "aqf_df_step_ratio",
+        "sample_few_ms",
+        "sample_full_ms",
+        "peak_rss_mb",
+    ):
         assert res[k] > 0, k
     assert res["sample_full_steps"] == 20 and res["sample_few_steps"] == 3
     assert "aqf_df_step_ratio" in capsys.readouterr().out

@@ -24,7 +24,7 @@ EXPECTED = {
     "lang_backbone_blocked": {"vision_encoder", "interface", "head"},
     "vision_encoder_frozen": {"language_backbone", "interface", "head"},
     "full_update": ALL,
-    "block_image_route": ALL,                         # H_S carries it into the LM and, through it, the vision tower
+    "block_image_route": ALL,  # H_S carries it into the LM and, through it, the vision tower
     "block_instruction_route": {"vision_encoder", "interface", "head"},
 }
 
@@ -35,16 +35,21 @@ def bb():
 
 
 def policy_cfg(interface="action_qformer", **aqf):
-    return PolicyConfig(interface=interface, action_qformer=ActionQFormerConfig(d_model=32, num_heads=2, num_queries=4,
-                                                                                num_layers=2, ffn_mult=2, **aqf),
-                        direct_fusion=DirectFusionConfig(d_model=32, num_heads=2, num_layers=1, ffn_mult=2), head=HEAD)
+    return PolicyConfig(
+        interface=interface,
+        action_qformer=ActionQFormerConfig(d_model=32, num_heads=2, num_queries=4, num_layers=2, ffn_mult=2, **aqf),
+        direct_fusion=DirectFusionConfig(d_model=32, num_heads=2, num_layers=1, ffn_mult=2),
+        head=HEAD,
+    )
 
 
 def make_batch(bb, n=2):
     b = SequenceBuilder(bb.processor, CFG)
     rng = np.random.default_rng(0)
-    items = [b.encode(rng.integers(0, 255, (56, 56, 3), dtype=np.uint8), "find the fridge", instr)
-             for instr in ("turn left", "move towards the red sofa")[:n]]
+    items = [
+        b.encode(rng.integers(0, 255, (56, 56, 3), dtype=np.uint8), "find the fridge", instr)
+        for instr in ("turn left", "move towards the red sofa")[:n]
+    ]
     batch = b.collate(items)
     batch["actions"] = torch.tensor(rng.normal(size=(n, 8, 4)) * 0.3, dtype=torch.float32)
     batch["action_mask"] = torch.ones(n, 8, dtype=torch.bool)
@@ -56,7 +61,9 @@ def make_batch(bb, n=2):
 
 def fresh(bb, routing, interface="action_qformer", **aqf):
     import copy
+
     from aqf.model.backbone import Backbone
+
     clone = Backbone(copy.deepcopy(bb.model), bb.processor, bb.path)
     torch.manual_seed(0)
     return NavVLA(clone, policy_cfg(interface, **aqf), routing, CFG)
@@ -74,7 +81,7 @@ def groups_with_gradient(model) -> set[str]:
 @pytest.mark.parametrize("routing", ROUTINGS)
 def test_action_loss_reaches_exactly_the_groups_the_routing_allows(bb, routing, interface):
     model = fresh(bb, routing, interface)
-    model.r_loss_weight = 0.0                       # L_action alone
+    model.r_loss_weight = 0.0  # L_action alone
     out = model(**make_batch(bb))
     out.loss.backward()
     assert groups_with_gradient(model) == EXPECTED[routing]
@@ -86,7 +93,7 @@ def test_image_latent_source_routes_through_the_language_model(bb):
     model = fresh(bb, "block_instruction_route", visual_source="image_latent")
     model.r_loss_weight = 0.0
     model(**make_batch(bb)).loss.backward()
-    assert groups_with_gradient(model) == ALL        # H_I now comes from the LM's hidden states
+    assert groups_with_gradient(model) == ALL  # H_I now comes from the LM's hidden states
     model = fresh(bb, "lang_backbone_blocked", visual_source="image_latent")
     model.r_loss_weight = 0.0
     model(**make_batch(bb)).loss.backward()
@@ -112,6 +119,7 @@ def test_r_one_never_runs_the_action_branch_and_r_zero_never_the_language_loss(b
     def count_lang(*a, **k):
         calls["lang"] += 1
         return lang(*a, **k)
+
     model.action_branch, model.compute_language_loss = count_action, count_lang
     batch = make_batch(bb)
     model.r_loss_weight = 1.0
@@ -123,12 +131,13 @@ def test_r_one_never_runs_the_action_branch_and_r_zero_never_the_language_loss(b
     model.r_loss_weight = 0.25
     out = model(**batch)
     assert calls == {"action": 2, "lang": 2}
-    torch.testing.assert_close(out.loss, 0.75 * out0.loss + 0.25 * out1.loss)   # same noise: seeded per sample
+    torch.testing.assert_close(out.loss, 0.75 * out0.loss + 0.25 * out1.loss)  # same noise: seeded per sample
     torch.testing.assert_close(out0.loss, out0.action_loss)
 
 
 def test_language_loss_includes_format_and_margin_terms(bb):
     from aqf.model.losses import LanguageLossWeights
+
     model = fresh(bb, "full_update")
     model.r_loss_weight = 1.0
     batch = make_batch(bb)
@@ -169,6 +178,7 @@ def test_bad_routing_and_r_are_refused(bb):
 
 def test_several_noise_draws_average_the_single_draw_losses(bb):
     import copy
+
     model = fresh(bb, "full_update")
     model.r_loss_weight = 0.0
     batch = make_batch(bb)
@@ -180,6 +190,7 @@ def test_several_noise_draws_average_the_single_draw_losses(bb):
     out = model(**batch)
     # the same loss by hand: each row repeated 3 times against its own 3 draws
     from aqf.model.policy import masked_mse
+
     pack = out.pack
     z = model.interface(pack).z.repeat_interleave(3, 0)
     a = model.normalizer.normalize(batch["actions"]).repeat_interleave(3, 0)

@@ -34,8 +34,12 @@ def test_apartments_have_rooms_doors_and_all_categories():
 
 def test_domains_are_disjoint():
     tr, sh = DOMAINS["train"], DOMAINS["shifted"]
-    assert not {t.key() for t in tr.floor_textures + tr.wall_textures} & {t.key() for t in sh.floor_textures + sh.wall_textures}
-    assert not {t.name for t in tr.floor_textures + tr.wall_textures} & {t.name for t in sh.floor_textures + sh.wall_textures}
+    assert not {t.key() for t in tr.floor_textures + tr.wall_textures} & {
+        t.key() for t in sh.floor_textures + sh.wall_textures
+    }
+    assert not {t.name for t in tr.floor_textures + tr.wall_textures} & {
+        t.name for t in sh.floor_textures + sh.wall_textures
+    }
     assert not {n for n, _ in tr.palette} & {n for n, _ in sh.palette}
     assert not {c for _, c in tr.palette} & {c for _, c in sh.palette}
     assert not set(tr.object_variants) & set(sh.object_variants)
@@ -87,23 +91,24 @@ def test_driving_into_a_wall_collides_and_stops_at_contact(world):
 
 def test_fast_motion_cannot_tunnel(world, sim_cfg):
     from aqf.sim.configuration_sim import RobotConfig
+
     p, yaw, dist = _clear_ray(world, np.random.default_rng(2))
     fast = Robot(world.footprints, RobotConfig(radius=sim_cfg.robot.radius, max_speed=3.0), Pose(p[0], p[1], yaw))
-    assert fast.step(3.0, 0.0, dt=10.0) is True          # one 30 m step towards a wall 1.5-6 m away
+    assert fast.step(3.0, 0.0, dt=10.0) is True  # one 30 m step towards a wall 1.5-6 m away
     assert fast.collisions == 1
     assert np.linalg.norm(fast.pose.xy - p) == pytest.approx(dist, abs=3e-3)
     assert world.footprints.distance(fast.pose.xy[None])[0] >= sim_cfg.robot.radius - 1e-9
     slow = world.make_robot(Pose(p[0], p[1], yaw))
-    assert slow.step(1000.0, 0.0, dt=0.05) is False      # speed is clipped to max_speed
+    assert slow.step(1000.0, 0.0, dt=0.05) is False  # speed is clipped to max_speed
     assert np.linalg.norm(slow.pose.xy - p) == pytest.approx(sim_cfg.robot.max_speed * 0.05)
 
 
 def test_controller_tracks_local_trajectory_and_respects_limits(world, sim_cfg):
     ctrl = TrajectoryController(sim_cfg.controller, sim_cfg.robot)
-    fp = type(world.footprints)()                          # empty world
+    fp = type(world.footprints)()  # empty world
     robot = Robot(fp, sim_cfg.robot, Pose(0.0, 0.0, 0.0))
     k = np.arange(1, 9)
-    traj = np.stack([0.2 * k, np.zeros(8), np.ones(8), np.zeros(8)], 1)    # 0.4 m/s straight
+    traj = np.stack([0.2 * k, np.zeros(8), np.ones(8), np.zeros(8)], 1)  # 0.4 m/s straight
     res = ctrl.execute(robot, traj)
     assert not res.collided and res.steps_executed == 8
     assert robot.pose.x == pytest.approx(1.6, abs=0.05) and abs(robot.pose.y) < 1e-6
@@ -129,6 +134,7 @@ def test_start_inside_obstacle_rejected(world):
 
 def test_same_seed_identical_pixels(sim_cfg):
     from aqf.sim.render import SceneRenderer
+
     hashes = []
     for _ in range(2):
         for domain in ("train", "shifted"):
@@ -143,6 +149,7 @@ def test_same_seed_identical_pixels(sim_cfg):
 
 def test_segmentation_finds_objects_in_view(sim_cfg):
     from aqf.sim.render import SceneRenderer
+
     sc = generate_apartment(layout_seed("train", 0), "train", sim_cfg.scene)
     w = World(sc, sim_cfg)
     obj = next(o for o in sc.objects if o.category == "fridge")
@@ -157,6 +164,7 @@ def test_segmentation_finds_objects_in_view(sim_cfg):
 
 def test_missing_gl_library_is_a_clear_error(monkeypatch):
     from aqf.sim import gl
+
     monkeypatch.setitem(gl._state, "backend", None)
     monkeypatch.setitem(gl._state, "error", "egl: cannot open libEGL.so.1; osmesa: libOSMesa.so missing")
     monkeypatch.delenv("MUJOCO_GL", raising=False)
@@ -171,6 +179,7 @@ def test_fast_robot_stepping_agrees_with_exact_sweeps(sim_cfg):
     from aqf.sim.layout import generate_apartment
     from aqf.sim.robot import Pose, Robot
     from aqf.sim.world import World
+
     scene = generate_apartment(2, "train", sim_cfg.scene, sim_cfg.robot.radius, sim_cfg.planner.clearance)
     world = World(scene, sim_cfg)
     rng = np.random.default_rng(0)
@@ -194,8 +203,10 @@ def test_fast_robot_stepping_agrees_with_exact_sweeps(sim_cfg):
                 hits_ref += 1
                 t = max(0.0, t - 2e-3 / np.linalg.norm(disp))
             p1 = p0 + t * disp
-            ref = Pose(float(p1[0]), float(p1[1]), float(np.arctan2(np.sin(ref.yaw + w * dt), np.cos(ref.yaw + w * dt))))
+            ref = Pose(
+                float(p1[0]), float(p1[1]), float(np.arctan2(np.sin(ref.yaw + w * dt), np.cos(ref.yaw + w * dt)))
+            )
             assert abs(fast.pose.x - ref.x) < 1e-9 and abs(fast.pose.y - ref.y) < 1e-9, trial
         assert fast.collisions == hits_ref
         total_hits += hits_ref
-    assert total_hits > 0                      # contacts were part of what was compared
+    assert total_hits > 0  # contacts were part of what was compared

@@ -19,35 +19,52 @@ def _targets() -> dict[str, dict]:
     from aqf.serve.bench import TARGETS as serve
     from aqf.sim.bench import TARGETS as sim
     from aqf.train.bench import TARGETS as train
+
     return {"sim": sim, "data": data, "backbone": backbone, "train": train, "inference": inference, "serve": serve}
 
 
 def _runner(part: str, cfg, checkpoints: list[str], quick: bool):
     if part == "sim":
         from aqf.sim.bench import run_bench
+
         return lambda: run_bench(cfg.sim, frames=100 if quick else 300, scenes=4 if quick else 10, seed=cfg.seed)
     if part == "data":
         from aqf.data.bench import run_bench
+
         return lambda: run_bench(cfg, episodes=8 if quick else 64, seed=cfg.seed)
     if part == "backbone":
         from aqf.model.bench import run_bench
+
         return lambda: run_bench(cfg, steps=3 if quick else 10)
     if part == "train":
         from aqf.train.bench import run_bench
+
         return lambda: run_bench(cfg, steps=2 if quick else 6)
     if part == "inference":
         from aqf.eval.bench import run_bench
-        return lambda: run_bench(cfg, checkpoints, episodes=2 if quick else 8, envs=2 if quick else 8,
-                                 single_env_steps=8 if quick else 40, variants=not quick, compile=not quick)
+
+        return lambda: run_bench(
+            cfg,
+            checkpoints,
+            episodes=2 if quick else 8,
+            envs=2 if quick else 8,
+            single_env_steps=8 if quick else 40,
+            variants=not quick,
+            compile=not quick,
+        )
     from aqf.serve.bench import run_bench
-    return lambda: run_bench(cfg, checkpoints[-1] if checkpoints else None, requests=5 if quick else 30,
-                             compile=not quick)
+
+    return lambda: run_bench(
+        cfg, checkpoints[-1] if checkpoints else None, requests=5 if quick else 30, compile=not quick
+    )
 
 
-def run_all(cfg, parts: list[str] | None = None, checkpoints: list[str] | None = None, quick: bool = False,
-            echo=print) -> dict:
+def run_all(
+    cfg, parts: list[str] | None = None, checkpoints: list[str] | None = None, quick: bool = False, echo=print
+) -> dict:
     """``{"machine": ..., "preset": ..., PART: result, "seconds": {PART: s}}``."""
     from aqf.machine import hardware
+
     parts = list(parts or PARTS)
     bad = [p for p in parts if p not in PARTS]
     if bad:
@@ -80,8 +97,10 @@ def summary_rows(res: dict) -> list[tuple[str, str, str, str]]:
 def cmd_bench_all(args) -> int:
     import json
     from pathlib import Path
+
     from aqf.cli_args import config_from_args
     from aqf.io import atomic_write_json, ensure_writable_dir
+
     cfg = config_from_args(args)
     parts = args.parts.split(",") if args.parts else None
     if args.json:
@@ -90,7 +109,10 @@ def cmd_bench_all(args) -> int:
     for part, k, v, t in summary_rows(res):
         print(f"{part:10s} {k:40s} {v:>10s}  {t}")
     m = res["machine"]
-    print(f"machine: {m['cpu']}, {m['cores']} cores, accelerator {m['accelerator']}; total {sum(res['seconds'].values()):.0f} s")
+    print(
+        f"machine: {m['cpu']}, {m['cores']} cores, accelerator {m['accelerator']}; "
+        f"total {sum(res['seconds'].values()):.0f} s"
+    )
     if args.json:
         atomic_write_json(args.json, res)
         print(f"wrote {args.json}")
@@ -100,11 +122,17 @@ def cmd_bench_all(args) -> int:
 
 def register_bench(bsub) -> None:
     from aqf.cli_args import add_config_args, add_json_arg
+
     s = bsub.add_parser("all", help="every benchmark (sim, data, backbone, train, inference, serve) into one JSON")
     add_config_args(s)
     s.add_argument("--parts", default=None, help=f"comma list of {', '.join(PARTS)} (default all)")
-    s.add_argument("--checkpoint", action="append", default=[], metavar="CKPT",
-                   help="trained policies for the inference and serve parts (default: untrained tiny models)")
+    s.add_argument(
+        "--checkpoint",
+        action="append",
+        default=[],
+        metavar="CKPT",
+        help="trained policies for the inference and serve parts (default: untrained tiny models)",
+    )
     s.add_argument("--quick", action="store_true", help="fewer frames, episodes and steps (a first look, noisier)")
     add_json_arg(s, "runs/bench/all.json")
     s.set_defaults(func=cmd_bench_all)

@@ -8,16 +8,18 @@ import sys
 from pathlib import Path
 
 from aqf import __version__
+from aqf.cli_args import add_command_group, add_json_arg, bench_command, positive_int, print_bench, seed_int
 from aqf.cli_args import add_config_args as _add_config_args
 from aqf.cli_args import config_from_args as _cfg
-from aqf.cli_args import add_command_group, add_json_arg, bench_command, positive_int, print_bench, seed_int
 from aqf.errors import AQFError
 
 
 def _add_source_args(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--scenario", help="closed-loop scenario (fridge_far_target, door_obstacle, "
-                                      "chair_turn_around, table_sharp_turn, objectnav)")
+    g.add_argument(
+        "--scenario",
+        help="closed-loop scenario (fridge_far_target, door_obstacle, chair_turn_around, table_sharp_turn, objectnav)",
+    )
     g.add_argument("--probe", help="probe scene (bifurcation, object_grounding, hallway)")
     g.add_argument("--scene-index", type=int, help="plain apartment: index into the domain's layout seeds")
     p.add_argument("--domain", default="train", help="visual domain: train or shifted (default train)")
@@ -27,6 +29,7 @@ def _add_source_args(p: argparse.ArgumentParser) -> None:
 # ---------------------------------------------------------------------------- commands
 def cmd_config_list(args) -> int:
     from aqf.config import config_dir, list_presets
+
     print(f"presets in {config_dir()}:")
     for name in list_presets():
         print(f"  {name}")
@@ -35,6 +38,7 @@ def cmd_config_list(args) -> int:
 
 def cmd_config_show(args) -> int:
     from aqf.config import dump_yaml
+
     print(dump_yaml(_cfg(args)), end="")
     return 0
 
@@ -47,14 +51,20 @@ def _world_and_pose(args, cfg, index: int = 0):
     from aqf.sim.robot import Pose
     from aqf.sim.scenarios import generate_episodes
     from aqf.sim.world import World
+
     seed = cfg.seed if args.seed is None else args.seed
     if args.probe:
         scene = build_probe(args.probe, args.domain, seed, cfg.sim.robot.radius)
         v = scene.views[index % len(scene.views)]
         return World(scene, cfg.sim), Pose(*v), None, None
     if args.scene_index is not None:
-        scene = generate_apartment(layout_seed(args.domain, args.scene_index), args.domain, cfg.sim.scene,
-                                   cfg.sim.robot.radius, cfg.sim.planner.clearance)
+        scene = generate_apartment(
+            layout_seed(args.domain, args.scene_index),
+            args.domain,
+            cfg.sim.scene,
+            cfg.sim.robot.radius,
+            cfg.sim.planner.clearance,
+        )
         world = World(scene, cfg.sim)
         room = scene.rooms[0]
         c = room.center
@@ -69,6 +79,7 @@ def _validate_source(args) -> None:
     from aqf.sim.domains import get_domain
     from aqf.sim.probes import check_probe
     from aqf.sim.scenarios import check_scenario
+
     get_domain(args.domain)
     if getattr(args, "probe", None):
         check_probe(args.probe)
@@ -79,6 +90,7 @@ def _validate_source(args) -> None:
 def cmd_sim_render(args) -> int:
     from aqf.io import ensure_writable_dir
     from aqf.sim.topdown import draw_scene, save_png
+
     cfg = _cfg(args)
     _validate_source(args)
     out = ensure_writable_dir(args.out)
@@ -86,12 +98,14 @@ def cmd_sim_render(args) -> int:
     rgb = world.renderer(seed=cfg.seed).rgb(pose.x, pose.y, pose.yaw)
     vps = world.goals(category).view_points if category else None
     path = world.plan_to_goal(pose.xy, category).points if category else None
-    cv = draw_scene(world.scene, view_points=vps, path=path, robot=(pose.x, pose.y, pose.yaw),
-                    robot_radius=cfg.sim.robot.radius)
+    cv = draw_scene(
+        world.scene, view_points=vps, path=path, robot=(pose.x, pose.y, pose.yaw), robot_radius=cfg.sim.robot.radius
+    )
     save_png(rgb, out / "view.png")
     save_png(cv.array(), out / "map.png")
     if args.segmentation:
         import numpy as np
+
         seg = world.renderer().segmentation(pose.x, pose.y, pose.yaw)
         rng = np.random.default_rng(0)
         lut = rng.integers(40, 255, (len(world.scene.objects) + 1, 3)).astype(np.uint8)
@@ -104,9 +118,11 @@ def cmd_sim_render(args) -> int:
 
 def cmd_sim_episodes(args) -> int:
     from tqdm import tqdm
+
     from aqf.io import ensure_writable_dir
     from aqf.sim.episodes import save_episodes
     from aqf.sim.scenarios import episode_file_meta, generate_episodes, goals_by_category
+
     cfg = _cfg(args)
     _validate_source(args)
     if not str(args.out).endswith(".json.gz"):
@@ -114,19 +130,24 @@ def cmd_sim_episodes(args) -> int:
     ensure_writable_dir(Path(args.out).parent)
     seed = cfg.seed if args.seed is None else args.seed
     with tqdm(total=args.episodes, desc=f"{args.scenario}/{args.domain}", unit="ep") as bar:
-        eps, worlds, stats = generate_episodes(args.scenario, args.domain, args.episodes, seed, cfg.sim,
-                                               progress=bar.update)
+        eps, worlds, stats = generate_episodes(
+            args.scenario, args.domain, args.episodes, seed, cfg.sim, progress=bar.update
+        )
     save_episodes(args.out, eps, goals_by_category(eps, worlds), episode_file_meta(cfg.sim, seed, stats))
-    print(f"wrote {len(eps)} episodes to {args.out} ({stats.scenes} scenes, {stats.rejected} candidates rejected:"
-          f" {stats.reasons})")
+    print(
+        f"wrote {len(eps)} episodes to {args.out} ({stats.scenes} scenes, {stats.rejected} candidates rejected:"
+        f" {stats.reasons})"
+    )
     return 0
 
 
 def cmd_sim_rollout(args) -> int:
     from tqdm import tqdm
+
     from aqf.io import ensure_writable_dir
     from aqf.sim.rollout import render_rollout
     from aqf.sim.scenarios import generate_episodes
+
     cfg = _cfg(args)
     _validate_source(args)
     out = ensure_writable_dir(args.out)
@@ -136,26 +157,39 @@ def cmd_sim_rollout(args) -> int:
     for ep in tqdm(eps, desc="rollouts", unit="ep"):
         path = out / f"{ep.episode_id}.{args.format}"
         r = render_rollout(worlds[ep.scene_id], ep, path, every=args.every)
-        rows.append({"episode_id": ep.episode_id, "file": path.name, "success": r.success, "spl": r.spl,
-                     "collisions": r.collisions, "path_length": r.path_length,
-                     "geodesic_distance": ep.geodesic_distance})
+        rows.append(
+            {
+                "episode_id": ep.episode_id,
+                "file": path.name,
+                "success": r.success,
+                "spl": r.spl,
+                "collisions": r.collisions,
+                "path_length": r.path_length,
+                "geodesic_distance": ep.geodesic_distance,
+            }
+        )
         worlds[ep.scene_id].close()
     for row in rows:
-        print(f"{row['episode_id']}: success={row['success']} spl={row['spl']:.3f} "
-              f"collisions={row['collisions']} -> {row['file']}")
+        print(
+            f"{row['episode_id']}: success={row['success']} spl={row['spl']:.3f} "
+            f"collisions={row['collisions']} -> {row['file']}"
+        )
     return 0
 
 
 def _print_bench(res: dict) -> None:
     from aqf.sim.bench import TARGETS
+
     print_bench(res, TARGETS)
 
 
 def cmd_sim_bench(args) -> int:
     from aqf.sim.bench import TARGETS, run_bench
+
     cfg = _cfg(args)
-    return bench_command(args, TARGETS, lambda: run_bench(cfg.sim, frames=args.frames, scenes=args.scenes,
-                                                          seed=cfg.seed))
+    return bench_command(
+        args, TARGETS, lambda: run_bench(cfg.sim, frames=args.frames, scenes=args.scenes, seed=cfg.seed)
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -208,28 +242,38 @@ def build_parser() -> argparse.ArgumentParser:
     from aqf.model.commands import register_bench, register_train
     from aqf.train.commands import register_bench as register_train_bench
     from aqf.train.commands import register_train as register_policy_train
+
     register_data(sub)
     register_backbone(sub)
-    tsub = add_command_group(sub, "train", "training stages: backbone (vision-language pretraining), policy "
-                                           "(joint language-action training)")
+    tsub = add_command_group(
+        sub, "train", "training stages: backbone (vision-language pretraining), policy (joint language-action training)"
+    )
     register_train(tsub)
     register_policy_train(tsub)
-    bnsub = add_command_group(sub, "bench", "benchmarks that print numbers: backbone, train, inference (sim and data: "
-                                            "`aqf sim bench`, `aqf data bench`)")
+    bnsub = add_command_group(
+        sub,
+        "bench",
+        "benchmarks that print numbers: backbone, train, inference (sim and data: `aqf sim bench`, `aqf data bench`)",
+    )
     register_bench(bnsub)
     register_train_bench(bnsub)
     from aqf.eval.commands import register as register_eval
     from aqf.eval.commands import register_bench as register_inference_bench
+
     register_inference_bench(bnsub)
     from aqf.benchmarks import register_bench as register_bench_all
+
     register_bench_all(bnsub)
     register_eval(sub)
     from aqf.analysis.commands import register as register_analysis
+
     register_analysis(sub)
 
     from aqf.reproduce.commands import register as register_reproduce
+
     register_reproduce(sub)
     from aqf.serve.commands import register as register_serve
+
     register_serve(sub)
     return p
 
@@ -237,6 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     import os
     import shlex
+
     # offline from the start (rule: nothing is downloaded at run time), before any command imports
     # huggingface_hub, which reads these once: set later, a saved tokenizer config would record
     # local_files_only differently depending on which stage a process happened to start with
@@ -253,6 +298,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except Exception as exc:
         from aqf.errors import disk_error_message
+
         message = disk_error_message(exc)
         if message is None:
             raise

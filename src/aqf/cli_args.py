@@ -8,12 +8,26 @@ from pathlib import Path
 
 
 def add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="tiny", help="a shipped preset name (tiny, study, paper; see aqf config list) or a YAML path")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config value, e.g. --set sim.camera.width=128 (repeatable)")
-    p.add_argument("--backbone", default=None, metavar="PATH",
-                   help="a local Qwen2.5-VL checkpoint folder to use instead of the tiny backbone "
-                        "(same as --set backbone.source=PATH)")
+    p.add_argument(
+        "--preset",
+        default="tiny",
+        help="a shipped preset name (tiny, study, paper; see aqf config list) or a YAML path",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value, e.g. --set sim.camera.width=128 (repeatable)",
+    )
+    p.add_argument(
+        "--backbone",
+        default=None,
+        metavar="PATH",
+        help="a local Qwen2.5-VL checkpoint folder to use instead of the tiny backbone "
+        "(same as --set backbone.source=PATH)",
+    )
 
 
 def add_command_group(sub, name: str, help: str):
@@ -26,12 +40,18 @@ def add_command_group(sub, name: str, help: str):
 
 def add_json_arg(p: argparse.ArgumentParser, default_path: str) -> None:
     """``--json [PATH]`` of the benchmark commands (see :func:`bench_command`)."""
-    p.add_argument("--json", nargs="?", const=default_path, default=None,
-                   help=f"write the numbers as JSON (default path {default_path}) and print them as one JSON line")
+    p.add_argument(
+        "--json",
+        nargs="?",
+        const=default_path,
+        default=None,
+        help=f"write the numbers as JSON (default path {default_path}) and print them as one JSON line",
+    )
 
 
 def config_from_args(args):
     from aqf.config import load_config
+
     overrides = list(args.overrides)
     if getattr(args, "backbone", None):
         overrides.append(f"backbone.source={args.backbone}")
@@ -53,6 +73,7 @@ def bench_command(args, targets: dict, run) -> int:
     """Runs a benchmark (``run()`` returns its result dict), prints it and, with ``--json [PATH]``,
     writes it atomically and prints it as one JSON line."""
     from aqf.io import atomic_write_json, ensure_writable_dir
+
     if args.json:
         ensure_writable_dir(Path(args.json).parent)
     res = run()
@@ -93,7 +114,7 @@ def positive_float(text: str) -> float:
     return v
 
 
-MAX_SEED = 2 ** 32 - 1          # numpy's SeedSequence entropy range the generators are built from
+MAX_SEED = 2**32 - 1  # numpy's SeedSequence entropy range the generators are built from
 
 
 def seed_int(text: str) -> int:
@@ -104,12 +125,14 @@ def seed_int(text: str) -> int:
 def torch_device(text: str) -> str:
     """argparse ``type`` for ``--device``: ``cpu``, ``cuda`` or ``cuda:N``, checked against this machine."""
     import re
+
     if text == "cpu":
         return text
     m = re.fullmatch(r"cuda(?::(\d+))?", text)
     if not m:
         raise argparse.ArgumentTypeError(f"expected cpu, cuda or cuda:N, got '{text}'")
     import torch
+
     if not torch.cuda.is_available():
         raise argparse.ArgumentTypeError(f"'{text}' was asked for but this machine has no CUDA device (use cpu)")
     if m.group(1) is not None and int(m.group(1)) >= torch.cuda.device_count():

@@ -20,9 +20,9 @@ from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
 import yaml
 
-from aqf.errors import ConfigError
 from aqf.analysis.configuration_analysis import AnalysisConfig
 from aqf.data.configuration_data import DataConfig
+from aqf.errors import ConfigError
 from aqf.eval.configuration_eval import EvalConfig
 from aqf.model.configuration_backbone import BackboneConfig
 from aqf.model.configuration_vla import PolicyConfig
@@ -86,8 +86,11 @@ class _UniqueKeyLoader(yaml.SafeLoader):
             key = self.construct_object(key_node, deep=deep)
             if key in seen:
                 raise yaml.constructor.ConstructorError(
-                    None, None, f"key '{key}' appears twice (lines {seen[key] + 1} and {key_node.start_mark.line + 1})",
-                    key_node.start_mark)
+                    None,
+                    None,
+                    f"key '{key}' appears twice (lines {seen[key] + 1} and {key_node.start_mark.line + 1})",
+                    key_node.start_mark,
+                )
             seen[key] = key_node.start_mark.line
         return super().construct_mapping(node, deep=deep)
 
@@ -155,7 +158,7 @@ def _set_dotted(tree: dict, key: str, value: Any) -> None:
         if nxt is None:
             nxt = node[part] = {}
         elif not isinstance(nxt, dict):
-            raise ConfigError(f"config key '{'.'.join(parts[:i + 1])}' is not a section")
+            raise ConfigError(f"config key '{'.'.join(parts[: i + 1])}' is not a section")
         node = nxt
     node[parts[-1]] = value
 
@@ -172,7 +175,9 @@ def read_preset_tree(path: Path, _chain: tuple[Path, ...] = ()) -> dict:
     """The mapping of a preset file with its ``extends: NAME`` chain resolved (base first)."""
     path = path.resolve()
     if path in _chain:
-        raise ConfigError(f"config file '{path}' extends itself (chain: {' -> '.join(p.stem for p in _chain + (path,))})")
+        raise ConfigError(
+            f"config file '{path}' extends itself (chain: {' -> '.join(p.stem for p in _chain + (path,))})"
+        )
     tree = _read_yaml(path)
     base = tree.pop("extends", None)
     if base is None:
@@ -277,7 +282,7 @@ def _coerce(tp: Any, value: Any, key: str) -> Any:
     if tp is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             return float(value)
-        if isinstance(value, str):           # YAML 1.1 reads "1e-3" (no dot) as a string
+        if isinstance(value, str):  # YAML 1.1 reads "1e-3" (no dot) as a string
             try:
                 return float(value)
             except ValueError:
@@ -314,8 +319,22 @@ def dump_yaml(cfg: Any) -> str:
         if isinstance(x, (list, tuple)):
             return [plain(v) for v in x]
         return x
+
     return yaml.safe_dump(plain(to_dict(cfg)), sort_keys=False)
 
 
-__all__ = ["AQFConfig", "apply_overrides", "load_config", "from_dict", "to_dict", "dump_yaml", "list_presets",
-           "parse_override", "config_dir", "packaged_path", "merge_trees", "read_preset_tree", "config_differences"]
+__all__ = [
+    "AQFConfig",
+    "apply_overrides",
+    "load_config",
+    "from_dict",
+    "to_dict",
+    "dump_yaml",
+    "list_presets",
+    "parse_override",
+    "config_dir",
+    "packaged_path",
+    "merge_trees",
+    "read_preset_tree",
+    "config_differences",
+]

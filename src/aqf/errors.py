@@ -35,17 +35,26 @@ def require(cond: bool, msg: str) -> None:
 
 
 # errno values that mean "the disk cannot take this write", whatever wrote it
-_DISK_ERRNOS = {"ENOSPC": "no space left on the device", "EDQUOT": "disk quota exceeded",
-                "EROFS": "read-only file system", "EFBIG": "file too large for this file system"}
+_DISK_ERRNOS = {
+    "ENOSPC": "no space left on the device",
+    "EDQUOT": "disk quota exceeded",
+    "EROFS": "read-only file system",
+    "EFBIG": "file too large for this file system",
+}
 # libraries that wrap the OS error in their own type keep its text (safetensors, torch.save, arrow)
-_DISK_TEXTS = {"No space left on device": "ENOSPC", "Disk quota exceeded": "EDQUOT",
-               "Read-only file system": "EROFS", "File too large": "EFBIG"}
+_DISK_TEXTS = {
+    "No space left on device": "ENOSPC",
+    "Disk quota exceeded": "EDQUOT",
+    "Read-only file system": "EROFS",
+    "File too large": "EFBIG",
+}
 
 
 def disk_error_message(exc: BaseException) -> str | None:
     """One line for an error caused by a full, read-only or quota-limited disk (the file named when
     known), or None when ``exc`` is something else. Checked through the exception's causes."""
     import errno as errno_mod
+
     seen = set()
     e: BaseException | None = exc
     while e is not None and id(e) not in seen:
@@ -56,7 +65,9 @@ def disk_error_message(exc: BaseException) -> str | None:
         if name in _DISK_ERRNOS:
             where = getattr(e, "filename", None)
             place = f" while writing '{where}'" if where else ""
-            return (f"{_DISK_ERRNOS[name]}{place} ({name}); free space (or choose another --out) and re-run: "
-                    "resumable commands continue from their last finished step")
+            return (
+                f"{_DISK_ERRNOS[name]}{place} ({name}); free space (or choose another --out) and re-run: "
+                "resumable commands continue from their last finished step"
+            )
         e = e.__cause__ or e.__context__
     return None

@@ -52,8 +52,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """
     target = Path(path)
     ensure_writable_dir(target.parent)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.stem}.", suffix="".join(target.suffixes) or ".tmp",
-                               dir=target.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.stem}.", suffix="".join(target.suffixes) or ".tmp", dir=target.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     try:
@@ -71,13 +70,14 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     renames it to ``path`` only if the block succeeds; otherwise it is removed, so a failed write
     (a full disk, a crash) leaves nothing that blocks a re-run."""
     import shutil
+
     target = Path(path)
     ensure_writable_dir(target.parent)
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
     try:
         yield tmp
         if target.is_dir():
-            target.rmdir()                  # empty (checked by the caller); rename needs it gone or empty
+            target.rmdir()  # empty (checked by the caller); rename needs it gone or empty
         os.replace(tmp, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -33,8 +33,10 @@ def check_plain_text(text: str, what: str) -> str:
     tok = special_token_in(text)
     if tok is not None:
         shown = tok if len(tok) <= 40 else tok[:39] + "…"
-        raise SpecialTokenError(f"{what} contains the special token '{shown}'; special tokens (<|...|>) are "
-                                "not allowed in task or instruction text")
+        raise SpecialTokenError(
+            f"{what} contains the special token '{shown}'; special tokens (<|...|>) are "
+            "not allowed in task or instruction text"
+        )
     return text
 
 

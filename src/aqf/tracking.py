@@ -42,8 +42,9 @@ def check_names(report_to: list[str]) -> list[str]:
         raise TrackerError(f"train.report_to: 'none' cannot be combined with trackers, got {names}")
     bad = [n for n in names if n not in TRACKERS]
     if bad:
-        raise TrackerError(f"train.report_to has unknown tracker(s) {', '.join(bad)} "
-                           f"(choose from {', '.join(TRACKERS)}, or none)")
+        raise TrackerError(
+            f"train.report_to has unknown tracker(s) {', '.join(bad)} (choose from {', '.join(TRACKERS)}, or none)"
+        )
     if len(set(names)) != len(names):
         raise TrackerError(f"train.report_to names a tracker twice: {names}")
     return names
@@ -63,8 +64,10 @@ def check_installed(report_to: list[str]) -> list[str]:
     names = check_names(report_to)
     missing = [n for n in names if not _installed(n)]
     if missing:
-        raise TrackerError(f"train.report_to names {', '.join(missing)}, which is not installed "
-                           f"({'; '.join(INSTALL_HINT[n] for n in missing)})")
+        raise TrackerError(
+            f"train.report_to names {', '.join(missing)}, which is not installed "
+            f"({'; '.join(INSTALL_HINT[n] for n in missing)})"
+        )
     return names
 
 
@@ -131,6 +134,7 @@ def log_summary(report_to: list[str], run_dir: str | Path, name: str, metrics: d
 
 def _tensorboard(run_dir: Path, name: str, flat: dict, step: int) -> None:
     from torch.utils.tensorboard import SummaryWriter
+
     writer = SummaryWriter(log_dir=str(run_dir / "logs" / "summary"))
     try:
         for k, v in flat.items():
@@ -141,8 +145,14 @@ def _tensorboard(run_dir: Path, name: str, flat: dict, step: int) -> None:
 
 def _wandb(run_dir: Path, name: str, flat: dict, step: int) -> None:
     import wandb
-    run = wandb.init(project=os.environ.get("WANDB_PROJECT", PROJECT), name=name, dir=os.environ["WANDB_DIR"],
-                     mode=os.environ.get("WANDB_MODE", "offline"), job_type="summary")
+
+    run = wandb.init(
+        project=os.environ.get("WANDB_PROJECT", PROJECT),
+        name=name,
+        dir=os.environ["WANDB_DIR"],
+        mode=os.environ.get("WANDB_MODE", "offline"),
+        job_type="summary",
+    )
     try:
         run.log(flat, step=step)
         run.summary.update(flat)
@@ -152,11 +162,20 @@ def _wandb(run_dir: Path, name: str, flat: dict, step: int) -> None:
 
 def _mlflow(run_dir: Path, name: str, flat: dict, step: int) -> None:
     import mlflow
+
     mlflow.set_tracking_uri(os.environ["MLFLOW_TRACKING_URI"])
     mlflow.set_experiment(os.environ.get("MLFLOW_EXPERIMENT_NAME", PROJECT))
     with mlflow.start_run(run_name=name):
         mlflow.log_metrics(flat, step=step)
 
 
-__all__ = ["TRACKERS", "TrackerError", "check_names", "check_installed", "offline_defaults", "tracker_env",
-           "flatten_numbers", "log_summary"]
+__all__ = [
+    "TRACKERS",
+    "TrackerError",
+    "check_names",
+    "check_installed",
+    "offline_defaults",
+    "tracker_env",
+    "flatten_numbers",
+    "log_summary",
+]

@@ -29,7 +29,12 @@ from aqf.io import atomic_write_json, ensure_writable_dir
 
 REFERENCE = "action_update_blocked"
 LEVELS = ("action", "action_repr", "instr_repr", "img_repr")
-LEVEL_TITLES = {"action": "Action", "action_repr": "Action Repr.", "instr_repr": "Instr. Repr.", "img_repr": "Img. Repr."}
+LEVEL_TITLES = {
+    "action": "Action",
+    "action_repr": "Action Repr.",
+    "instr_repr": "Instr. Repr.",
+    "img_repr": "Img. Repr.",
+}
 SIDED = ("veer", "turn", "sharp_turn", "arc")
 
 
@@ -42,23 +47,42 @@ def policy_dir(run: str | Path) -> Path:
 def run_info(run: str | Path) -> dict:
     """Interface, routing and architecture of a run (errors name what is wrong)."""
     from aqf.model.checkpoint import read_policy_meta
+
     pol = policy_dir(run)
     meta = read_policy_meta(pol)
     cfg = meta["config"]
-    bb = json.loads((pol / "backbone" / "config.json").read_text()) if (pol / "backbone" / "config.json").is_file() else {}
+    bb = (
+        json.loads((pol / "backbone" / "config.json").read_text())
+        if (pol / "backbone" / "config.json").is_file()
+        else {}
+    )
     text = bb.get("text_config", bb)
-    arch = {"interface": meta["interface"], "interface_config": cfg["policy"][meta["interface"]],
-            "head": {k: v for k, v in cfg["policy"]["head"].items() if k not in ("inference_steps", "num_samples", "sampler")},
-            "hidden_size": text.get("hidden_size"), "layers": text.get("num_hidden_layers")}
-    return {"run": Path(run), "policy": pol, "interface": meta["interface"], "routing": meta["routing"],
-            "step": meta.get("step"), "arch": arch}
+    arch = {
+        "interface": meta["interface"],
+        "interface_config": cfg["policy"][meta["interface"]],
+        "head": {
+            k: v for k, v in cfg["policy"]["head"].items() if k not in ("inference_steps", "num_samples", "sampler")
+        },
+        "hidden_size": text.get("hidden_size"),
+        "layers": text.get("num_hidden_layers"),
+    }
+    return {
+        "run": Path(run),
+        "policy": pol,
+        "interface": meta["interface"],
+        "routing": meta["routing"],
+        "step": meta.get("step"),
+        "arch": arch,
+    }
 
 
 def check_pair(a: dict, b: dict) -> None:
     if a["arch"] != b["arch"]:
         diff = sorted(k for k in a["arch"] if a["arch"][k] != b["arch"].get(k))
-        raise AQFError(f"'{a['run']}' and '{b['run']}' have different architectures ({', '.join(diff)} differ); "
-                       "rewriting and attention are only compared between architecture-matched runs")
+        raise AQFError(
+            f"'{a['run']}' and '{b['run']}' have different architectures ({', '.join(diff)} differ); "
+            "rewriting and attention are only compared between architecture-matched runs"
+        )
 
 
 def group_runs(runs: list[str | Path]) -> dict[str, dict[str, dict]]:
@@ -70,13 +94,16 @@ def group_runs(runs: list[str | Path]) -> dict[str, dict[str, dict]]:
         info = run_info(r)
         g = groups.setdefault(info["interface"], {})
         if info["routing"] in g:
-            raise AQFError(f"two {info['interface']} runs with routing {info['routing']}: '{g[info['routing']]['run']}' "
-                           f"and '{r}'")
+            raise AQFError(
+                f"two {info['interface']} runs with routing {info['routing']}: '{g[info['routing']]['run']}' and '{r}'"
+            )
         g[info["routing"]] = info
     for iface, g in groups.items():
         if REFERENCE not in g:
-            raise AQFError(f"no {REFERENCE} reference run for {iface} (got {', '.join(g)}); train one with "
-                           f"`aqf train policy --interface {iface} --routing {REFERENCE}`")
+            raise AQFError(
+                f"no {REFERENCE} reference run for {iface} (got {', '.join(g)}); train one with "
+                f"`aqf train policy --interface {iface} --routing {REFERENCE}`"
+            )
         for info in g.values():
             check_pair(g[REFERENCE], info)
     return groups
@@ -95,8 +122,10 @@ def select_rows(table, cfg) -> tuple[list[dict], list[dict]]:
             if phrase_span(table[i]["instruction"].split(), table[i]["instruction"]):
                 att.append(i)
     if not left or not right:
-        raise AQFError(f"the analysis data has {len(left)} explicit-left and {len(right)} explicit-right rows; "
-                       "both are needed for the directional distinction (use a larger or another split)")
+        raise AQFError(
+            f"the analysis data has {len(left)} explicit-left and {len(right)} explicit-right rows; "
+            "both are needed for the directional distinction (use a larger or another split)"
+        )
     n = min(ac.max_per_class, len(left), len(right))
     pick = left[:n] + right[:n]
     rows = [dict(table[i], label="left" if k < n else "right") for k, i in enumerate(pick)]
@@ -132,14 +161,24 @@ def rewriting(f: Features, ref: Features, n_rows: int, tau: float) -> dict:
     for w, g, c in zip(words, groups, cd):
         if g in ("control", "spatial"):
             per_word.setdefault(w, []).append(float(c))
-    return {"tokens": int(len(h)), "cosine_mean": float(cos_sim.mean()), "cosine_std": float(cos_sim.std()),
-            "l2_mean": float(l2.mean()), "l2_std": float(l2.std()), "drift_energy_mean": float(energy.mean()),
-            "active_dim_fraction_mean": float(adf.mean()), "subspace": sub,
-            "group_shares": M.group_shares(energy, groups, TOKEN_GROUPS),
-            "word_cosine_distance": {w: float(np.mean(v)) for w, v in sorted(per_word.items())},
-            "curves": {"drift_energy": np.sort(energy).tolist(), "active_dim_fraction": np.sort(adf)[::-1].tolist(),
-                       "dim_active_token_fraction": np.sort(M.dim_active_token_fraction(h, r, tau))[::-1].tolist(),
-                       "energy_vs_adf": [energy.tolist(), adf.tolist()]}}
+    return {
+        "tokens": int(len(h)),
+        "cosine_mean": float(cos_sim.mean()),
+        "cosine_std": float(cos_sim.std()),
+        "l2_mean": float(l2.mean()),
+        "l2_std": float(l2.std()),
+        "drift_energy_mean": float(energy.mean()),
+        "active_dim_fraction_mean": float(adf.mean()),
+        "subspace": sub,
+        "group_shares": M.group_shares(energy, groups, TOKEN_GROUPS),
+        "word_cosine_distance": {w: float(np.mean(v)) for w, v in sorted(per_word.items())},
+        "curves": {
+            "drift_energy": np.sort(energy).tolist(),
+            "active_dim_fraction": np.sort(adf)[::-1].tolist(),
+            "dim_active_token_fraction": np.sort(M.dim_active_token_fraction(h, r, tau))[::-1].tolist(),
+            "energy_vs_adf": [energy.tolist(), adf.tolist()],
+        },
+    }
 
 
 def attention_compare(f: Features, ref: Features, offset: int, top_fraction: float) -> dict:
@@ -151,22 +190,38 @@ def attention_compare(f: Features, ref: Features, offset: int, top_fraction: flo
             continue
         grid = ref.grid[b]
         rows.append(M.attention_stability(a.mean((0, 1)), r.mean((0, 1)), grid, top_fraction))
-        per_head.append([[M.attention_stability(a[i, j], r[i, j], grid, top_fraction)["reference_region_mass"]
-                          for j in range(a.shape[1])] for i in range(a.shape[0])])
+        per_head.append(
+            [
+                [
+                    M.attention_stability(a[i, j], r[i, j], grid, top_fraction)["reference_region_mass"]
+                    for j in range(a.shape[1])
+                ]
+                for i in range(a.shape[0])
+            ]
+        )
     if not rows:
         return {"rows": 0}
     keys = rows[0].keys()
-    return {"rows": len(rows), "mean": {k: float(np.nanmean([x[k] for x in rows])) for k in keys},
-            "per_row": rows, "per_head_reference_mass": np.mean(per_head, axis=0).tolist()}
+    return {
+        "rows": len(rows),
+        "mean": {k: float(np.nanmean([x[k] for x in rows])) for k in keys},
+        "per_row": rows,
+        "per_head_reference_mass": np.mean(per_head, axis=0).tolist(),
+    }
 
 
 def grad_norm_curve(run: Path) -> list[tuple[int, float]]:
     """(step, backbone L_action gradient norm) from the run's training log."""
-    for f in [run / "metrics.json"] + sorted(run.glob("checkpoints/checkpoint-*/trainer_state.json"),
-                                             key=lambda p: -int(p.parent.name.split("-")[1])):
+    for f in [run / "metrics.json"] + sorted(
+        run.glob("checkpoints/checkpoint-*/trainer_state.json"), key=lambda p: -int(p.parent.name.split("-")[1])
+    ):
         if f.is_file():
             hist = json.loads(f.read_text()).get("log_history", [])
-            pts = [(int(h["step"]), float(h["grad_norm/backbone_action"])) for h in hist if "grad_norm/backbone_action" in h]
+            pts = [
+                (int(h["step"]), float(h["grad_norm/backbone_action"]))
+                for h in hist
+                if "grad_norm/backbone_action" in h
+            ]
             if pts:
                 return pts
     return []
@@ -181,12 +236,20 @@ def checkpoints_of(run: Path) -> list[tuple[int, Path]]:
 
 
 # --------------------------------------------------------------------------- the command
-def analyze(runs: list[str | Path], data: str | Path, out: str | Path, cfg=None, over_training: bool = True,
-            show_progress: bool = True) -> dict:
+def analyze(
+    runs: list[str | Path],
+    data: str | Path,
+    out: str | Path,
+    cfg=None,
+    over_training: bool = True,
+    show_progress: bool = True,
+) -> dict:
     from tqdm import tqdm
+
     from aqf.config import AQFConfig
     from aqf.data.store import load_dataset_dir
     from aqf.model.checkpoint import load_policy
+
     cfg = cfg or AQFConfig()
     ac = cfg.analysis
     groups = group_runs(runs)
@@ -197,28 +260,50 @@ def analyze(runs: list[str | Path], data: str | Path, out: str | Path, cfg=None,
     out = ensure_writable_dir(out)
     jobs = [(iface, routing, info) for iface, g in groups.items() for routing, info in g.items()]
     ckpts = {(i, r): (checkpoints_of(info["run"]) if over_training else []) for i, r, info in jobs}
-    bar = tqdm(total=len(jobs) + sum(len(v) for v in ckpts.values()), unit="model", desc="analyze",
-               disable=not show_progress, dynamic_ncols=True)
+    bar = tqdm(
+        total=len(jobs) + sum(len(v) for v in ckpts.values()),
+        unit="model",
+        desc="analyze",
+        disable=not show_progress,
+        dynamic_ncols=True,
+    )
     feats: dict[tuple[str, str], Features] = {}
-    res: dict = {"data": str(Path(data).resolve()), "rows": {"left": labels.count("left"), "right": labels.count("right"),
-                                                             "attention": len(a_rows)},
-                 "config": asdict(ac), "runs": {}, "distinction": {}, "over_training": {}, "grad_norm": {},
-                 "rewriting": {}, "attention": {}}
+    res: dict = {
+        "data": str(Path(data).resolve()),
+        "rows": {"left": labels.count("left"), "right": labels.count("right"), "attention": len(a_rows)},
+        "config": asdict(ac),
+        "runs": {},
+        "distinction": {},
+        "over_training": {},
+        "grad_norm": {},
+        "rewriting": {},
+        "attention": {},
+    }
     try:
         for iface, routing, info in jobs:
             lp = load_policy(info["policy"])
             f = extract(lp.model, lp.cfg, rows, True, ac.num_samples, ac.batch_size, cfg.seed)
             feats[(iface, routing)] = f
             key = f"{iface}/{routing}"
-            res["runs"][key] = {"run": str(info["run"]), "step": info["step"], "eager_max_abs_diff": f.eager_max_abs_diff}
+            res["runs"][key] = {
+                "run": str(info["run"]),
+                "step": info["step"],
+                "eager_max_abs_diff": f.eager_max_abs_diff,
+            }
             res["distinction"][key] = distinction(f, labels)
             res["grad_norm"][key] = grad_norm_curve(info["run"])
             bar.update(1)
             series = []
             for step, c in ckpts[(iface, routing)]:
                 lc = load_policy(c)
-                series.append({"step": step, **distinction(extract(lc.model, lc.cfg, d_rows, False, ac.num_samples,
-                                                                   ac.batch_size, cfg.seed), labels)})
+                series.append(
+                    {
+                        "step": step,
+                        **distinction(
+                            extract(lc.model, lc.cfg, d_rows, False, ac.num_samples, ac.batch_size, cfg.seed), labels
+                        ),
+                    }
+                )
                 bar.update(1)
             res["over_training"][key] = series
         for iface, g in groups.items():
@@ -233,6 +318,7 @@ def analyze(runs: list[str | Path], data: str | Path, out: str | Path, cfg=None,
     finally:
         bar.close()
     from aqf.analysis.report import write_outputs
+
     write_outputs(res, out, feats, rows, len(d_rows), cfg)
     atomic_write_json(out / "analysis.json", res)
     return res
@@ -243,4 +329,3 @@ def load_analysis(out: str | Path) -> dict:
     if not f.is_file():
         raise AQFError(f"'{out}' holds no analysis.json (run `aqf analyze` first)")
     return json.loads(f.read_text())
-

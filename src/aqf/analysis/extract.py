@@ -24,8 +24,24 @@ from aqf.data.grammar import OBJECT_NOUNS, parse
 from aqf.errors import AQFError
 
 TOKEN_GROUPS = ("boundary", "control", "spatial", "other")
-CONTROL_WORDS = frozenset({"move", "go", "turn", "veer", "arc", "make", "stop", "follow", "head", "pass", "forward",
-                           "straight", "sharp", "slightly"})
+CONTROL_WORDS = frozenset(
+    {
+        "move",
+        "go",
+        "turn",
+        "veer",
+        "arc",
+        "make",
+        "stop",
+        "follow",
+        "head",
+        "pass",
+        "forward",
+        "straight",
+        "sharp",
+        "slightly",
+    }
+)
 SPATIAL_WORDS = frozenset({"left", "right", "ahead", "around", "towards", "toward", "through", "front", "back"})
 EAGER_TOLERANCE = 1e-3
 BACKBONE_INPUTS = ("input_ids", "attention_mask", "pixel_values", "image_grid_thw", "mm_token_type_ids")
@@ -55,7 +71,7 @@ def phrase_span(words: list[str], instruction: str) -> list[int]:
     for noun in sorted(nouns, key=len, reverse=True):
         parts = noun.split()
         for i in range(len(clean) - len(parts) + 1):
-            if clean[i:i + len(parts)] == parts:
+            if clean[i : i + len(parts)] == parts:
                 return list(range(i, i + len(parts)))
     return []
 
@@ -84,11 +100,13 @@ def _grid(thw: torch.Tensor, merge: int) -> tuple[int, int]:
 
 
 @torch.no_grad()
-def extract(model, cfg, rows: list[dict], attention: bool = True, num_samples: int = 8, batch_size: int = 16,
-            seed: int = 0) -> Features:
+def extract(
+    model, cfg, rows: list[dict], attention: bool = True, num_samples: int = 8, batch_size: int = 16, seed: int = 0
+) -> Features:
     """Features of ``rows`` (dicts with ``image``, ``task``, ``instruction``) under ``model`` (NavVLA)."""
     from aqf.model.policy import representative_index
     from aqf.model.sequence import SequenceBuilder, frame_array
+
     builder = SequenceBuilder(model.processor, cfg.backbone)
     tok = model.processor.tokenizer
     ids = model.ids
@@ -99,7 +117,7 @@ def extract(model, cfg, rows: list[dict], attention: bool = True, num_samples: i
     default_impl = model.backbone.config._attn_implementation
     h = model.cfg.head
     for lo in range(0, len(rows), batch_size):
-        chunk = rows[lo:lo + batch_size]
+        chunk = rows[lo : lo + batch_size]
         batch = builder.collate([builder.encode(frame_array(r["image"]), r["task"], r["instruction"]) for r in chunk])
         inputs = {k: batch[k] for k in BACKBONE_INPUTS}
         try:
@@ -115,9 +133,15 @@ def extract(model, cfg, rows: list[dict], attention: bool = True, num_samples: i
             max_diff = max(max_diff, float((hs - ref).abs().max()))
         pack = model.parse(batch["input_ids"], out, batch["attention_mask"])
         iface = model.interface(pack)
-        noise = torch.stack([torch.randn((num_samples, h.horizon, h.action_dim),
-                                         generator=torch.Generator().manual_seed(seed * 100_003 + lo + i))
-                             for i in range(len(chunk))])
+        noise = torch.stack(
+            [
+                torch.randn(
+                    (num_samples, h.horizon, h.action_dim),
+                    generator=torch.Generator().manual_seed(seed * 100_003 + lo + i),
+                )
+                for i in range(len(chunk))
+            ]
+        )
         samples = model.sample_from_latent(iface.z, num_samples, None, None, noise)
         best = representative_index(samples)
         acts.append(samples[torch.arange(len(chunk)), best].flatten(1).numpy())
@@ -139,12 +163,24 @@ def extract(model, cfg, rows: list[dict], attention: bool = True, num_samples: i
             q = pos[torch.tensor(span)]
             img = pack.image_positions[b]
             per_layer = []
-            for a in out.attentions:                         # (B, heads, T, T): query x key
-                m = a[b][:, q][:, :, img].float().mean(1)     # (heads, N_I)
+            for a in out.attentions:  # (B, heads, T, T): query x key
+                m = a[b][:, q][:, :, img].float().mean(1)  # (heads, N_I)
                 per_layer.append((m / m.sum(-1, keepdim=True).clamp_min(1e-12)).numpy())
             atts.append(np.stack(per_layer))
     if attention and max_diff > EAGER_TOLERANCE:
-        raise AQFError(f"the eager attention pass differs from the default one by {max_diff:.2e} (> {EAGER_TOLERANCE}); "
-                       "attention maps would not describe the evaluated model")
-    return Features(np.concatenate(acts), np.concatenate(zs), np.concatenate(ins), np.concatenate(ims), toks, words,
-                    groups, atts, grids, max_diff)
+        raise AQFError(
+            f"the eager attention pass differs from the default one by {max_diff:.2e} (> {EAGER_TOLERANCE}); "
+            "attention maps would not describe the evaluated model"
+        )
+    return Features(
+        np.concatenate(acts),
+        np.concatenate(zs),
+        np.concatenate(ins),
+        np.concatenate(ims),
+        toks,
+        words,
+        groups,
+        atts,
+        grids,
+        max_diff,
+    )

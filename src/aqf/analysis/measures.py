@@ -56,18 +56,18 @@ def mean_cosine(a, b) -> float:
 # --------------------------------------------------------------------------- token rewriting
 def drift_energy(h, h_ref) -> np.ndarray:
     d = _2d(h) - _2d(h_ref)
-    return (d ** 2).mean(1)
+    return (d**2).mean(1)
 
 
 def active_dim_fraction(h, h_ref, tau: float = 0.1) -> np.ndarray:
     h, r = _2d(h), _2d(h_ref)
-    rms = np.sqrt((r ** 2).mean(1, keepdims=True))
+    rms = np.sqrt((r**2).mean(1, keepdims=True))
     return (np.abs(h - r) > tau * rms).mean(1)
 
 
 def active_mask(h, h_ref, tau: float = 0.1) -> np.ndarray:
     h, r = _2d(h), _2d(h_ref)
-    return np.abs(h - r) > tau * np.sqrt((r ** 2).mean(1, keepdims=True))
+    return np.abs(h - r) > tau * np.sqrt((r**2).mean(1, keepdims=True))
 
 
 def dim_active_token_fraction(h, h_ref, tau: float = 0.1) -> np.ndarray:
@@ -90,19 +90,28 @@ def subspace_stats(drift) -> dict:
     """Spectrum statistics of a drift matrix (N tokens, d) (see the module docstring)."""
     d = _2d(drift)
     s = np.linalg.svd(d, compute_uv=False) if d.size else np.zeros(0)
-    power = s ** 2
+    power = s**2
     total = float(power.sum())
-    out = {"mean_square": float((d ** 2).sum(1).mean()) if len(d) else 0.0, "tokens": int(len(d))}
+    out = {"mean_square": float((d**2).sum(1).mean()) if len(d) else 0.0, "tokens": int(len(d))}
     if total <= 0:
-        return out | {"effective_rank": 0.0, "top5_share": float("nan"), "top10_share": float("nan"),
-                      "tail20_share": float("nan"), "spectrum": []}
+        return out | {
+            "effective_rank": 0.0,
+            "top5_share": float("nan"),
+            "top10_share": float("nan"),
+            "tail20_share": float("nan"),
+            "spectrum": [],
+        }
     p = s / s.sum()
     p = p[p > 0]
     share = np.cumsum(power) / total
     pick = lambda k: float(share[min(k, len(share)) - 1])  # noqa: E731
-    return out | {"effective_rank": float(np.exp(-(p * np.log(p)).sum())), "top5_share": pick(5),
-                  "top10_share": pick(10), "tail20_share": float(1.0 - pick(20)),
-                  "spectrum": (power / total).tolist()}
+    return out | {
+        "effective_rank": float(np.exp(-(p * np.log(p)).sum())),
+        "top5_share": pick(5),
+        "top10_share": pick(10),
+        "tail20_share": float(1.0 - pick(20)),
+        "spectrum": (power / total).tolist(),
+    }
 
 
 def group_shares(energy, groups, names) -> dict[str, float]:
@@ -133,6 +142,11 @@ def attention_stability(p, r, grid: tuple[int, int], top_fraction: float = 0.1) 
     mass = float(p[list(ref_top)].sum())
     corr = float(np.corrcoef(p, r)[0, 1]) if p.std() > 0 and r.std() > 0 else float("nan")
     inter = len(ref_top & p_top)
-    return {"reference_region_mass": mass, "non_reference_mass": 1.0 - mass,
-            "centre_shift": float(np.linalg.norm(centre(p) - centre(r))), "correlation": corr,
-            "topk_iou": inter / len(ref_top | p_top), "recall": inter / len(ref_top)}
+    return {
+        "reference_region_mass": mass,
+        "non_reference_mass": 1.0 - mass,
+        "centre_shift": float(np.linalg.norm(centre(p) - centre(r))),
+        "correlation": corr,
+        "topk_iou": inter / len(ref_top | p_top),
+        "recall": inter / len(ref_top),
+    }

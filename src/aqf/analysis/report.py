@@ -13,12 +13,22 @@ from aqf.eval.figures import pyplot
 from aqf.eval.tables import markdown_table
 from aqf.io import atomic_write_text
 
-ROUTING_TITLES = {"action_update_blocked": "Action update blocked", "vision_encoder_frozen": "Vision encoder frozen",
-                  "lang_backbone_blocked": "Lang. backbone blocked", "full_update": "Full update",
-                  "block_image_route": "Image route blocked", "block_instruction_route": "Instruction route blocked"}
+ROUTING_TITLES = {
+    "action_update_blocked": "Action update blocked",
+    "vision_encoder_frozen": "Vision encoder frozen",
+    "lang_backbone_blocked": "Lang. backbone blocked",
+    "full_update": "Full update",
+    "block_image_route": "Image route blocked",
+    "block_instruction_route": "Instruction route blocked",
+}
 IFACE_TITLES = {"direct_fusion": "Direct fusion", "action_qformer": "Action QFormer"}
 LEVELS = ("action", "action_repr", "instr_repr", "img_repr")
-LEVEL_TITLES = {"action": "Action", "action_repr": "Action Repr.", "instr_repr": "Instr. Repr.", "img_repr": "Img. Repr."}
+LEVEL_TITLES = {
+    "action": "Action",
+    "action_repr": "Action Repr.",
+    "instr_repr": "Instr. Repr.",
+    "img_repr": "Img. Repr.",
+}
 
 
 def _split(key: str) -> tuple[str, str]:
@@ -28,53 +38,131 @@ def _split(key: str) -> tuple[str, str]:
 
 def tables(res: dict) -> dict[str, str]:
     t = {}
-    rows = [[*_split(k)] + [f"{d[lv]['cosine']:.3f}" for lv in LEVELS] + [f"{d[lv]['fisher']:.3f}" for lv in LEVELS]
-            for k, d in res["distinction"].items()]
-    t["distinction"] = markdown_table(["Interface", "Gradient setting"] + [f"cos {LEVEL_TITLES[lv]} ↓" for lv in LEVELS]
-                                      + [f"Fisher {LEVEL_TITLES[lv]} ↑" for lv in LEVELS], rows)
+    rows = [
+        [*_split(k)] + [f"{d[lv]['cosine']:.3f}" for lv in LEVELS] + [f"{d[lv]['fisher']:.3f}" for lv in LEVELS]
+        for k, d in res["distinction"].items()
+    ]
+    t["distinction"] = markdown_table(
+        ["Interface", "Gradient setting"]
+        + [f"cos {LEVEL_TITLES[lv]} ↓" for lv in LEVELS]
+        + [f"Fisher {LEVEL_TITLES[lv]} ↑" for lv in LEVELS],
+        rows,
+    )
     rw = res["rewriting"]
     t["tokenwise"] = markdown_table(
-        ["Interface", "Comparison", "Cosine Mean", "Cosine Std", "L2 Mean", "L2 Std", "Drift energy", "Active-dim fraction"],
-        [[*_split(k), f"{v['cosine_mean']:.3f}", f"{v['cosine_std']:.3f}", f"{v['l2_mean']:.3f}", f"{v['l2_std']:.3f}",
-          f"{v['drift_energy_mean']:.4g}", f"{v['active_dim_fraction_mean']:.3f}"] for k, v in rw.items()])
+        [
+            "Interface",
+            "Comparison",
+            "Cosine Mean",
+            "Cosine Std",
+            "L2 Mean",
+            "L2 Std",
+            "Drift energy",
+            "Active-dim fraction",
+        ],
+        [
+            [
+                *_split(k),
+                f"{v['cosine_mean']:.3f}",
+                f"{v['cosine_std']:.3f}",
+                f"{v['l2_mean']:.3f}",
+                f"{v['l2_std']:.3f}",
+                f"{v['drift_energy_mean']:.4g}",
+                f"{v['active_dim_fraction_mean']:.3f}",
+            ]
+            for k, v in rw.items()
+        ],
+    )
     t["subspace"] = markdown_table(
         ["Interface", "Comparison", "Mean Sq.", "Eff. Rank", "Top-5 Var.", "Top-10 Var.", "Tail@20"],
-        [[*_split(k), f"{v['subspace']['mean_square']:.4g}", f"{v['subspace']['effective_rank']:.2f}",
-          f"{v['subspace']['top5_share']:.3f}", f"{v['subspace']['top10_share']:.3f}",
-          f"{v['subspace']['tail20_share']:.3f}"] for k, v in rw.items()])
+        [
+            [
+                *_split(k),
+                f"{v['subspace']['mean_square']:.4g}",
+                f"{v['subspace']['effective_rank']:.2f}",
+                f"{v['subspace']['top5_share']:.3f}",
+                f"{v['subspace']['top10_share']:.3f}",
+                f"{v['subspace']['tail20_share']:.3f}",
+            ]
+            for k, v in rw.items()
+        ],
+    )
     t["rewrite_share"] = markdown_table(
         ["Interface", "Comparison"] + [g.capitalize() for g in TOKEN_GROUPS],
-        [[*_split(k)] + [f"{v['group_shares'][g]:.3f}" for g in TOKEN_GROUPS] for k, v in rw.items()])
+        [[*_split(k)] + [f"{v['group_shares'][g]:.3f}" for g in TOKEN_GROUPS] for k, v in rw.items()],
+    )
     att = {k: v for k, v in res["attention"].items() if v.get("rows")}
     akeys = ("reference_region_mass", "centre_shift", "correlation", "topk_iou", "recall", "non_reference_mass")
     t["attention"] = markdown_table(
-        ["Interface", "Comparison", "Rows", "Ref.-region mass ↑", "Centre shift (patches) ↓", "Correlation ↑",
-         "Top-k IoU@10 ↑", "Recall@10 ↑", "Non-ref. mass ↓"],
-        [[*_split(k), str(v["rows"])] + [f"{v['mean'][m]:.3f}" for m in akeys] for k, v in att.items()])
+        [
+            "Interface",
+            "Comparison",
+            "Rows",
+            "Ref.-region mass ↑",
+            "Centre shift (patches) ↓",
+            "Correlation ↑",
+            "Top-k IoU@10 ↑",
+            "Recall@10 ↑",
+            "Non-ref. mass ↓",
+        ],
+        [[*_split(k), str(v["rows"])] + [f"{v['mean'][m]:.3f}" for m in akeys] for k, v in att.items()],
+    )
     gn = []
     for k, pts in res["grad_norm"].items():
         if pts:
             vals = [p[1] for p in pts]
-            gn.append([*_split(k), str(len(pts)), f"{np.mean(vals[:10]):.4f}", f"{np.mean(vals[-10:]):.4f}",
-                       f"{max(vals):.4f}"])
-    t["grad_norm"] = markdown_table(["Interface", "Gradient setting", "Logged steps", "First 10 (mean)", "Last 10 (mean)",
-                                     "Max"], gn)
+            gn.append(
+                [
+                    *_split(k),
+                    str(len(pts)),
+                    f"{np.mean(vals[:10]):.4f}",
+                    f"{np.mean(vals[-10:]):.4f}",
+                    f"{max(vals):.4f}",
+                ]
+            )
+    t["grad_norm"] = markdown_table(
+        ["Interface", "Gradient setting", "Logged steps", "First 10 (mean)", "Last 10 (mean)", "Max"], gn
+    )
     return t
 
 
 def markdown(res: dict, figs: list[Path]) -> str:
     t = tables(res)
     n = res["rows"]
-    parts = ["# Mechanistic analysis", "",
-             f"Data: `{res['data']}` — {n['left']} explicit-left and {n['right']} explicit-right rows (directional "
-             f"distinction, token rewriting), {n['attention']} object-template rows (attention). Every comparison is "
-             "against the architecture-matched `action_update_blocked` run on the same inputs.", "",
-             "## Left-right distinction (cosine of class means, lower is clearer; Fisher score, higher is clearer)", "",
-             t["distinction"], "", "## Backbone L_action gradient norm", "", t["grad_norm"], "",
-             "## Token rewriting (instruction span, last hidden layer)", "", t["tokenwise"], "", "### Rewriting subspace", "",
-             t["subspace"], "", "### Rewrite share by token group", "", t["rewrite_share"], "",
-             "## Instruction-to-visual attention stability (target-noun tokens, layer- and head-averaged)", "",
-             t["attention"], "", "## Figures", ""]
+    parts = [
+        "# Mechanistic analysis",
+        "",
+        f"Data: `{res['data']}` — {n['left']} explicit-left and {n['right']} explicit-right rows (directional "
+        f"distinction, token rewriting), {n['attention']} object-template rows (attention). Every comparison is "
+        "against the architecture-matched `action_update_blocked` run on the same inputs.",
+        "",
+        "## Left-right distinction (cosine of class means, lower is clearer; Fisher score, higher is clearer)",
+        "",
+        t["distinction"],
+        "",
+        "## Backbone L_action gradient norm",
+        "",
+        t["grad_norm"],
+        "",
+        "## Token rewriting (instruction span, last hidden layer)",
+        "",
+        t["tokenwise"],
+        "",
+        "### Rewriting subspace",
+        "",
+        t["subspace"],
+        "",
+        "### Rewrite share by token group",
+        "",
+        t["rewrite_share"],
+        "",
+        "## Instruction-to-visual attention stability (target-noun tokens, layer- and head-averaged)",
+        "",
+        t["attention"],
+        "",
+        "## Figures",
+        "",
+    ]
     parts += [f"![{p.stem}](figures/{p.name})" for p in figs]
     return "\n".join(parts) + "\n"
 
@@ -106,6 +194,7 @@ def csv_text(res: dict) -> str:
 # --------------------------------------------------------------------------- plots
 def _save(fig, path: Path) -> Path:
     from aqf.eval.figures import save_figure
+
     return save_figure(fig, path)
 
 
@@ -136,8 +225,10 @@ def plots(res: dict, fig_dir: Path, feats, rows, n_dir: int, cfg) -> list[Path]:
     axes[0].set_title("Backbone L_action gradient norm", fontsize=10)
     axes[0].set_xlabel("step")
     for k, series in res["over_training"].items():
-        pts = sorted([(s["step"], s["action_repr"]["fisher"]) for s in series]
-                     + [(res["runs"][k]["step"] or 0, res["distinction"][k]["action_repr"]["fisher"])])
+        pts = sorted(
+            [(s["step"], s["action_repr"]["fisher"]) for s in series]
+            + [(res["runs"][k]["step"] or 0, res["distinction"][k]["action_repr"]["fisher"])]
+        )
         axes[1].plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=" / ".join(_split(k)), lw=1)
     axes[1].set_title("Action Repr. Fisher score over training (saved checkpoints)", fontsize=10)
     axes[1].set_xlabel("step")
@@ -156,8 +247,12 @@ def plots(res: dict, fig_dir: Path, feats, rows, n_dir: int, cfg) -> list[Path]:
             axes[1].plot(c, np.arange(1, len(c) + 1) / len(c), label=" / ".join(_split(k)))
             sp = v["subspace"]["spectrum"][:30]
             axes[2].plot(np.arange(1, len(sp) + 1), sp, marker=".", label=" / ".join(_split(k)))
-        axes[0].set(xscale="log", xlabel="drift energy (1/d)||h - h_ref||^2", ylabel="active-dim fraction",
-                    title="Per-token drift")
+        axes[0].set(
+            xscale="log",
+            xlabel="drift energy (1/d)||h - h_ref||^2",
+            ylabel="active-dim fraction",
+            title="Per-token drift",
+        )
         axes[1].set(xscale="log", xlabel="drift energy", ylabel="CDF", title="Drift energy CDF")
         axes[2].set(yscale="log", xlabel="direction", ylabel="variance share", title="Rewriting spectrum")
         for ax in axes:
@@ -177,8 +272,11 @@ def plots(res: dict, fig_dir: Path, feats, rows, n_dir: int, cfg) -> list[Path]:
         for k, v in rw.items():
             c = v["curves"]["dim_active_token_fraction"]
             axes[1].plot(np.linspace(0, 1, len(c)), c, label=" / ".join(_split(k)))
-        axes[1].set(xlabel="hidden dimensions (sorted)", ylabel="active-token fraction",
-                    title="Hidden-dimension active-token fraction")
+        axes[1].set(
+            xlabel="hidden dimensions (sorted)",
+            ylabel="active-token fraction",
+            title="Hidden-dimension active-token fraction",
+        )
         axes[1].legend(fontsize=6)
         fig.tight_layout()
         out.append(_save(fig, fig_dir / "rewrite_share_and_dims.png"))
@@ -217,6 +315,7 @@ def attention_overlays(res: dict, fig_dir: Path, feats, rows, n_dir: int, n: int
     """Frame | reference map | each compared run's map (head- and layer-averaged) for the first
     attention rows, and a layer x head grid of the first row."""
     from aqf.model.sequence import frame_array
+
     plt = pyplot()
     out = []
     refs = {k.split("/")[0]: k for k in res["runs"] if k.endswith("/action_update_blocked")}
@@ -227,15 +326,21 @@ def attention_overlays(res: dict, fig_dir: Path, feats, rows, n_dir: int, n: int
         for b in idx:
             img = frame_array(rows[b]["image"])
             grid = ref.grid[b]
-            maps = [("reference", ref.attention[b])] + [(k.split("/", 1)[1], feats[tuple(k.split("/", 1))].attention[b])
-                                                        for k in others]
+            maps = [("reference", ref.attention[b])] + [
+                (k.split("/", 1)[1], feats[tuple(k.split("/", 1))].attention[b]) for k in others
+            ]
             fig, axes = plt.subplots(1, len(maps) + 1, figsize=(3 * (len(maps) + 1), 3.2), dpi=100)
             axes[0].imshow(img)
             axes[0].set_title(rows[b]["instruction"][:38], fontsize=7)
             for ax, (name, a) in zip(axes[1:], maps):
                 ax.imshow(img)
-                ax.imshow(a.mean((0, 1)).reshape(grid), cmap="jet", alpha=0.5,
-                          extent=(0, img.shape[1], img.shape[0], 0), interpolation="bilinear")
+                ax.imshow(
+                    a.mean((0, 1)).reshape(grid),
+                    cmap="jet",
+                    alpha=0.5,
+                    extent=(0, img.shape[1], img.shape[0], 0),
+                    interpolation="bilinear",
+                )
                 ax.set_title(ROUTING_TITLES.get(name, name), fontsize=8)
             for ax in axes:
                 ax.axis("off")
@@ -251,7 +356,9 @@ def attention_overlays(res: dict, fig_dir: Path, feats, rows, n_dir: int, n: int
                     axes[i, j].imshow(a[i, j].reshape(ref.grid[b]), cmap="jet")
                     axes[i, j].set_title(f"L{i} H{j}", fontsize=6)
                     axes[i, j].axis("off")
-            fig.suptitle(f"{IFACE_TITLES.get(iface, iface)} / {others[-1].split('/', 1)[1]}: per-head attention", fontsize=8)
+            fig.suptitle(
+                f"{IFACE_TITLES.get(iface, iface)} / {others[-1].split('/', 1)[1]}: per-head attention", fontsize=8
+            )
             fig.tight_layout()
             out.append(_save(fig, fig_dir / f"attention_heads_{iface}.png"))
     return out

@@ -24,12 +24,12 @@ RARE_SHARE = 0.03
 # Why a template can be rare in procedurally generated ObjectNav data; stated in the card when it is.
 RARE_REASONS = {
     "go_around": "an obstacle must stand in the robot's way and the path swerve around it; the expert plans "
-                 "with clearance and furniture mostly stands along walls, so this is uncommon",
+    "with clearance and furniture mostly stands along walls, so this is uncommon",
     "follow": "only apartments with a corridor (corridor_prob) or a long, narrow room have pathways",
     "go_through": "a chunk crosses a doorway only in the few seconds around a room change",
     "turn_around": "it happens once per episode at most, when the start faces away from the path",
     "arc": "the expert follows string-pulled polylines and turns near their vertices, so gradual arcs "
-           "come mostly from recovery samples",
+    "come mostly from recovery samples",
     "stop": "there is one stop sample per episode (its final pose)",
     "move_towards": "the goal must be visible, near and unambiguous",
 }
@@ -37,8 +37,9 @@ RARE_REASONS = {
 
 def label_stats(table) -> dict:
     """Counts by template, family, direction, template x direction, sample kind, label source."""
-    cols = table.select_columns(["template", "family", "direction", "sample_kind", "label_source", "mask",
-                                 "episode_id", "scene_id"]).to_dict()
+    cols = table.select_columns(
+        ["template", "family", "direction", "sample_kind", "label_source", "mask", "episode_id", "scene_id"]
+    ).to_dict()
     n = len(cols["template"])
     masks = np.asarray(cols["mask"], dtype=bool).reshape(n, -1) if n else np.zeros((0, 8), bool)
     return {
@@ -76,39 +77,44 @@ def _evidence_section(stats: dict) -> str:
     scen = ", ".join(f"{k} {v}" for k, v in sorted(stats.get("scenario", {}).items()))
     return f"""## What the frame explains
 
-- rows by scenario generator: {scen or 'n/a'}
-- goal visible in the frame (an instance of the task's category, >= `labeler.min_pixel_frac`): {format_share(ev['goal_visible_share'])} of the rows ({ev['goal_visible_rows']})
-- label / evidence agreement: of the {ev['lateral_goal_visible_rows']} goal-visible rows whose label and goal side are both left / right / straight, {format_share(ev['label_evidence_agreement'])} have the label's direction equal to the goal's side
-- majority direction: `{ev['majority_direction']}` ({format_share(ev['majority_direction_share'])} of the rows; the baseline of the backbone's direction accuracy)
-- perception rule (a perfect perceiver of the goal: visible within 1.5 m -> stop, visible -> its side, not in view -> `{ev['perception_rule_default']}`): {format_share(ev['perception_rule_accuracy'])} direction accuracy, i.e. {100 * (ev['perception_rule_accuracy'] - ev['majority_direction_share']):+.1f} points over the majority
+- rows by scenario generator: {scen or "n/a"}
+- goal visible in the frame (an instance of the task's category, >= `labeler.min_pixel_frac`): {format_share(ev["goal_visible_share"])} of the rows ({ev["goal_visible_rows"]})
+- label / evidence agreement: of the {ev["lateral_goal_visible_rows"]} goal-visible rows whose label and goal side are both left / right / straight, {format_share(ev["label_evidence_agreement"])} have the label's direction equal to the goal's side
+- majority direction: `{ev["majority_direction"]}` ({format_share(ev["majority_direction_share"])} of the rows; the baseline of the backbone's direction accuracy)
+- perception rule (a perfect perceiver of the goal: visible within 1.5 m -> stop, visible -> its side, not in view -> `{ev["perception_rule_default"]}`): {format_share(ev["perception_rule_accuracy"])} direction accuracy, i.e. {100 * (ev["perception_rule_accuracy"] - ev["majority_direction_share"]):+.1f} points over the majority
 """
 
 
 def card_markdown(stats: dict, identity: dict, extra: dict | None = None, grid_name: str = "samples.png") -> str:
     n = max(1, stats["rows"])
-    pct = lambda c: f"{100.0 * c / n:.1f}%"   # noqa: E731
+    pct = lambda c: f"{100.0 * c / n:.1f}%"  # noqa: E731
     t_rows = [(t, FAMILIES[t], stats["template"].get(t, 0), pct(stats["template"].get(t, 0))) for t in TEMPLATES]
     f_rows = [(f, stats["family"].get(f, 0), pct(stats["family"].get(f, 0))) for f in ("object", "motion")]
-    d_rows = [(d, stats["direction"].get(d, 0), pct(stats["direction"].get(d, 0)))
-              for d in DIRECTIONS + ("unresolved",) if d in DIRECTIONS or stats["direction"].get(d)]
+    d_rows = [
+        (d, stats["direction"].get(d, 0), pct(stats["direction"].get(d, 0)))
+        for d in DIRECTIONS + ("unresolved",)
+        if d in DIRECTIONS or stats["direction"].get(d)
+    ]
     td = stats["template_direction"]
     td_rows = [(t,) + tuple(td.get(f"{t}|{d}", 0) for d in DIRECTIONS) for t in TEMPLATES]
     rare = rare_templates(stats)
-    rare_txt = "\n".join(f"- `{t}`: {100 * s:.1f}% — {RARE_REASONS.get(t, 'rare in this geometry')}."
-                         for t, s in rare) or "- none: every template has at least 3% of the rows."
+    rare_txt = (
+        "\n".join(f"- `{t}`: {100 * s:.1f}% — {RARE_REASONS.get(t, 'rare in this geometry')}." for t, s in rare)
+        or "- none: every template has at least 3% of the rows."
+    )
     fam_low = [f for f in ("object", "motion") if stats["family"].get(f, 0) / n < RARE_SHARE]
     ident = "\n".join(f"- {k}: `{v}`" for k, v in identity.items())
     extra_txt = ""
     if extra:
         extra_txt = "\n## Generation\n\n" + "\n".join(f"- {k}: `{v}`" for k, v in extra.items()) + "\n"
     return f"""---
-pretty_name: Action QFormer ObjectNav samples ({identity.get('split', 'imported')})
+pretty_name: Action QFormer ObjectNav samples ({identity.get("split", "imported")})
 task_categories:
 - robotics
 license: apache-2.0
 ---
 
-# Action QFormer ObjectNav samples — `{identity.get('split', 'imported')}`
+# Action QFormer ObjectNav samples — `{identity.get("split", "imported")}`
 
 Timestamp-level samples for vision-language-action training (paper §3.1): the current RGB frame,
 the ObjectNav task text, a navigation instruction from the template grammar, an 8-step local-frame
@@ -121,28 +127,28 @@ future trajectory `actions[8, 4]` = (x forward, y left, cos dyaw, sin dyaw) with
 
 ## Counts
 
-- rows: {stats['rows']}
-- episodes: {stats['episodes']}, scenes: {stats['scenes']}
-- sample kinds: {dict(sorted(stats['sample_kind'].items()))}
-- label sources: {dict(sorted(stats['label_source'].items()))}
-- valid action steps: {100 * stats['valid_step_fraction']:.1f}%; rows with no valid step (stop at the end): {stats['fully_padded']}
+- rows: {stats["rows"]}
+- episodes: {stats["episodes"]}, scenes: {stats["scenes"]}
+- sample kinds: {dict(sorted(stats["sample_kind"].items()))}
+- label sources: {dict(sorted(stats["label_source"].items()))}
+- valid action steps: {100 * stats["valid_step_fraction"]:.1f}%; rows with no valid step (stop at the end): {stats["fully_padded"]}
 {extra_txt}
 {_evidence_section(stats)}
 ## Labels by template
 
-{_table(t_rows, ('template', 'family', 'rows', 'share'))}
+{_table(t_rows, ("template", "family", "rows", "share"))}
 
 ## Labels by family
 
-{_table(f_rows, ('family', 'rows', 'share'))}
+{_table(f_rows, ("family", "rows", "share"))}
 {"" if not fam_low else chr(10) + "Families under 3%: " + ", ".join(fam_low) + chr(10)}
 ## Labels by direction
 
-{_table(d_rows, ('direction', 'rows', 'share'))}
+{_table(d_rows, ("direction", "rows", "share"))}
 
 ## Template x direction
 
-{_table(td_rows, ('template',) + DIRECTIONS)}
+{_table(td_rows, ("template",) + DIRECTIONS)}
 
 ## Templates under 3%
 
@@ -158,12 +164,13 @@ future trajectory `actions[8, 4]` = (x forward, y left, cos dyaw, sin dyaw) with
 def _font(size: int = 11):
     try:
         return ImageFont.load_default(size=size)
-    except TypeError:                      # Pillow < 10.1
+    except TypeError:  # Pillow < 10.1
         return ImageFont.load_default()
 
 
-def draw_inset(actions: np.ndarray, mask: np.ndarray, visible: list[dict], size: int = 72,
-               span_m: float = 2.4) -> Image.Image:
+def draw_inset(
+    actions: np.ndarray, mask: np.ndarray, visible: list[dict], size: int = 72, span_m: float = 2.4
+) -> Image.Image:
     """Top-down inset of a chunk in the local frame: robot at the bottom centre, x up, y left."""
     img = Image.new("RGBA", (size, size), (255, 255, 255, 215))
     d = ImageDraw.Draw(img)
@@ -228,8 +235,12 @@ def sample_grid(table, n: int = 12, cols: int = 4, seed: int = 0, thumb: int = 1
         grid.paste(img, (x0, y0))
         draw.text((x0 + 3, y0 + thumb + 2), fit(r["instruction"]), fill=(0, 0, 0), font=font)
         draw.text((x0 + 3, y0 + thumb + 16), fit(f"task: {r['task']}"), fill=(90, 90, 90), font=font)
-        draw.text((x0 + 3, y0 + thumb + 30), fit(f"{r['template']} · {r['direction']} · {r['sample_kind']}"),
-                  fill=(90, 90, 90), font=font)
+        draw.text(
+            (x0 + 3, y0 + thumb + 30),
+            fit(f"{r['template']} · {r['direction']} · {r['sample_kind']}"),
+            fill=(90, 90, 90),
+            font=font,
+        )
     return grid
 
 
@@ -245,8 +256,10 @@ def write_card(root: Path, table, identity: dict, extra: dict | None = None) -> 
     save_grid(table, Path(root) / "samples.png", seed=int(identity.get("seed", 0)))
     summary = None
     if extra:
-        summary = {"episode generation rejections": extra.get("episode_generation", {}).get("reasons", {}),
-                   "episodes skipped": extra.get("skipped_episodes", {}),
-                   "labelled candidates before template capping": extra.get("candidates")}
+        summary = {
+            "episode generation rejections": extra.get("episode_generation", {}).get("reasons", {}),
+            "episodes skipped": extra.get("skipped_episodes", {}),
+            "labelled candidates before template capping": extra.get("candidates"),
+        }
     atomic_write_text(Path(root) / "README.md", card_markdown(stats, identity, summary))
     return stats

@@ -47,8 +47,14 @@ def to_local_frame(origin, poses) -> np.ndarray:
     return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], np.cos(dyaw), np.sin(dyaw)], axis=1)
 
 
-def _chunk(origin: np.ndarray, future: np.ndarray, mask: np.ndarray, rem_now: float | None,
-           rem_future: np.ndarray | None, norm: float | None) -> ActionChunk:
+def _chunk(
+    origin: np.ndarray,
+    future: np.ndarray,
+    mask: np.ndarray,
+    rem_now: float | None,
+    rem_future: np.ndarray | None,
+    norm: float | None,
+) -> ActionChunk:
     """Assembles a chunk from the current pose, H future poses (padded ones repeat the last valid
     pose) and their remaining distances."""
     actions = to_local_frame(origin, future).astype(np.float32)
@@ -64,8 +70,14 @@ def _chunk(origin: np.ndarray, future: np.ndarray, mask: np.ndarray, rem_now: fl
     return ActionChunk(actions=actions, mask=mask, progress=progress, progress_now=now)
 
 
-def chunk_at(poses: np.ndarray, t0: int, stride: int, horizon: int = 8,
-             remaining: np.ndarray | None = None, start_distance: float | None = None) -> ActionChunk:
+def chunk_at(
+    poses: np.ndarray,
+    t0: int,
+    stride: int,
+    horizon: int = 8,
+    remaining: np.ndarray | None = None,
+    start_distance: float | None = None,
+) -> ActionChunk:
     """The chunk at index ``t0`` of a pose sequence sampled every ``dt / stride`` seconds.
 
     Args:
@@ -86,12 +98,20 @@ def chunk_at(poses: np.ndarray, t0: int, stride: int, horizon: int = 8,
     mask = idx <= T - 1
     idx = np.minimum(idx, T - 1)
     rem = None if remaining is None else np.asarray(remaining, dtype=np.float64)
-    return _chunk(poses[t0], poses[idx], mask, None if rem is None else rem[t0],
-                  None if rem is None else rem[idx], start_distance)
+    return _chunk(
+        poses[t0], poses[idx], mask, None if rem is None else rem[t0], None if rem is None else rem[idx], start_distance
+    )
 
 
-def chunk_at_time(times: np.ndarray, poses: np.ndarray, t: float, dt: float, horizon: int = 8,
-                  remaining: np.ndarray | None = None, start_distance: float | None = None) -> ActionChunk:
+def chunk_at_time(
+    times: np.ndarray,
+    poses: np.ndarray,
+    t: float,
+    dt: float,
+    horizon: int = 8,
+    remaining: np.ndarray | None = None,
+    start_distance: float | None = None,
+) -> ActionChunk:
     """The chunk at time ``t`` of poses recorded at arbitrary increasing ``times`` (seconds):
     future poses at t + k * dt are interpolated (positions linearly, headings along the shorter
     arc); steps after the last recorded time are padding."""
@@ -105,8 +125,10 @@ def chunk_at_time(times: np.ndarray, poses: np.ndarray, t: float, dt: float, hor
     mask = q[1:] <= times[-1] + 1e-9
     q = np.minimum(q, times[-1])
     yaw = np.unwrap(poses[:, 2])
-    at = np.stack([np.interp(q, times, poses[:, 0]), np.interp(q, times, poses[:, 1]),
-                   np.interp(q, times, yaw)], axis=1)
+    at = np.stack(
+        [np.interp(q, times, poses[:, 0]), np.interp(q, times, poses[:, 1]), np.interp(q, times, yaw)], axis=1
+    )
     rem = None if remaining is None else np.interp(q, times, np.asarray(remaining, dtype=np.float64))
-    return _chunk(at[0], at[1:], mask, None if rem is None else rem[0], None if rem is None else rem[1:],
-                  start_distance)
+    return _chunk(
+        at[0], at[1:], mask, None if rem is None else rem[0], None if rem is None else rem[1:], start_distance
+    )

@@ -50,8 +50,12 @@ class EpisodeStream:
         return episode_file_meta(self.sim, self.seed, self.stats)
 
     def _episodes(self) -> Iterator[tuple[ObjectNavEpisode, dict[str, list[dict]]]]:
-        gens = [iter_episodes(scenario, self.domain, count, self.seed, self.sim, self._stats[scenario],
-                              any_category=self.any_category) for scenario, count in self.counts.items()]
+        gens = [
+            iter_episodes(
+                scenario, self.domain, count, self.seed, self.sim, self._stats[scenario], any_category=self.any_category
+            )
+            for scenario, count in self.counts.items()
+        ]
         number = 0
         while gens:
             alive = []

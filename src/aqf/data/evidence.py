@@ -30,7 +30,7 @@ def goal_side(visible: list[dict], category: str, th: MotionThresholds | None = 
 def evidence_stats(rows, th: MotionThresholds | None = None) -> dict:
     """Goal-visible share, label/evidence agreement and direction shares of ``rows`` (a table or a
     list of dicts with ``visible_objects``, ``object_category`` and ``direction``)."""
-    if hasattr(rows, "select_columns"):       # a datasets table: decode the three columns once
+    if hasattr(rows, "select_columns"):  # a datasets table: decode the three columns once
         rows = rows.select_columns(["visible_objects", "object_category", "direction"])
     cols = list(rows)
     n = visible = lateral = agree = 0
@@ -47,15 +47,21 @@ def evidence_stats(rows, th: MotionThresholds | None = None) -> dict:
             agree += int(r["direction"] == side)
     majority = directions.most_common(1)[0] if directions else ("none", 0)
     rule = perception_rule(cols, th)
-    return {"rows": n, "goal_visible_share": visible / max(1, n),
-            "perception_rule_accuracy": rule["accuracy"], "perception_rule_default": rule["default"],
-            "goal_visible_rows": visible, "lateral_goal_visible_rows": lateral,
-            "label_evidence_agreement": agree / lateral if lateral else float("nan"),
-            "direction_shares": {k: v / max(1, n) for k, v in sorted(directions.items())},
-            "majority_direction": majority[0], "majority_direction_share": majority[1] / max(1, n)}
+    return {
+        "rows": n,
+        "goal_visible_share": visible / max(1, n),
+        "perception_rule_accuracy": rule["accuracy"],
+        "perception_rule_default": rule["default"],
+        "goal_visible_rows": visible,
+        "lateral_goal_visible_rows": lateral,
+        "label_evidence_agreement": agree / lateral if lateral else float("nan"),
+        "direction_shares": {k: v / max(1, n) for k, v in sorted(directions.items())},
+        "majority_direction": majority[0],
+        "majority_direction_share": majority[1] / max(1, n),
+    }
 
 
-STOP_NEAR_M = 1.5        # perception rule: a visible goal this near (footprint distance) means stop
+STOP_NEAR_M = 1.5  # perception rule: a visible goal this near (footprint distance) means stop
 
 
 def perception_rule(rows, th: MotionThresholds | None = None) -> dict:
@@ -90,16 +96,32 @@ def row_context(visible: list[dict], th: MotionThresholds | None = None):
     store the room's axis; the labeler names a pathway only when the axis is within 25 degrees of
     the heading, i.e. straight)."""
     from aqf.data.grammar import DirectionContext, Landmark
+
     lms = []
     for v in visible:
-        lms.append(Landmark("object", v["category"], float(v["bearing"]), float(v["distance"]), v.get("color"),
-                            int(v.get("object_id", -1))))
+        lms.append(
+            Landmark(
+                "object",
+                v["category"],
+                float(v["bearing"]),
+                float(v["distance"]),
+                v.get("color"),
+                int(v.get("object_id", -1)),
+            )
+        )
         if v["category"] == "door":
-            lms.append(Landmark("doorway", "door", float(v["bearing"]), float(v["distance"]), v.get("color"),
-                                int(v.get("object_id", -1))))
+            lms.append(
+                Landmark(
+                    "doorway",
+                    "door",
+                    float(v["bearing"]),
+                    float(v["distance"]),
+                    v.get("color"),
+                    int(v.get("object_id", -1)),
+                )
+            )
     lms.append(Landmark("pathway", None, 0.0, 0.0))
     return DirectionContext(lms, th or MotionThresholds())
-
 
 
 def direction_scores(label_dirs: list[str], predicted: list[str | None], ood: list[bool]) -> dict:
@@ -115,11 +137,16 @@ def direction_scores(label_dirs: list[str], predicted: list[str | None], ood: li
     for want, got in zip(label_dirs, predicted):
         confusion[want][got if got in DIRECTIONS else "none"] += 1
         hits += int(got is not None and got == want)
-    return {"rows": n, "direction_accuracy": hits / max(1, n), "majority_direction_baseline": m / max(1, n),
-            "majority_direction": majority, "ood_rate": sum(ood) / max(1, n),
-            "unresolved_rate": sum(p is None for p in predicted) / max(1, n),
-            "per_direction_accuracy": {d: confusion[d][d] / max(1, counts[d]) for d in sorted(counts)},
-            "confusion": confusion}
+    return {
+        "rows": n,
+        "direction_accuracy": hits / max(1, n),
+        "majority_direction_baseline": m / max(1, n),
+        "majority_direction": majority,
+        "ood_rate": sum(ood) / max(1, n),
+        "unresolved_rate": sum(p is None for p in predicted) / max(1, n),
+        "per_direction_accuracy": {d: confusion[d][d] / max(1, counts[d]) for d in sorted(counts)},
+        "confusion": confusion,
+    }
 
 
 def name_the_goal_baseline(rows) -> float:
@@ -128,6 +155,7 @@ def name_the_goal_baseline(rows) -> float:
     when the goal is not in view). Because object templates take their direction from the frame, this
     text-only answer is the baseline a backbone must beat to show it reads the image."""
     from aqf.data.grammar import Instruction, direction, object_target
+
     hits = n = 0
     for r in rows:
         n += 1

@@ -22,16 +22,16 @@ import numpy as np
 
 from aqf.config import AQFConfig
 from aqf.data import store
+from aqf.data.episode_stream import EpisodeStream, merge_episode_files, save_shard_episodes, shard_episode_file
+from aqf.data.integrity import file_checksums, writer_lock
 from aqf.data.labeler import LabelInput, make_labeler
 from aqf.data.landmarks import visible_objects
+from aqf.data.provenance import labeling_identity
 from aqf.data.samples import episode_states
 from aqf.data.tasks import task_text
 from aqf.errors import ConfigError, UnreachableGoalError, check_choice
-from aqf.data.integrity import file_checksums, writer_lock
 from aqf.io import ensure_writable_dir
 from aqf.sim.episodes import ObjectNavEpisode
-from aqf.data.episode_stream import EpisodeStream, merge_episode_files, save_shard_episodes, shard_episode_file
-from aqf.data.provenance import labeling_identity
 from aqf.sim.scenarios import scene_for_episode
 from aqf.sim.world import World
 
@@ -68,16 +68,27 @@ class GenerateResult:
 
 def split_identity(split: str, n_episodes: int, cfg: AQFConfig, seed: int) -> dict:
     """What makes two generations the same dataset."""
-    return {"split": split, "domain": SPLITS[split][0], "episodes": int(n_episodes), "seed": int(seed),
-            "labeling": labeling_identity(cfg.data), "horizon": cfg.data.sampling.horizon, "episodes_per_shard": cfg.data.dataset.episodes_per_shard,
-            "config_digest": store.config_digest({"sim": dataclasses.asdict(cfg.sim),
-                                                  "data": dataclasses.asdict(cfg.data) | {"dataset": {
-                                                      k: v for k, v in dataclasses.asdict(cfg.data.dataset).items()
-                                                      if k != "workers"}}})}
+    return {
+        "split": split,
+        "domain": SPLITS[split][0],
+        "episodes": int(n_episodes),
+        "seed": int(seed),
+        "labeling": labeling_identity(cfg.data),
+        "horizon": cfg.data.sampling.horizon,
+        "episodes_per_shard": cfg.data.dataset.episodes_per_shard,
+        "config_digest": store.config_digest(
+            {
+                "sim": dataclasses.asdict(cfg.sim),
+                "data": dataclasses.asdict(cfg.data)
+                | {"dataset": {k: v for k, v in dataclasses.asdict(cfg.data.dataset).items() if k != "workers"}},
+            }
+        ),
+    }
 
 
 def encode_image(rgb: np.ndarray, fmt: str, quality: int = 95) -> bytes:
     from PIL import Image
+
     buf = io.BytesIO()
     if fmt == "png":
         Image.fromarray(rgb).save(buf, format="PNG", compress_level=1)
@@ -109,8 +120,13 @@ def _episode_number(ep: ObjectNavEpisode) -> int:
     return int(ep.episode_id.rsplit("-", 1)[1])
 
 
-def shard_rows(episodes: list[ObjectNavEpisode], cfg: AQFConfig, split: str, seed: int,
-               progress: Callable[[int, int], None] | None = None) -> tuple[dict[str, list], ShardReport]:
+def shard_rows(
+    episodes: list[ObjectNavEpisode],
+    cfg: AQFConfig,
+    split: str,
+    seed: int,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[dict[str, list], ShardReport]:
     """Rows of one shard (column -> values), in episode order then sample order."""
     dc = cfg.data
     labeler = make_labeler(dc.labeler, dc.motion)
@@ -144,14 +160,27 @@ def shard_rows(episodes: list[ObjectNavEpisode], cfg: AQFConfig, split: str, see
             ds_ = dc.labeler.segmentation_downscale
             seg = renderer.segmentation(s.pose.x, s.pose.y, s.pose.yaw, ds_)
             vis = visible_objects(seg, world.scene, s.pose, min_px, ds_)
-            lab = labeler.label(LabelInput(s.chunk, s.pose, ep.object_category, task, vis, world.scene,
-                                           cfg.sim.robot.radius,
-                                           at_goal=world.is_success(ep.object_category, s.pose.xy)), srng)
+            lab = labeler.label(
+                LabelInput(
+                    s.chunk,
+                    s.pose,
+                    ep.object_category,
+                    task,
+                    vis,
+                    world.scene,
+                    cfg.sim.robot.radius,
+                    at_goal=world.is_success(ep.object_category, s.pose.xy),
+                ),
+                srng,
+            )
             cands.append((ep, e, k, s, vis, lab, task))
         if progress:
             progress(1, len(states))
-    keep = cap_template_share([c[5].instruction.template for c in cands], dc.dataset.max_template_share,
-                              np.random.default_rng([seed, salt, 3, _episode_number(episodes[0]) if episodes else 0]))
+    keep = cap_template_share(
+        [c[5].instruction.template for c in cands],
+        dc.dataset.max_template_share,
+        np.random.default_rng([seed, salt, 3, _episode_number(episodes[0]) if episodes else 0]),
+    )
     rows: dict[str, list] = {k: [] for k in store.features(dc.sampling.horizon)}
     for i in keep:
         ep, e, k, s, vis, lab, task = cands[i]
@@ -159,14 +188,27 @@ def shard_rows(episodes: list[ObjectNavEpisode], cfg: AQFConfig, split: str, see
         rgb = world.renderer().rgb(s.pose.x, s.pose.y, s.pose.yaw, rng=np.random.default_rng([seed, salt, e, 4, k]))
         values = {
             "image": {"bytes": encode_image(rgb, dc.dataset.image_format, dc.dataset.jpeg_quality), "path": None},
-            "task": task, "instruction": lab.text, "template": lab.instruction.template,
-            "family": lab.instruction.family, "direction": lab.direction or "unresolved",
-            "motion": lab.motion.template, "label_source": lab.source,
-            "actions": s.chunk.actions.astype(np.float32), "mask": s.chunk.mask.astype(bool).tolist(),
-            "progress": s.chunk.progress.astype(np.float32).tolist(), "progress_now": float(s.chunk.progress_now),
-            "episode_id": ep.episode_id, "scene_id": ep.scene_id, "split": split, "domain": ep.domain,
-            "scenario": ep.scenario, "object_category": ep.object_category, "sample_kind": s.kind,
-            "step": int(s.step), "time_s": float(s.time_s), "pose": [s.pose.x, s.pose.y, s.pose.yaw],
+            "task": task,
+            "instruction": lab.text,
+            "template": lab.instruction.template,
+            "family": lab.instruction.family,
+            "direction": lab.direction or "unresolved",
+            "motion": lab.motion.template,
+            "label_source": lab.source,
+            "actions": s.chunk.actions.astype(np.float32),
+            "mask": s.chunk.mask.astype(bool).tolist(),
+            "progress": s.chunk.progress.astype(np.float32).tolist(),
+            "progress_now": float(s.chunk.progress_now),
+            "episode_id": ep.episode_id,
+            "scene_id": ep.scene_id,
+            "split": split,
+            "domain": ep.domain,
+            "scenario": ep.scenario,
+            "object_category": ep.object_category,
+            "sample_kind": s.kind,
+            "step": int(s.step),
+            "time_s": float(s.time_s),
+            "pose": [s.pose.x, s.pose.y, s.pose.yaw],
             "visible_objects": [v.as_dict() for v in vis],
         }
         for key, v in values.items():
@@ -191,6 +233,7 @@ def _init_worker(queue) -> None:
 def _warm_up() -> None:
     """Imports what a shard needs and starts GL, so workers are ready when their first shard comes."""
     from aqf.sim.gl import require_gl
+
     store.features()
     require_gl()
 
@@ -200,19 +243,41 @@ def _queue_progress(n_ep: int, n_samples: int) -> None:
         _QUEUE.put((n_ep, n_samples))
 
 
-def _build_shard(root: str, index: int, episodes: list[ObjectNavEpisode], cfg: AQFConfig, split: str,
-                 seed: int, progress: Callable[[int, int], None] | None = None) -> ShardReport:
+def _build_shard(
+    root: str,
+    index: int,
+    episodes: list[ObjectNavEpisode],
+    cfg: AQFConfig,
+    split: str,
+    seed: int,
+    progress: Callable[[int, int], None] | None = None,
+) -> ShardReport:
     """Builds and writes shard ``index`` (in a worker process, progress goes through the queue)."""
     rows, rep = shard_rows(episodes, cfg, split, seed, progress or _queue_progress)
     rep.index = index
-    store.write_shard(Path(root), index, rows, cfg.data.sampling.horizon,
-                      {"episodes": [e.episode_id for e in episodes], "candidates": rep.candidates,
-                       "skipped_episodes": rep.skipped_episodes})
+    store.write_shard(
+        Path(root),
+        index,
+        rows,
+        cfg.data.sampling.horizon,
+        {
+            "episodes": [e.episode_id for e in episodes],
+            "candidates": rep.candidates,
+            "skipped_episodes": rep.skipped_episodes,
+        },
+    )
     return rep
 
 
-def generate_split(split: str, n_episodes: int, out: str | Path, cfg: AQFConfig, workers: int | None = None,
-                   seed: int | None = None, show_progress: bool = True) -> GenerateResult:
+def generate_split(
+    split: str,
+    n_episodes: int,
+    out: str | Path,
+    cfg: AQFConfig,
+    workers: int | None = None,
+    seed: int | None = None,
+    show_progress: bool = True,
+) -> GenerateResult:
     """Generates (or resumes) the dataset of ``split`` with ``n_episodes`` episodes into ``out``."""
     check_split(split)
     if not 1 <= n_episodes <= MAX_SPLIT_EPISODES:
@@ -226,18 +291,19 @@ def generate_split(split: str, n_episodes: int, out: str | Path, cfg: AQFConfig,
     manifest = store.prepare_output(root, identity)
     t0 = time.time()
     if manifest is not None and manifest.get("state") == "complete":
-        store.load_dataset_dir(root, cfg.data.sampling.horizon)     # validates what is there
+        store.load_dataset_dir(root, cfg.data.sampling.horizon)  # validates what is there
         return GenerateResult(root, int(manifest.get("rows", 0)), 0, 0, 0.0, already_complete=True)
-    ensure_writable_dir(root)                    # a path that cannot be made is one error line, before any work
+    ensure_writable_dir(root)  # a path that cannot be made is one error line, before any work
     with contextlib.ExitStack() as stack:
-        stack.enter_context(writer_lock(root))   # a second `data generate` into this folder is refused at once
+        stack.enter_context(writer_lock(root))  # a second `data generate` into this folder is refused at once
         pool = queue = None
         if workers > 1:
             # started first, so that the workers' imports and GL start overlap episode generation here
-            ctx = mp.get_context("spawn")        # GL contexts and forked processes do not mix
+            ctx = mp.get_context("spawn")  # GL contexts and forked processes do not mix
             queue = ctx.Queue()
-            pool = stack.enter_context(ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
-                                                           initializer=_init_worker, initargs=(queue,)))
+            pool = stack.enter_context(
+                ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker, initargs=(queue,))
+            )
             for _ in range(workers):
                 pool.submit(_warm_up)
         domain, offset = SPLITS[split]
@@ -249,8 +315,7 @@ def generate_split(split: str, n_episodes: int, out: str | Path, cfg: AQFConfig,
         written, skipped = _run_shards(root, stream, cfg, split, seed, pool, queue, workers, show_progress)
         gen_stats = vars(stream.stats)
         merge_episode_files(root, n_shards, stream.file_meta())
-    rows = finalize_dataset(root, n_shards, identity, cfg.data.sampling.horizon,
-                            {"episode_generation": gen_stats})
+    rows = finalize_dataset(root, n_shards, identity, cfg.data.sampling.horizon, {"episode_generation": gen_stats})
     return GenerateResult(root, rows, written, skipped, time.time() - t0)
 
 
@@ -258,6 +323,7 @@ def finalize_dataset(root: Path, n_shards: int, identity: dict, horizon: int, st
     """Assembles the finished shards, writes the card and the manifest marked complete, then removes
     the shards. Returns the row count."""
     from aqf.data.card import write_card
+
     table = store.assemble(root, n_shards, horizon)
     skipped: dict[str, int] = {}
     candidates = 0
@@ -268,20 +334,24 @@ def finalize_dataset(root: Path, n_shards: int, identity: dict, horizon: int, st
             skipped[k] = skipped.get(k, 0) + v
     stats = dict(stats, skipped_episodes=skipped, candidates=candidates)
     write_card(root, table, identity, stats)
-    store.write_manifest(root, identity, state="complete", n_shards=n_shards, rows=len(table), **stats,
-                         checksums=file_checksums(root))
+    store.write_manifest(
+        root, identity, state="complete", n_shards=n_shards, rows=len(table), **stats, checksums=file_checksums(root)
+    )
     store.remove_shards(root)
     return len(table)
 
 
-def _run_shards(root: Path, stream: EpisodeStream, cfg, split, seed, pool, queue, workers: int,
-                show_progress: bool) -> tuple[int, int]:
+def _run_shards(
+    root: Path, stream: EpisodeStream, cfg, split, seed, pool, queue, workers: int, show_progress: bool
+) -> tuple[int, int]:
     """Builds every unfinished shard of ``stream``, in ``pool`` (progress through ``queue``) or here
     when it is None; at most ``workers + 1`` shards wait in the pool, so the next shard's episodes
     are drawn while the workers render and memory does not grow with the split. Returns (shards
     written, shards that were already finished)."""
     from concurrent.futures import FIRST_COMPLETED, wait
+
     from tqdm import tqdm
+
     horizon = cfg.data.sampling.horizon
     bar = tqdm(total=stream.n, unit="ep", desc=f"{split} samples", disable=not show_progress, dynamic_ncols=True)
     samples = 0
@@ -302,7 +372,7 @@ def _run_shards(root: Path, stream: EpisodeStream, cfg, split, seed, pool, queue
             done, pending = wait(pending, timeout=0.05, return_when=FIRST_COMPLETED)
             drain()
             for f in done:
-                f.result()                      # re-raises a worker's error here
+                f.result()  # re-raises a worker's error here
         return pending
 
     written = skipped = 0
@@ -339,4 +409,5 @@ def _check_replayed(root: Path, index: int, episodes: list[ObjectNavEpisode]) ->
         raise store.DatasetFileError(
             f"shard '{store.shard_dir(root, index)}' was made from other episodes than this generation gives it "
             f"({len(recorded)} recorded, first '{recorded[0] if recorded else None}'; replayed first "
-            f"'{replayed[0]}'); delete it to regenerate that shard")
+            f"'{replayed[0]}'); delete it to regenerate that shard"
+        )

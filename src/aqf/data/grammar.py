@@ -28,7 +28,7 @@ from typing import Literal
 
 import numpy as np
 
-from aqf.data.semantics import (MOTION_TEMPLATES, SIDED_TEMPLATES, MotionThresholds, bearing_direction)
+from aqf.data.semantics import MOTION_TEMPLATES, SIDED_TEMPLATES, MotionThresholds, bearing_direction
 from aqf.sim.domains import DOMAINS
 from aqf.sim.objects import CATEGORIES
 
@@ -54,9 +54,16 @@ CANONICAL_PROB = 0.6
 
 # Nouns per slot kind; the first noun of each entry is canonical.
 OBJECT_NOUNS: dict[str, tuple[str, ...]] = {
-    "chair": ("chair",), "table": ("table",), "fridge": ("fridge", "refrigerator"), "sofa": ("sofa", "couch"),
-    "bed": ("bed",), "tv": ("tv", "television"), "toilet": ("toilet",), "plant": ("plant", "potted plant"),
-    "cabinet": ("cabinet", "cupboard"), "door": ("door",),
+    "chair": ("chair",),
+    "table": ("table",),
+    "fridge": ("fridge", "refrigerator"),
+    "sofa": ("sofa", "couch"),
+    "bed": ("bed",),
+    "tv": ("tv", "television"),
+    "toilet": ("toilet",),
+    "plant": ("plant", "potted plant"),
+    "cabinet": ("cabinet", "cupboard"),
+    "door": ("door",),
 }
 PATHWAY_NOUNS: tuple[str, ...] = ("hallway", "corridor", "passage")
 DOORWAY_NOUNS: tuple[str, ...] = ("doorway", "door", "open door")
@@ -69,8 +76,12 @@ COLORS: tuple[str, ...] = tuple(sorted({name for d in DOMAINS.values() for name,
 assert set(OBJECT_NOUNS) == set(CATEGORIES)
 
 SlotKind = Literal["object", "pathway", "doorway"]
-SLOT_OF_TEMPLATE: dict[str, SlotKind] = {"move_towards": "object", "follow": "pathway", "go_through": "doorway",
-                                         "go_around": "object"}
+SLOT_OF_TEMPLATE: dict[str, SlotKind] = {
+    "move_towards": "object",
+    "follow": "pathway",
+    "go_through": "doorway",
+    "go_around": "object",
+}
 
 
 @dataclass(frozen=True)
@@ -99,12 +110,17 @@ class Instruction:
         if self.template not in FAMILIES:
             raise ValueError(f"unknown template '{self.template}' (choose from {', '.join(TEMPLATES)})")
         if (self.template in SIDED_TEMPLATES) != (self.side in ("left", "right")):
-            raise ValueError(f"template '{self.template}' {'needs' if self.template in SIDED_TEMPLATES else 'takes no'} side")
+            raise ValueError(
+                f"template '{self.template}' {'needs' if self.template in SIDED_TEMPLATES else 'takes no'} side"
+            )
         if (self.template in OBJECT_TEMPLATES) != (self.target is not None):
-            raise ValueError(f"template '{self.template}' {'needs' if self.template in OBJECT_TEMPLATES else 'takes no'} target")
+            raise ValueError(
+                f"template '{self.template}' {'needs' if self.template in OBJECT_TEMPLATES else 'takes no'} target"
+            )
         if self.target is not None and self.target.kind != SLOT_OF_TEMPLATE[self.template]:
-            raise ValueError(f"template '{self.template}' takes a {SLOT_OF_TEMPLATE[self.template]} slot, "
-                             f"got {self.target.kind}")
+            raise ValueError(
+                f"template '{self.template}' takes a {SLOT_OF_TEMPLATE[self.template]} slot, got {self.target.kind}"
+            )
 
 
 def object_target(category: str, color: str | None = None, qualifier: str | None = None) -> Target:
@@ -267,9 +283,13 @@ _MOTION_DIRECTION = {"move_forward": "straight", "turn_around": "back", "stop": 
 def resolve_target(target: Target, context: DirectionContext) -> Landmark | None:
     """The landmark a target phrase refers to: category and colour must match; the qualifier picks
     the leftmost / rightmost / most central instance; otherwise the nearest."""
-    cands = [lm for lm in context.landmarks if lm.kind == target.kind
-             and (target.kind == "pathway" or lm.category == target.category)
-             and (target.color is None or lm.color == target.color)]
+    cands = [
+        lm
+        for lm in context.landmarks
+        if lm.kind == target.kind
+        and (target.kind == "pathway" or lm.category == target.category)
+        and (target.color is None or lm.color == target.color)
+    ]
     if not cands:
         return None
     if target.qualifier == "left":

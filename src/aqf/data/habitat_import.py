@@ -32,9 +32,9 @@ from aqf.config import AQFConfig
 from aqf.data import store
 from aqf.data.chunks import chunk_at_time
 from aqf.data.generate import finalize_dataset
+from aqf.data.integrity import writer_lock
 from aqf.data.labeler import LabelInput, RuleLabeler
 from aqf.data.tasks import task_text
-from aqf.data.integrity import writer_lock
 from aqf.errors import AQFError
 from aqf.sim.episodes import from_habitat_position, habitat_quat_to_yaw, load_episodes
 from aqf.sim.robot import Pose
@@ -94,6 +94,7 @@ def read_trajectory(folder: Path) -> tuple[list[Path], np.ndarray, np.ndarray | 
 
 def _frame_bytes(path: Path) -> bytes:
     from PIL import Image, UnidentifiedImageError
+
     raw = path.read_bytes()
     try:
         with Image.open(io.BytesIO(raw)) as im:
@@ -104,16 +105,31 @@ def _frame_bytes(path: Path) -> bytes:
 
 
 def import_identity(src: Path, split: str, cfg: AQFConfig, step_dt: float, listing: list[str]) -> dict:
-    return {"source": str(src.resolve()), "split": split, "domain": "habitat", "step_dt": float(step_dt),
-            "horizon": cfg.data.sampling.horizon, "episodes_per_shard": cfg.data.dataset.episodes_per_shard,
-            "sample_every_s": cfg.data.sampling.sample_every_s, "waypoint_dt": cfg.sim.controller.waypoint_dt,
-            "seed": int(cfg.seed), "listing_digest": store.config_digest(listing)}
+    return {
+        "source": str(src.resolve()),
+        "split": split,
+        "domain": "habitat",
+        "step_dt": float(step_dt),
+        "horizon": cfg.data.sampling.horizon,
+        "episodes_per_shard": cfg.data.dataset.episodes_per_shard,
+        "sample_every_s": cfg.data.sampling.sample_every_s,
+        "waypoint_dt": cfg.sim.controller.waypoint_dt,
+        "seed": int(cfg.seed),
+        "listing_digest": store.config_digest(listing),
+    }
 
 
-def import_habitat(src: str | Path, out: str | Path, cfg: AQFConfig, split: str = "train", step_dt: float = 0.5,
-                   show_progress: bool = True) -> tuple[int, dict]:
+def import_habitat(
+    src: str | Path,
+    out: str | Path,
+    cfg: AQFConfig,
+    split: str = "train",
+    step_dt: float = 0.5,
+    show_progress: bool = True,
+) -> tuple[int, dict]:
     """Converts ``src`` (layout in the module docstring) into a dataset at ``out``; returns (rows, stats)."""
     from tqdm import tqdm
+
     src, root = Path(src), Path(out)
     if not src.is_dir():
         raise AQFError(f"Habitat source '{src}' is not a directory")
@@ -130,9 +146,9 @@ def import_habitat(src: str | Path, out: str | Path, cfg: AQFConfig, split: str 
         table, _ = store.load_dataset_dir(root, cfg.data.sampling.horizon)
         return len(table), {"already_complete": True}
     root.mkdir(parents=True, exist_ok=True)
-    with writer_lock(root):                   # one writer per output folder
+    with writer_lock(root):  # one writer per output folder
         per = cfg.data.dataset.episodes_per_shard
-        shards = [present[i:i + per] for i in range(0, len(present), per)]
+        shards = [present[i : i + per] for i in range(0, len(present), per)]
         store.write_manifest(root, identity, state="generating", n_shards=len(shards))
         store.clean_partial_shards(root)
         H = cfg.data.sampling.horizon
@@ -148,23 +164,28 @@ def import_habitat(src: str | Path, out: str | Path, cfg: AQFConfig, split: str 
                 for ep in eps:
                     _import_episode(ep, tdir / ep.episode_id, rows, labeler, cfg, split, step_dt, dt)
                     bar.update(1)
-                store.write_shard(root, si, rows, H, {"episodes": [e.episode_id for e in eps],
-                                                      "candidates": len(rows["task"])})
-        stats = {"source_episodes": len(ep_file), "episodes_without_trajectory": len(ep_file) - len(present),
-                 "seconds": round(time.time() - t0, 2)}
+                store.write_shard(
+                    root, si, rows, H, {"episodes": [e.episode_id for e in eps], "candidates": len(rows["task"])}
+                )
+        stats = {
+            "source_episodes": len(ep_file),
+            "episodes_without_trajectory": len(ep_file) - len(present),
+            "seconds": round(time.time() - t0, 2),
+        }
         n = finalize_dataset(root, len(shards), identity, H, stats)
         return n, stats
 
 
-def _import_episode(ep, folder: Path, rows: dict, labeler: RuleLabeler, cfg: AQFConfig, split: str,
-                    step_dt: float, dt: float) -> None:
+def _import_episode(
+    ep, folder: Path, rows: dict, labeler: RuleLabeler, cfg: AQFConfig, split: str, step_dt: float, dt: float
+) -> None:
     frames, poses, times, geo = read_trajectory(folder)
     times = step_dt * np.arange(len(poses)) if times is None else times - times[0]
     if geo is None:
         seg = np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1)
         geo = np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]])
     norm = float(geo[0]) if geo[0] > 1e-6 else 1.0
-    e = int(store.config_digest(ep.episode_id)[:8], 16)     # stable per-episode seed (hash() is salted)
+    e = int(store.config_digest(ep.episode_id)[:8], 16)  # stable per-episode seed (hash() is salted)
     task = task_text(ep.object_category, np.random.default_rng([cfg.seed, e, 1]))
     every = cfg.data.sampling.sample_every_s
     picks, last = [], -np.inf
@@ -177,15 +198,32 @@ def _import_episode(ep, folder: Path, rows: dict, labeler: RuleLabeler, cfg: AQF
     for k, i in enumerate(picks):
         chunk = chunk_at_time(times, poses, float(times[i]), dt, cfg.data.sampling.horizon, geo, norm)
         pose = Pose(*poses[i])
-        lab = labeler.label(LabelInput(chunk, pose, ep.object_category, task), np.random.default_rng([cfg.seed, e, 2, k]))
+        lab = labeler.label(
+            LabelInput(chunk, pose, ep.object_category, task), np.random.default_rng([cfg.seed, e, 2, k])
+        )
         values = {
-            "image": {"bytes": _frame_bytes(frames[i]), "path": None}, "task": task, "instruction": lab.text,
-            "template": lab.instruction.template, "family": lab.instruction.family, "direction": lab.direction,
-            "motion": lab.motion.template, "label_source": "rule-motion-only",
-            "actions": chunk.actions, "mask": chunk.mask.tolist(), "progress": chunk.progress.tolist(),
-            "progress_now": chunk.progress_now, "episode_id": ep.episode_id, "scene_id": ep.scene_id,
-            "split": split, "domain": "habitat", "scenario": ep.scenario, "object_category": ep.object_category,
-            "sample_kind": "expert", "step": int(i), "time_s": float(times[i]), "pose": pose.as_array().tolist(),
+            "image": {"bytes": _frame_bytes(frames[i]), "path": None},
+            "task": task,
+            "instruction": lab.text,
+            "template": lab.instruction.template,
+            "family": lab.instruction.family,
+            "direction": lab.direction,
+            "motion": lab.motion.template,
+            "label_source": "rule-motion-only",
+            "actions": chunk.actions,
+            "mask": chunk.mask.tolist(),
+            "progress": chunk.progress.tolist(),
+            "progress_now": chunk.progress_now,
+            "episode_id": ep.episode_id,
+            "scene_id": ep.scene_id,
+            "split": split,
+            "domain": "habitat",
+            "scenario": ep.scenario,
+            "object_category": ep.object_category,
+            "sample_kind": "expert",
+            "step": int(i),
+            "time_s": float(times[i]),
+            "pose": pose.as_array().tolist(),
             "visible_objects": [],
         }
         for key, v in values.items():

@@ -27,7 +27,7 @@ import numpy as np
 from aqf.errors import AQFError
 
 LOCK_FILE = ".aqf-write.lock"
-CHUNK = 4 * 2 ** 20
+CHUNK = 4 * 2**20
 
 
 class DataIntegrityError(AQFError):
@@ -55,12 +55,16 @@ def verify_checksums(folder: str | os.PathLike, recorded: dict[str, str] | None,
     missing = sorted(set(recorded) - actual)
     extra = sorted(actual - set(recorded))
     if missing or extra:
-        raise DataIntegrityError(f"{where}: data files differ from the recorded ones (missing {missing or 'none'}, "
-                                 f"unrecorded {extra or 'none'}); regenerate it")
+        raise DataIntegrityError(
+            f"{where}: data files differ from the recorded ones (missing {missing or 'none'}, "
+            f"unrecorded {extra or 'none'}); regenerate it"
+        )
     for name, digest in sorted(recorded.items()):
         if sha256_file(Path(folder) / name) != digest:
-            raise DataIntegrityError(f"{where}: '{name}' does not match its recorded checksum (changed or corrupted "
-                                     "after it was written); regenerate it")
+            raise DataIntegrityError(
+                f"{where}: '{name}' does not match its recorded checksum (changed or corrupted "
+                "after it was written); regenerate it"
+            )
 
 
 def _episode_of(table, i: int) -> str:
@@ -73,22 +77,25 @@ def check_actions(table, where: str, max_abs: float) -> None:
     if len(table) == 0:
         return
     acts = np.asarray(table.with_format("numpy")["actions"], dtype=np.float64)
-    with np.errstate(invalid="ignore"):          # NaN compares False here; isfinite catches it
+    with np.errstate(invalid="ignore"):  # NaN compares False here; isfinite catches it
         bad = ~np.isfinite(acts).all(axis=(1, 2)) | (np.abs(acts) > max_abs).any(axis=(1, 2))
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         row = acts[i]
         worst = "non-finite" if not np.isfinite(row).all() else f"|value| up to {np.abs(row).max():.3g}"
         ep = _episode_of(table, i)
-        raise DataIntegrityError(f"{where}: row {i} (episode {ep}) has actions outside [-{max_abs:g}, {max_abs:g}] "
-                                 f"({worst}; {int(bad.sum())} such row(s)); set data.dataset.max_abs_action if "
-                                 "that is meant")
+        raise DataIntegrityError(
+            f"{where}: row {i} (episode {ep}) has actions outside [-{max_abs:g}, {max_abs:g}] "
+            f"({worst}; {int(bad.sum())} such row(s)); set data.dataset.max_abs_action if "
+            "that is meant"
+        )
 
 
 def check_images(table, where: str, progress=None) -> int:
     """Decodes every row's image; the error names the first row that does not decode. Returns the rows."""
     from datasets import Image as ImageFeature
     from PIL import Image
+
     raw = table.cast_column("image", ImageFeature(decode=False))
     for i, cell in enumerate(raw["image"]):
         data = (cell or {}).get("bytes")
@@ -97,10 +104,12 @@ def check_images(table, where: str, progress=None) -> int:
         try:
             with Image.open(io.BytesIO(data or b"")) as im:
                 im.load()
-        except Exception as exc:          # PIL raises assorted types on garbage (even AttributeError)
+        except Exception as exc:  # PIL raises assorted types on garbage (even AttributeError)
             ep = _episode_of(table, i)
-            raise DataIntegrityError(f"{where}: row {i} (episode {ep}) has an image that cannot be decoded "
-                                     f"({type(exc).__name__}: {str(exc)[:120]})") from None
+            raise DataIntegrityError(
+                f"{where}: row {i} (episode {ep}) has an image that cannot be decoded "
+                f"({type(exc).__name__}: {str(exc)[:120]})"
+            ) from None
         if progress is not None:
             progress(1)
     return len(table)
@@ -110,6 +119,7 @@ def check_images(table, where: str, progress=None) -> int:
 def writer_lock(folder: str | os.PathLike) -> Iterator[None]:
     """An exclusive lock on ``folder`` for one writer (``fcntl.flock``; released on exit or death)."""
     import fcntl
+
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     fd = os.open(folder / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
@@ -117,8 +127,9 @@ def writer_lock(folder: str | os.PathLike) -> Iterator[None]:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise DataIntegrityError(f"'{folder}' is being written by another process; wait for it to finish "
-                                     "or choose another --out") from None
+            raise DataIntegrityError(
+                f"'{folder}' is being written by another process; wait for it to finish or choose another --out"
+            ) from None
         os.ftruncate(fd, 0)
         os.write(fd, str(os.getpid()).encode())
         yield
@@ -126,5 +137,13 @@ def writer_lock(folder: str | os.PathLike) -> Iterator[None]:
         os.close(fd)
 
 
-__all__ = ["DataIntegrityError", "LOCK_FILE", "file_checksums", "verify_checksums", "check_actions", "check_images",
-           "writer_lock", "sha256_file"]
+__all__ = [
+    "DataIntegrityError",
+    "LOCK_FILE",
+    "file_checksums",
+    "verify_checksums",
+    "check_actions",
+    "check_images",
+    "writer_lock",
+    "sha256_file",
+]

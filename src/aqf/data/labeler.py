@@ -33,10 +33,29 @@ import numpy as np
 
 from aqf.data.chunks import ActionChunk
 from aqf.data.configuration_data import LabelerConfig
-from aqf.data.grammar import (TEMPLATES, DirectionContext, Instruction, Target, direction, doorway_target,
-                              normalize, object_target, parse, pathway_target, realize, PATHWAY_NOUNS, SURFACES)
-from aqf.data.landmarks import (VisibleObject, doorway_passed, goal_approached, obstacle_bypassed,
-                                pathway_followed, view_landmarks)
+from aqf.data.grammar import (
+    PATHWAY_NOUNS,
+    SURFACES,
+    TEMPLATES,
+    DirectionContext,
+    Instruction,
+    Target,
+    direction,
+    doorway_target,
+    normalize,
+    object_target,
+    parse,
+    pathway_target,
+    realize,
+)
+from aqf.data.landmarks import (
+    VisibleObject,
+    doorway_passed,
+    goal_approached,
+    obstacle_bypassed,
+    pathway_followed,
+    view_landmarks,
+)
 from aqf.data.semantics import MotionSemantics, MotionThresholds, bearing_direction, motion_semantics
 from aqf.errors import AQFError
 from aqf.sim.robot import Pose, local_to_world
@@ -69,7 +88,7 @@ class Label:
     instruction: Instruction
     motion: MotionSemantics
     direction: str
-    source: str                         # rule | openai | fallback
+    source: str  # rule | openai | fallback
 
 
 class Labeler(Protocol):
@@ -81,8 +100,9 @@ def described_chunk(chunk: ActionChunk, horizon_steps: int | None) -> ActionChun
     None). The policy still predicts the whole chunk; only the label looks nearer."""
     if horizon_steps is None or horizon_steps >= chunk.horizon:
         return chunk
-    return ActionChunk(chunk.actions[:horizon_steps], chunk.mask[:horizon_steps], chunk.progress[:horizon_steps],
-                       chunk.progress_now)
+    return ActionChunk(
+        chunk.actions[:horizon_steps], chunk.mask[:horizon_steps], chunk.progress[:horizon_steps], chunk.progress_now
+    )
 
 
 def path_world(x: LabelInput) -> np.ndarray:
@@ -92,8 +112,14 @@ def path_world(x: LabelInput) -> np.ndarray:
     return np.vstack([x.pose.xy[None], pts])
 
 
-def _qualified(v: VisibleObject, others: list[VisibleObject], th: MotionThresholds, make,
-               rng: np.random.Generator, detail_prob: float) -> Target | None:
+def _qualified(
+    v: VisibleObject,
+    others: list[VisibleObject],
+    th: MotionThresholds,
+    make,
+    rng: np.random.Generator,
+    detail_prob: float,
+) -> Target | None:
     """A target phrase for ``v`` that no other visible instance matches (None if impossible)."""
     margin = np.deg2rad(15.0)
     if others:
@@ -134,10 +160,12 @@ def label_motion(x: LabelInput, th: MotionThresholds) -> MotionSemantics:
     if x.at_goal:
         return MotionSemantics("stop", None, "stop", motion.features)
     if x.at_goal is False and motion.template == "stop":
-        moving = motion_semantics(x.chunk.actions, x.chunk.mask, dataclasses.replace(th, stop_distance=0.0,
-                                                                                       stop_turn_deg=0.0))
-        return moving if moving.template != "stop" else MotionSemantics("move_forward", None, "straight",
-                                                                         motion.features)
+        moving = motion_semantics(
+            x.chunk.actions, x.chunk.mask, dataclasses.replace(th, stop_distance=0.0, stop_turn_deg=0.0)
+        )
+        return (
+            moving if moving.template != "stop" else MotionSemantics("move_forward", None, "straight", motion.features)
+        )
     return motion
 
 
@@ -148,8 +176,9 @@ class RuleLabeler:
         self.cfg = cfg or LabelerConfig()
         self.th = thresholds or MotionThresholds()
 
-    def object_candidates(self, x: LabelInput, motion: MotionSemantics, rng: np.random.Generator
-                          ) -> list[tuple[Instruction, str]]:
+    def object_candidates(
+        self, x: LabelInput, motion: MotionSemantics, rng: np.random.Generator
+    ) -> list[tuple[Instruction, str]]:
         """Object-template instructions that describe this chunk, each with its resolved direction."""
         if x.scene is None or motion.template in MOTION_ONLY:
             return []
@@ -172,21 +201,30 @@ class RuleLabeler:
         door = doorway_passed(scene, path, near, cfg.near_field_m)
         if door is not None:
             others = [v for v in near if v.category == "door" and v.object_id != door.object_id]
-            add("go_through", _qualified(door, others, self.th, lambda **kw: doorway_target(**kw), rng,
-                                         cfg.detail_prob))
+            add(
+                "go_through", _qualified(door, others, self.th, lambda **kw: doorway_target(**kw), rng, cfg.detail_prob)
+            )
         obst = obstacle_bypassed(scene, x.pose, path, near, x.robot_radius, exclude_category=x.goal_category)
         if obst is not None:
             others = [v for v in x.visible if v.category == obst.category and v.object_id != obst.object_id]
-            add("go_around", _qualified(obst, others, self.th,
-                                        lambda **kw: object_target(obst.category, **kw), rng, cfg.detail_prob))
+            add(
+                "go_around",
+                _qualified(
+                    obst, others, self.th, lambda **kw: object_target(obst.category, **kw), rng, cfg.detail_prob
+                ),
+            )
         if pathway_followed(scene, x.pose, path) is not None:
             add("follow", pathway_target(PATHWAY_NOUNS[int(rng.integers(2))]))
         goal_near = cfg.near_field_m if cfg.goal_near_field_m is None else cfg.goal_near_field_m
         seen = [v for v in x.visible if v.distance <= goal_near]
         for goal in goal_approached(x.pose, path, seen, x.goal_category, scene, goal_near)[:1]:
             others = [v for v in x.visible if v.category == goal.category and v.object_id != goal.object_id]
-            add("move_towards", _qualified(goal, others, self.th,
-                                           lambda **kw: object_target(goal.category, **kw), rng, cfg.detail_prob))
+            add(
+                "move_towards",
+                _qualified(
+                    goal, others, self.th, lambda **kw: object_target(goal.category, **kw), rng, cfg.detail_prob
+                ),
+            )
         return out
 
     def label(self, x: LabelInput, rng: np.random.Generator) -> Label:
@@ -196,14 +234,14 @@ class RuleLabeler:
         goal = [c for c in cands if c[0].template == "move_towards"]
         u = rng.random()
         if goal and u < self.cfg.goal_object_prob:
-            instr, dirn = goal[0]          # the visible goal explains the motion: name it
+            instr, dirn = goal[0]  # the visible goal explains the motion: name it
         elif cands and u < self.cfg.object_prob:
             instr, dirn = cands[int(rng.integers(len(cands)))]
         else:
             instr = Instruction(motion.template, motion.side)
             dirn = motion.direction
         text = realize(instr, None if self.cfg.canonical else rng)
-        if parse(text) != instr:       # the grammar is the contract: never emit what it rejects
+        if parse(text) != instr:  # the grammar is the contract: never emit what it rejects
             raise AQFError(f"labeler produced '{text}', which does not parse back to {instr}")
         return Label(text, instr, motion, dirn, "rule")
 
@@ -243,6 +281,7 @@ def trajectory_text(chunk: ActionChunk) -> str:
 
 def _png_data_url(image: np.ndarray) -> str:
     from PIL import Image
+
     buf = io.BytesIO()
     Image.fromarray(np.asarray(image, dtype=np.uint8)).save(buf, format="PNG")
     return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
@@ -252,8 +291,9 @@ class ChatCompletionsLabeler:
     """Asks an OpenAI-compatible ``/chat/completions`` endpoint for the instruction; a reply that
     does not parse under the grammar (or a failed call) falls back to the rule labeler."""
 
-    def __init__(self, cfg: LabelerConfig, thresholds: MotionThresholds | None = None,
-                 fallback: RuleLabeler | None = None) -> None:
+    def __init__(
+        self, cfg: LabelerConfig, thresholds: MotionThresholds | None = None, fallback: RuleLabeler | None = None
+    ) -> None:
         if not cfg.endpoint or not cfg.model:
             raise AQFError("the chat-completions labeler needs labeler.endpoint and labeler.model")
         self.cfg = cfg
@@ -262,13 +302,17 @@ class ChatCompletionsLabeler:
         self.stats = {"ok": 0, "unparsable": 0, "failed": 0}
 
     def request(self, x: LabelInput) -> dict:
-        content: list[dict] = [{"type": "text", "text": f"Task: {x.task}\nFuture trajectory:\n"
-                                                       f"{trajectory_text(x.chunk)}"}]
+        content: list[dict] = [
+            {"type": "text", "text": f"Task: {x.task}\nFuture trajectory:\n{trajectory_text(x.chunk)}"}
+        ]
         if x.image is not None:
             content.append({"type": "image_url", "image_url": {"url": _png_data_url(x.image)}})
-        return {"model": self.cfg.model, "temperature": 0.7, "max_tokens": 24,
-                "messages": [{"role": "system", "content": system_prompt(self.th)},
-                             {"role": "user", "content": content}]}
+        return {
+            "model": self.cfg.model,
+            "temperature": 0.7,
+            "max_tokens": 24,
+            "messages": [{"role": "system", "content": system_prompt(self.th)}, {"role": "user", "content": content}],
+        }
 
     def _post(self, body: dict, seed: int) -> str:
         body = dict(body, seed=seed)
@@ -276,8 +320,12 @@ class ChatCompletionsLabeler:
         key = os.environ.get(self.cfg.api_key_env, "")
         if key:
             headers["Authorization"] = f"Bearer {key}"
-        req = urllib.request.Request(self.cfg.endpoint.rstrip("/") + "/chat/completions",
-                                     data=json.dumps(body).encode(), headers=headers, method="POST")
+        req = urllib.request.Request(
+            self.cfg.endpoint.rstrip("/") + "/chat/completions",
+            data=json.dumps(body).encode(),
+            headers=headers,
+            method="POST",
+        )
         with urllib.request.urlopen(req, timeout=self.cfg.timeout_s) as resp:
             reply = json.loads(resp.read().decode())
         return str(reply["choices"][0]["message"]["content"])

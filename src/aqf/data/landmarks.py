@@ -38,8 +38,9 @@ class VisibleObject:
         return d
 
 
-def visible_objects(seg: np.ndarray, scene: SceneSpec, pose: Pose, min_pixels: int = 1,
-                    scale: int = 1) -> list[VisibleObject]:
+def visible_objects(
+    seg: np.ndarray, scene: SceneSpec, pose: Pose, min_pixels: int = 1, scale: int = 1
+) -> list[VisibleObject]:
     """Objects with at least ``min_pixels`` pixels in the segmentation ``seg`` (H, W), sorted by id.
 
     ``scale``: how much smaller ``seg`` is than the frame; boxes and pixel counts are reported in
@@ -62,10 +63,22 @@ def visible_objects(seg: np.ndarray, scene: SceneSpec, pose: Pose, min_pixels: i
         local = world_to_local(pose, np.asarray(obj.center)[None])[0]
         sel = owners == oid
         dist = float(shape_d[sel].min()) if sel.any() else float(np.hypot(*local))
-        out.append(VisibleObject(int(oid), obj.category, obj.color,
-                                 (int(cols.min()) * scale, int(rows.min()) * scale,
-                                  int(cols.max() + 1) * scale - 1, int(rows.max() + 1) * scale - 1),
-                                 int(n), max(0.0, dist), float(np.arctan2(local[1], local[0]))))
+        out.append(
+            VisibleObject(
+                int(oid),
+                obj.category,
+                obj.color,
+                (
+                    int(cols.min()) * scale,
+                    int(rows.min()) * scale,
+                    int(cols.max() + 1) * scale - 1,
+                    int(rows.max() + 1) * scale - 1,
+                ),
+                int(n),
+                max(0.0, dist),
+                float(np.arctan2(local[1], local[0])),
+            )
+        )
     return out
 
 
@@ -121,13 +134,15 @@ def view_landmarks(scene: SceneSpec, pose: Pose, visible: list[VisibleObject]) -
 def _segments_cross(p: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray) -> bool:
     def orient(u, v, w):
         return (v[0] - u[0]) * (w[1] - u[1]) - (v[1] - u[1]) * (w[0] - u[0])
+
     d1, d2 = orient(a, b, p), orient(a, b, q)
     d3, d4 = orient(p, q, a), orient(p, q, b)
     return d1 * d2 < 0 and d3 * d4 < 0
 
 
-def doorway_passed(scene: SceneSpec, path_xy: np.ndarray, visible: list[VisibleObject],
-                   near_field: float) -> VisibleObject | None:
+def doorway_passed(
+    scene: SceneSpec, path_xy: np.ndarray, visible: list[VisibleObject], near_field: float
+) -> VisibleObject | None:
     """The visible door whose opening the path (world polyline, current position first) crosses."""
     for v in visible:
         door = door_of(scene, v.object_id)
@@ -142,8 +157,9 @@ def doorway_passed(scene: SceneSpec, path_xy: np.ndarray, visible: list[VisibleO
     return None
 
 
-def pathway_followed(scene: SceneSpec, pose: Pose, path_xy: np.ndarray, min_length: float = 1.0,
-                     max_angle_deg: float = 25.0) -> float | None:
+def pathway_followed(
+    scene: SceneSpec, pose: Pose, path_xy: np.ndarray, min_length: float = 1.0, max_angle_deg: float = 25.0
+) -> float | None:
     """Axis bearing of the pathway the path runs along (start and end inside it, displacement of at
     least ``min_length`` aligned with its axis, heading aligned too), else None."""
     end = path_xy[-1]
@@ -160,10 +176,18 @@ def pathway_followed(scene: SceneSpec, pose: Pose, path_xy: np.ndarray, min_leng
     return None
 
 
-def obstacle_bypassed(scene: SceneSpec, pose: Pose, path_xy: np.ndarray, visible: list[VisibleObject],
-                      robot_radius: float, exclude_category: str | None = None, pass_within: float = 0.8,
-                      block_margin: float = 0.05, min_deviation: float = 0.15,
-                      min_length: float = 1.0) -> VisibleObject | None:
+def obstacle_bypassed(
+    scene: SceneSpec,
+    pose: Pose,
+    path_xy: np.ndarray,
+    visible: list[VisibleObject],
+    robot_radius: float,
+    exclude_category: str | None = None,
+    pass_within: float = 0.8,
+    block_margin: float = 0.05,
+    min_deviation: float = 0.15,
+    min_length: float = 1.0,
+) -> VisibleObject | None:
     """A visible object ahead that is in the way — it blocks the straight line to the chunk's end,
     or the line along the current heading over the chunk's length — while the path bends around it:
     it swerves at least ``min_deviation`` metres sideways, away from the object (relative to the
@@ -199,8 +223,15 @@ def obstacle_bypassed(scene: SceneSpec, pose: Pose, path_xy: np.ndarray, visible
     return None
 
 
-def goal_approached(pose: Pose, path_xy: np.ndarray, visible: list[VisibleObject], category: str,
-                    scene: SceneSpec, near_field: float, min_gain: float = 0.25) -> list[VisibleObject]:
+def goal_approached(
+    pose: Pose,
+    path_xy: np.ndarray,
+    visible: list[VisibleObject],
+    category: str,
+    scene: SceneSpec,
+    near_field: float,
+    min_gain: float = 0.25,
+) -> list[VisibleObject]:
     """Visible near-field instances of the goal category that the path gets at least ``min_gain``
     metres closer to (nearest first)."""
     fp = scene.footprints()

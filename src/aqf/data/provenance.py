@@ -20,8 +20,13 @@ _NOT_LABELING = ("endpoint", "api_key_env", "timeout_s")
 def labeling_identity(data: DataConfig) -> dict:
     """What decides the instructions of a dataset made with ``data``."""
     lab = {k: v for k, v in dataclasses.asdict(data.labeler).items() if k not in _NOT_LABELING}
-    return {"version": LABELING_VERSION, "labeler": lab, "motion": dataclasses.asdict(data.motion),
-            "sampling": dataclasses.asdict(data.sampling), "episodes": dataclasses.asdict(data.episodes)}
+    return {
+        "version": LABELING_VERSION,
+        "labeler": lab,
+        "motion": dataclasses.asdict(data.motion),
+        "sampling": dataclasses.asdict(data.sampling),
+        "episodes": dataclasses.asdict(data.episodes),
+    }
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:
@@ -52,20 +57,24 @@ def check_labeling(manifest: dict | None, data: DataConfig, where: str) -> None:
         raise LabelingMismatchError(
             f"dataset '{where}' was made with labeling version 1 (long ObjectNav episodes, 8-step labels), but this "
             f"run is configured for labeling version {LABELING_VERSION}; regenerate it with `aqf data generate` "
-            f"(or set the data.* settings it was made with)")
+            f"(or set the data.* settings it was made with)"
+        )
     a, b = _flatten(have), _flatten(want)
     diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
     if diff:
         shown = ", ".join(f"{k} (dataset {a.get(k)!r}, run {b.get(k)!r})" for k in diff[:6])
         more = f" and {len(diff) - 6} more" if len(diff) > 6 else ""
-        raise LabelingMismatchError(f"dataset '{where}' was labeled differently from this run's configuration: "
-                                    f"{shown}{more}; regenerate it or pass the matching --set data.* overrides")
+        raise LabelingMismatchError(
+            f"dataset '{where}' was labeled differently from this run's configuration: "
+            f"{shown}{more}; regenerate it or pass the matching --set data.* overrides"
+        )
 
 
 def load_labeled_dataset(path, data: DataConfig):
     """(table, manifest) of the dataset folder ``path`` after :func:`check_labeling` against ``data``:
     how the trainers and evaluators open data."""
     from aqf.data.store import load_dataset_dir
+
     table, manifest = load_dataset_dir(path, max_abs_action=data.dataset.max_abs_action)
     check_labeling(manifest, data, str(path))
     return table, manifest

@@ -26,7 +26,7 @@ class SampleState:
     recovery sample, its perturbation) starts; ``time_s`` the matching time."""
 
     episode_id: str
-    kind: str                   # "expert" | "recovery"
+    kind: str  # "expert" | "recovery"
     step: int
     time_s: float
     pose: Pose
@@ -42,8 +42,9 @@ def _remaining(world: World, category: str, poses: np.ndarray) -> np.ndarray:
     return world.grid.distances_at(world.goals(category).field, np.asarray(poses)[:, :2])
 
 
-def expert_chunk(world: World, pose: Pose, category: str, sim: SimConfig, horizon: int,
-                 start_distance: float) -> ActionChunk:
+def expert_chunk(
+    world: World, pose: Pose, category: str, sim: SimConfig, horizon: int, start_distance: float
+) -> ActionChunk:
     """What the expert does over the next ``horizon`` steps from ``pose`` (it replans from there):
     the corrective chunk of a recovery sample, and the oracle's action in closed-loop evaluation.
     Raises UnreachableGoalError when no goal view point can be reached from ``pose``."""
@@ -53,8 +54,9 @@ def expert_chunk(world: World, pose: Pose, category: str, sim: SimConfig, horizo
     return chunk_at(fix.poses, 0, chunk_stride(sim), horizon, rem, start_distance)
 
 
-def episode_states(world: World, ep: ObjectNavEpisode, sim: SimConfig, cfg: SamplingConfig,
-                   rng: np.random.Generator) -> tuple[list[SampleState], ExpertRollout]:
+def episode_states(
+    world: World, ep: ObjectNavEpisode, sim: SimConfig, cfg: SamplingConfig, rng: np.random.Generator
+) -> tuple[list[SampleState], ExpertRollout]:
     """Clean and recovery sample states of one episode (clean first, in time order)."""
     start = Pose(*ep.start)
     roll = run_expert(world, start, ep.object_category, max_time=cfg.max_episode_s)
@@ -66,9 +68,18 @@ def episode_states(world: World, ep: ObjectNavEpisode, sim: SimConfig, cfg: Samp
     T = len(roll.poses)
     steps = list(range(0, T, every))
     if steps[-1] != T - 1:
-        steps.append(T - 1)          # the final pose: the stop sample
-    states = [SampleState(ep.episode_id, "expert", t, t * dt, Pose(*roll.poses[t]),
-                          chunk_at(roll.poses, t, stride, cfg.horizon, rem, d0)) for t in steps]
+        steps.append(T - 1)  # the final pose: the stop sample
+    states = [
+        SampleState(
+            ep.episode_id,
+            "expert",
+            t,
+            t * dt,
+            Pose(*roll.poses[t]),
+            chunk_at(roll.poses, t, stride, cfg.horizon, rem, d0),
+        )
+        for t in steps
+    ]
     n_rec = cfg.recovery_ratio / (1.0 - cfg.recovery_ratio) * len(states)
     n_rec = int(np.floor(n_rec) + (rng.random() < n_rec - np.floor(n_rec)))
     max_w = np.deg2rad(cfg.perturb_turn_deg_s)

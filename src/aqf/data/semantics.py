@@ -45,7 +45,9 @@ SIDED_TEMPLATES: tuple[str, ...] = ("veer", "turn", "sharp_turn", "arc")
 class MotionThresholds:
     """Thresholds of the trajectory-interpretation rules (metres, degrees)."""
 
-    stop_distance: float = 0.05       # m: "standing still" (0.15 before labeling version 2 stopped agents short of the 0.1 m success radius)
+    stop_distance: float = (
+        0.05  # m: "standing still" (0.15 before labeling version 2 stopped agents short of the 0.1 m success radius)
+    )
     stop_turn_deg: float = 20.0
     turn_around_deg: float = 135.0
     backward_distance: float = 0.3
@@ -53,30 +55,40 @@ class MotionThresholds:
     sharp_turn_deg: float = 80.0
     arc_min_turn_deg: float = 40.0
     arc_min_length: float = 1.0
-    abrupt_step_deg: float = 30.0     # one 0.5 s step turning this much = 60 deg/s: an abrupt turn
+    abrupt_step_deg: float = 30.0  # one 0.5 s step turning this much = 60 deg/s: an abrupt turn
     turn_deg: float = 30.0
     veer_deg: float = 10.0
     min_bearing_distance: float = 0.3  # final waypoints closer than this have no bearing
-    straight_deg: float = 15.0        # object bearings within this are "straight" (object templates)
+    straight_deg: float = 15.0  # object bearings within this are "straight" (object templates)
 
     def __post_init__(self) -> None:
         if not (0 < self.veer_deg < self.turn_deg < self.sharp_turn_deg < self.turn_around_deg <= 180):
-            raise ConfigError("motion thresholds must satisfy 0 < veer_deg < turn_deg < sharp_turn_deg < "
-                              f"turn_around_deg <= 180, got {self.veer_deg}, {self.turn_deg}, "
-                              f"{self.sharp_turn_deg}, {self.turn_around_deg}")
+            raise ConfigError(
+                "motion thresholds must satisfy 0 < veer_deg < turn_deg < sharp_turn_deg < "
+                f"turn_around_deg <= 180, got {self.veer_deg}, {self.turn_deg}, "
+                f"{self.sharp_turn_deg}, {self.turn_around_deg}"
+            )
         if not (0 < self.arc_min_turn_deg <= self.sharp_turn_deg):
             raise ConfigError(f"arc_min_turn_deg must be in (0, sharp_turn_deg], got {self.arc_min_turn_deg}")
-        for name in ("stop_distance", "stop_turn_deg", "backward_distance", "side_turn_deg", "arc_min_length",
-                     "abrupt_step_deg", "min_bearing_distance", "straight_deg"):
+        for name in (
+            "stop_distance",
+            "stop_turn_deg",
+            "backward_distance",
+            "side_turn_deg",
+            "arc_min_length",
+            "abrupt_step_deg",
+            "min_bearing_distance",
+            "straight_deg",
+        ):
             if getattr(self, name) < 0:
                 raise ConfigError(f"motion threshold {name} must be >= 0, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)
 class MotionFeatures:
-    path_length: float          # m
-    heading_change_deg: float   # accumulated, signed (left positive)
-    bearing_deg: float          # of the final valid waypoint, signed (left positive)
+    path_length: float  # m
+    heading_change_deg: float  # accumulated, signed (left positive)
+    bearing_deg: float  # of the final valid waypoint, signed (left positive)
     max_step_turn_deg: float
     end_x: float
     end_y: float
@@ -85,14 +97,15 @@ class MotionFeatures:
 
 @dataclass(frozen=True)
 class MotionSemantics:
-    template: str                       # one of MOTION_TEMPLATES
+    template: str  # one of MOTION_TEMPLATES
     side: Literal["left", "right"] | None
-    direction: str                      # one of DIRECTIONS
+    direction: str  # one of DIRECTIONS
     features: MotionFeatures
 
 
-def motion_features(actions: np.ndarray, mask: np.ndarray | None = None,
-                    min_bearing_distance: float = 0.3) -> MotionFeatures:
+def motion_features(
+    actions: np.ndarray, mask: np.ndarray | None = None, min_bearing_distance: float = 0.3
+) -> MotionFeatures:
     """Features of a chunk ``actions`` (H, 4) with validity ``mask`` (H,) (all valid when None)."""
     a = np.asarray(actions, dtype=np.float64)
     if a.ndim != 2 or a.shape[1] != 4:
@@ -109,14 +122,20 @@ def motion_features(actions: np.ndarray, mask: np.ndarray | None = None,
     steps = np.angle(np.exp(1j * np.diff(heading)))
     end = a[-1, :2]
     bearing = float(np.arctan2(end[1], end[0])) if np.linalg.norm(end) >= min_bearing_distance else 0.0
-    return MotionFeatures(path_length=path_length, heading_change_deg=float(np.rad2deg(steps.sum())),
-                          bearing_deg=float(np.rad2deg(bearing)),
-                          max_step_turn_deg=float(np.rad2deg(np.abs(steps).max())),
-                          end_x=float(end[0]), end_y=float(end[1]), valid_steps=int(len(a)))
+    return MotionFeatures(
+        path_length=path_length,
+        heading_change_deg=float(np.rad2deg(steps.sum())),
+        bearing_deg=float(np.rad2deg(bearing)),
+        max_step_turn_deg=float(np.rad2deg(np.abs(steps).max())),
+        end_x=float(end[0]),
+        end_y=float(end[1]),
+        valid_steps=int(len(a)),
+    )
 
 
-def motion_semantics(actions: np.ndarray, mask: np.ndarray | None = None,
-                     th: MotionThresholds | None = None) -> MotionSemantics:
+def motion_semantics(
+    actions: np.ndarray, mask: np.ndarray | None = None, th: MotionThresholds | None = None
+) -> MotionSemantics:
     """Applies the rules of the module docstring to one chunk."""
     th = th or MotionThresholds()
     f = motion_features(actions, mask, th.min_bearing_distance)
@@ -140,8 +159,9 @@ def motion_semantics(actions: np.ndarray, mask: np.ndarray | None = None,
     return MotionSemantics("move_forward", None, "straight", f)
 
 
-def trajectory_direction(actions: np.ndarray, mask: np.ndarray | None = None,
-                         th: MotionThresholds | None = None) -> str:
+def trajectory_direction(
+    actions: np.ndarray, mask: np.ndarray | None = None, th: MotionThresholds | None = None
+) -> str:
     """Direction (left / right / straight / back / stop) of a trajectory, for action-direction metrics."""
     return motion_semantics(actions, mask, th).direction
 

@@ -43,10 +43,11 @@ class DatasetFileError(AQFError):
 
 
 def _datasets():
-    os.environ.setdefault("HF_DATASETS_OFFLINE", "1")     # never reach for the hub
+    os.environ.setdefault("HF_DATASETS_OFFLINE", "1")  # never reach for the hub
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     import datasets
-    datasets.disable_progress_bars()                        # our own progress bars report instead
+
+    datasets.disable_progress_bars()  # our own progress bars report instead
     return datasets
 
 
@@ -54,33 +55,43 @@ def features(horizon: int = 8):
     """The row schema. Arrays have fixed shapes: actions (H, 4), mask and progress (H,), pose (3,)."""
     ds = _datasets()
     V, L = ds.Value, ds.List
-    return ds.Features({
-        "image": ds.Image(),
-        "task": V("string"),
-        "instruction": V("string"),
-        "template": V("string"),
-        "family": V("string"),
-        "direction": V("string"),
-        "motion": V("string"),
-        "label_source": V("string"),
-        "actions": ds.Array2D((horizon, 4), "float32"),
-        "mask": L(V("bool"), length=horizon),
-        "progress": L(V("float32"), length=horizon),
-        "progress_now": V("float32"),
-        "episode_id": V("string"),
-        "scene_id": V("string"),
-        "split": V("string"),
-        "domain": V("string"),
-        "scenario": V("string"),
-        "object_category": V("string"),
-        "sample_kind": V("string"),
-        "step": V("int32"),
-        "time_s": V("float32"),
-        "pose": L(V("float64"), length=3),
-        "visible_objects": L({"object_id": V("int32"), "category": V("string"), "color": V("string"),
-                              "box": L(V("int32"), length=4), "pixels": V("int32"),
-                              "distance": V("float32"), "bearing": V("float32")}),
-    })
+    return ds.Features(
+        {
+            "image": ds.Image(),
+            "task": V("string"),
+            "instruction": V("string"),
+            "template": V("string"),
+            "family": V("string"),
+            "direction": V("string"),
+            "motion": V("string"),
+            "label_source": V("string"),
+            "actions": ds.Array2D((horizon, 4), "float32"),
+            "mask": L(V("bool"), length=horizon),
+            "progress": L(V("float32"), length=horizon),
+            "progress_now": V("float32"),
+            "episode_id": V("string"),
+            "scene_id": V("string"),
+            "split": V("string"),
+            "domain": V("string"),
+            "scenario": V("string"),
+            "object_category": V("string"),
+            "sample_kind": V("string"),
+            "step": V("int32"),
+            "time_s": V("float32"),
+            "pose": L(V("float64"), length=3),
+            "visible_objects": L(
+                {
+                    "object_id": V("int32"),
+                    "category": V("string"),
+                    "color": V("string"),
+                    "box": L(V("int32"), length=4),
+                    "pixels": V("int32"),
+                    "distance": V("float32"),
+                    "bearing": V("float32"),
+                }
+            ),
+        }
+    )
 
 
 def config_digest(obj: Any) -> str:
@@ -112,22 +123,27 @@ def prepare_output(root: Path, identity: dict) -> dict | None:
     m = read_manifest(root) if root.exists() else None
     if m is None:
         if root.exists() and any(p.name not in (".gitkeep", LOCK_FILE) for p in root.iterdir()):
-            raise DatasetFileError(f"output directory '{root}' is not empty and holds no {MANIFEST}; "
-                                   "choose an empty or new directory")
+            raise DatasetFileError(
+                f"output directory '{root}' is not empty and holds no {MANIFEST}; choose an empty or new directory"
+            )
         return None
-    diff = sorted(k for k in set(identity) | set(m.get("identity", {}))
-                  if identity.get(k) != m.get("identity", {}).get(k))
+    diff = sorted(
+        k for k in set(identity) | set(m.get("identity", {})) if identity.get(k) != m.get("identity", {}).get(k)
+    )
     if diff:
-        detail = ", ".join(f"{k}: {m.get('identity', {}).get(k)!r} on disk vs {identity.get(k)!r} requested"
-                           for k in diff[:4])
-        raise DatasetFileError(f"output directory '{root}' holds a different dataset ({detail}); "
-                               "choose another --out or delete it")
+        detail = ", ".join(
+            f"{k}: {m.get('identity', {}).get(k)!r} on disk vs {identity.get(k)!r} requested" for k in diff[:4]
+        )
+        raise DatasetFileError(
+            f"output directory '{root}' holds a different dataset ({detail}); choose another --out or delete it"
+        )
     return m
 
 
 def write_manifest(root: Path, identity: dict, **state) -> None:
-    atomic_write_json(Path(root) / MANIFEST, {"format": FORMAT, "format_version": FORMAT_VERSION,
-                                              "identity": identity, **state})
+    atomic_write_json(
+        Path(root) / MANIFEST, {"format": FORMAT, "format_version": FORMAT_VERSION, "identity": identity, **state}
+    )
 
 
 def shard_dir(root: Path, index: int) -> Path:
@@ -144,8 +160,9 @@ def write_shard(root: Path, index: int, rows: dict[str, list], horizon: int, met
     try:
         table = ds.Dataset.from_dict(rows, features=features(horizon))
         table.save_to_disk(str(tmp))
-        atomic_write_json(tmp / "aqf_shard.json", {"index": index, "rows": len(table), **meta,
-                                                   "checksums": file_checksums(tmp)})
+        atomic_write_json(
+            tmp / "aqf_shard.json", {"index": index, "rows": len(table), **meta, "checksums": file_checksums(tmp)}
+        )
         os.replace(tmp, final)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -170,29 +187,35 @@ def load_checked(path: Path, horizon: int, what: str, rows: int | None = None):
         table = ds.load_from_disk(str(path))
     except FileNotFoundError as exc:
         raise DatasetFileError(f"{what} '{path}' is incomplete: {exc.filename or exc} is missing") from None
-    except Exception as exc:     # arrow raises assorted errors on truncated or corrupt files
+    except Exception as exc:  # arrow raises assorted errors on truncated or corrupt files
         raise DatasetFileError(f"{what} '{path}' is corrupt or truncated: {type(exc).__name__}: {exc}") from None
     if not isinstance(table, ds.Dataset):
         raise DatasetFileError(f"{what} '{path}' holds a DatasetDict, expected one dataset")
     expected = features(horizon)
     if table.features != expected:
         got, want = set(table.features), set(expected)
-        detail = (f"missing columns {sorted(want - got)}" if want - got else
-                  f"unexpected columns {sorted(got - want)}" if got - want else
-                  "columns " + ", ".join(sorted(k for k in want if table.features[k] != expected[k])) +
-                  " have other types")
+        detail = (
+            f"missing columns {sorted(want - got)}"
+            if want - got
+            else f"unexpected columns {sorted(got - want)}"
+            if got - want
+            else "columns "
+            + ", ".join(sorted(k for k in want if table.features[k] != expected[k]))
+            + " have other types"
+        )
         raise DatasetFileError(f"{what} '{path}' does not match the sample schema: {detail}")
     if rows is not None and len(table) != rows:
         raise DatasetFileError(f"{what} '{path}' has {len(table)} rows, its record says {rows}")
     return table
 
 
-PROMPT_COLUMNS = ("task", "instruction")      # the text a row puts into the model's prompt and target
+PROMPT_COLUMNS = ("task", "instruction")  # the text a row puts into the model's prompt and target
 
 
 def check_prompt_columns(table, where: str) -> None:
     """Refuses rows whose task or instruction holds a special token (:mod:`aqf.text_rules`)."""
     from aqf.text_rules import SpecialTokenError, check_plain_text
+
     for col in PROMPT_COLUMNS:
         for i, text in enumerate(table[col]):
             try:
@@ -242,8 +265,11 @@ def assemble(root: Path, n_shards: int, horizon: int):
         if t is None:
             raise DatasetFileError(f"cannot assemble '{root}': shard {i} is missing")
         parts.append(t)
-    table = ds.concatenate_datasets(parts) if parts else ds.Dataset.from_dict(
-        {k: [] for k in features(horizon)}, features=features(horizon))
+    table = (
+        ds.concatenate_datasets(parts)
+        if parts
+        else ds.Dataset.from_dict({k: [] for k in features(horizon)}, features=features(horizon))
+    )
     tmp = root / ".assemble-tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     table.save_to_disk(str(tmp), num_shards=max(1, n_shards) if len(table) >= max(1, n_shards) else 1)
@@ -273,8 +299,9 @@ def load_dataset_dir(root: str | os.PathLike, horizon: int | None = None, max_ab
         raise DatasetFileError(f"dataset directory '{root}' does not exist")
     m = read_manifest(root)
     if m is not None and m.get("state") != "complete":
-        raise DatasetFileError(f"dataset '{root}' is not finished (state {m.get('state')!r}); re-run the "
-                               "command that makes it to resume")
+        raise DatasetFileError(
+            f"dataset '{root}' is not finished (state {m.get('state')!r}); re-run the command that makes it to resume"
+        )
     if not (root / "state.json").exists():
         raise DatasetFileError(f"'{root}' holds no assembled dataset (state.json is missing)")
     if horizon is None:

@@ -9,8 +9,14 @@ import numpy as np
 from aqf.data.grammar import OBJECT_NOUNS, normalize
 
 TASK_FORMS: tuple[str, ...] = (
-    "find the {noun}", "go to the {noun}", "navigate to the {noun}", "look for the {noun}",
-    "search for the {noun}", "find a {noun}", "get to the {noun}", "head to the {noun}",
+    "find the {noun}",
+    "go to the {noun}",
+    "navigate to the {noun}",
+    "look for the {noun}",
+    "search for the {noun}",
+    "find a {noun}",
+    "get to the {noun}",
+    "head to the {noun}",
 )
 _NOUN_TO_CATEGORY = {n: c for c, ns in OBJECT_NOUNS.items() for n in ns}
 _TASK_RE = [re.compile(re.escape(f).replace(re.escape("{noun}"), "(?P<noun>.+)")) for f in TASK_FORMS]

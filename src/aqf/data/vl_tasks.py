@@ -27,17 +27,17 @@ GROUNDING_QUESTION = "where is the {noun}?"
 GROUNDING_COLOR_QUESTION = "where is the {color} {noun}?"
 NOTHING = "nothing but walls"
 TASK_KINDS: tuple[str, ...] = ("caption", "grounding", "instruction")
-MIN_AREA = 0.015            # objects smaller than this share of the frame are too small to be named
+MIN_AREA = 0.015  # objects smaller than this share of the frame are too small to be named
 VISIBLE_QUESTION_PROB = 0.7  # grounding asks about a (clearly) visible category this often
-COLOR_QUESTION_PROB = 0.5    # ... and names the colour this often
+COLOR_QUESTION_PROB = 0.5  # ... and names the colour this often
 
 
 @dataclass(frozen=True)
 class VLExample:
-    kind: str                   # caption | grounding | instruction
-    prompt: str                 # user text after the image
-    answer: str                 # assistant text (the instruction for kind "instruction")
-    names_color: bool = False   # a grounding question that names the object's colour
+    kind: str  # caption | grounding | instruction
+    prompt: str  # user text after the image
+    answer: str  # assistant text (the instruction for kind "instruction")
+    names_color: bool = False  # a grounding question that names the object's colour
 
 
 def position_word(bearing_rad: float) -> str:
@@ -99,14 +99,19 @@ def examples_for_row(row: dict, rng: np.random.Generator) -> list[VLExample]:
     else:
         question, color = GROUNDING_QUESTION.format(noun=noun), None
     q = CAPTION_QUESTIONS[int(rng.integers(len(CAPTION_QUESTIONS)))]
-    return [VLExample("caption", q, caption(vis)),
-            VLExample("grounding", question, grounding_answer(vis, cat, color), names_color=color is not None),
-            VLExample("instruction", row["task"], row["instruction"])]
+    return [
+        VLExample("caption", q, caption(vis)),
+        VLExample("grounding", question, grounding_answer(vis, cat, color), names_color=color is not None),
+        VLExample("instruction", row["task"], row["instruction"]),
+    ]
 
 
 def question_forms() -> list[str]:
-    return (list(CAPTION_QUESTIONS) + [GROUNDING_QUESTION.format(noun=ns[0]) for ns in OBJECT_NOUNS.values()]
-            + [GROUNDING_COLOR_QUESTION.format(color=c, noun=ns[0]) for c in COLORS for ns in OBJECT_NOUNS.values()])
+    return (
+        list(CAPTION_QUESTIONS)
+        + [GROUNDING_QUESTION.format(noun=ns[0]) for ns in OBJECT_NOUNS.values()]
+        + [GROUNDING_COLOR_QUESTION.format(color=c, noun=ns[0]) for c in COLORS for ns in OBJECT_NOUNS.values()]
+    )
 
 
 def answer_vocabulary() -> list[str]:

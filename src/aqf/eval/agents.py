@@ -42,10 +42,20 @@ class PolicyAgent:
     Batched calls stay eager: a compiled graph would recompile for every batch size. Where
     compilation fails (e.g. no C++ compiler) the agent warns once and stays eager."""
 
-    def __init__(self, model, cfg, name: str | None = None, num_samples: int = 8, sampling_steps: int | None = None,
-                 max_new_tokens: int = 24, do_sample: bool = False, temperature: float = 1.0,
-                 compile: bool = False) -> None:
+    def __init__(
+        self,
+        model,
+        cfg,
+        name: str | None = None,
+        num_samples: int = 8,
+        sampling_steps: int | None = None,
+        max_new_tokens: int = 24,
+        do_sample: bool = False,
+        temperature: float = 1.0,
+        compile: bool = False,
+    ) -> None:
         from aqf.model.sequence import SequenceBuilder
+
         self.model = model.eval()
         self.cfg = cfg
         self.name = name or cfg.policy.interface
@@ -57,10 +67,10 @@ class PolicyAgent:
         self.temperature = float(temperature)
         self.device = next(model.parameters()).device
         self.compile = bool(compile)
-        self._compiled: tuple | None = None        # (interface, denoiser), built on the first single call
+        self._compiled: tuple | None = None  # (interface, denoiser), built on the first single call
         self._vision_s = 0.0
         vis = _vision_module(model.backbone)
-        if vis is not None:                 # time the vision encoder inside the prefill
+        if vis is not None:  # time the vision encoder inside the prefill
             vis.register_forward_pre_hook(self._vision_start)
             vis.register_forward_hook(self._vision_end)
 
@@ -68,8 +78,17 @@ class PolicyAgent:
     def for_closed_loop(cls, model, cfg, name: str | None = None, compile: bool = False) -> "PolicyAgent":
         """The agent with ``cfg.eval.closed_loop``'s sampling and decoding settings."""
         cc = cfg.eval.closed_loop
-        return cls(model, cfg, name, cc.num_samples, cc.sampling_steps, cc.max_new_tokens, cc.do_sample, cc.temperature,
-                   compile)
+        return cls(
+            model,
+            cfg,
+            name,
+            cc.num_samples,
+            cc.sampling_steps,
+            cc.max_new_tokens,
+            cc.do_sample,
+            cc.temperature,
+            compile,
+        )
 
     def _interface_and_sampler(self, batch: int):
         """(interface, denoiser or None) for a call of ``batch`` observations: the compiled pair for a
@@ -77,14 +96,17 @@ class PolicyAgent:
         if not (self.compile and batch == 1):
             return self.model.interface, None
         if self._compiled is None:
-            self._compiled = (torch.compile(self.model.interface, dynamic=None),
-                              torch.compile(self.model.head.denoiser, dynamic=None))
+            self._compiled = (
+                torch.compile(self.model.interface, dynamic=None),
+                torch.compile(self.model.head.denoiser, dynamic=None),
+            )
         return self._compiled
 
     def _sample(self, pack, obs: list[Observation]):
         """(trajectories (B, N, H, 4) in metres, medoid indices (B,), interface seconds), on the
         compiled path when it applies; a compilation failure falls back to eager once and for all."""
         from aqf.model.policy import representative_index
+
         clock = time.perf_counter
         interface, denoiser = self._interface_and_sampler(len(obs))
         try:
@@ -92,13 +114,17 @@ class PolicyAgent:
             z = interface(pack).z
             t_interface = clock() - t1
             gen_ddpm = torch.Generator(device=self.device).manual_seed(int(obs[0].seed))
-            samples = self.model.sample_from_latent(z, self.num_samples, gen_ddpm, self.sampling_steps,
-                                                    self._noise(obs).to(self.device), denoiser)
+            samples = self.model.sample_from_latent(
+                z, self.num_samples, gen_ddpm, self.sampling_steps, self._noise(obs).to(self.device), denoiser
+            )
         except Exception as exc:  # noqa: BLE001 — torch.compile errors surface at the first call
             if denoiser is None:
                 raise
-            warnings.warn(f"torch.compile failed ({type(exc).__name__}: {str(exc).splitlines()[0][:160]}); "
-                          "running eager", RuntimeWarning, stacklevel=2)
+            warnings.warn(
+                f"torch.compile failed ({type(exc).__name__}: {str(exc).splitlines()[0][:160]}); running eager",
+                RuntimeWarning,
+                stacklevel=2,
+            )
             self.compile, self._compiled = False, None
             return self._sample(pack, obs)
         return samples, representative_index(samples), t_interface
@@ -121,12 +147,19 @@ class PolicyAgent:
 
     def _noise(self, observations: list[Observation]) -> torch.Tensor:
         h = self.model.cfg.head
-        return torch.stack([torch.randn((self.num_samples, h.horizon, h.action_dim),
-                                        generator=torch.Generator().manual_seed(int(o.seed))) for o in observations])
+        return torch.stack(
+            [
+                torch.randn(
+                    (self.num_samples, h.horizon, h.action_dim), generator=torch.Generator().manual_seed(int(o.seed))
+                )
+                for o in observations
+            ]
+        )
 
     @torch.no_grad()
     def _act(self, mode: str, obs: list[Observation]) -> list[Decision]:
         from aqf.model.decoding import generate_instructions
+
         clock = time.perf_counter
         B = len(obs)
         t: dict[str, float] = {}
@@ -137,10 +170,17 @@ class PolicyAgent:
             batch = {k: v.to(self.device) for k, v in batch.items()}
             t["processor"] = clock() - t0
             g = generate_instructions(
-                self.model.backbone, self.model.processor.tokenizer, batch, max_new_tokens=self.max_new_tokens,
-                do_sample=self.do_sample, temperature=self.temperature, seed=int(obs[0].seed),
-                layer=self.cfg.backbone.hidden_layer, include_boundaries=self.cfg.backbone.include_boundaries,
-                timings=t)
+                self.model.backbone,
+                self.model.processor.tokenizer,
+                batch,
+                max_new_tokens=self.max_new_tokens,
+                do_sample=self.do_sample,
+                temperature=self.temperature,
+                seed=int(obs[0].seed),
+                layer=self.cfg.backbone.hidden_layer,
+                include_boundaries=self.cfg.backbone.include_boundaries,
+                timings=t,
+            )
             pack, texts, parsed, ood = g.pack, g.texts, g.instructions, g.ood
             t["lm_prefill"] = t.pop("prefill_s") - self._vision_s
             t["instruction_generation"] = t.pop("decode_s")
@@ -162,8 +202,10 @@ class PolicyAgent:
         t["diffusion_sampling"] = clock() - t1 - t["interface"]
         samples = samples.float().cpu().numpy()
         share = {k: v / B for k, v in t.items()}
-        return [Decision(texts[i], mode == "generated", bool(ood[i]), parsed[i], samples[i], int(chosen[i]), dict(share))
-                for i in range(B)]
+        return [
+            Decision(texts[i], mode == "generated", bool(ood[i]), parsed[i], samples[i], int(chosen[i]), dict(share))
+            for i in range(B)
+        ]
 
 
 # --------------------------------------------------------------------------- scripted reference agents
@@ -191,14 +233,22 @@ class OracleAgent:
         out = []
         for o in observations:
             lab = o.oracle
-            if lab is None:               # no reachable goal: hold still
+            if lab is None:  # no reachable goal: hold still
                 chunk, text = np.tile([0.0, 0.0, 1.0, 0.0], (8, 1)), "stop"
             else:
                 chunk, text = lab.chunk.actions.astype(np.float64), lab.text
             text = o.instruction or text
-            out.append(Decision(text, o.instruction is None, False, parse(text),
-                                np.repeat(chunk[None], self.num_samples, 0), 0,
-                                mask=None if lab is None else lab.chunk.mask.astype(bool)))
+            out.append(
+                Decision(
+                    text,
+                    o.instruction is None,
+                    False,
+                    parse(text),
+                    np.repeat(chunk[None], self.num_samples, 0),
+                    0,
+                    mask=None if lab is None else lab.chunk.mask.astype(bool),
+                )
+            )
         return out
 
 
@@ -212,9 +262,17 @@ class ConstantAgent:
         self.name = f"constant:{instruction}"
 
     def act(self, observations: list[Observation]) -> list[Decision]:
-        return [Decision(o.instruction or self.instruction, o.instruction is None, parse(self.instruction) is None,
-                         parse(o.instruction or self.instruction), np.repeat(self.chunk[None], self.num_samples, 0), 0)
-                for o in observations]
+        return [
+            Decision(
+                o.instruction or self.instruction,
+                o.instruction is None,
+                parse(self.instruction) is None,
+                parse(o.instruction or self.instruction),
+                np.repeat(self.chunk[None], self.num_samples, 0),
+                0,
+            )
+            for o in observations
+        ]
 
 
 class VisibleGoalAgent:
@@ -225,14 +283,21 @@ class VisibleGoalAgent:
 
     name = "visible-goal rule"
 
-    def __init__(self, stop_distance: float = 0.9, straight_deg: float = 10.0, num_samples: int = 8,
-                 horizon: int = 8, dt: float = 0.5) -> None:
+    def __init__(
+        self,
+        stop_distance: float = 0.9,
+        straight_deg: float = 10.0,
+        num_samples: int = 8,
+        horizon: int = 8,
+        dt: float = 0.5,
+    ) -> None:
         self.stop_distance, self.straight_deg = float(stop_distance), float(straight_deg)
         self.num_samples, self.horizon, self.dt = num_samples, horizon, dt
 
     def decide(self, o: Observation) -> tuple[str, np.ndarray]:
         from aqf.data.grammar import OBJECT_NOUNS
         from aqf.data.tasks import parse_task
+
         category = parse_task(o.task)
         seen = [v for v in (getattr(o.oracle, "visible", None) or []) if v.category == category]
         if not seen:
@@ -249,8 +314,11 @@ class VisibleGoalAgent:
         for o in observations:
             text, chunk = self.decide(o)
             text = o.instruction or text
-            out.append(Decision(text, o.instruction is None, False, parse(text),
-                                np.repeat(chunk[None], self.num_samples, 0), 0))
+            out.append(
+                Decision(
+                    text, o.instruction is None, False, parse(text), np.repeat(chunk[None], self.num_samples, 0), 0
+                )
+            )
         return out
 
 

@@ -36,16 +36,30 @@ import time
 
 import torch
 
-TARGETS: dict = {"aqf_control_steps_per_s": (">=", 10.0), "df_control_steps_per_s": (">=", 10.0),
-                 "single_env_control_steps_per_s": (">=", 15.0)}
-STAGES = ("render", "processor", "vision_encoder", "lm_prefill", "instruction_generation", "parse_pack", "interface",
-          "diffusion_sampling", "simulator", "oracle")
+TARGETS: dict = {
+    "aqf_control_steps_per_s": (">=", 10.0),
+    "df_control_steps_per_s": (">=", 10.0),
+    "single_env_control_steps_per_s": (">=", 15.0),
+}
+STAGES = (
+    "render",
+    "processor",
+    "vision_encoder",
+    "lm_prefill",
+    "instruction_generation",
+    "parse_pack",
+    "interface",
+    "diffusion_sampling",
+    "simulator",
+    "oracle",
+)
 
 
 def _models(cfg, checkpoints: list[str]):
     """(short name, PolicyAgent factory args) for the checkpoints or untrained DF and AQF."""
     from aqf.model.checkpoint import load_policy
     from aqf.train.train_policy import build_model
+
     if checkpoints:
         out = []
         for c in checkpoints:
@@ -65,6 +79,7 @@ def _models(cfg, checkpoints: list[str]):
 
 def _run(agent, cfg, episodes, worlds, mode: str, envs: int, max_steps: int | None = None, score: bool = True):
     from aqf.eval.closed_loop import run_closed_loop
+
     cc = copy.deepcopy(cfg.eval.closed_loop)
     cc.envs, cc.score = envs, score
     if max_steps is not None:
@@ -92,6 +107,7 @@ def single_env_rate(agent, cfg, episodes, worlds, control_steps: int, score: boo
 def _variant(agent, model, name: str):
     """One change against the configured single-environment loop (restored on exit)."""
     from aqf.model.policy.denoiser import Conv1d
+
     threads, steps, samples, compiled = torch.get_num_threads(), agent.sampling_steps, agent.num_samples, agent.compile
     convs = [(m, m.matmul_below) for m in model.head.denoiser.modules() if isinstance(m, Conv1d)]
     try:
@@ -102,8 +118,8 @@ def _variant(agent, model, name: str):
             agent.sampling_steps = int(value)
         elif key == "samples":
             agent.num_samples = int(value)
-        elif key == "conv":                  # torch's convolution kernels for every batch, eager (a compiled
-            agent.compile = False            # graph keeps the path it was traced with): compare with "eager"
+        elif key == "conv":  # torch's convolution kernels for every batch, eager (a compiled
+            agent.compile = False  # graph keeps the path it was traced with): compare with "eager"
             for m, _ in convs:
                 m.matmul_below = 0
         elif key == "eager":
@@ -120,20 +136,45 @@ def _variant(agent, model, name: str):
 
 
 # one change at a time against the configured loop; "oracle" adds the evaluation-only labeling
-VARIANTS = ("as_configured", "oracle", "eager", "conv=torch", "threads=1", "threads=2", "ddim_steps=4",
-            "ddim_steps=2", "samples=4", "samples=1")
+VARIANTS = (
+    "as_configured",
+    "oracle",
+    "eager",
+    "conv=torch",
+    "threads=1",
+    "threads=2",
+    "ddim_steps=4",
+    "ddim_steps=2",
+    "samples=4",
+    "samples=1",
+)
 
 
-def run_bench(cfg, checkpoints: list[str] | None = None, episodes: int = 8, envs: int = 8,
-              single_env_steps: int = 40, variants: bool = True, compile: bool = True) -> dict:
+def run_bench(
+    cfg,
+    checkpoints: list[str] | None = None,
+    episodes: int = 8,
+    envs: int = 8,
+    single_env_steps: int = 40,
+    variants: bool = True,
+    compile: bool = True,
+) -> dict:
     from aqf.eval.agents import PolicyAgent
     from aqf.sim.scenarios import generate_episodes
+
     torch.manual_seed(cfg.seed)
-    res: dict = {"preset": cfg.preset, "torch_threads": torch.get_num_threads(), "machine": platform.machine(),
-                 "episodes": episodes, "envs": envs, "scenario": "door_obstacle", "domain": "shifted"}
+    res: dict = {
+        "preset": cfg.preset,
+        "torch_threads": torch.get_num_threads(),
+        "machine": platform.machine(),
+        "episodes": episodes,
+        "envs": envs,
+        "scenario": "door_obstacle",
+        "domain": "shifted",
+    }
     eps, worlds, _ = generate_episodes("door_obstacle", "shifted", episodes, cfg.eval.closed_loop.episode_seed, cfg.sim)
     t0 = time.perf_counter()
-    for w in worlds.values():                 # scene set-up (GL context, compiled model), not a control step
+    for w in worlds.values():  # scene set-up (GL context, compiled model), not a control step
         w.renderer(seed=cfg.seed)
     res["scene_setup_s"] = time.perf_counter() - t0
     try:
@@ -143,7 +184,7 @@ def run_bench(cfg, checkpoints: list[str] | None = None, episodes: int = 8, envs
             agent = PolicyAgent(model, mcfg, short, cc.num_samples, cc.sampling_steps, cc.max_new_tokens)
             res[f"{short}_ddim_steps"] = int(cc.sampling_steps or mcfg.policy.head.inference_steps)
             res[f"{short}_samples"] = int(cc.num_samples)
-            _run(agent, mcfg, eps[:1], worlds, "generated", 1, 2)              # warm-up (allocator)
+            _run(agent, mcfg, eps[:1], worlds, "generated", 1, 2)  # warm-up (allocator)
             r = _run(agent, mcfg, eps[:episodes], worlds, "generated", envs)
             n = max(1, len(r.steps))
             res[f"{short}_control_steps"] = len(r.steps)
@@ -153,10 +194,11 @@ def run_bench(cfg, checkpoints: list[str] | None = None, episodes: int = 8, envs
             res[f"{short}_policy_steps_per_s"] = len(r.steps) / max(1e-9, r.seconds - r.timings.get("oracle", 0.0))
             res[f"{short}_mean_instruction_words"] = sum(len(s.get("instruction", "").split()) for s in r.steps) / n
             # one robot's agent, as `aqf serve` runs it (compiled single-observation path)
-            robot = PolicyAgent(model, mcfg, short, cc.num_samples, cc.sampling_steps, cc.max_new_tokens,
-                                compile=compile)
+            robot = PolicyAgent(
+                model, mcfg, short, cc.num_samples, cc.sampling_steps, cc.max_new_tokens, compile=compile
+            )
             t0 = time.perf_counter()
-            single_env_rate(robot, mcfg, eps, worlds, 4)                       # warm-up (and compilation)
+            single_env_rate(robot, mcfg, eps, worlds, 4)  # warm-up (and compilation)
             res[f"{short}_single_env_warmup_s"] = time.perf_counter() - t0
             rate, stages = single_env_rate(robot, mcfg, eps, worlds, single_env_steps)
             res[f"{short}_single_env_compiled"] = robot.compile
@@ -167,18 +209,23 @@ def run_bench(cfg, checkpoints: list[str] | None = None, episodes: int = 8, envs
                 for v in VARIANTS:
                     try:
                         with _variant(robot, model, v):
-                            single_env_rate(robot, mcfg, eps, worlds, 2)       # warm-up (and compilation)
+                            single_env_rate(robot, mcfg, eps, worlds, 2)  # warm-up (and compilation)
                             rv, sv = single_env_rate(robot, mcfg, eps, worlds, single_env_steps, score=v == "oracle")
                     except Exception as exc:  # noqa: BLE001 — e.g. torch.compile without a C compiler
                         table[v] = {"failed": f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"}
                         continue
-                    table[v] = {"control_steps_per_s": rv, "ratio": rv / table["as_configured"]["control_steps_per_s"]
-                                if table else 1.0, "ms_diffusion_sampling": sv.get("diffusion_sampling", 0.0)}
+                    table[v] = {
+                        "control_steps_per_s": rv,
+                        "ratio": rv / table["as_configured"]["control_steps_per_s"] if table else 1.0,
+                        "ms_diffusion_sampling": sv.get("diffusion_sampling", 0.0),
+                    }
                 res[f"{short}_single_env_variants"] = table
     finally:
         for w in worlds.values():
             w.close()
-    res["single_env_control_steps_per_s"] = min(v for k, v in res.items() if k.endswith("_single_env_control_steps_per_s"))
+    res["single_env_control_steps_per_s"] = min(
+        v for k, v in res.items() if k.endswith("_single_env_control_steps_per_s")
+    )
     res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     res["targets_met"] = {k: (res[k] >= v if op == ">=" else res[k] <= v) for k, (op, v) in TARGETS.items() if k in res}
     return res

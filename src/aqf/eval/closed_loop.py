@@ -33,8 +33,8 @@ import numpy as np
 from aqf.data.grammar import direction, longest_parsing_prefix
 from aqf.data.semantics import MotionThresholds, motion_semantics
 from aqf.data.tasks import task_text
-from aqf.eval.decision import Agent, Decision, Observation
 from aqf.eval.configuration_eval import ClosedLoopConfig
+from aqf.eval.decision import Agent, Decision, Observation
 from aqf.eval.metrics import instruction_agrees, motion_agrees, recovered_instruction, reference_direction
 from aqf.eval.oracle import Oracle, OracleLabel
 from aqf.sim.episodes import ObjectNavEpisode
@@ -68,22 +68,35 @@ class ClosedLoopResult:
     episodes: list[dict]
     steps: list[dict]
     seconds: float
-    timings: dict                      # stage -> total seconds over all control steps
+    timings: dict  # stage -> total seconds over all control steps
 
 
 def _round(a, nd: int = 4):
     return np.round(np.asarray(a, dtype=np.float64), nd).tolist()
 
 
-def step_record(env: _Env, pose: Pose, d: Decision | None, oracle: OracleLabel | None, timings: dict,
-                th: MotionThresholds, horizon_steps: int | None = None) -> dict:
+def step_record(
+    env: _Env,
+    pose: Pose,
+    d: Decision | None,
+    oracle: OracleLabel | None,
+    timings: dict,
+    th: MotionThresholds,
+    horizon_steps: int | None = None,
+) -> dict:
     """The per-step log entry (pose before acting, instructions, OOD, directions, trajectories).
     Trajectories are judged over their first ``horizon_steps`` steps, the part an instruction
     describes (``data.labeler.horizon_steps``; all when None)."""
-    rec = {"episode_id": env.ep.episode_id, "scenario": env.ep.scenario, "mode": env.mode, "step": env.step,
-           "time_s": round(env.sim_time, 3), "pose": _round([pose.x, pose.y, pose.yaw]),
-           "oracle_instruction": None if oracle is None else oracle.text,
-           "oracle_direction": None if oracle is None else oracle.direction}
+    rec = {
+        "episode_id": env.ep.episode_id,
+        "scenario": env.ep.scenario,
+        "mode": env.mode,
+        "step": env.step,
+        "time_s": round(env.sim_time, 3),
+        "pose": _round([pose.x, pose.y, pose.yaw]),
+        "oracle_instruction": None if oracle is None else oracle.text,
+        "oracle_direction": None if oracle is None else oracle.direction,
+    }
     if d is not None:
         instr = d.parsed if d.parsed is not None else recovered_instruction(d.instruction)
         ctx = oracle.context if oracle is not None else None
@@ -93,15 +106,28 @@ def step_record(env: _Env, pose: Pose, d: Decision | None, oracle: OracleLabel |
         ref = reference_direction(instr_dir, rec["oracle_direction"])
         instr_ok = None
         if d.generated and oracle is not None:
-            instr_ok = instruction_agrees(instr, instr_dir, oracle.direction,
-                                          motion_semantics(oracle.chunk.actions[:k], oracle.chunk.mask[:k], th))
-        rec.update({"instruction": d.instruction, "generated": d.generated, "ood": d.ood,
-                    "instruction_direction": instr_dir, "instruction_direction_correct": instr_ok,
-                    "trajectory_direction": motion.direction, "trajectory_template": motion.template,
-                    "reference_direction": ref,
-                    "action_direction_correct": None if ref is None else motion_agrees(instr, instr_dir, motion, ref),
-                    "chosen": d.chosen, "trajectory": _round(d.trajectory, 3),
-                    "samples": _round(d.samples, 3)})
+            instr_ok = instruction_agrees(
+                instr,
+                instr_dir,
+                oracle.direction,
+                motion_semantics(oracle.chunk.actions[:k], oracle.chunk.mask[:k], th),
+            )
+        rec.update(
+            {
+                "instruction": d.instruction,
+                "generated": d.generated,
+                "ood": d.ood,
+                "instruction_direction": instr_dir,
+                "instruction_direction_correct": instr_ok,
+                "trajectory_direction": motion.direction,
+                "trajectory_template": motion.template,
+                "reference_direction": ref,
+                "action_direction_correct": None if ref is None else motion_agrees(instr, instr_dir, motion, ref),
+                "chosen": d.chosen,
+                "trajectory": _round(d.trajectory, 3),
+                "samples": _round(d.samples, 3),
+            }
+        )
     rec["timings_ms"] = {k: round(1e3 * v, 3) for k, v in timings.items()}
     return rec
 
@@ -129,19 +155,41 @@ def _end_record(env: _Env, scenario_index: int) -> dict:
     d_goal = float(w.distance_to_goal(ep.object_category, xy)) if w is not None else float("nan")
     success = bool(env.called_stop and env.failure is None and w.is_success(ep.object_category, xy))
     travelled = float(env.robot.path_length) if env.robot is not None else 0.0
-    return {"episode_id": ep.episode_id, "scene_id": ep.scene_id, "scenario": ep.scenario, "mode": env.mode,
-            "index": scenario_index,
-            "object_category": ep.object_category, "task": env.task, "success": success,
-            "spl": spl(success, ep.geodesic_distance, travelled), "collisions": int(env.robot.collisions) if env.robot else 0,
-            "distance_to_goal": d_goal if np.isfinite(d_goal) else None, "start_distance": ep.geodesic_distance,
-            "path_length": travelled, "control_steps": env.step, "sim_time_s": round(env.sim_time, 3),
-            "called_stop": env.called_stop, "stop_rule": env.stop_rule, "end_reason": env.end_reason, "failed": env.failure is not None,
-            "failure": env.failure, "trail": _round(env.trail, 3)}
+    return {
+        "episode_id": ep.episode_id,
+        "scene_id": ep.scene_id,
+        "scenario": ep.scenario,
+        "mode": env.mode,
+        "index": scenario_index,
+        "object_category": ep.object_category,
+        "task": env.task,
+        "success": success,
+        "spl": spl(success, ep.geodesic_distance, travelled),
+        "collisions": int(env.robot.collisions) if env.robot else 0,
+        "distance_to_goal": d_goal if np.isfinite(d_goal) else None,
+        "start_distance": ep.geodesic_distance,
+        "path_length": travelled,
+        "control_steps": env.step,
+        "sim_time_s": round(env.sim_time, 3),
+        "called_stop": env.called_stop,
+        "stop_rule": env.stop_rule,
+        "end_reason": env.end_reason,
+        "failed": env.failure is not None,
+        "failure": env.failure,
+        "trail": _round(env.trail, 3),
+    }
 
 
-def run_closed_loop(agent: Agent, episodes: list[ObjectNavEpisode], worlds: dict[str, World], cfg,
-                    ccfg: ClosedLoopConfig, mode: str, seed: int = 0,
-                    progress: Callable[[int], None] | None = None) -> ClosedLoopResult:
+def run_closed_loop(
+    agent: Agent,
+    episodes: list[ObjectNavEpisode],
+    worlds: dict[str, World],
+    cfg,
+    ccfg: ClosedLoopConfig,
+    mode: str,
+    seed: int = 0,
+    progress: Callable[[int], None] | None = None,
+) -> ClosedLoopResult:
     """Runs ``episodes`` (scenes in ``worlds`` by scene id) with ``agent`` in ``mode`` (generated |
     given); ``cfg`` is the AQFConfig of the simulator and labeler. ``progress(n)`` is called as
     episodes finish."""
@@ -173,9 +221,13 @@ def run_closed_loop(agent: Agent, episodes: list[ObjectNavEpisode], worlds: dict
     while queue or running:
         while queue and len(running) < ccfg.envs:
             i, ep = queue.pop(0)
-            env = _Env(ep, worlds.get(ep.scene_id), task_text(ep.object_category,
-                                                              np.random.default_rng([seed, episode_key(ep), 1])),
-                       None, mode)
+            env = _Env(
+                ep,
+                worlds.get(ep.scene_id),
+                task_text(ep.object_category, np.random.default_rng([seed, episode_key(ep), 1])),
+                None,
+                mode,
+            )
             try:
                 if env.world is None:
                     raise KeyError(f"no world for scene '{ep.scene_id}'")
@@ -192,20 +244,34 @@ def run_closed_loop(agent: Agent, episodes: list[ObjectNavEpisode], worlds: dict
             try:
                 p = Pose(*env.robot.pose.as_array())
                 t0 = clock()
-                rgb = env.world.renderer(seed=seed).rgb(p.x, p.y, p.yaw, rng=np.random.default_rng(
-                    [seed, episode_key(env.ep), env.step, 2]))
+                rgb = env.world.renderer(seed=seed).rgb(
+                    p.x, p.y, p.yaw, rng=np.random.default_rng([seed, episode_key(env.ep), env.step, 2])
+                )
                 add_time("render", clock() - t0, tm)
                 lab = None
                 if score:
                     t0 = clock()
-                    lab = oracle.label(env.world, p, env.ep.object_category, env.task, env.ep.geodesic_distance,
-                                       np.random.default_rng([seed, episode_key(env.ep), env.step, 3]))
+                    lab = oracle.label(
+                        env.world,
+                        p,
+                        env.ep.object_category,
+                        env.task,
+                        env.ep.geodesic_distance,
+                        np.random.default_rng([seed, episode_key(env.ep), env.step, 3]),
+                    )
                     add_time("oracle", clock() - t0, tm)
                 if mode == "given" and lab is None:
                     raise RuntimeError("the oracle has no instruction: no goal view point is reachable from here")
                 instr = lab.text if mode == "given" else None
-                obs.append(Observation(rgb, env.task, int(np.random.SeedSequence(
-                    [seed, episode_key(env.ep), env.step, 4]).generate_state(1)[0] >> 1), instr, lab))
+                obs.append(
+                    Observation(
+                        rgb,
+                        env.task,
+                        int(np.random.SeedSequence([seed, episode_key(env.ep), env.step, 4]).generate_state(1)[0] >> 1),
+                        instr,
+                        lab,
+                    )
+                )
                 ok.append((i, env, p))
                 labels.append(lab)
                 tms.append(tm)
@@ -224,8 +290,10 @@ def run_closed_loop(agent: Agent, episodes: list[ObjectNavEpisode], worlds: dict
                 rule = stop_rule(d, cfg.data.motion, cfg.data.labeler.horizon_steps, ccfg.stop_on_still)
                 if rule is not None:
                     env.called_stop, env.stop_rule = True, rule
-                    steps.append(step_record(env, p, d, lab, tm, cfg.data.motion, cfg.data.labeler.horizon_steps)
-                                 | {"trail_index": len(env.trail) - 1, "stop_rule": rule})
+                    steps.append(
+                        step_record(env, p, d, lab, tm, cfg.data.motion, cfg.data.labeler.horizon_steps)
+                        | {"trail_index": len(env.trail) - 1, "stop_rule": rule}
+                    )
                     env.step += 1
                     finish(i, env, "stop")
                     continue
@@ -236,8 +304,14 @@ def run_closed_loop(agent: Agent, episodes: list[ObjectNavEpisode], worlds: dict
                 env.sim_time += res.sim_steps * sim.robot.sim_dt
                 env.trail.extend(res.reached)
                 rec = step_record(env, p, d, lab, tm, cfg.data.motion, cfg.data.labeler.horizon_steps)
-                rec.update({"trail_index": trail_index, "collided": bool(res.collided), "collisions": int(env.robot.collisions),
-                            "executed": _round(res.poses[-1], 4)})
+                rec.update(
+                    {
+                        "trail_index": trail_index,
+                        "collided": bool(res.collided),
+                        "collisions": int(env.robot.collisions),
+                        "executed": _round(res.poses[-1], 4),
+                    }
+                )
                 steps.append(rec)
                 env.step += 1
                 if env.step >= ccfg.max_control_steps:
@@ -250,5 +324,6 @@ def run_closed_loop(agent: Agent, episodes: list[ObjectNavEpisode], worlds: dict
                 finish(i, env, failure=f"{type(exc).__name__}: {exc}")
         running = still
     name = getattr(agent, "name", type(agent).__name__)
-    return ClosedLoopResult([dict(r, agent=name) for r in ep_records if r is not None], steps,
-                            time.perf_counter() - t_start, totals)
+    return ClosedLoopResult(
+        [dict(r, agent=name) for r in ep_records if r is not None], steps, time.perf_counter() - t_start, totals
+    )

@@ -27,14 +27,15 @@ class ClosedLoopConfig:
     table shows its floor and ceiling.
     """
 
-    scenarios: list[str] = field(default_factory=lambda: ["fridge_far_target", "door_obstacle",
-                                                          "chair_turn_around", "table_sharp_turn"])
-    episodes: int = 32                 # per scenario
+    scenarios: list[str] = field(
+        default_factory=lambda: ["fridge_far_target", "door_obstacle", "chair_turn_around", "table_sharp_turn"]
+    )
+    episodes: int = 32  # per scenario
     domain: str = "shifted"
     instructions: Literal["generated", "given"] = "generated"
-    episode_seed: int = 500            # generator seed of the evaluation episodes (apart from training's)
-    envs: int = 8                      # environments stepped together (one batched policy call)
-    execute_steps: int = 4             # waypoints executed per control step (2 s at waypoint_dt 0.5 s)
+    episode_seed: int = 500  # generator seed of the evaluation episodes (apart from training's)
+    envs: int = 8  # environments stepped together (one batched policy call)
+    execute_steps: int = 4  # waypoints executed per control step (2 s at waypoint_dt 0.5 s)
     max_control_steps: int = 40
     max_episode_s: float = 120.0
     stop_on_still: bool = True
@@ -43,32 +44,46 @@ class ClosedLoopConfig:
     num_samples: int = 8
     sampling_steps: int | None = None  # None: policy.head.inference_steps
     max_new_tokens: int = 24
-    do_sample: bool = False            # greedy instruction decoding by default
+    do_sample: bool = False  # greedy instruction decoding by default
     temperature: float = 1.0
-    gif_episodes: int = 1              # rollout GIFs per scenario (the first episodes)
-    overlay_steps: int = 3             # trajectory-overlay figures per scenario (steps of the first episode)
+    gif_episodes: int = 1  # rollout GIFs per scenario (the first episodes)
+    overlay_steps: int = 3  # trajectory-overlay figures per scenario (steps of the first episode)
 
     def __post_init__(self) -> None:
         _check(len(self.scenarios) >= 1, "eval.closed_loop.scenarios must name at least one scenario")
         from aqf.sim.domains import DOMAIN_NAMES
-        _check(self.domain in DOMAIN_NAMES,
-               f"eval.closed_loop.domain must be one of {', '.join(DOMAIN_NAMES)}, got '{self.domain}'")
+
+        _check(
+            self.domain in DOMAIN_NAMES,
+            f"eval.closed_loop.domain must be one of {', '.join(DOMAIN_NAMES)}, got '{self.domain}'",
+        )
         _check(self.episodes >= 1, f"eval.closed_loop.episodes must be >= 1, got {self.episodes}")
-        _check(self.instructions in INSTRUCTION_MODES,
-               f"eval.closed_loop.instructions must be generated or given, got {self.instructions!r}")
-        _check(self.score or self.instructions == "generated",
-               "eval.closed_loop.score=false needs instructions=generated (the given instruction is the oracle's)")
+        _check(
+            self.instructions in INSTRUCTION_MODES,
+            f"eval.closed_loop.instructions must be generated or given, got {self.instructions!r}",
+        )
+        _check(
+            self.score or self.instructions == "generated",
+            "eval.closed_loop.score=false needs instructions=generated (the given instruction is the oracle's)",
+        )
         _check(self.envs >= 1, f"eval.closed_loop.envs must be >= 1, got {self.envs}")
         _check(self.execute_steps >= 1, f"eval.closed_loop.execute_steps must be >= 1, got {self.execute_steps}")
-        _check(self.max_control_steps >= 1, f"eval.closed_loop.max_control_steps must be >= 1, got {self.max_control_steps}")
+        _check(
+            self.max_control_steps >= 1,
+            f"eval.closed_loop.max_control_steps must be >= 1, got {self.max_control_steps}",
+        )
         _check(self.max_episode_s > 0, f"eval.closed_loop.max_episode_s must be > 0, got {self.max_episode_s}")
         _check(self.num_samples >= 1, f"eval.closed_loop.num_samples must be >= 1, got {self.num_samples}")
-        _check(self.sampling_steps is None or self.sampling_steps >= 1,
-               f"eval.closed_loop.sampling_steps must be >= 1 or null, got {self.sampling_steps}")
+        _check(
+            self.sampling_steps is None or self.sampling_steps >= 1,
+            f"eval.closed_loop.sampling_steps must be >= 1 or null, got {self.sampling_steps}",
+        )
         _check(self.max_new_tokens >= 2, f"eval.closed_loop.max_new_tokens must be >= 2, got {self.max_new_tokens}")
         _check(self.temperature > 0, f"eval.closed_loop.temperature must be > 0, got {self.temperature}")
-        _check(self.gif_episodes >= 0 and self.overlay_steps >= 0,
-               "eval.closed_loop.gif_episodes and overlay_steps must be >= 0")
+        _check(
+            self.gif_episodes >= 0 and self.overlay_steps >= 0,
+            "eval.closed_loop.gif_episodes and overlay_steps must be >= 0",
+        )
 
 
 @dataclass
@@ -76,21 +91,21 @@ class ProbeConfig:
     """Fixed-instruction probes (paper §4.3, Supplement B.1): every (scene, view, instruction) pair
     is sampled ``num_samples`` times."""
 
-    families: list[str] = field(default_factory=lambda: ["directional_control", "object_grounding",
-                                                         "motion_templates"])
+    families: list[str] = field(default_factory=lambda: ["directional_control", "object_grounding", "motion_templates"])
     domains: list[str] = field(default_factory=lambda: ["train", "shifted"])
     scene_seeds: list[int] = field(default_factory=lambda: [0, 1])
-    views: int = 4                     # start poses per probe scene
+    views: int = 4  # start poses per probe scene
     num_samples: int = 8
     sampling_steps: int | None = None
-    min_forward_m: float = 0.5         # motion templates: a forward traversal advances at least this
-    ray_length_m: float = 12.0         # object grounding: how far a trajectory's heading is extended
-    overlays: int = 2                  # overlay figures per family
+    min_forward_m: float = 0.5  # motion templates: a forward traversal advances at least this
+    ray_length_m: float = 12.0  # object grounding: how far a trajectory's heading is extended
+    overlays: int = 2  # overlay figures per family
 
     def __post_init__(self) -> None:
         _check(len(self.families) >= 1, "eval.probes.families must name at least one family")
         _check(len(self.domains) >= 1, "eval.probes.domains must name at least one domain")
         from aqf.sim.domains import DOMAIN_NAMES
+
         bad = [d for d in self.domains if d not in DOMAIN_NAMES]
         _check(not bad, f"eval.probes.domains: unknown domain(s) {bad} (choose from {', '.join(DOMAIN_NAMES)})")
         _check(len(self.scene_seeds) >= 1, "eval.probes.scene_seeds must hold at least one seed")
@@ -103,7 +118,7 @@ class ProbeConfig:
 class EvalConfig:
     closed_loop: ClosedLoopConfig = field(default_factory=ClosedLoopConfig)
     probes: ProbeConfig = field(default_factory=ProbeConfig)
-    bootstrap: int = 2000              # bootstrap resamples of interval estimates of means
+    bootstrap: int = 2000  # bootstrap resamples of interval estimates of means
 
     def __post_init__(self) -> None:
         _check(self.bootstrap >= 100, f"eval.bootstrap must be >= 100, got {self.bootstrap}")

@@ -32,14 +32,14 @@ class Observation:
 
 @dataclass
 class Decision:
-    instruction: str                     # the conditioning instruction (generated or given)
+    instruction: str  # the conditioning instruction (generated or given)
     generated: bool
     ood: bool
     parsed: Instruction | None
-    samples: np.ndarray                  # (N, H, 4) metres, local frame
+    samples: np.ndarray  # (N, H, 4) metres, local frame
     chosen: int
-    timings: dict = field(default_factory=dict)   # seconds, this observation's share of the batch
-    mask: np.ndarray | None = None       # (H,) valid steps of the chosen trajectory (None: all)
+    timings: dict = field(default_factory=dict)  # seconds, this observation's share of the batch
+    mask: np.ndarray | None = None  # (H,) valid steps of the chosen trajectory (None: all)
 
     @property
     def trajectory(self) -> np.ndarray:

@@ -70,18 +70,24 @@ def check_preset_compatible(ckpt_cfg, preset_cfg, preset: str) -> None:
     """Refuses a preset whose model, backbone or camera differ from the checkpoint's (the policy
     would see other inputs or not fit); inference-only head settings may differ."""
     from aqf.config import to_dict
+
     a, b = to_dict(ckpt_cfg), to_dict(preset_cfg)
     fa, fb = _flatten(a["sim"]["camera"]), _flatten(b["sim"]["camera"])
     bad = [f"sim.camera.{k}" for k in sorted(fa) if fa.get(k) != fb.get(k)]
     for section in ("backbone", "policy"):
         fa, fb = _flatten(a[section]), _flatten(b[section])
-        bad += [f"{section}.{k}" for k in sorted(set(fa) | set(fb))
-                if k not in POLICY_INFERENCE_KEYS and k != "source" and fa.get(k) != fb.get(k)]
+        bad += [
+            f"{section}.{k}"
+            for k in sorted(set(fa) | set(fb))
+            if k not in POLICY_INFERENCE_KEYS and k != "source" and fa.get(k) != fb.get(k)
+        ]
     if bad:
         shown = ", ".join(f"{k} (checkpoint {_get(a, k)!r}, preset {_get(b, k)!r})" for k in bad[:4])
-        raise ConfigError(f"preset '{preset}' is incompatible with this checkpoint: {shown}"
-                          f"{' and more' if len(bad) > 4 else ''}; evaluate without --preset (the checkpoint's own "
-                          "config) or with the preset it was trained with")
+        raise ConfigError(
+            f"preset '{preset}' is incompatible with this checkpoint: {shown}"
+            f"{' and more' if len(bad) > 4 else ''}; evaluate without --preset (the checkpoint's own "
+            "config) or with the preset it was trained with"
+        )
 
 
 def _get(tree: dict, dotted: str):
@@ -93,9 +99,10 @@ def _get(tree: dict, dotted: str):
 def load_for_eval(checkpoint: str, preset: str | None, overrides: list[str], device: str = "cpu"):
     """(LoadedPolicy, cfg): the policy with the evaluation config (``eval.*`` from ``preset`` or the
     checkpoint's config, plus ``eval.*`` overrides; other overrides go to the checkpoint config)."""
-    from aqf.config import apply_overrides, from_dict, load_config, to_dict, AQFConfig
+    from aqf.config import AQFConfig, apply_overrides, from_dict, load_config, to_dict
     from aqf.model.checkpoint import load_policy, read_policy_meta
-    meta = read_policy_meta(checkpoint)               # clear errors before anything heavy
+
+    meta = read_policy_meta(checkpoint)  # clear errors before anything heavy
     eval_over = [o for o in overrides if o.split("=", 1)[0].startswith("eval.")]
     model_over = [o for o in overrides if o not in eval_over]
     tree = apply_overrides(meta["config"], model_over)
@@ -113,12 +120,25 @@ def _identity(kind: str, checkpoint: str, lp, cfg, name: str) -> dict:
     """What an evaluation folder holds: the checkpoint and model, the settings every block shares
     (``common``) and the settings of this block kind (``closed_loop`` or ``probes``)."""
     from aqf.data.store import config_digest
+
     block = asdict(cfg.eval.closed_loop) if kind == "closed_loop" else asdict(cfg.eval.probes)
-    return {"checkpoint": str(Path(checkpoint).resolve()), "model": name, "interface": lp.meta["interface"],
-            "routing": lp.meta["routing"], "checkpoint_step": lp.meta.get("step"),
-            "common": config_digest({"policy_head": asdict(cfg.policy.head), "seed": cfg.seed, "sim": asdict(cfg.sim),
-                                     "labeler": asdict(cfg.data.labeler), "bootstrap": cfg.eval.bootstrap}),
-            kind: config_digest(block)}
+    return {
+        "checkpoint": str(Path(checkpoint).resolve()),
+        "model": name,
+        "interface": lp.meta["interface"],
+        "routing": lp.meta["routing"],
+        "checkpoint_step": lp.meta.get("step"),
+        "common": config_digest(
+            {
+                "policy_head": asdict(cfg.policy.head),
+                "seed": cfg.seed,
+                "sim": asdict(cfg.sim),
+                "labeler": asdict(cfg.data.labeler),
+                "bootstrap": cfg.eval.bootstrap,
+            }
+        ),
+        kind: config_digest(block),
+    }
 
 
 def prepare_run(out: str | Path, identity: dict) -> Path:
@@ -133,8 +153,10 @@ def prepare_run(out: str | Path, identity: dict) -> Path:
             raise AQFError(f"'{f}' is unreadable; remove it or choose another --out") from None
         diff = [k for k in identity if k in old and old[k] != identity[k]]
         if diff:
-            raise AQFError(f"'{out}' holds an evaluation with other settings ({', '.join(diff)} differ); "
-                           "choose another --out (nothing was changed)")
+            raise AQFError(
+                f"'{out}' holds an evaluation with other settings ({', '.join(diff)} differ); "
+                "choose another --out (nothing was changed)"
+            )
     out = ensure_writable_dir(out)
     if old != {**old, **identity}:
         atomic_write_json(f, {**old, **identity})
@@ -164,11 +186,19 @@ def frame_rng(seed: int, episode_id: str):
 
 
 # --------------------------------------------------------------------------- closed loop
-def evaluate_closed_loop(checkpoint: str, out: str | Path, preset: str | None = None, overrides: list[str] | None = None,
-                         modes: list[str] | None = None, name: str | None = None, device: str = "cpu",
-                         show_progress: bool = True) -> dict:
+def evaluate_closed_loop(
+    checkpoint: str,
+    out: str | Path,
+    preset: str | None = None,
+    overrides: list[str] | None = None,
+    modes: list[str] | None = None,
+    name: str | None = None,
+    device: str = "cpu",
+    show_progress: bool = True,
+) -> dict:
     """Runs every configured scenario in every mode; returns the results dict (also written)."""
     from aqf.eval.agents import PolicyAgent
+
     overrides = list(overrides or [])
     modes = _check_modes(modes)
     lp, cfg = load_for_eval(checkpoint, preset, overrides, device)
@@ -180,20 +210,38 @@ def evaluate_closed_loop(checkpoint: str, out: str | Path, preset: str | None = 
     return write_results(out, cfg.train.report_to)
 
 
-def evaluate_baselines(out: str | Path, preset: str = "tiny", overrides: list[str] | None = None,
-                       modes: list[str] | None = None, show_progress: bool = True) -> dict:
+def evaluate_baselines(
+    out: str | Path,
+    preset: str = "tiny",
+    overrides: list[str] | None = None,
+    modes: list[str] | None = None,
+    show_progress: bool = True,
+) -> dict:
     """Runs only the reference agents (oracle, always "turn left", visible-goal rule) on the configured
     scenarios: the floor and ceiling of a benchmark without any policy (``aqf eval baselines``)."""
     from aqf.config import load_config
     from aqf.data.store import config_digest
+
     cfg = load_config(preset, list(overrides or []) + ["eval.closed_loop.baselines=true"])
     modes = _check_modes(modes)
     check_closed_loop_config(cfg)
     check_installed(cfg.train.report_to)
-    ident = {"checkpoint": None, "model": "baselines", "interface": None, "routing": None, "checkpoint_step": None,
-             "common": config_digest({"seed": cfg.seed, "sim": asdict(cfg.sim), "labeler": asdict(cfg.data.labeler),
-                                      "bootstrap": cfg.eval.bootstrap}),
-             "closed_loop": config_digest(asdict(cfg.eval.closed_loop))}
+    ident = {
+        "checkpoint": None,
+        "model": "baselines",
+        "interface": None,
+        "routing": None,
+        "checkpoint_step": None,
+        "common": config_digest(
+            {
+                "seed": cfg.seed,
+                "sim": asdict(cfg.sim),
+                "labeler": asdict(cfg.data.labeler),
+                "bootstrap": cfg.eval.bootstrap,
+            }
+        ),
+        "closed_loop": config_digest(asdict(cfg.eval.closed_loop)),
+    }
     out = prepare_run(out, ident)
     run_closed_loop_blocks(out, cfg, None, modes, show_progress)
     return write_results(out, cfg.train.report_to)
@@ -201,6 +249,7 @@ def evaluate_baselines(out: str | Path, preset: str = "tiny", overrides: list[st
 
 def _check_modes(modes: list[str] | None) -> list[str]:
     from aqf.eval.configuration_eval import INSTRUCTION_MODES
+
     modes = list(modes or INSTRUCTION_MODES)
     for m in modes:
         if m not in INSTRUCTION_MODES:
@@ -211,12 +260,15 @@ def _check_modes(modes: list[str] | None) -> list[str]:
 def check_closed_loop_config(cfg) -> None:
     from aqf.sim.domains import get_domain
     from aqf.sim.scenarios import CLOSED_LOOP_SCENARIOS, LONG_SCENARIOS, check_scenario
+
     cc = cfg.eval.closed_loop
     for sc in cc.scenarios:
         check_scenario(sc)
         if sc not in CLOSED_LOOP_SCENARIOS + LONG_SCENARIOS:
-            raise ConfigError(f"scenario '{sc}' is not a closed-loop test scenario "
-                              f"(choose from {', '.join(CLOSED_LOOP_SCENARIOS + LONG_SCENARIOS)})")
+            raise ConfigError(
+                f"scenario '{sc}' is not a closed-loop test scenario "
+                f"(choose from {', '.join(CLOSED_LOOP_SCENARIOS + LONG_SCENARIOS)})"
+            )
     get_domain(cc.domain)
 
 
@@ -225,30 +277,39 @@ def run_closed_loop_blocks(out: Path, cfg, agent, modes: list[str], show_progres
     ``eval.closed_loop.baselines``, the reference agents under ``closed_loop/baselines/NAME``. The
     episodes of a scenario are generated once and shared by every agent."""
     from tqdm import tqdm
+
     from aqf.eval.agents import baseline_agents
     from aqf.eval.closed_loop import run_closed_loop
     from aqf.sim.episodes import save_episodes
     from aqf.sim.scenarios import episode_file_meta, generate_episodes, goals_by_category
+
     cc = cfg.eval.closed_loop
     modes = _check_modes(modes)
-    baselines = baseline_agents(cc.num_samples, cfg.data.sampling.horizon, cfg.sim.controller.waypoint_dt) \
-        if cc.baselines else []
-    blocks = ([(agent, out / "closed_loop")] if agent is not None else []) + \
-        [(b, out / "closed_loop" / "baselines" / baseline_slug(b.name)) for b in baselines]
+    baselines = (
+        baseline_agents(cc.num_samples, cfg.data.sampling.horizon, cfg.sim.controller.waypoint_dt)
+        if cc.baselines
+        else []
+    )
+    blocks = ([(agent, out / "closed_loop")] if agent is not None else []) + [
+        (b, out / "closed_loop" / "baselines" / baseline_slug(b.name)) for b in baselines
+    ]
     total = len(cc.scenarios) * len(modes) * cc.episodes * len(blocks)
     desc = f"closed loop {agent.name if agent is not None else 'baselines'}"
     bar = tqdm(total=total, unit="ep", desc=desc, disable=not show_progress, dynamic_ncols=True)
     try:
         for sc in cc.scenarios:
-            todo = [(a, root, m) for a, root in blocks for m in modes
-                    if not (root / m / sc / "episodes.json").is_file()]
+            todo = [
+                (a, root, m) for a, root in blocks for m in modes if not (root / m / sc / "episodes.json").is_file()
+            ]
             bar.update((len(blocks) * len(modes) - len(todo)) * cc.episodes)
             if not todo:
                 continue
             eps, worlds, stats = generate_episodes(sc, cc.domain, cc.episodes, cc.episode_seed, cfg.sim)
             ep_file = out / "closed_loop" / "episodes" / f"{sc}.json.gz"
             ep_file.parent.mkdir(parents=True, exist_ok=True)
-            save_episodes(ep_file, eps, goals_by_category(eps, worlds), episode_file_meta(cfg.sim, cc.episode_seed, stats))
+            save_episodes(
+                ep_file, eps, goals_by_category(eps, worlds), episode_file_meta(cfg.sim, cc.episode_seed, stats)
+            )
             try:
                 for a, root, mode in todo:
                     bar.set_postfix(scenario=sc, mode=mode, agent=a.name)
@@ -258,9 +319,11 @@ def run_closed_loop_blocks(out: Path, cfg, agent, modes: list[str], show_progres
                     _write_jsonl(d / "steps.jsonl", res.steps)
                     if a is agent:
                         _scenario_figures(out, sc, mode, res, worlds, cfg)
-                        atomic_write_json(d / "timings.json", {"seconds": res.seconds, "control_steps": len(res.steps),
-                                                               "stage_seconds": res.timings})
-                    atomic_write_json(d / "episodes.json", {"episodes": res.episodes})   # last: marks the block done
+                        atomic_write_json(
+                            d / "timings.json",
+                            {"seconds": res.seconds, "control_steps": len(res.steps), "stage_seconds": res.timings},
+                        )
+                    atomic_write_json(d / "episodes.json", {"episodes": res.episodes})  # last: marks the block done
             finally:
                 for w in worlds.values():
                     w.close()
@@ -274,9 +337,18 @@ def baseline_slug(name: str) -> str:
 
 
 def _scenario_figures(out: Path, scenario: str, mode: str, res, worlds: dict, cfg) -> None:
-    from aqf.eval.figures import Pinhole, episode_frames, first_person_overlay, save_gif, save_png, side_by_side, \
-        step_caption, topdown_overlay
+    from aqf.eval.figures import (
+        Pinhole,
+        episode_frames,
+        first_person_overlay,
+        save_gif,
+        save_png,
+        side_by_side,
+        step_caption,
+        topdown_overlay,
+    )
     from aqf.sim.robot import Pose
+
     cc = cfg.eval.closed_loop
     fig = out / "figures"
     by_ep: dict[str, list[dict]] = {}
@@ -300,44 +372,62 @@ def _scenario_figures(out: Path, scenario: str, mode: str, res, worlds: dict, cf
                 rgb = world.renderer(seed=cfg.seed).rgb(pose.x, pose.y, pose.yaw, rng=rng(s["step"]))
                 samples = np.asarray(s["samples"])
                 fp = first_person_overlay(rgb, samples, s["chosen"], cam)
-                td = topdown_overlay(world.scene, pose, samples, s["chosen"], trail[: s.get("trail_index", 0) + 1],
-                                     world.cfg.robot.radius)
+                td = topdown_overlay(
+                    world.scene,
+                    pose,
+                    samples,
+                    s["chosen"],
+                    trail[: s.get("trail_index", 0) + 1],
+                    world.cfg.robot.radius,
+                )
                 save_png(side_by_side(fp, td, step_caption(s)), fig / f"overlay_{mode}_{scenario}_step{s['step']}.png")
 
 
 # --------------------------------------------------------------------------- probes
-def evaluate_probes(checkpoint: str, out: str | Path, preset: str | None = None, overrides: list[str] | None = None,
-                    name: str | None = None, device: str = "cpu", show_progress: bool = True) -> dict:
+def evaluate_probes(
+    checkpoint: str,
+    out: str | Path,
+    preset: str | None = None,
+    overrides: list[str] | None = None,
+    name: str | None = None,
+    device: str = "cpu",
+    show_progress: bool = True,
+) -> dict:
     """Scores the policy on every fixed-instruction probe; returns the results dict (also written)."""
     from tqdm import tqdm
+
     from aqf.eval.agents import PolicyAgent
     from aqf.eval.probes import probe_items, probe_metrics, run_probes
+
     lp, cfg = load_for_eval(checkpoint, preset, list(overrides or []), device)
     pc = cfg.eval.probes
-    items = probe_items(pc, cfg.sim.robot.radius)              # validates families and domains first
+    items = probe_items(pc, cfg.sim.robot.radius)  # validates families and domains first
     check_installed(cfg.train.report_to)
     name = name or model_name(cfg, lp.meta)
     out = prepare_run(out, _identity("probes", checkpoint, lp, cfg, name))
     d = out / "probes"
     if not (d / "metrics.json").is_file():
         agent = PolicyAgent(lp.model, cfg, name, pc.num_samples, pc.sampling_steps)
-        with tqdm(total=len(items), unit="pair", desc=f"probes {name}", disable=not show_progress, dynamic_ncols=True) as bar:
+        with tqdm(
+            total=len(items), unit="pair", desc=f"probes {name}", disable=not show_progress, dynamic_ncols=True
+        ) as bar:
             res = run_probes(agent, cfg, pc, seed=cfg.seed, progress=bar.update, items=items)
         d.mkdir(parents=True, exist_ok=True)
         _write_jsonl(d / "samples.jsonl", res.samples)
         atomic_write_json(d / "items.json", {"items": res.items}, indent=None)
         _probe_figures(out, res, cfg)
-        atomic_write_json(d / "metrics.json", probe_metrics(res.samples, cfg.seed))    # last: marks the block done
+        atomic_write_json(d / "metrics.json", probe_metrics(res.samples, cfg.seed))  # last: marks the block done
     return write_results(out, cfg.train.report_to)
 
 
 def _probe_figures(out: Path, res, cfg) -> None:
     """Overlays of the first items of each family (first-person frame and top-down map)."""
     from aqf.eval.figures import Pinhole, first_person_overlay, save_png, side_by_side, topdown_overlay
+    from aqf.eval.probes import FAMILIES, item_key
     from aqf.sim.probes import build_probe
     from aqf.sim.render import SceneRenderer
     from aqf.sim.robot import Pose
-    from aqf.eval.probes import FAMILIES, item_key
+
     pc = cfg.eval.probes
     seen: dict[str, int] = {}
     for it in res.items:
@@ -354,7 +444,7 @@ def _probe_figures(out: Path, res, cfg) -> None:
         ok = sum(s["correct"] for s in it["scores"])
         fp = first_person_overlay(rgb, samples, it["chosen"], Pinhole.of(cfg.sim.camera, scene.visual))
         td = topdown_overlay(scene, pose, samples, it["chosen"], None, cfg.sim.robot.radius, scale=40.0)
-        cap = f"{fam} ({it['domain']}): \"{it['instruction']}\" - {ok}/{len(samples)} samples correct"
+        cap = f'{fam} ({it["domain"]}): "{it["instruction"]}" - {ok}/{len(samples)} samples correct'
         save_png(side_by_side(fp, td, cap), out / "figures" / f"probe_{fam}_{seen[fam] - 1}.png")
 
 
@@ -363,9 +453,14 @@ def write_results(out: str | Path, report_to: list[str] | None = None) -> dict:
     (``train.report_to``, :func:`aqf.tracking.log_summary`)."""
     from aqf.eval.results import write_run_results
     from aqf.tracking import log_summary
+
     res = write_run_results(Path(out))
     if report_to:
-        log_summary(report_to, out, f"eval:{Path(out).name}", {k: res[k] for k in ("closed_loop", "probes", "baselines",
-                                                                                   "timing") if k in res},
-                    step=int(res.get("checkpoint_step") or 0))
+        log_summary(
+            report_to,
+            out,
+            f"eval:{Path(out).name}",
+            {k: res[k] for k in ("closed_loop", "probes", "baselines", "timing") if k in res},
+            step=int(res.get("checkpoint_step") or 0),
+        )
     return res

@@ -62,8 +62,11 @@ def _dense_local(traj: np.ndarray) -> np.ndarray:
 
 def first_person_overlay(rgb: np.ndarray, samples: np.ndarray, chosen: int, cam: Pinhole, scale: int = 2) -> np.ndarray:
     """The frame (upscaled ``scale`` x) with every sample thin and the representative bold."""
-    img = Image.fromarray(np.asarray(rgb, dtype=np.uint8)).resize((rgb.shape[1] * scale, rgb.shape[0] * scale),
-                                                                   Image.NEAREST).convert("RGBA")
+    img = (
+        Image.fromarray(np.asarray(rgb, dtype=np.uint8))
+        .resize((rgb.shape[1] * scale, rgb.shape[0] * scale), Image.NEAREST)
+        .convert("RGBA")
+    )
     layer = Image.new("RGBA", img.size, (0, 0, 0, 0))
     draw = ImageDraw.Draw(layer)
     order = [k for k in range(len(samples)) if k != chosen] + [chosen]
@@ -71,15 +74,32 @@ def first_person_overlay(rgb: np.ndarray, samples: np.ndarray, chosen: int, cam:
         uv, ok = cam.project_floor(_dense_local(samples[k]))
         pts = [tuple(scale * q) for q, good in zip(uv, ok) if good]
         if len(pts) >= 2:
-            draw.line(pts, fill=CHOSEN_COLOR if k == chosen else SAMPLE_COLOR, width=3 * scale if k == chosen else scale)
+            draw.line(
+                pts, fill=CHOSEN_COLOR if k == chosen else SAMPLE_COLOR, width=3 * scale if k == chosen else scale
+            )
     return np.asarray(Image.alpha_composite(img, layer).convert("RGB"))
 
 
-def topdown_overlay(scene, pose: Pose, samples: np.ndarray, chosen: int, trail: np.ndarray | None = None,
-                    robot_radius: float = 0.18, scale: float = 30.0, view_points: dict | None = None) -> np.ndarray:
+def topdown_overlay(
+    scene,
+    pose: Pose,
+    samples: np.ndarray,
+    chosen: int,
+    trail: np.ndarray | None = None,
+    robot_radius: float = 0.18,
+    scale: float = 30.0,
+    view_points: dict | None = None,
+) -> np.ndarray:
     """The top-down map with the robot's trail, the samples (thin) and the representative (bold)."""
-    cv = draw_scene(scene, scale=scale, view_points=view_points, trail=trail, robot=(pose.x, pose.y, pose.yaw),
-                    robot_radius=robot_radius, labels=True)
+    cv = draw_scene(
+        scene,
+        scale=scale,
+        view_points=view_points,
+        trail=trail,
+        robot=(pose.x, pose.y, pose.yaw),
+        robot_radius=robot_radius,
+        labels=True,
+    )
     order = [k for k in range(len(samples)) if k != chosen] + [chosen]
     for k in order:
         w = np.vstack([pose.xy[None], local_to_world(pose, np.asarray(samples[k])[:, :2])])
@@ -103,6 +123,7 @@ def side_by_side(left: np.ndarray, right: np.ndarray, caption: str | None = None
 def _font():
     """Pillow's scalable default font (>= 10.1), else its bitmap font."""
     from PIL import ImageFont
+
     try:
         return ImageFont.load_default(size=13)
     except TypeError:
@@ -112,6 +133,7 @@ def _font():
 def save_png(array: np.ndarray, path: str | Path) -> Path:
     """Writes an RGB array atomically (:func:`aqf.sim.topdown.save_png`), creating the folder."""
     from aqf.sim.topdown import save_png as write_png
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     write_png(array, path)
@@ -121,14 +143,17 @@ def save_png(array: np.ndarray, path: str | Path) -> Path:
 def pyplot():
     """matplotlib.pyplot on the headless Agg backend (every figure writer of the project uses it)."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     return plt
 
 
 def save_figure(fig, path: str | Path) -> Path:
     """Writes a matplotlib figure as PNG atomically (creating the folder) and closes it."""
     import matplotlib.pyplot as plt
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
@@ -139,6 +164,7 @@ def save_figure(fig, path: str | Path) -> Path:
 
 def save_gif(frames: list[np.ndarray], path: str | Path, fps: float = 2.0) -> Path:
     import imageio.v2 as imageio
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     h = min(f.shape[0] for f in frames)
@@ -150,8 +176,10 @@ def save_gif(frames: list[np.ndarray], path: str | Path, fps: float = 2.0) -> Pa
 
 def step_caption(step: dict) -> str:
     ood = " [OOD]" if step.get("ood") else ""
-    return (f"step {step['step']}: \"{step.get('instruction', '')}\"{ood} | oracle: \"{step.get('oracle_instruction')}\" | "
-            f"traj {step.get('trajectory_direction')}")
+    return (
+        f'step {step["step"]}: "{step.get("instruction", "")}"{ood} | oracle: "{step.get("oracle_instruction")}" | '
+        f"traj {step.get('trajectory_direction')}"
+    )
 
 
 def episode_frames(world, episode: dict, steps: list[dict], cam: Pinhole, seed: int, frame_rng) -> list[np.ndarray]:
@@ -166,7 +194,7 @@ def episode_frames(world, episode: dict, steps: list[dict], cam: Pinhole, seed: 
         pose = Pose(*s["pose"])
         rgb = renderer.rgb(pose.x, pose.y, pose.yaw, rng=frame_rng(s["step"]))
         samples = np.asarray(s["samples"])
-        fp = first_person_overlay(rgb, samples, s["chosen"], cam, scale=1)     # GIFs at the camera's size
+        fp = first_person_overlay(rgb, samples, s["chosen"], cam, scale=1)  # GIFs at the camera's size
         upto = trail[: int(s.get("trail_index", 0)) + 1] if len(trail) else None
         td = topdown_overlay(world.scene, pose, samples, s["chosen"], upto, world.cfg.robot.radius, scale=20.0)
         frames.append(side_by_side(fp, td, step_caption(s)))
@@ -174,8 +202,14 @@ def episode_frames(world, episode: dict, steps: list[dict], cam: Pinhole, seed: 
 
 
 # --------------------------------------------------------------------------- bar charts
-def bar_chart(groups: list[str], series: dict[str, list[dict | None]], title: str, ylabel: str, path: str | Path,
-              percent: bool = True) -> Path:
+def bar_chart(
+    groups: list[str],
+    series: dict[str, list[dict | None]],
+    title: str,
+    ylabel: str,
+    path: str | Path,
+    percent: bool = True,
+) -> Path:
     """Grouped bars with asymmetric 95% error bars. ``series``: model -> one metric dict per group
     (``value``, ``lo``, ``hi``; None for a missing cell)."""
     plt = pyplot()
@@ -189,8 +223,15 @@ def bar_chart(groups: list[str], series: dict[str, list[dict | None]], title: st
         lo = np.array([np.nan if c is None else c["lo"] for c in vals], dtype=float) * mult
         hi = np.array([np.nan if c is None else c["hi"] for c in vals], dtype=float) * mult
         err = np.nan_to_num(np.stack([v - lo, hi - v]), nan=0.0).clip(min=0)
-        ax.bar(x + (j - (k - 1) / 2) * width, np.nan_to_num(v), width, yerr=err, capsize=3, label=name,
-               color=MODEL_COLORS[j % len(MODEL_COLORS)])
+        ax.bar(
+            x + (j - (k - 1) / 2) * width,
+            np.nan_to_num(v),
+            width,
+            yerr=err,
+            capsize=3,
+            label=name,
+            color=MODEL_COLORS[j % len(MODEL_COLORS)],
+        )
     ax.set_xticks(x, groups, fontsize=8)
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=10)

@@ -85,15 +85,16 @@ def bootstrap_mean(values, n_boot: int = 2000, seed: int = 0, level: float = 0.9
     x = np.asarray(list(values), dtype=np.float64)
     if x.size == 0:
         return Mean(0, float("nan"), float("nan"), float("nan"), 0.0)
-    if x.size == 1:                       # one value: no interval
+    if x.size == 1:  # one value: no interval
         return Mean(1, float(x[0]), float("nan"), float("nan"), float(x[0]))
     if np.all(x == x[0]):
         return Mean(int(x.size), float(x[0]), float(x[0]), float(x[0]), float(x.sum()))
     rng = np.random.default_rng(seed)
     means = x[rng.integers(0, x.size, size=(n_boot, x.size))].mean(axis=1)
     a = (1.0 - level) / 2
-    return Mean(int(x.size), float(x.mean()), float(np.quantile(means, a)), float(np.quantile(means, 1 - a)),
-                float(x.sum()))
+    return Mean(
+        int(x.size), float(x.mean()), float(np.quantile(means, a)), float(np.quantile(means, 1 - a)), float(x.sum())
+    )
 
 
 def recovered_instruction(text: str) -> Instruction | None:
@@ -116,8 +117,9 @@ def reference_direction(instruction_direction: str | None, oracle_direction: str
     return instruction_direction if instruction_direction is not None else oracle_direction
 
 
-def motion_agrees(instr: Instruction | None, instr_direction: str | None, motion: MotionSemantics,
-                  reference: str | None) -> bool:
+def motion_agrees(
+    instr: Instruction | None, instr_direction: str | None, motion: MotionSemantics, reference: str | None
+) -> bool:
     """Whether a trajectory with ``motion`` semantics goes the way it should: for a resolved object
     template by the labeler's compatibility rule (a straight landmark with a slight veer is fine,
     see :func:`aqf.data.labeler.compatible_direction`), else its direction equals ``reference``."""
@@ -126,14 +128,23 @@ def motion_agrees(instr: Instruction | None, instr_direction: str | None, motion
     return direction_correct(motion.direction, reference)
 
 
-def instruction_agrees(instr: Instruction | None, instr_direction: str | None, oracle_direction: str | None,
-                       oracle_motion: MotionSemantics | None) -> bool:
+def instruction_agrees(
+    instr: Instruction | None,
+    instr_direction: str | None,
+    oracle_direction: str | None,
+    oracle_motion: MotionSemantics | None,
+) -> bool:
     """Whether a generated instruction points the way the oracle goes: same direction, or an object
     template the labeler could have used for the oracle's next motion."""
     if direction_correct(instr_direction, oracle_direction):
         return True
-    return (oracle_motion is not None and instr is not None and instr.family == "object"
-            and instr_direction is not None and compatible_direction(instr.template, instr_direction, oracle_motion))
+    return (
+        oracle_motion is not None
+        and instr is not None
+        and instr.family == "object"
+        and instr_direction is not None
+        and compatible_direction(instr.template, instr_direction, oracle_motion)
+    )
 
 
 # --------------------------------------------------------------------------- aggregation
@@ -143,8 +154,8 @@ def scenario_metrics(episodes: list[dict], steps: list[dict], seed: int = 0) -> 
     ``episodes``: per-episode records with ``success``, ``spl``, ``collisions``,
     ``distance_to_goal``, ``failed``; ``steps``: per-step records with ``generated``, ``ood``,
     ``instruction_direction_correct`` (None when there is no oracle label) and
-    ``action_direction_correct`` (None when there is no reference), see :mod:`aqf.eval.closed_loop`. Failed (crashed) episodes count as
-    unsuccessful; they are also counted under ``failed``.
+    ``action_direction_correct`` (None when there is no reference), see :mod:`aqf.eval.closed_loop`.
+    Failed (crashed) episodes count as unsuccessful; they are also counted under ``failed``.
     """
     gen = [s for s in steps if s.get("generated")]
     judged = [s for s in gen if s.get("instruction_direction_correct") is not None]
@@ -163,9 +174,14 @@ def scenario_metrics(episodes: list[dict], steps: list[dict], seed: int = 0) -> 
         "collisions": bootstrap_mean([e.get("collisions", 0) for e in done], seed=seed).as_dict(),
         "success": rate(sum(bool(e.get("success")) for e in done), len(done)).as_dict(),
         "spl": bootstrap_mean([e.get("spl", 0.0) for e in done], seed=seed + 1).as_dict(),
-        "distance_to_goal": bootstrap_mean([e["distance_to_goal"] for e in done
-                                            if e.get("distance_to_goal") is not None
-                                            and np.isfinite(e["distance_to_goal"])], seed=seed + 2).as_dict(),
+        "distance_to_goal": bootstrap_mean(
+            [
+                e["distance_to_goal"]
+                for e in done
+                if e.get("distance_to_goal") is not None and np.isfinite(e["distance_to_goal"])
+            ],
+            seed=seed + 2,
+        ).as_dict(),
         "stopped": sum(bool(e.get("called_stop")) for e in done),
         "stopped_by": {rule: sum(e.get("stop_rule") == rule for e in done) for rule in ("instruction", "still")},
         "median_control_steps": float(np.median([e.get("control_steps", 0) for e in done])) if done else float("nan"),

@@ -51,15 +51,28 @@ class Oracle:
         """Landmarks for resolving object-template directions at ``pose``."""
         return DirectionContext(view_landmarks(world.scene, pose, visible), self.cfg.data.motion)
 
-    def label(self, world: World, pose: Pose, category: str, task: str, start_distance: float,
-              rng: np.random.Generator) -> OracleLabel | None:
+    def label(
+        self, world: World, pose: Pose, category: str, task: str, start_distance: float, rng: np.random.Generator
+    ) -> OracleLabel | None:
         """The oracle at ``pose``; None when no goal view point is reachable from there."""
         try:
             chunk = expert_chunk(world, pose, category, self.cfg.sim, self.cfg.data.sampling.horizon, start_distance)
         except UnreachableGoalError:
             return None
         vis = self.visible(world, pose)
-        lab = self.labeler.label(LabelInput(chunk, pose, category, task, vis, world.scene, self.cfg.sim.robot.radius,
-                                            at_goal=world.is_success(category, pose.xy)), rng)
-        return OracleLabel(lab.text, lab.instruction, lab.direction or lab.motion.direction, chunk, vis,
-                           self.context(world, pose, vis))
+        lab = self.labeler.label(
+            LabelInput(
+                chunk,
+                pose,
+                category,
+                task,
+                vis,
+                world.scene,
+                self.cfg.sim.robot.radius,
+                at_goal=world.is_success(category, pose.xy),
+            ),
+            rng,
+        )
+        return OracleLabel(
+            lab.text, lab.instruction, lab.direction or lab.motion.direction, chunk, vis, self.context(world, pose, vis)
+        )

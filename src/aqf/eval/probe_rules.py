@@ -49,8 +49,9 @@ def collides(polyline: np.ndarray, forbidden: list) -> bool:
     return any(bool(point_in_polygon(dense, np.asarray(poly)).any()) for poly in forbidden)
 
 
-def commits_to_side(pose: Pose, trajectory: np.ndarray, side: str, regions: dict,
-                    th: MotionThresholds | None = None) -> bool:
+def commits_to_side(
+    pose: Pose, trajectory: np.ndarray, side: str, regions: dict, th: MotionThresholds | None = None
+) -> bool:
     """Directional-control correctness (see the module docstring)."""
     if side not in ("left", "right"):
         raise ValueError(f"side must be left or right, got {side!r}")
@@ -89,11 +90,13 @@ def reaches_endpoint(pose: Pose, trajectory: np.ndarray, target: str, regions: d
     def off_heading(region) -> float:
         c = np.asarray(region, dtype=np.float64).mean(axis=0) - pose.xy
         return abs(float(np.arctan2(u[0] * c[1] - u[1] * c[0], u @ c)))
+
     return all(off_heading(regions[target]) <= off_heading(regions[k]) for k in others)
 
 
-def forward_traversal(trajectory: np.ndarray, expected_direction: str, min_forward: float = 0.5,
-                      th: MotionThresholds | None = None) -> bool:
+def forward_traversal(
+    trajectory: np.ndarray, expected_direction: str, min_forward: float = 0.5, th: MotionThresholds | None = None
+) -> bool:
     """Motion-template correctness: the expected direction and at least ``min_forward`` m ahead."""
     m = motion_semantics(trajectory, None, th)
     return m.direction == expected_direction and m.features.end_x >= min_forward

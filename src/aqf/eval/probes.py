@@ -26,23 +26,33 @@ from aqf.data.grammar import Instruction, object_target, pathway_target, realize
 from aqf.data.tasks import task_text
 from aqf.errors import check_choice
 from aqf.eval import probe_rules as rules
-from aqf.eval.decision import Agent, Observation
 from aqf.eval.configuration_eval import ProbeConfig
+from aqf.eval.decision import Agent, Observation
 from aqf.eval.metrics import bootstrap_mean, rate
 from aqf.sim.domains import get_domain
 from aqf.sim.probes import build_probe
 from aqf.sim.robot import Pose
 from aqf.sim.scene import SceneSpec
 
-FAMILIES = {"directional_control": "bifurcation", "object_grounding": "object_grounding",
-            "motion_templates": "hallway"}
-FAMILY_TITLES = {"directional_control": "Directional control", "object_grounding": "Object grounding",
-                 "motion_templates": "Motion templates"}
-DIRECTIONAL = [(Instruction("turn", "left"), "left"), (Instruction("turn", "right"), "right"),
-               (Instruction("sharp_turn", "left"), "left"), (Instruction("sharp_turn", "right"), "right")]
-MOTION = [(Instruction("move_forward"), "straight"), (Instruction("follow", target=pathway_target("hallway")), "straight"),
-          (Instruction("veer", "left"), "left"), (Instruction("veer", "right"), "right")]
-PROBE_TASK_CATEGORY = "door"          # task text of the scenes without a goal object
+FAMILIES = {"directional_control": "bifurcation", "object_grounding": "object_grounding", "motion_templates": "hallway"}
+FAMILY_TITLES = {
+    "directional_control": "Directional control",
+    "object_grounding": "Object grounding",
+    "motion_templates": "Motion templates",
+}
+DIRECTIONAL = [
+    (Instruction("turn", "left"), "left"),
+    (Instruction("turn", "right"), "right"),
+    (Instruction("sharp_turn", "left"), "left"),
+    (Instruction("sharp_turn", "right"), "right"),
+]
+MOTION = [
+    (Instruction("move_forward"), "straight"),
+    (Instruction("follow", target=pathway_target("hallway")), "straight"),
+    (Instruction("veer", "left"), "left"),
+    (Instruction("veer", "right"), "right"),
+]
+PROBE_TASK_CATEGORY = "door"  # task text of the scenes without a goal object
 
 
 def check_family(name: str) -> str:
@@ -81,8 +91,14 @@ def probe_items(pcfg: ProbeConfig, robot_radius: float = 0.18) -> list[ProbeItem
             for sseed in pcfg.scene_seeds:
                 scene = build_probe(FAMILIES[fam], domain, int(sseed), robot_radius, pcfg.views)
                 if fam == "object_grounding":
-                    pairs = [(realize(Instruction("move_towards", target=object_target(o.category))),
-                              f"endpoint_{o.index}_{o.category}", o.category) for o in scene.objects]
+                    pairs = [
+                        (
+                            realize(Instruction("move_towards", target=object_target(o.category))),
+                            f"endpoint_{o.index}_{o.category}",
+                            o.category,
+                        )
+                        for o in scene.objects
+                    ]
                 else:
                     table = DIRECTIONAL if fam == "directional_control" else MOTION
                     pairs = [(realize(i), t, PROBE_TASK_CATEGORY) for i, t in table]
@@ -102,28 +118,38 @@ def score_sample(item: ProbeItem, trajectory: np.ndarray, pcfg: ProbeConfig, th=
         correct = rules.reaches_endpoint(item.pose, trajectory, item.target, regions, pcfg.ray_length_m)
     else:
         correct = rules.forward_traversal(trajectory, item.target, pcfg.min_forward_m, th)
-    return {"correct": bool(correct), "collision": rules.collides(rules.world_polyline(item.pose, trajectory),
-                                                                  item.scene.forbidden),
-            "quality": rules.smoothness(trajectory)}
+    return {
+        "correct": bool(correct),
+        "collision": rules.collides(rules.world_polyline(item.pose, trajectory), item.scene.forbidden),
+        "quality": rules.smoothness(trajectory),
+    }
 
 
 @dataclass
 class ProbeResult:
-    samples: list[dict]         # one per sampled trajectory
-    items: list[dict]           # one per image-instruction pair (with all samples, for figures)
+    samples: list[dict]  # one per sampled trajectory
+    items: list[dict]  # one per image-instruction pair (with all samples, for figures)
 
 
-def run_probes(agent: Agent, cfg, pcfg: ProbeConfig, seed: int = 0, batch: int = 8,
-               progress: Callable[[int], None] | None = None, items: list[ProbeItem] | None = None) -> ProbeResult:
+def run_probes(
+    agent: Agent,
+    cfg,
+    pcfg: ProbeConfig,
+    seed: int = 0,
+    batch: int = 8,
+    progress: Callable[[int], None] | None = None,
+    items: list[ProbeItem] | None = None,
+) -> ProbeResult:
     """Scores ``agent`` on every probe item (``cfg``: AQFConfig of camera and thresholds;
     ``items``: :func:`probe_items` of ``pcfg``, when the caller has built them already)."""
     from aqf.sim.render import SceneRenderer
+
     items = probe_items(pcfg, cfg.sim.robot.radius) if items is None else items
     renderers: dict[str, SceneRenderer] = {}
     samples, records = [], []
     try:
         for lo in range(0, len(items), batch):
-            chunk = items[lo:lo + batch]
+            chunk = items[lo : lo + batch]
             obs = []
             for it in chunk:
                 r = renderers.get(it.scene.name)
@@ -131,18 +157,45 @@ def run_probes(agent: Agent, cfg, pcfg: ProbeConfig, seed: int = 0, batch: int =
                     r = renderers[it.scene.name] = SceneRenderer(it.scene, cfg.sim.camera, cfg.sim.render, seed=seed)
                 key = it.key
                 rgb = r.rgb(it.pose.x, it.pose.y, it.pose.yaw, rng=np.random.default_rng([seed, key, 1]))
-                obs.append(Observation(rgb, it.task, int(np.random.SeedSequence([seed, key, 2]).generate_state(1)[0] >> 1),
-                                       it.instruction))
+                obs.append(
+                    Observation(
+                        rgb,
+                        it.task,
+                        int(np.random.SeedSequence([seed, key, 2]).generate_state(1)[0] >> 1),
+                        it.instruction,
+                    )
+                )
             for it, d in zip(chunk, agent.act(obs)):
                 scores = [score_sample(it, s, pcfg, cfg.data.motion) for s in d.samples]
                 for k, sc in enumerate(scores):
-                    samples.append({"family": it.family, "domain": it.scene.domain, "scene": it.scene.name,
-                                    "view": it.view, "instruction": it.instruction, "target": it.target, "sample": k,
-                                    "representative": k == d.chosen, **sc})
-                records.append({"family": it.family, "domain": it.scene.domain, "scene": it.scene.name,
-                                "scene_seed": it.scene.seed, "view": it.view, "pose": [it.pose.x, it.pose.y, it.pose.yaw],
-                                "instruction": it.instruction, "target": it.target, "chosen": d.chosen,
-                                "samples": np.round(d.samples, 3).tolist(), "scores": scores})
+                    samples.append(
+                        {
+                            "family": it.family,
+                            "domain": it.scene.domain,
+                            "scene": it.scene.name,
+                            "view": it.view,
+                            "instruction": it.instruction,
+                            "target": it.target,
+                            "sample": k,
+                            "representative": k == d.chosen,
+                            **sc,
+                        }
+                    )
+                records.append(
+                    {
+                        "family": it.family,
+                        "domain": it.scene.domain,
+                        "scene": it.scene.name,
+                        "scene_seed": it.scene.seed,
+                        "view": it.view,
+                        "pose": [it.pose.x, it.pose.y, it.pose.yaw],
+                        "instruction": it.instruction,
+                        "target": it.target,
+                        "chosen": d.chosen,
+                        "samples": np.round(d.samples, 3).tolist(),
+                        "scores": scores,
+                    }
+                )
             if progress:
                 progress(len(chunk))
     finally:
@@ -154,17 +207,23 @@ def run_probes(agent: Agent, cfg, pcfg: ProbeConfig, seed: int = 0, batch: int =
 def probe_metrics(samples: list[dict], seed: int = 0) -> dict:
     """Per family and overall: correctness and collision rates over all samples (Wilson), the
     representative samples' correctness, and mean quality (bootstrap); also per domain."""
+
     def block(rows: list[dict]) -> dict:
         rep = [r for r in rows if r["representative"]]
-        return {"samples": len(rows), "pairs": len(rep),
-                "correctness": rate(sum(r["correct"] for r in rows), len(rows)).as_dict(),
-                "representative_correctness": rate(sum(r["correct"] for r in rep), len(rep)).as_dict(),
-                "collision": rate(sum(r["collision"] for r in rows), len(rows)).as_dict(),
-                "quality": bootstrap_mean([r["quality"] for r in rows], seed=seed).as_dict()}
+        return {
+            "samples": len(rows),
+            "pairs": len(rep),
+            "correctness": rate(sum(r["correct"] for r in rows), len(rows)).as_dict(),
+            "representative_correctness": rate(sum(r["correct"] for r in rep), len(rep)).as_dict(),
+            "collision": rate(sum(r["collision"] for r in rows), len(rows)).as_dict(),
+            "quality": bootstrap_mean([r["quality"] for r in rows], seed=seed).as_dict(),
+        }
+
     out: dict = {"families": {}, "overall": block(samples)}
     for fam in dict.fromkeys(r["family"] for r in samples):
         rows = [r for r in samples if r["family"] == fam]
         out["families"][fam] = block(rows)
-        out["families"][fam]["by_domain"] = {dom: block([r for r in rows if r["domain"] == dom])
-                                             for dom in dict.fromkeys(r["domain"] for r in rows)}
+        out["families"][fam]["by_domain"] = {
+            dom: block([r for r in rows if r["domain"] == dom]) for dom in dict.fromkeys(r["domain"] for r in rows)
+        }
     return out

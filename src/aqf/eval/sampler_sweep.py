@@ -40,9 +40,16 @@ def _check_grid(steps, samples) -> tuple[list[int], list[int]]:
     return steps, samples
 
 
-def run_sampler_sweep(checkpoint: str, out: str | Path, steps=DEFAULT_STEPS, samples=DEFAULT_SAMPLES,
-                      preset: str | None = None, overrides: list[str] | None = None, device: str = "cpu",
-                      show_progress: bool = True) -> dict:
+def run_sampler_sweep(
+    checkpoint: str,
+    out: str | Path,
+    steps=DEFAULT_STEPS,
+    samples=DEFAULT_SAMPLES,
+    preset: str | None = None,
+    overrides: list[str] | None = None,
+    device: str = "cpu",
+    show_progress: bool = True,
+) -> dict:
     """Runs the missing points of the grid into ``out`` and returns the sweep summary."""
     from tqdm import tqdm
 
@@ -50,6 +57,7 @@ def run_sampler_sweep(checkpoint: str, out: str | Path, steps=DEFAULT_STEPS, sam
     from aqf.eval.closed_loop import run_closed_loop
     from aqf.eval.evaluate import _identity, check_closed_loop_config, load_for_eval, model_name, prepare_run
     from aqf.sim.scenarios import generate_episodes
+
     steps, samples = _check_grid(steps, samples)
     lp, cfg = load_for_eval(checkpoint, preset, list(overrides or []), device)
     check_closed_loop_config(cfg)
@@ -68,8 +76,13 @@ def run_sampler_sweep(checkpoint: str, out: str | Path, steps=DEFAULT_STEPS, sam
     def block_file(k: int, n: int, sc: str) -> Path:
         return pdir / point_name(k, n) / f"{sc}.json"
 
-    bar = tqdm(total=len(todo) * len(cc.scenarios) * cc.episodes, unit="ep", desc=f"sampler sweep {name}",
-               disable=not show_progress, dynamic_ncols=True)
+    bar = tqdm(
+        total=len(todo) * len(cc.scenarios) * cc.episodes,
+        unit="ep",
+        desc=f"sampler sweep {name}",
+        disable=not show_progress,
+        dynamic_ncols=True,
+    )
     try:
         for sc in cc.scenarios:
             blocks = [(k, n) for k, n in todo if not block_file(k, n, sc).is_file()]
@@ -83,10 +96,15 @@ def run_sampler_sweep(checkpoint: str, out: str | Path, steps=DEFAULT_STEPS, sam
                     bar.set_postfix(scenario=sc, steps=k, samples=n)
                     r = run_closed_loop(agent, eps, worlds, cfg, cc, "given", seed=cfg.seed, progress=bar.update)
                     block_file(k, n, sc).parent.mkdir(exist_ok=True)
-                    atomic_write_json(block_file(k, n, sc), {
-                        "episodes": r.episodes, "seconds": r.seconds,
-                        "sampling_s": r.timings.get("diffusion_sampling", 0.0),
-                        "steps": [{key: st.get(key) for key in STEP_KEYS} for st in r.steps]})
+                    atomic_write_json(
+                        block_file(k, n, sc),
+                        {
+                            "episodes": r.episodes,
+                            "seconds": r.seconds,
+                            "sampling_s": r.timings.get("diffusion_sampling", 0.0),
+                            "steps": [{key: st.get(key) for key in STEP_KEYS} for st in r.steps],
+                        },
+                    )
             finally:
                 for w in worlds.values():
                     w.close()
@@ -104,22 +122,41 @@ STEP_KEYS = ("generated", "ood", "instruction_direction_correct", "action_direct
 def point_summary(k: int, n: int, blocks: dict[str, dict], envs: int, seed: int) -> dict:
     """One grid point's metrics from its per-scenario blocks."""
     from aqf.eval.metrics import scenario_metrics
+
     episodes = [e for b in blocks.values() for e in b["episodes"]]
     steps = [st for b in blocks.values() for st in b["steps"]]
     m = scenario_metrics(episodes, steps, seed=seed)
-    return {"ddim_steps": k, "samples": n, "episodes": m["episodes"], "control_steps": m["control_steps"],
-            "success": m["success"], "action_direction": m["action_direction"], "spl": m["spl"],
-            "collisions": m["collisions"],
-            "by_scenario": {sc: scenario_metrics(b["episodes"], b["steps"], seed=seed)["success"] for sc, b in blocks.items()},
-            "ms_diffusion_sampling_per_control_step": 1e3 * sum(b["sampling_s"] for b in blocks.values()) / max(1, len(steps)),
-            "envs": envs, "seconds": sum(b["seconds"] for b in blocks.values())}
+    return {
+        "ddim_steps": k,
+        "samples": n,
+        "episodes": m["episodes"],
+        "control_steps": m["control_steps"],
+        "success": m["success"],
+        "action_direction": m["action_direction"],
+        "spl": m["spl"],
+        "collisions": m["collisions"],
+        "by_scenario": {
+            sc: scenario_metrics(b["episodes"], b["steps"], seed=seed)["success"] for sc, b in blocks.items()
+        },
+        "ms_diffusion_sampling_per_control_step": 1e3
+        * sum(b["sampling_s"] for b in blocks.values())
+        / max(1, len(steps)),
+        "envs": envs,
+        "seconds": sum(b["seconds"] for b in blocks.values()),
+    }
 
 
 def write_sweep(out: Path, name: str, grid: list[tuple[int, int]], cc) -> dict:
     """sweep.json, sweep.md and sweep.png from the points on disk."""
     points = [json.loads((out / "points" / f"{point_name(k, n)}.json").read_text()) for k, n in grid]
-    summary = {"model": name, "mode": "given", "domain": cc.domain, "scenarios": list(cc.scenarios),
-               "episodes_per_scenario": cc.episodes, "points": points}
+    summary = {
+        "model": name,
+        "mode": "given",
+        "domain": cc.domain,
+        "scenarios": list(cc.scenarios),
+        "episodes_per_scenario": cc.episodes,
+        "points": points,
+    }
     atomic_write_json(out / "sweep.json", summary)
     atomic_write_text(out / "sweep.md", sweep_table(summary))
     sweep_plot(summary, out / "sweep.png")
@@ -135,20 +172,26 @@ def _pct(r: dict) -> str:
 def sweep_table(summary: dict) -> str:
     """The Markdown table of a sweep (one row per point)."""
     eps = summary["points"][0]["episodes"] if summary["points"] else 0
-    lines = [f"Sampler sweep of {summary['model']}: given instructions, {summary['domain']} domain, "
-             f"{', '.join(summary['scenarios'])} ({summary['episodes_per_scenario']} episodes each, {eps} per point); "
-             "rates in % with Wilson 95% intervals.", "",
-             "| DDIM steps | samples | success | action direction | SPL | sampler ms / control step |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        f"Sampler sweep of {summary['model']}: given instructions, {summary['domain']} domain, "
+        f"{', '.join(summary['scenarios'])} ({summary['episodes_per_scenario']} episodes each, {eps} per point); "
+        "rates in % with Wilson 95% intervals.",
+        "",
+        "| DDIM steps | samples | success | action direction | SPL | sampler ms / control step |",
+        "|---|---|---|---|---|---|",
+    ]
     for p in summary["points"]:
-        lines.append(f"| {p['ddim_steps']} | {p['samples']} | {_pct(p['success'])} | {_pct(p['action_direction'])} "
-                     f"| {p['spl']['value']:.3f} | {p['ms_diffusion_sampling_per_control_step']:.1f} |")
+        lines.append(
+            f"| {p['ddim_steps']} | {p['samples']} | {_pct(p['success'])} | {_pct(p['action_direction'])} "
+            f"| {p['spl']['value']:.3f} | {p['ms_diffusion_sampling_per_control_step']:.1f} |"
+        )
     return "\n".join(lines) + "\n"
 
 
 def sweep_plot(summary: dict, path: Path) -> Path:
     """Success and action-direction correctness against DDIM steps, one line per sample count."""
     from aqf.eval.figures import pyplot, save_figure
+
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     by_n: dict[int, list[dict]] = {}

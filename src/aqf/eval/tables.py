@@ -16,12 +16,22 @@ import csv
 import io
 import math
 
-SCENARIO_TITLES = {"fridge_far_target": "Fridge (far target)", "door_obstacle": "Door (obstacle)",
-                   "chair_turn_around": "Chair (turn-around)", "table_sharp_turn": "Table (sharp turn)",
-                   "fridge_far_target_long": "Fridge (long ObjectNav)", "chair_turn_around_long": "Chair (long ObjectNav)",
-                   "table_sharp_turn_long": "Table (long ObjectNav)", "objectnav": "ObjectNav (any)"}
-PROBE_TITLES = {"directional_control": "Directional control", "object_grounding": "Object grounding",
-                "motion_templates": "Motion templates", "overall": "Overall"}
+SCENARIO_TITLES = {
+    "fridge_far_target": "Fridge (far target)",
+    "door_obstacle": "Door (obstacle)",
+    "chair_turn_around": "Chair (turn-around)",
+    "table_sharp_turn": "Table (sharp turn)",
+    "fridge_far_target_long": "Fridge (long ObjectNav)",
+    "chair_turn_around_long": "Chair (long ObjectNav)",
+    "table_sharp_turn_long": "Table (long ObjectNav)",
+    "objectnav": "ObjectNav (any)",
+}
+PROBE_TITLES = {
+    "directional_control": "Directional control",
+    "object_grounding": "Object grounding",
+    "motion_templates": "Motion templates",
+    "overall": "Overall",
+}
 
 
 def _nan(x) -> bool:
@@ -68,8 +78,9 @@ def with_baselines(results: list[dict]) -> list[dict]:
     base = next((r["baselines"] for r in results if r.get("baselines")), {})
     order = ("oracle", "always turn left", "visible-goal rule")
     names = sorted(base, key=lambda n: (order.index(n) if n in order else len(order), n))
-    return [r for r in results if r.get("closed_loop") or r.get("probes")] + \
-        [{"model": f"Baseline: {name}", "closed_loop": base[name], "baseline": True} for name in names]
+    return [r for r in results if r.get("closed_loop") or r.get("probes")] + [
+        {"model": f"Baseline: {name}", "closed_loop": base[name], "baseline": True} for name in names
+    ]
 
 
 def closed_loop_tables(results: list[dict]) -> dict[str, str]:
@@ -87,30 +98,95 @@ def closed_loop_tables(results: list[dict]) -> dict[str, str]:
             title = SCENARIO_TITLES.get(sc, sc)
             gg = g or {}
             vv = v or {}
-            pct_rows.append([res["model"], title, pct(gg.get("instruction_direction")), pct(gg.get("instruction_ood")),
-                             pct(gg.get("action_direction")), num(gg.get("collisions")), pct(gg.get("success")),
-                             num(vv.get("collisions")), pct(vv.get("success"))])
+            pct_rows.append(
+                [
+                    res["model"],
+                    title,
+                    pct(gg.get("instruction_direction")),
+                    pct(gg.get("instruction_ood")),
+                    pct(gg.get("action_direction")),
+                    num(gg.get("collisions")),
+                    pct(gg.get("success")),
+                    num(vv.get("collisions")),
+                    pct(vv.get("success")),
+                ]
+            )
 
             def coll(m):
                 return "–" if not m else f"{int(m['collisions']['total'])}"
-            raw_rows.append([res["model"], title, frac(gg.get("instruction_direction")), frac(gg.get("instruction_ood")),
-                             frac(gg.get("action_direction")), coll(g), frac(gg.get("success")), coll(v),
-                             frac(vv.get("success"))])
-            ext_rows.append([res["model"], title, num(gg.get("spl")), num(gg.get("distance_to_goal")),
-                             str(gg.get("failed", "–")), str(gg.get("control_steps", "–")), _stops(gg),
-                             pct(vv.get("action_direction")),
-                             num(vv.get("spl")), num(vv.get("distance_to_goal")), str(vv.get("failed", "–")),
-                             str(vv.get("control_steps", "–")), _stops(vv)])
-    h_pct = ["Model", "Scenario", "Instruction Direction ↑", "Instruction OOD Rate ↓", "Action Direction ↑",
-             "Average Collisions ↓", "Task Success ↑", "Given: Average Collisions ↓", "Given: Task Success ↑"]
-    h_raw = ["Model", "Scenario", "Instruction Direction ↑", "Instruction OOD Rate ↓", "Action Direction ↑",
-             "Number of Collisions ↓", "Task Success ↑", "Given: Number of Collisions ↓", "Given: Task Success ↑"]
-    h_ext = ["Model", "Scenario", "SPL ↑", "Distance to goal (m) ↓", "Failed episodes", "Control steps",
-             "Stops (instruction / still)", "Given: Action Direction ↑", "Given: SPL ↑",
-             "Given: Distance to goal (m) ↓", "Given: Failed episodes", "Given: Control steps",
-             "Given: Stops (instruction / still)"]
-    return {"percent": markdown_table(h_pct, pct_rows), "raw": markdown_table(h_raw, raw_rows),
-            "extended": markdown_table(h_ext, ext_rows)}
+
+            raw_rows.append(
+                [
+                    res["model"],
+                    title,
+                    frac(gg.get("instruction_direction")),
+                    frac(gg.get("instruction_ood")),
+                    frac(gg.get("action_direction")),
+                    coll(g),
+                    frac(gg.get("success")),
+                    coll(v),
+                    frac(vv.get("success")),
+                ]
+            )
+            ext_rows.append(
+                [
+                    res["model"],
+                    title,
+                    num(gg.get("spl")),
+                    num(gg.get("distance_to_goal")),
+                    str(gg.get("failed", "–")),
+                    str(gg.get("control_steps", "–")),
+                    _stops(gg),
+                    pct(vv.get("action_direction")),
+                    num(vv.get("spl")),
+                    num(vv.get("distance_to_goal")),
+                    str(vv.get("failed", "–")),
+                    str(vv.get("control_steps", "–")),
+                    _stops(vv),
+                ]
+            )
+    h_pct = [
+        "Model",
+        "Scenario",
+        "Instruction Direction ↑",
+        "Instruction OOD Rate ↓",
+        "Action Direction ↑",
+        "Average Collisions ↓",
+        "Task Success ↑",
+        "Given: Average Collisions ↓",
+        "Given: Task Success ↑",
+    ]
+    h_raw = [
+        "Model",
+        "Scenario",
+        "Instruction Direction ↑",
+        "Instruction OOD Rate ↓",
+        "Action Direction ↑",
+        "Number of Collisions ↓",
+        "Task Success ↑",
+        "Given: Number of Collisions ↓",
+        "Given: Task Success ↑",
+    ]
+    h_ext = [
+        "Model",
+        "Scenario",
+        "SPL ↑",
+        "Distance to goal (m) ↓",
+        "Failed episodes",
+        "Control steps",
+        "Stops (instruction / still)",
+        "Given: Action Direction ↑",
+        "Given: SPL ↑",
+        "Given: Distance to goal (m) ↓",
+        "Given: Failed episodes",
+        "Given: Control steps",
+        "Given: Stops (instruction / still)",
+    ]
+    return {
+        "percent": markdown_table(h_pct, pct_rows),
+        "raw": markdown_table(h_raw, raw_rows),
+        "extended": markdown_table(h_ext, ext_rows),
+    }
 
 
 def _stops(m: dict) -> str:
@@ -126,35 +202,77 @@ def probe_table(results: list[dict]) -> str:
         if not pr:
             continue
         for fam, m in list(pr["families"].items()) + [("overall", pr["overall"])]:
-            rows.append([res["model"], PROBE_TITLES.get(fam, fam), pct(m["correctness"]),
-                         f"{frac(m['correctness'])}", pct(m["representative_correctness"]), pct(m["collision"]),
-                         num(m["quality"])])
+            rows.append(
+                [
+                    res["model"],
+                    PROBE_TITLES.get(fam, fam),
+                    pct(m["correctness"]),
+                    f"{frac(m['correctness'])}",
+                    pct(m["representative_correctness"]),
+                    pct(m["collision"]),
+                    num(m["quality"]),
+                ]
+            )
     if not rows:
         return ""
-    return markdown_table(["Model", "Family", "Correctness ↑", "Correct samples", "Representative correctness ↑",
-                           "Collision ↓", "Quality ↑"], rows)
+    return markdown_table(
+        [
+            "Model",
+            "Family",
+            "Correctness ↑",
+            "Correct samples",
+            "Representative correctness ↑",
+            "Collision ↓",
+            "Quality ↑",
+        ],
+        rows,
+    )
 
 
 def results_markdown(results: list[dict], title: str = "Evaluation results") -> str:
     """The whole Markdown report of tables."""
     parts = [f"# {title}", ""]
-    models = ", ".join(f"**{r['model']}** (`{r.get('checkpoint', '?')}`, interface {r.get('interface')}, "
-                       f"routing {r.get('routing')})" for r in results)
-    parts += [f"Models: {models}.", "",
-              "Rates are percentages with Wilson 95% intervals in brackets; means (collisions per episode, SPL, "
-              "distance) carry percentile-bootstrap 95% intervals. \"Given\" columns feed the oracle labeler's "
-              "instruction at every step instead of generating one.", ""]
+    models = ", ".join(
+        f"**{r['model']}** (`{r.get('checkpoint', '?')}`, interface {r.get('interface')}, routing {r.get('routing')})"
+        for r in results
+    )
+    parts += [
+        f"Models: {models}.",
+        "",
+        "Rates are percentages with Wilson 95% intervals in brackets; means (collisions per episode, SPL, "
+        'distance) carry percentile-bootstrap 95% intervals. "Given" columns feed the oracle labeler\'s '
+        "instruction at every step instead of generating one.",
+        "",
+    ]
     cl = closed_loop_tables(results)
     if cl:
         ep = next((r.get("episodes_per_scenario") for r in results if r.get("episodes_per_scenario")), None)
         dom = next((r.get("domain") for r in results if r.get("domain")), None)
-        parts += [f"## Closed loop ({ep} episodes per scenario, {dom} domain)", "", cl["percent"], "",
-                  "### Raw counts", "", cl["raw"], "", "### SPL, distance to goal, failures", "", cl["extended"], ""]
+        parts += [
+            f"## Closed loop ({ep} episodes per scenario, {dom} domain)",
+            "",
+            cl["percent"],
+            "",
+            "### Raw counts",
+            "",
+            cl["raw"],
+            "",
+            "### SPL, distance to goal, failures",
+            "",
+            cl["extended"],
+            "",
+        ]
     pt = probe_table(results)
     if pt:
-        parts += ["## Fixed-instruction probes", "",
-                  "Each image-instruction pair sampled 8 times; correctness and collision over all samples, "
-                  "representative = the medoid sample of each pair; quality = smoothness in [0, 1].", "", pt, ""]
+        parts += [
+            "## Fixed-instruction probes",
+            "",
+            "Each image-instruction pair sampled 8 times; correctness and collision over all samples, "
+            "representative = the medoid sample of each pair; quality = smoothness in [0, 1].",
+            "",
+            pt,
+            "",
+        ]
     return "\n".join(parts)
 
 
@@ -168,8 +286,20 @@ def results_csv(results: list[dict]) -> str:
             for sc, m in by_sc.items():
                 for key, v in m.items():
                     if isinstance(v, dict):
-                        w.writerow([res["model"], "closed_loop", mode, sc, key, v.get("value"), v.get("lo"), v.get("hi"),
-                                    v.get("k", v.get("total")), v.get("n")])
+                        w.writerow(
+                            [
+                                res["model"],
+                                "closed_loop",
+                                mode,
+                                sc,
+                                key,
+                                v.get("value"),
+                                v.get("lo"),
+                                v.get("hi"),
+                                v.get("k", v.get("total")),
+                                v.get("n"),
+                            ]
+                        )
                     else:
                         w.writerow([res["model"], "closed_loop", mode, sc, key, v, "", "", "", ""])
         pr = res.get("probes")
@@ -177,6 +307,18 @@ def results_csv(results: list[dict]) -> str:
             for fam, m in list(pr["families"].items()) + [("overall", pr["overall"])]:
                 for key in ("correctness", "representative_correctness", "collision", "quality"):
                     v = m[key]
-                    w.writerow([res["model"], "probes", "given", fam, key, v.get("value"), v.get("lo"), v.get("hi"),
-                                v.get("k", v.get("total")), v.get("n")])
+                    w.writerow(
+                        [
+                            res["model"],
+                            "probes",
+                            "given",
+                            fam,
+                            key,
+                            v.get("value"),
+                            v.get("lo"),
+                            v.get("hi"),
+                            v.get("k", v.get("total")),
+                            v.get("n"),
+                        ]
+                    )
     return buf.getvalue()

@@ -21,18 +21,42 @@ import torch
 from aqf.errors import AQFError
 from aqf.model.configuration_backbone import BackboneConfig, TinyShape
 from aqf.model.processor import NavProcessor, build_processor
-from aqf.model.tokenizer import (IMAGE_PAD, VIDEO_PAD, VISION_END, VISION_START, add_special_tokens, check_tokenizer,
-                                 token_ids, train_tokenizer)
+from aqf.model.tokenizer import (
+    IMAGE_PAD,
+    VIDEO_PAD,
+    VISION_END,
+    VISION_START,
+    add_special_tokens,
+    check_tokenizer,
+    token_ids,
+    train_tokenizer,
+)
 
 # The published Qwen2.5-VL-3B-Instruct shapes (config.json of the release).
 QWEN25_VL_3B = {
-    "text": dict(vocab_size=151936, hidden_size=2048, intermediate_size=11008, num_hidden_layers=36,
-                 num_attention_heads=16, num_key_value_heads=2, max_position_embeddings=128000,
-                 rope_parameters={"rope_type": "default", "rope_theta": 1000000.0, "mrope_section": [16, 24, 24]},
-                 tie_word_embeddings=True),
-    "vision": dict(depth=32, hidden_size=1280, intermediate_size=3420, num_heads=16, patch_size=14,
-                   spatial_merge_size=2, temporal_patch_size=2, out_hidden_size=2048, window_size=112,
-                   fullatt_block_indexes=[7, 15, 23, 31]),
+    "text": dict(
+        vocab_size=151936,
+        hidden_size=2048,
+        intermediate_size=11008,
+        num_hidden_layers=36,
+        num_attention_heads=16,
+        num_key_value_heads=2,
+        max_position_embeddings=128000,
+        rope_parameters={"rope_type": "default", "rope_theta": 1000000.0, "mrope_section": [16, 24, 24]},
+        tie_word_embeddings=True,
+    ),
+    "vision": dict(
+        depth=32,
+        hidden_size=1280,
+        intermediate_size=3420,
+        num_heads=16,
+        patch_size=14,
+        spatial_merge_size=2,
+        temporal_patch_size=2,
+        out_hidden_size=2048,
+        window_size=112,
+        fullatt_block_indexes=[7, 15, 23, 31],
+    ),
 }
 SHAPES = ("tiny", "qwen2.5-vl-3b")
 
@@ -55,6 +79,7 @@ class Backbone:
 def qwen_config(tokenizer, shape: str | TinyShape = "tiny"):
     """A ``Qwen2_5_VLConfig`` for ``shape`` whose special ids are the tokenizer's."""
     from transformers import Qwen2_5_VLConfig
+
     if isinstance(shape, str) and shape not in SHAPES:
         raise AQFError(f"unknown backbone shape '{shape}' (choose from {', '.join(SHAPES)})")
     if shape == "qwen2.5-vl-3b":
@@ -62,20 +87,42 @@ def qwen_config(tokenizer, shape: str | TinyShape = "tiny"):
         text["vocab_size"] = max(text["vocab_size"], len(tokenizer))
     else:
         t = shape if isinstance(shape, TinyShape) else TinyShape()
-        text = dict(vocab_size=len(tokenizer), hidden_size=t.hidden_size, intermediate_size=t.intermediate_size,
-                    num_hidden_layers=t.num_hidden_layers, num_attention_heads=t.num_attention_heads,
-                    num_key_value_heads=t.num_key_value_heads, max_position_embeddings=4096,
-                    rope_parameters={"rope_type": "default", "rope_theta": float(t.rope_theta),
-                                     "mrope_section": list(t.mrope_section)})
-        vision = dict(depth=t.vision_depth, hidden_size=t.vision_hidden_size, intermediate_size=t.vision_intermediate_size,
-                      num_heads=t.vision_heads, patch_size=t.patch_size, spatial_merge_size=t.spatial_merge_size,
-                      temporal_patch_size=t.temporal_patch_size, out_hidden_size=t.hidden_size,
-                      fullatt_block_indexes=list(t.fullatt_block_indexes), window_size=112)
+        text = dict(
+            vocab_size=len(tokenizer),
+            hidden_size=t.hidden_size,
+            intermediate_size=t.intermediate_size,
+            num_hidden_layers=t.num_hidden_layers,
+            num_attention_heads=t.num_attention_heads,
+            num_key_value_heads=t.num_key_value_heads,
+            max_position_embeddings=4096,
+            rope_parameters={
+                "rope_type": "default",
+                "rope_theta": float(t.rope_theta),
+                "mrope_section": list(t.mrope_section),
+            },
+        )
+        vision = dict(
+            depth=t.vision_depth,
+            hidden_size=t.vision_hidden_size,
+            intermediate_size=t.vision_intermediate_size,
+            num_heads=t.vision_heads,
+            patch_size=t.patch_size,
+            spatial_merge_size=t.spatial_merge_size,
+            temporal_patch_size=t.temporal_patch_size,
+            out_hidden_size=t.hidden_size,
+            fullatt_block_indexes=list(t.fullatt_block_indexes),
+            window_size=112,
+        )
     ids = token_ids(tokenizer)
     text.update(bos_token_id=None, eos_token_id=ids.im_end, pad_token_id=ids.pad)
-    cfg = Qwen2_5_VLConfig(text_config=text, vision_config=vision, image_token_id=ids.image,
-                           video_token_id=tokenizer.convert_tokens_to_ids(VIDEO_PAD),
-                           vision_start_token_id=ids.vision_start, vision_end_token_id=ids.vision_end)
+    cfg = Qwen2_5_VLConfig(
+        text_config=text,
+        vision_config=vision,
+        image_token_id=ids.image,
+        video_token_id=tokenizer.convert_tokens_to_ids(VIDEO_PAD),
+        vision_start_token_id=ids.vision_start,
+        vision_end_token_id=ids.vision_end,
+    )
     cfg.tie_word_embeddings = bool(text.get("tie_word_embeddings", False))
     return cfg
 
@@ -89,9 +136,16 @@ def _set_generation_ids(model, tokenizer) -> None:
 def build_tiny(cfg: BackboneConfig, seed: int = 0) -> Backbone:
     """A randomly initialised tiny backbone with a freshly trained tokenizer (deterministic per seed)."""
     from transformers import Qwen2_5_VLForConditionalGeneration
+
     tok = train_tokenizer(cfg.tiny.vocab_size, seed)
-    proc = build_processor(tok, cfg.min_pixels, cfg.max_pixels, cfg.tiny.patch_size, cfg.tiny.spatial_merge_size,
-                           cfg.tiny.temporal_patch_size)
+    proc = build_processor(
+        tok,
+        cfg.min_pixels,
+        cfg.max_pixels,
+        cfg.tiny.patch_size,
+        cfg.tiny.spatial_merge_size,
+        cfg.tiny.temporal_patch_size,
+    )
     torch.manual_seed(seed)
     model = Qwen2_5_VLForConditionalGeneration(qwen_config(tok, cfg.tiny))
     _set_generation_ids(model, tok)
@@ -101,6 +155,7 @@ def build_tiny(cfg: BackboneConfig, seed: int = 0) -> Backbone:
 def build_random(shape: str, tokenizer, device: str = "cpu", dtype: torch.dtype = torch.bfloat16):
     """A randomly initialised model of ``shape`` (e.g. the real 3B shapes) directly on ``device``."""
     from transformers import Qwen2_5_VLForConditionalGeneration
+
     cfg = qwen_config(tokenizer, shape)
     with torch.device(device):
         model = Qwen2_5_VLForConditionalGeneration(cfg).to(dtype)
@@ -113,7 +168,7 @@ def save_backbone(bb: Backbone, out: str | Path) -> Path:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     model = bb.model
-    if hasattr(model, "merge_and_unload"):       # PEFT: save the merged weights as a plain checkpoint
+    if hasattr(model, "merge_and_unload"):  # PEFT: save the merged weights as a plain checkpoint
         model = model.merge_and_unload()
     model.save_pretrained(str(out), safe_serialization=True)
     bb.processor.save_pretrained(str(out))
@@ -132,6 +187,7 @@ def _device_defaults(cfg: BackboneConfig, device: str) -> tuple[torch.dtype, str
         if cuda:
             try:
                 import flash_attn  # noqa: F401
+
                 attn = "flash_attention_2"
             except ImportError:
                 pass
@@ -147,12 +203,16 @@ def check_backbone_dir(path: str | Path) -> dict:
     try:
         conf = json.loads(cfg_file.read_text())
     except FileNotFoundError:
-        raise AQFError(f"backbone '{p}' has no config.json; point --backbone at a Qwen2.5-VL checkpoint folder") from None
+        raise AQFError(
+            f"backbone '{p}' has no config.json; point --backbone at a Qwen2.5-VL checkpoint folder"
+        ) from None
     except (OSError, json.JSONDecodeError) as exc:
         raise AQFError(f"backbone config '{cfg_file}' is unreadable ({exc})") from None
     if conf.get("model_type") != "qwen2_5_vl":
-        raise AQFError(f"backbone '{p}' is a '{conf.get('model_type')}' checkpoint, not Qwen2.5-VL "
-                       "(model_type qwen2_5_vl); point --backbone at a Qwen2.5-VL folder")
+        raise AQFError(
+            f"backbone '{p}' is a '{conf.get('model_type')}' checkpoint, not Qwen2.5-VL "
+            "(model_type qwen2_5_vl); point --backbone at a Qwen2.5-VL folder"
+        )
     if not any(p.glob("*.safetensors")) and not any(p.glob("*.bin")):
         raise AQFError(f"backbone '{p}' has no weights (*.safetensors)")
     return conf
@@ -161,6 +221,7 @@ def check_backbone_dir(path: str | Path) -> dict:
 def load_backbone(path: str | Path, cfg: BackboneConfig | None = None, device: str = "cpu") -> Backbone:
     """Loads a local Qwen2.5-VL directory for use in this project (see the module docstring)."""
     from transformers import Qwen2_5_VLForConditionalGeneration
+
     cfg = cfg or BackboneConfig()
     check_backbone_dir(path)
     proc = NavProcessor.from_pretrained(path)
@@ -170,21 +231,29 @@ def load_backbone(path: str | Path, cfg: BackboneConfig | None = None, device: s
     added = add_special_tokens(tok)
     if tok.chat_template is None:
         from aqf.model.tokenizer import CHAT_TEMPLATE
+
         tok.chat_template = CHAT_TEMPLATE
     check_tokenizer(tok)
     dtype, attn = _device_defaults(cfg, device)
     try:
         model = Qwen2_5_VLForConditionalGeneration.from_pretrained(str(path), dtype=dtype, attn_implementation=attn)
-    except Exception as exc:            # a truncated model.safetensors raises safetensors' own error type
+    except Exception as exc:  # a truncated model.safetensors raises safetensors' own error type
         if "safetensor" not in type(exc).__name__.lower() and not isinstance(exc, (OSError, EOFError)):
             raise
-        raise AQFError(f"backbone '{path}': its weights cannot be read ({type(exc).__name__}: {str(exc)[:200]}); "
-                       "the file is corrupt or truncated") from None
-    for name, want in (("image_token_id", IMAGE_PAD), ("vision_start_token_id", VISION_START),
-                       ("vision_end_token_id", VISION_END)):
+        raise AQFError(
+            f"backbone '{path}': its weights cannot be read ({type(exc).__name__}: {str(exc)[:200]}); "
+            "the file is corrupt or truncated"
+        ) from None
+    for name, want in (
+        ("image_token_id", IMAGE_PAD),
+        ("vision_start_token_id", VISION_START),
+        ("vision_end_token_id", VISION_END),
+    ):
         if getattr(model.config, name) != tok.convert_tokens_to_ids(want):
-            raise AQFError(f"backbone '{path}': config.{name} = {getattr(model.config, name)} but the tokenizer "
-                           f"has {want} = {tok.convert_tokens_to_ids(want)}; tokenizer and model do not belong together")
+            raise AQFError(
+                f"backbone '{path}': config.{name} = {getattr(model.config, name)} but the tokenizer "
+                f"has {want} = {tok.convert_tokens_to_ids(want)}; tokenizer and model do not belong together"
+            )
     if added or model.get_input_embeddings().weight.shape[0] < len(tok):
         model.resize_token_embeddings(len(tok))
     _set_generation_ids(model, tok)
@@ -203,8 +272,9 @@ def apply_lora(model, cfg: BackboneConfig):
     lc = cfg.lora
     # only the language model's modules: the vision blocks use qkv/proj names, not q_proj/...
     targets = rf"^(?!.*visual).*\.({'|'.join(lc.target_modules)})$"
-    return get_peft_model(model, LoraConfig(r=lc.r, lora_alpha=lc.alpha, lora_dropout=lc.dropout,
-                                            target_modules=targets))
+    return get_peft_model(
+        model, LoraConfig(r=lc.r, lora_alpha=lc.alpha, lora_dropout=lc.dropout, target_modules=targets)
+    )
 
 
 def backbone_from_config(cfg: BackboneConfig, seed: int = 0, device: str = "cpu") -> Backbone:

@@ -42,6 +42,7 @@ def run_bench(cfg, shape: str = "tiny", device: str = "cpu", batch: int = 8, ste
     from aqf.model.parse_pack import build_parse_pack
     from aqf.model.processor import build_processor, visual_tokens
     from aqf.model.sequence import SequenceBuilder
+
     torch.manual_seed(cfg.seed)
     bc = cfg.backbone
     if shape == "tiny":
@@ -82,23 +83,40 @@ def run_bench(cfg, shape: str = "tiny", device: str = "cpu", batch: int = 8, ste
     def second_pass():
         g = generate_instructions(model, bb.tokenizer, prompt, max_new_tokens=12, stop_at_end=False, build_pack=False)
         with torch.no_grad():
-            out = model(input_ids=g.sequences, attention_mask=g.attention_mask, pixel_values=prompt["pixel_values"],
-                        image_grid_thw=prompt["image_grid_thw"], mm_token_type_ids=(g.sequences == ids.image).long(),
-                        output_hidden_states=True)
-        build_parse_pack(g.sequences, out.hidden_states[-1], list(out.image_outputs.pooler_output), ids,
-                         attention_mask=g.attention_mask, generated_from=g.prompt_length)
+            out = model(
+                input_ids=g.sequences,
+                attention_mask=g.attention_mask,
+                pixel_values=prompt["pixel_values"],
+                image_grid_thw=prompt["image_grid_thw"],
+                mm_token_type_ids=(g.sequences == ids.image).long(),
+                output_hidden_states=True,
+            )
+        build_parse_pack(
+            g.sequences,
+            out.hidden_states[-1],
+            list(out.image_outputs.pooler_output),
+            ids,
+            attention_mask=g.attention_mask,
+            generated_from=g.prompt_length,
+        )
 
     with_reuse()
     res = {
-        "shape": shape, "device": str(device), "batch": batch, "image": f"{W}x{H}",
+        "shape": shape,
+        "device": str(device),
+        "batch": batch,
+        "image": f"{W}x{H}",
         "parameters_m": sum(p.numel() for p in model.parameters()) / 1e6,
         "visual_tokens_per_image": int(visual_tokens(bb.processor, H, W)),
         "sequence_length": int(enc["input_ids"].shape[1]),
-        "train_step_s": t_step, "train_samples_per_s": batch / t_step,
+        "train_step_s": t_step,
+        "train_samples_per_s": batch / t_step,
         "generate_12_tokens_ms": 1e3 * median_time(with_reuse, 5),
         "generate_12_tokens_second_pass_ms": 1e3 * median_time(second_pass, 5),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-        "threads": torch.get_num_threads(), "torch": torch.__version__, "python": platform.python_version(),
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "python": platform.python_version(),
     }
     if torch.cuda.is_available() and str(device).startswith("cuda"):
         res["cuda_peak_mb"] = torch.cuda.max_memory_allocated() / 2**20

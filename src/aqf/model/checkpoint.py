@@ -34,13 +34,23 @@ ACTION_WEIGHTS = "action.safetensors"
 def code_version() -> dict:
     """The package version and, when run from a git checkout, its commit and whether it was dirty."""
     from aqf import __version__
+
     root = Path(__file__).resolve().parents[3]
     info = {"package": __version__, "commit": None, "dirty": None}
     try:
-        info["commit"] = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
-                                        timeout=10, check=True).stdout.strip() or None
-        status = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                                capture_output=True, text=True, timeout=10, check=True).stdout
+        info["commit"] = (
+            subprocess.run(
+                ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10, check=True
+            ).stdout.strip()
+            or None
+        )
+        status = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout
         info["dirty"] = bool(status.strip())
     except (OSError, subprocess.SubprocessError):
         pass
@@ -56,10 +66,12 @@ def _action_state(model) -> dict[str, torch.Tensor]:
 def save_policy(model, out: str | Path, cfg, step: int | None = None, extra: dict | None = None) -> Path:
     """Writes ``model`` (a :class:`~aqf.model.modeling_vla.NavVLA`) and its config ``cfg`` (AQFConfig)."""
     from safetensors.torch import save_file
+
     from aqf.config import to_dict
     from aqf.model.backbone import Backbone, save_backbone
+
     out = ensure_writable_dir(out)
-    (out / META).unlink(missing_ok=True)                  # incomplete until the metadata is back
+    (out / META).unlink(missing_ok=True)  # incomplete until the metadata is back
     tmp = out / ".backbone.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     save_backbone(Backbone(model.backbone, model.processor, "policy"), tmp)
@@ -67,8 +79,15 @@ def save_policy(model, out: str | Path, cfg, step: int | None = None, extra: dic
     tmp.rename(out / "backbone")
     with atomic_path(out / ACTION_WEIGHTS) as p:
         save_file(_action_state(model), str(p), metadata={"format": "pt"})
-    meta = {"format": POLICY_FORMAT, "format_version": POLICY_FORMAT_VERSION, "interface": cfg.policy.interface,
-            "routing": model.routing.name, "step": step, "code_version": code_version(), "config": to_dict(cfg)}
+    meta = {
+        "format": POLICY_FORMAT,
+        "format_version": POLICY_FORMAT_VERSION,
+        "interface": cfg.policy.interface,
+        "routing": model.routing.name,
+        "step": step,
+        "code_version": code_version(),
+        "config": to_dict(cfg),
+    }
     meta.update(extra or {})
     atomic_write_json(out / META, meta)
     return out
@@ -81,8 +100,11 @@ def read_policy_meta(path: str | Path) -> dict:
     if not p.is_dir():
         raise AQFError(f"policy checkpoint '{p}' is not a directory")
     if not f.is_file():
-        hint = (" (it is a backbone folder; train a policy with `aqf train policy`)" if (p / "config.json").is_file()
-                else " (a training run folder holds it under policy/ or checkpoints/checkpoint-N/)")
+        hint = (
+            " (it is a backbone folder; train a policy with `aqf train policy`)"
+            if (p / "config.json").is_file()
+            else " (a training run folder holds it under policy/ or checkpoints/checkpoint-N/)"
+        )
         raise AQFError(f"'{p}' is not a policy checkpoint: no {META}{hint}")
     try:
         meta = json.loads(f.read_text())
@@ -91,8 +113,10 @@ def read_policy_meta(path: str | Path) -> dict:
     if meta.get("format") != POLICY_FORMAT:
         raise AQFError(f"'{f}' is not an {POLICY_FORMAT} file (format {meta.get('format')!r})")
     if int(meta.get("format_version", 0)) > POLICY_FORMAT_VERSION:
-        raise AQFError(f"policy '{p}' has format version {meta['format_version']}; this code reads up to "
-                       f"{POLICY_FORMAT_VERSION} (update the package)")
+        raise AQFError(
+            f"policy '{p}' has format version {meta['format_version']}; this code reads up to "
+            f"{POLICY_FORMAT_VERSION} (update the package)"
+        )
     for name in ("interface", "routing", "config"):
         if name not in meta:
             raise AQFError(f"policy metadata '{f}' lacks '{name}'")
@@ -101,45 +125,53 @@ def read_policy_meta(path: str | Path) -> dict:
 
 @dataclass
 class LoadedPolicy:
-    model: object          # NavVLA
-    cfg: object            # AQFConfig
+    model: object  # NavVLA
+    cfg: object  # AQFConfig
     meta: dict
 
 
 def load_action_weights(model, path: str | Path) -> None:
     """Loads interface + head weights into ``model``; a mismatch names the first differing tensors."""
     from safetensors.torch import load_file
+
     f = Path(path) / ACTION_WEIGHTS
     if not f.is_file():
         raise AQFError(f"policy checkpoint '{path}' has no {ACTION_WEIGHTS}")
     try:
         sd = load_file(str(f))
-    except Exception as exc:            # safetensors raises its own error type (and OSError) on a bad file
-        raise AQFError(f"'{f}' is corrupt or truncated ({type(exc).__name__}: {str(exc)[:200]}); "
-                       "re-save the policy or train it again") from None
+    except Exception as exc:  # safetensors raises its own error type (and OSError) on a bad file
+        raise AQFError(
+            f"'{f}' is corrupt or truncated ({type(exc).__name__}: {str(exc)[:200]}); "
+            "re-save the policy or train it again"
+        ) from None
     want = _action_state(model)
     missing = sorted(set(want) - set(sd))
     unexpected = sorted(set(sd) - set(want))
     shapes = [k for k in want if k in sd and tuple(sd[k].shape) != tuple(want[k].shape)]
     if missing or unexpected or shapes:
-        raise AQFError(f"policy weights '{f}' do not fit this model (missing {missing[:3]}, unexpected "
-                       f"{unexpected[:3]}, shape mismatch {shapes[:3]}); was it saved from another interface or shape?")
-    model.interface.load_state_dict({k[len("interface."):]: v for k, v in sd.items() if k.startswith("interface.")})
-    model.head.load_state_dict({k[len("head."):]: v for k, v in sd.items() if k.startswith("head.")})
+        raise AQFError(
+            f"policy weights '{f}' do not fit this model (missing {missing[:3]}, unexpected "
+            f"{unexpected[:3]}, shape mismatch {shapes[:3]}); was it saved from another interface or shape?"
+        )
+    model.interface.load_state_dict({k[len("interface.") :]: v for k, v in sd.items() if k.startswith("interface.")})
+    model.head.load_state_dict({k[len("head.") :]: v for k, v in sd.items() if k.startswith("head.")})
 
 
 def load_backbone_weights(model, path: str | Path) -> None:
     """Copies the backbone weights of a policy folder into ``model.backbone`` (for resuming)."""
     from transformers import Qwen2_5_VLForConditionalGeneration
+
     src = Qwen2_5_VLForConditionalGeneration.from_pretrained(str(Path(path) / "backbone"), dtype=model.backbone.dtype)
     missing, unexpected = model.backbone.load_state_dict(src.state_dict(), strict=False)
     if missing or unexpected:
-        raise AQFError(f"backbone weights in '{path}' do not fit the model (missing {missing[:3]}, "
-                       f"unexpected {unexpected[:3]})")
+        raise AQFError(
+            f"backbone weights in '{path}' do not fit the model (missing {missing[:3]}, unexpected {unexpected[:3]})"
+        )
 
 
-def load_policy(path: str | Path, device: str = "cpu", expect_interface: str | None = None,
-                overrides: list[str] | None = None) -> LoadedPolicy:
+def load_policy(
+    path: str | Path, device: str = "cpu", expect_interface: str | None = None, overrides: list[str] | None = None
+) -> LoadedPolicy:
     """A trained policy, ready for evaluation: ``load_policy("runs/x/policy").model.eval()``.
 
     ``expect_interface`` refuses a checkpoint of the other interface; ``overrides`` (dotted
@@ -147,13 +179,16 @@ def load_policy(path: str | Path, device: str = "cpu", expect_interface: str | N
     from aqf.config import AQFConfig, apply_overrides, from_dict
     from aqf.model.backbone import load_backbone
     from aqf.model.modeling_vla import NavVLA
+
     meta = read_policy_meta(path)
     if expect_interface is not None and meta["interface"] != expect_interface:
         raise AQFError(f"policy '{path}' is a {meta['interface']} checkpoint, not {expect_interface}")
     cfg = from_dict(AQFConfig, apply_overrides(meta["config"], overrides))
     if cfg.policy.interface != meta["interface"]:
-        raise AQFError(f"policy '{path}': an override changed the interface ({meta['interface']} -> "
-                       f"{cfg.policy.interface}); the weights belong to {meta['interface']}")
+        raise AQFError(
+            f"policy '{path}': an override changed the interface ({meta['interface']} -> "
+            f"{cfg.policy.interface}); the weights belong to {meta['interface']}"
+        )
     bb = load_backbone(Path(path) / "backbone", cfg.backbone, device)
     model = NavVLA(bb, cfg.policy, meta["routing"], cfg.backbone, seed=cfg.seed)
     load_action_weights(model, path)

@@ -5,14 +5,22 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from aqf.cli_args import (add_command_group, add_config_args, add_json_arg, bench_command, config_from_args,
-                          positive_int, torch_device)
+from aqf.cli_args import (
+    add_command_group,
+    add_config_args,
+    add_json_arg,
+    bench_command,
+    config_from_args,
+    positive_int,
+    torch_device,
+)
 
 
 def _fresh_dir(path: str) -> Path:
     """``path`` checked to be absent or an empty folder, its parent writable (nothing is made yet)."""
     from aqf.errors import AQFError
     from aqf.io import ensure_writable_dir
+
     p = Path(path)
     if p.exists() and not p.is_dir():
         raise AQFError(f"output '{p}' exists and is not a directory; choose a new one")
@@ -24,11 +32,13 @@ def _fresh_dir(path: str) -> Path:
 
 def cmd_build_tiny(args) -> int:
     from aqf.model.backbone import build_tiny, save_backbone
+
     cfg = config_from_args(args)
     from aqf.io import atomic_dir
+
     out = _fresh_dir(args.out)
     bb = build_tiny(cfg.backbone, seed=cfg.seed)
-    with atomic_dir(out) as tmp:          # a full disk leaves no weightless folder behind
+    with atomic_dir(out) as tmp:  # a full disk leaves no weightless folder behind
         save_backbone(bb, tmp)
     n = sum(p.numel() for p in bb.model.parameters())
     print(f"wrote a tiny Qwen2.5-VL ({n / 1e6:.2f} M parameters, vocabulary {len(bb.tokenizer)}) to {out}")
@@ -37,11 +47,13 @@ def cmd_build_tiny(args) -> int:
 
 def cmd_build_random(args) -> int:
     import torch
+
     from aqf.errors import AQFError
+    from aqf.io import atomic_dir
     from aqf.model.backbone import SHAPES, Backbone, build_random, save_backbone
     from aqf.model.processor import build_processor
     from aqf.model.tokenizer import train_tokenizer
-    from aqf.io import atomic_dir
+
     cfg = config_from_args(args)
     if args.shape not in SHAPES:
         raise AQFError(f"unknown backbone shape '{args.shape}' (choose from {', '.join(SHAPES)})")
@@ -60,28 +72,52 @@ def cmd_build_random(args) -> int:
 
 def cmd_info(args) -> int:
     from aqf.model.backbone import load_backbone
+
     cfg = config_from_args(args)
     bb = load_backbone(args.path, cfg.backbone)
     c = bb.model.config
     n = sum(p.numel() for p in bb.model.parameters())
-    print(json.dumps({"path": args.path, "parameters": n, "text_hidden_size": c.text_config.hidden_size,
-                      "text_layers": c.text_config.num_hidden_layers, "vision_depth": c.vision_config.depth,
-                      "vocabulary": len(bb.tokenizer), "ids": vars(bb.ids)}, indent=2))
+    print(
+        json.dumps(
+            {
+                "path": args.path,
+                "parameters": n,
+                "text_hidden_size": c.text_config.hidden_size,
+                "text_layers": c.text_config.num_hidden_layers,
+                "vision_depth": c.vision_config.depth,
+                "vocabulary": len(bb.tokenizer),
+                "ids": vars(bb.ids),
+            },
+            indent=2,
+        )
+    )
     return 0
 
 
 def cmd_train_backbone(args) -> int:
     from aqf.train.pretrain_backbone import pretrain_backbone
+
     cfg = config_from_args(args)
-    m = pretrain_backbone(args.data, args.out, cfg, val=args.val, shifted=args.shifted, steps=args.steps,
-                          command=getattr(args, "command_line", None))
-    print(f"trained {m['steps']} steps in {m['train_seconds']} s (final loss {m['train_loss']:.3f}); "
-          f"backbone saved to {Path(args.out) / 'backbone'}")
+    m = pretrain_backbone(
+        args.data,
+        args.out,
+        cfg,
+        val=args.val,
+        shifted=args.shifted,
+        steps=args.steps,
+        command=getattr(args, "command_line", None),
+    )
+    print(
+        f"trained {m['steps']} steps in {m['train_seconds']} s (final loss {m['train_loss']:.3f}); "
+        f"backbone saved to {Path(args.out) / 'backbone'}"
+    )
     for name, e in m["eval"].items():
-        print(f"  {name:22s} grounding accuracy {100 * e['grounding_accuracy']:5.1f}% "
-              f"(majority answer {100 * e['grounding_majority_baseline']:.1f}%), "
-              f"instruction OOD {100 * e['instruction_ood_rate']:5.1f}%, exact {100 * e['instruction_exact_match']:.1f}% "
-              f"({e['rows']} rows)")
+        print(
+            f"  {name:22s} grounding accuracy {100 * e['grounding_accuracy']:5.1f}% "
+            f"(majority answer {100 * e['grounding_majority_baseline']:.1f}%), "
+            f"instruction OOD {100 * e['instruction_ood_rate']:5.1f}%, exact {100 * e['instruction_exact_match']:.1f}% "
+            f"({e['rows']} rows)"
+        )
         forms = ", ".join(f"{k} {100 * v:.1f}%" for k, v in e.get("grounding_accuracy_by_question", {}).items())
         if forms:
             print(f"  {'':22s} grounding by question: {forms}")
@@ -91,14 +127,17 @@ def cmd_train_backbone(args) -> int:
 
 def _print_competence(report: dict) -> None:
     for key, m in report.get("instruction", {}).items():
-        print(f"{key}: direction accuracy {100 * m['direction_accuracy']:.1f}% on {m['rows']} rows "
-              f"(majority direction '{m['majority_direction']}' {100 * m['majority_direction_baseline']:.1f}%, "
-              f"name-the-goal {100 * m['name_the_goal_baseline']:.1f}%), OOD {100 * m['ood_rate']:.1f}%")
+        print(
+            f"{key}: direction accuracy {100 * m['direction_accuracy']:.1f}% on {m['rows']} rows "
+            f"(majority direction '{m['majority_direction']}' {100 * m['majority_direction_baseline']:.1f}%, "
+            f"name-the-goal {100 * m['name_the_goal_baseline']:.1f}%), OOD {100 * m['ood_rate']:.1f}%"
+        )
 
 
 def cmd_evaluate(args) -> int:
     from aqf.cli_args import config_from_args
     from aqf.train.pretrain_backbone import evaluate_saved_backbone
+
     cfg = config_from_args(args)
     r = evaluate_saved_backbone(args.path, cfg, args.val, args.shifted, args.out, getattr(args, "command_line", None))
     _print_competence(r)
@@ -109,9 +148,11 @@ def cmd_evaluate(args) -> int:
 
 def cmd_bench_backbone(args) -> int:
     from aqf.model.bench import TARGETS, run_bench
+
     cfg = config_from_args(args)
-    return bench_command(args, TARGETS, lambda: run_bench(cfg, shape=args.shape, device=args.device,
-                                                          batch=args.batch, steps=args.steps))
+    return bench_command(
+        args, TARGETS, lambda: run_bench(cfg, shape=args.shape, device=args.device, batch=args.batch, steps=args.steps)
+    )
 
 
 def register(sub) -> None:
@@ -131,8 +172,11 @@ def register(sub) -> None:
     add_config_args(s)
     s.add_argument("path")
     s.set_defaults(func=cmd_info)
-    s = bsub.add_parser("evaluate", help="instruction competence (direction accuracy vs the majority direction, "
-                                         "OOD, confusion) and grounding of a saved backbone on held-out splits")
+    s = bsub.add_parser(
+        "evaluate",
+        help="instruction competence (direction accuracy vs the majority direction, "
+        "OOD, confusion) and grounding of a saved backbone on held-out splits",
+    )
     add_config_args(s)
     s.add_argument("path", help="a backbone folder (RUN/backbone from `aqf train backbone`)")
     s.add_argument("--val", required=True, help="a held-out train-domain split made by `aqf data generate`")

@@ -34,7 +34,7 @@ class TinyShape:
     spatial_merge_size: int = 2
     temporal_patch_size: int = 2
     fullatt_block_indexes: tuple[int, ...] = (1, 3)
-    vocab_size: int = 1024            # target of the tokenizer trainer (navigation text saturates earlier)
+    vocab_size: int = 1024  # target of the tokenizer trainer (navigation text saturates earlier)
     # M-RoPE gives the width axis the lowest frequencies (sections are consecutive: t, h, w): at the
     # common theta 1e4 the w section rotates by at most 0.003 rad from one visual column to the next
     # (0.15 rad at theta 20), so attention scores hardly see where a token sits. On synthetic two-box
@@ -44,15 +44,23 @@ class TinyShape:
     rope_theta: float = 20.0
 
     def __post_init__(self) -> None:
-        _check(self.hidden_size % self.num_attention_heads == 0,
-               f"hidden_size {self.hidden_size} must be divisible by num_attention_heads {self.num_attention_heads}")
+        _check(
+            self.hidden_size % self.num_attention_heads == 0,
+            f"hidden_size {self.hidden_size} must be divisible by num_attention_heads {self.num_attention_heads}",
+        )
         head_dim = self.hidden_size // self.num_attention_heads
-        _check(sum(self.mrope_section) * 2 == head_dim,
-               f"mrope_section {list(self.mrope_section)} must sum to head_dim / 2 = {head_dim // 2}")
-        _check(self.num_attention_heads % self.num_key_value_heads == 0,
-               "num_attention_heads must be a multiple of num_key_value_heads")
-        _check(all(0 <= i < self.vision_depth for i in self.fullatt_block_indexes),
-               f"fullatt_block_indexes {list(self.fullatt_block_indexes)} must lie in [0, vision_depth)")
+        _check(
+            sum(self.mrope_section) * 2 == head_dim,
+            f"mrope_section {list(self.mrope_section)} must sum to head_dim / 2 = {head_dim // 2}",
+        )
+        _check(
+            self.num_attention_heads % self.num_key_value_heads == 0,
+            "num_attention_heads must be a multiple of num_key_value_heads",
+        )
+        _check(
+            all(0 <= i < self.vision_depth for i in self.fullatt_block_indexes),
+            f"fullatt_block_indexes {list(self.fullatt_block_indexes)} must lie in [0, vision_depth)",
+        )
         _check(self.rope_theta > 1.0, f"rope_theta must be > 1, got {self.rope_theta}")
         _check(self.vocab_size >= 300, f"vocab_size must be >= 300 (bytes + specials), got {self.vocab_size}")
 
@@ -80,18 +88,20 @@ class BackboneConfig:
     tiny: TinyShape = field(default_factory=TinyShape)
     min_pixels: int = 56 * 56
     max_pixels: int = 200_000
-    dtype: Literal["auto", "float32", "bfloat16"] = "auto"      # auto: bf16 on GPU, fp32 on CPU
+    dtype: Literal["auto", "float32", "bfloat16"] = "auto"  # auto: bf16 on GPU, fp32 on CPU
     attn_implementation: Literal["auto", "sdpa", "eager", "flash_attention_2"] = "auto"
     hidden_layer: int = -1
-    include_boundaries: bool = True   # B_S / E_S positions belong to the instruction side
-    bridge: str = ""                  # short generation bridge before B_S (not supervised)
+    include_boundaries: bool = True  # B_S / E_S positions belong to the instruction side
+    bridge: str = ""  # short generation bridge before B_S (not supervised)
     system_prompt: str = "You are a navigation assistant."
     max_length: int = 512
     max_new_tokens: int = 24
     lora: LoRAConfig = field(default_factory=LoRAConfig)
 
     def __post_init__(self) -> None:
-        _check(28 * 28 <= self.min_pixels <= self.max_pixels,
-               f"need 784 <= min_pixels <= max_pixels, got {self.min_pixels}, {self.max_pixels}")
+        _check(
+            28 * 28 <= self.min_pixels <= self.max_pixels,
+            f"need 784 <= min_pixels <= max_pixels, got {self.min_pixels}, {self.max_pixels}",
+        )
         _check(self.max_length >= 32, f"max_length must be >= 32, got {self.max_length}")
         _check(1 <= self.max_new_tokens <= 256, f"max_new_tokens must be in [1, 256], got {self.max_new_tokens}")

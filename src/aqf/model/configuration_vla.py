@@ -21,8 +21,10 @@ class PolicyConfig:
     head: DiffusionHeadConfig = field(default_factory=DiffusionHeadConfig)
 
     def __post_init__(self) -> None:
-        _check(self.interface in INTERFACES,
-               f"unknown policy.interface '{self.interface}' (choose from {', '.join(INTERFACES)})")
+        _check(
+            self.interface in INTERFACES,
+            f"unknown policy.interface '{self.interface}' (choose from {', '.join(INTERFACES)})",
+        )
 
     @property
     def interface_config(self) -> DirectFusionConfig | ActionQFormerConfig:

@@ -22,18 +22,18 @@ from aqf.model.tokenizer import token_ids
 
 @dataclass
 class Generation:
-    texts: list[str]                      # decoded instruction text (between B_S and E_S)
+    texts: list[str]  # decoded instruction text (between B_S and E_S)
     instructions: list[Instruction | None]
     ood: list[bool]
-    sequences: torch.Tensor               # (B, T_prompt + n) prompt (left padded) + generated tokens
-    attention_mask: torch.Tensor          # (B, T_prompt + n)
+    sequences: torch.Tensor  # (B, T_prompt + n) prompt (left padded) + generated tokens
+    attention_mask: torch.Tensor  # (B, T_prompt + n)
     prompt_length: int
     pack: ParsePack | None
-    hidden: torch.Tensor | None           # (B, T_prompt + n, D) the chosen layer, when kept
+    hidden: torch.Tensor | None  # (B, T_prompt + n, D) the chosen layer, when kept
 
     @property
     def generated(self) -> torch.Tensor:
-        return self.sequences[:, self.prompt_length:]
+        return self.sequences[:, self.prompt_length :]
 
 
 def _pick(logits: torch.Tensor, do_sample: bool, temperature: float, gen: torch.Generator | None) -> torch.Tensor:
@@ -60,11 +60,22 @@ def _decode_positions(model, attn: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def generate_instructions(model, tokenizer, batch: dict[str, torch.Tensor], max_new_tokens: int = 24,
-                          do_sample: bool = False, temperature: float = 1.0, seed: int | None = None,
-                          layer: int = -1, include_boundaries: bool = True, build_pack: bool = True,
-                          keep_hidden: bool = False, detach: DetachFlags = DetachFlags(),
-                          stop_at_end: bool = True, timings: dict | None = None) -> Generation:
+def generate_instructions(
+    model,
+    tokenizer,
+    batch: dict[str, torch.Tensor],
+    max_new_tokens: int = 24,
+    do_sample: bool = False,
+    temperature: float = 1.0,
+    seed: int | None = None,
+    layer: int = -1,
+    include_boundaries: bool = True,
+    build_pack: bool = True,
+    keep_hidden: bool = False,
+    detach: DetachFlags = DetachFlags(),
+    stop_at_end: bool = True,
+    timings: dict | None = None,
+) -> Generation:
     """Generates one instruction per row of a left-padded prompt batch (see the module docstring).
 
     ``stop_at_end=False`` always generates ``max_new_tokens`` tokens (for latency benchmarks).
@@ -78,9 +89,15 @@ def generate_instructions(model, tokenizer, batch: dict[str, torch.Tensor], max_
     B, T = input_ids.shape
     dev = input_ids.device
     gen = torch.Generator(device=dev).manual_seed(int(seed)) if (do_sample and seed is not None) else None
-    out = model(input_ids=input_ids, attention_mask=attn, pixel_values=batch["pixel_values"],
-                image_grid_thw=batch["image_grid_thw"], mm_token_type_ids=batch["mm_token_type_ids"],
-                use_cache=True, output_hidden_states=True)
+    out = model(
+        input_ids=input_ids,
+        attention_mask=attn,
+        pixel_values=batch["pixel_values"],
+        image_grid_thw=batch["image_grid_thw"],
+        mm_token_type_ids=batch["mm_token_type_ids"],
+        use_cache=True,
+        output_hidden_states=True,
+    )
     image_features = list(out.image_outputs.pooler_output)
     hs = [out.hidden_states[layer]]
     cache, logits = out.cache, out.logits[:, -1]
@@ -88,13 +105,21 @@ def generate_instructions(model, tokenizer, batch: dict[str, torch.Tensor], max_
     done = torch.zeros(B, dtype=torch.bool, device=dev)
     new = []
     for _ in range(max_new_tokens):
-        nxt = torch.where(done, torch.full_like(done, tok_pad, dtype=torch.long), _pick(logits, do_sample, temperature, gen))
+        nxt = torch.where(
+            done, torch.full_like(done, tok_pad, dtype=torch.long), _pick(logits, do_sample, temperature, gen)
+        )
         new.append(nxt)
         attn = torch.cat([attn, (~done).long()[:, None]], dim=1)
         if stop_at_end:
             done = done | (nxt == ids.instr_end) | (nxt == ids.im_end)
-        out = model(input_ids=nxt[:, None], attention_mask=attn, cache=cache, use_cache=True,
-                    output_hidden_states=True, position_ids=_decode_positions(model, attn))
+        out = model(
+            input_ids=nxt[:, None],
+            attention_mask=attn,
+            cache=cache,
+            use_cache=True,
+            output_hidden_states=True,
+            position_ids=_decode_positions(model, attn),
+        )
         hs.append(out.hidden_states[layer])
         cache, logits = out.cache, out.logits[:, -1]
         if bool(done.all()):
@@ -117,12 +142,21 @@ def generate_instructions(model, tokenizer, batch: dict[str, torch.Tensor], max_
     ood = [i is None for i in instrs]
     pack = None
     if build_pack:
-        pack = build_parse_pack(seqs, hidden, image_features, ids, attention_mask=attn,
-                                include_boundaries=include_boundaries, detach=detach, generated_from=T)
+        pack = build_parse_pack(
+            seqs,
+            hidden,
+            image_features,
+            ids,
+            attention_mask=attn,
+            include_boundaries=include_boundaries,
+            detach=detach,
+            generated_from=T,
+        )
     if timings is not None:
         timings["prefill_s"] = timings.get("prefill_s", 0.0) + (t1 - t0)
         timings["decode_s"] = timings.get("decode_s", 0.0) + (t2 - t1)
         timings["decode_tokens"] = timings.get("decode_tokens", 0) + len(new)
         timings["parse_pack_s"] = timings.get("parse_pack_s", 0.0) + (clock() - t2)
-    return Generation([normalize(t) for t in decoded], instrs, ood, seqs, attn, T, pack,
-                      hidden if keep_hidden else None)
+    return Generation(
+        [normalize(t) for t in decoded], instrs, ood, seqs, attn, T, pack, hidden if keep_hidden else None
+    )

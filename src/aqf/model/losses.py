@@ -40,8 +40,14 @@ class LanguageLoss:
     margin: torch.Tensor
 
 
-def language_loss(logits: torch.Tensor, labels: torch.Tensor, instr_start: int, instr_end: int,
-                  w: LanguageLossWeights | None = None, reduction: str = "token") -> LanguageLoss:
+def language_loss(
+    logits: torch.Tensor,
+    labels: torch.Tensor,
+    instr_start: int,
+    instr_end: int,
+    w: LanguageLossWeights | None = None,
+    reduction: str = "token",
+) -> LanguageLoss:
     """``logits`` (B, T, V) and ``labels`` (B, T) unshifted (position t predicts labels[t + 1]).
 
     ``reduction="token"`` averages ``L_tok`` over all supervised tokens of the batch; ``"sample"``
@@ -71,7 +77,7 @@ def language_loss(logits: torch.Tensor, labels: torch.Tensor, instr_start: int, 
     if w.margin_weight:
         at = tg == instr_start
         if at.any():
-            lz = lg[at]                                    # (K, V) logits where B_S must come next
+            lz = lg[at]  # (K, V) logits where B_S must come next
             target = lz[:, instr_start]
             other = lz.clone()
             other[:, instr_start] = float("-inf")

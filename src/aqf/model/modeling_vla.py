@@ -58,8 +58,14 @@ class VLAOutput:
                 m["loss/progress"] = float(self.head.progress)
                 m["loss/action_with_progress"] = float(self.action_loss.detach())
         if self.lang is not None:
-            m.update({"loss/lang": float(self.lang.total.detach()), "loss/lang_token": float(self.lang.token),
-                      "loss/lang_format": float(self.lang.format), "loss/lang_margin": float(self.lang.margin)})
+            m.update(
+                {
+                    "loss/lang": float(self.lang.total.detach()),
+                    "loss/lang_token": float(self.lang.token),
+                    "loss/lang_format": float(self.lang.format),
+                    "loss/lang_margin": float(self.lang.margin),
+                }
+            )
         return m
 
 
@@ -70,8 +76,10 @@ def sample_noise_seed(seed: int, step: int, sample_id: int) -> int:
 def check_hidden_layer(layer: int, num_layers: int) -> None:
     """``backbone.hidden_layer`` indexes the ``num_layers + 1`` hidden states (embeddings first)."""
     if not -(num_layers + 1) <= layer <= num_layers:
-        raise AQFError(f"backbone.hidden_layer = {layer} does not exist: this backbone has {num_layers} layers, so "
-                       f"it must be in {-(num_layers + 1)}..{num_layers} (0 = the embeddings, -1 = the last layer)")
+        raise AQFError(
+            f"backbone.hidden_layer = {layer} does not exist: this backbone has {num_layers} layers, so "
+            f"it must be in {-(num_layers + 1)}..{num_layers} (0 = the embeddings, -1 = the last layer)"
+        )
 
 
 class NavVLA(nn.Module):
@@ -84,8 +92,14 @@ class NavVLA(nn.Module):
         backbone_cfg: sequence/parse settings (hidden layer, boundary inclusion).
     """
 
-    def __init__(self, backbone: Backbone, cfg: PolicyConfig, routing: GradientRouting | str = "full_update",
-                 backbone_cfg: BackboneConfig | None = None, seed: int = 0) -> None:
+    def __init__(
+        self,
+        backbone: Backbone,
+        cfg: PolicyConfig,
+        routing: GradientRouting | str = "full_update",
+        backbone_cfg: BackboneConfig | None = None,
+        seed: int = 0,
+    ) -> None:
         super().__init__()
         self.cfg = cfg
         self.backbone_cfg = backbone_cfg or BackboneConfig()
@@ -103,8 +117,8 @@ class NavVLA(nn.Module):
         self.normalizer = ActionNormalizer(cfg.head.position_scale)
         freeze_for_routing(self.backbone, self.routing)
         self.seed = int(seed)
-        self.noise_step = 0                   # set by the training loop each step
-        self.r_loss_weight = 0.5              # set by the schedule callback each step
+        self.noise_step = 0  # set by the training loop each step
+        self.r_loss_weight = 0.5  # set by the schedule callback each step
         self.lang_weights = LanguageLossWeights()
 
     # ------------------------------------------------------------------ parts
@@ -122,9 +136,15 @@ class NavVLA(nn.Module):
 
     def parse(self, input_ids: torch.Tensor, backbone_out, attention_mask: torch.Tensor | None) -> ParsePack:
         """parse_pack of a teacher-forced forward, with the routing's detach flags."""
-        return build_parse_pack(input_ids, backbone_out.hidden_states[self.backbone_cfg.hidden_layer],
-                                list(backbone_out.image_outputs.pooler_output), self.ids, attention_mask=attention_mask,
-                                include_boundaries=self.backbone_cfg.include_boundaries, detach=self.routing.detach)
+        return build_parse_pack(
+            input_ids,
+            backbone_out.hidden_states[self.backbone_cfg.hidden_layer],
+            list(backbone_out.image_outputs.pooler_output),
+            self.ids,
+            attention_mask=attention_mask,
+            include_boundaries=self.backbone_cfg.include_boundaries,
+            detach=self.routing.detach,
+        )
 
     @torch.no_grad()
     def encode(self, batch: dict[str, torch.Tensor]) -> ParsePack:
@@ -147,24 +167,47 @@ class NavVLA(nn.Module):
         return torch.cat(noise).to(device), torch.cat(steps).to(device)
 
     def compute_language_loss(self, logits: torch.Tensor, labels: torch.Tensor) -> LanguageLoss:
-        return language_loss(logits, labels, self.ids.instr_start, self.ids.instr_end, self.lang_weights,
-                             reduction="sample")
+        return language_loss(
+            logits, labels, self.ids.instr_start, self.ids.instr_end, self.lang_weights, reduction="sample"
+        )
 
-    def action_branch(self, pack: ParsePack, actions: torch.Tensor, action_mask: torch.Tensor,
-                      progress: torch.Tensor | None, sample_ids: torch.Tensor | None
-                      ) -> tuple[HeadLoss, InterfaceOutput]:
+    def action_branch(
+        self,
+        pack: ParsePack,
+        actions: torch.Tensor,
+        action_mask: torch.Tensor,
+        progress: torch.Tensor | None,
+        sample_ids: torch.Tensor | None,
+    ) -> tuple[HeadLoss, InterfaceOutput]:
         """Interface -> head loss. ``actions`` (B, H, 4) in metres, ``action_mask`` (B, H)."""
         iface = self.interface(pack)
         noise, steps = self.noise_for(sample_ids, actions.shape[0], actions.device)
         k = self.cfg.head.noise_draws
-        rep = (lambda x: x.repeat_interleave(k, 0)) if k > 1 else (lambda x: x)   # K draws per sample
-        head = self.head.loss(rep(iface.z), rep(self.normalizer.normalize(actions)), rep(action_mask.bool()),
-                              None if progress is None else rep(progress), noise=noise, timesteps=steps)
+        rep = (lambda x: x.repeat_interleave(k, 0)) if k > 1 else (lambda x: x)  # K draws per sample
+        head = self.head.loss(
+            rep(iface.z),
+            rep(self.normalizer.normalize(actions)),
+            rep(action_mask.bool()),
+            None if progress is None else rep(progress),
+            noise=noise,
+            timesteps=steps,
+        )
         return head, iface
 
     # ------------------------------------------------------------------ training
-    def forward(self, input_ids, attention_mask, pixel_values, image_grid_thw, mm_token_type_ids, labels=None,
-                actions=None, action_mask=None, progress=None, sample_ids=None) -> VLAOutput:
+    def forward(
+        self,
+        input_ids,
+        attention_mask,
+        pixel_values,
+        image_grid_thw,
+        mm_token_type_ids,
+        labels=None,
+        actions=None,
+        action_mask=None,
+        progress=None,
+        sample_ids=None,
+    ) -> VLAOutput:
         r = float(self.r_loss_weight)
         if not 0.0 <= r <= 1.0:
             raise AQFError(f"r_loss_weight must be in [0, 1], got {r}")
@@ -173,9 +216,15 @@ class NavVLA(nn.Module):
             raise AQFError("r_loss_weight > 0 needs language labels")
         if need_action and (actions is None or action_mask is None):
             raise AQFError("r_loss_weight < 1 needs actions and action_mask")
-        out = self.backbone(input_ids=input_ids, attention_mask=attention_mask, pixel_values=pixel_values,
-                            image_grid_thw=image_grid_thw, mm_token_type_ids=mm_token_type_ids,
-                            output_hidden_states=need_action, logits_to_keep=0 if need_lang else 1)
+        out = self.backbone(
+            input_ids=input_ids,
+            attention_mask=attention_mask,
+            pixel_values=pixel_values,
+            image_grid_thw=image_grid_thw,
+            mm_token_type_ids=mm_token_type_ids,
+            output_hidden_states=need_action,
+            logits_to_keep=0 if need_lang else 1,
+        )
         lang = self.compute_language_loss(out.logits, labels) if need_lang else None
         head = iface = pack = None
         if need_action:
@@ -191,17 +240,29 @@ class NavVLA(nn.Module):
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
-    def sample_actions(self, pack: ParsePack, num_samples: int | None = None, generator: torch.Generator | None = None,
-                       steps: int | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
+    def sample_actions(
+        self,
+        pack: ParsePack,
+        num_samples: int | None = None,
+        generator: torch.Generator | None = None,
+        steps: int | None = None,
+        noise: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """(B, N, H, 4) trajectories in metres (local frame) for a parse_pack (``noise``: the
         optional initial noise, see :meth:`DiffusionPolicyHead.sample`)."""
         z = self.interface(pack).z
         return self.sample_from_latent(z, num_samples, generator, steps, noise)
 
     @torch.no_grad()
-    def sample_from_latent(self, z: torch.Tensor, num_samples: int | None = None,
-                           generator: torch.Generator | None = None, steps: int | None = None,
-                           noise: torch.Tensor | None = None, denoiser=None) -> torch.Tensor:
+    def sample_from_latent(
+        self,
+        z: torch.Tensor,
+        num_samples: int | None = None,
+        generator: torch.Generator | None = None,
+        steps: int | None = None,
+        noise: torch.Tensor | None = None,
+        denoiser=None,
+    ) -> torch.Tensor:
         """(B, N, H, 4) trajectories in metres from interface latents ``z`` (B, d_model); ``denoiser``
         optionally replaces the head's (see :meth:`DiffusionPolicyHead.sample`)."""
         return self.normalizer.unnormalize(self.head.sample(z, num_samples, generator, steps, noise, denoiser))

@@ -25,9 +25,9 @@ from aqf.model.tokenizer import TokenIds
 
 @dataclass(frozen=True)
 class DetachFlags:
-    image: bool = False           # vision-encoder image tokens
-    image_latent: bool = False    # LM hidden states at the image positions
-    instruction: bool = False     # instruction-side hidden states
+    image: bool = False  # vision-encoder image tokens
+    image_latent: bool = False  # LM hidden states at the image positions
+    instruction: bool = False  # instruction-side hidden states
 
 
 @dataclass
@@ -59,22 +59,28 @@ def _pad(parts: list[torch.Tensor], dim: int, like: torch.Tensor) -> tuple[torch
     out = like.new_zeros((len(parts), n, dim))
     mask = torch.zeros((len(parts), n), dtype=torch.bool, device=like.device)
     for i, p in enumerate(parts):
-        out[i, :len(p)] = p
-        mask[i, :len(p)] = True
+        out[i, : len(p)] = p
+        mask[i, : len(p)] = True
     return out, mask
 
 
-def span_positions(row: torch.Tensor, ids: TokenIds, valid: torch.Tensor | None = None,
-                   include_boundaries: bool = True, generated_from: int | None = None
-                   ) -> tuple[torch.Tensor, torch.Tensor, bool, bool]:
+def span_positions(
+    row: torch.Tensor,
+    ids: TokenIds,
+    valid: torch.Tensor | None = None,
+    include_boundaries: bool = True,
+    generated_from: int | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, bool, bool]:
     """Image and instruction positions of one sequence (1-D ids), from the boundary tokens only."""
     dev = row.device
     last = int(valid.nonzero().max()) if valid is not None and valid.any() else len(row) - 1
     vs = (row == ids.vision_start).nonzero().flatten()
     ve = (row == ids.vision_end).nonzero().flatten()
     if len(vs) != 1 or len(ve) != 1 or int(ve[0]) <= int(vs[0]):
-        raise AQFError(f"a sequence must hold exactly one image between <|vision_start|> and <|vision_end|> "
-                       f"(found {len(vs)} starts and {len(ve)} ends)")
+        raise AQFError(
+            f"a sequence must hold exactly one image between <|vision_start|> and <|vision_end|> "
+            f"(found {len(vs)} starts and {len(ve)} ends)"
+        )
     img = torch.arange(int(vs[0]) + 1, int(ve[0]), device=dev)
     bs = (row == ids.instr_start).nonzero().flatten()
     bs = bs[bs > int(ve[0])]
@@ -93,9 +99,16 @@ def span_positions(row: torch.Tensor, ids: TokenIds, valid: torch.Tensor | None 
     return img, instr, has_start, has_end
 
 
-def build_parse_pack(input_ids: torch.Tensor, hidden: torch.Tensor, image_features, ids: TokenIds,
-                     attention_mask: torch.Tensor | None = None, include_boundaries: bool = True,
-                     detach: DetachFlags = DetachFlags(), generated_from: int | None = None) -> ParsePack:
+def build_parse_pack(
+    input_ids: torch.Tensor,
+    hidden: torch.Tensor,
+    image_features,
+    ids: TokenIds,
+    attention_mask: torch.Tensor | None = None,
+    include_boundaries: bool = True,
+    detach: DetachFlags = DetachFlags(),
+    generated_from: int | None = None,
+) -> ParsePack:
     """Builds the pack of a batch.
 
     Args:
@@ -117,8 +130,9 @@ def build_parse_pack(input_ids: torch.Tensor, hidden: torch.Tensor, image_featur
         valid = attention_mask[b].bool() if attention_mask is not None else None
         ip, sp, hs, he = span_positions(input_ids[b], ids, valid, include_boundaries, generated_from)
         if len(ip) != len(image_features[b]):
-            raise AQFError(f"sequence {b} has {len(ip)} image positions but its image has "
-                           f"{len(image_features[b])} visual tokens")
+            raise AQFError(
+                f"sequence {b} has {len(ip)} image positions but its image has {len(image_features[b])} visual tokens"
+            )
         img_pos.append(ip)
         ins_pos.append(sp)
         starts.append(hs)
@@ -137,5 +151,15 @@ def build_parse_pack(input_ids: torch.Tensor, hidden: torch.Tensor, image_featur
     if detach.instruction:
         instruction = instruction.detach()
     dev = hidden.device
-    return ParsePack(image_tokens, image_latent, image_mask, instruction, instruction_mask,
-                     torch.tensor(starts, device=dev), torch.tensor(ends, device=dev), img_pos, ins_pos, detach)
+    return ParsePack(
+        image_tokens,
+        image_latent,
+        image_mask,
+        instruction,
+        instruction_mask,
+        torch.tensor(starts, device=dev),
+        torch.tensor(ends, device=dev),
+        img_pos,
+        ins_pos,
+        detach,
+    )

@@ -18,12 +18,18 @@ class NavProcessor(Qwen2_5_VLProcessor):
 
     def __init__(self, image_processor=None, tokenizer=None, chat_template=None, **kwargs):
         kwargs.pop("video_processor", None)
-        super().__init__(image_processor=image_processor, tokenizer=tokenizer, video_processor=None,
-                         chat_template=chat_template, **kwargs)
+        super().__init__(
+            image_processor=image_processor,
+            tokenizer=tokenizer,
+            video_processor=None,
+            chat_template=chat_template,
+            **kwargs,
+        )
 
     @classmethod
     def from_pretrained(cls, path, **kwargs):
         from transformers import AutoTokenizer
+
         try:
             tok = AutoTokenizer.from_pretrained(str(path), **kwargs)
             ip = Qwen2VLImageProcessorPil.from_pretrained(str(path))
@@ -32,18 +38,23 @@ class NavProcessor(Qwen2_5_VLProcessor):
         return cls(image_processor=ip, tokenizer=tok, chat_template=getattr(tok, "chat_template", None))
 
 
-def build_processor(tokenizer, min_pixels: int, max_pixels: int, patch_size: int = 14,
-                    merge_size: int = 2, temporal_patch_size: int = 2) -> NavProcessor:
+def build_processor(
+    tokenizer, min_pixels: int, max_pixels: int, patch_size: int = 14, merge_size: int = 2, temporal_patch_size: int = 2
+) -> NavProcessor:
     """A processor whose images are resized (sides multiples of patch * merge) into the pixel budget."""
-    ip = Qwen2VLImageProcessorPil(size={"shortest_edge": int(min_pixels), "longest_edge": int(max_pixels)},
-                                  patch_size=patch_size, merge_size=merge_size,
-                                  temporal_patch_size=temporal_patch_size)
+    ip = Qwen2VLImageProcessorPil(
+        size={"shortest_edge": int(min_pixels), "longest_edge": int(max_pixels)},
+        patch_size=patch_size,
+        merge_size=merge_size,
+        temporal_patch_size=temporal_patch_size,
+    )
     return NavProcessor(image_processor=ip, tokenizer=tokenizer, chat_template=tokenizer.chat_template)
 
 
 def check_image(image) -> np.ndarray:
     """An RGB uint8 (H, W, 3) array from a PIL image or array; other modes and shapes are errors."""
     from PIL import Image
+
     if isinstance(image, Image.Image):
         if image.mode != "RGB":
             raise AQFError(f"images must be RGB, got mode {image.mode} (convert with image.convert('RGB'))")
@@ -61,8 +72,10 @@ def check_image(image) -> np.ndarray:
 def visual_tokens(processor, height: int, width: int) -> int:
     """Visual tokens the processor produces for an image of this size (after resizing and merging)."""
     from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import smart_resize
+
     ip = processor.image_processor
     factor = ip.patch_size * ip.merge_size
-    h, w = smart_resize(height, width, factor=factor, min_pixels=ip.size["shortest_edge"],
-                        max_pixels=ip.size["longest_edge"])
+    h, w = smart_resize(
+        height, width, factor=factor, min_pixels=ip.size["shortest_edge"], max_pixels=ip.size["longest_edge"]
+    )
     return (h // factor) * (w // factor)

@@ -28,8 +28,14 @@ from torch import nn
 from aqf.errors import check_choice
 from aqf.model.parse_pack import DetachFlags
 
-ROUTINGS: tuple[str, ...] = ("action_update_blocked", "lang_backbone_blocked", "vision_encoder_frozen", "full_update",
-                             "block_image_route", "block_instruction_route")
+ROUTINGS: tuple[str, ...] = (
+    "action_update_blocked",
+    "lang_backbone_blocked",
+    "vision_encoder_frozen",
+    "full_update",
+    "block_image_route",
+    "block_instruction_route",
+)
 # The four settings of the paper's mechanistic analysis (the route-level blocks are extra diagnostics).
 PAPER_ROUTINGS: tuple[str, ...] = ROUTINGS[:4]
 REFERENCE_ROUTING = "action_update_blocked"

@@ -61,6 +61,7 @@ class SequenceBuilder:
 
     def _run(self, text: str, image) -> dict:
         from PIL import Image
+
         img = Image.fromarray(check_image(image))
         return self.processor(text=[text], images=[img], return_tensors="pt")
 
@@ -69,8 +70,9 @@ class SequenceBuilder:
         enc = self._run(self.prompt_text(prompt), image)
         ids = enc["input_ids"][0]
         self._check_length(len(ids))
-        return Encoded(ids, torch.full_like(ids, IGNORE), enc["mm_token_type_ids"][0], enc["pixel_values"],
-                       enc["image_grid_thw"])
+        return Encoded(
+            ids, torch.full_like(ids, IGNORE), enc["mm_token_type_ids"][0], enc["pixel_values"], enc["image_grid_thw"]
+        )
 
     def encode(self, image, prompt: str, answer: str, kind: str = "instruction") -> Encoded:
         """Prompt + answer with labels on the answer span (see the module docstring)."""
@@ -80,8 +82,9 @@ class SequenceBuilder:
         ids = full["input_ids"][0]
         self._check_length(len(ids))
         n_img = int((ids == self.ids.image).sum())
-        prompt_ids = self.processor.tokenizer(ptxt.replace("<|image_pad|>", "<|image_pad|>" * n_img),
-                                              add_special_tokens=False)["input_ids"]
+        prompt_ids = self.processor.tokenizer(
+            ptxt.replace("<|image_pad|>", "<|image_pad|>" * n_img), add_special_tokens=False
+        )["input_ids"]
         n_prompt = len(prompt_ids)
         if ids[:n_prompt].tolist() != prompt_ids:
             raise AQFError(f"the prompt does not tokenize as a prefix of the sequence for {answer!r}")
@@ -95,8 +98,10 @@ class SequenceBuilder:
 
     def _check_length(self, n: int) -> None:
         if n > self.cfg.max_length:
-            raise AQFError(f"sequence of {n} tokens exceeds backbone.max_length = {self.cfg.max_length}; lower "
-                           "backbone.max_pixels (fewer visual tokens) or raise backbone.max_length")
+            raise AQFError(
+                f"sequence of {n} tokens exceeds backbone.max_length = {self.cfg.max_length}; lower "
+                "backbone.max_pixels (fewer visual tokens) or raise backbone.max_length"
+            )
 
     def collate(self, samples: list[Encoded], padding_side: str = "right") -> dict[str, torch.Tensor]:
         """Pads a list of samples into a batch (``padding_side`` right for training, left for generation)."""
@@ -115,14 +120,20 @@ class SequenceBuilder:
             labels[i, sl] = s.labels
             attn[i, sl] = 1
             mm[i, sl] = s.mm_token_type_ids
-        return {"input_ids": input_ids, "attention_mask": attn, "labels": labels, "mm_token_type_ids": mm,
-                "pixel_values": torch.cat([s.pixel_values for s in samples], 0),
-                "image_grid_thw": torch.cat([s.image_grid_thw for s in samples], 0)}
+        return {
+            "input_ids": input_ids,
+            "attention_mask": attn,
+            "labels": labels,
+            "mm_token_type_ids": mm,
+            "pixel_values": torch.cat([s.pixel_values for s in samples], 0),
+            "image_grid_thw": torch.cat([s.image_grid_thw for s in samples], 0),
+        }
 
 
 def frame_array(image) -> np.ndarray:
     """A dataset image (PIL) or array as the (H, W, 3) uint8 array the builder takes."""
     from PIL import Image
+
     if isinstance(image, Image.Image):
         image = image.convert("RGB")
     return check_image(image)

@@ -24,6 +24,7 @@ def seed_interval(values: list[float]) -> dict:
     if len(v) < 2:
         return {"value": m, "lo": float("nan"), "hi": float("nan"), "seeds": 1}
     from scipy.stats import t
+
     h = float(t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / math.sqrt(len(v)))
     return {"value": m, "lo": m - h, "hi": m + h, "seeds": int(len(v))}
 
@@ -86,10 +87,13 @@ def study_numbers(results: dict[str, list[dict]]) -> dict:
         row = {}
         for mode in ("generated", "given"):
             row[f"success_{mode}"] = across_seeds([closed_loop_rate(r, mode, "success") for r in per_seed])
-            row[f"action_direction_{mode}"] = across_seeds([closed_loop_rate(r, mode, "action_direction") for r in per_seed])
+            row[f"action_direction_{mode}"] = across_seeds(
+                [closed_loop_rate(r, mode, "action_direction") for r in per_seed]
+            )
         row["instruction_ood"] = across_seeds([closed_loop_rate(r, "generated", "instruction_ood") for r in per_seed])
-        row["instruction_direction"] = across_seeds([closed_loop_rate(r, "generated", "instruction_direction")
-                                                     for r in per_seed])
+        row["instruction_direction"] = across_seeds(
+            [closed_loop_rate(r, "generated", "instruction_direction") for r in per_seed]
+        )
         row["probe_correctness"] = across_seeds([probe_rate(r) for r in per_seed])
         for fam in ("directional_control", "object_grounding", "motion_templates"):
             row[f"probe_{fam}"] = across_seeds([probe_rate(r, fam) for r in per_seed])
@@ -106,5 +110,13 @@ def per_scenario_success(results: list[dict], mode: str) -> dict[str, dict]:
     return {sc: across_seeds(v) for sc, v in scen.items()}
 
 
-__all__ = ["seed_interval", "pooled_rate", "closed_loop_rate", "probe_rate", "across_seeds", "separated",
-           "study_numbers", "per_scenario_success"]
+__all__ = [
+    "seed_interval",
+    "pooled_rate",
+    "closed_loop_rate",
+    "probe_rate",
+    "across_seeds",
+    "separated",
+    "study_numbers",
+    "per_scenario_success",
+]

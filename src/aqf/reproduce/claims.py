@@ -29,30 +29,81 @@ class Claim:
     key: str
     statement: str
     metric: str
-    better: str                      # "higher" or "lower": which way the Action QFormer should differ
+    better: str  # "higher" or "lower": which way the Action QFormer should differ
     paper_df: float
     paper_aqf: float
     percent: bool = True
 
 
 CLAIMS: tuple[Claim, ...] = (
-    Claim("success_generated", "Action QFormer raises closed-loop task success with generated instructions",
-          "Task success, generated instructions (mean of 4 scenarios)", "higher", 0.188, 0.563),
-    Claim("instruction_ood", "Action QFormer nearly eliminates instruction OOD generations",
-          "Instruction OOD rate, generated instructions", "lower", _avg(1.0, 0.972, 1.0, 1.0), 0.0),
-    Claim("instruction_direction", "Action QFormer's generated instructions point the right way more often",
-          "Instruction direction correctness", "higher", _avg(0.803, 0.75, 0.464, 0.229), _avg(0.959, 0.976, 0.588, 1.0)),
-    Claim("success_given", "With given instructions the gap shrinks but Action QFormer keeps an advantage",
-          "Task success, given instructions", "higher", _avg(0.75, 0.875, 0.25, 0.25), _avg(1.0, 0.875, 0.875, 0.875)),
-    Claim("probe_correctness", "Action QFormer raises fixed-instruction action-generation correctness",
-          "Fixed-instruction probe correctness (all families)", "higher", 0.225, 0.755),
-    Claim("action_repr_cosine", "Under full update a left-right distinction forms in the Action QFormer's "
-          "action-facing representation, not in direct fusion's", "Left-right cosine at Action Repr. (full update)",
-          "lower", 0.931, 0.520, percent=False),
-    Claim("effective_rank", "Action QFormer spreads upstream rewriting over a less concentrated subspace",
-          "Effective rank of the rewriting (full update vs reference)", "higher", 29.41, 65.68, percent=False),
-    Claim("boundary_share", "Action QFormer concentrates its rewriting on the instruction boundary tokens",
-          "Boundary-token share of the rewriting (full update)", "higher", 0.423, 0.717, percent=False),
+    Claim(
+        "success_generated",
+        "Action QFormer raises closed-loop task success with generated instructions",
+        "Task success, generated instructions (mean of 4 scenarios)",
+        "higher",
+        0.188,
+        0.563,
+    ),
+    Claim(
+        "instruction_ood",
+        "Action QFormer nearly eliminates instruction OOD generations",
+        "Instruction OOD rate, generated instructions",
+        "lower",
+        _avg(1.0, 0.972, 1.0, 1.0),
+        0.0,
+    ),
+    Claim(
+        "instruction_direction",
+        "Action QFormer's generated instructions point the right way more often",
+        "Instruction direction correctness",
+        "higher",
+        _avg(0.803, 0.75, 0.464, 0.229),
+        _avg(0.959, 0.976, 0.588, 1.0),
+    ),
+    Claim(
+        "success_given",
+        "With given instructions the gap shrinks but Action QFormer keeps an advantage",
+        "Task success, given instructions",
+        "higher",
+        _avg(0.75, 0.875, 0.25, 0.25),
+        _avg(1.0, 0.875, 0.875, 0.875),
+    ),
+    Claim(
+        "probe_correctness",
+        "Action QFormer raises fixed-instruction action-generation correctness",
+        "Fixed-instruction probe correctness (all families)",
+        "higher",
+        0.225,
+        0.755,
+    ),
+    Claim(
+        "action_repr_cosine",
+        "Under full update a left-right distinction forms in the Action QFormer's "
+        "action-facing representation, not in direct fusion's",
+        "Left-right cosine at Action Repr. (full update)",
+        "lower",
+        0.931,
+        0.520,
+        percent=False,
+    ),
+    Claim(
+        "effective_rank",
+        "Action QFormer spreads upstream rewriting over a less concentrated subspace",
+        "Effective rank of the rewriting (full update vs reference)",
+        "higher",
+        29.41,
+        65.68,
+        percent=False,
+    ),
+    Claim(
+        "boundary_share",
+        "Action QFormer concentrates its rewriting on the instruction boundary tokens",
+        "Boundary-token share of the rewriting (full update)",
+        "higher",
+        0.423,
+        0.717,
+        percent=False,
+    ),
 )
 
 STATUS_REPRODUCED = "reproduced"
@@ -72,7 +123,8 @@ def judge(claim: Claim, df: dict | None, aqf: dict | None) -> str:
     if diff <= 0:
         return STATUS_NOT
     if any(math.isnan(x.get("lo", math.nan)) for x in (df, aqf)) and not all(
-            x.get("seed", {}).get("seeds", 0) >= 2 for x in (df, aqf)):
+        x.get("seed", {}).get("seeds", 0) >= 2 for x in (df, aqf)
+    ):
         return STATUS_DIRECTION_NO_CI
     return STATUS_REPRODUCED if separated(df, aqf) else STATUS_DIRECTION
 
@@ -91,9 +143,11 @@ def _analysis_value(analyses: list[dict], iface: str, path: tuple[str, ...]) -> 
     return s if s["seeds"] >= 2 else {"value": s["value"], "lo": float("nan"), "hi": float("nan")}
 
 
-ANALYSIS_PATHS = {"action_repr_cosine": ("distinction", "action_repr", "cosine"),
-                  "effective_rank": ("rewriting", "subspace", "effective_rank"),
-                  "boundary_share": ("rewriting", "group_shares", "boundary")}
+ANALYSIS_PATHS = {
+    "action_repr_cosine": ("distinction", "action_repr", "cosine"),
+    "effective_rank": ("rewriting", "subspace", "effective_rank"),
+    "boundary_share": ("rewriting", "group_shares", "boundary"),
+}
 
 
 def evaluate_claims(numbers: dict, analyses: list[dict]) -> list[dict]:
@@ -105,19 +159,41 @@ def evaluate_claims(numbers: dict, analyses: list[dict]) -> list[dict]:
     for c in CLAIMS:
         if c.key in ANALYSIS_PATHS:
             table, *rest = ANALYSIS_PATHS[c.key]
-            per = [{f"{i}/full_update": a.get(table, {}).get(f"{i}/full_update", {}) for i in ("direct_fusion", "action_qformer")}
-                   for a in analyses]
+            per = [
+                {
+                    f"{i}/full_update": a.get(table, {}).get(f"{i}/full_update", {})
+                    for i in ("direct_fusion", "action_qformer")
+                }
+                for a in analyses
+            ]
             df = _analysis_value(per, "direct_fusion", tuple(rest))
             aqf = _analysis_value(per, "action_qformer", tuple(rest))
         else:
             df = numbers.get("direct_fusion", {}).get(c.key)
             aqf = numbers.get("action_qformer", {}).get(c.key)
-        rows.append({"key": c.key, "statement": c.statement, "metric": c.metric, "better": c.better,
-                     "paper": {"direct_fusion": c.paper_df, "action_qformer": c.paper_aqf},
-                     "ours": {"direct_fusion": df, "action_qformer": aqf}, "percent": c.percent,
-                     "status": judge(c, df, aqf)})
+        rows.append(
+            {
+                "key": c.key,
+                "statement": c.statement,
+                "metric": c.metric,
+                "better": c.better,
+                "paper": {"direct_fusion": c.paper_df, "action_qformer": c.paper_aqf},
+                "ours": {"direct_fusion": df, "action_qformer": aqf},
+                "percent": c.percent,
+                "status": judge(c, df, aqf),
+            }
+        )
     return rows
 
 
-__all__ = ["Claim", "CLAIMS", "judge", "evaluate_claims", "STATUS_REPRODUCED", "STATUS_DIRECTION", "STATUS_DIRECTION_NO_CI", "STATUS_NOT",
-           "STATUS_MISSING"]
+__all__ = [
+    "Claim",
+    "CLAIMS",
+    "judge",
+    "evaluate_claims",
+    "STATUS_REPRODUCED",
+    "STATUS_DIRECTION",
+    "STATUS_DIRECTION_NO_CI",
+    "STATUS_NOT",
+    "STATUS_MISSING",
+]

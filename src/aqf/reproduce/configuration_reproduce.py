@@ -29,24 +29,30 @@ class ReproduceConfig:
     policy_steps: int | None = None
     checkpoints: int = 2
     seeds: int = 1
-    full: bool = False                 # all routing settings and the four AQF ablations (`--full`)
+    full: bool = False  # all routing settings and the four AQF ablations (`--full`)
     closed_loop_episodes: int | None = None
     max_control_steps: int | None = None
     probe_views: int | None = None
     probe_scene_seeds: list[int] | None = None
     analysis_split: str = "shifted"
-    report_figures: int = 2            # rollout / overlay figures per kind in the report
-    notes: list[str] = field(default_factory=list)   # stated in the report's setup section
+    report_figures: int = 2  # rollout / overlay figures per kind in the report
+    notes: list[str] = field(default_factory=list)  # stated in the report's setup section
 
     def __post_init__(self) -> None:
         for name in ("train_episodes", "val_episodes", "shifted_episodes", "checkpoints", "seeds", "report_figures"):
             _check(getattr(self, name) >= 1, f"reproduce.{name} must be >= 1, got {getattr(self, name)}")
-        _check(self.backbone_steps is None or self.backbone_steps >= 0,
-               f"reproduce.backbone_steps must be >= 0, got {self.backbone_steps}")
+        _check(
+            self.backbone_steps is None or self.backbone_steps >= 0,
+            f"reproduce.backbone_steps must be >= 0, got {self.backbone_steps}",
+        )
         for name in ("policy_steps", "closed_loop_episodes", "max_control_steps", "probe_views"):
             v = getattr(self, name)
             _check(v is None or v >= 1, f"reproduce.{name} must be >= 1, got {v}")
-        _check(self.probe_scene_seeds is None or len(self.probe_scene_seeds) >= 1,
-               "reproduce.probe_scene_seeds must hold at least one seed")
-        _check(self.analysis_split in ("train", "val", "shifted"),
-               f"reproduce.analysis_split must be train, val or shifted, got '{self.analysis_split}'")
+        _check(
+            self.probe_scene_seeds is None or len(self.probe_scene_seeds) >= 1,
+            "reproduce.probe_scene_seeds must hold at least one seed",
+        )
+        _check(
+            self.analysis_split in ("train", "val", "shifted"),
+            f"reproduce.analysis_split must be train, val or shifted, got '{self.analysis_split}'",
+        )

@@ -51,8 +51,9 @@ def run_specs(full: bool) -> list[RunSpec]:
     routings = PAPER_ROUTINGS if full else (REFERENCE_ROUTING, MAIN_ROUTING)
     specs = [RunSpec(f"{i}-{r}", i, r, evaluate=r == MAIN_ROUTING, analyse=True) for i in INTERFACES for r in routings]
     if full:
-        specs += [RunSpec(f"action_qformer-ablation-{a}", "action_qformer", MAIN_ROUTING, a, evaluate=True)
-                  for a in ABLATIONS]
+        specs += [
+            RunSpec(f"action_qformer-ablation-{a}", "action_qformer", MAIN_ROUTING, a, evaluate=True) for a in ABLATIONS
+        ]
     # the two main runs first: a study cut short has its headline comparison before anything else
     return sorted(specs, key=lambda s: (s.routing != MAIN_ROUTING or s.ablation is not None, s.ablation or ""))
 
@@ -110,17 +111,25 @@ class Study:
     def policy_config(self, seed: int, spec: RunSpec) -> AQFConfig:
         steps = self.policy_steps
         n_ck = self.cfg.reproduce.checkpoints
-        extra = [f"seed={seed}", f"backbone.source={self.backbone_source}", f"train.policy.steps={steps}",
-                 f"train.policy.save_steps={max(1, steps // n_ck)}", f"train.policy.save_total_limit={n_ck}"]
+        extra = [
+            f"seed={seed}",
+            f"backbone.source={self.backbone_source}",
+            f"train.policy.steps={steps}",
+            f"train.policy.save_steps={max(1, steps // n_ck)}",
+            f"train.policy.save_total_limit={n_ck}",
+        ]
         return load_config(self.preset, self.overrides + spec.overrides + extra)
 
     def eval_overrides(self) -> list[str]:
         """The ``eval.*`` overrides of the study's scale (values left unset keep the preset's)."""
         rc = self.cfg.reproduce
         seeds = f"[{', '.join(str(s) for s in rc.probe_scene_seeds)}]" if rc.probe_scene_seeds else None
-        pairs = (("eval.closed_loop.episodes", rc.closed_loop_episodes),
-                 ("eval.closed_loop.max_control_steps", rc.max_control_steps),
-                 ("eval.probes.views", rc.probe_views), ("eval.probes.scene_seeds", seeds))
+        pairs = (
+            ("eval.closed_loop.episodes", rc.closed_loop_episodes),
+            ("eval.closed_loop.max_control_steps", rc.max_control_steps),
+            ("eval.probes.views", rc.probe_views),
+            ("eval.probes.scene_seeds", seeds),
+        )
         return [f"{k}={v}" for k, v in pairs if v]
 
     def evaluated(self) -> list[RunSpec]:
@@ -136,69 +145,109 @@ def _data_stage(study: Study, split: str, n: int):
         from aqf.data.card import label_stats
         from aqf.data.generate import generate_split
         from aqf.data.store import load_dataset_dir
+
         res = generate_split(split, n, study.data(split), study.cfg)
         st = label_stats(load_dataset_dir(res.root)[0])
-        return {"episodes": n, "rows": res.rows, "scenes": st["scenes"], "template": st["template"],
-                "direction": st["direction"]}
+        return {
+            "episodes": n,
+            "rows": res.rows,
+            "scenes": st["scenes"],
+            "template": st["template"],
+            "direction": st["direction"],
+        }
+
     return run
 
 
 def _backbone_stage(study: Study):
     def run() -> dict:
         from aqf.train.pretrain_backbone import pretrain_backbone
-        m = pretrain_backbone(study.data("train"), study.root / "backbone", study.cfg, val=study.data("val"),
-                              shifted=study.data("shifted"), steps=study.cfg.reproduce.backbone_steps)
+
+        m = pretrain_backbone(
+            study.data("train"),
+            study.root / "backbone",
+            study.cfg,
+            val=study.data("val"),
+            shifted=study.data("shifted"),
+            steps=study.cfg.reproduce.backbone_steps,
+        )
         return {k: m[k] for k in ("steps", "train_loss", "train_seconds", "train_rows")} | {
-            "eval": m["eval"], "instruction": {k: {s: v[s] for s in ("direction_accuracy", "majority_direction_baseline",
-                                                                      "name_the_goal_baseline", "ood_rate")}
-                                               for k, v in m.get("instruction", {}).items()}}
+            "eval": m["eval"],
+            "instruction": {
+                k: {
+                    s: v[s]
+                    for s in ("direction_accuracy", "majority_direction_baseline", "name_the_goal_baseline", "ood_rate")
+                }
+                for k, v in m.get("instruction", {}).items()
+            },
+        }
+
     return run
 
 
 def _train_stage(study: Study, seed: int, spec: RunSpec):
     def run() -> dict:
         from aqf.train.train_policy import train_policy
-        m = train_policy(study.data("train"), study.train_dir(seed, spec), study.policy_config(seed, spec),
-                         val=study.data("val"))
+
+        m = train_policy(
+            study.data("train"), study.train_dir(seed, spec), study.policy_config(seed, spec), val=study.data("val")
+        )
         return {k: m.get(k) for k in ("steps", "train_loss", "train_seconds", "train_rows", "open_loop")}
+
     return run
 
 
 def _closed_loop_stage(study: Study, seed: int, spec: RunSpec):
     def run() -> dict:
         from aqf.eval.evaluate import evaluate_closed_loop
+
         # the reference agents run once, beside the first evaluated policy of the first seed (same
         # episodes for every policy); the tables take them from there
         first = seed == study.seeds[0] and spec == study.evaluated()[0]
-        res = evaluate_closed_loop(str(study.train_dir(seed, spec) / "policy"), study.eval_dir(seed, spec),
-                                   overrides=study.eval_overrides() + [f"eval.closed_loop.baselines={str(first).lower()}"])
+        res = evaluate_closed_loop(
+            str(study.train_dir(seed, spec) / "policy"),
+            study.eval_dir(seed, spec),
+            overrides=study.eval_overrides() + [f"eval.closed_loop.baselines={str(first).lower()}"],
+        )
         return {"timing": res.get("timing"), "episodes_per_scenario": res.get("episodes_per_scenario")}
+
     return run
 
 
 def _probe_stage(study: Study, seed: int, spec: RunSpec):
     def run() -> dict:
         from aqf.eval.evaluate import evaluate_probes
-        res = evaluate_probes(str(study.train_dir(seed, spec) / "policy"), study.eval_dir(seed, spec),
-                              overrides=study.eval_overrides())
+
+        res = evaluate_probes(
+            str(study.train_dir(seed, spec) / "policy"), study.eval_dir(seed, spec), overrides=study.eval_overrides()
+        )
         return {f: v["correctness"]["value"] for f, v in res.get("probes", {}).get("families", {}).items()}
+
     return run
 
 
 def _compare_stage(study: Study, seed: int):
     def run() -> dict:
         from aqf.eval.results import compare_runs
+
         compare_runs([str(study.eval_dir(seed, s)) for s in study.evaluated()], study.compare_dir(seed))
         return {}
+
     return run
 
 
 def _analysis_stage(study: Study, seed: int):
     def run() -> dict:
         from aqf.analysis.analyze import analyze
-        res = analyze([study.train_dir(seed, s) for s in study.analysed()], study.data(study.cfg.reproduce.analysis_split),
-                      study.analysis_dir(seed), study.cfg)
+
+        res = analyze(
+            [study.train_dir(seed, s) for s in study.analysed()],
+            study.data(study.cfg.reproduce.analysis_split),
+            study.analysis_dir(seed),
+            study.cfg,
+        )
         return {"rows": res["rows"]}
+
     return run
 
 
@@ -206,9 +255,11 @@ def _report_stage(study: Study):
     def run() -> dict:
         from aqf.reproduce.report import summary_numbers, write_report
         from aqf.tracking import log_summary
+
         paths = write_report(study)
         log_summary(study.cfg.train.report_to, study.root, f"reproduce:{study.root.name}", summary_numbers(study))
         return {k: str(v) for k, v in paths.items()}
+
     return run
 
 
@@ -216,14 +267,23 @@ def plan(study: Study) -> list[Stage]:
     """The study's stages in order, each with an expected cost for the ETA (seconds on the 2-core CPU,
     from the measured tiny study)."""
     cfg, rc = study.cfg, study.cfg.reproduce
-    check_installed(cfg.train.report_to)                     # a missing tracker fails before any stage
+    check_installed(cfg.train.report_to)  # a missing tracker fails before any stage
     if rc.backbone_steps != 0 and not rc.backbone_steps and not cfg.train.backbone.steps:
         raise AQFError("reproduce.backbone_steps and train.backbone.steps are both unset")
-    stages = [Stage(f"data/{split}", f"generate the {split} data split ({n} episodes)", _data_stage(study, split, n), 0.5 * n + 3)
-              for split, n in (("train", rc.train_episodes), ("val", rc.val_episodes), ("shifted", rc.shifted_episodes))]
+    stages = [
+        Stage(
+            f"data/{split}",
+            f"generate the {split} data split ({n} episodes)",
+            _data_stage(study, split, n),
+            0.5 * n + 3,
+        )
+        for split, n in (("train", rc.train_episodes), ("val", rc.val_episodes), ("shifted", rc.shifted_episodes))
+    ]
     if rc.backbone_steps != 0:
         steps = rc.backbone_steps or cfg.train.backbone.steps
-        stages.append(Stage("backbone", f"VL-pretrain the backbone ({steps} steps)", _backbone_stage(study), 0.25 * steps + 20))
+        stages.append(
+            Stage("backbone", f"VL-pretrain the backbone ({steps} steps)", _backbone_stage(study), 0.25 * steps + 20)
+        )
     ev = study.eval_overrides()
     probe_cfg = load_config(study.preset, study.overrides + ev).eval
     cl = probe_cfg.closed_loop
@@ -231,16 +291,40 @@ def plan(study: Study) -> list[Stage]:
     pr_cost = 3 * len(probe_cfg.probes.scene_seeds) * probe_cfg.probes.views * len(probe_cfg.probes.domains) * 2.0 + 10
     for seed in study.seeds:
         for spec in study.specs:
-            stages.append(Stage(f"train/seed{seed}/{spec.name}", f"train {spec.name} (seed {seed}, {study.policy_steps} steps)",
-                                _train_stage(study, seed, spec), 0.6 * study.policy_steps + 15))
+            stages.append(
+                Stage(
+                    f"train/seed{seed}/{spec.name}",
+                    f"train {spec.name} (seed {seed}, {study.policy_steps} steps)",
+                    _train_stage(study, seed, spec),
+                    0.6 * study.policy_steps + 15,
+                )
+            )
         for spec in study.evaluated():
-            stages.append(Stage(f"closed_loop/seed{seed}/{spec.name}", f"closed-loop evaluation of {spec.name} (seed {seed})",
-                                _closed_loop_stage(study, seed, spec), cl_cost))
-            stages.append(Stage(f"probes/seed{seed}/{spec.name}", f"fixed-instruction probes of {spec.name} (seed {seed})",
-                                _probe_stage(study, seed, spec), pr_cost))
+            stages.append(
+                Stage(
+                    f"closed_loop/seed{seed}/{spec.name}",
+                    f"closed-loop evaluation of {spec.name} (seed {seed})",
+                    _closed_loop_stage(study, seed, spec),
+                    cl_cost,
+                )
+            )
+            stages.append(
+                Stage(
+                    f"probes/seed{seed}/{spec.name}",
+                    f"fixed-instruction probes of {spec.name} (seed {seed})",
+                    _probe_stage(study, seed, spec),
+                    pr_cost,
+                )
+            )
         stages.append(Stage(f"compare/seed{seed}", f"comparison tables (seed {seed})", _compare_stage(study, seed), 5))
-        stages.append(Stage(f"analysis/seed{seed}", f"mechanistic analysis (seed {seed})", _analysis_stage(study, seed),
-                            25.0 * len(study.analysed()) * (1 + rc.checkpoints) / 2))
+        stages.append(
+            Stage(
+                f"analysis/seed{seed}",
+                f"mechanistic analysis (seed {seed})",
+                _analysis_stage(study, seed),
+                25.0 * len(study.analysed()) * (1 + rc.checkpoints) / 2,
+            )
+        )
     stages.append(Stage("report", "write report.md and report.html", _report_stage(study), 15))
     return stages
 

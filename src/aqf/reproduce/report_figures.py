@@ -56,7 +56,7 @@ def frame_strip(gif: Path, path: Path, frames: int = 4, width: int = 1400) -> Pa
     cols = 2 if tw > 1.5 * th else len(tiles)
     while len(tiles) % cols:
         tiles.append(np.full_like(tiles[0], 255))
-    strip = np.concatenate([np.concatenate(tiles[r:r + cols], axis=1) for r in range(0, len(tiles), cols)], axis=0)
+    strip = np.concatenate([np.concatenate(tiles[r : r + cols], axis=1) for r in range(0, len(tiles), cols)], axis=0)
     h, w = strip.shape[:2]
     if w > width:
         strip = np.asarray(Image.fromarray(strip).resize((width, max(1, round(h * width / w))), Image.LANCZOS))

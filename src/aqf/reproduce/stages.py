@@ -68,14 +68,18 @@ def open_study(root: str | Path, identity: dict, force: bool = False) -> Path:
         if not diffs:
             return root
         if not force:
-            raise AQFError(f"'{root}' holds a study with a different config ({'; '.join(diffs[:4])}"
-                           f"{'; ...' if len(diffs) > 4 else ''}); pass --force to move it aside and start anew, "
-                           "or choose another --out")
+            raise AQFError(
+                f"'{root}' holds a study with a different config ({'; '.join(diffs[:4])}"
+                f"{'; ...' if len(diffs) > 4 else ''}); pass --force to move it aside and start anew, "
+                "or choose another --out"
+            )
         _move_aside(root)
     elif root.is_dir() and any(root.iterdir()):
         if not force:
-            raise AQFError(f"'{root}' exists and is not a study folder (no {STUDY_FILE}); choose another --out "
-                           "or pass --force to move it aside")
+            raise AQFError(
+                f"'{root}' exists and is not a study folder (no {STUDY_FILE}); choose another --out "
+                "or pass --force to move it aside"
+            )
         _move_aside(root)
     ensure_writable_dir(root)
     atomic_write_json(f, {**identity, "created": _now()})
@@ -119,8 +123,13 @@ def run_stages(root: str | Path, stages: list[Stage], echo: Callable[[str], None
         dt = time.time() - t0
         t_run += dt
         cost_run += st.cost
-        done[st.key] = {"complete": True, "title": st.title, "seconds": round(dt, 1), "finished": _now(),
-                        "summary": summary}
+        done[st.key] = {
+            "complete": True,
+            "title": st.title,
+            "seconds": round(dt, 1),
+            "finished": _now(),
+            "summary": summary,
+        }
         atomic_write_json(root / STATE_FILE, state)
     echo(f"all {len(stages)} stages complete ({_fmt(t_run)} in this run)")
     return state

@@ -30,9 +30,16 @@ class PolicyClient:
     """``url``: ``ws://host:port``; ``token``: the shared token (default ``$AQF_SERVE_TOKEN``);
     ``image_encoding``: ``raw`` (lossless uint8 array) or ``png`` / ``jpeg`` (smaller messages)."""
 
-    def __init__(self, url: str, token: str | None = None, timeout_s: float = 60.0, image_encoding: str = "raw",
-                 max_message_bytes: int = 64 * 2 ** 20) -> None:
+    def __init__(
+        self,
+        url: str,
+        token: str | None = None,
+        timeout_s: float = 60.0,
+        image_encoding: str = "raw",
+        max_message_bytes: int = 64 * 2**20,
+    ) -> None:
         from websockets.sync.client import connect
+
         if image_encoding not in ("raw", "png", "jpeg"):
             raise AQFError(f"image_encoding must be raw, png or jpeg, got '{image_encoding}'")
         if not url.startswith(("ws://", "wss://")):
@@ -43,11 +50,12 @@ class PolicyClient:
         self.image_encoding = image_encoding
         self._stack = contextlib.ExitStack()
         try:
-            self._ws = self._stack.enter_context(connect(url, open_timeout=timeout_s, max_size=max_message_bytes,
-                                                         compression=None))
+            self._ws = self._stack.enter_context(
+                connect(url, open_timeout=timeout_s, max_size=max_message_bytes, compression=None)
+            )
         except (OSError, TimeoutError) as exc:
             raise AQFError(f"cannot connect to the policy server at {url}: {exc}") from None
-        except Exception as exc:      # handshake refused (e.g. server full): a websockets InvalidHandshake
+        except Exception as exc:  # handshake refused (e.g. server full): a websockets InvalidHandshake
             raise AQFError(f"the policy server at {url} refused the connection: {exc}") from None
         self.metadata = self._recv()
         if self.metadata.get("type") != "metadata":
@@ -55,6 +63,7 @@ class PolicyClient:
 
     def _recv(self) -> dict:
         from websockets.exceptions import ConnectionClosed
+
         try:
             msg = unpackb(self._ws.recv(timeout=self.timeout_s))
         except TimeoutError:
@@ -83,12 +92,22 @@ class PolicyClient:
         if self.image_encoding == "raw":
             return rgb
         from PIL import Image
+
         buf = io.BytesIO()
-        Image.fromarray(rgb).save(buf, format=self.image_encoding.upper(), **({"quality": 95} if self.image_encoding == "jpeg" else {}))
+        Image.fromarray(rgb).save(
+            buf, format=self.image_encoding.upper(), **({"quality": 95} if self.image_encoding == "jpeg" else {})
+        )
         return buf.getvalue()
 
-    def infer(self, rgb: np.ndarray, task: str, instruction: str | None = None, num_samples: int | None = None,
-              seed: int = 0, request_id: Any = None) -> dict:
+    def infer(
+        self,
+        rgb: np.ndarray,
+        task: str,
+        instruction: str | None = None,
+        num_samples: int | None = None,
+        seed: int = 0,
+        request_id: Any = None,
+    ) -> dict:
         msg = {"type": "infer", "image": self._image(rgb), "task": task, "seed": int(seed)}
         for k, v in (("instruction", instruction), ("num_samples", num_samples), ("id", request_id)):
             if v is not None:
@@ -120,8 +139,17 @@ class RemoteAgent:
             r = self.client.infer(o.rgb, o.task, o.instruction, self.num_samples, int(o.seed))
             self.timings.append(r.get("timings", {}))
             samples = np.asarray(r["samples"], dtype=np.float64)
-            out.append(Decision(r["instruction"], bool(r["generated"]), bool(r["ood"]), parse(r["instruction"]),
-                                samples, int(r["chosen"]), dict(r.get("timings", {}))))
+            out.append(
+                Decision(
+                    r["instruction"],
+                    bool(r["generated"]),
+                    bool(r["ood"]),
+                    parse(r["instruction"]),
+                    samples,
+                    int(r["chosen"]),
+                    dict(r.get("timings", {})),
+                )
+            )
         return out
 
 

@@ -13,20 +13,33 @@ COMPARED_FIELDS = ("episode_id", "step", "pose", "instruction", "ood", "chosen",
 def cmd_serve(args) -> int:
     import asyncio
     import logging
+
     from aqf.eval.evaluate import load_for_eval
     from aqf.serve.protocol import ServeLimits
     from aqf.serve.server import PolicyServer, check_binding
     from aqf.serve.service import PolicyService
+
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     token = resolve_token(args.token, args.token_file)
-    check_binding(args.host, token)                  # before the model is loaded
-    limits = ServeLimits(max_message_bytes=int(args.max_message_mb * 2 ** 20), queue_size=args.queue_size,
-                         max_clients=args.max_clients, auth_timeout_s=args.auth_timeout_s,
-                         idle_timeout_s=args.idle_timeout_s, max_connections_per_ip=args.max_connections_per_ip)
+    check_binding(args.host, token)  # before the model is loaded
+    limits = ServeLimits(
+        max_message_bytes=int(args.max_message_mb * 2**20),
+        queue_size=args.queue_size,
+        max_clients=args.max_clients,
+        auth_timeout_s=args.auth_timeout_s,
+        idle_timeout_s=args.idle_timeout_s,
+        max_connections_per_ip=args.max_connections_per_ip,
+    )
     lp, cfg = load_for_eval(args.checkpoint, None, list(args.overrides))
-    server = PolicyServer(PolicyService(lp, cfg, str(args.checkpoint), compile=args.compile), args.host,
-                          args.port, token, limits, torch_threads=args.torch_threads,
-                          openpi_compat=not args.no_openpi_compat)
+    server = PolicyServer(
+        PolicyService(lp, cfg, str(args.checkpoint), compile=args.compile),
+        args.host,
+        args.port,
+        token,
+        limits,
+        torch_threads=args.torch_threads,
+        openpi_compat=not args.no_openpi_compat,
+    )
     try:
         asyncio.run(server.serve_forever())
     except OSError as exc:
@@ -39,6 +52,7 @@ def read_token_file(path: str) -> str:
     import stat
     import sys
     from pathlib import Path
+
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
@@ -56,14 +70,18 @@ def read_token_file(path: str) -> str:
 def resolve_token(token: str | None, token_file: str | None) -> str | None:
     """``--token-file`` (preferred), else ``--token`` (visible in ``ps``: warned), else ``$AQF_SERVE_TOKEN``."""
     import sys
+
     from aqf.serve.server import TOKEN_ENV
+
     if token and token_file:
         raise AQFError("give either --token or --token-file, not both")
     if token_file:
         return read_token_file(token_file)
     if token:
-        print("warning: --token is visible to other users in `ps`; prefer --token-file or $AQF_SERVE_TOKEN",
-              file=sys.stderr)
+        print(
+            "warning: --token is visible to other users in `ps`; prefer --token-file or $AQF_SERVE_TOKEN",
+            file=sys.stderr,
+        )
         return token
     return os.environ.get(TOKEN_ENV) or None
 
@@ -71,6 +89,7 @@ def resolve_token(token: str | None, token_file: str | None) -> str | None:
 def _run(agent, cfg, scenario: str, episodes: int, mode: str, seed: int):
     from aqf.eval.closed_loop import run_closed_loop
     from aqf.sim.scenarios import generate_episodes
+
     cc = cfg.eval.closed_loop
     eps, worlds, _ = generate_episodes(scenario, cc.domain, episodes, cc.episode_seed, cfg.sim)
     try:
@@ -85,9 +104,15 @@ def compare_loops(remote, local) -> dict:
     rs = [{k: s.get(k) for k in COMPARED_FIELDS} for s in remote.steps]
     ls = [{k: s.get(k) for k in COMPARED_FIELDS} for s in local.steps]
     first = next((i for i, (a, b) in enumerate(zip(rs, ls)) if a != b), None)
-    same_eps = [(a["success"], a["control_steps"]) for a in remote.episodes] == [(b["success"], b["control_steps"]) for b in local.episodes]
-    return {"steps_remote": len(rs), "steps_local": len(ls), "identical": rs == ls and same_eps,
-            "first_difference": first}
+    same_eps = [(a["success"], a["control_steps"]) for a in remote.episodes] == [
+        (b["success"], b["control_steps"]) for b in local.episodes
+    ]
+    return {
+        "steps_remote": len(rs),
+        "steps_local": len(ls),
+        "identical": rs == ls and same_eps,
+        "first_difference": first,
+    }
 
 
 def cmd_client(args) -> int:
@@ -95,48 +120,78 @@ def cmd_client(args) -> int:
     from aqf.io import atomic_write_json
     from aqf.serve.client import PolicyClient, RemoteAgent
     from aqf.sim.scenarios import check_scenario
+
     if args.instructions not in INSTRUCTION_MODES:
         raise AQFError(f"--instructions must be one of {', '.join(INSTRUCTION_MODES)}")
     check_scenario(args.scenario)
     if args.out:
         from aqf.io import check_writable_file
-        check_writable_file(args.out)                # before the remote run, not after it
-    over = list(args.overrides) + ["eval.closed_loop.envs=1", f"eval.closed_loop.max_control_steps={args.max_control_steps}",
-                                   f"eval.closed_loop.domain={args.domain}"]
+
+        check_writable_file(args.out)  # before the remote run, not after it
+    over = list(args.overrides) + [
+        "eval.closed_loop.envs=1",
+        f"eval.closed_loop.max_control_steps={args.max_control_steps}",
+        f"eval.closed_loop.domain={args.domain}",
+    ]
     lp = None
     if args.compare_local:
         from aqf.eval.evaluate import load_for_eval
+
         lp, cfg = load_for_eval(args.compare_local, None, over)
     else:
         args.overrides = over
         cfg = config_from_args(args)
     with PolicyClient(args.url, args.token, image_encoding=args.image_encoding) as client:
         meta = client.metadata
-        print(f"connected to {args.url}: {meta.get('model')} (interface {meta.get('interface')}, routing "
-              f"{meta.get('routing')}, step {meta.get('checkpoint_step')})")
+        print(
+            f"connected to {args.url}: {meta.get('model')} (interface {meta.get('interface')}, routing "
+            f"{meta.get('routing')}, step {meta.get('checkpoint_step')})"
+        )
         cam = meta.get("camera", {})
         if (cam.get("width"), cam.get("height")) != (cfg.sim.camera.width, cfg.sim.camera.height):
-            print(f"warning: the server's model was trained on {cam.get('width')}x{cam.get('height')} frames, "
-                  f"this simulator renders {cfg.sim.camera.width}x{cfg.sim.camera.height}")
+            print(
+                f"warning: the server's model was trained on {cam.get('width')}x{cam.get('height')} frames, "
+                f"this simulator renders {cfg.sim.camera.width}x{cfg.sim.camera.height}"
+            )
         remote = _run(RemoteAgent(client), cfg, args.scenario, args.episodes, args.instructions, cfg.seed)
-    out = {"url": args.url, "model": meta.get("model"), "scenario": args.scenario, "mode": args.instructions,
-           "episodes": [{k: e[k] for k in ("episode_id", "success", "spl", "control_steps", "collisions", "end_reason") if k in e}
-                        for e in remote.episodes], "control_steps": len(remote.steps), "seconds": round(remote.seconds, 2)}
+    out = {
+        "url": args.url,
+        "model": meta.get("model"),
+        "scenario": args.scenario,
+        "mode": args.instructions,
+        "episodes": [
+            {k: e[k] for k in ("episode_id", "success", "spl", "control_steps", "collisions", "end_reason") if k in e}
+            for e in remote.episodes
+        ],
+        "control_steps": len(remote.steps),
+        "seconds": round(remote.seconds, 2),
+    }
     for e in out["episodes"]:
-        print(f"{e['episode_id']}: success={e.get('success')} steps={e.get('control_steps')} collisions={e.get('collisions')}")
-    print(f"{len(remote.steps)} control steps through the server in {remote.seconds:.1f} s "
-          f"({len(remote.steps) / max(remote.seconds, 1e-9):.1f} steps/s)")
+        print(
+            f"{e['episode_id']}: success={e.get('success')} steps={e.get('control_steps')} "
+            f"collisions={e.get('collisions')}"
+        )
+    print(
+        f"{len(remote.steps)} control steps through the server in {remote.seconds:.1f} s "
+        f"({len(remote.steps) / max(remote.seconds, 1e-9):.1f} steps/s)"
+    )
     rc = 0
     if lp is not None:
         from aqf.eval.agents import PolicyAgent
+
         # the server's code path: compiled or eager as the server says
         agent = PolicyAgent.for_closed_loop(lp.model, cfg, compile=bool(meta.get("compiled", False)))
         local = _run(agent, cfg, args.scenario, args.episodes, args.instructions, cfg.seed)
         out["compare_local"] = compare_loops(remote, local)
         c = out["compare_local"]
-        print(f"remote vs in-process loop: {c['steps_remote']} vs {c['steps_local']} steps; "
-              + ("identical (instructions, poses, all samples, outcomes)" if c["identical"]
-                 else f"DIFFERENT from step {c['first_difference']}"))
+        print(
+            f"remote vs in-process loop: {c['steps_remote']} vs {c['steps_local']} steps; "
+            + (
+                "identical (instructions, poses, all samples, outcomes)"
+                if c["identical"]
+                else f"DIFFERENT from step {c['first_difference']}"
+            )
+        )
         rc = 0 if c["identical"] else 1
     if args.out:
         atomic_write_json(args.out, out)
@@ -150,27 +205,57 @@ def register(sub) -> None:
     s.add_argument("--checkpoint", required=True, help="a policy folder (…/policy) written by `aqf train policy`")
     s.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback; others need --token)")
     s.add_argument("--port", type=port_number, default=8000, help="TCP port (0: any free one)")
-    s.add_argument("--token-file", default=None, metavar="PATH",
-                   help="a file holding the shared token (preferred: unlike --token it is not visible in ps)")
-    s.add_argument("--token", default=None, help="the shared token a client sends in its first message or as an "
-                                                 "'Authorization: Api-Key <token>' header (default $AQF_SERVE_TOKEN)")
-    s.add_argument("--no-openpi-compat", action="store_true",
-                   help="refuse messages without 'type' instead of reading them as openpi observations")
+    s.add_argument(
+        "--token-file",
+        default=None,
+        metavar="PATH",
+        help="a file holding the shared token (preferred: unlike --token it is not visible in ps)",
+    )
+    s.add_argument(
+        "--token",
+        default=None,
+        help="the shared token a client sends in its first message or as an "
+        "'Authorization: Api-Key <token>' header (default $AQF_SERVE_TOKEN)",
+    )
+    s.add_argument(
+        "--no-openpi-compat",
+        action="store_true",
+        help="refuse messages without 'type' instead of reading them as openpi observations",
+    )
     s.add_argument("--queue-size", type=positive_int, default=8, help="inference requests that may wait (all clients)")
     s.add_argument("--max-clients", type=positive_int, default=16, help="authenticated connections at once")
-    s.add_argument("--max-connections-per-ip", type=positive_int, default=32,
-                   help="open connections from one address, authenticated or not")
-    s.add_argument("--auth-timeout-s", type=positive_float, default=10.0,
-                   help="with a token: seconds a new connection has to send it before it is closed")
-    s.add_argument("--idle-timeout-s", type=positive_float, default=600.0,
-                   help="an authenticated connection silent this long is closed")
+    s.add_argument(
+        "--max-connections-per-ip",
+        type=positive_int,
+        default=32,
+        help="open connections from one address, authenticated or not",
+    )
+    s.add_argument(
+        "--auth-timeout-s",
+        type=positive_float,
+        default=10.0,
+        help="with a token: seconds a new connection has to send it before it is closed",
+    )
+    s.add_argument(
+        "--idle-timeout-s",
+        type=positive_float,
+        default=600.0,
+        help="an authenticated connection silent this long is closed",
+    )
     s.add_argument("--max-message-mb", type=positive_float, default=8.0, help="largest accepted message")
-    s.add_argument("--torch-threads", type=positive_int, default=1,
-                   help="torch threads of the inference worker (default 1: on a 2-core CPU a worker thread at 2 "
-                        "OpenMP threads served ~3x slower)")
-    s.add_argument("--compile", action="store_true",
-                   help="torch.compile the interface and denoiser (1.15-1.25x per control step here; the first "
-                        "requests compile for up to a minute)")
+    s.add_argument(
+        "--torch-threads",
+        type=positive_int,
+        default=1,
+        help="torch threads of the inference worker (default 1: on a 2-core CPU a worker thread at 2 "
+        "OpenMP threads served ~3x slower)",
+    )
+    s.add_argument(
+        "--compile",
+        action="store_true",
+        help="torch.compile the interface and denoiser (1.15-1.25x per control step here; the first "
+        "requests compile for up to a minute)",
+    )
     s.set_defaults(func=cmd_serve)
 
     c = sub.add_parser("client", help="drive closed-loop episodes in the simulator through a policy server")
@@ -182,10 +267,18 @@ def register(sub) -> None:
     c.add_argument("--episodes", type=positive_int, default=1)
     c.add_argument("--instructions", default="generated", help="generated or given")
     c.add_argument("--max-control-steps", type=positive_int, default=20)
-    c.add_argument("--image-encoding", choices=["raw", "png", "jpeg"], default="raw",
-                   help="how frames travel (raw and png are lossless)")
-    c.add_argument("--compare-local", metavar="CKPT", default=None,
-                   help="also run the same episodes in-process with this checkpoint and check the results are identical")
+    c.add_argument(
+        "--image-encoding",
+        choices=["raw", "png", "jpeg"],
+        default="raw",
+        help="how frames travel (raw and png are lossless)",
+    )
+    c.add_argument(
+        "--compare-local",
+        metavar="CKPT",
+        default=None,
+        help="also run the same episodes in-process with this checkpoint and check the results are identical",
+    )
     c.add_argument("--out", default=None, help="write the episodes (and the comparison) as JSON")
     c.set_defaults(func=cmd_client)
 

@@ -31,20 +31,35 @@ from typing import Any
 
 import numpy as np
 
-from aqf.serve.protocol import (InferRequest, ProtocolError, ServeLimits, decode_image, names_shown, request_int,
-                                request_text)
+from aqf.serve.protocol import (
+    InferRequest,
+    ProtocolError,
+    ServeLimits,
+    decode_image,
+    names_shown,
+    request_int,
+    request_text,
+)
 
 IMAGE_KEYS = ("observation/image", "image", "observation/exterior_image_1_left")
 TASK_KEY = "prompt"
 OPTIONAL_KEYS = ("instruction", "num_samples", "seed", "id", "token")
-IGNORED_KEYS = ("observation/state", "state", "observation/joint_position", "observation/gripper_position",
-                "observation/wrist_image", "observation/wrist_image_left")
+IGNORED_KEYS = (
+    "observation/state",
+    "state",
+    "observation/joint_position",
+    "observation/gripper_position",
+    "observation/wrist_image",
+    "observation/wrist_image_left",
+)
 ACCEPTED_KEYS = IMAGE_KEYS + (TASK_KEY,) + OPTIONAL_KEYS + IGNORED_KEYS
 
 
 def _accepted() -> str:
-    return (f"image keys: {', '.join(IMAGE_KEYS)}; text: {TASK_KEY} (required), instruction; optional: "
-            f"{', '.join(OPTIONAL_KEYS[1:])}; ignored: {', '.join(IGNORED_KEYS)}")
+    return (
+        f"image keys: {', '.join(IMAGE_KEYS)}; text: {TASK_KEY} (required), instruction; optional: "
+        f"{', '.join(OPTIONAL_KEYS[1:])}; ignored: {', '.join(IGNORED_KEYS)}"
+    )
 
 
 def to_uint8_hwc(value: Any) -> Any:
@@ -71,13 +86,19 @@ def parse_observation(msg: dict, limits: ServeLimits) -> InferRequest:
     if not images:
         raise ProtocolError(f"the observation has no image; accepted {_accepted()}")
     if len(images) > 1:
-        raise ProtocolError(f"the observation has {len(images)} images ({', '.join(images)}); send exactly one of "
-                            f"{', '.join(IMAGE_KEYS)}")
+        raise ProtocolError(
+            f"the observation has {len(images)} images ({', '.join(images)}); send exactly one of "
+            f"{', '.join(IMAGE_KEYS)}"
+        )
     image = decode_image(to_uint8_hwc(msg[images[0]]), limits)
-    return InferRequest(image=image, task=request_text(msg, TASK_KEY, limits, True),
-                        instruction=request_text(msg, "instruction", limits, False),
-                        num_samples=request_int(msg, "num_samples", 1, limits.max_samples),
-                        seed=request_int(msg, "seed", 0, 2 ** 63 - 1) or 0, id=msg.get("id"))
+    return InferRequest(
+        image=image,
+        task=request_text(msg, TASK_KEY, limits, True),
+        instruction=request_text(msg, "instruction", limits, False),
+        num_samples=request_int(msg, "num_samples", 1, limits.max_samples),
+        seed=request_int(msg, "seed", 0, 2**63 - 1) or 0,
+        id=msg.get("id"),
+    )
 
 
 def openpi_reply(result: dict) -> dict:
@@ -91,5 +112,13 @@ def openpi_reply(result: dict) -> dict:
     return out
 
 
-__all__ = ["IMAGE_KEYS", "TASK_KEY", "OPTIONAL_KEYS", "IGNORED_KEYS", "ACCEPTED_KEYS", "parse_observation",
-           "openpi_reply", "to_uint8_hwc"]
+__all__ = [
+    "IMAGE_KEYS",
+    "TASK_KEY",
+    "OPTIONAL_KEYS",
+    "IGNORED_KEYS",
+    "ACCEPTED_KEYS",
+    "parse_observation",
+    "openpi_reply",
+    "to_uint8_hwc",
+]

@@ -40,8 +40,8 @@ class ProtocolError(AQFError):
     """A message the server (or client) cannot accept; the text is sent back as the error reply."""
 
 
-MAX_ERROR_CHARS = 800          # an error reply or log line never exceeds this (client input in it is cut shorter)
-MAX_NAMES_SHOWN = 4            # unknown field names listed in an error, each cut to NAME_CHARS
+MAX_ERROR_CHARS = 800  # an error reply or log line never exceeds this (client input in it is cut shorter)
+MAX_NAMES_SHOWN = 4  # unknown field names listed in an error, each cut to NAME_CHARS
 NAME_CHARS = 48
 
 
@@ -49,6 +49,7 @@ def bounded(text: str, limit: int = MAX_ERROR_CHARS) -> str:
     """``text`` with control characters escaped (a field name holding a newline cannot forge a log
     line) and cut to ``limit`` characters."""
     import unicodedata
+
     out = []
     n = 0
     for ch in str(text):
@@ -68,15 +69,19 @@ def names_shown(names) -> str:
     return shown + (f" and {len(names) - MAX_NAMES_SHOWN} more" if len(names) > MAX_NAMES_SHOWN else "")
 
 
-UNSUPPORTED_KINDS = ("V", "O", "c")           # structured, object and complex: refused like openpi does
+UNSUPPORTED_KINDS = ("V", "O", "c")  # structured, object and complex: refused like openpi does
 
 
 def _encode(obj: Any) -> Any:
     if isinstance(obj, (np.ndarray, np.generic)) and obj.dtype.kind in UNSUPPORTED_KINDS:
         raise TypeError(f"arrays of dtype {obj.dtype} cannot be sent")
     if isinstance(obj, np.ndarray):
-        return {b"__ndarray__": True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str,
-                b"shape": list(obj.shape)}
+        return {
+            b"__ndarray__": True,
+            b"data": np.ascontiguousarray(obj).tobytes(),
+            b"dtype": obj.dtype.str,
+            b"shape": list(obj.shape),
+        }
     if isinstance(obj, np.generic):
         return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
     raise TypeError(f"cannot encode {type(obj).__name__}")
@@ -124,7 +129,7 @@ def unpackb(data: bytes, max_bytes: int | None = None) -> Any:
         return msgpack.unpackb(data, object_hook=_decode, raw=False, strict_map_key=True)
     except ProtocolError:
         raise
-    except Exception as exc:        # msgpack raises several unrelated types on bad input
+    except Exception as exc:  # msgpack raises several unrelated types on bad input
         raise ProtocolError(f"malformed msgpack: {type(exc).__name__}: {exc}") from None
 
 
@@ -135,17 +140,17 @@ class ServeLimits:
     unauthenticated one counts only against ``max_pending`` and ``max_connections_per_ip`` until its
     token arrives, within ``auth_timeout_s``)."""
 
-    max_message_bytes: int = 8 * 2 ** 20
+    max_message_bytes: int = 8 * 2**20
     max_image_side: int = 2048
     max_text_chars: int = 256
     max_samples: int = 64
     queue_size: int = 8
     max_clients: int = 16
     send_timeout_s: float = 10.0
-    auth_timeout_s: float = 10.0          # an unauthenticated connection must send a valid token by then
-    idle_timeout_s: float = 600.0         # an authenticated connection silent this long is closed
-    max_connections_per_ip: int = 32      # open connections (authenticated or not) from one address
-    max_pending: int = 256                # unauthenticated connections in all
+    auth_timeout_s: float = 10.0  # an unauthenticated connection must send a valid token by then
+    idle_timeout_s: float = 600.0  # an authenticated connection silent this long is closed
+    max_connections_per_ip: int = 32  # open connections (authenticated or not) from one address
+    max_pending: int = 256  # unauthenticated connections in all
 
     def __post_init__(self) -> None:
         for k in self.__dataclass_fields__:
@@ -158,7 +163,7 @@ class ServeLimits:
 
 @dataclass
 class InferRequest:
-    image: np.ndarray                  # (H, W, 3) uint8
+    image: np.ndarray  # (H, W, 3) uint8
     task: str
     instruction: str | None = None
     num_samples: int | None = None
@@ -166,21 +171,26 @@ class InferRequest:
     id: Any = None
 
 
-FIELDS = {"health": {"type", "id", "token"},
-          "infer": {"type", "id", "token", "image", "task", "instruction", "num_samples", "seed"}}
+FIELDS = {
+    "health": {"type", "id", "token"},
+    "infer": {"type", "id", "token", "image", "task", "instruction", "num_samples", "seed"},
+}
 
 
 def decode_image(value: Any, limits: ServeLimits) -> np.ndarray:
     """A raw (H, W, 3) uint8 array, or PNG / JPEG bytes decoded to one."""
     if isinstance(value, (bytes, bytearray)):
         from PIL import Image, UnidentifiedImageError
+
         try:
             with Image.open(io.BytesIO(value)) as im:
                 if im.format not in IMAGE_FORMATS:
                     raise ProtocolError(f"image bytes must be PNG or JPEG, got {im.format}")
                 if max(im.size) > limits.max_image_side:
-                    raise ProtocolError(f"image of {im.size[0]}x{im.size[1]} exceeds the limit of "
-                                        f"{limits.max_image_side} pixels per side")
+                    raise ProtocolError(
+                        f"image of {im.size[0]}x{im.size[1]} exceeds the limit of "
+                        f"{limits.max_image_side} pixels per side"
+                    )
                 arr = np.asarray(im.convert("RGB"))
         except ProtocolError:
             raise
@@ -194,8 +204,9 @@ def decode_image(value: Any, limits: ServeLimits) -> np.ndarray:
     if value.ndim != 3 or value.shape[2] != 3:
         raise ProtocolError(f"'image' array must have shape (H, W, 3), got {list(value.shape)}")
     if min(value.shape[:2]) < 8 or max(value.shape[:2]) > limits.max_image_side:
-        raise ProtocolError(f"'image' of {value.shape[1]}x{value.shape[0]} is outside 8..{limits.max_image_side} "
-                            "pixels per side")
+        raise ProtocolError(
+            f"'image' of {value.shape[1]}x{value.shape[0]} is outside 8..{limits.max_image_side} pixels per side"
+        )
     return value
 
 
@@ -210,6 +221,7 @@ def request_text(msg: dict, key: str, limits: ServeLimits, required: bool) -> st
     if len(v) > limits.max_text_chars:
         raise ProtocolError(f"'{key}' is longer than {limits.max_text_chars} characters")
     from aqf.text_rules import SpecialTokenError, check_plain_text
+
     try:
         return check_plain_text(v, f"'{key}'")
     except SpecialTokenError as exc:
@@ -232,8 +244,11 @@ def is_openpi_observation(msg: Any) -> bool:
 
 def _check_id_and_token(msg: dict) -> None:
     rid = msg.get("id")
-    if rid is not None and not (isinstance(rid, int) and not isinstance(rid, bool)) and \
-            not (isinstance(rid, str) and len(rid) <= 128):
+    if (
+        rid is not None
+        and not (isinstance(rid, int) and not isinstance(rid, bool))
+        and not (isinstance(rid, str) and len(rid) <= 128)
+    ):
         raise ProtocolError("'id' must be an integer or a string of at most 128 characters")
     if "token" in msg and not isinstance(msg["token"], str):
         raise ProtocolError("'token' must be a string")
@@ -246,13 +261,16 @@ def parse_request(msg: Any, limits: ServeLimits, openpi: bool = False) -> tuple[
         raise ProtocolError(f"a message must be a map, got {type(msg).__name__}")
     if openpi and is_openpi_observation(msg):
         from aqf.serve.openpi_compat import parse_observation
+
         _check_id_and_token(msg)
         return "infer", parse_observation(msg, limits)
     kind = msg.get("type")
     if kind not in FIELDS:
         hint = "" if openpi or "type" in msg else " (openpi-style observations need the server's openpi mode)"
-        raise ProtocolError(f"unknown message type {bounded(repr(kind), NAME_CHARS)} "
-                            f"(expected one of {', '.join(sorted(FIELDS))}){hint}")
+        raise ProtocolError(
+            f"unknown message type {bounded(repr(kind), NAME_CHARS)} "
+            f"(expected one of {', '.join(sorted(FIELDS))}){hint}"
+        )
     unknown = sorted(str(k) for k in msg if k not in FIELDS[kind])
     if unknown:
         raise ProtocolError(f"unknown field(s) for '{kind}': {names_shown(unknown)}")
@@ -261,10 +279,14 @@ def parse_request(msg: Any, limits: ServeLimits, openpi: bool = False) -> tuple[
         return kind, None
     if "image" not in msg:
         raise ProtocolError("'image' is required")
-    req = InferRequest(image=decode_image(msg["image"], limits), task=request_text(msg, "task", limits, True),
-                       instruction=request_text(msg, "instruction", limits, False),
-                       num_samples=request_int(msg, "num_samples", 1, limits.max_samples),
-                       seed=request_int(msg, "seed", 0, 2 ** 63 - 1) or 0, id=msg.get("id"))
+    req = InferRequest(
+        image=decode_image(msg["image"], limits),
+        task=request_text(msg, "task", limits, True),
+        instruction=request_text(msg, "instruction", limits, False),
+        num_samples=request_int(msg, "num_samples", 1, limits.max_samples),
+        seed=request_int(msg, "seed", 0, 2**63 - 1) or 0,
+        id=msg.get("id"),
+    )
     return kind, req
 
 
@@ -272,5 +294,20 @@ def error_reply(text: str, request_id: Any = None) -> dict:
     return {"type": "error", "error": bounded(text), "id": request_id}
 
 
-__all__ = ["PROTOCOL_VERSION", "ProtocolError", "bounded", "names_shown", "ServeLimits", "InferRequest", "packb", "unpackb", "parse_request",
-           "decode_image", "error_reply", "FIELDS", "is_openpi_observation", "request_text", "request_int"]
+__all__ = [
+    "PROTOCOL_VERSION",
+    "ProtocolError",
+    "bounded",
+    "names_shown",
+    "ServeLimits",
+    "InferRequest",
+    "packb",
+    "unpackb",
+    "parse_request",
+    "decode_image",
+    "error_reply",
+    "FIELDS",
+    "is_openpi_observation",
+    "request_text",
+    "request_int",
+]

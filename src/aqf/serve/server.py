@@ -35,8 +35,16 @@ import threading
 import time
 
 from aqf.errors import AQFError
-from aqf.serve.protocol import (ProtocolError, ServeLimits, bounded, error_reply, is_openpi_observation, packb,
-                                parse_request, unpackb)
+from aqf.serve.protocol import (
+    ProtocolError,
+    ServeLimits,
+    bounded,
+    error_reply,
+    is_openpi_observation,
+    packb,
+    parse_request,
+    unpackb,
+)
 
 log = logging.getLogger("aqf.serve")
 TOKEN_ENV = "AQF_SERVE_TOKEN"
@@ -77,9 +85,16 @@ class PolicyServer:
     """``service``: anything with ``metadata(limits, auth_required) -> dict`` and
     ``infer(InferRequest) -> dict`` (:class:`aqf.serve.service.PolicyService`)."""
 
-    def __init__(self, service, host: str = "127.0.0.1", port: int = 8000, token: str | None = None,
-                 limits: ServeLimits | None = None, torch_threads: int | None = None,
-                 openpi_compat: bool = True) -> None:
+    def __init__(
+        self,
+        service,
+        host: str = "127.0.0.1",
+        port: int = 8000,
+        token: str | None = None,
+        limits: ServeLimits | None = None,
+        torch_threads: int | None = None,
+        openpi_compat: bool = True,
+    ) -> None:
         check_binding(host, token)
         if torch_threads is not None and torch_threads < 1:
             raise AQFError(f"torch_threads must be >= 1, got {torch_threads}")
@@ -95,8 +110,9 @@ class PolicyServer:
         # (a per-thread setting; None: the default): on a 2-core CPU, a worker thread at 2 OpenMP
         # threads served a request in 214-244 ms instead of 60-90 ms at 1 (README).
         init = None if torch_threads is None else (lambda n=int(torch_threads): _set_torch_threads(n))
-        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="aqf-infer",
-                                                           initializer=init)
+        self._pool = concurrent.futures.ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix="aqf-infer", initializer=init
+        )
         self._queue: asyncio.Queue | None = None
         self._server = None
 
@@ -104,14 +120,31 @@ class PolicyServer:
     async def start(self) -> int:
         """Binds and starts serving; returns the bound port (``port=0`` picks a free one)."""
         from websockets.asyncio.server import serve
+
         self._queue = asyncio.Queue(maxsize=self.limits.queue_size)
         self._worker_task = asyncio.create_task(self._worker())
-        self._server = await serve(self._handle, self.host, self.port, max_size=self.limits.max_message_bytes,
-                                   max_queue=4, ping_interval=20, ping_timeout=20, open_timeout=10, close_timeout=5,
-                                   compression=None, process_request=self._process_request)
+        self._server = await serve(
+            self._handle,
+            self.host,
+            self.port,
+            max_size=self.limits.max_message_bytes,
+            max_queue=4,
+            ping_interval=20,
+            ping_timeout=20,
+            open_timeout=10,
+            close_timeout=5,
+            compression=None,
+            process_request=self._process_request,
+        )
         self.port = self._server.sockets[0].getsockname()[1]
-        log.info("serving %s on ws://%s:%d (auth %s, queue %d)", getattr(self.service, "name", "policy"), self.host,
-                 self.port, "on" if self.token else "off", self.limits.queue_size)
+        log.info(
+            "serving %s on ws://%s:%d (auth %s, queue %d)",
+            getattr(self.service, "name", "policy"),
+            self.host,
+            self.port,
+            "on" if self.token else "off",
+            self.limits.queue_size,
+        )
         return self.port
 
     async def stop(self) -> None:
@@ -133,13 +166,13 @@ class PolicyServer:
         loop = asyncio.get_running_loop()
         while True:
             fut, req = await self._queue.get()
-            if fut.cancelled():                       # the client went away while its request waited
+            if fut.cancelled():  # the client went away while its request waited
                 continue
             t0 = time.perf_counter()
             try:
                 res = await loop.run_in_executor(self._pool, self.service.infer, req)
                 self.stats["served"] += 1
-            except Exception as exc:                  # a model failure is one error reply, not a dead server
+            except Exception as exc:  # a model failure is one error reply, not a dead server
                 log.exception("inference failed")
                 self.stats["errors"] += 1
                 res = error_reply(f"inference failed: {type(exc).__name__}: {exc}", req.id)
@@ -157,7 +190,7 @@ class PolicyServer:
         """Before the websocket opens: ``GET /healthz``, and a wrong ``Authorization`` header refused."""
         if request.path == HEALTH_PATH:
             return connection.respond(http.HTTPStatus.OK, "OK\n")
-        if not self.token:                       # an open server ignores any key a client sends
+        if not self.token:  # an open server ignores any key a client sends
             return None
         try:
             tok = header_token(request.headers.get("Authorization"))
@@ -192,15 +225,28 @@ class PolicyServer:
             log.warning("bad request: %s", bounded(str(exc)))
             return error_reply(str(exc), rid), openpi, authorised
         if kind == "health":
-            return {"type": "health", "ok": True, "id": rid, "queue": self._queue.qsize(),
-                    "uptime_s": round(time.time() - self._t0, 1), **self.stats}, openpi, True
+            return (
+                {
+                    "type": "health",
+                    "ok": True,
+                    "id": rid,
+                    "queue": self._queue.qsize(),
+                    "uptime_s": round(time.time() - self._t0, 1),
+                    **self.stats,
+                },
+                openpi,
+                True,
+            )
         fut = asyncio.get_running_loop().create_future()
         try:
             self._queue.put_nowait((fut, req))
         except asyncio.QueueFull:
             self.stats["busy"] += 1
-            return (error_reply(f"busy: {self.limits.queue_size} requests are already queued; retry later", rid),
-                    openpi, True)
+            return (
+                error_reply(f"busy: {self.limits.queue_size} requests are already queued; retry later", rid),
+                openpi,
+                True,
+            )
         try:
             res = await fut
         except asyncio.CancelledError:
@@ -209,6 +255,7 @@ class PolicyServer:
         res.setdefault("timings", {})["server_total"] = round(time.perf_counter() - t0, 6)
         if openpi:
             from aqf.serve.openpi_compat import openpi_reply
+
             res = openpi_reply(res)
         return res, openpi, True
 
@@ -222,6 +269,7 @@ class PolicyServer:
         ``auth_timeout_s`` to send a valid token and counts against ``max_clients`` only from then
         on; an authenticated one is closed after ``idle_timeout_s`` of silence."""
         from websockets.exceptions import ConnectionClosed
+
         peer = ws.remote_address
         ip = peer[0] if peer else "?"
         lim = self.limits
@@ -230,8 +278,9 @@ class PolicyServer:
             await ws.close(1013, "too many connections from your address, retry later")
             return
         # a wrong header never gets here (_process_request refuses it); a right one authorises the connection
-        authorised = not self.token or (ws.request is not None and
-                                        _header_present(ws.request.headers.get("Authorization")))
+        authorised = not self.token or (
+            ws.request is not None and _header_present(ws.request.headers.get("Authorization"))
+        )
         if not authorised and self.stats["pending"] >= lim.max_pending:
             log.warning("refusing %s: %d unauthenticated connections", peer, self.stats["pending"])
             await ws.close(1013, "server busy, retry later")
@@ -244,8 +293,11 @@ class PolicyServer:
         self.stats["connections"] += 1
         if not admitted:
             self.stats["pending"] += 1
-        log.info("client %s connected%s", peer, "" if not self.token else
-                 (" (authorised by header)" if authorised else " (waiting for its token)"))
+        log.info(
+            "client %s connected%s",
+            peer,
+            "" if not self.token else (" (authorised by header)" if authorised else " (waiting for its token)"),
+        )
         loop = asyncio.get_running_loop()
         deadline = loop.time() + lim.auth_timeout_s
         try:
@@ -255,8 +307,11 @@ class PolicyServer:
                 try:
                     raw = await asyncio.wait_for(ws.recv(), max(wait, 0.0))
                 except asyncio.TimeoutError:
-                    reason = (f"idle for {lim.idle_timeout_s:g} s" if admitted
-                              else f"no valid token within {lim.auth_timeout_s:g} s")
+                    reason = (
+                        f"idle for {lim.idle_timeout_s:g} s"
+                        if admitted
+                        else f"no valid token within {lim.auth_timeout_s:g} s"
+                    )
                     log.info("closing %s: %s", peer, reason)
                     await ws.close(1008 if not admitted else 1000, reason)
                     return
@@ -270,8 +325,12 @@ class PolicyServer:
                     admitted = True
                 await self._send(ws, reply, openpi)
         except ConnectionClosed as exc:
-            log.info("client %s disconnected (%s %s)", peer, exc.rcvd.code if exc.rcvd else "no close frame",
-                     bounded(exc.rcvd.reason, 120) if exc.rcvd else "")
+            log.info(
+                "client %s disconnected (%s %s)",
+                peer,
+                exc.rcvd.code if exc.rcvd else "no close frame",
+                bounded(exc.rcvd.reason, 120) if exc.rcvd else "",
+            )
         except asyncio.TimeoutError:
             log.warning("client %s too slow to read its reply; disconnecting", peer)
             await ws.close(1008, "reply not read in time")
@@ -302,14 +361,15 @@ def _header_present(authorization: str | None) -> bool:
 
 def _set_torch_threads(n: int) -> None:
     import torch
+
     torch.set_num_threads(n)
 
 
 class ServerThread:
     """Runs a :class:`PolicyServer` on its own event loop in a background thread (tests, notebooks).
 
-        with ServerThread(PolicyServer(service, port=0)) as st:
-            client = PolicyClient(f"ws://127.0.0.1:{st.port}")
+    with ServerThread(PolicyServer(service, port=0)) as st:
+        client = PolicyClient(f"ws://127.0.0.1:{st.port}")
     """
 
     def __init__(self, server: PolicyServer) -> None:
@@ -323,7 +383,7 @@ class ServerThread:
         asyncio.set_event_loop(self._loop)
         try:
             self._loop.run_until_complete(self.server.start())
-        except BaseException as exc:      # surfaced by start()
+        except BaseException as exc:  # surfaced by start()
             self._error = exc
             self._ready.set()
             return

@@ -28,6 +28,7 @@ class PolicyService:
 
     def __init__(self, lp, cfg, checkpoint: str = "", compile: bool = False) -> None:
         from aqf.eval.evaluate import model_name
+
         cc = cfg.eval.closed_loop
         self.cfg = cfg
         self.meta = lp.meta
@@ -40,23 +41,41 @@ class PolicyService:
         h = self.cfg.policy.head
         cam = self.cfg.sim.camera
         # the run's name only: metadata goes to every connection before it authenticates, so no path
-        return {"type": "metadata", "protocol": PROTOCOL_VERSION, "model": self.name,
-                "checkpoint": checkpoint_label(self.checkpoint),
-                "interface": self.meta.get("interface"), "routing": self.meta.get("routing"),
-                "checkpoint_step": self.meta.get("step"), "horizon": h.horizon, "action_dim": h.action_dim,
-                "action_layout": "local frame (x forward, y left, cos yaw, sin yaw), metres, one step per "
-                                 f"{self.cfg.sim.controller.waypoint_dt} s",
-                "default_num_samples": self.default_samples, "compiled": self.agent.compile,
-                "camera": {"width": cam.width, "height": cam.height, "hfov_deg": cam.hfov_deg},
-                "auth_required": auth_required, "limits": limits.as_dict()}
+        return {
+            "type": "metadata",
+            "protocol": PROTOCOL_VERSION,
+            "model": self.name,
+            "checkpoint": checkpoint_label(self.checkpoint),
+            "interface": self.meta.get("interface"),
+            "routing": self.meta.get("routing"),
+            "checkpoint_step": self.meta.get("step"),
+            "horizon": h.horizon,
+            "action_dim": h.action_dim,
+            "action_layout": "local frame (x forward, y left, cos yaw, sin yaw), metres, one step per "
+            f"{self.cfg.sim.controller.waypoint_dt} s",
+            "default_num_samples": self.default_samples,
+            "compiled": self.agent.compile,
+            "camera": {"width": cam.width, "height": cam.height, "hfov_deg": cam.hfov_deg},
+            "auth_required": auth_required,
+            "limits": limits.as_dict(),
+        }
 
     def infer(self, req: InferRequest) -> dict:
         t0 = time.perf_counter()
         self.agent.num_samples = req.num_samples or self.default_samples
-        d = self.agent.act([Observation(rgb=req.image, task=req.task, seed=int(req.seed),
-                                        instruction=req.instruction)])[0]
+        d = self.agent.act(
+            [Observation(rgb=req.image, task=req.task, seed=int(req.seed), instruction=req.instruction)]
+        )[0]
         timings = {k: round(float(v), 6) for k, v in d.timings.items()}
         timings["total_inference"] = round(time.perf_counter() - t0, 6)
-        return {"type": "result", "id": req.id, "instruction": d.instruction, "generated": d.generated,
-                "ood": d.ood, "trajectory": d.trajectory.astype(np.float32), "samples": d.samples.astype(np.float32),
-                "chosen": int(d.chosen), "timings": timings}
+        return {
+            "type": "result",
+            "id": req.id,
+            "instruction": d.instruction,
+            "generated": d.generated,
+            "ood": d.ood,
+            "trajectory": d.trajectory.astype(np.float32),
+            "samples": d.samples.astype(np.float32),
+            "chosen": int(d.chosen),
+            "timings": timings,
+        }

@@ -17,8 +17,12 @@ from aqf.sim.domains import layout_seed
 from aqf.sim.layout import generate_apartment
 from aqf.sim.world import World
 
-TARGETS = {"render_fps_224": (">=", 300.0), "render_fps_128": (">=", 400.0),
-           "scene_build_ms": ("<", 50.0), "plan_ms": ("<", 50.0)}
+TARGETS = {
+    "render_fps_224": (">=", 300.0),
+    "render_fps_128": (">=", 400.0),
+    "scene_build_ms": ("<", 50.0),
+    "plan_ms": ("<", 50.0),
+}
 
 
 def _poses(world: World, n: int, rng) -> np.ndarray:
@@ -29,11 +33,12 @@ def _poses(world: World, n: int, rng) -> np.ndarray:
 
 def _render_fps(scene, cfg: SimConfig, size: int, poses: np.ndarray) -> float:
     from aqf.sim.render import SceneRenderer
+
     cam = copy.deepcopy(cfg.camera)
     cam.width = cam.height = size
     with SceneRenderer(scene, cam, cfg.render) as r:
         for p in poses[:10]:
-            r.render_clean(*p)          # warm-up
+            r.render_clean(*p)  # warm-up
         t = time.perf_counter()
         for p in poses:
             r.render_clean(*p)
@@ -42,15 +47,18 @@ def _render_fps(scene, cfg: SimConfig, size: int, poses: np.ndarray) -> float:
 
 def run_bench(cfg: SimConfig, frames: int = 300, scenes: int = 10, seed: int = 0, progress=None) -> dict:
     from aqf.sim.gl import import_mujoco
+
     mujoco = import_mujoco()
     from aqf.sim.mjcf import scene_to_mjcf
+
     rng = np.random.default_rng(seed)
     out: dict = {}
     gen_ms, compile_ms, built = [], [], []
     for k in range(scenes):
         t = time.perf_counter()
-        sc = generate_apartment(layout_seed("train", 50_000 + k), "train", cfg.scene, cfg.robot.radius,
-                                cfg.planner.clearance)
+        sc = generate_apartment(
+            layout_seed("train", 50_000 + k), "train", cfg.scene, cfg.robot.radius, cfg.planner.clearance
+        )
         t1 = time.perf_counter()
         mujoco.MjModel.from_xml_string(scene_to_mjcf(sc, cfg.camera))
         t2 = time.perf_counter()
@@ -83,7 +91,7 @@ def run_bench(cfg: SimConfig, frames: int = 300, scenes: int = 10, seed: int = 0
     out["collision_checks_per_s_single"] = 500 / (time.perf_counter() - t)
     t = time.perf_counter()
     for i in range(0, n, 250):
-        fp.sweep_batch(p0[i:i + 250], p1[i:i + 250], cfg.robot.radius)
+        fp.sweep_batch(p0[i : i + 250], p1[i : i + 250], cfg.robot.radius)
     out["collision_checks_per_s"] = n / (time.perf_counter() - t)
     # planning: fresh goal sets per query (grid built once per scene, as in episode generation)
     plan_ms = []
@@ -107,8 +115,11 @@ def run_bench(cfg: SimConfig, frames: int = 300, scenes: int = 10, seed: int = 0
     out["plan_ms"] = statistics.median(plan_ms) if plan_ms else float("nan")
     out["shapes_in_scene"] = int(fp.n_shapes)
     out["grid_cells"] = int(world.grid.nx * world.grid.ny)
-    out["machine"] = {"processor": platform.processor() or platform.machine(), "python": platform.python_version(),
-                      "cpus": os.cpu_count()}
+    out["machine"] = {
+        "processor": platform.processor() or platform.machine(),
+        "python": platform.python_version(),
+        "cpus": os.cpu_count(),
+    }
     out["mujoco_gl"] = os.environ.get("MUJOCO_GL", "")
     out["targets_met"] = {k: (out[k] >= v if op == ">=" else out[k] < v) for k, (op, v) in TARGETS.items()}
     return out

@@ -24,13 +24,13 @@ class TextureSpec:
     """A MuJoCo builtin 2-D texture (procedural, no image files)."""
 
     name: str
-    builtin: str          # "checker" | "gradient" | "flat"
-    mark: str             # "none" | "edge" | "cross" | "random"
+    builtin: str  # "checker" | "gradient" | "flat"
+    mark: str  # "none" | "edge" | "cross" | "random"
     rgb1: tuple[float, float, float]
     rgb2: tuple[float, float, float]
     markrgb: tuple[float, float, float]
-    random: float         # fraction of random dots when mark == "random"
-    repeat: float         # texture repeats per metre
+    random: float  # fraction of random dots when mark == "random"
+    repeat: float  # texture repeats per metre
 
     def key(self) -> tuple:
         """Everything that determines the pixels (used to prove domains never share a texture)."""
@@ -40,18 +40,18 @@ class TextureSpec:
 @dataclass(frozen=True)
 class DomainSpec:
     name: str
-    layout_parity: int                     # layout seeds are 2*i + parity
+    layout_parity: int  # layout seeds are 2*i + parity
     floor_textures: tuple[TextureSpec, ...]
     wall_textures: tuple[TextureSpec, ...]
     palette: tuple[tuple[str, tuple[float, float, float]], ...]
-    object_variants: tuple[int, ...]       # shape variants of every category used in this domain
+    object_variants: tuple[int, ...]  # shape variants of every category used in this domain
     light_intensity: tuple[float, float]
     light_tints: tuple[tuple[float, float, float], ...]
     ambient: tuple[float, float]
-    camera_height_jitter: tuple[float, float]   # |offset| range in metres, sign random
-    hfov_jitter_deg: tuple[float, float]        # |offset| range in degrees, sign random
-    noise_std: tuple[float, float]              # Gaussian pixel noise, in 0..255 units
-    blur_prob: float                            # chance of a box blur (kernel 3 or 5)
+    camera_height_jitter: tuple[float, float]  # |offset| range in metres, sign random
+    hfov_jitter_deg: tuple[float, float]  # |offset| range in degrees, sign random
+    noise_std: tuple[float, float]  # Gaussian pixel noise, in 0..255 units
+    blur_prob: float  # chance of a box blur (kernel 3 or 5)
 
 
 def _t(name, builtin, mark, rgb1, rgb2, markrgb=(0.0, 0.0, 0.0), random=0.0, repeat=1.0) -> TextureSpec:
@@ -64,8 +64,16 @@ TRAIN = DomainSpec(
     floor_textures=(
         _t("oak_planks", "checker", "edge", (0.62, 0.45, 0.28), (0.58, 0.41, 0.25), (0.40, 0.28, 0.16), repeat=2.0),
         _t("grey_tiles", "checker", "edge", (0.72, 0.72, 0.70), (0.68, 0.68, 0.66), (0.45, 0.45, 0.45), repeat=2.5),
-        _t("beige_carpet", "flat", "random", (0.76, 0.70, 0.58), (0.76, 0.70, 0.58), (0.66, 0.60, 0.50),
-           random=0.08, repeat=4.0),
+        _t(
+            "beige_carpet",
+            "flat",
+            "random",
+            (0.76, 0.70, 0.58),
+            (0.76, 0.70, 0.58),
+            (0.66, 0.60, 0.50),
+            random=0.08,
+            repeat=4.0,
+        ),
         _t("terracotta", "checker", "edge", (0.66, 0.38, 0.26), (0.62, 0.35, 0.24), (0.50, 0.30, 0.22), repeat=2.0),
     ),
     wall_textures=(
@@ -75,10 +83,18 @@ TRAIN = DomainSpec(
         _t("sage_paint", "gradient", "none", (0.70, 0.78, 0.66), (0.62, 0.70, 0.58)),
     ),
     palette=(
-        ("white", (0.92, 0.92, 0.92)), ("black", (0.10, 0.10, 0.10)), ("walnut", (0.40, 0.26, 0.15)),
-        ("oak", (0.70, 0.55, 0.35)), ("red", (0.75, 0.15, 0.12)), ("navy", (0.12, 0.18, 0.45)),
-        ("grey", (0.50, 0.50, 0.52)), ("olive", (0.45, 0.48, 0.20)), ("teal", (0.10, 0.50, 0.50)),
-        ("mustard", (0.85, 0.65, 0.15)), ("burgundy", (0.45, 0.08, 0.15)), ("beige", (0.82, 0.76, 0.62)),
+        ("white", (0.92, 0.92, 0.92)),
+        ("black", (0.10, 0.10, 0.10)),
+        ("walnut", (0.40, 0.26, 0.15)),
+        ("oak", (0.70, 0.55, 0.35)),
+        ("red", (0.75, 0.15, 0.12)),
+        ("navy", (0.12, 0.18, 0.45)),
+        ("grey", (0.50, 0.50, 0.52)),
+        ("olive", (0.45, 0.48, 0.20)),
+        ("teal", (0.10, 0.50, 0.50)),
+        ("mustard", (0.85, 0.65, 0.15)),
+        ("burgundy", (0.45, 0.08, 0.15)),
+        ("beige", (0.82, 0.76, 0.62)),
     ),
     object_variants=(0, 1),
     light_intensity=(0.55, 0.75),
@@ -96,22 +112,48 @@ SHIFTED = DomainSpec(
     floor_textures=(
         _t("dark_slate", "checker", "cross", (0.25, 0.27, 0.30), (0.20, 0.22, 0.25), (0.12, 0.12, 0.14), repeat=1.5),
         _t("birch_parquet", "checker", "edge", (0.86, 0.78, 0.62), (0.78, 0.68, 0.50), (0.60, 0.52, 0.40), repeat=3.5),
-        _t("speckled_lino", "flat", "random", (0.55, 0.62, 0.58), (0.55, 0.62, 0.58), (0.85, 0.85, 0.85),
-           random=0.15, repeat=5.0),
-        _t("red_brick_floor", "checker", "edge", (0.52, 0.20, 0.16), (0.44, 0.17, 0.14), (0.70, 0.66, 0.60), repeat=3.0),
+        _t(
+            "speckled_lino",
+            "flat",
+            "random",
+            (0.55, 0.62, 0.58),
+            (0.55, 0.62, 0.58),
+            (0.85, 0.85, 0.85),
+            random=0.15,
+            repeat=5.0,
+        ),
+        _t(
+            "red_brick_floor", "checker", "edge", (0.52, 0.20, 0.16), (0.44, 0.17, 0.14), (0.70, 0.66, 0.60), repeat=3.0
+        ),
     ),
     wall_textures=(
-        _t("concrete", "flat", "random", (0.60, 0.60, 0.58), (0.60, 0.60, 0.58), (0.48, 0.48, 0.47),
-           random=0.25, repeat=3.0),
+        _t(
+            "concrete",
+            "flat",
+            "random",
+            (0.60, 0.60, 0.58),
+            (0.60, 0.60, 0.58),
+            (0.48, 0.48, 0.47),
+            random=0.25,
+            repeat=3.0,
+        ),
         _t("striped_wallpaper", "checker", "none", (0.80, 0.74, 0.80), (0.70, 0.62, 0.72), repeat=4.0),
         _t("wood_panel", "gradient", "edge", (0.55, 0.40, 0.26), (0.44, 0.30, 0.18), (0.30, 0.20, 0.12), repeat=1.5),
         _t("mint_paint", "flat", "none", (0.66, 0.90, 0.80), (0.66, 0.90, 0.80)),
     ),
     palette=(
-        ("silver", (0.72, 0.74, 0.78)), ("charcoal", (0.22, 0.22, 0.24)), ("cherry", (0.55, 0.18, 0.14)),
-        ("maple", (0.86, 0.70, 0.48)), ("orange", (0.95, 0.45, 0.10)), ("sky", (0.45, 0.70, 0.95)),
-        ("lilac", (0.70, 0.55, 0.85)), ("forest", (0.12, 0.35, 0.16)), ("coral", (0.95, 0.50, 0.45)),
-        ("lemon", (0.95, 0.92, 0.35)), ("plum", (0.35, 0.12, 0.35)), ("sand", (0.86, 0.80, 0.55)),
+        ("silver", (0.72, 0.74, 0.78)),
+        ("charcoal", (0.22, 0.22, 0.24)),
+        ("cherry", (0.55, 0.18, 0.14)),
+        ("maple", (0.86, 0.70, 0.48)),
+        ("orange", (0.95, 0.45, 0.10)),
+        ("sky", (0.45, 0.70, 0.95)),
+        ("lilac", (0.70, 0.55, 0.85)),
+        ("forest", (0.12, 0.35, 0.16)),
+        ("coral", (0.95, 0.50, 0.45)),
+        ("lemon", (0.95, 0.92, 0.35)),
+        ("plum", (0.35, 0.12, 0.35)),
+        ("sand", (0.86, 0.80, 0.55)),
     ),
     object_variants=(2, 3),
     light_intensity=(0.35, 1.00),
@@ -139,8 +181,9 @@ def layout_seed(domain: str, index: int) -> int:
 
 def check_layout_seed(domain: str, seed: int) -> None:
     if seed % 2 != get_domain(domain).layout_parity:
-        raise ConfigError(f"layout seed {seed} belongs to the other domain than '{domain}' "
-                          f"(train uses even seeds, shifted odd ones)")
+        raise ConfigError(
+            f"layout seed {seed} belongs to the other domain than '{domain}' (train uses even seeds, shifted odd ones)"
+        )
 
 
 @dataclass(frozen=True)
@@ -148,7 +191,7 @@ class VisualParams:
     """Concrete look of one scene, drawn from a domain."""
 
     domain: str
-    floor_textures: tuple[TextureSpec, ...]     # one per room
+    floor_textures: tuple[TextureSpec, ...]  # one per room
     wall_texture: TextureSpec
     light_dir: tuple[float, float, float]
     light_rgb: tuple[float, float, float]
@@ -156,8 +199,8 @@ class VisualParams:
     camera_height_offset: float
     hfov_offset_deg: float
     noise_std: float
-    blur_kernel: int                            # 1 = no blur
-    room_styles: tuple["RoomStyle", ...] = ()   # rooms restyled by a scenario (a visual transition)
+    blur_kernel: int  # 1 = no blur
+    room_styles: tuple["RoomStyle", ...] = ()  # rooms restyled by a scenario (a visual transition)
 
 
 @dataclass(frozen=True)
@@ -177,9 +220,13 @@ def room_style(room: int, domain: str, seed: int) -> RoomStyle:
     spec = get_domain(domain)
     rng = np.random.default_rng([int(seed), 104729, spec.layout_parity])
     tint = np.array(spec.light_tints[int(rng.integers(len(spec.light_tints)))])
-    return RoomStyle(int(room), domain, spec.floor_textures[int(rng.integers(len(spec.floor_textures)))],
-                     spec.wall_textures[int(rng.integers(len(spec.wall_textures)))],
-                     tuple(float(v) for v in tint * rng.uniform(*spec.light_intensity)))
+    return RoomStyle(
+        int(room),
+        domain,
+        spec.floor_textures[int(rng.integers(len(spec.floor_textures)))],
+        spec.wall_textures[int(rng.integers(len(spec.wall_textures)))],
+        tuple(float(v) for v in tint * rng.uniform(*spec.light_intensity)),
+    )
 
 
 def _jitter(rng: np.random.Generator, lo_hi: tuple[float, float]) -> float:

@@ -33,7 +33,7 @@ class ObjectNavEpisode:
     scenario: str
     domain: str
     scene_seed: int
-    start: tuple[float, float, float]              # (x, y, yaw) in our world frame
+    start: tuple[float, float, float]  # (x, y, yaw) in our world frame
     object_category: str
     geodesic_distance: float
     euclidean_distance: float
@@ -64,24 +64,35 @@ def goals_key(scene_id: str, category: str) -> str:
     return f"{os.path.basename(scene_id)}_{category}"
 
 
-def episodes_to_json(episodes: list[ObjectNavEpisode], goals_by_category: dict[str, list[dict]],
-                     meta: dict | None = None) -> dict:
+def episodes_to_json(
+    episodes: list[ObjectNavEpisode], goals_by_category: dict[str, list[dict]], meta: dict | None = None
+) -> dict:
     out = []
     for ep in episodes:
-        out.append({
-            "episode_id": ep.episode_id,
-            "scene_id": ep.scene_id,
-            "start_position": to_habitat_position(ep.start[0], ep.start[1]),
-            "start_rotation": yaw_to_habitat_quat(ep.start[2]),
-            "object_category": ep.object_category,
-            "info": {"geodesic_distance": ep.geodesic_distance, "euclidean_distance": ep.euclidean_distance,
-                     "closest_goal_object_id": ep.closest_goal_object_id},
-            "goals": [],
-            "start_room": None,
-            "shortest_paths": None,
-            "aqf": {"scenario": ep.scenario, "domain": ep.domain, "scene_seed": ep.scene_seed,
-                    "start_yaw": ep.start[2], "scene_edit": ep.scene_edit},
-        })
+        out.append(
+            {
+                "episode_id": ep.episode_id,
+                "scene_id": ep.scene_id,
+                "start_position": to_habitat_position(ep.start[0], ep.start[1]),
+                "start_rotation": yaw_to_habitat_quat(ep.start[2]),
+                "object_category": ep.object_category,
+                "info": {
+                    "geodesic_distance": ep.geodesic_distance,
+                    "euclidean_distance": ep.euclidean_distance,
+                    "closest_goal_object_id": ep.closest_goal_object_id,
+                },
+                "goals": [],
+                "start_room": None,
+                "shortest_paths": None,
+                "aqf": {
+                    "scenario": ep.scenario,
+                    "domain": ep.domain,
+                    "scene_seed": ep.scene_seed,
+                    "start_yaw": ep.start[2],
+                    "scene_edit": ep.scene_edit,
+                },
+            }
+        )
     return {
         "episodes": out,
         "goals_by_category": goals_by_category,
@@ -96,20 +107,31 @@ def goal_entries(scene_id: str, category: str, objects: list, view_points: dict[
     entries = []
     for obj in objects:
         vps = view_points.get(obj.index, np.zeros((0, 2)))
-        entries.append({
-            "object_id": int(obj.index),
-            "object_name": f"{category}_{obj.index}",
-            "object_category": category,
-            "position": to_habitat_position(obj.center[0], obj.center[1], obj.size[2] / 2),
-            "view_points": [{"agent_state": {"position": to_habitat_position(p[0], p[1]),
-                                             "rotation": [0.0, 0.0, 0.0, 1.0]}, "iou": 1.0} for p in vps],
-            "scene_id": scene_id,
-        })
+        entries.append(
+            {
+                "object_id": int(obj.index),
+                "object_name": f"{category}_{obj.index}",
+                "object_category": category,
+                "position": to_habitat_position(obj.center[0], obj.center[1], obj.size[2] / 2),
+                "view_points": [
+                    {
+                        "agent_state": {"position": to_habitat_position(p[0], p[1]), "rotation": [0.0, 0.0, 0.0, 1.0]},
+                        "iou": 1.0,
+                    }
+                    for p in vps
+                ],
+                "scene_id": scene_id,
+            }
+        )
     return entries
 
 
-def save_episodes(path: str | os.PathLike, episodes: list[ObjectNavEpisode],
-                  goals_by_category: dict[str, list[dict]], meta: dict | None = None) -> Path:
+def save_episodes(
+    path: str | os.PathLike,
+    episodes: list[ObjectNavEpisode],
+    goals_by_category: dict[str, list[dict]],
+    meta: dict | None = None,
+) -> Path:
     """Writes a Habitat-style ``.json.gz`` atomically."""
     if not str(path).endswith(".json.gz"):
         raise EpisodeFileError(f"episode file '{path}' must end in .json.gz")
@@ -141,15 +163,21 @@ def load_episodes(path: str | os.PathLike) -> EpisodeFile:
             x, y = from_habitat_position(e["start_position"])
             yaw = float(extra.get("start_yaw", habitat_quat_to_yaw(e["start_rotation"])))
             info = e.get("info", {})
-            eps.append(ObjectNavEpisode(
-                episode_id=str(e["episode_id"]), scene_id=str(e["scene_id"]),
-                scenario=str(extra.get("scenario", "objectnav")), domain=str(extra.get("domain", "train")),
-                scene_seed=int(extra.get("scene_seed", -1)), start=(x, y, yaw),
-                object_category=str(e["object_category"]),
-                geodesic_distance=float(info.get("geodesic_distance", float("nan"))),
-                euclidean_distance=float(info.get("euclidean_distance", float("nan"))),
-                closest_goal_object_id=int(info.get("closest_goal_object_id", -1)),
-                scene_edit=dict(extra.get("scene_edit", {}))))
+            eps.append(
+                ObjectNavEpisode(
+                    episode_id=str(e["episode_id"]),
+                    scene_id=str(e["scene_id"]),
+                    scenario=str(extra.get("scenario", "objectnav")),
+                    domain=str(extra.get("domain", "train")),
+                    scene_seed=int(extra.get("scene_seed", -1)),
+                    start=(x, y, yaw),
+                    object_category=str(e["object_category"]),
+                    geodesic_distance=float(info.get("geodesic_distance", float("nan"))),
+                    euclidean_distance=float(info.get("euclidean_distance", float("nan"))),
+                    closest_goal_object_id=int(info.get("closest_goal_object_id", -1)),
+                    scene_edit=dict(extra.get("scene_edit", {})),
+                )
+            )
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             raise EpisodeFileError(f"episode {i} in '{p}' is malformed: missing or bad field {exc}") from None
     return EpisodeFile(eps, dict(data.get("goals_by_category", {})), dict(data.get("aqf", {})))

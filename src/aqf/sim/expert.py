@@ -15,7 +15,7 @@ from aqf.sim.world import World, spl
 
 @dataclass
 class ExpertRollout:
-    poses: np.ndarray          # (T, 3) world (x, y, yaw) at every sim step, start included
+    poses: np.ndarray  # (T, 3) world (x, y, yaw) at every sim step, start included
     path: PlannedPath
     collisions: int
     called_stop: bool
@@ -26,8 +26,8 @@ class ExpertRollout:
     goal_object: int
 
 
-CORNER_RADIUS = 0.1         # m: how early the expert starts turning around a path vertex
-TURN_IN_PLACE_DEG = 30.0    # heading errors above this are turned away before driving
+CORNER_RADIUS = 0.1  # m: how early the expert starts turning around a path vertex
+TURN_IN_PLACE_DEG = 30.0  # heading errors above this are turned away before driving
 
 
 def _lookahead_point(path: np.ndarray, cum: np.ndarray, xy: np.ndarray, lookahead: float, s_min: float):
@@ -42,7 +42,7 @@ def _lookahead_point(path: np.ndarray, cum: np.ndarray, xy: np.ndarray, lookahea
         d_all = np.linalg.norm(a + u[:, None] * seg - xy[None], axis=1)
         ok &= s_all >= s_min - 1e-9
         if ok.any():
-            k = int(np.flatnonzero(ok)[np.argmin(d_all[ok])])   # first of equally near segments, as before
+            k = int(np.flatnonzero(ok)[np.argmin(d_all[ok])])  # first of equally near segments, as before
             best_s = float(s_all[k])
     # Do not look past the next vertex until within CORNER_RADIUS of it: string-pulled segments are
     # clear with half the planner's clearance, and cutting a corner by more than that could touch.
@@ -106,6 +106,13 @@ def run_expert(world: World, start: Pose, category: str, max_time: float = 300.0
     shortest = world.distance_to_goal(category, start.xy)
     success = called_stop and d_goal <= cfg.episode.success_distance
     return ExpertRollout(
-        poses=np.asarray(poses), path=plan, collisions=robot.collisions, called_stop=called_stop,
-        success=success, spl=spl(success, shortest, robot.path_length), distance_to_goal=d_goal,
-        path_length=robot.path_length, goal_object=-1 if goal_obj is None else goal_obj)
+        poses=np.asarray(poses),
+        path=plan,
+        collisions=robot.collisions,
+        called_stop=called_stop,
+        success=success,
+        spl=spl(success, shortest, robot.path_length),
+        distance_to_goal=d_goal,
+        path_length=robot.path_length,
+        goal_object=-1 if goal_obj is None else goal_obj,
+    )

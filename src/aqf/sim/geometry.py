@@ -12,9 +12,8 @@ Shapes are stored as arrays so each query is one vectorised numpy expression ove
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import math
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -86,8 +85,12 @@ class Footprints:
         outside = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0))
         inside = np.minimum(np.maximum(qx, qy), 0.0)
         d_box = outside + inside
-        d_circ = np.hypot(points[:, None, 0] - self.circle_center[None, :, 0],
-                          points[:, None, 1] - self.circle_center[None, :, 1]) - self.circle_radius[None, :]
+        d_circ = (
+            np.hypot(
+                points[:, None, 0] - self.circle_center[None, :, 0], points[:, None, 1] - self.circle_center[None, :, 1]
+            )
+            - self.circle_radius[None, :]
+        )
         return np.concatenate([d_box, d_circ], axis=1)
 
     def distance(self, points: np.ndarray) -> np.ndarray:
@@ -108,8 +111,10 @@ class Footprints:
         ext_x = np.abs(self._cos) * self.box_half[:, 0] + np.abs(self._sin) * self.box_half[:, 1]
         ext_y = np.abs(self._sin) * self.box_half[:, 0] + np.abs(self._cos) * self.box_half[:, 1]
         items = [(self.box_center[k], ext_x[k], ext_y[k], k, True) for k in range(len(self.box_center))]
-        items += [(self.circle_center[k], self.circle_radius[k], self.circle_radius[k], k, False)
-                  for k in range(len(self.circle_center))]
+        items += [
+            (self.circle_center[k], self.circle_radius[k], self.circle_radius[k], k, False)
+            for k in range(len(self.circle_center))
+        ]
         for c, ex, ey, k, is_box in items:
             i0 = max(0, int(np.floor((c[0] - ex - cap - ox) / cell)))
             i1 = min(nx, int(np.ceil((c[0] + ex + cap - ox) / cell)) + 1)
@@ -136,13 +141,28 @@ class Footprints:
         hi = np.asarray(hi, dtype=np.float64) + margin
         ext_x = np.abs(self._cos) * self.box_half[:, 0] + np.abs(self._sin) * self.box_half[:, 1]
         ext_y = np.abs(self._sin) * self.box_half[:, 0] + np.abs(self._cos) * self.box_half[:, 1]
-        bx = ((self.box_center[:, 0] + ext_x >= lo[0]) & (self.box_center[:, 0] - ext_x <= hi[0])
-              & (self.box_center[:, 1] + ext_y >= lo[1]) & (self.box_center[:, 1] - ext_y <= hi[1]))
+        bx = (
+            (self.box_center[:, 0] + ext_x >= lo[0])
+            & (self.box_center[:, 0] - ext_x <= hi[0])
+            & (self.box_center[:, 1] + ext_y >= lo[1])
+            & (self.box_center[:, 1] - ext_y <= hi[1])
+        )
         r = self.circle_radius
-        cx = ((self.circle_center[:, 0] + r >= lo[0]) & (self.circle_center[:, 0] - r <= hi[0])
-              & (self.circle_center[:, 1] + r >= lo[1]) & (self.circle_center[:, 1] - r <= hi[1]))
-        return Footprints(self.box_center[bx], self.box_half[bx], self.box_yaw[bx], self.box_owner[bx],
-                          self.circle_center[cx], self.circle_radius[cx], self.circle_owner[cx])
+        cx = (
+            (self.circle_center[:, 0] + r >= lo[0])
+            & (self.circle_center[:, 0] - r <= hi[0])
+            & (self.circle_center[:, 1] + r >= lo[1])
+            & (self.circle_center[:, 1] - r <= hi[1])
+        )
+        return Footprints(
+            self.box_center[bx],
+            self.box_half[bx],
+            self.box_yaw[bx],
+            self.box_owner[bx],
+            self.circle_center[cx],
+            self.circle_radius[cx],
+            self.circle_owner[cx],
+        )
 
     def owners(self) -> np.ndarray:
         return np.concatenate([self.box_owner, self.circle_owner])
@@ -159,8 +179,9 @@ class Footprints:
             (t, owner): t in [0, 1] is the fraction of the motion completed at first contact (1.0 and
             owner None when the motion is free). A disc that already penetrates returns t = 0.
         """
-        t, owner = self.sweep_batch(np.asarray(p0, dtype=np.float64)[None],
-                                    np.asarray(p1, dtype=np.float64)[None], radius)
+        t, owner = self.sweep_batch(
+            np.asarray(p0, dtype=np.float64)[None], np.asarray(p1, dtype=np.float64)[None], radius
+        )
         return float(t[0]), (None if owner[0] < -1 else int(owner[0]))
 
     def sweep_batch(self, p0: np.ndarray, p1: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:

@@ -16,9 +16,11 @@ import sys
 from aqf.errors import GLUnavailableError
 
 GL_PACKAGES = {"egl": "libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0", "osmesa": "libosmesa6"}
-_PROBE = ("import mujoco, numpy as np\n"
-          "m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size=\"1\"/></worldbody></mujoco>')\n"
-          "r = mujoco.Renderer(m, 8, 8); r.update_scene(mujoco.MjData(m)); r.render(); print('ok')\n")
+_PROBE = (
+    "import mujoco, numpy as np\n"
+    "m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size=\"1\"/></worldbody></mujoco>')\n"
+    "r = mujoco.Renderer(m, 8, 8); r.update_scene(mujoco.MjData(m)); r.render(); print('ok')\n"
+)
 _state: dict[str, str | None] = {"backend": None, "error": None}
 
 
@@ -43,7 +45,7 @@ def configure_gl(preferred: str = "auto") -> str | None:
     if current:
         _state["backend"] = current
         return current
-    if "mujoco" in sys.modules:          # too late to choose: MuJoCo already read the variable
+    if "mujoco" in sys.modules:  # too late to choose: MuJoCo already read the variable
         return None
     order = ["egl", "osmesa"] if preferred == "auto" else [preferred]
     errors = []
@@ -68,19 +70,22 @@ def require_gl() -> str:
         pkgs = " / ".join(f"{k}: {v}" for k, v in GL_PACKAGES.items())
         raise GLUnavailableError(
             f"offscreen rendering unavailable (neither EGL nor OSMesa started: {_state['error']}); "
-            f"install the Debian packages ({pkgs}) or run `make setup` as root")
+            f"install the Debian packages ({pkgs}) or run `make setup` as root"
+        )
     return backend or os.environ.get("MUJOCO_GL", "")
 
 
 def render_error(exc: BaseException) -> GLUnavailableError:
     backend = os.environ.get("MUJOCO_GL", "egl")
     pkgs = GL_PACKAGES.get(backend, GL_PACKAGES["egl"])
-    return GLUnavailableError(f"cannot start {backend} rendering ({type(exc).__name__}: {exc}); "
-                              f"missing system libraries? install: {pkgs}")
+    return GLUnavailableError(
+        f"cannot start {backend} rendering ({type(exc).__name__}: {exc}); missing system libraries? install: {pkgs}"
+    )
 
 
 def import_mujoco():
     """Imports MuJoCo after the GL backend has been chosen (use this instead of ``import mujoco``)."""
     configure_gl()
     import mujoco  # noqa: PLC0415  (import deliberately deferred until MUJOCO_GL is set)
+
     return mujoco

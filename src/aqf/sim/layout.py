@@ -21,19 +21,41 @@ from aqf.sim.objects import Part, SceneObject, Shape, build_object
 from aqf.sim.scene import Doorway, Room, SceneSpec, build_footprints, shape_points
 
 DOOR_HEIGHT = 2.1
-PASSAGE_GAP = 0.75          # free gap kept between free-standing furniture (robot + clearance)
+PASSAGE_GAP = 0.75  # free gap kept between free-standing furniture (robot + clearance)
 
 # (category, placement, required) per room kind; placement: wall | free | corner | by_table
 ROOM_FURNITURE = {
-    "kitchen": [("fridge", "wall", True), ("cabinet", "wall", False), ("table", "free", False),
-                ("chair", "by_table", False), ("chair", "by_table", False), ("plant", "corner", False)],
-    "living": [("sofa", "wall", True), ("tv", "wall", True), ("table", "free", False),
-               ("chair", "free", False), ("plant", "corner", False), ("cabinet", "wall", False)],
-    "bedroom": [("bed", "wall", True), ("cabinet", "wall", False), ("plant", "corner", False),
-                ("chair", "free", False), ("tv", "wall", False)],
+    "kitchen": [
+        ("fridge", "wall", True),
+        ("cabinet", "wall", False),
+        ("table", "free", False),
+        ("chair", "by_table", False),
+        ("chair", "by_table", False),
+        ("plant", "corner", False),
+    ],
+    "living": [
+        ("sofa", "wall", True),
+        ("tv", "wall", True),
+        ("table", "free", False),
+        ("chair", "free", False),
+        ("plant", "corner", False),
+        ("cabinet", "wall", False),
+    ],
+    "bedroom": [
+        ("bed", "wall", True),
+        ("cabinet", "wall", False),
+        ("plant", "corner", False),
+        ("chair", "free", False),
+        ("tv", "wall", False),
+    ],
     "bathroom": [("toilet", "wall", True), ("cabinet", "wall", False), ("plant", "corner", False)],
-    "study": [("table", "wall", True), ("chair", "by_table", False), ("cabinet", "wall", False),
-              ("plant", "corner", False), ("sofa", "wall", False)],
+    "study": [
+        ("table", "wall", True),
+        ("chair", "by_table", False),
+        ("cabinet", "wall", False),
+        ("plant", "corner", False),
+        ("sofa", "wall", False),
+    ],
     "corridor": [("plant", "corner", False), ("cabinet", "wall", False)],
 }
 ROOM_ORDER = ["living", "kitchen", "bedroom", "bathroom", "study", "bedroom", "study"]
@@ -90,12 +112,12 @@ def split_rooms(rng: np.random.Generator, width: float, depth: float, cfg: Scene
 
 def _shared_edge(a, b, tol=1e-6):
     """(axis, coord, lo, hi) of the wall shared by rectangles a and b, or None."""
-    for (p, q) in ((a, b), (b, a)):
-        if abs(p[2] - q[0]) < tol:            # p's east side = q's west side: wall runs along y
+    for p, q in ((a, b), (b, a)):
+        if abs(p[2] - q[0]) < tol:  # p's east side = q's west side: wall runs along y
             lo, hi = max(p[1], q[1]), min(p[3], q[3])
             if hi > lo:
                 return ("y", p[2], lo, hi)
-        if abs(p[3] - q[1]) < tol:            # p's north side = q's south side: wall runs along x
+        if abs(p[3] - q[1]) < tol:  # p's north side = q's south side: wall runs along x
             lo, hi = max(p[0], q[0]), min(p[2], q[2])
             if hi > lo:
                 return ("x", p[3], lo, hi)
@@ -112,7 +134,7 @@ def place_doors(rng, rects, corridor, cfg: SceneConfig) -> list[Doorway]:
                 edges.append((i, j, e))
     order = rng.permutation(len(edges))
     edges = [edges[k] for k in order]
-    edges.sort(key=lambda e: 0 if corridor in (e[0], e[1]) else 1)   # rooms open onto the corridor
+    edges.sort(key=lambda e: 0 if corridor in (e[0], e[1]) else 1)  # rooms open onto the corridor
     parent = list(range(len(rects)))
 
     def find(a):
@@ -154,8 +176,11 @@ def build_walls(rects, doors: list[Doorway], t: float) -> list[Shape]:
                 merged[-1][1] = max(merged[-1][1], b)
             else:
                 merged.append([a, b])
-        gaps = sorted((d.center[0] if axis == "x" else d.center[1], d.width) for d in doors
-                      if d.axis == axis and abs((d.center[1] if axis == "x" else d.center[0]) - coord) < 1e-6)
+        gaps = sorted(
+            (d.center[0] if axis == "x" else d.center[1], d.width)
+            for d in doors
+            if d.axis == axis and abs((d.center[1] if axis == "x" else d.center[0]) - coord) < 1e-6
+        )
         for a, b in merged:
             pieces, cur = [], [a - t / 2, True]
             for g, w in gaps:
@@ -177,33 +202,58 @@ def build_walls(rects, doors: list[Doorway], t: float) -> list[Shape]:
 def make_door(index: int, door: Doorway, rng, variant: int, rgb, t: float, wall_height: float) -> SceneObject:
     """A door object: frame (two jambs and a lintel) in the gap and an open leaf swung into a room."""
     w = door.width
-    yaw = 0.0 if door.axis == "y" else np.pi / 2       # local +x crosses the wall
+    yaw = 0.0 if door.axis == "y" else np.pi / 2  # local +x crosses the wall
     frame = tuple(float(v) for v in np.clip(np.asarray(rgb) * 0.9, 0, 1))
     jamb_hx, jamb_hy = t / 2 + 0.015, 0.04
-    parts = [Part("box", (0.0, s * (w / 2 - jamb_hy), DOOR_HEIGHT / 2), (jamb_hx, jamb_hy, DOOR_HEIGHT / 2),
-                  (*frame, 1.0)) for s in (-1, 1)]
-    parts.append(Part("box", (0.0, 0.0, (DOOR_HEIGHT + wall_height) / 2),
-                      (t / 2, w / 2, (wall_height - DOOR_HEIGHT) / 2), (1, 1, 1, 1), material="wall"))
+    parts = [
+        Part("box", (0.0, s * (w / 2 - jamb_hy), DOOR_HEIGHT / 2), (jamb_hx, jamb_hy, DOOR_HEIGHT / 2), (*frame, 1.0))
+        for s in (-1, 1)
+    ]
+    parts.append(
+        Part(
+            "box",
+            (0.0, 0.0, (DOOR_HEIGHT + wall_height) / 2),
+            (t / 2, w / 2, (wall_height - DOOR_HEIGHT) / 2),
+            (1, 1, 1, 1),
+            material="wall",
+        )
+    )
     parts.append(Part("box", (0.0, 0.0, DOOR_HEIGHT + 0.03), (jamb_hx, w / 2, 0.03), (*frame, 1.0)))
-    side = 1.0 if rng.random() < 0.5 else -1.0           # which room the leaf opens into
+    side = 1.0 if rng.random() < 0.5 else -1.0  # which room the leaf opens into
     hinge = 1.0 if rng.random() < 0.5 else -1.0
     leaf_len = w - 2 * jamb_hy - 0.02
     leaf_thick = 0.02 if variant in (0, 2) else 0.03
-    leaf = Part("box", (side * (jamb_hx + leaf_len / 2), hinge * (w / 2 - 2 * jamb_hy - leaf_thick), DOOR_HEIGHT / 2 - 0.02),
-                (leaf_len / 2, leaf_thick, DOOR_HEIGHT / 2 - 0.03), (*[float(v) for v in rgb], 1.0))
+    leaf = Part(
+        "box",
+        (side * (jamb_hx + leaf_len / 2), hinge * (w / 2 - 2 * jamb_hy - leaf_thick), DOOR_HEIGHT / 2 - 0.02),
+        (leaf_len / 2, leaf_thick, DOOR_HEIGHT / 2 - 0.03),
+        (*[float(v) for v in rgb], 1.0),
+    )
     parts.append(leaf)
     if variant in (1, 3):
-        parts.append(Part("box", (leaf.pos[0], leaf.pos[1], 1.0), (0.06, leaf_thick + 0.02, 0.015),
-                          (0.8, 0.75, 0.4, 1.0)))
+        parts.append(
+            Part("box", (leaf.pos[0], leaf.pos[1], 1.0), (0.06, leaf_thick + 0.02, 0.015), (0.8, 0.75, 0.4, 1.0))
+        )
     footprint = [Shape("box", (p.pos[0], p.pos[1]), (p.size[0], p.size[1])) for p in (parts[0], parts[1], leaf)]
-    return SceneObject(index=index, category="door", variant=variant, color="", center=door.center, yaw=yaw,
-                       size=(2 * jamb_hx, w, DOOR_HEIGHT), parts=parts, footprint=footprint,
-                       room=door.rooms[0])
+    return SceneObject(
+        index=index,
+        category="door",
+        variant=variant,
+        color="",
+        center=door.center,
+        yaw=yaw,
+        size=(2 * jamb_hx, w, DOOR_HEIGHT),
+        parts=parts,
+        footprint=footprint,
+        room=door.rooms[0],
+    )
 
 
 def assign_room_kinds(rng, rects, corridor) -> list[str]:
-    order = sorted((i for i in range(len(rects)) if i != corridor),
-                   key=lambda i: -(rects[i][2] - rects[i][0]) * (rects[i][3] - rects[i][1]))
+    order = sorted(
+        (i for i in range(len(rects)) if i != corridor),
+        key=lambda i: -(rects[i][2] - rects[i][0]) * (rects[i][3] - rects[i][1]),
+    )
     kinds = ["corridor"] * len(rects)
     names = list(ROOM_ORDER)
     # The smallest room is the bathroom when there are at least four rooms.
@@ -251,10 +301,14 @@ class _Placer:
         shapes = obj.world_shapes()
         lo = np.asarray(room.lo) + self.t / 2 + 0.01
         hi = np.asarray(room.hi) - self.t / 2 - 0.01
-        for sh in shapes:                  # cheap bounding test before sampling points
+        for sh in shapes:  # cheap bounding test before sampling points
             ext = sh.radius if sh.kind == "circle" else float(np.hypot(*sh.half))
-            if sh.center[0] + ext < lo[0] or sh.center[0] - ext > hi[0] or \
-                    sh.center[1] + ext < lo[1] or sh.center[1] - ext > hi[1]:
+            if (
+                sh.center[0] + ext < lo[0]
+                or sh.center[0] - ext > hi[0]
+                or sh.center[1] + ext < lo[1]
+                or sh.center[1] - ext > hi[1]
+            ):
                 return False
         pts = np.vstack([shape_points(s, step=0.08) for s in shapes])
         if (pts < lo).any() or (pts > hi).any():
@@ -270,17 +324,36 @@ class _Placer:
         return True
 
 
-def _try_place(rng, placer: _Placer, category: str, mode: str, room: Room, index: int, variant: int,
-               color: tuple[str, tuple], t: float) -> SceneObject | None:
+def _try_place(
+    rng,
+    placer: _Placer,
+    category: str,
+    mode: str,
+    room: Room,
+    index: int,
+    variant: int,
+    color: tuple[str, tuple],
+    t: float,
+) -> SceneObject | None:
     tables = [o for o in placer.placed if o.category == "table" and o.room == room.index]
     if mode == "by_table" and not tables:
         mode = "free"
-    parts, fp, size = build_object(category, variant, color[1], rng)   # one instance, many positions
+    parts, fp, size = build_object(category, variant, color[1], rng)  # one instance, many positions
     for _ in range(25):
-        obj = SceneObject(index=index, category=category, variant=variant, color=color[0], center=(0.0, 0.0),
-                          yaw=0.0, size=size, parts=parts, footprint=fp, room=room.index)
+        obj = SceneObject(
+            index=index,
+            category=category,
+            variant=variant,
+            color=color[0],
+            center=(0.0, 0.0),
+            yaw=0.0,
+            size=size,
+            parts=parts,
+            footprint=fp,
+            room=room.index,
+        )
         sh = fp[0]
-        back = -(sh.center[0] - (sh.half[0] if sh.kind == "box" else sh.radius))   # origin to back face
+        back = -(sh.center[0] - (sh.half[0] if sh.kind == "box" else sh.radius))  # origin to back face
         half_w = sh.half[1] if sh.kind == "box" else sh.radius
         (x0, y0), (x1, y1) = room.lo, room.hi
         inner = t / 2 + 0.03
@@ -289,10 +362,10 @@ def _try_place(rng, placer: _Placer, category: str, mode: str, room: Room, index
         if mode in ("wall", "corner"):
             side = int(rng.integers(4))
             yaw = [0.0, np.pi, np.pi / 2, -np.pi / 2][side]
-            if side in (0, 1):   # west / east wall, object faces +x / -x
+            if side in (0, 1):  # west / east wall, object faces +x / -x
                 normal = x0 + inner + back if side == 0 else x1 - inner - back
                 lo_a, hi_a = y0 + inner + half_w, y1 - inner - half_w
-            else:                # south / north wall, faces +y / -y
+            else:  # south / north wall, faces +y / -y
                 normal = y0 + inner + back if side == 2 else y1 - inner - back
                 lo_a, hi_a = x0 + inner + half_w, x1 - inner - half_w
             if lo_a > hi_a:
@@ -314,22 +387,27 @@ def _try_place(rng, placer: _Placer, category: str, mode: str, room: Room, index
         else:
             x = rng.uniform(x0 + 1.0, x1 - 1.0) if x1 - x0 > 2.0 else (x0 + x1) / 2
             y = rng.uniform(y0 + 1.0, y1 - 1.0) if y1 - y0 > 2.0 else (y0 + y1) / 2
-            yaw = float(rng.choice([0.0, np.pi / 2, np.pi, -np.pi / 2])) if category != "chair" \
+            yaw = (
+                float(rng.choice([0.0, np.pi / 2, np.pi, -np.pi / 2]))
+                if category != "chair"
                 else rng.uniform(-np.pi, np.pi)
+            )
         obj.center, obj.yaw = (float(x), float(y)), float(yaw)
         if placer.fits(obj, room, gap, allow_touch=touch):
             return obj
     return None
 
 
-def generate_apartment(seed: int, domain: str, cfg: SceneConfig, robot_radius: float = 0.18,
-                       clearance: float = 0.12) -> SceneSpec:
+def generate_apartment(
+    seed: int, domain: str, cfg: SceneConfig, robot_radius: float = 0.18, clearance: float = 0.12
+) -> SceneSpec:
     """A furnished apartment; pure function of (seed, domain, cfg). Raises AQFError if every attempt fails."""
     return generate_apartment_with_stats(seed, domain, cfg, robot_radius, clearance)[0]
 
 
-def generate_apartment_with_stats(seed: int, domain: str, cfg: SceneConfig, robot_radius: float = 0.18,
-                                  clearance: float = 0.12) -> tuple[SceneSpec, int]:
+def generate_apartment_with_stats(
+    seed: int, domain: str, cfg: SceneConfig, robot_radius: float = 0.18, clearance: float = 0.12
+) -> tuple[SceneSpec, int]:
     check_layout_seed(domain, seed)
     for attempt in range(cfg.max_attempts):
         rng = np.random.default_rng([int(seed), attempt, 104729])
@@ -337,8 +415,10 @@ def generate_apartment_with_stats(seed: int, domain: str, cfg: SceneConfig, robo
             return _generate(rng, seed, domain, cfg, robot_radius, clearance), attempt
         except _Rejected:
             continue
-    raise AQFError(f"no valid apartment for seed {seed} after {cfg.max_attempts} attempts; "
-                   f"loosen sim.scene (e.g. min_room_side) or raise sim.scene.max_attempts")
+    raise AQFError(
+        f"no valid apartment for seed {seed} after {cfg.max_attempts} attempts; "
+        f"loosen sim.scene (e.g. min_room_side) or raise sim.scene.max_attempts"
+    )
 
 
 def _generate(rng, seed, domain, cfg: SceneConfig, robot_radius: float, clearance: float) -> SceneSpec:
@@ -379,9 +459,20 @@ def _generate(rng, seed, domain, cfg: SceneConfig, robot_radius: float, clearanc
             objects.append(obj)
             placer.placed.append(obj)
     visual = sample_visual_params(domain, seed, len(rooms))
-    scene = SceneSpec(name=f"apartment-{domain}-{seed}", kind="apartment", domain=domain, seed=int(seed),
-                      lo=(0.0, 0.0), hi=(width, depth), wall_height=cfg.wall_height, rooms=rooms, doors=doors,
-                      walls=walls, objects=objects, visual=visual)
+    scene = SceneSpec(
+        name=f"apartment-{domain}-{seed}",
+        kind="apartment",
+        domain=domain,
+        seed=int(seed),
+        lo=(0.0, 0.0),
+        hi=(width, depth),
+        wall_height=cfg.wall_height,
+        rooms=rooms,
+        doors=doors,
+        walls=walls,
+        objects=objects,
+        visual=visual,
+    )
     _check_connected(scene, robot_radius, clearance)
     return scene
 

@@ -15,15 +15,31 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
 from scipy import ndimage
+from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from aqf.errors import UnreachableGoalError
 from aqf.sim.geometry import Footprints
 
-_OFFSETS = [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1),
-            (1, 2), (2, 1), (-1, 2), (-2, 1), (1, -2), (2, -1), (-1, -2), (-2, -1)]
+_OFFSETS = [
+    (1, 0),
+    (-1, 0),
+    (0, 1),
+    (0, -1),
+    (1, 1),
+    (1, -1),
+    (-1, 1),
+    (-1, -1),
+    (1, 2),
+    (2, 1),
+    (-1, 2),
+    (-2, 1),
+    (1, -2),
+    (2, -1),
+    (-1, -2),
+    (-2, -1),
+]
 
 
 @dataclass
@@ -47,8 +63,16 @@ class NavGrid:
         clearance_cost: extra per-metre cost near obstacles when planning (0 = shortest path).
     """
 
-    def __init__(self, footprints: Footprints, lo, hi, cell_size: float, robot_radius: float,
-                 clearance: float, clearance_cost: float = 0.0) -> None:
+    def __init__(
+        self,
+        footprints: Footprints,
+        lo,
+        hi,
+        cell_size: float,
+        robot_radius: float,
+        clearance: float,
+        clearance_cost: float = 0.0,
+    ) -> None:
         self.footprints = footprints
         self.cell = float(cell_size)
         self.radius = float(robot_radius)
@@ -59,7 +83,7 @@ class NavGrid:
         xs = self.origin[0] + (np.arange(self.nx) + 0.5) * self.cell
         ys = self.origin[1] + (np.arange(self.ny) + 0.5) * self.cell
         gx, gy = np.meshgrid(xs, ys)
-        self.centers = np.stack([gx.ravel(), gy.ravel()], axis=1)       # (ny*nx, 2), row-major in y
+        self.centers = np.stack([gx.ravel(), gy.ravel()], axis=1)  # (ny*nx, 2), row-major in y
         # Exact distances, clamped where they no longer matter (beyond radius + clearance + 1 m).
         cap = self.radius + self.clearance + 1.0
         self.sdf = footprints.distance_grid(self.origin, self.cell, self.nx, self.ny, cap).ravel()
@@ -67,14 +91,15 @@ class NavGrid:
         self.free_plan = self.sdf > self.radius + self.clearance
         self._clearance_cost = float(clearance_cost)
         self._graphs: dict[bool, object] = {}
-        self._trees: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}     # goal set -> (dist, pred)
+        self._trees: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}  # goal set -> (dist, pred)
         self._components: np.ndarray | None = None
 
     def graph(self, plan: bool):
         """Sparse 16-connected graph over metric-free (plan=False) or plan-free cells, built lazily."""
         if plan not in self._graphs:
-            self._graphs[plan] = self._graph(self.free_plan if plan else self.free_metric,
-                                             self._clearance_cost if plan else 0.0)
+            self._graphs[plan] = self._graph(
+                self.free_plan if plan else self.free_metric, self._clearance_cost if plan else 0.0
+            )
         return self._graphs[plan]
 
     # ------------------------------------------------------------------ indexing
@@ -98,12 +123,12 @@ class NavGrid:
             # source (j, i) -> target (j + dj, i + di); all cells the move sweeps over must be free
             j0, j1 = max(0, -dj), self.ny - max(0, dj)
             i0, i1 = max(0, -di), self.nx - max(0, di)
-            ok = grid[j0:j1, i0:i1] & grid[j0 + dj:j1 + dj, i0 + di:i1 + di]
+            ok = grid[j0:j1, i0:i1] & grid[j0 + dj : j1 + dj, i0 + di : i1 + di]
             if abs(di) + abs(dj) >= 2:
-                for (ci, cj) in _swept_cells(di, dj):
-                    ok &= grid[j0 + cj:j1 + cj, i0 + ci:i1 + ci]
+                for ci, cj in _swept_cells(di, dj):
+                    ok &= grid[j0 + cj : j1 + cj, i0 + ci : i1 + ci]
             src = idx[j0:j1, i0:i1][ok]
-            dst = idx[j0 + dj:j1 + dj, i0 + di:i1 + di][ok]
+            dst = idx[j0 + dj : j1 + dj, i0 + di : i1 + di][ok]
             length = self.cell * float(np.hypot(di, dj))
             w = np.full(len(src), length)
             if cost > 0.0:
@@ -113,8 +138,7 @@ class NavGrid:
             cols.append(dst)
             weights.append(w)
         n = self.nx * self.ny
-        return coo_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))),
-                          shape=(n, n)).tocsr()
+        return coo_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)).tocsr()
 
     # ------------------------------------------------------------------ distances
     def distance_field(self, sources: np.ndarray, *, plan: bool = False) -> np.ndarray:
@@ -199,8 +223,9 @@ class NavGrid:
         if key not in cache:
             if len(cache) >= 8:
                 cache.pop(next(iter(cache)))
-            dist, pred, _ = dijkstra(self.graph(True), directed=False, indices=goal_cells, min_only=True,
-                                     return_predecessors=True)
+            dist, pred, _ = dijkstra(
+                self.graph(True), directed=False, indices=goal_cells, min_only=True, return_predecessors=True
+            )
             cache[key] = (dist, pred)
         return cache[key]
 

@@ -30,7 +30,9 @@ def check_probe(name: str) -> str:
 def _segment_wall(a, b, t: float = WALL_T) -> Shape:
     a, b = np.asarray(a, float), np.asarray(b, float)
     d = b - a
-    return Shape("box", tuple((a + b) / 2), (float(np.linalg.norm(d) / 2 + t / 2), t / 2), yaw=float(np.arctan2(d[1], d[0])))
+    return Shape(
+        "box", tuple((a + b) / 2), (float(np.linalg.norm(d) / 2 + t / 2), t / 2), yaw=float(np.arctan2(d[1], d[0]))
+    )
 
 
 def _polyline(points) -> list[Shape]:
@@ -53,8 +55,11 @@ def _forbidden(walls: list[Shape], objects: list[SceneObject], grow: float) -> l
     polys = [_box_polygon(w.center, w.half, w.yaw, grow) for w in walls]
     for o in objects:
         for sh in o.world_shapes():
-            polys.append(_box_polygon(sh.center, sh.half, sh.yaw, grow) if sh.kind == "box"
-                         else _circle_polygon(sh.center, sh.radius + grow))
+            polys.append(
+                _box_polygon(sh.center, sh.half, sh.yaw, grow)
+                if sh.kind == "box"
+                else _circle_polygon(sh.center, sh.radius + grow)
+            )
     return polys
 
 
@@ -62,8 +67,9 @@ def _rect(x0, y0, x1, y1) -> list[list[float]]:
     return [[x0, y0], [x1, y0], [x1, y1], [x0, y1]]
 
 
-def build_probe(name: str, domain: str, seed: int, robot_radius: float = 0.18, n_views: int = 4,
-                wall_height: float = 2.5) -> SceneSpec:
+def build_probe(
+    name: str, domain: str, seed: int, robot_radius: float = 0.18, n_views: int = 4, wall_height: float = 2.5
+) -> SceneSpec:
     """A probe scene; pure function of (name, domain, seed)."""
     check_probe(name)
     spec = get_domain(domain)
@@ -72,23 +78,25 @@ def build_probe(name: str, domain: str, seed: int, robot_radius: float = 0.18, n
     regions: dict[str, list[list[float]]] = {}
     views = []
     if name == "bifurcation":
-        w = rng.uniform(1.8, 2.2) / 2            # stem half width
-        L = rng.uniform(4.0, 5.0)               # stem length
-        jw = rng.uniform(1.9, 2.3)              # junction depth (x)
-        arm = rng.uniform(4.0, 5.0)             # branch length
+        w = rng.uniform(1.8, 2.2) / 2  # stem half width
+        L = rng.uniform(4.0, 5.0)  # stem length
+        jw = rng.uniform(1.9, 2.3)  # junction depth (x)
+        arm = rng.uniform(4.0, 5.0)  # branch length
         x1, x2 = L, L + jw
-        r = rng.uniform(0.9, 1.3)               # curved wall radius, right-front corner
+        r = rng.uniform(0.9, 1.3)  # curved wall radius, right-front corner
         arc_c = np.array([x2, -w])
         arc = [arc_c + r * np.array([np.cos(t), np.sin(t)]) for t in np.linspace(np.pi / 2, np.pi, 7)]
-        walls = _polyline([(0, w), (x1, w), (x1, w + arm), (x2, w + arm), (x2, -w - arm), (x1, -w - arm),
-                           (x1, -w), (0, -w), (0, w)])
+        walls = _polyline(
+            [(0, w), (x1, w), (x1, w + arm), (x2, w + arm), (x2, -w - arm), (x1, -w - arm), (x1, -w), (0, -w), (0, w)]
+        )
         walls += _polyline(arc)
         lo, hi = (0.0, -w - arm), (x2, w + arm)
         rooms = [Room(0, "corridor", (0.0, -w), (x1, w)), Room(1, "hall", (x1, -w - arm), (x2, w + arm))]
         regions = {"left_branch": _rect(x1, w + 0.2, x2, w + arm), "right_branch": _rect(x1, -w - arm, x2, -w - 0.2)}
         for _ in range(n_views):
-            views.append((float(rng.uniform(0.8, L - 1.6)), float(rng.uniform(-0.25, 0.25)),
-                          float(rng.uniform(-0.15, 0.15))))
+            views.append(
+                (float(rng.uniform(0.8, L - 1.6)), float(rng.uniform(-0.25, 0.25)), float(rng.uniform(-0.15, 0.15)))
+            )
     elif name == "object_grounding":
         W, D = rng.uniform(6.5, 8.0), rng.uniform(6.0, 7.5)
         walls = _polyline([(0, -D / 2), (W, -D / 2), (W, D / 2), (0, D / 2), (0, -D / 2)])
@@ -101,10 +109,23 @@ def build_probe(name: str, domain: str, seed: int, robot_radius: float = 0.18, n
             variant = int(rng.choice(spec.object_variants))
             col = spec.palette[int(rng.integers(len(spec.palette)))]
             parts, fp, size = build_object(cat, variant, col[1], rng)
-            x = W - 0.15 - (fp[0].center[0] + (fp[0].half[0] if fp[0].kind == "box" else fp[0].radius)) \
-                if cat in ("fridge", "cabinet", "tv", "sofa", "toilet") else rng.uniform(W - 2.2, W - 1.4)
-            obj = SceneObject(index=k, category=cat, variant=variant, color=col[0], center=(float(x), float(y)),
-                              yaw=np.pi if cat != "table" else 0.0, size=size, parts=parts, footprint=fp, room=0)
+            x = (
+                W - 0.15 - (fp[0].center[0] + (fp[0].half[0] if fp[0].kind == "box" else fp[0].radius))
+                if cat in ("fridge", "cabinet", "tv", "sofa", "toilet")
+                else rng.uniform(W - 2.2, W - 1.4)
+            )
+            obj = SceneObject(
+                index=k,
+                category=cat,
+                variant=variant,
+                color=col[0],
+                center=(float(x), float(y)),
+                yaw=np.pi if cat != "table" else 0.0,
+                size=size,
+                parts=parts,
+                footprint=fp,
+                room=0,
+            )
             # face the robot's side (-x) so the front is visible
             obj.yaw = float(np.pi)
             objects.append(obj)
@@ -122,7 +143,20 @@ def build_probe(name: str, domain: str, seed: int, robot_radius: float = 0.18, n
         for _ in range(n_views):
             views.append((float(rng.uniform(0.6, 2.5)), float(rng.uniform(-0.2, 0.2)), float(rng.uniform(-0.1, 0.1))))
     visual = sample_visual_params(domain, int(seed) * 2 + spec.layout_parity, len(rooms))
-    return SceneSpec(name=f"probe-{name}-{domain}-{seed}", kind="probe", domain=domain, seed=int(seed),
-                     lo=(float(lo[0]), float(lo[1])), hi=(float(hi[0]), float(hi[1])), wall_height=wall_height,
-                     rooms=rooms, doors=[], walls=walls, objects=objects, visual=visual, regions=regions,
-                     forbidden=_forbidden(walls, objects, robot_radius), views=views)
+    return SceneSpec(
+        name=f"probe-{name}-{domain}-{seed}",
+        kind="probe",
+        domain=domain,
+        seed=int(seed),
+        lo=(float(lo[0]), float(lo[1])),
+        hi=(float(hi[0]), float(hi[1])),
+        wall_height=wall_height,
+        rooms=rooms,
+        doors=[],
+        walls=walls,
+        objects=objects,
+        visual=visual,
+        regions=regions,
+        forbidden=_forbidden(walls, objects, robot_radius),
+        views=views,
+    )

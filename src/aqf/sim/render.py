@@ -13,7 +13,7 @@ from aqf.sim.gl import import_mujoco, render_error, require_gl
 from aqf.sim.mjcf import scene_to_mjcf
 from aqf.sim.scene import SceneSpec
 
-BACKGROUND = -1          # segmentation label of walls, floor, ceiling
+BACKGROUND = -1  # segmentation label of walls, floor, ceiling
 
 
 class SceneRenderer:
@@ -26,8 +26,9 @@ class SceneRenderer:
         seed: seed of the sensor-noise generator.
     """
 
-    def __init__(self, scene: SceneSpec, camera: CameraConfig, render: RenderConfig | None = None,
-                 seed: int = 0) -> None:
+    def __init__(
+        self, scene: SceneSpec, camera: CameraConfig, render: RenderConfig | None = None, seed: int = 0
+    ) -> None:
         render = render or RenderConfig()
         require_gl()
         mujoco = import_mujoco()
@@ -40,7 +41,7 @@ class SceneRenderer:
             self._renderer = mujoco.Renderer(self.model, camera.height, camera.width)
         except Exception as exc:  # GL start failures surface as assorted exception types
             raise render_error(exc) from None
-        self._small: dict[int, object] = {}           # downscaled renderers for segmentation
+        self._small: dict[int, object] = {}  # downscaled renderers for segmentation
         self._cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, "rgb")
         self._rng = np.random.default_rng([int(seed), int(scene.seed), 31337])
         # geom id -> scene object index (BACKGROUND for walls / floor / ceiling)

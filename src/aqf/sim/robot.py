@@ -20,7 +20,7 @@ from aqf.sim.configuration_sim import ControllerConfig, RobotConfig
 from aqf.sim.geometry import Footprints, clamp, wrap_angle
 
 _BACKOFF = 2e-3
-_LOCAL_MARGIN = 0.75        # m: slack of the cached nearby-shape box
+_LOCAL_MARGIN = 0.75  # m: slack of the cached nearby-shape box
 
 
 @dataclass
@@ -60,9 +60,9 @@ class Robot:
         self.collisions = 0
         self.path_length = 0.0
         self.pose = Pose(pose.x, pose.y, pose.yaw)
-        self._local: Footprints | None = None            # shapes near the robot (see _nearby)
+        self._local: Footprints | None = None  # shapes near the robot (see _nearby)
         self._local_box = (np.zeros(2), np.zeros(2))
-        self._free = (np.zeros(2), -1.0)                 # a ball known to be free for the disc centre
+        self._free = (np.zeros(2), -1.0)  # a ball known to be free for the disc centre
         if footprints.disc_collides(self.pose.xy, cfg.radius):
             raise AQFError(f"start pose ({pose.x:.2f}, {pose.y:.2f}) overlaps an obstacle")
 
@@ -123,10 +123,10 @@ class Robot:
 class ExecutionResult:
     """What happened while executing a trajectory."""
 
-    poses: np.ndarray                       # (S + 1, 3) world poses at every sim step, start included
-    reached: np.ndarray                     # (K,) pose at the end of each waypoint's time slot
+    poses: np.ndarray  # (S + 1, 3) world poses at every sim step, start included
+    reached: np.ndarray  # (K,) pose at the end of each waypoint's time slot
     collided: bool
-    steps_executed: int                     # waypoints whose slot ran to completion
+    steps_executed: int  # waypoints whose slot ran to completion
     sim_steps: int = 0
     collision_owner: int | None = None
     extra: dict = field(default_factory=dict)

@@ -21,16 +21,24 @@ from aqf.sim.world import World
 def compose_frame(rgb: np.ndarray, world: World, pose, rollout: ExpertRollout, upto: int, category: str) -> np.ndarray:
     h = rgb.shape[0]
     goals = world.goals(category)
-    cv = draw_scene(world.scene, scale=30.0, view_points=goals.view_points, path=rollout.path.points,
-                    trail=rollout.poses[: upto + 1], robot=tuple(pose), robot_radius=world.cfg.robot.radius,
-                    labels=False)
+    cv = draw_scene(
+        world.scene,
+        scale=30.0,
+        view_points=goals.view_points,
+        path=rollout.path.points,
+        trail=rollout.poses[: upto + 1],
+        robot=tuple(pose),
+        robot_radius=world.cfg.robot.radius,
+        labels=False,
+    )
     m = Image.fromarray(cv.array())
     m = m.resize((max(1, int(m.width * h / m.height)), h), Image.BILINEAR)
     return np.concatenate([rgb, np.asarray(m)], axis=1)
 
 
-def render_rollout(world: World, episode: ObjectNavEpisode, out_path: str | Path, every: int = 4,
-                   fps: int = 8, max_frames: int = 400) -> ExpertRollout:
+def render_rollout(
+    world: World, episode: ObjectNavEpisode, out_path: str | Path, every: int = 4, fps: int = 8, max_frames: int = 400
+) -> ExpertRollout:
     """Runs the expert on ``episode`` and writes the video (format from the suffix: .gif or .mp4)."""
     out_path = Path(out_path)
     if out_path.suffix not in (".gif", ".mp4"):
@@ -52,6 +60,5 @@ def render_rollout(world: World, episode: ObjectNavEpisode, out_path: str | Path
         if out_path.suffix == ".gif":
             imageio.mimsave(tmp, frames, format="GIF", duration=1.0 / fps, loop=0)
         else:
-            imageio.mimsave(tmp, frames, format="FFMPEG", fps=fps, codec="libx264", quality=7,
-                            macro_block_size=1)
+            imageio.mimsave(tmp, frames, format="FFMPEG", fps=fps, codec="libx264", quality=7, macro_block_size=1)
     return rollout

@@ -23,10 +23,10 @@ from aqf.errors import UnreachableGoalError
 from aqf.sim.geometry import wrap_angle
 
 FAR_RANGE_M = (4.0, 8.0)
-EDGE_SHARE = 0.25                 # the target's centre lies within this outer share of the image width
-VISIBLE_MIN_FRAC = 0.004          # of the frame: counts as visible (the labeler's default)
-BARELY_VISIBLE_FRAC = 0.02        # of the frame: "barely visible" upper bound (turn-around)
-DISTRACTOR_MIN_FRAC = 0.03        # of the frame: a salient distractor
+EDGE_SHARE = 0.25  # the target's centre lies within this outer share of the image width
+VISIBLE_MIN_FRAC = 0.004  # of the frame: counts as visible (the labeler's default)
+BARELY_VISIBLE_FRAC = 0.02  # of the frame: "barely visible" upper bound (turn-around)
+DISTRACTOR_MIN_FRAC = 0.03  # of the frame: a salient distractor
 DISTRACTOR_MAX_BEARING_DEG = 30.0
 TURN_AROUND_GEODESIC_M = (1.5, 4.5)
 SHORT_SHARP_TURN_DEG, SHORT_SHARP_TURN_WITHIN_M = 70.0, 3.0
@@ -42,12 +42,16 @@ def scene_hfov_deg(world) -> float:
 def image_column_fraction(bearing: float, hfov_deg: float) -> float:
     """Where a point at ``bearing`` (radians, left positive) projects, as a fraction of the image
     width from the left edge (a pinhole camera; outside [0, 1] means out of view)."""
-    return float(0.5 - 0.5 * np.tan(bearing) / np.tan(np.deg2rad(hfov_deg) / 2)) if abs(bearing) < np.pi / 2 \
+    return (
+        float(0.5 - 0.5 * np.tan(bearing) / np.tan(np.deg2rad(hfov_deg) / 2))
+        if abs(bearing) < np.pi / 2
         else (float("-inf") if bearing > 0 else float("inf"))
+    )
 
 
-def edge_bearing_range(hfov_deg: float, edge_share: float = EDGE_SHARE, margin_deg: float = 2.0,
-                       inner_deg: float = 5.0) -> tuple[float, float]:
+def edge_bearing_range(
+    hfov_deg: float, edge_share: float = EDGE_SHARE, margin_deg: float = 2.0, inner_deg: float = 5.0
+) -> tuple[float, float]:
     """|bearing| range (radians) whose projection lies in the outer ``edge_share`` of the width, kept
     ``margin_deg`` inside that band and ``inner_deg`` inside the image edge."""
     half = np.deg2rad(hfov_deg) / 2
@@ -174,9 +178,13 @@ def candidate_turn_around(world, rng, stats, category: str):
     start, goal = got
     away = np.arctan2(*(np.asarray(world.scene.objects[goal].center) - start)[::-1]) + np.pi
     # face a distractor roughly opposite the target: another category's object in front
-    others = [o for o in world.scene.objects if o.category not in (category, "door")
-              and abs(bearing_to(start, away, o.center)) <= np.deg2rad(50)
-              and 0.8 <= float(np.linalg.norm(np.asarray(o.center) - start)) <= 5.0]
+    others = [
+        o
+        for o in world.scene.objects
+        if o.category not in (category, "door")
+        and abs(bearing_to(start, away, o.center)) <= np.deg2rad(50)
+        and 0.8 <= float(np.linalg.norm(np.asarray(o.center) - start)) <= 5.0
+    ]
     if not others:
         stats.reject("no distractor opposite the target")
         return None
@@ -187,9 +195,13 @@ def candidate_turn_around(world, rng, stats, category: str):
     if sum(px.get(o.index, 0) for o in world.scene.objects_of(category)) > BARELY_VISIBLE_FRAC * n:
         stats.reject("target more than barely visible")
         return None
-    salient = [o for o in world.scene.objects if o.category not in (category, "door")
-               and px.get(o.index, 0) >= DISTRACTOR_MIN_FRAC * n
-               and abs(bearing_to(start, yaw, o.center)) <= np.deg2rad(DISTRACTOR_MAX_BEARING_DEG)]
+    salient = [
+        o
+        for o in world.scene.objects
+        if o.category not in (category, "door")
+        and px.get(o.index, 0) >= DISTRACTOR_MIN_FRAC * n
+        and abs(bearing_to(start, yaw, o.center)) <= np.deg2rad(DISTRACTOR_MAX_BEARING_DEG)
+    ]
     if not salient:
         stats.reject("no salient distractor ahead")
         return None
@@ -213,6 +225,7 @@ def max_turn_within(points: np.ndarray, within: float) -> float:
 def crossed_doorway(world, points: np.ndarray, room: int):
     """The first doorway into room ``room`` that the polyline crosses (None if it stays out)."""
     from aqf.sim.geometry import densify_polyline
+
     dense = densify_polyline(points, 0.05)
     inside = np.array([world.scene.rooms[room].contains(p) for p in dense])
     if not inside.any() or inside[0]:
@@ -253,7 +266,13 @@ def candidate_sharp_turn(world, rng, stats, category: str):
         stats.reject("target visible from the start")
         return None
     other = "shifted" if world.scene.domain == "train" else "train"
-    edit = {"tag": f"restyle{obj.room}-{other}", "restyle_room": {"room": int(obj.room), "domain": other,
-                                                                     "seed": int(rng.integers(1 << 30)),
-                                                                     "door": int(door.index)}}
+    edit = {
+        "tag": f"restyle{obj.room}-{other}",
+        "restyle_room": {
+            "room": int(obj.room),
+            "domain": other,
+            "seed": int(rng.integers(1 << 30)),
+            "door": int(door.index),
+        },
+    }
     return start, yaw, edit

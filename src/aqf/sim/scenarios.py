@@ -36,24 +36,30 @@ from typing import Callable, Iterator
 import numpy as np
 
 from aqf.errors import AQFError, ConfigError, UnreachableGoalError, check_choice
-from aqf.sim.configuration_sim import SimConfig
 from aqf.sim import scenario_geometry as geom
+from aqf.sim.configuration_sim import SimConfig
 from aqf.sim.domains import get_domain, layout_seed, room_style
 from aqf.sim.episodes import ObjectNavEpisode, goal_entries, goals_key
 from aqf.sim.geometry import densify_polyline, wrap_angle
-from aqf.sim.scenario_geometry import max_turn_within
 from aqf.sim.layout import generate_apartment
 from aqf.sim.objects import SceneObject, build_object
 from aqf.sim.robot import Pose
+from aqf.sim.scenario_geometry import max_turn_within
 from aqf.sim.scene import SceneSpec
 from aqf.sim.world import World
 
 CLOSED_LOOP_SCENARIOS = ("fridge_far_target", "door_obstacle", "chair_turn_around", "table_sharp_turn")
 LONG_SCENARIOS = ("fridge_far_target_long", "chair_turn_around_long", "table_sharp_turn_long")
 SCENARIOS = CLOSED_LOOP_SCENARIOS + LONG_SCENARIOS + ("objectnav",)
-SCENARIO_GOAL = {"fridge_far_target": "fridge", "door_obstacle": "door", "chair_turn_around": "chair",
-                 "table_sharp_turn": "table", "fridge_far_target_long": "fridge",
-                 "chair_turn_around_long": "chair", "table_sharp_turn_long": "table"}
+SCENARIO_GOAL = {
+    "fridge_far_target": "fridge",
+    "door_obstacle": "door",
+    "chair_turn_around": "chair",
+    "table_sharp_turn": "table",
+    "fridge_far_target_long": "fridge",
+    "chair_turn_around_long": "chair",
+    "table_sharp_turn_long": "table",
+}
 SHARP_TURN_DEG, SHARP_TURN_WITHIN_M = 70.0, 4.0
 TURN_AROUND_DEG = 135.0
 FAR_TARGET_M = 6.0
@@ -97,9 +103,20 @@ def apply_scene_edit(scene: SceneSpec, edit: dict) -> SceneSpec:
     if add:
         rng = np.random.default_rng(int(add["shape_seed"]))
         parts, fp, size = build_object(add["category"], int(add["variant"]), add["rgb"], rng)
-        spec.objects.append(SceneObject(index=len(spec.objects), category=add["category"], variant=int(add["variant"]),
-                                        color=add["color"], center=tuple(add["center"]), yaw=float(add["yaw"]),
-                                        size=size, parts=parts, footprint=fp, room=int(add.get("room", -1))))
+        spec.objects.append(
+            SceneObject(
+                index=len(spec.objects),
+                category=add["category"],
+                variant=int(add["variant"]),
+                color=add["color"],
+                center=tuple(add["center"]),
+                yaw=float(add["yaw"]),
+                size=size,
+                parts=parts,
+                footprint=fp,
+                room=int(add.get("room", -1)),
+            )
+        )
     spec.name = f"{scene.name}-{edit['tag']}"
     return spec
 
@@ -122,17 +139,25 @@ def _bearing(start: np.ndarray, yaw: float, target) -> float:
     return float(abs(wrap_angle(np.arctan2(d[1], d[0]) - yaw)))
 
 
-def _make_episode(world: World, scenario: str, idx: int, start: np.ndarray, yaw: float, category: str,
-                  edit: dict | None = None) -> ObjectNavEpisode:
+def _make_episode(
+    world: World, scenario: str, idx: int, start: np.ndarray, yaw: float, category: str, edit: dict | None = None
+) -> ObjectNavEpisode:
     geo = world.distance_to_goal(category, start)
     goal = world.closest_goal_object(category, start)
     obj = world.scene.objects[goal]
     return ObjectNavEpisode(
-        episode_id=f"{scenario}-{world.scene.domain}-{idx:05d}", scene_id=scene_id_for(world.scene),
-        scenario=scenario, domain=world.scene.domain, scene_seed=world.scene.seed,
-        start=(float(start[0]), float(start[1]), float(wrap_angle(yaw))), object_category=category,
-        geodesic_distance=float(geo), euclidean_distance=float(np.linalg.norm(np.asarray(obj.center) - start)),
-        closest_goal_object_id=int(goal), scene_edit=dict(edit or {}))
+        episode_id=f"{scenario}-{world.scene.domain}-{idx:05d}",
+        scene_id=scene_id_for(world.scene),
+        scenario=scenario,
+        domain=world.scene.domain,
+        scene_seed=world.scene.seed,
+        start=(float(start[0]), float(start[1]), float(wrap_angle(yaw))),
+        object_category=category,
+        geodesic_distance=float(geo),
+        euclidean_distance=float(np.linalg.norm(np.asarray(obj.center) - start)),
+        closest_goal_object_id=int(goal),
+        scene_edit=dict(edit or {}),
+    )
 
 
 # --------------------------------------------------------------------------- per-scenario candidates
@@ -212,11 +237,20 @@ def _cand_door_obstacle(world, rng, stats, category):
     cat = ["plant", "chair", "cabinet"][int(rng.integers(3))]
     col = dom.palette[int(rng.integers(len(dom.palette)))]
     center = c + side * normal * rng.uniform(0.9, 1.3) + tangent * rng.uniform(-0.25, 0.25)
-    edit = {"tag": f"door{door.index}-obs{int(rng.integers(1 << 30))}",
-            "add_object": {"category": cat, "variant": int(rng.choice(dom.object_variants)), "color": col[0],
-                           "rgb": list(col[1]), "center": [float(center[0]), float(center[1])],
-                           "yaw": float(np.arctan2(side * normal[1], side * normal[0])),
-                           "shape_seed": int(rng.integers(1 << 30)), "room": -1, "door": door.index}}
+    edit = {
+        "tag": f"door{door.index}-obs{int(rng.integers(1 << 30))}",
+        "add_object": {
+            "category": cat,
+            "variant": int(rng.choice(dom.object_variants)),
+            "color": col[0],
+            "rgb": list(col[1]),
+            "center": [float(center[0]), float(center[1])],
+            "yaw": float(np.arctan2(side * normal[1], side * normal[0])),
+            "shape_seed": int(rng.integers(1 << 30)),
+            "room": -1,
+            "door": door.index,
+        },
+    }
     edited = apply_scene_edit(scene, edit)
     new_obj = edited.objects[-1]
     fp_before = scene.footprints()
@@ -258,15 +292,26 @@ def _path_passes(world: World, start: np.ndarray, category: str, owner: int, wit
     return bool(d.size) and float(d.min()) < within
 
 
-_CANDIDATES: dict[str, Callable] = {"fridge_far_target": geom.candidate_far_visible,
-                                    "door_obstacle": _cand_door_obstacle,
-                                    "chair_turn_around": geom.candidate_turn_around,
-                                    "table_sharp_turn": geom.candidate_sharp_turn,
-                                    "fridge_far_target_long": _cand_far, "chair_turn_around_long": _cand_turn_around,
-                                    "table_sharp_turn_long": _cand_sharp_turn}
+_CANDIDATES: dict[str, Callable] = {
+    "fridge_far_target": geom.candidate_far_visible,
+    "door_obstacle": _cand_door_obstacle,
+    "chair_turn_around": geom.candidate_turn_around,
+    "table_sharp_turn": geom.candidate_sharp_turn,
+    "fridge_far_target_long": _cand_far,
+    "chair_turn_around_long": _cand_turn_around,
+    "table_sharp_turn_long": _cand_sharp_turn,
+}
 # salts of the earlier scenario names are kept, so the long scenarios draw the episodes they always drew
-_SALT = {"fridge_far_target_long": 0, "door_obstacle": 1, "chair_turn_around_long": 2, "table_sharp_turn_long": 3,
-         "objectnav": 4, "fridge_far_target": 5, "chair_turn_around": 6, "table_sharp_turn": 7}
+_SALT = {
+    "fridge_far_target_long": 0,
+    "door_obstacle": 1,
+    "chair_turn_around_long": 2,
+    "table_sharp_turn_long": 3,
+    "objectnav": 4,
+    "fridge_far_target": 5,
+    "chair_turn_around": 6,
+    "table_sharp_turn": 7,
+}
 
 
 def scene_seeds(scenario: str, domain: str, seed: int) -> Iterator[int]:
@@ -277,10 +322,17 @@ def scene_seeds(scenario: str, domain: str, seed: int) -> Iterator[int]:
         k += 1
 
 
-def generate_episodes(scenario: str, domain: str, n: int, seed: int, cfg: SimConfig, per_scene: int = 4,
-                      tries_per_scene: int = 40, progress: Callable[[int], None] | None = None,
-                      any_category: bool = False
-                      ) -> tuple[list[ObjectNavEpisode], dict[str, World], GenerationStats]:
+def generate_episodes(
+    scenario: str,
+    domain: str,
+    n: int,
+    seed: int,
+    cfg: SimConfig,
+    per_scene: int = 4,
+    tries_per_scene: int = 40,
+    progress: Callable[[int], None] | None = None,
+    any_category: bool = False,
+) -> tuple[list[ObjectNavEpisode], dict[str, World], GenerationStats]:
     """``n`` episodes of ``scenario`` in ``domain``; returns episodes, their worlds (by scene_id) and stats.
 
     ``any_category``: draw each candidate's goal category from the scene (the scenario's geometry
@@ -288,8 +340,9 @@ def generate_episodes(scenario: str, domain: str, n: int, seed: int, cfg: SimCon
     stats = GenerationStats()
     episodes: list[ObjectNavEpisode] = []
     worlds: dict[str, World] = {}
-    for ep, world in iter_episodes(scenario, domain, n, seed, cfg, stats, per_scene, tries_per_scene,
-                                   any_category, close_finished=False):
+    for ep, world in iter_episodes(
+        scenario, domain, n, seed, cfg, stats, per_scene, tries_per_scene, any_category, close_finished=False
+    ):
         episodes.append(ep)
         worlds[ep.scene_id] = world
         if progress:
@@ -297,9 +350,18 @@ def generate_episodes(scenario: str, domain: str, n: int, seed: int, cfg: SimCon
     return episodes, worlds, stats
 
 
-def iter_episodes(scenario: str, domain: str, n: int, seed: int, cfg: SimConfig, stats: GenerationStats,
-                  per_scene: int = 4, tries_per_scene: int = 40, any_category: bool = False,
-                  close_finished: bool = True) -> Iterator[tuple[ObjectNavEpisode, World]]:
+def iter_episodes(
+    scenario: str,
+    domain: str,
+    n: int,
+    seed: int,
+    cfg: SimConfig,
+    stats: GenerationStats,
+    per_scene: int = 4,
+    tries_per_scene: int = 40,
+    any_category: bool = False,
+    close_finished: bool = True,
+) -> Iterator[tuple[ObjectNavEpisode, World]]:
     """The episodes of :func:`generate_episodes`, one at a time, with the world each one lives in;
     ``stats`` accumulates as they come.
 
@@ -317,13 +379,15 @@ def iter_episodes(scenario: str, domain: str, n: int, seed: int, cfg: SimConfig,
         if made >= n:
             break
         if stats.candidates > limit:
-            raise AQFError(f"scenario '{scenario}' produced only {made}/{n} episodes after "
-                           f"{stats.rejected} rejected candidates ({stats.reasons})")
+            raise AQFError(
+                f"scenario '{scenario}' produced only {made}/{n} episodes after "
+                f"{stats.rejected} rejected candidates ({stats.reasons})"
+            )
         scene = generate_apartment(sseed, domain, cfg.scene, cfg.robot.radius, cfg.planner.clearance)
         world = World(scene, cfg)
         stats.scenes += 1
         rng = np.random.default_rng([int(seed), int(sseed), _SALT[scenario]])
-        layout_worlds: dict[str, World] = {scene_id_for(scene): world}     # the layout and its edited copies
+        layout_worlds: dict[str, World] = {scene_id_for(scene): world}  # the layout and its edited copies
         accepted = 0
         for _ in range(tries_per_scene):
             if accepted >= per_scene or made >= n:
@@ -333,7 +397,9 @@ def iter_episodes(scenario: str, domain: str, n: int, seed: int, cfg: SimConfig,
                 category = scene.categories()[int(rng.integers(len(scene.categories())))]
             else:
                 category = SCENARIO_GOAL[scenario]
-            got = _cand_generic(world, rng, stats, category) if cand_fn is None else cand_fn(world, rng, stats, category)
+            got = (
+                _cand_generic(world, rng, stats, category) if cand_fn is None else cand_fn(world, rng, stats, category)
+            )
             if got is None:
                 continue
             start, yaw, extra = got
@@ -341,7 +407,7 @@ def iter_episodes(scenario: str, domain: str, n: int, seed: int, cfg: SimConfig,
             edit = None
             if isinstance(extra, tuple):
                 edit, w = extra
-            elif isinstance(extra, dict):          # a visual-only edit: same geometry, new look
+            elif isinstance(extra, dict):  # a visual-only edit: same geometry, new look
                 edit = extra
                 key = scene_id_for(apply_scene_edit(scene, edit))
                 w = layout_worlds.get(key) or World(apply_scene_edit(scene, edit), cfg)
@@ -369,15 +435,24 @@ def goals_by_category(episodes: list[ObjectNavEpisode], worlds: dict[str, World]
         key = goals_key(ep.scene_id, ep.object_category)
         if key not in goals:
             w = worlds[ep.scene_id]
-            goals[key] = goal_entries(ep.scene_id, ep.object_category, w.scene.objects_of(ep.object_category),
-                                      w.goals(ep.object_category).view_points)
+            goals[key] = goal_entries(
+                ep.scene_id,
+                ep.object_category,
+                w.scene.objects_of(ep.object_category),
+                w.goals(ep.object_category).view_points,
+            )
     return goals
 
 
 def episode_file_meta(cfg: SimConfig, seed: int, stats: GenerationStats) -> dict:
     """What an episode file records so that its scenes regenerate (see :func:`scene_for_episode`)."""
-    return {"scene_config": dataclasses.asdict(cfg.scene), "robot_radius": cfg.robot.radius,
-            "clearance": cfg.planner.clearance, "generator_seed": int(seed), "stats": vars(stats)}
+    return {
+        "scene_config": dataclasses.asdict(cfg.scene),
+        "robot_radius": cfg.robot.radius,
+        "clearance": cfg.planner.clearance,
+        "generator_seed": int(seed),
+        "stats": vars(stats),
+    }
 
 
 def start_pose(ep: ObjectNavEpisode) -> Pose:

@@ -18,7 +18,7 @@ from aqf.sim.objects import SceneObject, Shape
 @dataclass
 class Room:
     index: int
-    kind: str                               # living | kitchen | bedroom | bathroom | study | corridor | hall
+    kind: str  # living | kitchen | bedroom | bathroom | study | corridor | hall
     lo: tuple[float, float]
     hi: tuple[float, float]
 
@@ -40,13 +40,13 @@ class Doorway:
     axis: str
     width: float
     rooms: tuple[int, int]
-    object_index: int = -1                  # the "door" SceneObject filling it
+    object_index: int = -1  # the "door" SceneObject filling it
 
 
 @dataclass
 class SceneSpec:
     name: str
-    kind: str                               # "apartment" | "probe"
+    kind: str  # "apartment" | "probe"
     domain: str
     seed: int
     lo: tuple[float, float]
@@ -54,11 +54,11 @@ class SceneSpec:
     wall_height: float
     rooms: list[Room]
     doors: list[Doorway]
-    walls: list[Shape]                      # world boxes, owner -1
+    walls: list[Shape]  # world boxes, owner -1
     objects: list[SceneObject]
     visual: VisualParams
-    regions: dict[str, list[list[float]]] = field(default_factory=dict)    # named polygons (probes)
-    forbidden: list[list[list[float]]] = field(default_factory=list)       # polygons (probes)
+    regions: dict[str, list[list[float]]] = field(default_factory=dict)  # named polygons (probes)
+    forbidden: list[list[list[float]]] = field(default_factory=list)  # polygons (probes)
     views: list[tuple[float, float, float]] = field(default_factory=list)  # (x, y, yaw) probe views
     _fp: Footprints | None = field(default=None, repr=False, compare=False)
 
@@ -82,10 +82,12 @@ class SceneSpec:
 
     def geom_signature(self) -> tuple:
         """Hashable summary of the geometry (equality of two generations)."""
-        objs = tuple((o.category, o.variant, round(o.center[0], 6), round(o.center[1], 6), round(o.yaw, 6))
-                     for o in self.objects)
-        walls = tuple((round(w.center[0], 6), round(w.center[1], 6), round(w.half[0], 6), round(w.half[1], 6))
-                      for w in self.walls)
+        objs = tuple(
+            (o.category, o.variant, round(o.center[0], 6), round(o.center[1], 6), round(o.yaw, 6)) for o in self.objects
+        )
+        walls = tuple(
+            (round(w.center[0], 6), round(w.center[1], 6), round(w.half[0], 6), round(w.half[1], 6)) for w in self.walls
+        )
         return (self.lo, self.hi, walls, objs)
 
 
@@ -100,9 +102,12 @@ def build_footprints(walls: list[Shape], objects: list[SceneObject]) -> Footprin
             else:
                 circles.append((sh.center, sh.radius, o.index))
     return Footprints(
-        box_center=[b[0] for b in boxes], box_half=[b[1] for b in boxes],
-        box_yaw=[b[2] for b in boxes], box_owner=[b[3] for b in boxes],
-        circle_center=[c[0] for c in circles], circle_radius=[c[1] for c in circles],
+        box_center=[b[0] for b in boxes],
+        box_half=[b[1] for b in boxes],
+        box_yaw=[b[2] for b in boxes],
+        box_owner=[b[3] for b in boxes],
+        circle_center=[c[0] for c in circles],
+        circle_radius=[c[1] for c in circles],
         circle_owner=[c[2] for c in circles],
     )
 

@@ -9,13 +9,26 @@ from PIL import Image, ImageDraw
 from aqf.sim.scene import SceneSpec
 
 CATEGORY_COLORS = {
-    "chair": (230, 126, 34), "table": (142, 68, 173), "fridge": (41, 128, 185), "sofa": (192, 57, 43),
-    "bed": (22, 160, 133), "tv": (44, 62, 80), "toilet": (127, 140, 141), "plant": (39, 174, 96),
-    "cabinet": (160, 110, 60), "door": (120, 80, 40),
+    "chair": (230, 126, 34),
+    "table": (142, 68, 173),
+    "fridge": (41, 128, 185),
+    "sofa": (192, 57, 43),
+    "bed": (22, 160, 133),
+    "tv": (44, 62, 80),
+    "toilet": (127, 140, 141),
+    "plant": (39, 174, 96),
+    "cabinet": (160, 110, 60),
+    "door": (120, 80, 40),
 }
-ROOM_COLORS = {"living": (245, 240, 225), "kitchen": (235, 245, 235), "bedroom": (235, 238, 250),
-               "bathroom": (235, 250, 250), "study": (250, 240, 240), "corridor": (238, 238, 238),
-               "hall": (238, 238, 238)}
+ROOM_COLORS = {
+    "living": (245, 240, 225),
+    "kitchen": (235, 245, 235),
+    "bedroom": (235, 238, 250),
+    "bathroom": (235, 250, 250),
+    "study": (250, 240, 240),
+    "corridor": (238, 238, 238),
+    "hall": (238, 238, 238),
+}
 
 
 class MapCanvas:
@@ -59,13 +72,22 @@ class MapCanvas:
         return np.asarray(self.image)
 
 
-def draw_scene(scene: SceneSpec, scale: float = 40.0, view_points: dict | None = None,
-               path: np.ndarray | None = None, trail: np.ndarray | None = None,
-               robot: tuple | None = None, robot_radius: float = 0.18, labels: bool = True) -> MapCanvas:
+def draw_scene(
+    scene: SceneSpec,
+    scale: float = 40.0,
+    view_points: dict | None = None,
+    path: np.ndarray | None = None,
+    trail: np.ndarray | None = None,
+    robot: tuple | None = None,
+    robot_radius: float = 0.18,
+    labels: bool = True,
+) -> MapCanvas:
     cv = MapCanvas(scene, scale)
     for room in scene.rooms:
-        cv.polygon([room.lo, (room.hi[0], room.lo[1]), room.hi, (room.lo[0], room.hi[1])],
-                   fill=ROOM_COLORS.get(room.kind, (240, 240, 240)))
+        cv.polygon(
+            [room.lo, (room.hi[0], room.lo[1]), room.hi, (room.lo[0], room.hi[1])],
+            fill=ROOM_COLORS.get(room.kind, (240, 240, 240)),
+        )
     for name, poly in scene.regions.items():
         cv.polygon(poly, fill=(52, 152, 219, 50), outline=(52, 152, 219, 255))
     for poly in scene.forbidden:
@@ -97,5 +119,6 @@ def draw_scene(scene: SceneSpec, scale: float = 40.0, view_points: dict | None =
 
 def save_png(array: np.ndarray, path) -> None:
     from aqf.io import atomic_path
+
     with atomic_path(path) as tmp:
         Image.fromarray(array).save(tmp, format="PNG")

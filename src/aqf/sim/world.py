@@ -28,11 +28,11 @@ class GoalSet:
 
     category: str
     object_ids: list[int]
-    view_points: dict[int, np.ndarray]      # object index -> (V, 2) xy
+    view_points: dict[int, np.ndarray]  # object index -> (V, 2) xy
     cells: np.ndarray
-    field: np.ndarray                       # metric geodesic distance of each cell to the nearest view point
-    object_cells: dict[int, np.ndarray] = dataclasses.field(default_factory=dict)    # per instance
-    object_fields: dict[int, np.ndarray] = dataclasses.field(default_factory=dict)   # per instance, lazily
+    field: np.ndarray  # metric geodesic distance of each cell to the nearest view point
+    object_cells: dict[int, np.ndarray] = dataclasses.field(default_factory=dict)  # per instance
+    object_fields: dict[int, np.ndarray] = dataclasses.field(default_factory=dict)  # per instance, lazily
 
 
 class World:
@@ -41,8 +41,9 @@ class World:
         self.cfg = cfg
         self.footprints = scene.footprints()
         pc = cfg.planner
-        self.grid = NavGrid(self.footprints, scene.lo, scene.hi, pc.cell_size, cfg.robot.radius,
-                            pc.clearance, pc.clearance_cost)
+        self.grid = NavGrid(
+            self.footprints, scene.lo, scene.hi, pc.cell_size, cfg.robot.radius, pc.clearance, pc.clearance_cost
+        )
         self.controller = TrajectoryController(cfg.controller, cfg.robot)
         self._goals: dict[str, GoalSet] = {}
         self._renderer = None
@@ -52,13 +53,14 @@ class World:
         """Metric-free cell centres within the view radius of the object that see it (2-D line of sight)."""
         obj = self.scene.objects[object_index]
         fp = self.footprints
-        mask = (fp.owners() == object_index)
+        mask = fp.owners() == object_index
         if not mask.any():
             return np.zeros((0, 2))
         radius = self.cfg.episode.view_point_radius
         reach = radius + float(np.max(obj.size[:2]))
-        near = np.nonzero(self.grid.free_metric
-                          & (np.abs(self.grid.centers - np.asarray(obj.center)[None]).max(axis=1) <= reach))[0]
+        near = np.nonzero(
+            self.grid.free_metric & (np.abs(self.grid.centers - np.asarray(obj.center)[None]).max(axis=1) <= reach)
+        )[0]
         d_obj = fp.shape_distances(self.grid.centers[near])[:, mask].min(axis=1)
         cand = near[d_obj <= radius]
         if len(cand) == 0:
@@ -79,8 +81,9 @@ class World:
                 ids.append(obj.index)
                 vps[obj.index] = pts
                 obj_cells[obj.index] = np.unique(np.asarray([self.grid.cell_of(p) for p in pts], dtype=np.int64))
-            cells_arr = np.unique(np.concatenate(list(obj_cells.values()))) if obj_cells \
-                else np.zeros(0, dtype=np.int64)
+            cells_arr = (
+                np.unique(np.concatenate(list(obj_cells.values()))) if obj_cells else np.zeros(0, dtype=np.int64)
+            )
             field = self.grid.distance_field(cells_arr)
             self._goals[category] = GoalSet(category, ids, vps, cells_arr, field, obj_cells)
         return self._goals[category]
@@ -116,7 +119,8 @@ class World:
 
     def renderer(self, seed: int = 0):
         if self._renderer is None:
-            from aqf.sim.render import SceneRenderer   # GL only when images are asked for
+            from aqf.sim.render import SceneRenderer  # GL only when images are asked for
+
             self._renderer = SceneRenderer(self.scene, self.cfg.camera, self.cfg.render, seed=seed)
         return self._renderer
 

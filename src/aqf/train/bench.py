@@ -28,8 +28,12 @@ INSTRUCTIONS = ("move towards the chair on the left", "turn right", "go through 
 
 def _batch(builder, n: int, H: int, W: int, seed: int) -> dict:
     rng = np.random.default_rng(seed)
-    items = [builder.encode(rng.integers(0, 255, (H, W, 3), dtype=np.uint8), "find the fridge",
-                            INSTRUCTIONS[i % len(INSTRUCTIONS)]) for i in range(n)]
+    items = [
+        builder.encode(
+            rng.integers(0, 255, (H, W, 3), dtype=np.uint8), "find the fridge", INSTRUCTIONS[i % len(INSTRUCTIONS)]
+        )
+        for i in range(n)
+    ]
     b = builder.collate(items)
     b["actions"] = torch.tensor(rng.normal(size=(n, 8, 4)) * 0.3, dtype=torch.float32)
     b["action_mask"] = torch.ones(n, 8, dtype=torch.bool)
@@ -43,13 +47,18 @@ def run_bench(cfg, steps: int = 6, samples: int = 8) -> dict:
     from aqf.model.bench import median_time
     from aqf.model.modeling_vla import NavVLA
     from aqf.model.sequence import SequenceBuilder
+
     torch.manual_seed(cfg.seed)
     bb = backbone_from_config(cfg.backbone, seed=cfg.seed)
     builder = SequenceBuilder(bb.processor, cfg.backbone)
     H, W = cfg.sim.camera.height, cfg.sim.camera.width
     tp = cfg.train.policy
-    res: dict = {"preset": cfg.preset, "torch_threads": torch.get_num_threads(), "machine": platform.machine(),
-                 "routing": tp.routing}
+    res: dict = {
+        "preset": cfg.preset,
+        "torch_threads": torch.get_num_threads(),
+        "machine": platform.machine(),
+        "routing": tp.routing,
+    }
     t = time.perf_counter()
     _batch(builder, 16, H, W, cfg.seed)
     res["encode_ms_per_sample"] = (time.perf_counter() - t) / 16 * 1e3
@@ -65,7 +74,7 @@ def run_bench(cfg, steps: int = 6, samples: int = 8) -> dict:
         models[name] = model
         micro, accum = tp.batch_for(name)
         df_micro = tp.batch_for("direct_fusion")[0]
-        same_micro = (df_micro, max(1, micro * accum // df_micro))      # this interface at the DF micro-batch
+        same_micro = (df_micro, max(1, micro * accum // df_micro))  # this interface at the DF micro-batch
         for micro, accum in {(micro, accum), same_micro}:
             batches = [_batch(builder, micro, H, W, cfg.seed + i) for i in range(accum)]
 
@@ -75,6 +84,7 @@ def run_bench(cfg, steps: int = 6, samples: int = 8) -> dict:
                     (model(**b).loss / accum).backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), tp.max_grad_norm)
                 opt.step()
+
             step()
             step_time[(name, micro, accum)] = median_time(step, steps)
         micro, accum = tp.batch_for(name)
@@ -82,8 +92,9 @@ def run_bench(cfg, steps: int = 6, samples: int = 8) -> dict:
         res[f"{short}_batch_setup"] = f"{micro}x{accum}"
         res[f"{short}_step_s"] = s
         res[f"{short}_samples_per_s"] = micro * accum / s
-        res[f"{short}_action_side_parameters_m"] = sum(p.numel() for p in list(model.interface.parameters())
-                                                       + list(model.head.parameters())) / 1e6
+        res[f"{short}_action_side_parameters_m"] = (
+            sum(p.numel() for p in list(model.interface.parameters()) + list(model.head.parameters())) / 1e6
+        )
     res["aqf_df_step_ratio"] = res["aqf_step_s"] / res["df_step_s"]
     df_micro, df_accum = tp.batch_for("direct_fusion")
     aqf_same = [v for (n, m, a), v in step_time.items() if n == "action_qformer" and m == df_micro]
@@ -101,6 +112,7 @@ def run_bench(cfg, steps: int = 6, samples: int = 8) -> dict:
     full = cfg.policy.head.train_timesteps
     sched = model.head.sample_scheduler
     from aqf.model.policy.modeling_policy import make_schedulers
+
     hc = copy.deepcopy(cfg.policy.head)
     hc.sampler = "ddpm"
     model.head.sample_scheduler = make_schedulers(hc)[1]

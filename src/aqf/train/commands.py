@@ -12,11 +12,15 @@ def _policy_overrides(args) -> list[str]:
     if getattr(args, "interface", None):
         from aqf.errors import check_choice
         from aqf.model.interfaces import ABLATIONS, INTERFACES
+
         check_choice("interface", args.interface, INTERFACES + tuple(ABLATIONS))
-        extra += list(ABLATIONS[args.interface]) if args.interface in ABLATIONS else [f"policy.interface={args.interface}"]
+        extra += (
+            list(ABLATIONS[args.interface]) if args.interface in ABLATIONS else [f"policy.interface={args.interface}"]
+        )
     if getattr(args, "routing", None):
         from aqf.errors import check_choice
         from aqf.model.routing import ROUTINGS
+
         check_choice("gradient routing", args.routing, ROUTINGS)
         extra.append(f"train.policy.routing={args.routing}")
     return extra
@@ -27,6 +31,7 @@ def resolve_deepspeed(name_or_path: str) -> str:
     (``zero2`` -> ``aqf/configs/deepspeed/zero2.json``)."""
     from aqf.config import packaged_path
     from aqf.errors import AQFError
+
     if Path(name_or_path).is_file():
         return name_or_path
     shipped = packaged_path("configs") / "deepspeed"
@@ -34,32 +39,40 @@ def resolve_deepspeed(name_or_path: str) -> str:
     if candidate.is_file():
         return str(candidate)
     names = sorted(p.stem for p in shipped.glob("*.json"))
-    raise AQFError(f"DeepSpeed config '{name_or_path}' is neither a file nor a shipped config "
-                   f"(shipped: {', '.join(names) or 'none'})")
+    raise AQFError(
+        f"DeepSpeed config '{name_or_path}' is neither a file nor a shipped config "
+        f"(shipped: {', '.join(names) or 'none'})"
+    )
 
 
 def cmd_train_policy(args) -> int:
     from aqf.train.train_policy import train_policy
+
     args.overrides = list(args.overrides) + _policy_overrides(args)
     cfg = config_from_args(args)
     deepspeed = resolve_deepspeed(args.deepspeed) if args.deepspeed else None
     m = train_policy(args.data, args.out, cfg, val=args.val, steps=args.steps, deepspeed=deepspeed)
     if not m["main_process"]:
-        return 0                                             # the other ranks of a data-parallel run stay quiet
-    print(f"trained {m['interface']} ({m['routing']}) for {m['steps']} steps in {m['train_seconds']} s, "
-          f"effective batch {m['effective_batch']} ({m['batch_setup'][0]} x {m['batch_setup'][1]} x {m['world_size']} "
-          f"process(es)); final loss {m['train_loss']:.4f}; policy saved to {Path(args.out) / 'policy'}")
+        return 0  # the other ranks of a data-parallel run stay quiet
+    print(
+        f"trained {m['interface']} ({m['routing']}) for {m['steps']} steps in {m['train_seconds']} s, "
+        f"effective batch {m['effective_batch']} ({m['batch_setup'][0]} x {m['batch_setup'][1]} x {m['world_size']} "
+        f"process(es)); final loss {m['train_loss']:.4f}; policy saved to {Path(args.out) / 'policy'}"
+    )
     ol = m.get("open_loop")
     if ol and "ade_m" in ol:
-        print(f"  open loop on {ol['rows_with_motion']} held-out rows (oracle instruction, medoid of {ol['num_samples']} "
-              f"samples): ADE {ol['ade_m']:.3f} m, FDE {ol['fde_m']:.3f} m, best-of-N ADE {ol['min_ade_m']:.3f} m, "
-              f"direction agreement {100 * ol['direction_agreement']:.1f}% "
-              f"(mean-chunk baseline ADE {ol.get('mean_chunk_baseline_ade_m', float('nan')):.3f} m)")
+        print(
+            f"  open loop on {ol['rows_with_motion']} held-out rows (oracle instruction, medoid of {ol['num_samples']} "
+            f"samples): ADE {ol['ade_m']:.3f} m, FDE {ol['fde_m']:.3f} m, best-of-N ADE {ol['min_ade_m']:.3f} m, "
+            f"direction agreement {100 * ol['direction_agreement']:.1f}% "
+            f"(mean-chunk baseline ADE {ol.get('mean_chunk_baseline_ade_m', float('nan')):.3f} m)"
+        )
     return 0
 
 
 def cmd_bench_train(args) -> int:
     from aqf.train.bench import TARGETS, run_bench
+
     cfg = config_from_args(args)
     return bench_command(args, TARGETS, lambda: run_bench(cfg, steps=args.steps, samples=args.samples))
 
@@ -68,22 +81,41 @@ def register_train(tsub) -> None:
     s = tsub.add_parser("policy", help="joint language-action training of an interface + diffusion policy head")
     add_config_args(s)
     s.add_argument("--data", required=True, help="a train split made by `aqf data generate`")
-    s.add_argument("--val", default=None, help="held-out split for the open-loop report (default: "
-                                               "train.policy.val_fraction of --data episodes)")
-    s.add_argument("--interface", default=None, help="direct_fusion, action_qformer, or an Action QFormer ablation: "
-                                                     "image_latent, query_only, reduced_depth, reduced_queries")
-    s.add_argument("--routing", default=None, help="gradient routing: action_update_blocked, lang_backbone_blocked, "
-                                                   "vision_encoder_frozen, full_update, block_image_route, "
-                                                   "block_instruction_route")
+    s.add_argument(
+        "--val",
+        default=None,
+        help="held-out split for the open-loop report (default: train.policy.val_fraction of --data episodes)",
+    )
+    s.add_argument(
+        "--interface",
+        default=None,
+        help="direct_fusion, action_qformer, or an Action QFormer ablation: "
+        "image_latent, query_only, reduced_depth, reduced_queries",
+    )
+    s.add_argument(
+        "--routing",
+        default=None,
+        help="gradient routing: action_update_blocked, lang_backbone_blocked, "
+        "vision_encoder_frozen, full_update, block_image_route, "
+        "block_instruction_route",
+    )
     s.add_argument("--steps", type=positive_int, default=None, help="optimizer steps (default train.policy.steps)")
-    s.add_argument("--deepspeed", default=None, metavar="JSON", help="a DeepSpeed config: a JSON path or a shipped name (zero2; GPU)")
+    s.add_argument(
+        "--deepspeed",
+        default=None,
+        metavar="JSON",
+        help="a DeepSpeed config: a JSON path or a shipped name (zero2; GPU)",
+    )
     s.add_argument("--out", required=True, help="run folder (re-running resumes from its last checkpoint)")
     s.set_defaults(func=cmd_train_policy)
 
 
 def register_bench(bsub) -> None:
-    s = bsub.add_parser("train", help="policy training step time and samples/s for DF and AQF, AQF/DF ratio, peak RSS, "
-                                      "action sampling latency (few-step vs full chain)")
+    s = bsub.add_parser(
+        "train",
+        help="policy training step time and samples/s for DF and AQF, AQF/DF ratio, peak RSS, "
+        "action sampling latency (few-step vs full chain)",
+    )
     add_config_args(s)
     s.add_argument("--steps", type=positive_int, default=6, help="timed optimizer steps per interface")
     s.add_argument("--samples", type=positive_int, default=8, help="trajectories per sampling call")

@@ -12,17 +12,17 @@ from aqf.train.schedules import LossSchedules
 class PretrainConfig:
     """``aqf train backbone`` settings (``train.backbone`` in the config)."""
 
-    steps: int = 6000                  # measured: 1500 steps stay at the majority answer, 6000 do not
+    steps: int = 6000  # measured: 1500 steps stay at the majority answer, 6000 do not
     batch_size: int = 8
     lr: float = 1e-3
-    vision_lr_scale: float = 0.1      # the vision tower's rate relative to lr (measured: 1.0 barely learns)
+    vision_lr_scale: float = 0.1  # the vision tower's rate relative to lr (measured: 1.0 barely learns)
     warmup_ratio: float = 0.05
     weight_decay: float = 0.01
     max_grad_norm: float = 1.0
     save_steps: int = 500
     logging_steps: int = 25
-    eval_rows: int = 400               # held-out rows per domain for the accuracy / OOD report
-    val_fraction: float = 0.1          # of --data episodes held out when no --val is given
+    eval_rows: int = 400  # held-out rows per domain for the accuracy / OOD report
+    val_fraction: float = 0.1  # of --data episodes held out when no --val is given
     format_weight: float = 0.0
     # copies of the instruction-generation example per row (caption and grounding get one each)
     instruction_repeats: int = 1
@@ -56,7 +56,7 @@ class PolicyTrainConfig:
 
     steps: int = 6000
     lr: float = 2e-4
-    action_lr_scale: float = 1.0      # interface + head learning rate relative to lr (backbone at lr)
+    action_lr_scale: float = 1.0  # interface + head learning rate relative to lr (backbone at lr)
     lr_scheduler: str = "cosine"
     warmup_ratio: float = 0.05
     weight_decay: float = 0.0
@@ -68,13 +68,14 @@ class PolicyTrainConfig:
     save_steps: int = 500
     save_total_limit: int = 2
     grad_norm_every: int = 10
-    val_fraction: float = 0.1         # of the episodes held out when no --val is given
-    eval_rows: int = 64               # held-out rows of the open-loop report after training
-    max_train_rows: int = 0           # > 0: train on the first this many rows only (debugging, overfit checks)
+    val_fraction: float = 0.1  # of the episodes held out when no --val is given
+    eval_rows: int = 64  # held-out rows of the open-loop report after training
+    max_train_rows: int = 0  # > 0: train on the first this many rows only (debugging, overfit checks)
 
     def __post_init__(self) -> None:
         from aqf.model.interfaces import INTERFACES
         from aqf.model.routing import ROUTINGS
+
         for name in ("steps", "logging_steps", "save_steps", "save_total_limit", "eval_rows"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"train.policy.{name} must be >= 1, got {getattr(self, name)}")
@@ -91,17 +92,22 @@ class PolicyTrainConfig:
         if not self.max_grad_norm > 0:
             raise ConfigError(f"train.policy.max_grad_norm must be > 0, got {self.max_grad_norm}")
         if self.lr_scheduler not in ("cosine", "linear", "constant_with_warmup"):
-            raise ConfigError(f"unknown train.policy.lr_scheduler '{self.lr_scheduler}' "
-                              "(choose from cosine, linear, constant_with_warmup)")
+            raise ConfigError(
+                f"unknown train.policy.lr_scheduler '{self.lr_scheduler}' "
+                "(choose from cosine, linear, constant_with_warmup)"
+            )
         if self.routing not in ROUTINGS:
             raise ConfigError(f"unknown gradient routing '{self.routing}' (choose from {', '.join(ROUTINGS)})")
-        self.batch_setup = {**PAPER_BATCH_SETUP, **self.batch_setup}    # an override of one entry keeps the other
+        self.batch_setup = {**PAPER_BATCH_SETUP, **self.batch_setup}  # an override of one entry keeps the other
         for name, bs in self.batch_setup.items():
             if name not in INTERFACES:
-                raise ConfigError(f"train.policy.batch_setup has unknown interface '{name}' "
-                                  f"(choose from {', '.join(INTERFACES)})")
+                raise ConfigError(
+                    f"train.policy.batch_setup has unknown interface '{name}' (choose from {', '.join(INTERFACES)})"
+                )
             if bs[0] < 1 or bs[1] < 1:
-                raise ConfigError(f"train.policy.batch_setup.{name} must be (batch >= 1, accumulation >= 1), got {list(bs)}")
+                raise ConfigError(
+                    f"train.policy.batch_setup.{name} must be (batch >= 1, accumulation >= 1), got {list(bs)}"
+                )
         if not 0 <= self.val_fraction < 0.9:
             raise ConfigError(f"train.policy.val_fraction must be in [0, 0.9), got {self.val_fraction}")
 
@@ -122,4 +128,5 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         from aqf.tracking import check_names
+
         check_names(self.report_to)

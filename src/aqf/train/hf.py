@@ -25,8 +25,9 @@ def resumable_checkpoint(d: Path) -> Path | None:
     incomplete ones (a kill during a save) are removed, so the resumed run rewrites them whole."""
     if not d.is_dir():
         return None
-    cks = sorted((p for p in d.glob("checkpoint-*") if p.name.split("-")[-1].isdigit()),
-                 key=lambda p: int(p.name.split("-")[-1]))
+    cks = sorted(
+        (p for p in d.glob("checkpoint-*") if p.name.split("-")[-1].isdigit()), key=lambda p: int(p.name.split("-")[-1])
+    )
     while cks and not checkpoint_is_complete(cks[-1]):
         cut = cks.pop()
         log.warning("removing '%s': it was cut while being saved (no readable trainer_state.json)", cut)
@@ -55,4 +56,3 @@ def settle_whole_run_loss(log_history: list[dict], fallback: float) -> float:
         if "train_loss" in h:
             h["train_loss"] = loss
     return loss
-

@@ -18,8 +18,10 @@ def check_policy_table(table, where: str) -> None:
     cols = set(table.column_names)
     missing = [c for c in REQUIRED_COLUMNS if c not in cols]
     if missing:
-        raise DatasetFileError(f"dataset '{where}' lacks the column(s) {', '.join(missing)} that policy training "
-                               "reads (make it with `aqf data generate`)")
+        raise DatasetFileError(
+            f"dataset '{where}' lacks the column(s) {', '.join(missing)} that policy training "
+            "reads (make it with `aqf data generate`)"
+        )
     if len(table) == 0:
         raise DatasetFileError(f"dataset '{where}' has no rows")
 
@@ -38,9 +40,13 @@ class PolicyDataset(Dataset):
         actions = np.asarray(row["actions"], dtype=np.float32)
         if not np.isfinite(actions).all():
             raise DatasetFileError(f"row {i} (episode {row['episode_id']}) has non-finite actions")
-        return {"encoded": self.builder.encode(frame_array(row["image"]), row["task"], row["instruction"]),
-                "actions": torch.from_numpy(actions), "mask": torch.tensor(row["mask"], dtype=torch.bool),
-                "progress": torch.tensor(row["progress"], dtype=torch.float32), "sample_id": self.id_offset + int(i)}
+        return {
+            "encoded": self.builder.encode(frame_array(row["image"]), row["task"], row["instruction"]),
+            "actions": torch.from_numpy(actions),
+            "mask": torch.tensor(row["mask"], dtype=torch.bool),
+            "progress": torch.tensor(row["progress"], dtype=torch.float32),
+            "sample_id": self.id_offset + int(i),
+        }
 
 
 class PolicyCollator:

@@ -31,8 +31,8 @@ from aqf.model.decoding import generate_instructions
 from aqf.model.losses import LanguageLossWeights, language_loss
 from aqf.model.sequence import SequenceBuilder, frame_array
 from aqf.model.tokenizer import IM_END
-from aqf.train.configuration_train import PretrainConfig
 from aqf.tracking import check_installed, tracker_env
+from aqf.train.configuration_train import PretrainConfig
 from aqf.train.hf import resumable_checkpoint, settle_whole_run_loss
 
 
@@ -64,7 +64,11 @@ def split_by_episode(table, fraction: float, seed: int):
     """(train, held-out) row subsets with whole episodes on either side."""
     eps = sorted(set(table["episode_id"]))
     rng = np.random.default_rng(seed)
-    held = set(rng.choice(eps, size=max(1, int(round(fraction * len(eps)))), replace=False).tolist()) if fraction else set()
+    held = (
+        set(rng.choice(eps, size=max(1, int(round(fraction * len(eps)))), replace=False).tolist())
+        if fraction
+        else set()
+    )
     ids = table["episode_id"]
     tr = [i for i, e in enumerate(ids) if e not in held]
     va = [i for i, e in enumerate(ids) if e in held]
@@ -77,8 +81,14 @@ def _make_trainer_class():
     class BackboneTrainer(Trainer):
         """Trainer whose loss is :func:`language_loss` with settable weights."""
 
-        def __init__(self, *args, loss_weights: LanguageLossWeights, boundary_ids: tuple[int, int],
-                     vision_lr_scale: float = 1.0, **kwargs):
+        def __init__(
+            self,
+            *args,
+            loss_weights: LanguageLossWeights,
+            boundary_ids: tuple[int, int],
+            vision_lr_scale: float = 1.0,
+            **kwargs,
+        ):
             super().__init__(*args, **kwargs)
             self.vision_lr_scale = vision_lr_scale
             self.loss_weights = loss_weights
@@ -95,8 +105,9 @@ def _make_trainer_class():
                         (vis if ".visual." in f".{n}" else rest).append(p)
                 groups = [{"params": rest, "lr": self.args.learning_rate, "weight_decay": decay}]
                 if vis:
-                    groups.append({"params": vis, "lr": self.args.learning_rate * self.vision_lr_scale,
-                                   "weight_decay": decay})
+                    groups.append(
+                        {"params": vis, "lr": self.args.learning_rate * self.vision_lr_scale, "weight_decay": decay}
+                    )
                 self.optimizer = torch.optim.AdamW(groups, lr=self.args.learning_rate)
             return self.optimizer
 
@@ -106,6 +117,7 @@ def _make_trainer_class():
             strict=False)`` silently skips, so a resumed run restarted from the initial weights (with the
             trained optimizer state). ``from_pretrained`` maps the names; every key must then match."""
             from transformers import Qwen2_5_VLForConditionalGeneration
+
             model = model if model is not None else self.model
             dtype = next(model.parameters()).dtype
             src = Qwen2_5_VLForConditionalGeneration.from_pretrained(resume_from_checkpoint, dtype=dtype)
@@ -133,23 +145,34 @@ def evaluate_backbone(bb: Backbone, builder: SequenceBuilder, table, rows: int, 
         instr.append(ds.example_of(r, "instruction"))
     answers, by_form = [], {"category": [], "colour and category": []}
     for s in range(0, n, batch):
-        part = ground[s:s + batch]
+        part = ground[s : s + batch]
         b = builder.collate([builder.encode_prompt(frame_array(r["image"]), ex.prompt) for r, ex in part], "left")
-        out = model.generate(input_ids=b["input_ids"], attention_mask=b["attention_mask"],
-                             pixel_values=b["pixel_values"], image_grid_thw=b["image_grid_thw"],
-                             mm_token_type_ids=b["mm_token_type_ids"], max_new_tokens=6, do_sample=False)
-        for (r, ex), seq in zip(part, out[:, b["input_ids"].shape[1]:]):
+        out = model.generate(
+            input_ids=b["input_ids"],
+            attention_mask=b["attention_mask"],
+            pixel_values=b["pixel_values"],
+            image_grid_thw=b["image_grid_thw"],
+            mm_token_type_ids=b["mm_token_type_ids"],
+            max_new_tokens=6,
+            do_sample=False,
+        )
+        for (r, ex), seq in zip(part, out[:, b["input_ids"].shape[1] :]):
             text = tok.decode(seq, skip_special_tokens=False).split(IM_END)[0].strip()
             answers.append(ex.answer)
             by_form["colour and category" if ex.names_color else "category"].append(text == ex.answer)
     majority = Counter(answers).most_common(1)[0][1] if answers else 0
     competence = instruction_competence(model, tok, builder, [r for r, _ in instr], batch)
     correct = sum(sum(hits) for hits in by_form.values())
-    return {"rows": int(n), "grounding_accuracy": correct / max(1, n), "grounding_majority_baseline": majority / max(1, n),
-            "grounding_answers": dict(Counter(answers)),
-            "grounding_accuracy_by_question": {k: float(np.mean(v)) for k, v in by_form.items() if v},
-            "instruction_ood_rate": competence["ood_rate"],
-            "instruction_exact_match": competence["exact_match"], "instruction": competence}
+    return {
+        "rows": int(n),
+        "grounding_accuracy": correct / max(1, n),
+        "grounding_majority_baseline": majority / max(1, n),
+        "grounding_answers": dict(Counter(answers)),
+        "grounding_accuracy_by_question": {k: float(np.mean(v)) for k, v in by_form.items() if v},
+        "instruction_ood_rate": competence["ood_rate"],
+        "instruction_exact_match": competence["exact_match"],
+        "instruction": competence,
+    }
 
 
 @torch.no_grad()
@@ -161,7 +184,7 @@ def instruction_competence(model, tok, builder: SequenceBuilder, rows: list, bat
     label_dirs, predicted, ood, texts, exact = [], [], [], Counter(), 0
     towards = named = 0
     for s in range(0, len(rows), batch):
-        part = rows[s:s + batch]
+        part = rows[s : s + batch]
         b = builder.collate([builder.encode_prompt(frame_array(r["image"]), r["task"]) for r in part], "left")
         g = generate_instructions(model, tok, b, max_new_tokens=builder.cfg.max_new_tokens, build_pack=False)
         for r, text, bad in zip(part, g.texts, g.ood):
@@ -183,18 +206,29 @@ def instruction_competence(model, tok, builder: SequenceBuilder, rows: list, bat
     return out
 
 
-def pretrain_backbone(data: str | Path, out: str | Path, cfg, val: str | Path | None = None,
-                      shifted: str | Path | None = None, steps: int | None = None, command: str | None = None,
-                      callbacks: list | None = None) -> dict:
+def pretrain_backbone(
+    data: str | Path,
+    out: str | Path,
+    cfg,
+    val: str | Path | None = None,
+    shifted: str | Path | None = None,
+    steps: int | None = None,
+    command: str | None = None,
+    callbacks: list | None = None,
+) -> dict:
     """Runs the pretraining stage (see the module docstring); returns the metrics it wrote.
     ``callbacks``: extra ``TrainerCallback`` objects (tests use them to interrupt a run)."""
     from transformers import TrainingArguments
+
     pc: PretrainConfig = cfg.train.backbone
-    trackers = check_installed(cfg.train.report_to)          # before any work
+    trackers = check_installed(cfg.train.report_to)  # before any work
     out = Path(out)
     t_all = time.time()
-    loaded = {role: load_labeled_dataset(path, cfg.data)[0]
-              for role, path in (("data", data), ("val", val), ("shifted", shifted)) if path is not None}
+    loaded = {
+        role: load_labeled_dataset(path, cfg.data)[0]
+        for role, path in (("data", data), ("val", val), ("shifted", shifted))
+        if path is not None
+    }
     table = loaded["data"]
     if val is not None:
         train_t, val_t = table, loaded["val"]
@@ -211,28 +245,53 @@ def pretrain_backbone(data: str | Path, out: str | Path, cfg, val: str | Path | 
     if n_steps < 1:
         raise ConfigError(f"steps must be >= 1, got {n_steps}")
     args = TrainingArguments(
-        output_dir=str(out / "checkpoints"), max_steps=n_steps, per_device_train_batch_size=pc.batch_size,
-        learning_rate=pc.lr, lr_scheduler_type="cosine", warmup_steps=pc.warmup_ratio, weight_decay=pc.weight_decay,
-        max_grad_norm=pc.max_grad_norm, logging_steps=pc.logging_steps, save_steps=pc.save_steps, save_total_limit=2,
-        report_to=trackers or "none", run_name=out.name, remove_unused_columns=False, seed=cfg.seed,
-        data_seed=cfg.seed, dataloader_num_workers=0, use_cpu=not torch.cuda.is_available(), disable_tqdm=False)
+        output_dir=str(out / "checkpoints"),
+        max_steps=n_steps,
+        per_device_train_batch_size=pc.batch_size,
+        learning_rate=pc.lr,
+        lr_scheduler_type="cosine",
+        warmup_steps=pc.warmup_ratio,
+        weight_decay=pc.weight_decay,
+        max_grad_norm=pc.max_grad_norm,
+        logging_steps=pc.logging_steps,
+        save_steps=pc.save_steps,
+        save_total_limit=2,
+        report_to=trackers or "none",
+        run_name=out.name,
+        remove_unused_columns=False,
+        seed=cfg.seed,
+        data_seed=cfg.seed,
+        dataloader_num_workers=0,
+        use_cpu=not torch.cuda.is_available(),
+        disable_tqdm=False,
+    )
     last = resumable_checkpoint(out / "checkpoints")
     t0 = time.time()
-    with tracker_env(trackers, out):       # read by the trackers' callbacks when the Trainer is built
+    with tracker_env(trackers, out):  # read by the trackers' callbacks when the Trainer is built
         trainer = _make_trainer_class()(
-            model=bb.model, args=args, train_dataset=VLTaskDataset(train_t, builder, cfg.seed, pc.instruction_repeats),
+            model=bb.model,
+            args=args,
+            train_dataset=VLTaskDataset(train_t, builder, cfg.seed, pc.instruction_repeats),
             data_collator=lambda xs: builder.collate(xs, "right"),
-            loss_weights=LanguageLossWeights(format_weight=pc.format_weight), boundary_ids=(ids.instr_start, ids.instr_end),
-            vision_lr_scale=pc.vision_lr_scale, callbacks=list(callbacks or []))
+            loss_weights=LanguageLossWeights(format_weight=pc.format_weight),
+            boundary_ids=(ids.instr_start, ids.instr_end),
+            vision_lr_scale=pc.vision_lr_scale,
+            callbacks=list(callbacks or []),
+        )
         result = trainer.train(resume_from_checkpoint=str(last) if last else None)
     train_s = time.time() - t0
     bb.model = trainer.model
     save_backbone(bb, out / "backbone")
-    metrics = {"command": command or command_line(), "steps": n_steps,
-               "train_loss": settle_whole_run_loss(trainer.state.log_history, result.training_loss),
-               "train_seconds": round(train_s, 1),
-               "resumed_from": str(last) if last else None, "train_rows": len(train_t),
-               "config": {**asdict(pc), "steps": n_steps}, "eval": {}}
+    metrics = {
+        "command": command or command_line(),
+        "steps": n_steps,
+        "train_loss": settle_whole_run_loss(trainer.state.log_history, result.training_loss),
+        "train_seconds": round(train_s, 1),
+        "resumed_from": str(last) if last else None,
+        "train_rows": len(train_t),
+        "config": {**asdict(pc), "steps": n_steps},
+        "eval": {},
+    }
     metrics.update(held_out_report(bb, builder, val_t, shifted_t, pc.eval_rows, cfg.seed))
     metrics["wall_seconds"] = round(time.time() - t_all, 1)
     atomic_write_json(out / "metrics.json", metrics)
@@ -250,19 +309,37 @@ def held_out_report(bb: Backbone, builder: SequenceBuilder, val_t, shifted_t, ro
     return out
 
 
-def evaluate_saved_backbone(path: str | Path, cfg, val: str | Path, shifted: str | Path | None = None,
-                            out: str | Path | None = None, command: str | None = None) -> dict:
+def evaluate_saved_backbone(
+    path: str | Path,
+    cfg,
+    val: str | Path,
+    shifted: str | Path | None = None,
+    out: str | Path | None = None,
+    command: str | None = None,
+) -> dict:
     """The held-out report of a saved backbone folder (``aqf backbone evaluate``); written to ``out``
     (a JSON file) when given."""
     from aqf.model.backbone import load_backbone
-    tables = {role: load_labeled_dataset(p, cfg.data)[0] for role, p in (("val", val), ("shifted", shifted))
-              if p is not None}
+
+    tables = {
+        role: load_labeled_dataset(p, cfg.data)[0] for role, p in (("val", val), ("shifted", shifted)) if p is not None
+    }
     bb = load_backbone(path, cfg.backbone)
     t0 = time.time()
-    report = held_out_report(bb, SequenceBuilder(bb.processor, cfg.backbone), tables.get("val"), tables.get("shifted"),
-                             cfg.train.backbone.eval_rows, cfg.seed)
-    report = {"command": command or command_line(), "backbone": str(Path(path).resolve()), **report,
-              "eval_seconds": round(time.time() - t0, 1)}
+    report = held_out_report(
+        bb,
+        SequenceBuilder(bb.processor, cfg.backbone),
+        tables.get("val"),
+        tables.get("shifted"),
+        cfg.train.backbone.eval_rows,
+        cfg.seed,
+    )
+    report = {
+        "command": command or command_line(),
+        "backbone": str(Path(path).resolve()),
+        **report,
+        "eval_seconds": round(time.time() - t0, 1),
+    }
     if out is not None:
         atomic_write_json(out, report)
     return report
@@ -273,6 +350,7 @@ def command_line() -> str:
     say; the CLI passes the ``aqf ...`` command itself)."""
     import shlex
     import sys
+
     return " ".join(shlex.quote(a) for a in [Path(sys.argv[0]).name] + sys.argv[1:])
 
 

@@ -25,9 +25,9 @@ SCHEDULE_KINDS: tuple[str, ...] = ("constant", "linear", "cosine", "sigmoid")
 class ScheduleConfig:
     kind: str = "constant"
     start: float = 0.0
-    end: float | None = None          # None: same as start
-    total_steps: int | None = None    # None: the run's max steps
-    steepness: float = 10.0           # sigmoid only
+    end: float | None = None  # None: same as start
+    total_steps: int | None = None  # None: the run's max steps
+    steepness: float = 10.0  # sigmoid only
 
     def __post_init__(self) -> None:
         if self.kind not in SCHEDULE_KINDS:
@@ -62,8 +62,12 @@ class ScheduleConfig:
 
 # What each scheduled value is allowed to be (checked at both ends of its schedule).
 BOUNDS: dict[str, tuple[float, float]] = {
-    "r_loss_weight": (0.0, 1.0), "format_weight": (0.0, math.inf), "start_weight": (0.0, math.inf),
-    "end_weight": (0.0, math.inf), "margin_weight": (0.0, math.inf), "margin": (0.0, math.inf),
+    "r_loss_weight": (0.0, 1.0),
+    "format_weight": (0.0, math.inf),
+    "start_weight": (0.0, math.inf),
+    "end_weight": (0.0, math.inf),
+    "margin_weight": (0.0, math.inf),
+    "margin": (0.0, math.inf),
 }
 
 

@@ -21,8 +21,8 @@ import numpy as np
 import torch
 
 from aqf.config import config_differences
-from aqf.data.semantics import trajectory_direction
 from aqf.data.provenance import load_labeled_dataset
+from aqf.data.semantics import trajectory_direction
 from aqf.errors import AQFError
 from aqf.io import atomic_write_json, ensure_writable_dir
 from aqf.model.checkpoint import load_action_weights, load_backbone_weights, save_policy
@@ -46,6 +46,7 @@ def build_model(cfg, device: str = "cpu"):
     """The NavVLA of a config: its backbone (``backbone.source``), interface, head and routing."""
     from aqf.model.backbone import backbone_from_config
     from aqf.model.modeling_vla import NavVLA
+
     bb = backbone_from_config(cfg.backbone, seed=cfg.seed, device=device)
     torch.manual_seed(cfg.seed)
     return NavVLA(bb, cfg.policy, cfg.train.policy.routing, cfg.backbone, seed=cfg.seed).to(device)
@@ -83,16 +84,25 @@ def _make_classes():
             self.apply(model, state.global_step)
 
         def state(self) -> dict:
-            return {"args": {"schedules": self.schedules.to_dict(), "total_steps": self.total_steps},
-                    "attributes": {"values": dict(self.values)}}
+            return {
+                "args": {"schedules": self.schedules.to_dict(), "total_steps": self.total_steps},
+                "attributes": {"values": dict(self.values)},
+            }
 
     class PolicyTrainer(Trainer):
         """``compute_loss`` runs the joint objective of :class:`~aqf.model.modeling_vla.NavVLA`, stops on a
         non-finite loss, logs every part of it and, every ``grad_norm_every`` steps, the backbone's
         gradient norm of L_action alone; checkpoints are policy folders."""
 
-        def __init__(self, *args, run_cfg, schedule_callback: LossScheduleCallback, grad_norm_every: int = 0,
-                     action_lr_scale: float = 1.0, **kwargs):
+        def __init__(
+            self,
+            *args,
+            run_cfg,
+            schedule_callback: LossScheduleCallback,
+            grad_norm_every: int = 0,
+            action_lr_scale: float = 1.0,
+            **kwargs,
+        ):
             super().__init__(*args, **kwargs)
             self.action_lr_scale = float(action_lr_scale)
             self.run_cfg = run_cfg
@@ -110,9 +120,13 @@ def _make_classes():
                 wd, lr = self.args.weight_decay, self.args.learning_rate
                 backbone = [p for g in ("vision_encoder", "language_backbone") for _, p in groups[g] if p.requires_grad]
                 action = [p for g in ("interface", "head") for _, p in groups[g] if p.requires_grad]
-                self.optimizer = torch.optim.AdamW([{"params": backbone, "lr": lr, "weight_decay": wd},
-                                                    {"params": action, "lr": lr * self.action_lr_scale, "weight_decay": wd}],
-                                                   lr=lr)
+                self.optimizer = torch.optim.AdamW(
+                    [
+                        {"params": backbone, "lr": lr, "weight_decay": wd},
+                        {"params": action, "lr": lr * self.action_lr_scale, "weight_decay": wd},
+                    ],
+                    lr=lr,
+                )
             return self.optimizer
 
         def _record(self, metrics: dict[str, float]) -> None:
@@ -122,8 +136,13 @@ def _make_classes():
 
         def _probe_grad_norm(self, module, out) -> None:
             step = self.state.global_step
-            if (not self.grad_norm_every or step % self.grad_norm_every or step == self._probed_step
-                    or out.action_loss is None or not module.training):
+            if (
+                not self.grad_norm_every
+                or step % self.grad_norm_every
+                or step == self._probed_step
+                or out.action_loss is None
+                or not module.training
+            ):
                 return
             self._probed_step = step
             groups = module.parameter_groups()
@@ -136,24 +155,30 @@ def _make_classes():
             for (g, _), gr in zip(named, grads):
                 if gr is not None:
                     sq[g] += float(gr.detach().float().pow(2).sum())
-            self._record({"grad_norm/backbone_action": math.sqrt(sum(sq.values())),
-                          "grad_norm/vision_encoder_action": math.sqrt(sq["vision_encoder"]),
-                          "grad_norm/language_backbone_action": math.sqrt(sq["language_backbone"])})
+            self._record(
+                {
+                    "grad_norm/backbone_action": math.sqrt(sum(sq.values())),
+                    "grad_norm/vision_encoder_action": math.sqrt(sq["vision_encoder"]),
+                    "grad_norm/language_backbone_action": math.sqrt(sq["language_backbone"]),
+                }
+            )
 
         def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
             out = model(**inputs)
             if not torch.isfinite(out.loss):
                 ids = inputs["sample_ids"].tolist()
                 raise TrainingDivergedError(
-                    f"non-finite loss ({float(out.loss.detach())}) at step {self.state.global_step + 1}, batch of sample ids "
+                    f"non-finite loss ({float(out.loss.detach())}) at step {self.state.global_step + 1}, "
+                    "batch of sample ids "
                     f"{ids[:16]}{' ...' if len(ids) > 16 else ''}; training stopped, the last checkpoint under "
-                    f"{self.args.output_dir} is intact")
+                    f"{self.args.output_dir} is intact"
+                )
             self._record(out.metrics())
             self._probe_grad_norm(self.accelerator.unwrap_model(model), out)
             return (out.loss, out) if return_outputs else out.loss
 
         def log(self, logs: dict[str, float], start_time: float | None = None) -> None:
-            if "loss" in logs:             # training logs: add the averaged parts and the scheduled values
+            if "loss" in logs:  # training logs: add the averaged parts and the scheduled values
                 logs.update({k: self._sums[k] / self._counts[k] for k in self._sums})
                 logs.update({f"schedule/{k}": v for k, v in self.schedule_callback.values.items()})
                 self._sums, self._counts = {}, {}
@@ -182,15 +207,20 @@ def check_run_record(out: Path, record: dict, write: bool = True) -> None:
         raise AQFError(f"'{out}' holds a dataset, not a training run; choose a new --out (nothing was written)")
     if f.is_file():
         import json
+
         try:
             old = json.loads(f.read_text())
         except (OSError, json.JSONDecodeError) as exc:
-            raise AQFError(f"run record '{f}' is unreadable ({exc}); move the folder aside or choose a new --out") from None
+            raise AQFError(
+                f"run record '{f}' is unreadable ({exc}); move the folder aside or choose a new --out"
+            ) from None
         # a longer or shorter run may continue the same one (the LR schedule then follows the new length)
         diffs = [d for d in config_differences(old, record) if not d.startswith("config.train.policy.steps:")]
         if diffs:
-            raise AQFError(f"'{out}' holds a run with a different config or data ({'; '.join(diffs[:5])}); "
-                           "choose a new --out (resuming it would mix two runs)")
+            raise AQFError(
+                f"'{out}' holds a run with a different config or data ({'; '.join(diffs[:5])}); "
+                "choose a new --out (resuming it would mix two runs)"
+            )
         return
     if (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()):
         raise AQFError(f"'{out}' has checkpoints but no {RUN_RECORD}; choose a new --out")
@@ -199,8 +229,9 @@ def check_run_record(out: Path, record: dict, write: bool = True) -> None:
 
 
 @torch.no_grad()
-def evaluate_open_loop(model, builder: SequenceBuilder, table, rows: int, seed: int, mean_chunk: np.ndarray | None = None,
-                       batch: int = 16) -> dict:
+def evaluate_open_loop(
+    model, builder: SequenceBuilder, table, rows: int, seed: int, mean_chunk: np.ndarray | None = None, batch: int = 16
+) -> dict:
     """Open-loop report on held-out rows with the labeled (oracle) instruction teacher-forced: the
     representative (medoid) of ``num_samples`` sampled chunks against the expert's chunk — ADE/FDE
     over valid steps (metres), best-of-N ADE, and whether their directions agree
@@ -214,8 +245,8 @@ def evaluate_open_loop(model, builder: SequenceBuilder, table, rows: int, seed: 
     gen = torch.Generator().manual_seed(int(seed))
     ade, fde, min_ade, agree, base, counted = [], [], [], [], [], 0
     for s in range(0, n, batch):
-        b = coll([ds[i] for i in idx[s:s + batch]])
-        samples = model.sample_actions(model.encode(b), generator=gen)           # (B, N, H, 4)
+        b = coll([ds[i] for i in idx[s : s + batch]])
+        samples = model.sample_actions(model.encode(b), generator=gen)  # (B, N, H, 4)
         mask = b["action_mask"]
         rep = samples[torch.arange(len(samples)), representative_index(samples, mask)]
         gt = b["actions"]
@@ -232,11 +263,22 @@ def evaluate_open_loop(model, builder: SequenceBuilder, table, rows: int, seed: 
             agree.append(trajectory_direction(rep[k].numpy(), m) == trajectory_direction(gt[k].numpy(), m))
             if mean_chunk is not None:
                 base.append(np.linalg.norm(mean_chunk[:, :2] - gt[k, :, :2].numpy(), axis=-1)[m].mean())
-    res = {"rows": int(n), "rows_with_motion": counted, "num_samples": int(model.cfg.head.num_samples),
-           "sampler": model.cfg.head.sampler, "inference_steps": int(model.cfg.head.inference_steps)}
+    res = {
+        "rows": int(n),
+        "rows_with_motion": counted,
+        "num_samples": int(model.cfg.head.num_samples),
+        "sampler": model.cfg.head.sampler,
+        "inference_steps": int(model.cfg.head.inference_steps),
+    }
     if counted:
-        res.update({"ade_m": float(np.mean(ade)), "fde_m": float(np.mean(fde)), "min_ade_m": float(np.mean(min_ade)),
-                    "direction_agreement": float(np.mean(agree))})
+        res.update(
+            {
+                "ade_m": float(np.mean(ade)),
+                "fde_m": float(np.mean(fde)),
+                "min_ade_m": float(np.mean(min_ade)),
+                "direction_agreement": float(np.mean(agree)),
+            }
+        )
         if base:
             res["mean_chunk_baseline_ade_m"] = float(np.mean(base))
     return res
@@ -251,16 +293,25 @@ def _mean_chunk(table, limit: int = 4096) -> np.ndarray:
     return (a * w).sum(0) / np.maximum(w.sum(0), 1.0)
 
 
-def train_policy(data: str | Path, out: str | Path, cfg, val: str | Path | None = None, steps: int | None = None,
-                 deepspeed: str | None = None, callbacks: list | None = None) -> dict:
+def train_policy(
+    data: str | Path,
+    out: str | Path,
+    cfg,
+    val: str | Path | None = None,
+    steps: int | None = None,
+    deepspeed: str | None = None,
+    callbacks: list | None = None,
+) -> dict:
     """Runs ``aqf train policy`` (see the module docstring); returns the metrics it wrote.
 
     ``steps`` overrides ``train.policy.steps``; ``deepspeed`` is a DeepSpeed config file (GPU
     clusters); ``callbacks`` are extra ``TrainerCallback`` objects (tests use them to interrupt)."""
     from transformers import TrainingArguments
+
     from aqf.config import to_dict
+
     tp = cfg.train.policy
-    trackers = check_installed(cfg.train.report_to)          # before any work
+    trackers = check_installed(cfg.train.report_to)  # before any work
     if steps is not None:
         if int(steps) < 1:
             raise AQFError(f"steps must be >= 1, got {steps}")
@@ -280,47 +331,84 @@ def train_policy(data: str | Path, out: str | Path, cfg, val: str | Path | None 
         raise AQFError(f"dataset '{data}' has no rows left to train on after holding out validation episodes")
     per_device, accum = tp.batch_for(cfg.policy.interface)
     cuda = torch.cuda.is_available()
-    record = {"config": to_dict(cfg), "data": str(Path(data).resolve()), "val": str(Path(val).resolve()) if val else None}
+    record = {
+        "config": to_dict(cfg),
+        "data": str(Path(data).resolve()),
+        "val": str(Path(val).resolve()) if val else None,
+    }
     main_process = int(os.environ.get("RANK", "0")) == 0
     if main_process:
         check_run_record(out, record, write=False)
-    model = build_model(cfg, "cuda" if cuda else "cpu")       # a bad backbone fails here, before anything is written
+    model = build_model(cfg, "cuda" if cuda else "cpu")  # a bad backbone fails here, before anything is written
     if main_process:
         ensure_writable_dir(out)
         check_run_record(out, record, write=True)
     builder = SequenceBuilder(model.processor, cfg.backbone)
     args = TrainingArguments(
-        output_dir=str(out / "checkpoints"), max_steps=tp.steps, per_device_train_batch_size=per_device,
-        gradient_accumulation_steps=accum, learning_rate=tp.lr, lr_scheduler_type=tp.lr_scheduler,
-        warmup_steps=tp.warmup_ratio, weight_decay=tp.weight_decay, max_grad_norm=tp.max_grad_norm,
-        logging_steps=tp.logging_steps, save_steps=tp.save_steps, save_total_limit=tp.save_total_limit,
-        report_to=trackers or "none", run_name=out.name, remove_unused_columns=False, seed=cfg.seed, data_seed=cfg.seed,
-        dataloader_num_workers=0, use_cpu=not cuda, bf16=cuda and cfg.backbone.dtype in ("auto", "bfloat16"),
-        ddp_backend="gloo" if (world_size() > 1 and not cuda) else None, ddp_find_unused_parameters=True, deepspeed=deepspeed,
-        disable_tqdm=False)
+        output_dir=str(out / "checkpoints"),
+        max_steps=tp.steps,
+        per_device_train_batch_size=per_device,
+        gradient_accumulation_steps=accum,
+        learning_rate=tp.lr,
+        lr_scheduler_type=tp.lr_scheduler,
+        warmup_steps=tp.warmup_ratio,
+        weight_decay=tp.weight_decay,
+        max_grad_norm=tp.max_grad_norm,
+        logging_steps=tp.logging_steps,
+        save_steps=tp.save_steps,
+        save_total_limit=tp.save_total_limit,
+        report_to=trackers or "none",
+        run_name=out.name,
+        remove_unused_columns=False,
+        seed=cfg.seed,
+        data_seed=cfg.seed,
+        dataloader_num_workers=0,
+        use_cpu=not cuda,
+        bf16=cuda and cfg.backbone.dtype in ("auto", "bfloat16"),
+        ddp_backend="gloo" if (world_size() > 1 and not cuda) else None,
+        ddp_find_unused_parameters=True,
+        deepspeed=deepspeed,
+        disable_tqdm=False,
+    )
     LossScheduleCallback, PolicyTrainer = _make_classes()
     sched = LossScheduleCallback(tp.schedules, tp.steps)
     last = resumable_checkpoint(out / "checkpoints")
     t0 = time.time()
     with tracker_env(trackers, out):
-        trainer = PolicyTrainer(model=model, args=args, train_dataset=PolicyDataset(train_t, builder),
-                                data_collator=PolicyCollator(builder), callbacks=[sched, *(callbacks or [])],
-                                run_cfg=cfg, schedule_callback=sched, grad_norm_every=tp.grad_norm_every,
-                                action_lr_scale=tp.action_lr_scale)
+        trainer = PolicyTrainer(
+            model=model,
+            args=args,
+            train_dataset=PolicyDataset(train_t, builder),
+            data_collator=PolicyCollator(builder),
+            callbacks=[sched, *(callbacks or [])],
+            run_cfg=cfg,
+            schedule_callback=sched,
+            grad_norm_every=tp.grad_norm_every,
+            action_lr_scale=tp.action_lr_scale,
+        )
         result = trainer.train(resume_from_checkpoint=str(last) if last else None)
     train_s = time.time() - t0
-    metrics = {"steps": tp.steps, "interface": cfg.policy.interface, "routing": tp.routing,
-               "batch_setup": [per_device, accum], "world_size": world_size(),
-               "effective_batch": per_device * accum * world_size(),
-               "train_loss": settle_whole_run_loss(trainer.state.log_history, result.training_loss),
-               "train_seconds": round(train_s, 1), "resumed_from": str(last) if last else None,
-               "train_rows": len(train_t), "val_rows": len(val_t)}
+    metrics = {
+        "steps": tp.steps,
+        "interface": cfg.policy.interface,
+        "routing": tp.routing,
+        "batch_setup": [per_device, accum],
+        "world_size": world_size(),
+        "effective_batch": per_device * accum * world_size(),
+        "train_loss": settle_whole_run_loss(trainer.state.log_history, result.training_loss),
+        "train_seconds": round(train_s, 1),
+        "resumed_from": str(last) if last else None,
+        "train_rows": len(train_t),
+        "val_rows": len(val_t),
+    }
     metrics["main_process"] = trainer.is_world_process_zero()
     if metrics["main_process"]:
         model = trainer.accelerator.unwrap_model(trainer.model)
         save_policy(model, out / "policy", cfg, step=tp.steps, extra={"train_seconds": metrics["train_seconds"]})
         if len(val_t):
-            metrics["open_loop"] = evaluate_open_loop(model, builder, val_t, tp.eval_rows, cfg.seed, _mean_chunk(train_t))
+            metrics["open_loop"] = evaluate_open_loop(
+                model, builder, val_t, tp.eval_rows, cfg.seed, _mean_chunk(train_t)
+            )
         metrics["log_history"] = trainer.state.log_history
         atomic_write_json(out / "metrics.json", metrics)
     return metrics

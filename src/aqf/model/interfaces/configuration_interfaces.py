@@ -34,13 +34,17 @@ class AttentionStackConfig:
 
     def _check_stack(self, prefix: str) -> None:
         _check(self.num_heads >= 1, f"{prefix}.num_heads must be >= 1, got {self.num_heads}")
-        _check(self.d_model >= 8 and self.d_model % self.num_heads == 0,
-               f"{prefix}.d_model ({self.d_model}) must be >= 8 and divisible by num_heads ({self.num_heads})")
+        _check(
+            self.d_model >= 8 and self.d_model % self.num_heads == 0,
+            f"{prefix}.d_model ({self.d_model}) must be >= 8 and divisible by num_heads ({self.num_heads})",
+        )
         _check(self.num_layers >= 1, f"{prefix}.num_layers must be >= 1, got {self.num_layers}")
         _check(self.ffn_mult >= 1, f"{prefix}.ffn_mult must be >= 1, got {self.ffn_mult}")
         _check(0.0 <= self.dropout < 1.0, f"{prefix}.dropout must be in [0, 1), got {self.dropout}")
-        _check(self.visual_source in VISUAL_SOURCES, f"unknown {prefix}.visual_source '{self.visual_source}' "
-               f"(choose from {', '.join(VISUAL_SOURCES)})")
+        _check(
+            self.visual_source in VISUAL_SOURCES,
+            f"unknown {prefix}.visual_source '{self.visual_source}' (choose from {', '.join(VISUAL_SOURCES)})",
+        )
 
 
 @dataclass
@@ -53,7 +57,10 @@ class DirectFusionConfig(AttentionStackConfig):
 
     def __post_init__(self) -> None:
         self._check_stack("policy.direct_fusion")
-        _check(self.pool in POOLINGS, f"unknown policy.direct_fusion.pool '{self.pool}' (choose from {', '.join(POOLINGS)})")
+        _check(
+            self.pool in POOLINGS,
+            f"unknown policy.direct_fusion.pool '{self.pool}' (choose from {', '.join(POOLINGS)})",
+        )
 
 
 @dataclass

@@ -30,8 +30,13 @@ class AttentionBlock(nn.Module):
         self.norm_kv = nn.LayerNorm(d) if cross else None
         self.attn = nn.MultiheadAttention(d, num_heads, dropout=dropout, batch_first=True)
 
-    def forward(self, q: torch.Tensor, kv: torch.Tensor | None = None, kv_mask: torch.Tensor | None = None,
-                need_weights: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def forward(
+        self,
+        q: torch.Tensor,
+        kv: torch.Tensor | None = None,
+        kv_mask: torch.Tensor | None = None,
+        need_weights: bool = False,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         qn = self.norm_q(q)
         kvn = qn if kv is None else self.norm_kv(kv)
         pad = None if kv_mask is None else ~kv_mask.bool()

@@ -53,16 +53,18 @@ class DirectFusion(nn.Module):
         d = cfg.d_model
         self.image_in = InputProjection(d_image, d)
         self.instruction_in = InputProjection(d_text, d)
-        self.type_embedding = nn.Parameter(torch.zeros(2, d))       # 0: image token, 1: instruction token
+        self.type_embedding = nn.Parameter(torch.zeros(2, d))  # 0: image token, 1: instruction token
         nn.init.normal_(self.type_embedding, std=0.02)
-        self.attn = nn.ModuleList(AttentionBlock(d, cfg.num_heads, cfg.dropout, cross=False) for _ in range(cfg.num_layers))
+        self.attn = nn.ModuleList(
+            AttentionBlock(d, cfg.num_heads, cfg.dropout, cross=False) for _ in range(cfg.num_layers)
+        )
         self.ffn = nn.ModuleList(FeedForward(d, cfg.ffn_mult, cfg.dropout) for _ in range(cfg.num_layers))
         self.out_norm = nn.LayerNorm(d)
 
     def forward(self, pack: ParsePack, need_weights: bool = False) -> InterfaceOutput:
         img = self.image_in(pack.image(self.cfg.visual_source)) + self.type_embedding[0]
         ins = self.instruction_in(pack.instruction) + self.type_embedding[1]
-        x = torch.cat([img, ins], 1)                                          # (B, N_I + N_S, d)
+        x = torch.cat([img, ins], 1)  # (B, N_I + N_S, d)
         mask = torch.cat([pack.image_mask, pack.instruction_mask], 1)
         for attn, ffn in zip(self.attn, self.ffn):
             x, _ = attn(x, kv_mask=mask)
@@ -84,14 +86,20 @@ class QFormerLayer(nn.Module):
         self.cross_attn = AttentionBlock(d, num_heads, dropout, cross=True)
         self.cross_ffn = FeedForward(d, ffn_mult, dropout)
 
-    def forward(self, q: torch.Tensor, instruction: torch.Tensor, instruction_mask: torch.Tensor,
-                image: torch.Tensor, image_mask: torch.Tensor, need_weights: bool = False
-                ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def forward(
+        self,
+        q: torch.Tensor,
+        instruction: torch.Tensor,
+        instruction_mask: torch.Tensor,
+        image: torch.Tensor,
+        image_mask: torch.Tensor,
+        need_weights: bool = False,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         M = q.shape[1]
         x = torch.cat([q, instruction], 1)
         mask = torch.cat([torch.ones(q.shape[:2], dtype=torch.bool, device=q.device), instruction_mask], 1)
         x, _ = self.self_attn(x, kv_mask=mask)
-        q = self.self_ffn(x[:, :M])                  # keep the query slice; H_S is not carried forward
+        q = self.self_ffn(x[:, :M])  # keep the query slice; H_S is not carried forward
         q, w = self.cross_attn(q, image, kv_mask=image_mask, need_weights=need_weights)
         return self.cross_ffn(q), w
 
@@ -105,16 +113,18 @@ class ActionQFormer(nn.Module):
         super().__init__()
         self.cfg = cfg
         d = cfg.d_model
-        self.queries = nn.Parameter(torch.randn(cfg.num_queries, d) * 0.02)      # Q^0
+        self.queries = nn.Parameter(torch.randn(cfg.num_queries, d) * 0.02)  # Q^0
         self.image_in = InputProjection(d_image, d)
         self.instruction_in = InputProjection(d_text, d)
-        self.layers = nn.ModuleList(QFormerLayer(d, cfg.num_heads, cfg.ffn_mult, cfg.dropout)
-                                    for _ in range(cfg.num_layers))
+        self.layers = nn.ModuleList(
+            QFormerLayer(d, cfg.num_heads, cfg.ffn_mult, cfg.dropout) for _ in range(cfg.num_layers)
+        )
         self.query_norm = nn.LayerNorm(d)
         self.readout = nn.Linear(d if cfg.query_only else 2 * d, d)
 
-    def encode_queries(self, pack: ParsePack, need_weights: bool = False
-                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    def encode_queries(
+        self, pack: ParsePack, need_weights: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """Final query states Q^K (B, M, d), projected instruction (B, N_S, d) and image (B, N_I, d)
         tokens, and the per-layer cross-attention (B, K, M, N_I) when ``need_weights``."""
         img = self.image_in(pack.image(self.cfg.visual_source))

@@ -6,5 +6,14 @@ from aqf.model.policy.denoiser import ConditionalUnet1D
 from aqf.model.policy.modeling_policy import DiffusionPolicyHead, HeadLoss, make_schedulers, masked_mse
 from aqf.model.policy.processor_policy import ActionNormalizer, representative_index
 
-__all__ = ["SAMPLERS", "ActionNormalizer", "ConditionalUnet1D", "DiffusionHeadConfig", "DiffusionPolicyHead",
-           "HeadLoss", "make_schedulers", "masked_mse", "representative_index"]
+__all__ = [
+    "SAMPLERS",
+    "ActionNormalizer",
+    "ConditionalUnet1D",
+    "DiffusionHeadConfig",
+    "DiffusionPolicyHead",
+    "HeadLoss",
+    "make_schedulers",
+    "masked_mse",
+    "representative_index",
+]

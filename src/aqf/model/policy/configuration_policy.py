@@ -55,19 +55,29 @@ class DiffusionHeadConfig:
     def __post_init__(self) -> None:
         p = "policy.head"
         _check(self.horizon >= 1 and self.action_dim >= 1, f"{p}.horizon and action_dim must be >= 1")
-        _check(len(self.down_dims) >= 1 and all(d >= self.n_groups and d % self.n_groups == 0 for d in self.down_dims),
-               f"{p}.down_dims {list(self.down_dims)} must be multiples of n_groups ({self.n_groups})")
-        _check(self.horizon % (2 ** (len(self.down_dims) - 1)) == 0,
-               f"{p}.horizon ({self.horizon}) must be divisible by 2^(levels-1) = {2 ** (len(self.down_dims) - 1)}")
+        _check(
+            len(self.down_dims) >= 1 and all(d >= self.n_groups and d % self.n_groups == 0 for d in self.down_dims),
+            f"{p}.down_dims {list(self.down_dims)} must be multiples of n_groups ({self.n_groups})",
+        )
+        _check(
+            self.horizon % (2 ** (len(self.down_dims) - 1)) == 0,
+            f"{p}.horizon ({self.horizon}) must be divisible by 2^(levels-1) = {2 ** (len(self.down_dims) - 1)}",
+        )
         _check(self.kernel_size % 2 == 1, f"{p}.kernel_size must be odd, got {self.kernel_size}")
-        _check(self.cond_dim >= 1 and self.step_embed_dim >= 2 and self.step_embed_dim % 2 == 0,
-               f"{p}.cond_dim must be >= 1 and step_embed_dim even")
+        _check(
+            self.cond_dim >= 1 and self.step_embed_dim >= 2 and self.step_embed_dim % 2 == 0,
+            f"{p}.cond_dim must be >= 1 and step_embed_dim even",
+        )
         _check(self.train_timesteps >= 2, f"{p}.train_timesteps must be >= 2, got {self.train_timesteps}")
-        _check(self.beta_schedule in BETA_SCHEDULES,
-               f"unknown {p}.beta_schedule '{self.beta_schedule}' (choose from {', '.join(BETA_SCHEDULES)})")
+        _check(
+            self.beta_schedule in BETA_SCHEDULES,
+            f"unknown {p}.beta_schedule '{self.beta_schedule}' (choose from {', '.join(BETA_SCHEDULES)})",
+        )
         _check(self.sampler in SAMPLERS, f"unknown {p}.sampler '{self.sampler}' (choose from {', '.join(SAMPLERS)})")
-        _check(1 <= self.inference_steps <= self.train_timesteps,
-               f"{p}.inference_steps must be in [1, train_timesteps = {self.train_timesteps}], got {self.inference_steps}")
+        _check(
+            1 <= self.inference_steps <= self.train_timesteps,
+            f"{p}.inference_steps must be in [1, train_timesteps = {self.train_timesteps}], got {self.inference_steps}",
+        )
         _check(self.num_samples >= 1, f"{p}.num_samples must be >= 1, got {self.num_samples}")
         _check(self.position_scale > 0, f"{p}.position_scale must be > 0, got {self.position_scale}")
         _check(1 <= self.noise_draws <= 64, f"{p}.noise_draws must be in [1, 64], got {self.noise_draws}")

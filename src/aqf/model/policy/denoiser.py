@@ -16,7 +16,9 @@ class SinusoidalStepEmbedding(nn.Module):
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:
         half = self.dim // 2
-        freq = torch.exp(torch.arange(half, device=t.device, dtype=torch.float32) * -(math.log(10000.0) / max(1, half - 1)))
+        freq = torch.exp(
+            torch.arange(half, device=t.device, dtype=torch.float32) * -(math.log(10000.0) / max(1, half - 1))
+        )
         arg = t.float()[:, None] * freq[None]
         return torch.cat([arg.sin(), arg.cos()], -1)
 
@@ -34,26 +36,35 @@ class Conv1d(nn.Conv1d):
         self.matmul_below = int(matmul_below)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if (x.shape[0] >= self.matmul_below or torch.is_grad_enabled() or x.device.type != "cpu"
-                or self.groups != 1 or self.dilation[0] != 1 or self.padding_mode != "zeros"):
+        if (
+            x.shape[0] >= self.matmul_below
+            or torch.is_grad_enabled()
+            or x.device.type != "cpu"
+            or self.groups != 1
+            or self.dilation[0] != 1
+            or self.padding_mode != "zeros"
+        ):
             return super().forward(x)
         B, C, _ = x.shape
-        O, _, K = self.weight.shape
+        C_out, _, K = self.weight.shape
         p = int(self.padding[0])
-        cols = nn.functional.pad(x, (p, p)).unfold(2, K, self.stride[0])      # (B, C, L_out, K), a view
+        cols = nn.functional.pad(x, (p, p)).unfold(2, K, self.stride[0])  # (B, C, L_out, K), a view
         L_out = cols.shape[2]
         cols = cols.permute(0, 2, 1, 3).reshape(B * L_out, C * K)
-        w = self.weight.reshape(O, C * K).t()
+        w = self.weight.reshape(C_out, C * K).t()
         y = torch.addmm(self.bias, cols, w) if self.bias is not None else cols @ w
-        return y.view(B, L_out, O).permute(0, 2, 1)
+        return y.view(B, L_out, C_out).permute(0, 2, 1)
 
 
 class Conv1dBlock(nn.Sequential):
     """Conv1d -> GroupNorm -> Mish, length preserving."""
 
     def __init__(self, c_in: int, c_out: int, kernel: int, groups: int, matmul_below: int = 0) -> None:
-        super().__init__(Conv1d(c_in, c_out, kernel, padding=kernel // 2, matmul_below=matmul_below),
-                         nn.GroupNorm(groups, c_out), nn.Mish())
+        super().__init__(
+            Conv1d(c_in, c_out, kernel, padding=kernel // 2, matmul_below=matmul_below),
+            nn.GroupNorm(groups, c_out),
+            nn.Mish(),
+        )
 
 
 class FiLMResidualBlock(nn.Module):
@@ -79,11 +90,23 @@ class ConditionalUnet1D(nn.Module):
     Levels ``down_dims``; every level but the last halves the time axis. ``matmul_below``: see
     :class:`Conv1d` (0 = torch's convolution kernels always)."""
 
-    def __init__(self, action_dim: int, cond_dim: int, down_dims: tuple[int, ...] = (64, 128, 256),
-                 kernel: int = 3, groups: int = 8, step_embed_dim: int = 64, matmul_below: int = 0) -> None:
+    def __init__(
+        self,
+        action_dim: int,
+        cond_dim: int,
+        down_dims: tuple[int, ...] = (64, 128, 256),
+        kernel: int = 3,
+        groups: int = 8,
+        step_embed_dim: int = 64,
+        matmul_below: int = 0,
+    ) -> None:
         super().__init__()
-        self.step_embed = nn.Sequential(SinusoidalStepEmbedding(step_embed_dim), nn.Linear(step_embed_dim, 4 * step_embed_dim),
-                                        nn.Mish(), nn.Linear(4 * step_embed_dim, step_embed_dim))
+        self.step_embed = nn.Sequential(
+            SinusoidalStepEmbedding(step_embed_dim),
+            nn.Linear(step_embed_dim, 4 * step_embed_dim),
+            nn.Mish(),
+            nn.Linear(4 * step_embed_dim, step_embed_dim),
+        )
         c = step_embed_dim + cond_dim
         mb = matmul_below
         dims = [action_dim, *down_dims]
@@ -91,23 +114,38 @@ class ConditionalUnet1D(nn.Module):
         self.down = nn.ModuleList()
         for i, (a, b) in enumerate(pairs):
             last = i == len(pairs) - 1
-            self.down.append(nn.ModuleList([
-                FiLMResidualBlock(a, b, c, kernel, groups, mb), FiLMResidualBlock(b, b, c, kernel, groups, mb),
-                nn.Identity() if last else Conv1d(b, b, 3, stride=2, padding=1, matmul_below=mb)]))
+            self.down.append(
+                nn.ModuleList(
+                    [
+                        FiLMResidualBlock(a, b, c, kernel, groups, mb),
+                        FiLMResidualBlock(b, b, c, kernel, groups, mb),
+                        nn.Identity() if last else Conv1d(b, b, 3, stride=2, padding=1, matmul_below=mb),
+                    ]
+                )
+            )
         mid = down_dims[-1]
-        self.mid = nn.ModuleList([FiLMResidualBlock(mid, mid, c, kernel, groups, mb),
-                                  FiLMResidualBlock(mid, mid, c, kernel, groups, mb)])
+        self.mid = nn.ModuleList(
+            [FiLMResidualBlock(mid, mid, c, kernel, groups, mb), FiLMResidualBlock(mid, mid, c, kernel, groups, mb)]
+        )
         self.up = nn.ModuleList()
         for i, (a, b) in enumerate(reversed(pairs[1:])):
-            self.up.append(nn.ModuleList([
-                FiLMResidualBlock(2 * b, a, c, kernel, groups, mb), FiLMResidualBlock(a, a, c, kernel, groups, mb),
-                nn.ConvTranspose1d(a, a, 4, stride=2, padding=1)]))
-        self.final = nn.Sequential(Conv1dBlock(down_dims[0], down_dims[0], kernel, groups, mb),
-                                   Conv1d(down_dims[0], action_dim, 1, matmul_below=mb))
+            self.up.append(
+                nn.ModuleList(
+                    [
+                        FiLMResidualBlock(2 * b, a, c, kernel, groups, mb),
+                        FiLMResidualBlock(a, a, c, kernel, groups, mb),
+                        nn.ConvTranspose1d(a, a, 4, stride=2, padding=1),
+                    ]
+                )
+            )
+        self.final = nn.Sequential(
+            Conv1dBlock(down_dims[0], down_dims[0], kernel, groups, mb),
+            Conv1d(down_dims[0], action_dim, 1, matmul_below=mb),
+        )
 
     def forward(self, x: torch.Tensor, timesteps: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         g = torch.cat([self.step_embed(timesteps), cond], -1)
-        h = x.transpose(1, 2)                                   # (B, A, H)
+        h = x.transpose(1, 2)  # (B, A, H)
         skips = []
         for res0, res1, down in self.down:
             h = res1(res0(h, g), g)

@@ -36,19 +36,27 @@ def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> 
 def make_schedulers(cfg: DiffusionHeadConfig):
     """(training scheduler, sampling scheduler) from diffusers, on the same beta schedule."""
     from diffusers import DDIMScheduler, DDPMScheduler
-    common = dict(num_train_timesteps=cfg.train_timesteps, beta_schedule=cfg.beta_schedule,
-                  clip_sample=cfg.clip_sample, prediction_type="epsilon")
+
+    common = dict(
+        num_train_timesteps=cfg.train_timesteps,
+        beta_schedule=cfg.beta_schedule,
+        clip_sample=cfg.clip_sample,
+        prediction_type="epsilon",
+    )
     train = DDPMScheduler(**common, variance_type="fixed_small")
-    sample = DDIMScheduler(**common, set_alpha_to_one=True, steps_offset=0) if cfg.sampler == "ddim" \
+    sample = (
+        DDIMScheduler(**common, set_alpha_to_one=True, steps_offset=0)
+        if cfg.sampler == "ddim"
         else DDPMScheduler(**common, variance_type="fixed_small")
+    )
     return train, sample
 
 
 @dataclass
 class HeadLoss:
-    total: torch.Tensor        # action + progress_weight * progress
-    action: torch.Tensor       # masked denoising MSE (detached)
-    progress: torch.Tensor | None = None   # masked progress MSE (detached; None without the progress head)
+    total: torch.Tensor  # action + progress_weight * progress
+    action: torch.Tensor  # masked denoising MSE (detached)
+    progress: torch.Tensor | None = None  # masked progress MSE (detached; None without the progress head)
 
 
 class DiffusionPolicyHead(nn.Module):
@@ -61,24 +69,43 @@ class DiffusionPolicyHead(nn.Module):
     def __init__(self, cfg: DiffusionHeadConfig, d_z: int) -> None:
         super().__init__()
         self.cfg = cfg
-        self.projector = nn.Sequential(nn.LayerNorm(d_z), nn.Linear(d_z, cfg.cond_dim), nn.GELU(),
-                                       nn.Linear(cfg.cond_dim, cfg.cond_dim))
-        self.denoiser = ConditionalUnet1D(cfg.action_dim, cfg.cond_dim, tuple(cfg.down_dims), cfg.kernel_size,
-                                          cfg.n_groups, cfg.step_embed_dim, cfg.matmul_conv_below)
-        self.progress_head = (nn.Sequential(nn.Linear(cfg.cond_dim, cfg.cond_dim), nn.GELU(),
-                                            nn.Linear(cfg.cond_dim, cfg.horizon)) if cfg.progress_weight > 0 else None)
+        self.projector = nn.Sequential(
+            nn.LayerNorm(d_z), nn.Linear(d_z, cfg.cond_dim), nn.GELU(), nn.Linear(cfg.cond_dim, cfg.cond_dim)
+        )
+        self.denoiser = ConditionalUnet1D(
+            cfg.action_dim,
+            cfg.cond_dim,
+            tuple(cfg.down_dims),
+            cfg.kernel_size,
+            cfg.n_groups,
+            cfg.step_embed_dim,
+            cfg.matmul_conv_below,
+        )
+        self.progress_head = (
+            nn.Sequential(nn.Linear(cfg.cond_dim, cfg.cond_dim), nn.GELU(), nn.Linear(cfg.cond_dim, cfg.horizon))
+            if cfg.progress_weight > 0
+            else None
+        )
         self.train_scheduler, self.sample_scheduler = make_schedulers(cfg)
 
-    def draw_noise(self, batch: int, generator: torch.Generator | None = None, device=None
-                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    def draw_noise(
+        self, batch: int, generator: torch.Generator | None = None, device=None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Gaussian noise (B, H, A) and diffusion steps (B,) for :meth:`loss`."""
         noise = torch.randn((batch, self.cfg.horizon, self.cfg.action_dim), generator=generator, device=device)
         steps = torch.randint(0, self.cfg.train_timesteps, (batch,), generator=generator, device=device)
         return noise, steps
 
-    def loss(self, z: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor, progress: torch.Tensor | None = None,
-             noise: torch.Tensor | None = None, timesteps: torch.Tensor | None = None,
-             generator: torch.Generator | None = None) -> HeadLoss:
+    def loss(
+        self,
+        z: torch.Tensor,
+        actions: torch.Tensor,
+        mask: torch.Tensor,
+        progress: torch.Tensor | None = None,
+        noise: torch.Tensor | None = None,
+        timesteps: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> HeadLoss:
         """``z`` (B, d_z), ``actions`` (B, H, A) normalised, ``mask`` (B, H), ``progress`` (B, H).
         ``noise`` / ``timesteps`` default to draws from ``generator``."""
         if noise is None or timesteps is None:
@@ -97,8 +124,15 @@ class DiffusionPolicyHead(nn.Module):
         return HeadLoss(total, action_loss.detach(), prog)
 
     @torch.no_grad()
-    def sample(self, z: torch.Tensor, num_samples: int | None = None, generator: torch.Generator | None = None,
-               steps: int | None = None, noise: torch.Tensor | None = None, denoiser=None) -> torch.Tensor:
+    def sample(
+        self,
+        z: torch.Tensor,
+        num_samples: int | None = None,
+        generator: torch.Generator | None = None,
+        steps: int | None = None,
+        noise: torch.Tensor | None = None,
+        denoiser=None,
+    ) -> torch.Tensor:
         """(B, N, H, A) normalised chunks, N = ``num_samples`` (default ``cfg.num_samples``), denoised
         with the configured sampler over ``steps`` (default ``cfg.inference_steps``) steps.
 
@@ -112,8 +146,10 @@ class DiffusionPolicyHead(nn.Module):
         shape = (B * n, self.cfg.horizon, self.cfg.action_dim)
         if noise is not None:
             if tuple(noise.shape) != (B, n, self.cfg.horizon, self.cfg.action_dim):
-                raise ValueError(f"initial noise must have shape {(B, n, self.cfg.horizon, self.cfg.action_dim)}, "
-                                 f"got {tuple(noise.shape)}")
+                raise ValueError(
+                    f"initial noise must have shape {(B, n, self.cfg.horizon, self.cfg.action_dim)}, "
+                    f"got {tuple(noise.shape)}"
+                )
             x = noise.reshape(shape).to(device=z.device, dtype=cond.dtype)
         else:
             x = torch.randn(shape, generator=generator, device=z.device, dtype=cond.dtype)

@@ -34,8 +34,8 @@ def representative_index(samples: torch.Tensor, mask: torch.Tensor | None = None
 
     Shapes: ``samples`` (B, N, H, 4); ``mask`` (B, H) or None; returns (B,) long. The medoid is an
     actual sample (unlike the mean, it cannot average a left and a right mode into a collision)."""
-    pos = samples[..., :2]                                         # (B, N, H, 2)
-    d = (pos[:, :, None] - pos[:, None]).norm(dim=-1)               # (B, N, N, H)
+    pos = samples[..., :2]  # (B, N, H, 2)
+    d = (pos[:, :, None] - pos[:, None]).norm(dim=-1)  # (B, N, N, H)
     if mask is not None:
         d = d * mask[:, None, None, :].to(d.dtype)
     return d.sum(-1).sum(-1).argmin(-1)
