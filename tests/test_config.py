@@ -90,3 +90,22 @@ def test_shipped_presets_and_deepspeed_configs_resolve_from_the_package(tmp_path
     assert resolve_deepspeed(str(own)) == str(own)
     with pytest.raises(AQFError, match="shipped: zero2"):
         resolve_deepspeed("zero9")
+
+
+def test_one_horizon_for_data_policy_and_evaluation():
+    """``policy.head.horizon`` is the one field; the data side follows it, a conflicting value is an
+    error naming both keys, and a record holding the derived key (every saved config does) loads."""
+    from aqf.config import AQFConfig, from_dict, to_dict
+
+    cfg = load_config("tiny", ["policy.head.horizon=16"])
+    assert cfg.data.sampling.horizon == 16
+    with pytest.raises(ConfigError, match=r"data.sampling.horizon = 16 differs from policy.head.horizon = 8"):
+        load_config("tiny", ["data.sampling.horizon=16"])
+    with pytest.raises(ConfigError, match=r"must be divisible by 2\^\(levels-1\) = 4"):
+        load_config("tiny", ["policy.head.horizon=6"])  # the U-Net halves it twice
+    record = to_dict(cfg)
+    assert record["data"]["sampling"]["horizon"] == 16
+    assert from_dict(AQFConfig, record) == cfg
+    record["data"]["sampling"]["horizon"] = 8
+    with pytest.raises(ConfigError, match="follows policy.head.horizon"):
+        from_dict(AQFConfig, record)

@@ -120,11 +120,37 @@ def test_query_only_readout_ignores_the_instruction_representation():
     assert qo.readout.in_features == 16 and full.readout.in_features == 32
 
 
-def test_reduced_depth_and_queries_change_what_they_should():
-    pack = fake_pack()
-    assert len(aqf(num_layers=1).layers) == 1
-    assert aqf(num_queries=3)(pack).tokens.shape == (2, 3, 16)
+def test_each_ablation_changes_what_it_should():
+    """Each named ablation, applied as the overrides ``aqf reproduce --full`` uses, against the full
+    Action QFormer of the same preset."""
+    from aqf.config import load_config
+
+    small = ["policy.action_qformer.d_model=16", "policy.action_qformer.num_heads=2"]
+
+    def built(name: str | None) -> ActionQFormer:
+        cfg = load_config("tiny", small + list(ABLATIONS.get(name, ())))
+        torch.manual_seed(0)
+        return ActionQFormer(cfg.policy.action_qformer, D, D).eval()
+
     assert set(ABLATIONS) == {"image_latent", "query_only", "reduced_depth", "reduced_queries"}
+    full = built(None)
+    pack = fake_pack()
+    assert (len(full.layers), full.queries.shape[0], full.readout.in_features) == (4, 16, 32)
+
+    assert len(built("reduced_depth").layers) == 2
+    reduced_q = built("reduced_queries")
+    assert reduced_q.queries.shape[0] == 8 and reduced_q(pack).tokens.shape == (2, 8, 16)
+    assert built("query_only").readout.in_features == 16  # z from the pooled queries alone
+
+    latent = built("image_latent")
+    with torch.no_grad():
+        base = latent(pack).z
+    p_tokens, p_latent = fake_pack(), fake_pack()
+    p_tokens.image_tokens = p_tokens.image_tokens * 3  # what the full model reads
+    p_latent.image_latent = p_latent.image_latent * 3  # what the ablation reads
+    with torch.no_grad():
+        assert torch.equal(latent(p_tokens).z, base) and not torch.allclose(latent(p_latent).z, base)
+        assert not torch.allclose(full(p_tokens).z, full(pack).z) and torch.equal(full(p_latent).z, full(pack).z)
 
 
 def test_direct_fusion_uses_image_and_instruction():

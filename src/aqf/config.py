@@ -9,6 +9,7 @@ wrong type or an invalid value is a :class:`ConfigError` that names the dotted k
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import difflib
 import importlib.resources
@@ -50,6 +51,45 @@ class AQFConfig:
         # numpy and torch seeds are unsigned 32-bit; a negative one fails deep inside a generator
         if not 0 <= self.seed <= 2**32 - 1:
             raise ConfigError(f"seed must be in 0..{2**32 - 1}, got {self.seed}")
+        for derived, source in DERIVED_KEYS.items():
+            _set_attr_path(self, derived, _get_attr_path(self, source))
+
+
+# Keys whose value follows another one (derived -> source). Config trees may carry them (run records
+# and checkpoints hold every field); a value that differs from its source is an error, not silently
+# overridden.
+DERIVED_KEYS = {"data.sampling.horizon": "policy.head.horizon"}
+
+
+def _get_attr_path(obj: Any, dotted: str) -> Any:
+    for part in dotted.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _set_attr_path(obj: Any, dotted: str, value: Any) -> None:
+    *parents, last = dotted.split(".")
+    for part in parents:
+        obj = getattr(obj, part)
+    setattr(obj, last, value)
+
+
+def _pop_dotted(tree: dict, dotted: str) -> Any:
+    """``(tree without dotted, its value)``; the value is None (and the tree the same object) when
+    absent. The caller's tree is not changed (the popped tree is a copy)."""
+    *parents, last = dotted.split(".")
+    node = tree
+    for part in parents:
+        if not isinstance(node, dict) or not isinstance(node.get(part), dict):
+            return tree, None
+        node = node[part]
+    if last not in node:
+        return tree, None
+    tree = copy.deepcopy(tree)
+    node = tree
+    for part in parents:
+        node = node[part]
+    return tree, node.pop(last)
 
 
 def config_dir() -> Path:
@@ -205,10 +245,33 @@ def apply_overrides(tree: dict, overrides: list[str] | None) -> dict:
 
 
 def from_dict(cls: type, data: Any, prefix: str = "") -> Any:
-    """Builds dataclass ``cls`` from a nested mapping with strict key and type checks."""
+    """Builds dataclass ``cls`` from a nested mapping with strict key and type checks. A whole
+    :class:`AQFConfig` tree may hold the derived keys (:data:`DERIVED_KEYS`); each must equal the
+    value it follows."""
     where = prefix or "<root>"
     if not isinstance(data, dict):
         raise ConfigError(f"config key '{where}' must be a mapping, got {type(data).__name__}")
+    if cls is AQFConfig and not prefix:
+        given = {}
+        for derived in DERIVED_KEYS:
+            data, value = _pop_dotted(data, derived)
+            if value is not None:
+                given[derived] = value
+        cfg = _build(cls, data, "")
+        for derived, value in given.items():
+            source = DERIVED_KEYS[derived]
+            if value != _get_attr_path(cfg, derived):
+                raise ConfigError(
+                    f"{derived} = {value!r} differs from {source} = {_get_attr_path(cfg, source)!r}; "
+                    f"{derived} follows {source}: set that one"
+                )
+        return cfg
+    return _build(cls, data, prefix)
+
+
+def _build(cls: type, data: dict, prefix: str) -> Any:
+    """:func:`from_dict` without the derived-key handling (for every level below the root)."""
+    where = prefix or "<root>"
     hints = get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     kwargs = {}
@@ -234,7 +297,9 @@ def _type_name(tp: Any) -> str:
 def _coerce(tp: Any, value: Any, key: str) -> Any:
     origin = get_origin(tp)
     if dataclasses.is_dataclass(tp):
-        return from_dict(tp, value, key)
+        if not isinstance(value, dict):
+            raise ConfigError(f"config key '{key}' must be a mapping, got {type(value).__name__}")
+        return _build(tp, value, key)
     if origin in (Union, types.UnionType):
         args = get_args(tp)
         if value is None and type(None) in args:

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
+from aqf.data.chunks import DEFAULT_HORIZON
 from aqf.data.evidence import evidence_stats, format_share
 from aqf.data.grammar import FAMILIES, TEMPLATES
 from aqf.data.semantics import DIRECTIONS
@@ -41,7 +42,7 @@ def label_stats(table) -> dict:
         ["template", "family", "direction", "sample_kind", "label_source", "mask", "episode_id", "scene_id"]
     ).to_dict()
     n = len(cols["template"])
-    masks = np.asarray(cols["mask"], dtype=bool).reshape(n, -1) if n else np.zeros((0, 8), bool)
+    masks = np.asarray(cols["mask"], dtype=bool).reshape(n, -1) if n else np.zeros((0, DEFAULT_HORIZON), bool)
     return {
         "rows": n,
         "episodes": len(set(cols["episode_id"])),

@@ -19,6 +19,10 @@ import numpy as np
 
 from aqf.errors import AQFError
 
+# The chunk length H when nothing sets it. The one config field is ``policy.head.horizon``; the data
+# side (``data.sampling.horizon``) and evaluation follow it (see AQFConfig).
+DEFAULT_HORIZON = 8
+
 
 @dataclass
 class ActionChunk:
@@ -74,7 +78,7 @@ def chunk_at(
     poses: np.ndarray,
     t0: int,
     stride: int,
-    horizon: int = 8,
+    horizon: int = DEFAULT_HORIZON,
     remaining: np.ndarray | None = None,
     start_distance: float | None = None,
 ) -> ActionChunk:
@@ -108,7 +112,7 @@ def chunk_at_time(
     poses: np.ndarray,
     t: float,
     dt: float,
-    horizon: int = 8,
+    horizon: int = DEFAULT_HORIZON,
     remaining: np.ndarray | None = None,
     start_distance: float | None = None,
 ) -> ActionChunk:

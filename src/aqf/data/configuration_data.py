@@ -7,6 +7,7 @@ from typing import Literal
 
 import numpy as np
 
+from aqf.data.chunks import DEFAULT_HORIZON
 from aqf.data.semantics import MotionThresholds
 from aqf.errors import require as _check
 
@@ -22,7 +23,9 @@ class SamplingConfig:
     chunk is the label. ``recovery_ratio`` is the target share of recovery samples.
     """
 
-    horizon: int = 8
+    # chunk steps H: not set here but derived from ``policy.head.horizon`` (AQFConfig), so the data a
+    # policy trains on always has the length its head predicts
+    horizon: int = field(default=DEFAULT_HORIZON, init=False)
     sample_every_s: float = 1.0
     recovery_ratio: float = 0.3
     perturb_s: float = 1.0
@@ -30,7 +33,6 @@ class SamplingConfig:
     max_episode_s: float = 120.0
 
     def __post_init__(self) -> None:
-        _check(1 <= self.horizon <= 64, f"horizon must be in [1, 64], got {self.horizon}")
         _check(0.05 <= self.sample_every_s <= 30.0, f"sample_every_s must be in [0.05, 30], got {self.sample_every_s}")
         _check(0.0 <= self.recovery_ratio < 1.0, f"recovery_ratio must be in [0, 1), got {self.recovery_ratio}")
         _check(0.05 <= self.perturb_s <= 10.0, f"perturb_s must be in [0.05, 10], got {self.perturb_s}")

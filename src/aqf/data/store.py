@@ -29,6 +29,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from aqf.data.chunks import DEFAULT_HORIZON
 from aqf.data.integrity import LOCK_FILE, DataIntegrityError, check_actions, file_checksums, verify_checksums
 from aqf.errors import AQFError
 from aqf.io import atomic_write_json
@@ -51,7 +52,7 @@ def _datasets():
     return datasets
 
 
-def features(horizon: int = 8):
+def features(horizon: int = DEFAULT_HORIZON):
     """The row schema. Arrays have fixed shapes: actions (H, 4), mask and progress (H,), pose (3,)."""
     ds = _datasets()
     V, L = ds.Value, ds.List
@@ -305,7 +306,7 @@ def load_dataset_dir(root: str | os.PathLike, horizon: int | None = None, max_ab
     if not (root / "state.json").exists():
         raise DatasetFileError(f"'{root}' holds no assembled dataset (state.json is missing)")
     if horizon is None:
-        horizon = int((m or {}).get("identity", {}).get("horizon", 8))
+        horizon = int((m or {}).get("identity", {}).get("horizon", DEFAULT_HORIZON))
     verify_checksums(root, (m or {}).get("checksums"), f"dataset '{root}'")
     table = load_checked(root, horizon, "dataset", (m or {}).get("rows"))
     check_actions(table, f"dataset '{root}'", max_abs_action)

@@ -16,6 +16,7 @@ import warnings
 import numpy as np
 import torch
 
+from aqf.data.chunks import DEFAULT_HORIZON
 from aqf.data.grammar import normalize, parse
 from aqf.eval.decision import Decision, Observation
 
@@ -209,7 +210,7 @@ class PolicyAgent:
 
 
 # --------------------------------------------------------------------------- scripted reference agents
-def unicycle_chunk(v: float, w_deg: float, horizon: int = 8, dt: float = 0.5) -> np.ndarray:
+def unicycle_chunk(v: float, w_deg: float, horizon: int = DEFAULT_HORIZON, dt: float = 0.5) -> np.ndarray:
     """(H, 4) local-frame chunk of constant forward speed ``v`` (m/s) and turn rate ``w_deg`` (deg/s)."""
     w = np.deg2rad(w_deg)
     t = dt * np.arange(1, horizon + 1)
@@ -226,15 +227,15 @@ class OracleAgent:
 
     name = "oracle"
 
-    def __init__(self, num_samples: int = 8) -> None:
-        self.num_samples = num_samples
+    def __init__(self, num_samples: int = 8, horizon: int = DEFAULT_HORIZON) -> None:
+        self.num_samples, self.horizon = num_samples, horizon
 
     def act(self, observations: list[Observation]) -> list[Decision]:
         out = []
         for o in observations:
             lab = o.oracle
             if lab is None:  # no reachable goal: hold still
-                chunk, text = np.tile([0.0, 0.0, 1.0, 0.0], (8, 1)), "stop"
+                chunk, text = np.tile([0.0, 0.0, 1.0, 0.0], (self.horizon, 1)), "stop"
             else:
                 chunk, text = lab.chunk.actions.astype(np.float64), lab.text
             text = o.instruction or text
@@ -288,7 +289,7 @@ class VisibleGoalAgent:
         stop_distance: float = 0.9,
         straight_deg: float = 10.0,
         num_samples: int = 8,
-        horizon: int = 8,
+        horizon: int = DEFAULT_HORIZON,
         dt: float = 0.5,
     ) -> None:
         self.stop_distance, self.straight_deg = float(stop_distance), float(straight_deg)
@@ -322,9 +323,9 @@ class VisibleGoalAgent:
         return out
 
 
-def baseline_agents(num_samples: int = 8, horizon: int = 8, dt: float = 0.5) -> list:
+def baseline_agents(num_samples: int = 8, horizon: int = DEFAULT_HORIZON, dt: float = 0.5) -> list:
     """The reference agents every closed-loop table shows beside the policies: the ceiling (the
     oracle), an image-blind floor (always "turn left" on a left arc) and the visible-goal rule."""
     left = ConstantAgent("turn left", unicycle_chunk(0.25, 30.0, horizon, dt), num_samples)
     left.name = "always turn left"
-    return [OracleAgent(num_samples), left, VisibleGoalAgent(num_samples=num_samples, horizon=horizon, dt=dt)]
+    return [OracleAgent(num_samples, horizon), left, VisibleGoalAgent(num_samples=num_samples, horizon=horizon, dt=dt)]

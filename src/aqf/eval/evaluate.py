@@ -286,9 +286,7 @@ def run_closed_loop_blocks(out: Path, cfg, agent, modes: list[str], show_progres
     cc = cfg.eval.closed_loop
     modes = _check_modes(modes)
     baselines = (
-        baseline_agents(cc.num_samples, cfg.data.sampling.horizon, cfg.sim.controller.waypoint_dt)
-        if cc.baselines
-        else []
+        baseline_agents(cc.num_samples, cfg.policy.head.horizon, cfg.sim.controller.waypoint_dt) if cc.baselines else []
     )
     blocks = ([(agent, out / "closed_loop")] if agent is not None else []) + [
         (b, out / "closed_loop" / "baselines" / baseline_slug(b.name)) for b in baselines

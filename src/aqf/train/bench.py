@@ -26,7 +26,7 @@ TARGETS: dict = {"aqf_df_step_ratio": ("<=", 1.15)}
 INSTRUCTIONS = ("move towards the chair on the left", "turn right", "go through the doorway", "follow the hallway")
 
 
-def _batch(builder, n: int, H: int, W: int, seed: int) -> dict:
+def _batch(builder, n: int, H: int, W: int, seed: int, horizon: int) -> dict:
     rng = np.random.default_rng(seed)
     items = [
         builder.encode(
@@ -35,9 +35,9 @@ def _batch(builder, n: int, H: int, W: int, seed: int) -> dict:
         for i in range(n)
     ]
     b = builder.collate(items)
-    b["actions"] = torch.tensor(rng.normal(size=(n, 8, 4)) * 0.3, dtype=torch.float32)
-    b["action_mask"] = torch.ones(n, 8, dtype=torch.bool)
-    b["progress"] = torch.rand(n, 8)
+    b["actions"] = torch.tensor(rng.normal(size=(n, horizon, 4)) * 0.3, dtype=torch.float32)
+    b["action_mask"] = torch.ones(n, horizon, dtype=torch.bool)
+    b["progress"] = torch.rand(n, horizon)
     b["sample_ids"] = torch.arange(n)
     return b
 
@@ -60,7 +60,7 @@ def run_bench(cfg, steps: int = 6, samples: int = 8) -> dict:
         "routing": tp.routing,
     }
     t = time.perf_counter()
-    _batch(builder, 16, H, W, cfg.seed)
+    _batch(builder, 16, H, W, cfg.seed, cfg.policy.head.horizon)
     res["encode_ms_per_sample"] = (time.perf_counter() - t) / 16 * 1e3
     step_time: dict[tuple[str, int, int], float] = {}
     models = {}
@@ -76,7 +76,7 @@ def run_bench(cfg, steps: int = 6, samples: int = 8) -> dict:
         df_micro = tp.batch_for("direct_fusion")[0]
         same_micro = (df_micro, max(1, micro * accum // df_micro))  # this interface at the DF micro-batch
         for micro, accum in {(micro, accum), same_micro}:
-            batches = [_batch(builder, micro, H, W, cfg.seed + i) for i in range(accum)]
+            batches = [_batch(builder, micro, H, W, cfg.seed + i, cfg.policy.head.horizon) for i in range(accum)]
 
             def step():
                 opt.zero_grad(set_to_none=True)
@@ -101,7 +101,7 @@ def run_bench(cfg, steps: int = 6, samples: int = 8) -> dict:
     if aqf_same:
         res["aqf_df_step_ratio_same_micro_batch"] = aqf_same[0] / step_time[("direct_fusion", df_micro, df_accum)]
     model = models["action_qformer"].eval()
-    b = _batch(builder, 1, H, W, cfg.seed)
+    b = _batch(builder, 1, H, W, cfg.seed, cfg.policy.head.horizon)
     pack = model.encode(b)
     gen = torch.Generator().manual_seed(cfg.seed)
     few = cfg.policy.head.inference_steps

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from aqf.data.chunks import DEFAULT_HORIZON
 from aqf.errors import require as _check
 
 SAMPLERS: tuple[str, ...] = ("ddim", "ddpm")
@@ -34,7 +35,7 @@ class DiffusionHeadConfig:
     larger batches keep torch's kernels; 0 = always torch's (``aqf bench inference`` measures both).
     """
 
-    horizon: int = 8
+    horizon: int = DEFAULT_HORIZON  # the run's one chunk length: data and evaluation follow it
     action_dim: int = 4
     cond_dim: int = 256
     down_dims: tuple[int, ...] = (64, 128, 256)
@@ -54,7 +55,8 @@ class DiffusionHeadConfig:
 
     def __post_init__(self) -> None:
         p = "policy.head"
-        _check(self.horizon >= 1 and self.action_dim >= 1, f"{p}.horizon and action_dim must be >= 1")
+        _check(1 <= self.horizon <= 64, f"{p}.horizon must be in [1, 64], got {self.horizon}")
+        _check(self.action_dim >= 1, f"{p}.action_dim must be >= 1, got {self.action_dim}")
         _check(
             len(self.down_dims) >= 1 and all(d >= self.n_groups and d % self.n_groups == 0 for d in self.down_dims),
             f"{p}.down_dims {list(self.down_dims)} must be multiples of n_groups ({self.n_groups})",
