@@ -59,7 +59,8 @@ def run_info(run: str | Path) -> dict:
     text = bb.get("text_config", bb)
     arch = {
         "interface": meta["interface"],
-        "interface_config": cfg["policy"][meta["interface"]],
+        "interface_config": cfg["policy"].get(meta["interface"])
+        or cfg["policy"].get("registered", {}).get(meta["interface"], {}),
         "head": {
             k: v for k, v in cfg["policy"]["head"].items() if k not in ("inference_steps", "num_samples", "sampler")
         },

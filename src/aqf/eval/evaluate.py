@@ -29,27 +29,19 @@ from aqf.errors import AQFError, ConfigError
 from aqf.io import atomic_write_json, atomic_write_text, ensure_writable_dir
 from aqf.tracking import check_installed
 
-MODEL_NAMES = {"direct_fusion": "Direct Fusion", "action_qformer": "Action QFormer"}
 POLICY_INFERENCE_KEYS = {"head.inference_steps", "head.num_samples", "head.sampler"}
 
 
 # --------------------------------------------------------------------------- loading
 def model_name(cfg, meta: dict) -> str:
     """A readable model name: the interface, its ablation and a non-default routing."""
-    name = MODEL_NAMES.get(meta["interface"], meta["interface"])
-    if meta["interface"] == "action_qformer":
-        q, ref = cfg.policy.action_qformer, type(cfg.policy.action_qformer)()
-        tags = []
-        if q.visual_source != "vision_encoder":
-            tags.append("image latent")
-        if q.query_only:
-            tags.append("query-only")
-        if q.num_layers < 4 and q.num_layers != ref.num_layers:
-            tags.append(f"{q.num_layers} layers")
-        if q.num_queries < 16 and q.num_queries != ref.num_queries:
-            tags.append(f"{q.num_queries} queries")
-        if tags:
-            name += " (" + ", ".join(tags) + ")"
+    from aqf.model.interfaces.registry import interface_spec
+
+    spec = interface_spec(meta["interface"])
+    name = spec.display_name
+    tags = spec.describe(cfg.policy.interface_config) if spec.describe else []
+    if tags:
+        name += " (" + ", ".join(tags) + ")"
     if meta.get("routing") and meta["routing"] != "full_update":
         name += f" [{meta['routing']}]"
     return name

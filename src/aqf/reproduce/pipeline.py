@@ -19,13 +19,13 @@ from pathlib import Path
 
 from aqf.config import AQFConfig, load_config, to_dict
 from aqf.errors import AQFError
-from aqf.model.interfaces.configuration_interfaces import ABLATIONS
+from aqf.model.interfaces.registry import BUILT_IN_NAMES, all_ablations, interface_spec
 from aqf.model.routing import PAPER_ROUTINGS, REFERENCE_ROUTING
 from aqf.reproduce.stages import Stage
 from aqf.tracking import check_installed
 
 MAIN_ROUTING = "full_update"
-INTERFACES = ("direct_fusion", "action_qformer")
+INTERFACES = BUILT_IN_NAMES  # the paper compares its two interfaces; others run through `aqf train policy`
 
 
 @dataclass(frozen=True)
@@ -44,7 +44,7 @@ class RunSpec:
     @property
     def overrides(self) -> list[str]:
         out = [f"policy.interface={self.interface}", f"train.policy.routing={self.routing}"]
-        return out + (list(ABLATIONS[self.ablation]) if self.ablation else [])
+        return out + (list(all_ablations()[self.ablation]) if self.ablation else [])
 
 
 def run_specs(full: bool) -> list[RunSpec]:
@@ -52,7 +52,8 @@ def run_specs(full: bool) -> list[RunSpec]:
     specs = [RunSpec(f"{i}-{r}", i, r, evaluate=r == MAIN_ROUTING, analyse=True) for i in INTERFACES for r in routings]
     if full:
         specs += [
-            RunSpec(f"action_qformer-ablation-{a}", "action_qformer", MAIN_ROUTING, a, evaluate=True) for a in ABLATIONS
+            RunSpec(f"action_qformer-ablation-{a}", "action_qformer", MAIN_ROUTING, a, evaluate=True)
+            for a in interface_spec("action_qformer").ablations
         ]
     # the two main runs first: a study cut short has its headline comparison before anything else
     return sorted(specs, key=lambda s: (s.routing != MAIN_ROUTING or s.ablation is not None, s.ablation or ""))

@@ -11,11 +11,12 @@ def _policy_overrides(args) -> list[str]:
     extra = []
     if getattr(args, "interface", None):
         from aqf.errors import check_choice
-        from aqf.model.interfaces import ABLATIONS, INTERFACES
+        from aqf.model.interfaces import all_ablations, interface_names
 
-        check_choice("interface", args.interface, INTERFACES + tuple(ABLATIONS))
+        ablations = all_ablations()
+        check_choice("interface", args.interface, interface_names() + tuple(ablations))
         extra += (
-            list(ABLATIONS[args.interface]) if args.interface in ABLATIONS else [f"policy.interface={args.interface}"]
+            list(ablations[args.interface]) if args.interface in ablations else [f"policy.interface={args.interface}"]
         )
     if getattr(args, "routing", None):
         from aqf.errors import check_choice

@@ -73,7 +73,7 @@ class PolicyTrainConfig:
     max_train_rows: int = 0  # > 0: train on the first this many rows only (debugging, overfit checks)
 
     def __post_init__(self) -> None:
-        from aqf.model.interfaces import INTERFACES
+        from aqf.model.interfaces.registry import interface_names
         from aqf.model.routing import ROUTINGS
 
         for name in ("steps", "logging_steps", "save_steps", "save_total_limit", "eval_rows"):
@@ -100,9 +100,10 @@ class PolicyTrainConfig:
             raise ConfigError(f"unknown gradient routing '{self.routing}' (choose from {', '.join(ROUTINGS)})")
         self.batch_setup = {**PAPER_BATCH_SETUP, **self.batch_setup}  # an override of one entry keeps the other
         for name, bs in self.batch_setup.items():
-            if name not in INTERFACES:
+            if name not in interface_names():
                 raise ConfigError(
-                    f"train.policy.batch_setup has unknown interface '{name}' (choose from {', '.join(INTERFACES)})"
+                    f"train.policy.batch_setup has unknown interface '{name}' "
+                    f"(choose from {', '.join(interface_names())})"
                 )
             if bs[0] < 1 or bs[1] < 1:
                 raise ConfigError(

@@ -10,27 +10,41 @@ from torch import nn
 
 from aqf.model.interfaces.configuration_interfaces import (
     ABLATIONS,
-    INTERFACES,
     VISUAL_SOURCES,
     ActionQFormerConfig,
+    AttentionStackConfig,
     DirectFusionConfig,
 )
 from aqf.model.interfaces.modeling_interfaces import ActionQFormer, DirectFusion, InterfaceOutput
+from aqf.model.interfaces.registry import (
+    InterfaceSpec,
+    all_ablations,
+    display_name,
+    interface_names,
+    interface_spec,
+    register_interface,
+    spec_for_config,
+    unregister_interface,
+)
 
 
-def build_interface(cfg: DirectFusionConfig | ActionQFormerConfig, d_image: int, d_text: int) -> nn.Module:
-    """The interface that ``cfg`` configures (its type says which)."""
-    if isinstance(cfg, DirectFusionConfig):
-        return DirectFusion(cfg, d_image, d_text)
-    if isinstance(cfg, ActionQFormerConfig):
-        return ActionQFormer(cfg, d_image, d_text)
-    raise TypeError(f"not an interface config: {type(cfg).__name__}")
+def build_interface(cfg, d_image: int, d_text: int) -> nn.Module:
+    """The registered interface that ``cfg`` configures (its type says which)."""
+    return spec_for_config(cfg).model_cls()(cfg, d_image, d_text)
 
 
 __all__ = [
     "ABLATIONS",
-    "INTERFACES",
+    "AttentionStackConfig",
+    "InterfaceSpec",
     "VISUAL_SOURCES",
+    "all_ablations",
+    "display_name",
+    "interface_names",
+    "interface_spec",
+    "register_interface",
+    "spec_for_config",
+    "unregister_interface",
     "ActionQFormer",
     "ActionQFormerConfig",
     "DirectFusion",

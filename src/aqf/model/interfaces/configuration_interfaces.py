@@ -16,7 +16,6 @@ from dataclasses import dataclass
 
 from aqf.errors import require as _check
 
-INTERFACES: tuple[str, ...] = ("direct_fusion", "action_qformer")
 VISUAL_SOURCES: tuple[str, ...] = ("vision_encoder", "image_latent")
 POOLINGS: tuple[str, ...] = ("mean", "first")
 
