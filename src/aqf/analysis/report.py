@@ -21,7 +21,15 @@ ROUTING_TITLES = {
     "block_image_route": "Image route blocked",
     "block_instruction_route": "Instruction route blocked",
 }
-IFACE_TITLES = {"direct_fusion": "Direct fusion", "action_qformer": "Action QFormer"}
+IFACE_TITLES = {"direct_fusion": "Direct fusion", "action_qformer": "Action QFormer"}  # the paper's captions
+
+
+def _iface_title(name: str) -> str:
+    from aqf.model.interfaces.registry import display_name
+
+    return IFACE_TITLES.get(name) or display_name(name)
+
+
 LEVELS = ("action", "action_repr", "instr_repr", "img_repr")
 LEVEL_TITLES = {
     "action": "Action",
@@ -33,7 +41,7 @@ LEVEL_TITLES = {
 
 def _split(key: str) -> tuple[str, str]:
     i, r = key.split("/", 1)
-    return IFACE_TITLES.get(i, i), ROUTING_TITLES.get(r, r)
+    return _iface_title(i), ROUTING_TITLES.get(r, r)
 
 
 def tables(res: dict) -> dict[str, str]:
@@ -356,9 +364,7 @@ def attention_overlays(res: dict, fig_dir: Path, feats, rows, n_dir: int, n: int
                     axes[i, j].imshow(a[i, j].reshape(ref.grid[b]), cmap="jet")
                     axes[i, j].set_title(f"L{i} H{j}", fontsize=6)
                     axes[i, j].axis("off")
-            fig.suptitle(
-                f"{IFACE_TITLES.get(iface, iface)} / {others[-1].split('/', 1)[1]}: per-head attention", fontsize=8
-            )
+            fig.suptitle(f"{_iface_title(iface)} / {others[-1].split('/', 1)[1]}: per-head attention", fontsize=8)
             fig.tight_layout()
             out.append(_save(fig, fig_dir / f"attention_heads_{iface}.png"))
     return out
