@@ -33,10 +33,12 @@ def save_small_policy(out, extra: list[str]):
     """An untrained small Action QFormer policy (SMALL_MODEL + ``extra``) saved at ``out``."""
     from aqf.config import load_config
     from aqf.model.checkpoint import save_policy
-    from aqf.train.train_policy import build_model
+    from aqf.model.modeling_vla import NavVLA
 
     cfg = load_config("tiny", SMALL_MODEL + list(extra))
-    save_policy(build_model(cfg).eval(), out, cfg, step=0)
+    save_policy(
+        NavVLA.from_config(cfg.policy, cfg.backbone, cfg.train.policy.routing, cfg.seed).eval(), out, cfg, step=0
+    )
     return out
 
 

@@ -112,13 +112,13 @@ def tiny_runs(tmp_path_factory):
     """Two architecture-matched small policies (reference and a perturbed full update) and a small split."""
     from aqf.data.generate import generate_split
     from aqf.model.checkpoint import save_policy
-    from aqf.train.train_policy import build_model
+    from aqf.model.modeling_vla import NavVLA
 
     root = tmp_path_factory.mktemp("analysis")
     cfg = load_config("tiny", SMALL_MODEL)
     runs = {}
     for routing in ("action_update_blocked", "full_update"):
-        model = build_model(cfg).eval()
+        model = NavVLA.from_config(cfg.policy, cfg.backbone, cfg.train.policy.routing, cfg.seed).eval()
         model.routing = type(model.routing).from_name(routing)
         if routing == "full_update":  # stands in for training: rewrite the backbone a little
             g = torch.Generator().manual_seed(5)
@@ -209,14 +209,14 @@ def test_analyze_writes_every_table_and_plot(tiny_runs, capsys):
 
 def test_analyze_bad_input(tiny_runs, tmp_path, capsys):
     from aqf.model.checkpoint import save_policy
-    from aqf.train.train_policy import build_model
+    from aqf.model.modeling_vla import NavVLA
 
     runs, data, root = tiny_runs
     base = ["analyze", "--data", str(data), "--out", str(tmp_path / "o"), "--no-progress"]
     assert main(base + ["--run", str(runs["full_update"])]) == 2
     assert "no action_update_blocked reference run" in capsys.readouterr().err
     other = load_config("tiny", SMALL_MODEL + ["policy.action_qformer.num_queries=2"])
-    m = build_model(other).eval()
+    m = NavVLA.from_config(other.policy, other.backbone, other.train.policy.routing, other.seed).eval()
     m.routing = type(m.routing).from_name("full_update")
     save_policy(m, tmp_path / "other" / "policy", other)
     assert main(base + ["--run", str(runs["action_update_blocked"]), "--run", str(tmp_path / "other")]) == 2

@@ -119,10 +119,10 @@ def test_a_crashed_environment_fails_its_episode_and_the_run_goes_on(cfg, suite)
 
 @pytest.fixture(scope="module")
 def small_policy():
-    from aqf.train.train_policy import build_model
+    from aqf.model.modeling_vla import NavVLA
 
     c = load_config("tiny", SMALL_MODEL)
-    return build_model(c).eval(), c
+    return NavVLA.from_config(c.policy, c.backbone, c.train.policy.routing, c.seed).eval(), c
 
 
 def _strip(steps):

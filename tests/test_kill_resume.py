@@ -149,3 +149,16 @@ def test_checkpoint_cut_while_saving_is_discarded(trainer, data_dir, uninterrupt
     m = json.loads((out / "metrics.json").read_text())
     assert Path(m["resumed_from"]).name == "checkpoint-6"
     _same_run(uninterrupted[trainer], out, trainer)
+
+
+@pytest.mark.parametrize("trainer", list(TRAINERS))
+def test_rerun_of_a_finished_run_changes_nothing(trainer, data_dir, uninterrupted, tmp_path):
+    """The Trainer resumed at its last step takes one more optimizer step; a finished run started
+    again (a study killed between a stage's end and its record) restores it instead."""
+    import shutil
+
+    out = tmp_path / "run"
+    shutil.copytree(uninterrupted[trainer], out)
+    _run(_cmd(trainer, data_dir, out))
+    assert sorted(p.name for p in (out / "checkpoints").iterdir())[-1] == f"checkpoint-{STEPS}"
+    _same_run(uninterrupted[trainer], out, trainer)

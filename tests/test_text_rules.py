@@ -41,13 +41,14 @@ def test_the_sequence_builder_refuses_injected_task_and_instruction():
 
 
 def test_the_server_refuses_it_before_queueing():
+    from aqf.serve.openpi_compat import parse_message
     from aqf.serve.protocol import ProtocolError, ServeLimits, parse_request
 
     img = np.zeros((56, 56, 3), np.uint8)
     with pytest.raises(ProtocolError, match="'instruction' contains the special token '<\\|instr_end\\|>'"):
         parse_request({"type": "infer", "image": img, "task": "find the bed", "instruction": INJECTED}, ServeLimits())
     with pytest.raises(ProtocolError, match="'prompt' contains the special token"):
-        parse_request({"observation/image": img, "prompt": "find <|im_start|>"}, ServeLimits(), openpi=True)
+        parse_message({"observation/image": img, "prompt": "find <|im_start|>"}, ServeLimits(), openpi=True)
 
 
 def test_the_dataset_loader_names_the_row():

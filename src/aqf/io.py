@@ -100,3 +100,16 @@ def atomic_write_json(path: str | os.PathLike, obj: Any, *, indent: int | None =
     if str(path).endswith(".gz"):
         data = gzip.compress(data, mtime=0)  # mtime=0: same content -> same bytes
     return atomic_write_bytes(path, data)
+
+
+def read_jsonl(path: str | os.PathLike) -> list[dict]:
+    """The rows of a JSON-lines file; a line that is not JSON (a log cut by a kill) is an error naming it."""
+    rows = []
+    with open(path) as fh:
+        for i, line in enumerate(fh, 1):
+            if line.strip():
+                try:
+                    rows.append(json.loads(line))
+                except json.JSONDecodeError:
+                    raise AQFError(f"'{path}' line {i} is not JSON (a truncated log?)") from None
+    return rows

@@ -58,7 +58,7 @@ STAGES = (
 def _models(cfg, checkpoints: list[str]):
     """(short name, PolicyAgent factory args) for the checkpoints or untrained DF and AQF."""
     from aqf.model.checkpoint import load_policy
-    from aqf.train.train_policy import build_model
+    from aqf.model.modeling_vla import NavVLA
 
     if checkpoints:
         out = []
@@ -73,7 +73,7 @@ def _models(cfg, checkpoints: list[str]):
     for name, short in (("direct_fusion", "df"), ("action_qformer", "aqf")):
         c = copy.deepcopy(cfg)
         c.policy.interface = name
-        out.append((short, build_model(c).eval(), c, False))
+        out.append((short, NavVLA.from_config(c.policy, c.backbone, c.train.policy.routing, c.seed).eval(), c, False))
     return out
 
 

@@ -159,18 +159,6 @@ def _write_jsonl(path: Path, rows: list[dict]) -> None:
     atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in rows))
 
 
-def read_jsonl(path: str | Path) -> list[dict]:
-    rows = []
-    with open(path) as fh:
-        for i, line in enumerate(fh, 1):
-            if line.strip():
-                try:
-                    rows.append(json.loads(line))
-                except json.JSONDecodeError:
-                    raise AQFError(f"'{path}' line {i} is not JSON (a truncated log?)") from None
-    return rows
-
-
 def frame_rng(seed: int, episode_id: str):
     """The sensor-noise stream the runner used for an episode's frames (for figures and replays)."""
     key = zlib.crc32(episode_id.encode())

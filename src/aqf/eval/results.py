@@ -22,8 +22,8 @@ def _read_json(path: Path) -> dict:
 
 def collect_results(out: Path) -> dict:
     """Recomputes every metric of an evaluation folder from its logs."""
-    from aqf.eval.evaluate import read_jsonl
     from aqf.eval.metrics import scenario_metrics
+    from aqf.io import read_jsonl
 
     ident = _read_json(out / "eval.json")
     res = {

@@ -121,6 +121,23 @@ class NavVLA(nn.Module):
         self.r_loss_weight = 0.5  # set by the schedule callback each step
         self.lang_weights = LanguageLossWeights()
 
+    @classmethod
+    def from_config(
+        cls,
+        policy: PolicyConfig,
+        backbone: BackboneConfig,
+        routing: GradientRouting | str = "full_update",
+        seed: int = 0,
+        device: str = "cpu",
+    ) -> "NavVLA":
+        """A new policy from its config sections: the backbone ``backbone.source`` names (built or
+        loaded), a freshly initialised interface and head (seeded by ``seed``), and ``routing``."""
+        from aqf.model.backbone import backbone_from_config
+
+        bb = backbone_from_config(backbone, seed=seed, device=device)
+        torch.manual_seed(seed)
+        return cls(bb, policy, routing, backbone, seed=seed).to(device)
+
     # ------------------------------------------------------------------ parts
     def parameter_groups(self) -> dict[str, list[tuple[str, nn.Parameter]]]:
         """Parameters by group: vision_encoder, language_backbone, interface, head."""

@@ -21,8 +21,8 @@ from aqf.io import atomic_write_text
 from aqf.machine import hardware
 from aqf.reproduce import claims as C
 from aqf.reproduce.aggregate import per_scenario_success, study_numbers
-from aqf.reproduce.pipeline import Study
 from aqf.reproduce.stages import read_state
+from aqf.reproduce.study import Study
 
 SECTIONS = (
     "Headline: ours against the paper",

@@ -50,11 +50,11 @@ def run_bench(
         lp, mcfg = load_for_eval(checkpoint, None, [])
     else:
         from aqf.model.checkpoint import LoadedPolicy
-        from aqf.train.train_policy import build_model
+        from aqf.model.modeling_vla import NavVLA
 
         mcfg = cfg
         lp = LoadedPolicy(
-            build_model(cfg).eval(),
+            NavVLA.from_config(cfg.policy, cfg.backbone, cfg.train.policy.routing, cfg.seed).eval(),
             cfg,
             {"interface": cfg.policy.interface, "routing": cfg.train.policy.routing, "step": 0},
         )

@@ -35,8 +35,11 @@ from aqf.serve.protocol import (
     InferRequest,
     ProtocolError,
     ServeLimits,
+    check_id_and_token,
     decode_image,
+    is_openpi_observation,
     names_shown,
+    parse_request,
     request_int,
     request_text,
 )
@@ -122,3 +125,12 @@ __all__ = [
     "openpi_reply",
     "to_uint8_hwc",
 ]
+
+
+def parse_message(msg: Any, limits: ServeLimits, openpi: bool) -> tuple[str, InferRequest | None]:
+    """A decoded message of either protocol: with ``openpi``, a map without ``type`` is read as an
+    openpi observation; everything else is our protocol (:func:`aqf.serve.protocol.parse_request`)."""
+    if openpi and isinstance(msg, dict) and is_openpi_observation(msg):
+        check_id_and_token(msg)
+        return "infer", parse_observation(msg, limits)
+    return parse_request(msg, limits, openpi)

@@ -242,7 +242,7 @@ def is_openpi_observation(msg: Any) -> bool:
     return isinstance(msg, dict) and "type" not in msg
 
 
-def _check_id_and_token(msg: dict) -> None:
+def check_id_and_token(msg: dict) -> None:
     rid = msg.get("id")
     if (
         rid is not None
@@ -255,15 +255,11 @@ def _check_id_and_token(msg: dict) -> None:
 
 
 def parse_request(msg: Any, limits: ServeLimits, openpi: bool = False) -> tuple[str, InferRequest | None]:
-    """Validates a decoded message: ``("health", None)`` or ``("infer", InferRequest)``. With
-    ``openpi``, a map without ``type`` is read as an openpi observation."""
+    """Validates a decoded message of our protocol: ``("health", None)`` or ``("infer", InferRequest)``.
+    ``openpi``: the server also reads openpi observations (they go through
+    :func:`aqf.serve.openpi_compat.parse_message`); only the error text depends on it here."""
     if not isinstance(msg, dict):
         raise ProtocolError(f"a message must be a map, got {type(msg).__name__}")
-    if openpi and is_openpi_observation(msg):
-        from aqf.serve.openpi_compat import parse_observation
-
-        _check_id_and_token(msg)
-        return "infer", parse_observation(msg, limits)
     kind = msg.get("type")
     if kind not in FIELDS:
         hint = "" if openpi or "type" in msg else " (openpi-style observations need the server's openpi mode)"
@@ -274,7 +270,7 @@ def parse_request(msg: Any, limits: ServeLimits, openpi: bool = False) -> tuple[
     unknown = sorted(str(k) for k in msg if k not in FIELDS[kind])
     if unknown:
         raise ProtocolError(f"unknown field(s) for '{kind}': {names_shown(unknown)}")
-    _check_id_and_token(msg)
+    check_id_and_token(msg)
     if kind == "health":
         return kind, None
     if "image" not in msg:
@@ -307,6 +303,7 @@ __all__ = [
     "decode_image",
     "error_reply",
     "FIELDS",
+    "check_id_and_token",
     "is_openpi_observation",
     "request_text",
     "request_int",

@@ -35,6 +35,7 @@ import threading
 import time
 
 from aqf.errors import AQFError
+from aqf.serve.openpi_compat import parse_message
 from aqf.serve.protocol import (
     ProtocolError,
     ServeLimits,
@@ -42,7 +43,6 @@ from aqf.serve.protocol import (
     error_reply,
     is_openpi_observation,
     packb,
-    parse_request,
     unpackb,
 )
 
@@ -219,7 +219,7 @@ class PolicyServer:
                 log.warning("unauthorised request refused")
                 return error_reply(UNAUTHORISED, rid), openpi, False
             authorised = True
-            kind, req = parse_request(msg, self.limits, openpi=self.openpi_compat)
+            kind, req = parse_message(msg, self.limits, openpi=self.openpi_compat)
         except ProtocolError as exc:
             self.stats["errors"] += 1
             log.warning("bad request: %s", bounded(str(exc)))

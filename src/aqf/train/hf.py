@@ -56,3 +56,32 @@ def settle_whole_run_loss(log_history: list[dict], fallback: float) -> float:
         if "train_loss" in h:
             h["train_loss"] = loss
     return loss
+
+
+def checkpoint_step(ck: Path) -> int:
+    return int(Path(ck).name.split("-")[-1])
+
+
+def train_or_restore(trainer, last: Path | None, max_steps: int):
+    """``trainer.train()``, resuming from ``last`` — or, when ``last`` already holds step
+    ``max_steps`` (a finished run started again), its weights and state without training: the
+    Trainer's own resume would take one more optimizer step there. Returns the Trainer's
+    ``TrainOutput`` (one built from the restored state in the second case, with the end-of-training
+    history entry an uninterrupted run has)."""
+    from transformers.trainer_callback import TrainerState
+    from transformers.trainer_utils import TrainOutput
+
+    if last is None or checkpoint_step(last) < max_steps:
+        return trainer.train(resume_from_checkpoint=str(last) if last else None)
+    trainer._load_from_checkpoint(str(last))
+    trainer.state = TrainerState.load_from_json(str(Path(last) / "trainer_state.json"))
+    loss = whole_run_loss(trainer.state.log_history, float("nan"))
+    metrics = {
+        "train_runtime": 0.0,
+        "train_samples_per_second": 0.0,
+        "train_steps_per_second": 0.0,
+        "total_flos": float(trainer.state.total_flos),
+        "train_loss": loss,
+    }
+    trainer.state.log_history.append({**metrics, "epoch": trainer.state.epoch, "step": trainer.state.global_step})
+    return TrainOutput(trainer.state.global_step, loss, metrics)

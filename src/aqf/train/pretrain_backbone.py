@@ -33,7 +33,7 @@ from aqf.model.sequence import SequenceBuilder, frame_array
 from aqf.model.tokenizer import IM_END
 from aqf.tracking import check_installed, tracker_env
 from aqf.train.configuration_train import PretrainConfig
-from aqf.train.hf import resumable_checkpoint, settle_whole_run_loss
+from aqf.train.hf import resumable_checkpoint, settle_whole_run_loss, train_or_restore
 
 
 class VLTaskDataset(Dataset):
@@ -278,7 +278,7 @@ def pretrain_backbone(
             vision_lr_scale=pc.vision_lr_scale,
             callbacks=list(callbacks or []),
         )
-        result = trainer.train(resume_from_checkpoint=str(last) if last else None)
+        result = train_or_restore(trainer, last, args.max_steps)
     train_s = time.time() - t0
     bb.model = trainer.model
     save_backbone(bb, out / "backbone")

@@ -27,10 +27,11 @@ from aqf.errors import AQFError
 from aqf.io import atomic_write_json, ensure_writable_dir
 from aqf.model.checkpoint import load_action_weights, load_backbone_weights, save_policy
 from aqf.model.losses import LanguageLossWeights
+from aqf.model.modeling_vla import NavVLA
 from aqf.model.policy import representative_index
 from aqf.model.sequence import SequenceBuilder
 from aqf.tracking import check_installed, tracker_env
-from aqf.train.hf import resumable_checkpoint, settle_whole_run_loss, world_size
+from aqf.train.hf import resumable_checkpoint, settle_whole_run_loss, train_or_restore, world_size
 from aqf.train.policy_data import PolicyCollator, PolicyDataset, check_policy_table
 from aqf.train.pretrain_backbone import split_by_episode
 from aqf.train.schedules import LossSchedules, ScheduleConfig
@@ -40,16 +41,6 @@ RUN_RECORD = "run.json"
 
 class TrainingDivergedError(AQFError):
     """The loss became NaN or infinite; training stopped and the last checkpoint was kept."""
-
-
-def build_model(cfg, device: str = "cpu"):
-    """The NavVLA of a config: its backbone (``backbone.source``), interface, head and routing."""
-    from aqf.model.backbone import backbone_from_config
-    from aqf.model.modeling_vla import NavVLA
-
-    bb = backbone_from_config(cfg.backbone, seed=cfg.seed, device=device)
-    torch.manual_seed(cfg.seed)
-    return NavVLA(bb, cfg.policy, cfg.train.policy.routing, cfg.backbone, seed=cfg.seed).to(device)
 
 
 def _schedules_from(value) -> LossSchedules:
@@ -339,7 +330,8 @@ def train_policy(
     main_process = int(os.environ.get("RANK", "0")) == 0
     if main_process:
         check_run_record(out, record, write=False)
-    model = build_model(cfg, "cuda" if cuda else "cpu")  # a bad backbone fails here, before anything is written
+    # a bad backbone fails here, before anything is written
+    model = NavVLA.from_config(cfg.policy, cfg.backbone, cfg.train.policy.routing, cfg.seed, "cuda" if cuda else "cpu")
     if main_process:
         ensure_writable_dir(out)
         check_run_record(out, record, write=True)
@@ -386,7 +378,7 @@ def train_policy(
             grad_norm_every=tp.grad_norm_every,
             action_lr_scale=tp.action_lr_scale,
         )
-        result = trainer.train(resume_from_checkpoint=str(last) if last else None)
+        result = train_or_restore(trainer, last, args.max_steps)
     train_s = time.time() - t0
     metrics = {
         "steps": tp.steps,
@@ -414,4 +406,4 @@ def train_policy(
     return metrics
 
 
-__all__ = ["TrainingDivergedError", "build_model", "evaluate_open_loop", "train_policy"]
+__all__ = ["TrainingDivergedError", "evaluate_open_loop", "train_policy"]
