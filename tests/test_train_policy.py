@@ -160,27 +160,42 @@ def test_nan_loss_stops_with_the_step_and_keeps_the_last_checkpoint(data_dir, tm
     assert not (out / "policy").exists()
 
 
-@pytest.mark.parametrize("interface", ["direct_fusion", "action_qformer"])
-def test_each_interface_overfits_32_samples(data_dir, tmp_path, interface):
-    # 600 steps: on the short-scenario episodes of labeling version 2, 400 steps gave an 8.6x drop
-    from aqf.train.train_policy import train_policy
-
-    cfg = cfg_of(
+def _overfit_config(interface: str, rows: int, logging_steps: int):
+    return cfg_of(
         f"policy.interface={interface}",
-        "train.policy.max_train_rows=32",
+        f"train.policy.max_train_rows={rows}",
         "train.policy.lr=2e-3",
-        "train.policy.batch_setup.direct_fusion=[8,1]",
-        "train.policy.batch_setup.action_qformer=[8,1]",
+        f"train.policy.batch_setup.direct_fusion=[{min(rows, 8)},1]",
+        f"train.policy.batch_setup.action_qformer=[{min(rows, 8)},1]",
         "train.policy.schedules.r_loss_weight={kind: constant, start: 0.0}",
         "train.policy.grad_norm_every=0",
         "train.policy.save_steps=1000",
-        "train.policy.logging_steps=20",
+        f"train.policy.logging_steps={logging_steps}",
         "train.policy.warmup_ratio=0.05",
         "train.policy.lr_scheduler=constant_with_warmup",
         "policy.head.train_timesteps=100",
         "policy.head.noise_draws=8",
     )
-    m = train_policy(data_dir, tmp_path / interface, cfg, steps=600)
+
+
+@pytest.mark.parametrize("interface", ["direct_fusion", "action_qformer"])
+def test_each_interface_learns_8_samples_fast(data_dir, tmp_path, interface):
+    """The default tier's overfit check: 150 steps on 8 rows take the action loss below 1/2.5 of its
+    start (measured 3.5x for direct fusion, 11x for the Action QFormer; about 28 s each)."""
+    from aqf.train.train_policy import train_policy
+
+    m = train_policy(data_dir, tmp_path / interface, _overfit_config(interface, 8, 10), steps=150)
+    hist = [h["loss/action"] for h in m["log_history"] if "loss/action" in h]  # 10-step means
+    assert hist[-1] < hist[0] / 2.5, hist
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("interface", ["direct_fusion", "action_qformer"])
+def test_each_interface_overfits_32_samples(data_dir, tmp_path, interface):
+    # 600 steps: on the short-scenario episodes of labeling version 2, 400 steps gave an 8.6x drop
+    from aqf.train.train_policy import train_policy
+
+    m = train_policy(data_dir, tmp_path / interface, _overfit_config(interface, 32, 20), steps=600)
     hist = [h["loss/action"] for h in m["log_history"] if "loss/action" in h]  # 20-step means
     assert hist[-1] < hist[0] / 10, hist
 
