@@ -240,11 +240,13 @@ def build_parser() -> argparse.ArgumentParser:
     from aqf.data.commands import register as register_data
     from aqf.model.commands import register as register_backbone
     from aqf.model.commands import register_bench, register_train
+    from aqf.model.policy_commands import register as register_policy
     from aqf.train.commands import register_bench as register_train_bench
     from aqf.train.commands import register_train as register_policy_train
 
     register_data(sub)
     register_backbone(sub)
+    register_policy(sub)
     tsub = add_command_group(
         sub, "train", "training stages: backbone (vision-language pretraining), policy (joint language-action training)"
     )

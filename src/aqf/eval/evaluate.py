@@ -187,7 +187,24 @@ def evaluate_closed_loop(
     name = name or model_name(cfg, lp.meta)
     out = prepare_run(out, _identity("closed_loop", checkpoint, lp, cfg, name))
     run_closed_loop_blocks(out, cfg, PolicyAgent.for_closed_loop(lp.model, cfg, name), modes, show_progress)
-    return write_results(out, cfg.train.report_to)
+    res = write_results(out, cfg.train.report_to)
+    _card_closed_loop(checkpoint, res)
+    return res
+
+
+def _card_closed_loop(checkpoint: str, res: dict) -> None:
+    """Adds the success table to the checkpoint's model card (skipped, with a note, where the
+    checkpoint folder is read-only: the evaluation's own results are complete without it)."""
+    from aqf.model.model_card import write_model_card
+
+    table = {
+        mode: {sc: {"success": m["success"]} for sc, m in per.items() if "success" in m}
+        for mode, per in res.get("closed_loop", {}).items()
+    }
+    try:
+        write_model_card(checkpoint, closed_loop={"domain": res.get("domain"), "closed_loop": table})
+    except OSError as exc:
+        print(f"note: the model card of '{checkpoint}' was not updated ({exc.strerror or exc})")
 
 
 def evaluate_baselines(

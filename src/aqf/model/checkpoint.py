@@ -7,6 +7,8 @@ Layout of a policy folder ``DIR``::
     DIR/backbone/              the backbone as a standard HF Qwen2.5-VL folder (weights, tokenizer,
                                image processor)
     DIR/action.safetensors     interface + policy head weights
+    DIR/README.md              the model card (:mod:`aqf.model.model_card`), with open_loop.json /
+                               closed_loop.json beside it once those numbers are known
 
 Every file is written to a temporary name and renamed, and ``aqf_policy.json`` goes last, so a
 folder with a readable ``aqf_policy.json`` is complete.
@@ -90,6 +92,9 @@ def save_policy(model, out: str | Path, cfg, step: int | None = None, extra: dic
     }
     meta.update(extra or {})
     atomic_write_json(out / META, meta)
+    from aqf.model.model_card import write_model_card
+
+    write_model_card(out)
     return out
 
 

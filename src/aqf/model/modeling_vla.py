@@ -18,6 +18,8 @@ sample id), so a batch split across processes or resumed mid-run sees the same n
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -82,6 +84,24 @@ def check_hidden_layer(layer: int, num_layers: int) -> None:
         )
 
 
+def _hub_snapshot(repo_id: str) -> Path:
+    """The local folder of a Hub model repository (from the cache when offline)."""
+    from huggingface_hub import snapshot_download
+    from huggingface_hub.errors import HFValidationError, LocalEntryNotFoundError
+
+    try:
+        return Path(snapshot_download(repo_id, repo_type="model"))
+    except HFValidationError:
+        raise AQFError(f"'{repo_id}' is neither a policy folder nor a Hub repository id") from None
+    except LocalEntryNotFoundError:
+        raise AQFError(
+            f"'{repo_id}' is not a local folder and is not in the Hub cache, and the Hub is offline "
+            "(HF_HUB_OFFLINE=1, the default of the aqf commands); download it first or pass a folder"
+        ) from None
+    except OSError as exc:
+        raise AQFError(f"'{repo_id}' could not be fetched from the Hub: {exc}") from None
+
+
 class NavVLA(nn.Module):
     """Backbone + interface + policy head (see the module docstring).
 
@@ -120,6 +140,30 @@ class NavVLA(nn.Module):
         self.noise_step = 0  # set by the training loop each step
         self.r_loss_weight = 0.5  # set by the schedule callback each step
         self.lang_weights = LanguageLossWeights()
+
+    def save_pretrained(self, save_directory: str | Path, config: Any, step: int | None = None) -> Path:
+        """Writes the policy folder (backbone, interface + head weights, metadata with ``config`` - the
+        run's AQFConfig - and a model card); :meth:`from_pretrained` reads it back."""
+        from aqf.model.checkpoint import save_policy
+
+        return save_policy(self, save_directory, config, step=step)
+
+    @classmethod
+    def from_pretrained(
+        cls, path_or_repo_id: str | Path, device: str = "cpu", overrides: list[str] | None = None
+    ) -> "NavVLA":
+        """A saved policy, in eval mode: a local folder, or a Hub repository id (downloaded with
+        huggingface_hub; offline, only a copy already in the local cache is found). The run's config
+        is ``model.run_config``. ``overrides`` change inference-only settings (see
+        :func:`aqf.model.checkpoint.load_policy`)."""
+        from aqf.model.checkpoint import load_policy
+
+        path = Path(path_or_repo_id)
+        if not path.exists():
+            path = _hub_snapshot(str(path_or_repo_id))
+        lp = load_policy(path, device=device, overrides=overrides)
+        lp.model.run_config, lp.model.meta = lp.cfg, lp.meta
+        return lp.model
 
     @classmethod
     def from_config(

@@ -27,6 +27,7 @@ from aqf.errors import AQFError
 from aqf.io import atomic_write_json, ensure_writable_dir
 from aqf.model.checkpoint import load_action_weights, load_backbone_weights, save_policy
 from aqf.model.losses import LanguageLossWeights
+from aqf.model.model_card import write_model_card
 from aqf.model.modeling_vla import NavVLA
 from aqf.model.policy import representative_index
 from aqf.model.sequence import SequenceBuilder
@@ -401,6 +402,7 @@ def train_policy(
             metrics["open_loop"] = evaluate_open_loop(
                 model, builder, val_t, tp.eval_rows, cfg.seed, _mean_chunk(train_t)
             )
+            write_model_card(out / "policy", open_loop=metrics["open_loop"])
         metrics["log_history"] = trainer.state.log_history
         atomic_write_json(out / "metrics.json", metrics)
     return metrics
