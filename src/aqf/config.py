@@ -28,6 +28,7 @@ from aqf.eval.configuration_eval import EvalConfig
 from aqf.model.configuration_backbone import BackboneConfig
 from aqf.model.configuration_vla import PolicyConfig
 from aqf.reproduce.configuration_reproduce import ReproduceConfig
+from aqf.run_folder import config_differences  # noqa: F401 (re-exported)
 from aqf.sim.configuration_sim import SimConfig
 from aqf.train.configuration_train import TrainConfig
 
@@ -358,18 +359,6 @@ def _coerce(tp: Any, value: Any, key: str) -> Any:
             return value
         raise ConfigError(f"config key '{key}' expects str, got {type(value).__name__} {value!r}")
     raise ConfigError(f"config key '{key}' has unsupported type {_type_name(tp)}")
-
-
-def config_differences(a: Any, b: Any, prefix: str = "") -> list[str]:
-    """``"dotted.key: old -> new"`` for every leaf where two nested config mappings differ."""
-    if isinstance(a, dict) and isinstance(b, dict):
-        out = []
-        for k in sorted(set(a) | set(b)):
-            out += config_differences(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else str(k))
-        return out
-    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
-        a, b = list(a), list(b)
-    return [] if a == b else [f"{prefix}: {a!r} -> {b!r}"]
 
 
 def to_dict(cfg: Any) -> dict:

@@ -33,6 +33,7 @@ from aqf.data.chunks import DEFAULT_HORIZON
 from aqf.data.integrity import LOCK_FILE, DataIntegrityError, check_actions, file_checksums, verify_checksums
 from aqf.errors import AQFError
 from aqf.io import atomic_write_json
+from aqf.run_folder import RunFolder
 
 MANIFEST = "aqf_dataset.json"
 FORMAT = "aqf-objectnav-samples"
@@ -112,33 +113,27 @@ def read_manifest(root: Path) -> dict | None:
     return m
 
 
+def _identity_differences(manifest: dict, identity: dict) -> list[str]:
+    old = manifest.get("identity", {})
+    return [
+        f"{k}: {old.get(k)!r} on disk vs {identity.get(k)!r} requested"
+        for k in sorted(set(identity) | set(old))
+        if identity.get(k) != old.get(k)
+    ]
+
+
+def dataset_folder(root: Path) -> RunFolder:
+    return RunFolder(root, MANIFEST, "a different dataset", "choose another --out or delete it", error=DatasetFileError)
+
+
 def prepare_output(root: Path, identity: dict) -> dict | None:
     """Checks that ``root`` is empty, or holds this same dataset (returns its manifest then).
 
     ``identity`` is what makes two generations the same dataset (split, seed, episodes, config
     digest, ...); any difference is an error that names the differing keys, and nothing is touched.
     """
-    root = Path(root)
-    if root.exists() and not root.is_dir():
-        raise DatasetFileError(f"output '{root}' exists and is not a directory")
-    m = read_manifest(root) if root.exists() else None
-    if m is None:
-        if root.exists() and any(p.name not in (".gitkeep", LOCK_FILE) for p in root.iterdir()):
-            raise DatasetFileError(
-                f"output directory '{root}' is not empty and holds no {MANIFEST}; choose an empty or new directory"
-            )
-        return None
-    diff = sorted(
-        k for k in set(identity) | set(m.get("identity", {})) if identity.get(k) != m.get("identity", {}).get(k)
-    )
-    if diff:
-        detail = ", ".join(
-            f"{k}: {m.get('identity', {}).get(k)!r} on disk vs {identity.get(k)!r} requested" for k in diff[:4]
-        )
-        raise DatasetFileError(
-            f"output directory '{root}' holds a different dataset ({detail}); choose another --out or delete it"
-        )
-    return m
+    read_manifest(root)  # a manifest this tool did not write is refused as such
+    return dataset_folder(root).check(identity, _identity_differences, foreign_ok=(".gitkeep", LOCK_FILE))
 
 
 def write_manifest(root: Path, identity: dict, **state) -> None:

@@ -25,8 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from aqf.errors import AQFError, ConfigError
+from aqf.errors import ConfigError
 from aqf.io import atomic_write_json, atomic_write_text, ensure_writable_dir
+from aqf.run_folder import RunFolder
 from aqf.tracking import check_installed
 
 POLICY_INFERENCE_KEYS = {"head.inference_steps", "head.num_samples", "head.sampler"}
@@ -133,26 +134,20 @@ def _identity(kind: str, checkpoint: str, lp, cfg, name: str) -> dict:
     }
 
 
+def _settings_differences(old: dict, identity: dict) -> list[str]:
+    # an evaluation folder gathers parts (closed loop, probes): only settings both record must agree
+    return [f"{k} differ" for k in identity if k in old and old[k] != identity[k]]
+
+
 def prepare_run(out: str | Path, identity: dict) -> Path:
     """Creates or reopens an evaluation folder; refuses one whose recorded settings differ."""
-    out = Path(out)
-    f = out / "eval.json"
-    old = {}
-    if f.exists():
-        try:
-            old = json.loads(f.read_text())
-        except (OSError, json.JSONDecodeError):
-            raise AQFError(f"'{f}' is unreadable; remove it or choose another --out") from None
-        diff = [k for k in identity if k in old and old[k] != identity[k]]
-        if diff:
-            raise AQFError(
-                f"'{out}' holds an evaluation with other settings ({', '.join(diff)} differ); "
-                "choose another --out (nothing was changed)"
-            )
-    out = ensure_writable_dir(out)
-    if old != {**old, **identity}:
-        atomic_write_json(f, {**old, **identity})
-    return out
+    folder = RunFolder(
+        out, "eval.json", "an evaluation with other settings", "choose another --out (nothing was changed)"
+    )
+    old = folder.check(identity, _settings_differences, foreign_ok=None) or {}
+    if old != {**old, **identity} or not folder.record_path.exists():
+        folder.write({**old, **identity})
+    return ensure_writable_dir(folder.root)
 
 
 def _write_jsonl(path: Path, rows: list[dict]) -> None:

@@ -11,15 +11,14 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from aqf.config import config_differences
 from aqf.errors import AQFError
-from aqf.io import atomic_write_json, ensure_writable_dir
+from aqf.io import atomic_write_json
+from aqf.run_folder import RunFolder, config_differences
 
 STUDY_FILE = "study.json"
 STATE_FILE = "stages.json"
@@ -48,42 +47,31 @@ def _read(path: Path) -> dict:
         raise AQFError(f"'{path}' is unreadable ({exc}); move the study folder aside or choose a new --out") from None
 
 
-def _move_aside(root: Path) -> None:
-    """Renames ``root`` to ``NAME.replaced-<time>`` (``--force``: nothing is deleted)."""
-    aside = root.with_name(f"{root.name}.replaced-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}")
-    shutil.move(str(root), str(aside))
-    print(f"moved the previous folder to {aside}")
-
-
 def open_study(root: str | Path, identity: dict, force: bool = False) -> Path:
     """Creates or reopens a study folder for ``identity`` (``{"config": ..., ...}``).
 
     A folder holding a study with another config is refused unless ``force``; then the old folder is
     moved aside to ``NAME.replaced-<time>`` (nothing is deleted) and a fresh one is started."""
-    root = Path(root)
-    f = root / STUDY_FILE
-    if f.is_file():
-        old = _read(f)
-        diffs = config_differences(old.get("config"), identity.get("config"), "config")
-        if not diffs:
-            return root
+    folder = RunFolder(
+        root,
+        STUDY_FILE,
+        "a study with a different config",
+        "pass --force to move it aside and start anew, or choose another --out",
+        foreign_remedy="it is not a study folder: choose another --out or pass --force to move it aside",
+    )
+    try:
+        if folder.check(identity, _config_only) is not None:
+            return folder.root
+    except AQFError:
         if not force:
-            raise AQFError(
-                f"'{root}' holds a study with a different config ({'; '.join(diffs[:4])}"
-                f"{'; ...' if len(diffs) > 4 else ''}); pass --force to move it aside and start anew, "
-                "or choose another --out"
-            )
-        _move_aside(root)
-    elif root.is_dir() and any(root.iterdir()):
-        if not force:
-            raise AQFError(
-                f"'{root}' exists and is not a study folder (no {STUDY_FILE}); choose another --out "
-                "or pass --force to move it aside"
-            )
-        _move_aside(root)
-    ensure_writable_dir(root)
-    atomic_write_json(f, {**identity, "created": _now()})
-    return root
+            raise
+        print(f"moved the previous folder to {folder.move_aside()}")
+    folder.write({**identity, "created": _now()})
+    return folder.root
+
+
+def _config_only(old: dict, identity: dict) -> list[str]:
+    return config_differences(old.get("config"), identity.get("config"), "config")
 
 
 def read_state(root: str | Path) -> dict:

@@ -8,6 +8,8 @@ import os
 import shutil
 from pathlib import Path
 
+from aqf.run_folder import RunFolder, config_differences
+
 log = logging.getLogger(__name__)
 
 
@@ -85,3 +87,20 @@ def train_or_restore(trainer, last: Path | None, max_steps: int):
     }
     trainer.state.log_history.append({**metrics, "epoch": trainer.state.epoch, "step": trainer.state.global_step})
     return TrainOutput(trainer.state.global_step, loss, metrics)
+
+
+def run_folder(out: Path, record: str = "run.json", what: str = "a run") -> RunFolder:
+    """A training run folder (both trainers): ``record`` holds its config and data."""
+    return RunFolder(
+        out, record, f"{what} with a different config or data", "choose a new --out (resuming it would mix two runs)"
+    )
+
+
+def run_differences(old: dict, new: dict) -> list[str]:
+    """The config and data differences that forbid continuing a run; a longer or shorter run may
+    continue the same one (the LR schedule then follows the new length)."""
+    return [
+        d
+        for d in config_differences(old, new)
+        if not d.startswith(("config.train.policy.steps:", "config.train.backbone.steps:"))
+    ]

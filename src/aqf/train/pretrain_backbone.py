@@ -25,7 +25,7 @@ from aqf.data.grammar import direction, longest_parsing_prefix
 from aqf.data.provenance import load_labeled_dataset
 from aqf.data.vl_tasks import GROUNDING_ANSWERS, TASK_KINDS, examples_for_row
 from aqf.errors import AQFError, ConfigError
-from aqf.io import atomic_write_json, ensure_writable_dir
+from aqf.io import atomic_write_json
 from aqf.model.backbone import Backbone, backbone_from_config, save_backbone
 from aqf.model.decoding import generate_instructions
 from aqf.model.losses import LanguageLossWeights, language_loss
@@ -33,7 +33,7 @@ from aqf.model.sequence import SequenceBuilder, frame_array
 from aqf.model.tokenizer import IM_END
 from aqf.tracking import check_installed, tracker_env
 from aqf.train.configuration_train import PretrainConfig
-from aqf.train.hf import resumable_checkpoint, settle_whole_run_loss, train_or_restore
+from aqf.train.hf import resumable_checkpoint, run_differences, run_folder, settle_whole_run_loss, train_or_restore
 
 
 class VLTaskDataset(Dataset):
@@ -237,13 +237,29 @@ def pretrain_backbone(
     if len(train_t) == 0:
         raise AQFError(f"dataset '{data}' has no rows to train on")
     shifted_t = loaded.get("shifted")
-    ensure_writable_dir(out)
-    bb = backbone_from_config(cfg.backbone, seed=cfg.seed)
+    record = {
+        "config": {
+            "seed": cfg.seed,
+            "backbone": asdict(cfg.backbone),
+            "data": asdict(cfg.data),
+            "train": {"backbone": asdict(pc)},
+        },
+        **{
+            role: str(Path(p).resolve()) if p is not None else None
+            for role, p in (("data", data), ("val", val), ("shifted", shifted))
+        },
+    }
+    folder = run_folder(out, "run.json", "a backbone run")
+    # folders of earlier releases had no record: adopted as they are (foreign_ok=None)
+    new_record = folder.check(record, run_differences, foreign_ok=None) is None
+    bb = backbone_from_config(cfg.backbone, seed=cfg.seed)  # a bad backbone fails before anything is written
     builder = SequenceBuilder(bb.processor, cfg.backbone)
     ids = bb.ids
     n_steps = pc.steps if steps is None else int(steps)
     if n_steps < 1:
         raise ConfigError(f"steps must be >= 1, got {n_steps}")
+    if new_record:
+        folder.write(record)
     args = TrainingArguments(
         output_dir=str(out / "checkpoints"),
         max_steps=n_steps,

@@ -20,7 +20,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from aqf.config import config_differences
 from aqf.data.provenance import load_labeled_dataset
 from aqf.data.semantics import trajectory_direction
 from aqf.errors import AQFError
@@ -32,7 +31,14 @@ from aqf.model.modeling_vla import NavVLA
 from aqf.model.policy import representative_index
 from aqf.model.sequence import SequenceBuilder
 from aqf.tracking import check_installed, tracker_env
-from aqf.train.hf import resumable_checkpoint, settle_whole_run_loss, train_or_restore, world_size
+from aqf.train.hf import (
+    resumable_checkpoint,
+    run_differences,
+    run_folder,
+    settle_whole_run_loss,
+    train_or_restore,
+    world_size,
+)
 from aqf.train.policy_data import PolicyCollator, PolicyDataset, check_policy_table
 from aqf.train.pretrain_backbone import split_by_episode
 from aqf.train.schedules import LossSchedules, ScheduleConfig
@@ -197,27 +203,13 @@ def check_run_record(out: Path, record: dict, write: bool = True) -> None:
     f = out / RUN_RECORD
     if (out / "aqf_dataset.json").is_file() or (out / "state.json").is_file() and not f.is_file():
         raise AQFError(f"'{out}' holds a dataset, not a training run; choose a new --out (nothing was written)")
-    if f.is_file():
-        import json
-
-        try:
-            old = json.loads(f.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise AQFError(
-                f"run record '{f}' is unreadable ({exc}); move the folder aside or choose a new --out"
-            ) from None
-        # a longer or shorter run may continue the same one (the LR schedule then follows the new length)
-        diffs = [d for d in config_differences(old, record) if not d.startswith("config.train.policy.steps:")]
-        if diffs:
-            raise AQFError(
-                f"'{out}' holds a run with a different config or data ({'; '.join(diffs[:5])}); "
-                "choose a new --out (resuming it would mix two runs)"
-            )
-        return
-    if (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()):
+    folder = run_folder(out, RUN_RECORD)
+    folder.foreign_remedy = "choose a new --out"
+    if (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()) and not f.is_file():
         raise AQFError(f"'{out}' has checkpoints but no {RUN_RECORD}; choose a new --out")
-    if write:
-        atomic_write_json(f, record)
+    old = folder.check(record, run_differences, foreign_ok=(".gitkeep", "logs"))
+    if old is None and write:
+        folder.write(record)
 
 
 @torch.no_grad()
