@@ -56,10 +56,11 @@ def test_the_model_card_names_the_policy_and_keeps_its_numbers(saved, tmp_path):
         "direction_agreement": 0.75,
         "mean_chunk_baseline_ade_m": 0.6,
     }
-    write_model_card(d, open_loop=open_loop)
+    meta = json.loads((d / "aqf_policy.json").read_text())
+    write_model_card(d, meta, open_loop=open_loop)
     rate = {"k": 3, "n": 4, "value": 0.75, "lo": 0.3, "hi": 0.95}
     write_model_card(
-        d, closed_loop={"domain": "shifted", "closed_loop": {"given": {"door_obstacle": {"success": rate}}}}
+        d, meta, closed_loop={"domain": "shifted", "closed_loop": {"given": {"door_obstacle": {"success": rate}}}}
     )
     card = (d / "README.md").read_text()
     assert "ADE 0.500 m" in card and "direction agreement 75.0%" in card  # the open loop is kept

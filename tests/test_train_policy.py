@@ -45,7 +45,8 @@ def losses(run: Path) -> dict[int, float]:
 
 
 def test_cli_trains_direct_fusion_with_logs_and_a_loadable_checkpoint(data_dir, tmp_path, capsys):
-    from aqf.model.checkpoint import load_policy, read_policy_meta
+    from aqf.model.checkpoint import read_policy_meta
+    from aqf.model.modeling_vla import load_policy
 
     out = tmp_path / "df"
     args = [
@@ -143,7 +144,7 @@ def test_resume_after_interruption_gives_the_same_losses(data_dir, tmp_path):
 def test_nan_loss_stops_with_the_step_and_keeps_the_last_checkpoint(data_dir, tmp_path):
     from transformers import TrainerCallback
 
-    from aqf.model.checkpoint import load_policy
+    from aqf.model.modeling_vla import load_policy
     from aqf.train.train_policy import TrainingDivergedError, train_policy
 
     class Poison(TrainerCallback):

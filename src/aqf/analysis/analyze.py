@@ -249,7 +249,7 @@ def analyze(
 
     from aqf.config import AQFConfig
     from aqf.data.store import load_dataset_dir
-    from aqf.model.checkpoint import load_policy
+    from aqf.model.modeling_vla import load_policy
 
     cfg = cfg or AQFConfig()
     ac = cfg.analysis

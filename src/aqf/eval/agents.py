@@ -29,7 +29,7 @@ def _vision_module(model: torch.nn.Module) -> torch.nn.Module | None:
 
 
 class PolicyAgent:
-    """A trained :class:`~aqf.model.modeling_vla.NavVLA` (from :func:`aqf.model.checkpoint.load_policy`).
+    """A trained :class:`~aqf.model.modeling_vla.NavVLA` (from :func:`aqf.model.modeling_vla.load_policy`).
 
     Generated mode: one prefill over the prompt batch, greedy (or sampled) decoding to E_S, parse_pack
     from the generation's own hidden states. Given mode: one teacher-forced forward over prompt +

@@ -57,8 +57,7 @@ STAGES = (
 
 def _models(cfg, checkpoints: list[str]):
     """(short name, PolicyAgent factory args) for the checkpoints or untrained DF and AQF."""
-    from aqf.model.checkpoint import load_policy
-    from aqf.model.modeling_vla import NavVLA
+    from aqf.model.modeling_vla import NavVLA, load_policy
 
     if checkpoints:
         out = []

@@ -93,7 +93,8 @@ def load_for_eval(checkpoint: str, preset: str | None, overrides: list[str], dev
     """(LoadedPolicy, cfg): the policy with the evaluation config (``eval.*`` from ``preset`` or the
     checkpoint's config, plus ``eval.*`` overrides; other overrides go to the checkpoint config)."""
     from aqf.config import AQFConfig, apply_overrides, from_dict, load_config, to_dict
-    from aqf.model.checkpoint import load_policy, read_policy_meta
+    from aqf.model.checkpoint import read_policy_meta
+    from aqf.model.modeling_vla import load_policy
 
     meta = read_policy_meta(checkpoint)  # clear errors before anything heavy
     eval_over = [o for o in overrides if o.split("=", 1)[0].startswith("eval.")]
@@ -190,6 +191,7 @@ def evaluate_closed_loop(
 def _card_closed_loop(checkpoint: str, res: dict) -> None:
     """Adds the success table to the checkpoint's model card (skipped, with a note, where the
     checkpoint folder is read-only: the evaluation's own results are complete without it)."""
+    from aqf.model.checkpoint import read_policy_meta
     from aqf.model.model_card import write_model_card
 
     table = {
@@ -197,7 +199,9 @@ def _card_closed_loop(checkpoint: str, res: dict) -> None:
         for mode, per in res.get("closed_loop", {}).items()
     }
     try:
-        write_model_card(checkpoint, closed_loop={"domain": res.get("domain"), "closed_loop": table})
+        write_model_card(
+            checkpoint, read_policy_meta(checkpoint), closed_loop={"domain": res.get("domain"), "closed_loop": table}
+        )
     except OSError as exc:
         print(f"note: the model card of '{checkpoint}' was not updated ({exc.strerror or exc})")
 

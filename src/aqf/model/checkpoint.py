@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -94,7 +93,7 @@ def save_policy(model, out: str | Path, cfg, step: int | None = None, extra: dic
     atomic_write_json(out / META, meta)
     from aqf.model.model_card import write_model_card
 
-    write_model_card(out)
+    write_model_card(out, meta)
     return out
 
 
@@ -126,13 +125,6 @@ def read_policy_meta(path: str | Path) -> dict:
         if name not in meta:
             raise AQFError(f"policy metadata '{f}' lacks '{name}'")
     return meta
-
-
-@dataclass
-class LoadedPolicy:
-    model: object  # NavVLA
-    cfg: object  # AQFConfig
-    meta: dict
 
 
 def load_action_weights(model, path: str | Path) -> None:
@@ -172,30 +164,3 @@ def load_backbone_weights(model, path: str | Path) -> None:
         raise AQFError(
             f"backbone weights in '{path}' do not fit the model (missing {missing[:3]}, unexpected {unexpected[:3]})"
         )
-
-
-def load_policy(
-    path: str | Path, device: str = "cpu", expect_interface: str | None = None, overrides: list[str] | None = None
-) -> LoadedPolicy:
-    """A trained policy, ready for evaluation: ``load_policy("runs/x/policy").model.eval()``.
-
-    ``expect_interface`` refuses a checkpoint of the other interface; ``overrides`` (dotted
-    ``key=value``) change inference-only settings such as ``policy.head.inference_steps``."""
-    from aqf.config import AQFConfig, apply_overrides, from_dict
-    from aqf.model.backbone import load_backbone
-    from aqf.model.modeling_vla import NavVLA
-
-    meta = read_policy_meta(path)
-    if expect_interface is not None and meta["interface"] != expect_interface:
-        raise AQFError(f"policy '{path}' is a {meta['interface']} checkpoint, not {expect_interface}")
-    cfg = from_dict(AQFConfig, apply_overrides(meta["config"], overrides))
-    if cfg.policy.interface != meta["interface"]:
-        raise AQFError(
-            f"policy '{path}': an override changed the interface ({meta['interface']} -> "
-            f"{cfg.policy.interface}); the weights belong to {meta['interface']}"
-        )
-    bb = load_backbone(Path(path) / "backbone", cfg.backbone, device)
-    model = NavVLA(bb, cfg.policy, meta["routing"], cfg.backbone, seed=cfg.seed)
-    load_action_weights(model, path)
-    model.to(device).eval()
-    return LoadedPolicy(model, cfg, meta)

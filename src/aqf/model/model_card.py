@@ -96,14 +96,15 @@ def render_card(meta: dict, open_loop: dict | None = None, closed_loop: dict | N
     return "\n".join(lines)
 
 
-def write_model_card(policy_dir: str | Path, open_loop: dict | None = None, closed_loop: dict | None = None) -> Path:
-    """Writes ``DIR/README.md``; numbers given now are kept beside it (``open_loop.json``,
-    ``closed_loop.json``) so a later call that adds the other kind keeps them."""
+def write_model_card(
+    policy_dir: str | Path, meta: dict, open_loop: dict | None = None, closed_loop: dict | None = None
+) -> Path:
+    """Writes ``DIR/README.md`` for a policy with metadata ``meta`` (its ``aqf_policy.json``); numbers
+    given now are kept beside it (``open_loop.json``, ``closed_loop.json``) so a later call that adds
+    the other kind keeps them."""
     from aqf.io import atomic_write_json
-    from aqf.model.checkpoint import read_policy_meta
 
     d = Path(policy_dir)
-    meta = read_policy_meta(d)
     for name, value in ((OPEN_LOOP, open_loop), (CLOSED_LOOP, closed_loop)):
         if value is not None:
             atomic_write_json(d / name, value)

@@ -155,8 +155,7 @@ class NavVLA(nn.Module):
         """A saved policy, in eval mode: a local folder, or a Hub repository id (downloaded with
         huggingface_hub; offline, only a copy already in the local cache is found). The run's config
         is ``model.run_config``. ``overrides`` change inference-only settings (see
-        :func:`aqf.model.checkpoint.load_policy`)."""
-        from aqf.model.checkpoint import load_policy
+        :func:`load_policy`)."""
 
         path = Path(path_or_repo_id)
         if not path.exists():
@@ -327,3 +326,37 @@ class NavVLA(nn.Module):
         """(B, N, H, 4) trajectories in metres from interface latents ``z`` (B, d_model); ``denoiser``
         optionally replaces the head's (see :meth:`DiffusionPolicyHead.sample`)."""
         return self.normalizer.unnormalize(self.head.sample(z, num_samples, generator, steps, noise, denoiser))
+
+
+@dataclass
+class LoadedPolicy:
+    model: NavVLA
+    cfg: object  # AQFConfig
+    meta: dict
+
+
+def load_policy(
+    path: str | Path, device: str = "cpu", expect_interface: str | None = None, overrides: list[str] | None = None
+) -> LoadedPolicy:
+    """A trained policy, ready for evaluation: ``load_policy("runs/x/policy").model.eval()``.
+
+    ``expect_interface`` refuses a checkpoint of the other interface; ``overrides`` (dotted
+    ``key=value``) change inference-only settings such as ``policy.head.inference_steps``."""
+    from aqf.config import AQFConfig, apply_overrides, from_dict
+    from aqf.model.backbone import load_backbone
+    from aqf.model.checkpoint import load_action_weights, read_policy_meta
+
+    meta = read_policy_meta(path)
+    if expect_interface is not None and meta["interface"] != expect_interface:
+        raise AQFError(f"policy '{path}' is a {meta['interface']} checkpoint, not {expect_interface}")
+    cfg = from_dict(AQFConfig, apply_overrides(meta["config"], overrides))
+    if cfg.policy.interface != meta["interface"]:
+        raise AQFError(
+            f"policy '{path}': an override changed the interface ({meta['interface']} -> "
+            f"{cfg.policy.interface}); the weights belong to {meta['interface']}"
+        )
+    bb = load_backbone(Path(path) / "backbone", cfg.backbone, device)
+    model = NavVLA(bb, cfg.policy, meta["routing"], cfg.backbone, seed=cfg.seed)
+    load_action_weights(model, path)
+    model.to(device).eval()
+    return LoadedPolicy(model, cfg, meta)

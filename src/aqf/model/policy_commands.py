@@ -11,9 +11,10 @@ from aqf.errors import AQFError
 
 
 def cmd_card(args) -> int:
+    from aqf.model.checkpoint import read_policy_meta
     from aqf.model.model_card import write_model_card
 
-    print(f"wrote {write_model_card(args.dir)}")
+    print(f"wrote {write_model_card(args.dir, read_policy_meta(args.dir))}")
     return 0
 
 
@@ -23,9 +24,9 @@ def cmd_push(args) -> int:
     from aqf.model.model_card import CARD, write_model_card
 
     folder = Path(args.dir)
-    read_policy_meta(folder)  # a folder that is not a complete policy is refused before any upload
+    meta = read_policy_meta(folder)  # a folder that is not a complete policy is refused before any upload
     if not (folder / CARD).is_file():
-        write_model_card(folder)
+        write_model_card(folder, meta)
     if os.environ.get("HF_HUB_OFFLINE", "0").lower() in ("1", "true", "yes", "on"):
         raise AQFError(
             "the Hub is offline here (HF_HUB_OFFLINE=1, the aqf default); run `HF_HUB_OFFLINE=0 aqf policy push ...`"

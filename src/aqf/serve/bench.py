@@ -49,8 +49,7 @@ def run_bench(
 
         lp, mcfg = load_for_eval(checkpoint, None, [])
     else:
-        from aqf.model.checkpoint import LoadedPolicy
-        from aqf.model.modeling_vla import NavVLA
+        from aqf.model.modeling_vla import LoadedPolicy, NavVLA
 
         mcfg = cfg
         lp = LoadedPolicy(

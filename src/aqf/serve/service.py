@@ -21,7 +21,7 @@ def checkpoint_label(checkpoint: str) -> str:
 
 
 class PolicyService:
-    """``lp``: a :class:`~aqf.model.checkpoint.LoadedPolicy`; ``cfg``: its config (eval settings
+    """``lp``: a :class:`~aqf.model.modeling_vla.LoadedPolicy`; ``cfg``: its config (eval settings
     give the defaults: samples, DDIM steps, decoding); ``compile``: the agent's single-observation
     ``torch.compile`` path (see :class:`~aqf.eval.agents.PolicyAgent`). Not thread-safe: the server
     calls it from one worker thread."""

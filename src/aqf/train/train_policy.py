@@ -24,7 +24,7 @@ from aqf.data.provenance import load_labeled_dataset
 from aqf.data.semantics import trajectory_direction
 from aqf.errors import AQFError
 from aqf.io import atomic_write_json, ensure_writable_dir
-from aqf.model.checkpoint import load_action_weights, load_backbone_weights, save_policy
+from aqf.model.checkpoint import load_action_weights, load_backbone_weights, read_policy_meta, save_policy
 from aqf.model.losses import LanguageLossWeights
 from aqf.model.model_card import write_model_card
 from aqf.model.modeling_vla import NavVLA
@@ -394,7 +394,7 @@ def train_policy(
             metrics["open_loop"] = evaluate_open_loop(
                 model, builder, val_t, tp.eval_rows, cfg.seed, _mean_chunk(train_t)
             )
-            write_model_card(out / "policy", open_loop=metrics["open_loop"])
+            write_model_card(out / "policy", read_policy_meta(out / "policy"), open_loop=metrics["open_loop"])
         metrics["log_history"] = trainer.state.log_history
         atomic_write_json(out / "metrics.json", metrics)
     return metrics
