@@ -104,7 +104,7 @@ def extract(
     model, cfg, rows: list[dict], attention: bool = True, num_samples: int = 8, batch_size: int = 16, seed: int = 0
 ) -> Features:
     """Features of ``rows`` (dicts with ``image``, ``task``, ``instruction``) under ``model`` (NavVLA)."""
-    from aqf.model.policy import representative_index
+    from aqf.model.policy import representative_index, seeded_noise
     from aqf.model.sequence import SequenceBuilder, frame_array
 
     builder = SequenceBuilder(model.processor, cfg.backbone)
@@ -133,15 +133,7 @@ def extract(
             max_diff = max(max_diff, float((hs - ref).abs().max()))
         pack = model.parse(batch["input_ids"], out, batch["attention_mask"])
         iface = model.interface(pack)
-        noise = torch.stack(
-            [
-                torch.randn(
-                    (num_samples, h.horizon, h.action_dim),
-                    generator=torch.Generator().manual_seed(seed * 100_003 + lo + i),
-                )
-                for i in range(len(chunk))
-            ]
-        )
+        noise = seeded_noise([seed * 100_003 + lo + i for i in range(len(chunk))], num_samples, h)
         samples = model.sample_from_latent(iface.z, num_samples, None, None, noise)
         best = representative_index(samples)
         acts.append(samples[torch.arange(len(chunk)), best].flatten(1).numpy())

@@ -147,15 +147,9 @@ class PolicyAgent:
         return out
 
     def _noise(self, observations: list[Observation]) -> torch.Tensor:
-        h = self.model.cfg.head
-        return torch.stack(
-            [
-                torch.randn(
-                    (self.num_samples, h.horizon, h.action_dim), generator=torch.Generator().manual_seed(int(o.seed))
-                )
-                for o in observations
-            ]
-        )
+        from aqf.model.policy import seeded_noise
+
+        return seeded_noise([o.seed for o in observations], self.num_samples, self.model.cfg.head)
 
     @torch.no_grad()
     def _act(self, mode: str, obs: list[Observation]) -> list[Decision]:

@@ -3,7 +3,7 @@ action normalisation."""
 
 from aqf.model.policy.configuration_policy import SAMPLERS, DiffusionHeadConfig
 from aqf.model.policy.denoiser import ConditionalUnet1D
-from aqf.model.policy.modeling_policy import DiffusionPolicyHead, HeadLoss, make_schedulers, masked_mse
+from aqf.model.policy.modeling_policy import DiffusionPolicyHead, HeadLoss, make_schedulers, masked_mse, seeded_noise
 from aqf.model.policy.processor_policy import ActionNormalizer, representative_index
 
 __all__ = [
@@ -16,4 +16,5 @@ __all__ = [
     "make_schedulers",
     "masked_mse",
     "representative_index",
+    "seeded_noise",
 ]

@@ -33,6 +33,17 @@ def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> 
     return per_sample.mean()
 
 
+def seeded_noise(seeds: list[int], num_samples: int, cfg: DiffusionHeadConfig) -> torch.Tensor:
+    """Initial noise (B, num_samples, H, action_dim), row b drawn from its own seed ``seeds[b]``, so a
+    row's samples do not depend on which other rows share its batch."""
+    return torch.stack(
+        [
+            torch.randn((num_samples, cfg.horizon, cfg.action_dim), generator=torch.Generator().manual_seed(int(s)))
+            for s in seeds
+        ]
+    )
+
+
 def make_schedulers(cfg: DiffusionHeadConfig):
     """(training scheduler, sampling scheduler) from diffusers, on the same beta schedule."""
     from diffusers import DDIMScheduler, DDPMScheduler
