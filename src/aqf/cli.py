@@ -1,6 +1,7 @@
-"""``aqf`` command line. Every command takes ``--preset`` (a preset shipped in aqf/configs/ or a YAML path) and any
-number of ``--set key.path=value`` overrides; errors are one line on stderr with exit code 2 (1 for a full or read-only disk). Each package
-registers its own command group (``aqf.sim.commands``, ``aqf.data.commands``, ...)."""
+"""``aqf`` command line. Every command takes ``--preset`` (a preset shipped in aqf/configs/ or a YAML
+path) and any number of ``--set key.path=value`` overrides; errors are one line on stderr with exit
+code 2 (1 for a full or read-only disk). Each package registers its own command group
+(``aqf.sim.commands``, ``aqf.data.commands``, ...)."""
 
 from __future__ import annotations
 
