@@ -105,6 +105,9 @@ def test_undecodable_images_are_found_by_verify_naming_the_row(dataset, tmp_path
     (d / store.MANIFEST).write_text(json.dumps(m))
     assert main(["data", "verify", str(d), "--no-progress"]) == 2
     assert "row 2" in capsys.readouterr().err
+    # without checksums nothing vouches for the bytes: loading decodes every frame, so training refuses it
+    with pytest.raises(DataIntegrityError, match=r"row 2 \(episode .*\) has an image that cannot be decoded"):
+        store.load_dataset_dir(d)
 
 
 def test_one_writer_per_folder(dataset, tmp_path):

@@ -30,7 +30,14 @@ from pathlib import Path
 from typing import Any
 
 from aqf.data.chunks import DEFAULT_HORIZON
-from aqf.data.integrity import LOCK_FILE, DataIntegrityError, check_actions, file_checksums, verify_checksums
+from aqf.data.integrity import (
+    LOCK_FILE,
+    DataIntegrityError,
+    check_actions,
+    check_images,
+    file_checksums,
+    verify_checksums,
+)
 from aqf.errors import AQFError
 from aqf.io import atomic_write_json
 from aqf.run_folder import RunFolder
@@ -288,7 +295,8 @@ def remove_shards(root: Path) -> None:
 def load_dataset_dir(root: str | os.PathLike, horizon: int | None = None, max_abs_action: float = 10.0):
     """Loads a finished dataset directory with schema checks, its recorded checksums verified, its
     actions range-checked (:mod:`aqf.data.integrity`) and its prompt texts checked
-    (:mod:`aqf.text_rules`); errors name the file or row and the problem. Shards get only the file
+    (:mod:`aqf.text_rules`); a dataset without checksums has every image decoded too. Errors name
+    the file or row and the problem. Shards get only the file
     checks: their rows are checked once, in the assembled dataset."""
     root = Path(root)
     if not root.is_dir():
@@ -302,8 +310,13 @@ def load_dataset_dir(root: str | os.PathLike, horizon: int | None = None, max_ab
         raise DatasetFileError(f"'{root}' holds no assembled dataset (state.json is missing)")
     if horizon is None:
         horizon = int((m or {}).get("identity", {}).get("horizon", DEFAULT_HORIZON))
-    verify_checksums(root, (m or {}).get("checksums"), f"dataset '{root}'")
+    checksums = (m or {}).get("checksums")
+    verify_checksums(root, checksums, f"dataset '{root}'")
     table = load_checked(root, horizon, "dataset", (m or {}).get("rows"))
     check_actions(table, f"dataset '{root}'", max_abs_action)
     check_prompt_columns(table, f"dataset '{root}'")
+    if not checksums:
+        # bytes nobody vouches for (another tool, or written before checksums): every frame is decoded
+        # now (about 1 ms each); with checksums they are the encoder's own output, verified above
+        check_images(table, f"dataset '{root}'")
     return table, m
