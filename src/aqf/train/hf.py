@@ -92,7 +92,11 @@ def train_or_restore(trainer, last: Path | None, max_steps: int):
 def run_folder(out: Path, record: str = "run.json", what: str = "a run") -> RunFolder:
     """A training run folder (both trainers): ``record`` holds its config and data."""
     return RunFolder(
-        out, record, f"{what} with a different config or data", "choose a new --out (resuming it would mix two runs)"
+        out,
+        record,
+        f"{what} with a different config or data",
+        "choose a new --out (resuming it would mix two runs)",
+        foreign_remedy="choose a new --out",
     )
 
 

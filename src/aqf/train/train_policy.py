@@ -204,7 +204,6 @@ def check_run_record(out: Path, record: dict, write: bool = True) -> None:
     if (out / "aqf_dataset.json").is_file() or (out / "state.json").is_file() and not f.is_file():
         raise AQFError(f"'{out}' holds a dataset, not a training run; choose a new --out (nothing was written)")
     folder = run_folder(out, RUN_RECORD)
-    folder.foreign_remedy = "choose a new --out"
     if (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()) and not f.is_file():
         raise AQFError(f"'{out}' has checkpoints but no {RUN_RECORD}; choose a new --out")
     old = folder.check(record, run_differences, foreign_ok=(".gitkeep", "logs"))
