@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 
 from aqf.config import load_config
-from aqf.eval.agents import ConstantAgent, OracleAgent, PolicyAgent
+from aqf.eval.agents import ConstantAgent, OracleAgent
 from aqf.eval.closed_loop import run_closed_loop
 from aqf.eval.metrics import scenario_metrics
 from aqf.eval.probes import probe_metrics, run_probes
+from aqf.model.agent import PolicyAgent
 from aqf.sim.scenarios import CLOSED_LOOP_SCENARIOS, generate_episodes
 from small import SMALL_MODEL
 

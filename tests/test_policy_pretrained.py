@@ -9,8 +9,8 @@ import pytest
 from aqf.cli import main
 from aqf.config import load_config
 from aqf.errors import AQFError
-from aqf.eval.agents import PolicyAgent
-from aqf.eval.decision import Observation
+from aqf.model.agent import PolicyAgent
+from aqf.model.decision import Observation
 from aqf.model.modeling_vla import NavVLA
 from small import SERVE_FAST, SMALL_MODEL
 

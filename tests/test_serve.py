@@ -318,7 +318,7 @@ def test_client_imports_without_torch():
     import sys
 
     code = (
-        "import sys, aqf.serve.client, aqf.eval.decision; "
+        "import sys, aqf.serve.client, aqf.model.decision; "
         "bad = [m for m in ('torch', 'transformers', 'aqf.eval.agents') if m in sys.modules]; "
         "sys.exit(f'imported {bad}' if bad else 0)"
     )

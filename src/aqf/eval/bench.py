@@ -158,7 +158,7 @@ def run_bench(
     variants: bool = True,
     compile: bool = True,
 ) -> dict:
-    from aqf.eval.agents import PolicyAgent
+    from aqf.model.agent import PolicyAgent
     from aqf.sim.scenarios import generate_episodes
 
     torch.manual_seed(cfg.seed)

@@ -34,9 +34,9 @@ from aqf.data.grammar import direction, longest_parsing_prefix
 from aqf.data.semantics import MotionThresholds, motion_semantics
 from aqf.data.tasks import task_text
 from aqf.eval.configuration_eval import ClosedLoopConfig
-from aqf.eval.decision import Agent, Decision, Observation
 from aqf.eval.metrics import instruction_agrees, motion_agrees, recovered_instruction, reference_direction
 from aqf.eval.oracle import Oracle, OracleLabel
+from aqf.model.decision import Agent, Decision, Observation
 from aqf.sim.episodes import ObjectNavEpisode
 from aqf.sim.robot import Pose
 from aqf.sim.world import World, spl

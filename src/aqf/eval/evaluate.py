@@ -173,7 +173,7 @@ def evaluate_closed_loop(
     show_progress: bool = True,
 ) -> dict:
     """Runs every configured scenario in every mode; returns the results dict (also written)."""
-    from aqf.eval.agents import PolicyAgent
+    from aqf.model.agent import PolicyAgent
 
     overrides = list(overrides or [])
     modes = _check_modes(modes)
@@ -390,8 +390,8 @@ def evaluate_probes(
     """Scores the policy on every fixed-instruction probe; returns the results dict (also written)."""
     from tqdm import tqdm
 
-    from aqf.eval.agents import PolicyAgent
     from aqf.eval.probes import probe_items, probe_metrics, run_probes
+    from aqf.model.agent import PolicyAgent
 
     lp, cfg = load_for_eval(checkpoint, preset, list(overrides or []), device)
     pc = cfg.eval.probes

@@ -27,8 +27,8 @@ from aqf.data.tasks import task_text
 from aqf.errors import check_choice
 from aqf.eval import probe_rules as rules
 from aqf.eval.configuration_eval import ProbeConfig
-from aqf.eval.decision import Agent, Observation
 from aqf.eval.metrics import bootstrap_mean, rate
+from aqf.model.decision import Agent, Observation
 from aqf.sim.domains import get_domain
 from aqf.sim.probes import build_probe
 from aqf.sim.robot import Pose

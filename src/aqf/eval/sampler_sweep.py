@@ -53,9 +53,9 @@ def run_sampler_sweep(
     """Runs the missing points of the grid into ``out`` and returns the sweep summary."""
     from tqdm import tqdm
 
-    from aqf.eval.agents import PolicyAgent
     from aqf.eval.closed_loop import run_closed_loop
     from aqf.eval.evaluate import _identity, check_closed_loop_config, load_for_eval, model_name, prepare_run
+    from aqf.model.agent import PolicyAgent
     from aqf.sim.scenarios import generate_episodes
 
     steps, samples = _check_grid(steps, samples)

@@ -38,7 +38,7 @@ def _frame(cfg) -> np.ndarray:
 def run_bench(
     cfg, checkpoint: str | None = None, requests: int = 30, compile: bool = True, torch_threads: int = 1
 ) -> dict:
-    from aqf.eval.decision import Observation
+    from aqf.model.decision import Observation
     from aqf.serve.client import PolicyClient
     from aqf.serve.protocol import packb
     from aqf.serve.server import PolicyServer, ServerThread

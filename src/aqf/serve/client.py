@@ -18,7 +18,7 @@ import numpy as np
 
 from aqf.data.grammar import parse
 from aqf.errors import AQFError
-from aqf.eval.decision import Decision, Observation
+from aqf.model.decision import Decision, Observation
 from aqf.serve.protocol import ProtocolError, packb, unpackb
 
 

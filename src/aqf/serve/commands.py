@@ -177,7 +177,7 @@ def cmd_client(args) -> int:
     )
     rc = 0
     if lp is not None:
-        from aqf.eval.agents import PolicyAgent
+        from aqf.model.agent import PolicyAgent
 
         # the server's code path: compiled or eager as the server says
         agent = PolicyAgent.for_closed_loop(lp.model, cfg, compile=bool(meta.get("compiled", False)))

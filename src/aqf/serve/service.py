@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from aqf.eval.agents import PolicyAgent
-from aqf.eval.decision import Observation
+from aqf.model.agent import PolicyAgent
+from aqf.model.decision import Observation
 from aqf.serve.protocol import PROTOCOL_VERSION, InferRequest, ServeLimits
 
 

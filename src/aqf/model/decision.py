@@ -1,8 +1,8 @@
 """What an agent sees and decides at one control step, torch-free (the client imports it).
 
 :class:`Observation` goes in, :class:`Decision` comes out; :class:`Agent` is anything mapping a
-batch of the first to the second (:mod:`aqf.eval.agents` holds the trained-policy and scripted
-agents, :class:`aqf.serve.client.RemoteAgent` a remote one).
+batch of the first to the second (:class:`aqf.model.agent.PolicyAgent` the trained policy,
+:mod:`aqf.eval.agents` the scripted ones, :class:`aqf.serve.client.RemoteAgent` a remote one).
 """
 
 from __future__ import annotations

@@ -1,0 +1,204 @@
+"""A trained policy as an agent: :class:`PolicyAgent` maps a batch of
+:class:`~aqf.model.decision.Observation` to one :class:`~aqf.model.decision.Decision` each - the
+conditioning instruction (generated or given), ``N`` sampled local-frame trajectories (N, H, 4) and
+the index of the representative one. The representative is the **medoid** of the samples
+(:func:`aqf.model.policy.representative_index`): the sample with the smallest summed L2 distance
+to all others over the steps. Unlike the mean it is an actual sample, so a left and a right mode
+never average into a trajectory straight into an obstacle. The closed-loop runner, the probes and
+the policy server all drive it.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+
+import torch
+
+from aqf.data.grammar import normalize, parse
+from aqf.model.decision import Decision, Observation
+
+
+def _vision_module(model: torch.nn.Module) -> torch.nn.Module | None:
+    for name, m in model.named_modules():
+        if name.endswith("visual") and not name.endswith(".visual.visual"):
+            return m
+    return None
+
+
+class PolicyAgent:
+    """A trained :class:`~aqf.model.modeling_vla.NavVLA` (from :func:`aqf.model.modeling_vla.load_policy`).
+
+    Generated mode: one prefill over the prompt batch, greedy (or sampled) decoding to E_S, parse_pack
+    from the generation's own hidden states. Given mode: one teacher-forced forward over prompt +
+    given instruction. Then interface -> ``num_samples`` DDIM/DDPM samples per observation, each
+    observation's initial noise drawn from its own seed (so a batch's composition does not change an
+    environment's samples).
+
+    ``compile``: calls with one observation (a robot; ``aqf serve``) run the interface and the
+    denoiser through ``torch.compile`` (1.15-1.25x per control step over eager on a 2-core CPU,
+    ``aqf bench inference``; the first calls compile, results agree with eager to ~1e-6).
+    Batched calls stay eager: a compiled graph would recompile for every batch size. Where
+    compilation fails (e.g. no C++ compiler) the agent warns once and stays eager."""
+
+    def __init__(
+        self,
+        model,
+        cfg,
+        name: str | None = None,
+        num_samples: int = 8,
+        sampling_steps: int | None = None,
+        max_new_tokens: int = 24,
+        do_sample: bool = False,
+        temperature: float = 1.0,
+        compile: bool = False,
+    ) -> None:
+        from aqf.model.sequence import SequenceBuilder
+
+        self.model = model.eval()
+        self.cfg = cfg
+        self.name = name or cfg.policy.interface
+        self.builder = SequenceBuilder(model.processor, cfg.backbone)
+        self.num_samples = int(num_samples)
+        self.sampling_steps = sampling_steps
+        self.max_new_tokens = int(max_new_tokens)
+        self.do_sample = bool(do_sample)
+        self.temperature = float(temperature)
+        self.device = next(model.parameters()).device
+        self.compile = bool(compile)
+        self._compiled: tuple | None = None  # (interface, denoiser), built on the first single call
+        self._vision_s = 0.0
+        vis = _vision_module(model.backbone)
+        if vis is not None:  # time the vision encoder inside the prefill
+            vis.register_forward_pre_hook(self._vision_start)
+            vis.register_forward_hook(self._vision_end)
+
+    @classmethod
+    def for_closed_loop(cls, model, cfg, name: str | None = None, compile: bool = False) -> "PolicyAgent":
+        """The agent with ``cfg.eval.closed_loop``'s sampling and decoding settings."""
+        cc = cfg.eval.closed_loop
+        return cls(
+            model,
+            cfg,
+            name,
+            cc.num_samples,
+            cc.sampling_steps,
+            cc.max_new_tokens,
+            cc.do_sample,
+            cc.temperature,
+            compile,
+        )
+
+    def _interface_and_sampler(self, batch: int):
+        """(interface, denoiser or None) for a call of ``batch`` observations: the compiled pair for a
+        single observation when ``compile`` is on, else the model's own (None: the head's denoiser)."""
+        if not (self.compile and batch == 1):
+            return self.model.interface, None
+        if self._compiled is None:
+            self._compiled = (
+                torch.compile(self.model.interface, dynamic=None),
+                torch.compile(self.model.head.denoiser, dynamic=None),
+            )
+        return self._compiled
+
+    def _sample(self, pack, obs: list[Observation]):
+        """(trajectories (B, N, H, 4) in metres, medoid indices (B,), interface seconds), on the
+        compiled path when it applies; a compilation failure falls back to eager once and for all."""
+        from aqf.model.policy import representative_index
+
+        clock = time.perf_counter
+        interface, denoiser = self._interface_and_sampler(len(obs))
+        try:
+            t1 = clock()
+            z = interface(pack).z
+            t_interface = clock() - t1
+            gen_ddpm = torch.Generator(device=self.device).manual_seed(int(obs[0].seed))
+            samples = self.model.sample_from_latent(
+                z, self.num_samples, gen_ddpm, self.sampling_steps, self._noise(obs).to(self.device), denoiser
+            )
+        except Exception as exc:  # noqa: BLE001 — torch.compile errors surface at the first call
+            if denoiser is None:
+                raise
+            warnings.warn(
+                f"torch.compile failed ({type(exc).__name__}: {str(exc).splitlines()[0][:160]}); running eager",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            self.compile, self._compiled = False, None
+            return self._sample(pack, obs)
+        return samples, representative_index(samples), t_interface
+
+    def _vision_start(self, *_):
+        self._t_vis = time.perf_counter()
+
+    def _vision_end(self, *_):
+        self._vision_s += time.perf_counter() - self._t_vis
+
+    def act(self, observations: list[Observation]) -> list[Decision]:
+        out: list[Decision | None] = [None] * len(observations)
+        given = [i for i, o in enumerate(observations) if o.instruction is not None]
+        gen = [i for i, o in enumerate(observations) if o.instruction is None]
+        for idx, mode in ((gen, "generated"), (given, "given")):
+            if idx:
+                for i, d in zip(idx, self._act(mode, [observations[i] for i in idx])):
+                    out[i] = d
+        return out
+
+    def _noise(self, observations: list[Observation]) -> torch.Tensor:
+        from aqf.model.policy import seeded_noise
+
+        return seeded_noise([o.seed for o in observations], self.num_samples, self.model.cfg.head)
+
+    @torch.no_grad()
+    def _act(self, mode: str, obs: list[Observation]) -> list[Decision]:
+        from aqf.model.decoding import generate_instructions
+
+        clock = time.perf_counter
+        B = len(obs)
+        t: dict[str, float] = {}
+        self._vision_s = 0.0
+        t0 = clock()
+        if mode == "generated":
+            batch = self.builder.collate([self.builder.encode_prompt(o.rgb, o.task) for o in obs], "left")
+            batch = {k: v.to(self.device) for k, v in batch.items()}
+            t["processor"] = clock() - t0
+            g = generate_instructions(
+                self.model.backbone,
+                self.model.processor.tokenizer,
+                batch,
+                max_new_tokens=self.max_new_tokens,
+                do_sample=self.do_sample,
+                temperature=self.temperature,
+                seed=int(obs[0].seed),
+                layer=self.cfg.backbone.hidden_layer,
+                include_boundaries=self.cfg.backbone.include_boundaries,
+                timings=t,
+            )
+            pack, texts, parsed, ood = g.pack, g.texts, g.instructions, g.ood
+            t["lm_prefill"] = t.pop("prefill_s") - self._vision_s
+            t["instruction_generation"] = t.pop("decode_s")
+            t["parse_pack"] = t.pop("parse_pack_s")
+            t.pop("decode_tokens", None)
+        else:
+            texts = [normalize(o.instruction) for o in obs]
+            batch = self.builder.collate([self.builder.encode(o.rgb, o.task, o.instruction) for o in obs], "right")
+            batch = {k: v.to(self.device) for k, v in batch.items()}
+            t["processor"] = clock() - t0
+            t1 = clock()
+            pack = self.model.encode(batch)
+            t["lm_prefill"] = clock() - t1 - self._vision_s
+            parsed = [parse(x) for x in texts]
+            ood = [p is None for p in parsed]
+        t["vision_encoder"] = self._vision_s
+        t1 = clock()
+        samples, chosen, t["interface"] = self._sample(pack, obs)
+        t["diffusion_sampling"] = clock() - t1 - t["interface"]
+        samples = samples.float().cpu().numpy()
+        share = {k: v / B for k, v in t.items()}
+        return [
+            Decision(texts[i], mode == "generated", bool(ood[i]), parsed[i], samples[i], int(chosen[i]), dict(share))
+            for i in range(B)
+        ]
+
+
+# --------------------------------------------------------------------------- scripted reference agents
