@@ -87,3 +87,17 @@ def test_serving_and_evaluation_do_not_import_training():
 
 def test_the_cycle_finder_finds_a_cycle():
     assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+def test_packages_import_the_whole_config_only_to_load_it():
+    """Converting and comparing configs needs aqf.typed_config (a leaf), not aqf.config, which
+    composes every section; aqf.config is imported for loading (presets, AQFConfig) only."""
+    loading = {"load_config", "AQFConfig", "config_dir", "list_presets", "packaged_path", "resolve_preset"}
+    bad = []
+    for p in SRC.rglob("*.py"):
+        if p.name in ("config.py", "typed_config.py"):
+            continue
+        for node in ast.walk(ast.parse(p.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module == "aqf.config":
+                bad += [f"{_module(p)}: {a.name}" for a in node.names if a.name not in loading]
+    assert bad == []

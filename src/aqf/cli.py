@@ -26,7 +26,7 @@ def cmd_config_list(args) -> int:
 
 
 def cmd_config_show(args) -> int:
-    from aqf.config import dump_yaml
+    from aqf.typed_config import dump_yaml
 
     print(dump_yaml(_cfg(args)), end="")
     return 0

@@ -9,10 +9,13 @@ import os
 import platform
 import tempfile
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from aqf.config import AQFConfig
+if TYPE_CHECKING:  # the whole config is only a type hint here
+    from aqf.config import AQFConfig
+
 
 TARGETS = {"samples_per_s": (">=", 100.0)}
 

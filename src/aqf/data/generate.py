@@ -16,11 +16,10 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from aqf.config import AQFConfig
 from aqf.data import store
 from aqf.data.episode_stream import EpisodeStream, merge_episode_files, save_shard_episodes, shard_episode_file
 from aqf.data.integrity import file_checksums, writer_lock
@@ -34,6 +33,9 @@ from aqf.io import ensure_writable_dir
 from aqf.sim.episodes import ObjectNavEpisode
 from aqf.sim.scenarios import scene_for_episode
 from aqf.sim.world import World
+
+if TYPE_CHECKING:  # the whole config is only a type hint here
+    from aqf.config import AQFConfig
 
 # split -> (visual domain, generator-seed offset). Offsets keep the layout seeds of train and val
 # disjoint (see aqf.sim.scenarios.scene_seeds); shifted differs from both by domain.

@@ -25,10 +25,10 @@ import io
 import json
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from aqf.config import AQFConfig
 from aqf.data import store
 from aqf.data.chunks import chunk_at_time
 from aqf.data.generate import finalize_dataset
@@ -38,6 +38,9 @@ from aqf.data.tasks import task_text
 from aqf.errors import AQFError
 from aqf.sim.episodes import from_habitat_position, habitat_quat_to_yaw, load_episodes
 from aqf.sim.robot import Pose
+
+if TYPE_CHECKING:  # the whole config is only a type hint here
+    from aqf.config import AQFConfig
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 

@@ -62,7 +62,7 @@ def _flatten(tree: dict, prefix: str = "") -> dict:
 def check_preset_compatible(ckpt_cfg, preset_cfg, preset: str) -> None:
     """Refuses a preset whose model, backbone or camera differ from the checkpoint's (the policy
     would see other inputs or not fit); inference-only head settings may differ."""
-    from aqf.config import to_dict
+    from aqf.typed_config import to_dict
 
     a, b = to_dict(ckpt_cfg), to_dict(preset_cfg)
     fa, fb = _flatten(a["sim"]["camera"]), _flatten(b["sim"]["camera"])
@@ -92,9 +92,10 @@ def _get(tree: dict, dotted: str):
 def load_for_eval(checkpoint: str, preset: str | None, overrides: list[str], device: str = "cpu"):
     """(LoadedPolicy, cfg): the policy with the evaluation config (``eval.*`` from ``preset`` or the
     checkpoint's config, plus ``eval.*`` overrides; other overrides go to the checkpoint config)."""
-    from aqf.config import AQFConfig, apply_overrides, from_dict, load_config, to_dict
+    from aqf.config import AQFConfig, load_config
     from aqf.model.checkpoint import read_policy_meta
     from aqf.model.modeling_vla import load_policy
+    from aqf.typed_config import apply_overrides, from_dict, to_dict
 
     meta = read_policy_meta(checkpoint)  # clear errors before anything heavy
     eval_over = [o for o in overrides if o.split("=", 1)[0].startswith("eval.")]

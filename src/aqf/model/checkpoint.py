@@ -68,8 +68,8 @@ def save_policy(model, out: str | Path, cfg, step: int | None = None, extra: dic
     """Writes ``model`` (a :class:`~aqf.model.modeling_vla.NavVLA`) and its config ``cfg`` (AQFConfig)."""
     from safetensors.torch import save_file
 
-    from aqf.config import to_dict
     from aqf.model.backbone import Backbone, save_backbone
+    from aqf.typed_config import to_dict
 
     out = ensure_writable_dir(out)
     (out / META).unlink(missing_ok=True)  # incomplete until the metadata is back

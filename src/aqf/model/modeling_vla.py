@@ -342,9 +342,10 @@ def load_policy(
 
     ``expect_interface`` refuses a checkpoint of the other interface; ``overrides`` (dotted
     ``key=value``) change inference-only settings such as ``policy.head.inference_steps``."""
-    from aqf.config import AQFConfig, apply_overrides, from_dict
+    from aqf.config import AQFConfig
     from aqf.model.backbone import load_backbone
     from aqf.model.checkpoint import load_action_weights, read_policy_meta
+    from aqf.typed_config import apply_overrides, from_dict
 
     meta = read_policy_meta(path)
     if expect_interface is not None and meta["interface"] != expect_interface:

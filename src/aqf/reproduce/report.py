@@ -15,7 +15,6 @@ import os
 import re
 from pathlib import Path
 
-from aqf.config import dump_yaml
 from aqf.eval.tables import SCENARIO_TITLES, closed_loop_tables, markdown_table, probe_table
 from aqf.io import atomic_write_text
 from aqf.machine import hardware
@@ -23,6 +22,7 @@ from aqf.reproduce import claims as C
 from aqf.reproduce.aggregate import per_scenario_success, study_numbers
 from aqf.reproduce.stages import read_state
 from aqf.reproduce.study import Study
+from aqf.typed_config import dump_yaml
 
 SECTIONS = (
     "Headline: ours against the paper",
@@ -159,7 +159,8 @@ def _setup(doc: _Doc, study: Study, state: dict) -> None:
     )
     ev = study.policy_config(study.seeds[0], study.specs[0])
     tp = ev.train.policy
-    from aqf.config import AQFConfig, apply_overrides, from_dict, to_dict
+    from aqf.config import AQFConfig
+    from aqf.typed_config import apply_overrides, from_dict, to_dict
 
     evc = from_dict(AQFConfig, apply_overrides(to_dict(ev), study.eval_overrides())).eval
     rows = [

@@ -6,9 +6,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from aqf.config import AQFConfig, load_config, to_dict
+from aqf.config import AQFConfig, load_config
 from aqf.model.interfaces.registry import BUILT_IN_NAMES, all_ablations, interface_spec
 from aqf.model.routing import PAPER_ROUTINGS, REFERENCE_ROUTING
+from aqf.typed_config import to_dict
 
 MAIN_ROUTING = "full_update"
 INTERFACES = BUILT_IN_NAMES  # the paper compares its two interfaces; others run through `aqf train policy`

@@ -291,7 +291,7 @@ def train_policy(
     clusters); ``callbacks`` are extra ``TrainerCallback`` objects (tests use them to interrupt)."""
     from transformers import TrainingArguments
 
-    from aqf.config import to_dict
+    from aqf.typed_config import to_dict
 
     tp = cfg.train.policy
     trackers = check_installed(cfg.train.report_to)  # before any work
