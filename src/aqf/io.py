@@ -113,3 +113,11 @@ def read_jsonl(path: str | os.PathLike) -> list[dict]:
                 except json.JSONDecodeError:
                     raise AQFError(f"'{path}' line {i} is not JSON (a truncated log?)") from None
     return rows
+
+
+def read_json(path: str | os.PathLike, remedy: str = "") -> Any:
+    """A JSON file's value; a missing or unreadable one is an error naming it (and ``remedy``)."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise AQFError(f"'{path}' is unreadable ({exc}){'; ' + remedy if remedy else ''}") from None

@@ -3,21 +3,13 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from aqf.errors import AQFError
 from aqf.eval.tables import PROBE_TITLES, SCENARIO_TITLES, results_csv, results_markdown
-from aqf.io import atomic_write_json, atomic_write_text, ensure_writable_dir
+from aqf.io import atomic_write_json, atomic_write_text, ensure_writable_dir, read_json
 
 RESULTS = "results.json"
-
-
-def _read_json(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise AQFError(f"'{path}' is unreadable ({exc})") from None
 
 
 def collect_results(out: Path) -> dict:
@@ -25,7 +17,7 @@ def collect_results(out: Path) -> dict:
     from aqf.eval.metrics import scenario_metrics
     from aqf.io import read_jsonl
 
-    ident = _read_json(out / "eval.json")
+    ident = read_json(out / "eval.json")
     res = {
         "model": ident["model"],
         "checkpoint": ident["checkpoint"],
@@ -39,17 +31,17 @@ def collect_results(out: Path) -> dict:
     for mode in ("generated", "given"):
         for d in sorted((cl / mode).glob("*/episodes.json")) if (cl / mode).is_dir() else []:
             sc = d.parent.name
-            eps = _read_json(d)["episodes"]
+            eps = read_json(d)["episodes"]
             steps = read_jsonl(d.parent / "steps.jsonl")
             res["closed_loop"].setdefault(mode, {})[sc] = scenario_metrics(eps, steps)
             res["episodes_per_scenario"] = len(eps)
             t = d.parent / "timings.json"
             if t.is_file():
-                timing[f"{mode}/{sc}"] = _read_json(t)
+                timing[f"{mode}/{sc}"] = read_json(t)
     base = cl / "baselines"
     for bdir in sorted(base.iterdir()) if base.is_dir() else []:
         for d in sorted(bdir.glob("*/*/episodes.json")):
-            meta = _read_json(d)
+            meta = read_json(d)
             name = (meta["episodes"][0].get("agent") if meta["episodes"] else None) or bdir.name.replace("_", " ")
             res.setdefault("baselines", {}).setdefault(name, {}).setdefault(d.parent.parent.name, {})[d.parent.name] = (
                 scenario_metrics(meta["episodes"], read_jsonl(d.parent / "steps.jsonl"))
@@ -77,7 +69,7 @@ def collect_results(out: Path) -> dict:
             res["domain"] = load_episodes(first).episodes[0].domain
     pm = out / "probes" / "metrics.json"
     if pm.is_file():
-        res["probes"] = _read_json(pm)
+        res["probes"] = read_json(pm)
     return res
 
 

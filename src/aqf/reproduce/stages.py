@@ -10,14 +10,13 @@ tool can: data shards, training checkpoints, evaluation blocks) and skips the co
 from __future__ import annotations
 
 import datetime as _dt
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 from aqf.errors import AQFError
-from aqf.io import atomic_write_json
+from aqf.io import atomic_write_json, read_json
 from aqf.run_folder import RunFolder, config_differences
 
 STUDY_FILE = "study.json"
@@ -38,13 +37,6 @@ class Stage:
 
 def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-
-
-def _read(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise AQFError(f"'{path}' is unreadable ({exc}); move the study folder aside or choose a new --out") from None
 
 
 def open_study(root: str | Path, identity: dict, force: bool = False) -> Path:
@@ -76,7 +68,7 @@ def _config_only(old: dict, identity: dict) -> list[str]:
 
 def read_state(root: str | Path) -> dict:
     f = Path(root) / STATE_FILE
-    return _read(f) if f.is_file() else {"stages": {}}
+    return read_json(f, "move the study folder aside or choose a new --out") if f.is_file() else {"stages": {}}
 
 
 def _fmt(seconds: float) -> str:
