@@ -105,9 +105,17 @@ def test_undecodable_images_are_found_by_verify_naming_the_row(dataset, tmp_path
     (d / store.MANIFEST).write_text(json.dumps(m))
     assert main(["data", "verify", str(d), "--no-progress"]) == 2
     assert "row 2" in capsys.readouterr().err
-    # without checksums nothing vouches for the bytes: loading decodes every frame, so training refuses it
+    # loading decodes every frame, with or without checksums (they vouch for the bytes, not for the writer)
     with pytest.raises(DataIntegrityError, match=r"row 2 \(episode .*\) has an image that cannot be decoded"):
         store.load_dataset_dir(d)
+    from aqf.data.integrity import file_checksums
+
+    m["checksums"] = file_checksums(d)
+    (d / store.MANIFEST).write_text(json.dumps(m))
+    with pytest.raises(DataIntegrityError, match=r"row 2 \(episode .*\) has an image that cannot be decoded"):
+        store.load_dataset_dir(d)
+    assert main(["train", "policy", "--data", str(d), "--out", str(tmp_path / "run"), "--steps", "1"]) == 2
+    assert "cannot be decoded" in capsys.readouterr().err and not (tmp_path / "run").exists()
 
 
 def test_one_writer_per_folder(dataset, tmp_path):

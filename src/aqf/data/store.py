@@ -294,10 +294,9 @@ def remove_shards(root: Path) -> None:
 
 def load_dataset_dir(root: str | os.PathLike, horizon: int | None = None, max_abs_action: float = 10.0):
     """Loads a finished dataset directory with schema checks, its recorded checksums verified, its
-    actions range-checked (:mod:`aqf.data.integrity`) and its prompt texts checked
-    (:mod:`aqf.text_rules`); a dataset without checksums has every image decoded too. Errors name
-    the file or row and the problem. Shards get only the file
-    checks: their rows are checked once, in the assembled dataset."""
+    actions range-checked (:mod:`aqf.data.integrity`), its prompt texts checked
+    (:mod:`aqf.text_rules`) and every image decoded. Errors name the file or row and the problem.
+    Shards get only the file checks: their rows are checked once, in the assembled dataset."""
     root = Path(root)
     if not root.is_dir():
         raise DatasetFileError(f"dataset directory '{root}' does not exist")
@@ -310,13 +309,11 @@ def load_dataset_dir(root: str | os.PathLike, horizon: int | None = None, max_ab
         raise DatasetFileError(f"'{root}' holds no assembled dataset (state.json is missing)")
     if horizon is None:
         horizon = int((m or {}).get("identity", {}).get("horizon", DEFAULT_HORIZON))
-    checksums = (m or {}).get("checksums")
-    verify_checksums(root, checksums, f"dataset '{root}'")
+    verify_checksums(root, (m or {}).get("checksums"), f"dataset '{root}'")
     table = load_checked(root, horizon, "dataset", (m or {}).get("rows"))
     check_actions(table, f"dataset '{root}'", max_abs_action)
     check_prompt_columns(table, f"dataset '{root}'")
-    if not checksums:
-        # bytes nobody vouches for (another tool, or written before checksums): every frame is decoded
-        # now (about 1 ms each); with checksums they are the encoder's own output, verified above
-        check_images(table, f"dataset '{root}'")
+    # every frame decoded (about 1 ms each): checksums prove the bytes are the ones written, not that
+    # the writer (another tool, an older release) wrote images that decode
+    check_images(table, f"dataset '{root}'")
     return table, m
