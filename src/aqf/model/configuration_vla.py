@@ -9,7 +9,7 @@ from typing import Any
 from aqf.errors import ConfigError
 from aqf.errors import require as _check
 from aqf.model.interfaces.configuration_interfaces import ActionQFormerConfig, DirectFusionConfig
-from aqf.model.interfaces.registry import interface_names, interface_spec
+from aqf.model.interfaces.registry import BUILT_IN_NAMES, interface_names, interface_spec
 from aqf.model.policy.configuration_policy import DiffusionHeadConfig
 
 
@@ -36,7 +36,7 @@ class PolicyConfig:
     @property
     def interface_config(self) -> Any:
         """The chosen interface's config object."""
-        if self.interface in ("direct_fusion", "action_qformer"):
+        if self.interface in BUILT_IN_NAMES:  # they keep their own sections
             return getattr(self, self.interface)
         spec = interface_spec(self.interface)
         settings = self.registered.get(self.interface, {})
