@@ -162,3 +162,16 @@ def test_rerun_of_a_finished_run_changes_nothing(trainer, data_dir, uninterrupte
     _run(_cmd(trainer, data_dir, out))
     assert sorted(p.name for p in (out / "checkpoints").iterdir())[-1] == f"checkpoint-{STEPS}"
     _same_run(uninterrupted[trainer], out, trainer)
+
+
+def test_a_finished_run_with_sparse_logging_keeps_its_train_loss(data_dir, tmp_path):
+    """logging_steps beyond the run's length logged no loss, so a finished run restored at its end had
+    nothing to report (train_loss NaN against the uninterrupted value); found by the study kill test."""
+    import math
+
+    from aqf.train.pretrain_backbone import pretrain_backbone
+
+    sets = [*SMALL_DATA, "train.backbone.eval_rows=2", "train.backbone.logging_steps=50", "backbone.max_pixels=3136"]
+    first = pretrain_backbone(data_dir, tmp_path / "bb", load_config("tiny", sets), steps=3)
+    again = pretrain_backbone(data_dir, tmp_path / "bb", load_config("tiny", sets), steps=3)
+    assert math.isfinite(first["train_loss"]) and again["train_loss"] == first["train_loss"]

@@ -269,7 +269,8 @@ def pretrain_backbone(
         warmup_steps=pc.warmup_ratio,
         weight_decay=pc.weight_decay,
         max_grad_norm=pc.max_grad_norm,
-        logging_steps=pc.logging_steps,
+        # at least one logged loss, so a run restored at its end (train_or_restore) reports the same train_loss
+        logging_steps=min(pc.logging_steps, n_steps),
         save_steps=pc.save_steps,
         save_total_limit=2,
         report_to=trackers or "none",

@@ -338,7 +338,7 @@ def train_policy(
         warmup_steps=tp.warmup_ratio,
         weight_decay=tp.weight_decay,
         max_grad_norm=tp.max_grad_norm,
-        logging_steps=tp.logging_steps,
+        logging_steps=min(tp.logging_steps, tp.steps),  # at least one logged loss (see train_or_restore)
         save_steps=tp.save_steps,
         save_total_limit=tp.save_total_limit,
         report_to=trackers or "none",
