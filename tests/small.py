@@ -50,6 +50,6 @@ def small_policy_service(tmp_dir):
     from aqf.eval.evaluate import load_for_eval
     from aqf.serve.service import PolicyService
 
-    checkpoint = save_small_policy(tmp_dir / "run" / "policy", SERVE_FAST)
-    lp, cfg = load_for_eval(str(checkpoint), None, [])
+    checkpoint = save_small_policy(tmp_dir / "run" / "policy", [])
+    lp, cfg = load_for_eval(str(checkpoint), None, SERVE_FAST)
     return checkpoint, PolicyService(lp, cfg, str(checkpoint))

@@ -21,7 +21,7 @@ FAST = [
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    return save_small_policy(tmp_path_factory.mktemp("ckpt") / "run" / "policy", FAST)
+    return save_small_policy(tmp_path_factory.mktemp("ckpt") / "run" / "policy", [])
 
 
 def _sets(items):
@@ -44,7 +44,7 @@ def test_closed_loop_probes_and_compare_write_every_output(checkpoint, tmp_path,
         "--no-progress",
         "--name",
         "small",
-    ]
+    ] + _sets(FAST)  # a policy folder keeps no evaluation settings: the evaluation brings its own
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "| small | Door (obstacle) |" in printed and "Instruction OOD Rate" in printed
@@ -78,7 +78,10 @@ def test_closed_loop_probes_and_compare_write_every_output(checkpoint, tmp_path,
     assert "other settings" in capsys.readouterr().err
 
     assert (
-        main(["eval", "probes", "--checkpoint", str(checkpoint), "--out", str(out), "--no-progress", "--name", "small"])
+        main(
+            ["eval", "probes", "--checkpoint", str(checkpoint), "--out", str(out), "--no-progress", "--name", "small"]
+            + _sets(FAST)
+        )
         == 0
     )
     assert "Directional control" in capsys.readouterr().out
@@ -106,6 +109,7 @@ def test_closed_loop_probes_and_compare_write_every_output(checkpoint, tmp_path,
 
 def test_bad_input_is_refused_with_a_clear_message(checkpoint, tmp_path, capsys):
     base = ["eval", "closed-loop", "--checkpoint", str(checkpoint), "--out", str(tmp_path / "x"), "--no-progress"]
+    base += _sets(FAST)
     assert main(base + ["--scenarios", "kitchen_party"]) == 2
     assert "unknown scenario 'kitchen_party'" in capsys.readouterr().err
     assert main(base + ["--scenarios", "objectnav"]) == 2
@@ -224,7 +228,7 @@ def test_sampler_sweep_writes_a_point_per_setting_and_resumes(checkpoint, tmp_pa
         k: v for k, v in res["points"][0].items() if k not in timing
     }  # deterministic
     # another checkpoint's sweep in the same folder, or a bad grid, is refused; nothing is written
-    other = save_small_policy(tmp_path / "other" / "policy", FAST + ["policy.interface=direct_fusion"])
+    other = save_small_policy(tmp_path / "other" / "policy", ["policy.interface=direct_fusion"])
     assert main([a if a != str(checkpoint) else str(other) for a in args]) == 2
     assert "other settings" in capsys.readouterr().err
     with pytest.raises(SystemExit):

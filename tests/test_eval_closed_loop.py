@@ -36,7 +36,7 @@ def suite(cfg):
 
 def test_oracle_policy_succeeds_without_ood_and_follows_directions(cfg, suite):
     eps, worlds = suite
-    res = run_closed_loop(OracleAgent(), eps, worlds, cfg, cfg.eval.closed_loop, "generated", seed=0)
+    res = run_closed_loop(OracleAgent(), eps, worlds, cfg.sim, cfg.data, cfg.eval.closed_loop, "generated", seed=0)
     m = scenario_metrics(res.episodes, res.steps)
     assert m["episodes"] == len(eps) == 12 and m["failed"] == 0
     assert m["success"]["value"] == 1.0  # stop is said at the goal, never short of it
@@ -54,7 +54,7 @@ def test_oracle_policy_succeeds_without_ood_and_follows_directions(cfg, suite):
 def test_always_turn_left_gets_the_expected_direction_scores(cfg, suite):
     eps, worlds = suite
     cc = dataclasses.replace(cfg.eval.closed_loop, max_control_steps=6)
-    res = run_closed_loop(ConstantAgent("turn left"), eps[::3], worlds, cfg, cc, "generated", seed=0)
+    res = run_closed_loop(ConstantAgent("turn left"), eps[::3], worlds, cfg.sim, cfg.data, cc, "generated", seed=0)
     m = scenario_metrics(res.episodes, res.steps)
     left = sum(s["oracle_direction"] == "left" for s in res.steps)
     assert m["instruction_direction"]["k"] == left and m["instruction_direction"]["n"] == len(res.steps) == 4 * 6
@@ -68,9 +68,16 @@ def test_an_unscored_run_skips_the_oracle_and_moves_the_same(cfg, suite):
 
     eps, worlds = suite
     cc = dataclasses.replace(cfg.eval.closed_loop, max_control_steps=3)
-    scored = run_closed_loop(ConstantAgent("turn left"), eps[:2], worlds, cfg, cc, "generated", seed=0)
+    scored = run_closed_loop(ConstantAgent("turn left"), eps[:2], worlds, cfg.sim, cfg.data, cc, "generated", seed=0)
     bare = run_closed_loop(
-        ConstantAgent("turn left"), eps[:2], worlds, cfg, dataclasses.replace(cc, score=False), "generated", seed=0
+        ConstantAgent("turn left"),
+        eps[:2],
+        worlds,
+        cfg.sim,
+        cfg.data,
+        dataclasses.replace(cc, score=False),
+        "generated",
+        seed=0,
     )
     assert "oracle" in scored.timings and "oracle" not in bare.timings
     assert all(s["oracle_direction"] is None and s["instruction_direction_correct"] is None for s in bare.steps)
@@ -83,7 +90,7 @@ def test_an_unscored_run_skips_the_oracle_and_moves_the_same(cfg, suite):
 def test_given_mode_feeds_the_oracle_instruction(cfg, suite):
     eps, worlds = suite
     cc = dataclasses.replace(cfg.eval.closed_loop, max_control_steps=3)
-    res = run_closed_loop(ConstantAgent("turn left"), eps[:2], worlds, cfg, cc, "given", seed=0)
+    res = run_closed_loop(ConstantAgent("turn left"), eps[:2], worlds, cfg.sim, cfg.data, cc, "given", seed=0)
     assert res.steps and all(s["instruction"] == s["oracle_instruction"] and not s["generated"] for s in res.steps)
     m = scenario_metrics(res.episodes, res.steps)
     assert m["instruction_ood"]["n"] == 0 and m["instruction_direction"]["n"] == 0
@@ -109,7 +116,7 @@ def test_a_crashed_environment_fails_its_episode_and_the_run_goes_on(cfg, suite)
         inside, episode_id=inside.episode_id + "-bad", start=(float(obj.center[0]), float(obj.center[1]), 0.0)
     )
     chosen = [bad_start, eps[1], eps[6], eps[9]]  # eps[6:9] are chair episodes
-    res = run_closed_loop(_NaNAgent(), chosen, worlds, cfg, cc, "generated", seed=0)
+    res = run_closed_loop(_NaNAgent(), chosen, worlds, cfg.sim, cfg.data, cc, "generated", seed=0)
     by_id = {e["episode_id"]: e for e in res.episodes}
     assert len(by_id) == 4
     assert by_id[bad_start.episode_id]["failed"] and "overlaps an obstacle" in by_id[bad_start.episode_id]["failure"]
@@ -134,8 +141,8 @@ def test_same_seed_gives_identical_per_step_logs(small_policy, suite):
     model, c = small_policy
     eps, worlds = suite
     cc = dataclasses.replace(c.eval.closed_loop, max_control_steps=2, max_new_tokens=6, envs=2)
-    agent = PolicyAgent(model, c, "small", num_samples=3, max_new_tokens=6)
-    runs = [run_closed_loop(agent, eps[:3], worlds, c, cc, "generated", seed=s) for s in (7, 7, 8)]
+    agent = PolicyAgent(model, "small", num_samples=3, max_new_tokens=6)
+    runs = [run_closed_loop(agent, eps[:3], worlds, c.sim, c.data, cc, "generated", seed=s) for s in (7, 7, 8)]
     a, b, other = (_strip(r.steps) for r in runs)
     assert len(a) == 6 and a == b
     assert [s["samples"] for s in a] != [s["samples"] for s in other]
@@ -156,13 +163,13 @@ def test_same_seed_gives_identical_per_step_logs(small_policy, suite):
     ):
         assert t[stage] > 0, stage
     # the batch composition does not change an environment's samples
-    c1 = run_closed_loop(agent, eps[:1], worlds, c, dataclasses.replace(cc, envs=1), "generated", seed=7)
+    c1 = run_closed_loop(agent, eps[:1], worlds, c.sim, c.data, dataclasses.replace(cc, envs=1), "generated", seed=7)
     assert np.allclose(c1.steps[0]["samples"], a[0]["samples"], atol=2e-3)
 
 
 def test_probe_runner_scores_a_scripted_agent(cfg):
     pc = dataclasses.replace(cfg.eval.probes, scene_seeds=[0], views=2, domains=["train", "shifted"])
-    res = run_probes(ConstantAgent("turn left", num_samples=4), cfg, pc)
+    res = run_probes(ConstantAgent("turn left", num_samples=4), cfg.sim, cfg.data.motion, pc)
     m = probe_metrics(res.samples)
     d = m["families"]["directional_control"]
     assert d["samples"] == 2 * 2 * 4 * 4  # domains x views x instructions x samples
@@ -203,13 +210,13 @@ def test_stop_rules_prefix_and_still():
 def test_still_trajectory_stops_an_episode_and_the_logs_say_so(cfg, suite):
     eps, worlds = suite
     agent = ConstantAgent("move forward", np.tile([0.0, 0.0, 1.0, 0.0], (8, 1)))
-    res = run_closed_loop(agent, eps[::3], worlds, cfg, cfg.eval.closed_loop, "generated", seed=0)
+    res = run_closed_loop(agent, eps[::3], worlds, cfg.sim, cfg.data, cfg.eval.closed_loop, "generated", seed=0)
     assert all(
         e["end_reason"] == "stop" and e["stop_rule"] == "still" and e["control_steps"] == 1 for e in res.episodes
     )
     assert [s["stop_rule"] for s in res.steps] == ["still"] * 4
     cc = dataclasses.replace(cfg.eval.closed_loop, stop_on_still=False, max_control_steps=2)
-    res = run_closed_loop(agent, eps[::3], worlds, cfg, cc, "generated", seed=0)
+    res = run_closed_loop(agent, eps[::3], worlds, cfg.sim, cfg.data, cc, "generated", seed=0)
     assert all(e["end_reason"] == "step_cap" and e["stop_rule"] is None for e in res.episodes)
 
 
@@ -283,13 +290,13 @@ def test_compiled_single_observation_path_matches_eager_and_falls_back(small_pol
     eps, worlds = suite
     rgb = worlds[eps[0].scene_id].renderer(seed=0).rgb(*eps[0].start, rng=np.random.default_rng(0))
     obs = [Observation(rgb, "find the chair", 3, "turn left")]
-    eager = PolicyAgent(model, c, "eager", num_samples=3).act(obs)[0]
-    compiled = PolicyAgent(model, c, "compiled", num_samples=3, compile=True)
+    eager = PolicyAgent(model, "eager", num_samples=3).act(obs)[0]
+    compiled = PolicyAgent(model, "compiled", num_samples=3, compile=True)
     got = compiled.act(obs)[0]
     assert compiled._compiled is not None and compiled.compile  # the compiled pair was used
     np.testing.assert_allclose(got.samples, eager.samples, atol=1e-4)
     assert got.chosen == eager.chosen
-    two = PolicyAgent(model, c, "batched", num_samples=3, compile=True)
+    two = PolicyAgent(model, "batched", num_samples=3, compile=True)
     two.act(obs * 2)
     assert two._compiled is None  # batches stay eager
 
@@ -297,7 +304,7 @@ def test_compiled_single_observation_path_matches_eager_and_falls_back(small_pol
         return lambda *a, **k: (_ for _ in ()).throw(RuntimeError("no C++ compiler"))
 
     monkeypatch.setattr(torch, "compile", broken)
-    fallback = PolicyAgent(model, c, "fallback", num_samples=3, compile=True)
+    fallback = PolicyAgent(model, "fallback", num_samples=3, compile=True)
     with pytest.warns(RuntimeWarning, match="no C\\+\\+ compiler"):
         d = fallback.act(obs)[0]
     assert not fallback.compile
@@ -311,7 +318,7 @@ def test_latency_variants_change_one_thing_and_restore_it(small_policy):
     from aqf.model.policy.denoiser import Conv1d
 
     model, c = small_policy
-    agent = PolicyAgent(model, c, "v", num_samples=3, compile=True)
+    agent = PolicyAgent(model, "v", num_samples=3, compile=True)
     convs = [m for m in model.head.denoiser.modules() if isinstance(m, Conv1d)]
     state = lambda: (
         torch.get_num_threads(),

@@ -2,6 +2,7 @@
 upload (the Hub is not reachable here: the upload call itself is replaced and its arguments checked)."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ from aqf.errors import AQFError
 from aqf.model.agent import PolicyAgent
 from aqf.model.decision import Observation
 from aqf.model.modeling_vla import NavVLA
+from aqf.typed_config import to_dict
 from small import SERVE_FAST, SMALL_MODEL
 
 
@@ -23,18 +25,70 @@ def saved(tmp_path_factory):
     return model, cfg, out
 
 
-def _samples(model, cfg, mode: str) -> np.ndarray:
+def _samples(model, mode: str) -> np.ndarray:
     rgb = np.random.default_rng(0).integers(0, 255, (56, 56, 3), dtype=np.uint8)
     obs = Observation(rgb, "find the chair", seed=7, instruction="turn left" if mode == "given" else None)
-    return PolicyAgent(model, cfg, "x", num_samples=3, max_new_tokens=5).act([obs])[0].samples
+    return PolicyAgent(model, "x", num_samples=3, max_new_tokens=5).act([obs])[0].samples
 
 
 def test_from_pretrained_gives_bit_identical_samples(saved):
     model, cfg, out = saved
     loaded = NavVLA.from_pretrained(out)
-    assert loaded.run_config == cfg and loaded.meta["interface"] == "action_qformer"
+    meta, tree = loaded.meta, json.loads(json.dumps(to_dict(cfg)))  # as JSON stores it (lists)
+    assert meta["format_version"] == 2 and meta["interface"] == "action_qformer"
+    # the folder keeps the model's sections and the provenance, not the evaluation's settings
+    assert meta["model"] == {k: tree[k] for k in ("seed", "backbone", "policy")}
+    assert {k: meta["provenance"][k] for k in ("preset", "sim", "data", "train")} == {
+        k: tree[k] for k in ("preset", "sim", "data", "train")
+    }
+    assert "eval" not in json.dumps(sorted(meta)) and "eval" not in meta["provenance"]
     for mode in ("given", "generated"):
-        assert np.array_equal(_samples(model, cfg, mode), _samples(loaded, loaded.run_config, mode)), mode
+        assert np.array_equal(_samples(model, mode), _samples(loaded, mode)), mode
+
+
+def test_a_format_1_folder_loads_and_migrates(tmp_path, capsys):
+    """A policy folder written before format 2 (its metadata, ``fixtures/aqf_policy.format1.json``, was
+    written by commit c23324d) loads with the same samples, evaluates under its preset's settings,
+    and ``aqf policy migrate`` rewrites it, keeping the old file."""
+    from aqf.config import AQFConfig
+    from aqf.eval.evaluate import evaluation_config
+    from aqf.model.checkpoint import read_policy_meta
+    from aqf.typed_config import from_dict
+
+    v1 = json.loads((Path(__file__).parent / "fixtures" / "aqf_policy.format1.json").read_text())
+    assert v1["format_version"] == 1 and "config" in v1
+    cfg = from_dict(AQFConfig, v1["config"])
+    run = tmp_path / "run"
+    model = NavVLA.from_config(cfg.policy, cfg.backbone, v1["routing"], cfg.seed).eval()
+    for d in (run / "policy", run / "checkpoints" / "checkpoint-1"):
+        model.save_pretrained(d, cfg, step=v1["step"])
+        (d / "aqf_policy.json").write_text(json.dumps({**v1, "train_seconds": 1.5}))
+    meta = read_policy_meta(run / "policy")
+    assert meta["format_version"] == 2 and meta["model"] == {k: v1["config"][k] for k in ("seed", "backbone", "policy")}
+    assert meta["provenance"]["upgraded_from_format"] == 1 and meta["provenance"]["train_seconds"] == 1.5
+    assert meta["provenance"]["code_version"]["commit"] == v1["code_version"]["commit"]
+    loaded = NavVLA.from_pretrained(run / "policy")
+    for mode in ("given", "generated"):
+        assert np.array_equal(_samples(model, mode), _samples(loaded, mode)), mode
+    # the evaluation settings come from the preset it was trained with (tiny), plus its own world
+    ev = evaluation_config(meta, None, ["eval.closed_loop.episodes=2"])
+    tiny = load_config("tiny")
+    assert ev.eval.probes == tiny.eval.probes and ev.eval.closed_loop.episodes == 2
+    assert ev.sim == cfg.sim and ev.policy == cfg.policy and ev.seed == cfg.seed
+    assert main(["policy", "migrate", str(run)]) == 0
+    assert "2 of 2 policy folder(s) migrated" in capsys.readouterr().out
+    for d in (run / "policy", run / "checkpoints" / "checkpoint-1"):
+        assert json.loads((d / "aqf_policy.json").read_text())["format_version"] == 2
+        assert json.loads((d / "aqf_policy.v1.json").read_text())["config"] == v1["config"]  # nothing lost
+    assert np.array_equal(_samples(model, "given"), _samples(NavVLA.from_pretrained(run / "policy"), "given"))
+    assert main(["policy", "migrate", str(run / "policy")]) == 0
+    assert "0 of 1 policy folder(s) migrated" in capsys.readouterr().out
+    assert main(["policy", "migrate", str(tmp_path / "nothing")]) == 2
+    assert "holds no policy folder" in capsys.readouterr().err
+    broken = {k: v for k, v in v1.items() if k != "config"}
+    (run / "policy" / "aqf_policy.json").write_text(json.dumps(broken))
+    with pytest.raises(AQFError, match=r"format version 1\) lacks 'config'"):
+        read_policy_meta(run / "policy")
 
 
 def test_the_model_card_names_the_policy_and_keeps_its_numbers(saved, tmp_path):

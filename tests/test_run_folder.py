@@ -39,6 +39,18 @@ def test_new_same_other_and_foreign_folders(tmp_path):
         f.check(rec)
 
 
+def test_a_validator_refuses_a_record_this_tool_did_not_write(tmp_path):
+    from aqf.data import store
+
+    d = tmp_path / "data"
+    d.mkdir()
+    (d / store.MANIFEST).write_text(json.dumps({"format": "someone-elses", "identity": {"split": "train"}}))
+    with pytest.raises(store.DatasetFileError, match="is not an aqf-objectnav-samples manifest"):
+        store.prepare_output(d, {"split": "train"})  # read once, checked once
+    (d / store.MANIFEST).write_text(json.dumps({"format": store.FORMAT, "identity": {"split": "train"}}))
+    assert store.prepare_output(d, {"split": "train"})["identity"] == {"split": "train"}
+
+
 def test_move_aside_keeps_the_old_folder(tmp_path):
     f = _folder(tmp_path / "study")
     f.write({"a": 1})

@@ -14,7 +14,7 @@ from aqf.errors import AQFError
 from aqf.serve.client import PolicyClient, ServerError
 from aqf.serve.protocol import ServeLimits, packb, unpackb
 from aqf.serve.server import PolicyServer, ServerThread, check_binding
-from small import small_policy_service
+from small import SERVE_FAST, small_policy_service
 
 RNG = np.random.default_rng(0)
 IMAGE = RNG.integers(0, 255, (56, 56, 3), dtype=np.uint8)
@@ -268,6 +268,7 @@ def test_remote_loop_equals_the_in_process_loop(server, checkpoint, tmp_path, ca
             "--out",
             str(out),
         ]
+        + sum((["--set", o] for o in SERVE_FAST), [])  # the server's evaluation settings
     )
     text = capsys.readouterr().out
     assert rc == 0, text

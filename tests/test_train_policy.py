@@ -68,8 +68,11 @@ def test_cli_trains_direct_fusion_with_logs_and_a_loadable_checkpoint(data_dir, 
     assert "open loop on" in capsys.readouterr().out
     meta = read_policy_meta(out / "policy")
     assert meta["interface"] == "direct_fusion" and meta["routing"] == "vision_encoder_frozen" and meta["step"] == 4
-    assert meta["config"]["train"]["policy"]["schedules"]["r_loss_weight"]["kind"] == "cosine"
-    assert meta["code_version"]["package"]
+    prov = meta["provenance"]
+    assert prov["train"]["policy"]["schedules"]["r_loss_weight"]["kind"] == "cosine"
+    assert prov["code_version"]["package"] and prov["dataset"]["train_rows"] > 0
+    assert meta["model"]["policy"]["head"]["progress_weight"] == 0.5
+    assert not {"eval", "analysis", "reproduce"} & (set(meta["model"]) | set(prov))  # evaluation's own
     pol = load_policy(out / "policy")
     assert type(pol.model.interface).__name__ == "DirectFusion" and pol.model.routing.name == "vision_encoder_frozen"
     with pytest.raises(AQFError, match="is a direct_fusion checkpoint, not action_qformer"):
@@ -101,6 +104,12 @@ def test_cli_trains_direct_fusion_with_logs_and_a_loadable_checkpoint(data_dir, 
     assert r[0] == pytest.approx(0.8) and r[-1] < r[0]  # cosine from 0.8 towards 0.2
     m = json.loads((out / "metrics.json").read_text())
     assert m["effective_batch"] == 4 and m["open_loop"]["rows"] == 4
+    # the trivial baselines beside the numbers: the mean chunk's ADE, the majority direction's agreement
+    ol = m["open_loop"]
+    assert ol["majority_direction"] in ("left", "right", "straight", "back", "stop")
+    assert 0.0 <= ol["majority_direction_baseline_agreement"] <= 1.0 and ol["mean_chunk_baseline_ade_m"] > 0
+    card = (out / "policy" / "README.md").read_text()
+    assert f"most common direction ({ol['majority_direction']})" in card and "training rows of" in card
 
 
 def test_bad_names_are_refused_before_training(data_dir, tmp_path, capsys):

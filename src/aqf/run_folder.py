@@ -41,7 +41,8 @@ def config_differences(a, b, prefix: str = "") -> list[str]:
 class RunFolder:
     """``root`` holds one job, described by ``root/record``. ``mismatch`` completes "'DIR' holds ...
     (differences)" and ``remedy`` says what to do then; ``foreign_remedy`` what to do with a
-    non-empty folder that has no record; ``error`` is the exception type raised."""
+    non-empty folder that has no record; ``error`` is the exception type raised; ``validate``
+    (optional) checks a record that was read and raises ``error`` for one this tool did not write."""
 
     root: Path
     record: str
@@ -49,6 +50,7 @@ class RunFolder:
     remedy: str
     error: type[Exception] = AQFError
     foreign_remedy: str = "choose an empty or new --out"
+    validate: Callable[[dict], None] | None = None
 
     def __post_init__(self) -> None:
         self.root = Path(self.root)
@@ -62,12 +64,15 @@ class RunFolder:
         if not self.record_path.is_file():
             return None
         try:
-            return json.loads(self.record_path.read_text())
+            record = json.loads(self.record_path.read_text())
         except (OSError, json.JSONDecodeError) as exc:
             raise self.error(
                 f"record '{self.record_path}' is unreadable ({type(exc).__name__}); move the folder aside or "
                 "choose another --out"
             ) from None
+        if self.validate is not None:
+            self.validate(record)
+        return record
 
     def check(
         self,

@@ -50,7 +50,7 @@ def run_info(run: str | Path) -> dict:
 
     pol = policy_dir(run)
     meta = read_policy_meta(pol)
-    cfg = meta["config"]
+    cfg = meta["model"]
     bb = (
         json.loads((pol / "backbone" / "config.json").read_text())
         if (pol / "backbone" / "config.json").is_file()
@@ -283,7 +283,7 @@ def analyze(
     try:
         for iface, routing, info in jobs:
             lp = load_policy(info["policy"])
-            f = extract(lp.model, lp.cfg, rows, True, ac.num_samples, ac.batch_size, cfg.seed)
+            f = extract(lp.model, rows, True, ac.num_samples, ac.batch_size, cfg.seed)
             feats[(iface, routing)] = f
             key = f"{iface}/{routing}"
             res["runs"][key] = {
@@ -301,7 +301,7 @@ def analyze(
                     {
                         "step": step,
                         **distinction(
-                            extract(lc.model, lc.cfg, d_rows, False, ac.num_samples, ac.batch_size, cfg.seed), labels
+                            extract(lc.model, d_rows, False, ac.num_samples, ac.batch_size, cfg.seed), labels
                         ),
                     }
                 )

@@ -101,17 +101,17 @@ def _grid(thw: torch.Tensor, merge: int) -> tuple[int, int]:
 
 @torch.no_grad()
 def extract(
-    model, cfg, rows: list[dict], attention: bool = True, num_samples: int = 8, batch_size: int = 16, seed: int = 0
+    model, rows: list[dict], attention: bool = True, num_samples: int = 8, batch_size: int = 16, seed: int = 0
 ) -> Features:
     """Features of ``rows`` (dicts with ``image``, ``task``, ``instruction``) under ``model`` (NavVLA)."""
     from aqf.model.policy import representative_index, seeded_noise
     from aqf.model.sequence import SequenceBuilder, frame_array
 
-    builder = SequenceBuilder(model.processor, cfg.backbone)
+    builder = SequenceBuilder(model.processor, model.backbone_cfg)
     tok = model.processor.tokenizer
     ids = model.ids
     merge = int(getattr(model.backbone.config.vision_config, "spatial_merge_size", 2))
-    layer = cfg.backbone.hidden_layer
+    layer = model.backbone_cfg.hidden_layer
     acts, zs, ins, ims, toks, words, groups, atts, grids = [], [], [], [], [], [], [], [], []
     max_diff = 0.0
     default_impl = model.backbone.config._attn_implementation

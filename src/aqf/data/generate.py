@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 
 from aqf.data import store
+from aqf.data.configuration_data import DataConfig
 from aqf.data.episode_stream import EpisodeStream, merge_episode_files, save_shard_episodes, shard_episode_file
 from aqf.data.integrity import file_checksums, writer_lock
 from aqf.data.labeler import LabelInput, make_labeler
@@ -30,6 +31,7 @@ from aqf.data.samples import episode_states
 from aqf.data.tasks import task_text
 from aqf.errors import ConfigError, UnreachableGoalError, check_choice
 from aqf.io import ensure_writable_dir
+from aqf.sim.configuration_sim import SimConfig
 from aqf.sim.episodes import ObjectNavEpisode
 from aqf.sim.scenarios import scene_for_episode
 from aqf.sim.world import World
@@ -68,21 +70,21 @@ class GenerateResult:
     already_complete: bool = False
 
 
-def split_identity(split: str, n_episodes: int, cfg: AQFConfig, seed: int) -> dict:
+def split_identity(split: str, n_episodes: int, sim: SimConfig, data: DataConfig, seed: int) -> dict:
     """What makes two generations the same dataset."""
     return {
         "split": split,
         "domain": SPLITS[split][0],
         "episodes": int(n_episodes),
         "seed": int(seed),
-        "labeling": labeling_identity(cfg.data),
-        "horizon": cfg.data.sampling.horizon,
-        "episodes_per_shard": cfg.data.dataset.episodes_per_shard,
+        "labeling": labeling_identity(data),
+        "horizon": data.sampling.horizon,
+        "episodes_per_shard": data.dataset.episodes_per_shard,
         "config_digest": store.config_digest(
             {
-                "sim": dataclasses.asdict(cfg.sim),
-                "data": dataclasses.asdict(cfg.data)
-                | {"dataset": {k: v for k, v in dataclasses.asdict(cfg.data.dataset).items() if k != "workers"}},
+                "sim": dataclasses.asdict(sim),
+                "data": dataclasses.asdict(data)
+                | {"dataset": {k: v for k, v in dataclasses.asdict(data.dataset).items() if k != "workers"}},
             }
         ),
     }
@@ -124,16 +126,17 @@ def _episode_number(ep: ObjectNavEpisode) -> int:
 
 def shard_rows(
     episodes: list[ObjectNavEpisode],
-    cfg: AQFConfig,
+    sim: SimConfig,
+    dc: DataConfig,
     split: str,
     seed: int,
     progress: Callable[[int, int], None] | None = None,
 ) -> tuple[dict[str, list], ShardReport]:
-    """Rows of one shard (column -> values), in episode order then sample order."""
-    dc = cfg.data
+    """Rows of one shard (column -> values), in episode order then sample order; ``sim`` and ``dc``
+    are the simulator and data settings."""
     labeler = make_labeler(dc.labeler, dc.motion)
     salt = _SPLIT_SALT[split]
-    min_px = max(1, int(dc.labeler.min_pixel_frac * cfg.sim.camera.width * cfg.sim.camera.height))
+    min_px = max(1, int(dc.labeler.min_pixel_frac * sim.camera.width * sim.camera.height))
     worlds: dict[str, World] = {}
     cands = []
     skipped: dict[str, int] = {}
@@ -141,10 +144,10 @@ def shard_rows(
         e = _episode_number(ep)
         world = worlds.get(ep.scene_id)
         if world is None:
-            world = worlds[ep.scene_id] = World(scene_for_episode(ep, cfg.sim), cfg.sim)
+            world = worlds[ep.scene_id] = World(scene_for_episode(ep, sim), sim)
         rng = np.random.default_rng([seed, salt, e])
         try:
-            states, roll = episode_states(world, ep, cfg.sim, dc.sampling, rng)
+            states, roll = episode_states(world, ep, sim, dc.sampling, rng)
         except UnreachableGoalError:
             skipped["goal unreachable"] = skipped.get("goal unreachable", 0) + 1
             if progress:
@@ -170,7 +173,7 @@ def shard_rows(
                     task,
                     vis,
                     world.scene,
-                    cfg.sim.robot.radius,
+                    sim.robot.radius,
                     at_goal=world.is_success(ep.object_category, s.pose.xy),
                 ),
                 srng,
@@ -249,19 +252,20 @@ def _build_shard(
     root: str,
     index: int,
     episodes: list[ObjectNavEpisode],
-    cfg: AQFConfig,
+    sim: SimConfig,
+    data: DataConfig,
     split: str,
     seed: int,
     progress: Callable[[int, int], None] | None = None,
 ) -> ShardReport:
     """Builds and writes shard ``index`` (in a worker process, progress goes through the queue)."""
-    rows, rep = shard_rows(episodes, cfg, split, seed, progress or _queue_progress)
+    rows, rep = shard_rows(episodes, sim, data, split, seed, progress or _queue_progress)
     rep.index = index
     store.write_shard(
         Path(root),
         index,
         rows,
-        cfg.data.sampling.horizon,
+        data.sampling.horizon,
         {
             "episodes": [e.episode_id for e in episodes],
             "candidates": rep.candidates,
@@ -289,7 +293,7 @@ def generate_split(
         raise ConfigError(f"--workers must be >= 1, got {workers}")
     seed = cfg.seed if seed is None else int(seed)
     root = Path(out)
-    identity = split_identity(split, n_episodes, cfg, seed)
+    identity = split_identity(split, n_episodes, cfg.sim, cfg.data, seed)
     manifest = store.prepare_output(root, identity)
     t0 = time.time()
     if manifest is not None and manifest.get("state") == "complete":
@@ -314,7 +318,9 @@ def generate_split(
         stream = EpisodeStream(cfg.data.episodes, domain, n_episodes, seed + offset, cfg.sim, per)
         store.write_manifest(root, identity, state="generating", n_shards=n_shards)
         store.clean_partial_shards(root)
-        written, skipped = _run_shards(root, stream, cfg, split, seed, pool, queue, workers, show_progress)
+        written, skipped = _run_shards(
+            root, stream, cfg.sim, cfg.data, split, seed, pool, queue, workers, show_progress
+        )
         gen_stats = vars(stream.stats)
         merge_episode_files(root, n_shards, stream.file_meta())
     rows = finalize_dataset(root, n_shards, identity, cfg.data.sampling.horizon, {"episode_generation": gen_stats})
@@ -344,7 +350,16 @@ def finalize_dataset(root: Path, n_shards: int, identity: dict, horizon: int, st
 
 
 def _run_shards(
-    root: Path, stream: EpisodeStream, cfg, split, seed, pool, queue, workers: int, show_progress: bool
+    root: Path,
+    stream: EpisodeStream,
+    sim: SimConfig,
+    data: DataConfig,
+    split: str,
+    seed: int,
+    pool,
+    queue,
+    workers: int,
+    show_progress: bool,
 ) -> tuple[int, int]:
     """Builds every unfinished shard of ``stream``, in ``pool`` (progress through ``queue``) or here
     when it is None; at most ``workers + 1`` shards wait in the pool, so the next shard's episodes
@@ -354,7 +369,7 @@ def _run_shards(
 
     from tqdm import tqdm
 
-    horizon = cfg.data.sampling.horizon
+    horizon = data.sampling.horizon
     bar = tqdm(total=stream.n, unit="ep", desc=f"{split} samples", disable=not show_progress, dynamic_ncols=True)
     samples = 0
     start = time.time()
@@ -391,9 +406,9 @@ def _run_shards(
             save_shard_episodes(root, index, episodes, goals)
             written += 1
             if pool is None:
-                _build_shard(str(root), index, episodes, cfg, split, seed, tick)
+                _build_shard(str(root), index, episodes, sim, data, split, seed, tick)
                 continue
-            pending.add(pool.submit(_build_shard, str(root), index, episodes, cfg, split, seed))
+            pending.add(pool.submit(_build_shard, str(root), index, episodes, sim, data, split, seed))
             pending = settle(pending, workers)
             drain()
         settle(pending, 0)

@@ -108,6 +108,7 @@ def config_digest(obj: Any) -> str:
 
 
 def read_manifest(root: Path) -> dict | None:
+    """The dataset's manifest, None when there is none; a corrupt or foreign one is an error."""
     p = Path(root) / MANIFEST
     if not p.exists():
         return None
@@ -115,9 +116,13 @@ def read_manifest(root: Path) -> dict | None:
         m = json.loads(p.read_text())
     except (OSError, json.JSONDecodeError) as exc:
         raise DatasetFileError(f"manifest '{p}' is corrupt ({exc}); it is not a dataset this tool wrote") from None
+    _check_manifest(m, p)
+    return m
+
+
+def _check_manifest(m, p: Path) -> None:
     if not isinstance(m, dict) or m.get("format") != FORMAT:
         raise DatasetFileError(f"'{p}' is not an {FORMAT} manifest")
-    return m
 
 
 def _identity_differences(manifest: dict, identity: dict) -> list[str]:
@@ -130,7 +135,14 @@ def _identity_differences(manifest: dict, identity: dict) -> list[str]:
 
 
 def dataset_folder(root: Path) -> RunFolder:
-    return RunFolder(root, MANIFEST, "a different dataset", "choose another --out or delete it", error=DatasetFileError)
+    return RunFolder(
+        root,
+        MANIFEST,
+        "a different dataset",
+        "choose another --out or delete it",
+        error=DatasetFileError,
+        validate=lambda m: _check_manifest(m, Path(root) / MANIFEST),
+    )
 
 
 def prepare_output(root: Path, identity: dict) -> dict | None:
@@ -139,7 +151,6 @@ def prepare_output(root: Path, identity: dict) -> dict | None:
     ``identity`` is what makes two generations the same dataset (split, seed, episodes, config
     digest, ...); any difference is an error that names the differing keys, and nothing is touched.
     """
-    read_manifest(root)  # a manifest this tool did not write is refused as such
     return dataset_folder(root).check(identity, _identity_differences, foreign_ok=(".gitkeep", LOCK_FILE))
 
 

@@ -57,6 +57,7 @@ STAGES = (
 
 def _models(cfg, checkpoints: list[str]):
     """(short name, PolicyAgent factory args) for the checkpoints or untrained DF and AQF."""
+    from aqf.eval.evaluate import evaluation_config
     from aqf.model.modeling_vla import NavVLA, load_policy
 
     if checkpoints:
@@ -66,7 +67,7 @@ def _models(cfg, checkpoints: list[str]):
             short = "df" if lp.meta["interface"] == "direct_fusion" else "aqf"
             if any(s == short for s, *_ in out):
                 short = f"{short}{len(out)}"
-            out.append((short, lp.model, lp.cfg, True))
+            out.append((short, lp.model, evaluation_config(lp.meta, None, []), True))
         return out
     out = []
     for name, short in (("direct_fusion", "df"), ("action_qformer", "aqf")):
@@ -83,7 +84,7 @@ def _run(agent, cfg, episodes, worlds, mode: str, envs: int, max_steps: int | No
     cc.envs, cc.score = envs, score
     if max_steps is not None:
         cc.max_control_steps = max_steps
-    return run_closed_loop(agent, episodes, worlds, cfg, cc, mode, seed=cfg.seed)
+    return run_closed_loop(agent, episodes, worlds, cfg.sim, cfg.data, cc, mode, seed=cfg.seed)
 
 
 def single_env_rate(agent, cfg, episodes, worlds, control_steps: int, score: bool = False) -> tuple[float, dict]:
@@ -180,7 +181,7 @@ def run_bench(
         for short, model, mcfg, trained in _models(cfg, list(checkpoints or [])):
             res[f"{short}_trained"] = trained
             cc = mcfg.eval.closed_loop
-            agent = PolicyAgent(model, mcfg, short, cc.num_samples, cc.sampling_steps, cc.max_new_tokens)
+            agent = PolicyAgent(model, short, cc.num_samples, cc.sampling_steps, cc.max_new_tokens)
             res[f"{short}_ddim_steps"] = int(cc.sampling_steps or mcfg.policy.head.inference_steps)
             res[f"{short}_samples"] = int(cc.num_samples)
             _run(agent, mcfg, eps[:1], worlds, "generated", 1, 2)  # warm-up (allocator)
@@ -193,9 +194,7 @@ def run_bench(
             res[f"{short}_policy_steps_per_s"] = len(r.steps) / max(1e-9, r.seconds - r.timings.get("oracle", 0.0))
             res[f"{short}_mean_instruction_words"] = sum(len(s.get("instruction", "").split()) for s in r.steps) / n
             # one robot's agent, as `aqf serve` runs it (compiled single-observation path)
-            robot = PolicyAgent(
-                model, mcfg, short, cc.num_samples, cc.sampling_steps, cc.max_new_tokens, compile=compile
-            )
+            robot = PolicyAgent(model, short, cc.num_samples, cc.sampling_steps, cc.max_new_tokens, compile=compile)
             t0 = time.perf_counter()
             single_env_rate(robot, mcfg, eps, worlds, 4)  # warm-up (and compilation)
             res[f"{short}_single_env_warmup_s"] = time.perf_counter() - t0

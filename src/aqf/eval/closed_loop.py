@@ -30,6 +30,7 @@ from typing import Callable
 
 import numpy as np
 
+from aqf.data.configuration_data import DataConfig
 from aqf.data.grammar import direction, longest_parsing_prefix
 from aqf.data.semantics import MotionThresholds, motion_semantics
 from aqf.data.tasks import task_text
@@ -37,6 +38,7 @@ from aqf.eval.configuration_eval import ClosedLoopConfig
 from aqf.eval.metrics import instruction_agrees, motion_agrees, recovered_instruction, reference_direction
 from aqf.eval.oracle import Oracle, OracleLabel
 from aqf.model.decision import Agent, Decision, Observation
+from aqf.sim.configuration_sim import SimConfig
 from aqf.sim.episodes import ObjectNavEpisode
 from aqf.sim.robot import Pose
 from aqf.sim.world import World, spl
@@ -184,20 +186,21 @@ def run_closed_loop(
     agent: Agent,
     episodes: list[ObjectNavEpisode],
     worlds: dict[str, World],
-    cfg,
+    sim: SimConfig,
+    data: DataConfig,
     ccfg: ClosedLoopConfig,
     mode: str,
     seed: int = 0,
     progress: Callable[[int], None] | None = None,
 ) -> ClosedLoopResult:
     """Runs ``episodes`` (scenes in ``worlds`` by scene id) with ``agent`` in ``mode`` (generated |
-    given); ``cfg`` is the AQFConfig of the simulator and labeler. ``progress(n)`` is called as
+    given); ``sim`` and ``data`` are the simulator and labeler settings (those the policy was
+    trained with). ``progress(n)`` is called as
     episodes finish."""
     # the oracle labels states for the metrics (and gives the given-mode instruction); an unscored
     # generated run (ccfg.score false) is what a deployed robot runs
     score = ccfg.score or mode == "given"
-    oracle = Oracle(cfg)
-    sim = cfg.sim
+    oracle = Oracle(sim, data)
     queue = list(enumerate(episodes))
     running: list[tuple[int, _Env]] = []
     ep_records: list[dict | None] = [None] * len(episodes)
@@ -287,11 +290,11 @@ def run_closed_loop(
             if not d.timings:
                 add_time("agent", t_agent / max(1, len(obs)), tm)
             try:
-                rule = stop_rule(d, cfg.data.motion, cfg.data.labeler.horizon_steps, ccfg.stop_on_still)
+                rule = stop_rule(d, data.motion, data.labeler.horizon_steps, ccfg.stop_on_still)
                 if rule is not None:
                     env.called_stop, env.stop_rule = True, rule
                     steps.append(
-                        step_record(env, p, d, lab, tm, cfg.data.motion, cfg.data.labeler.horizon_steps)
+                        step_record(env, p, d, lab, tm, data.motion, data.labeler.horizon_steps)
                         | {"trail_index": len(env.trail) - 1, "stop_rule": rule}
                     )
                     env.step += 1
@@ -303,7 +306,7 @@ def run_closed_loop(
                 add_time("simulator", clock() - t0, tm)
                 env.sim_time += res.sim_steps * sim.robot.sim_dt
                 env.trail.extend(res.reached)
-                rec = step_record(env, p, d, lab, tm, cfg.data.motion, cfg.data.labeler.horizon_steps)
+                rec = step_record(env, p, d, lab, tm, data.motion, data.labeler.horizon_steps)
                 rec.update(
                     {
                         "trail_index": trail_index,

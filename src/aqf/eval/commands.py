@@ -24,7 +24,7 @@ def _eval_args(s) -> None:
         "--preset",
         default=None,
         help="take the eval settings from this preset (checked against the "
-        "checkpoint; default: the checkpoint's own config)",
+        "checkpoint; default: the preset the policy was trained with)",
     )
     s.add_argument(
         "--set",

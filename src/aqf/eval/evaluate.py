@@ -34,17 +34,18 @@ POLICY_INFERENCE_KEYS = {"head.inference_steps", "head.num_samples", "head.sampl
 
 
 # --------------------------------------------------------------------------- loading
-def model_name(cfg, meta: dict) -> str:
-    """A readable model name: the interface, its ablation and a non-default routing."""
+def model_name(policy, routing: str | None) -> str:
+    """A readable model name from a policy's config (:class:`~aqf.model.configuration_vla.PolicyConfig`) and its
+    gradient routing: the interface, its ablation and a non-default routing."""
     from aqf.model.interfaces.registry import interface_spec
 
-    spec = interface_spec(meta["interface"])
+    spec = interface_spec(policy.interface)
     name = spec.display_name
-    tags = spec.describe(cfg.policy.interface_config) if spec.describe else []
+    tags = spec.describe(policy.interface_config) if spec.describe else []
     if tags:
         name += " (" + ", ".join(tags) + ")"
-    if meta.get("routing") and meta["routing"] != "full_update":
-        name += f" [{meta['routing']}]"
+    if routing and routing != "full_update":
+        name += f" [{routing}]"
     return name
 
 
@@ -78,8 +79,8 @@ def check_preset_compatible(ckpt_cfg, preset_cfg, preset: str) -> None:
         shown = ", ".join(f"{k} (checkpoint {_get(a, k)!r}, preset {_get(b, k)!r})" for k in bad[:4])
         raise ConfigError(
             f"preset '{preset}' is incompatible with this checkpoint: {shown}"
-            f"{' and more' if len(bad) > 4 else ''}; evaluate without --preset (the checkpoint's own "
-            "config) or with the preset it was trained with"
+            f"{' and more' if len(bad) > 4 else ''}; evaluate without --preset (the preset it was "
+            "trained with) or with a compatible one"
         )
 
 
@@ -89,24 +90,44 @@ def _get(tree: dict, dotted: str):
     return tree
 
 
-def load_for_eval(checkpoint: str, preset: str | None, overrides: list[str], device: str = "cpu"):
-    """(LoadedPolicy, cfg): the policy with the evaluation config (``eval.*`` from ``preset`` or the
-    checkpoint's config, plus ``eval.*`` overrides; other overrides go to the checkpoint config)."""
-    from aqf.config import AQFConfig, load_config
-    from aqf.model.checkpoint import read_policy_meta
-    from aqf.model.modeling_vla import load_policy
+def evaluation_config(meta: dict, preset: str | None, overrides: list[str]):
+    """The AQFConfig an evaluation of the policy with metadata ``meta`` runs under.
+
+    The policy's own sections (``seed``, ``backbone``, ``policy``) and its training world from the
+    provenance (``sim``, ``data``, ``train``) are laid over ``preset``'s config - by default the
+    preset the policy was trained with, which supplies the evaluation settings (``eval.*``); an
+    explicit ``preset`` must be compatible with the checkpoint (:func:`check_preset_compatible`).
+    ``eval.*`` overrides apply last; the others change the policy's settings (inference only, see
+    :func:`aqf.model.modeling_vla.load_policy`)."""
+    from aqf.config import AQFConfig, list_presets, load_config
+    from aqf.model.checkpoint import model_config_tree
     from aqf.typed_config import apply_overrides, from_dict, to_dict
 
-    meta = read_policy_meta(checkpoint)  # clear errors before anything heavy
     eval_over = [o for o in overrides if o.split("=", 1)[0].startswith("eval.")]
     model_over = [o for o in overrides if o not in eval_over]
-    tree = apply_overrides(meta["config"], model_over)
+    trained = meta["provenance"].get("preset")
+    base = preset if preset is not None else (trained if trained in list_presets() else None)
+    if preset is None and base is None:
+        print(
+            f"note: the policy's preset {trained!r} is not a shipped preset; evaluation settings are the "
+            "defaults (pass --preset to choose them)"
+        )
+    base_tree = to_dict(load_config(base)) if base is not None else to_dict(AQFConfig())
+    tree = apply_overrides(model_config_tree(meta, base_tree), model_over)
     if preset is not None:
-        pc = load_config(preset, model_over)
-        check_preset_compatible(from_dict(AQFConfig, tree), pc, preset)
-        tree["eval"] = to_dict(pc)["eval"]
-    cfg = from_dict(AQFConfig, apply_overrides(tree, eval_over))
-    lp = load_policy(checkpoint, device, overrides=model_over)
+        check_preset_compatible(from_dict(AQFConfig, tree), load_config(preset, model_over), preset)
+    return from_dict(AQFConfig, apply_overrides(tree, eval_over))
+
+
+def load_for_eval(checkpoint: str, preset: str | None, overrides: list[str], device: str = "cpu"):
+    """(LoadedPolicy, cfg): the policy and the configuration to evaluate it under
+    (:func:`evaluation_config`)."""
+    from aqf.model.checkpoint import read_policy_meta
+    from aqf.model.modeling_vla import load_policy
+
+    meta = read_policy_meta(checkpoint)  # clear errors before anything heavy
+    cfg = evaluation_config(meta, preset, list(overrides))
+    lp = load_policy(checkpoint, device, overrides=[o for o in overrides if not o.startswith("eval.")])
     return lp, cfg
 
 
@@ -181,9 +202,11 @@ def evaluate_closed_loop(
     lp, cfg = load_for_eval(checkpoint, preset, overrides, device)
     check_closed_loop_config(cfg)
     check_installed(cfg.train.report_to)
-    name = name or model_name(cfg, lp.meta)
+    name = name or model_name(lp.model.cfg, lp.meta["routing"])
     out = prepare_run(out, _identity("closed_loop", checkpoint, lp, cfg, name))
-    run_closed_loop_blocks(out, cfg, PolicyAgent.for_closed_loop(lp.model, cfg, name), modes, show_progress)
+    run_closed_loop_blocks(
+        out, cfg, PolicyAgent.for_closed_loop(lp.model, cfg.eval.closed_loop, name), modes, show_progress
+    )
     res = write_results(out, cfg.train.report_to)
     _card_closed_loop(checkpoint, res)
     return res
@@ -308,7 +331,9 @@ def run_closed_loop_blocks(out: Path, cfg, agent, modes: list[str], show_progres
             try:
                 for a, root, mode in todo:
                     bar.set_postfix(scenario=sc, mode=mode, agent=a.name)
-                    res = run_closed_loop(a, eps, worlds, cfg, cc, mode, seed=cfg.seed, progress=bar.update)
+                    res = run_closed_loop(
+                        a, eps, worlds, cfg.sim, cfg.data, cc, mode, seed=cfg.seed, progress=bar.update
+                    )
                     d = root / mode / sc
                     d.mkdir(parents=True, exist_ok=True)
                     _write_jsonl(d / "steps.jsonl", res.steps)
@@ -398,15 +423,15 @@ def evaluate_probes(
     pc = cfg.eval.probes
     items = probe_items(pc, cfg.sim.robot.radius)  # validates families and domains first
     check_installed(cfg.train.report_to)
-    name = name or model_name(cfg, lp.meta)
+    name = name or model_name(lp.model.cfg, lp.meta["routing"])
     out = prepare_run(out, _identity("probes", checkpoint, lp, cfg, name))
     d = out / "probes"
     if not (d / "metrics.json").is_file():
-        agent = PolicyAgent(lp.model, cfg, name, pc.num_samples, pc.sampling_steps)
+        agent = PolicyAgent(lp.model, name, pc.num_samples, pc.sampling_steps)
         with tqdm(
             total=len(items), unit="pair", desc=f"probes {name}", disable=not show_progress, dynamic_ncols=True
         ) as bar:
-            res = run_probes(agent, cfg, pc, seed=cfg.seed, progress=bar.update, items=items)
+            res = run_probes(agent, cfg.sim, cfg.data.motion, pc, seed=cfg.seed, progress=bar.update, items=items)
         d.mkdir(parents=True, exist_ok=True)
         _write_jsonl(d / "samples.jsonl", res.samples)
         atomic_write_json(d / "items.json", {"items": res.items}, indent=None)

@@ -12,11 +12,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from aqf.data.chunks import ActionChunk
+from aqf.data.configuration_data import DataConfig
 from aqf.data.grammar import DirectionContext, Instruction
 from aqf.data.labeler import LabelInput, make_labeler
 from aqf.data.landmarks import VisibleObject, view_landmarks, visible_objects
 from aqf.data.samples import expert_chunk
 from aqf.errors import UnreachableGoalError
+from aqf.sim.configuration_sim import SimConfig
 from aqf.sim.robot import Pose
 from aqf.sim.world import World
 
@@ -34,29 +36,31 @@ class OracleLabel:
 
 
 class Oracle:
-    """Labels states with the expert's next chunk and the configured labeler (``cfg`` is AQFConfig)."""
+    """Labels states with the expert's next chunk and the configured labeler: ``sim`` (camera, robot,
+    expert planner) and ``data`` (labeler, motion vocabulary, chunk horizon) are the settings the
+    training data was made with."""
 
-    def __init__(self, cfg) -> None:
-        self.cfg = cfg
-        self.labeler = make_labeler(cfg.data.labeler, cfg.data.motion)
-        cam = cfg.sim.camera
-        self.min_pixels = max(1, int(cfg.data.labeler.min_pixel_frac * cam.width * cam.height))
+    def __init__(self, sim: SimConfig, data: DataConfig) -> None:
+        self.sim, self.data = sim, data
+        self.labeler = make_labeler(data.labeler, data.motion)
+        cam = sim.camera
+        self.min_pixels = max(1, int(data.labeler.min_pixel_frac * cam.width * cam.height))
 
     def visible(self, world: World, pose: Pose) -> list[VisibleObject]:
-        ds = self.cfg.data.labeler.segmentation_downscale
+        ds = self.data.labeler.segmentation_downscale
         seg = world.renderer().segmentation(pose.x, pose.y, pose.yaw, ds)
         return visible_objects(seg, world.scene, pose, self.min_pixels, ds)
 
     def context(self, world: World, pose: Pose, visible: list[VisibleObject]) -> DirectionContext:
         """Landmarks for resolving object-template directions at ``pose``."""
-        return DirectionContext(view_landmarks(world.scene, pose, visible), self.cfg.data.motion)
+        return DirectionContext(view_landmarks(world.scene, pose, visible), self.data.motion)
 
     def label(
         self, world: World, pose: Pose, category: str, task: str, start_distance: float, rng: np.random.Generator
     ) -> OracleLabel | None:
         """The oracle at ``pose``; None when no goal view point is reachable from there."""
         try:
-            chunk = expert_chunk(world, pose, category, self.cfg.sim, self.cfg.data.sampling.horizon, start_distance)
+            chunk = expert_chunk(world, pose, category, self.sim, self.data.sampling.horizon, start_distance)
         except UnreachableGoalError:
             return None
         vis = self.visible(world, pose)
@@ -68,7 +72,7 @@ class Oracle:
                 task,
                 vis,
                 world.scene,
-                self.cfg.sim.robot.radius,
+                self.sim.robot.radius,
                 at_goal=world.is_success(category, pose.xy),
             ),
             rng,

@@ -23,12 +23,14 @@ from typing import Callable
 import numpy as np
 
 from aqf.data.grammar import Instruction, object_target, pathway_target, realize
+from aqf.data.semantics import MotionThresholds
 from aqf.data.tasks import task_text
 from aqf.errors import check_choice
 from aqf.eval import probe_rules as rules
 from aqf.eval.configuration_eval import ProbeConfig
 from aqf.eval.metrics import bootstrap_mean, rate
 from aqf.model.decision import Agent, Observation
+from aqf.sim.configuration_sim import SimConfig
 from aqf.sim.domains import get_domain
 from aqf.sim.probes import build_probe
 from aqf.sim.robot import Pose
@@ -133,18 +135,20 @@ class ProbeResult:
 
 def run_probes(
     agent: Agent,
-    cfg,
+    sim: SimConfig,
+    motion: MotionThresholds,
     pcfg: ProbeConfig,
     seed: int = 0,
     batch: int = 8,
     progress: Callable[[int], None] | None = None,
     items: list[ProbeItem] | None = None,
 ) -> ProbeResult:
-    """Scores ``agent`` on every probe item (``cfg``: AQFConfig of camera and thresholds;
-    ``items``: :func:`probe_items` of ``pcfg``, when the caller has built them already)."""
+    """Scores ``agent`` on every probe item (``sim``: camera, renderer and robot; ``motion``: the
+    direction thresholds; ``items``: :func:`probe_items` of ``pcfg``, when the caller has built them
+    already)."""
     from aqf.sim.render import SceneRenderer
 
-    items = probe_items(pcfg, cfg.sim.robot.radius) if items is None else items
+    items = probe_items(pcfg, sim.robot.radius) if items is None else items
     renderers: dict[str, SceneRenderer] = {}
     samples, records = [], []
     try:
@@ -154,7 +158,7 @@ def run_probes(
             for it in chunk:
                 r = renderers.get(it.scene.name)
                 if r is None:
-                    r = renderers[it.scene.name] = SceneRenderer(it.scene, cfg.sim.camera, cfg.sim.render, seed=seed)
+                    r = renderers[it.scene.name] = SceneRenderer(it.scene, sim.camera, sim.render, seed=seed)
                 key = it.key
                 rgb = r.rgb(it.pose.x, it.pose.y, it.pose.yaw, rng=np.random.default_rng([seed, key, 1]))
                 obs.append(
@@ -166,7 +170,7 @@ def run_probes(
                     )
                 )
             for it, d in zip(chunk, agent.act(obs)):
-                scores = [score_sample(it, s, pcfg, cfg.data.motion) for s in d.samples]
+                scores = [score_sample(it, s, pcfg, motion) for s in d.samples]
                 for k, sc in enumerate(scores):
                     samples.append(
                         {

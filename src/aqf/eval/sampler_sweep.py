@@ -64,14 +64,14 @@ def run_sampler_sweep(
     if max(steps) > cfg.policy.head.train_timesteps:
         raise ConfigError(f"DDIM steps {max(steps)} exceed the head's {cfg.policy.head.train_timesteps} training steps")
     cc = copy.deepcopy(cfg.eval.closed_loop)
-    name = model_name(cfg, lp.meta)
+    name = model_name(lp.model.cfg, lp.meta["routing"])
     ident = _identity("closed_loop", checkpoint, lp, cfg, name) | {"kind": "sampler_sweep"}
     out = prepare_run(out, ident)
     pdir = out / "points"
     pdir.mkdir(exist_ok=True)
     grid = [(k, n) for k in steps for n in samples]
     todo = [(k, n) for k, n in grid if not (pdir / f"{point_name(k, n)}.json").is_file()]
-    agent = PolicyAgent.for_closed_loop(lp.model, cfg, name)
+    agent = PolicyAgent.for_closed_loop(lp.model, cfg.eval.closed_loop, name)
 
     def block_file(k: int, n: int, sc: str) -> Path:
         return pdir / point_name(k, n) / f"{sc}.json"
@@ -94,7 +94,9 @@ def run_sampler_sweep(
                 for k, n in blocks:
                     agent.sampling_steps, agent.num_samples = k, n
                     bar.set_postfix(scenario=sc, steps=k, samples=n)
-                    r = run_closed_loop(agent, eps, worlds, cfg, cc, "given", seed=cfg.seed, progress=bar.update)
+                    r = run_closed_loop(
+                        agent, eps, worlds, cfg.sim, cfg.data, cc, "given", seed=cfg.seed, progress=bar.update
+                    )
                     block_file(k, n, sc).parent.mkdir(exist_ok=True)
                     atomic_write_json(
                         block_file(k, n, sc),

@@ -44,7 +44,6 @@ class PolicyAgent:
     def __init__(
         self,
         model,
-        cfg,
         name: str | None = None,
         num_samples: int = 8,
         sampling_steps: int | None = None,
@@ -56,9 +55,8 @@ class PolicyAgent:
         from aqf.model.sequence import SequenceBuilder
 
         self.model = model.eval()
-        self.cfg = cfg
-        self.name = name or cfg.policy.interface
-        self.builder = SequenceBuilder(model.processor, cfg.backbone)
+        self.name = name or model.cfg.interface
+        self.builder = SequenceBuilder(model.processor, model.backbone_cfg)
         self.num_samples = int(num_samples)
         self.sampling_steps = sampling_steps
         self.max_new_tokens = int(max_new_tokens)
@@ -74,12 +72,12 @@ class PolicyAgent:
             vis.register_forward_hook(self._vision_end)
 
     @classmethod
-    def for_closed_loop(cls, model, cfg, name: str | None = None, compile: bool = False) -> "PolicyAgent":
-        """The agent with ``cfg.eval.closed_loop``'s sampling and decoding settings."""
-        cc = cfg.eval.closed_loop
+    def for_closed_loop(cls, model, settings, name: str | None = None, compile: bool = False) -> "PolicyAgent":
+        """The agent with the sampling and decoding settings of ``settings`` (a
+        :class:`~aqf.eval.configuration_eval.ClosedLoopConfig`, ``eval.closed_loop``)."""
+        cc = settings
         return cls(
             model,
-            cfg,
             name,
             cc.num_samples,
             cc.sampling_steps,
@@ -170,8 +168,8 @@ class PolicyAgent:
                 do_sample=self.do_sample,
                 temperature=self.temperature,
                 seed=int(obs[0].seed),
-                layer=self.cfg.backbone.hidden_layer,
-                include_boundaries=self.cfg.backbone.include_boundaries,
+                layer=self.model.backbone_cfg.hidden_layer,
+                include_boundaries=self.model.backbone_cfg.include_boundaries,
                 timings=t,
             )
             pack, texts, parsed, ood = g.pack, g.texts, g.instructions, g.ood

@@ -2,8 +2,11 @@
 
 Layout of a policy folder ``DIR``::
 
-    DIR/aqf_policy.json        what it is: format, interface, routing, step, code version and the
-                               full resolved config (``AQFConfig`` as a dict)
+    DIR/aqf_policy.json        what it is: format, interface, routing, step; ``model`` - the config
+                               sections that rebuild the network (seed, backbone, policy with its
+                               interface and head); ``provenance`` - how it was made (code version,
+                               preset, the simulator and data settings of its training world, the
+                               training settings, training time)
     DIR/backbone/              the backbone as a standard HF Qwen2.5-VL folder (weights, tokenizer,
                                image processor)
     DIR/action.safetensors     interface + policy head weights
@@ -12,10 +15,16 @@ Layout of a policy folder ``DIR``::
 
 Every file is written to a temporary name and renamed, and ``aqf_policy.json`` goes last, so a
 folder with a readable ``aqf_policy.json`` is complete.
+
+Evaluation, analysis and study settings are not part of a policy: they belong to whoever evaluates
+it (``aqf eval ... --preset``, or the preset named in its provenance). Format version 1 stored the
+whole run config; :func:`read_policy_meta` reads such folders as version 2 (:func:`upgrade_meta`) and
+``aqf policy migrate DIR`` rewrites them in place.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import shutil
 import subprocess
@@ -27,9 +36,12 @@ from aqf.errors import AQFError
 from aqf.io import atomic_path, atomic_write_json, ensure_writable_dir
 
 POLICY_FORMAT = "aqf-policy"
-POLICY_FORMAT_VERSION = 1
+POLICY_FORMAT_VERSION = 2
 META = "aqf_policy.json"
 ACTION_WEIGHTS = "action.safetensors"
+# the AQFConfig fields a policy folder keeps, and why
+MODEL_FIELDS = ("seed", "backbone", "policy")  # rebuild the network (the seed also seeds its sampling noise)
+PROVENANCE_FIELDS = ("preset", "sim", "data", "train")  # the training world, its data and the training
 
 
 def code_version() -> dict:
@@ -80,16 +92,16 @@ def save_policy(model, out: str | Path, cfg, step: int | None = None, extra: dic
     tmp.rename(out / "backbone")
     with atomic_path(out / ACTION_WEIGHTS) as p:
         save_file(_action_state(model), str(p), metadata={"format": "pt"})
+    tree = to_dict(cfg)
     meta = {
         "format": POLICY_FORMAT,
         "format_version": POLICY_FORMAT_VERSION,
         "interface": cfg.policy.interface,
         "routing": model.routing.name,
         "step": step,
-        "code_version": code_version(),
-        "config": to_dict(cfg),
+        "model": {k: tree[k] for k in MODEL_FIELDS},
+        "provenance": {"code_version": code_version(), **{k: tree[k] for k in PROVENANCE_FIELDS}, **(extra or {})},
     }
-    meta.update(extra or {})
     atomic_write_json(out / META, meta)
     from aqf.model.model_card import write_model_card
 
@@ -121,10 +133,64 @@ def read_policy_meta(path: str | Path) -> dict:
             f"policy '{p}' has format version {meta['format_version']}; this code reads up to "
             f"{POLICY_FORMAT_VERSION} (update the package)"
         )
-    for name in ("interface", "routing", "config"):
+    if int(meta.get("format_version", 0)) < 2:
+        meta = upgrade_meta(meta, f)
+    for name in ("interface", "routing", "model", "provenance"):
         if name not in meta:
             raise AQFError(f"policy metadata '{f}' lacks '{name}'")
+    missing = [k for k in MODEL_FIELDS if k not in meta["model"]]
+    if missing:
+        raise AQFError(f"policy metadata '{f}' lacks model.{missing[0]}")
     return meta
+
+
+def upgrade_meta(meta: dict, where: str | Path = META) -> dict:
+    """A format-1 metadata dict (the whole run config under ``config``) as format 2: the model
+    sections and the provenance are kept; the evaluation, analysis and study settings are dropped
+    (evaluation takes its own). Every other key (step, code version, training time) is kept."""
+    if not isinstance(meta.get("config"), dict):
+        raise AQFError(f"policy metadata '{where}' (format version 1) lacks 'config'")
+    cfg = meta["config"]
+    missing = [k for k in MODEL_FIELDS if k not in cfg]
+    if missing:
+        raise AQFError(f"policy metadata '{where}' (format version 1) lacks config.{missing[0]}")
+    top = ("format", "format_version", "interface", "routing", "step", "config", "code_version")
+    return {
+        "format": POLICY_FORMAT,
+        "format_version": POLICY_FORMAT_VERSION,
+        **{k: meta[k] for k in ("interface", "routing", "step") if k in meta},
+        "model": {k: cfg[k] for k in MODEL_FIELDS},
+        "provenance": {
+            "code_version": meta.get("code_version", {}),
+            **{k: cfg[k] for k in PROVENANCE_FIELDS if k in cfg},
+            **{k: v for k, v in meta.items() if k not in top},
+            "upgraded_from_format": int(meta.get("format_version", 1)),
+        },
+    }
+
+
+def migrate_policy(path: str | Path) -> bool:
+    """Rewrites a format-1 policy folder's metadata as format 2 (the old file is kept beside it as
+    ``aqf_policy.v1.json``); False when it already is format 2. Weights are untouched."""
+    p = Path(path)
+    old = json.loads((p / META).read_text()) if (p / META).is_file() else None
+    meta = read_policy_meta(p)  # validates (and upgrades) before anything is written
+    if old is None or int(old.get("format_version", 0)) >= 2:
+        return False
+    atomic_write_json(p / "aqf_policy.v1.json", old)
+    atomic_write_json(p / META, meta)
+    return True
+
+
+def model_config_tree(meta: dict, base: dict | None = None) -> dict:
+    """A config tree (for :func:`aqf.typed_config.from_dict` with ``AQFConfig``) holding ``base``
+    (default: empty, i.e. the dataclass defaults) with the policy's model sections and the
+    provenance's training world (``preset``, ``sim``, ``data``, ``train``) laid over it."""
+    tree = copy.deepcopy(base or {})
+    prov = meta.get("provenance", {})
+    tree.update({k: copy.deepcopy(prov[k]) for k in PROVENANCE_FIELDS if k in prov})
+    tree.update(copy.deepcopy(meta["model"]))
+    return tree
 
 
 def load_action_weights(model, path: str | Path) -> None:

@@ -24,6 +24,14 @@ def _rate(r: dict) -> str:
     return f"{r['k']}/{r['n']} ({_pct(r['value'])}, 95% CI {_pct(r['lo'])}-{_pct(r['hi'])})"
 
 
+def _dataset(d: dict | None) -> str:
+    if not d:
+        return "not recorded"
+    ident = d.get("identity") or {}
+    what = ", ".join(f"{k} {ident[k]}" for k in ("split", "episodes", "seed") if k in ident)
+    return f"{d.get('train_rows', '?')} training rows of `{d.get('train')}`" + (f" ({what})" if what else "")
+
+
 def render_card(meta: dict, open_loop: dict | None = None, closed_loop: dict | None = None) -> str:
     """The card text from a policy's metadata (``aqf_policy.json``) and the numbers known so far.
 
@@ -31,13 +39,13 @@ def render_card(meta: dict, open_loop: dict | None = None, closed_loop: dict | N
     evaluation's ``results.json`` (its ``closed_loop`` mode -> scenario -> ``success`` rates)."""
     from aqf.model.interfaces.registry import display_name
 
-    cfg = meta.get("config", {})
+    model, prov = meta.get("model", {}), meta.get("provenance", {})
     iface = meta.get("interface", "?")
     name = display_name(iface)
-    head = cfg.get("policy", {}).get("head", {})
-    bb = cfg.get("backbone", {})
-    train = cfg.get("train", {}).get("policy", {})
-    version = meta.get("code_version", {})
+    head = model.get("policy", {}).get("head", {})
+    bb = model.get("backbone", {})
+    train = prov.get("train", {}).get("policy", {})
+    version = prov.get("code_version", {})
     lines = [
         "---",
         "library_name: aqf",
@@ -59,7 +67,8 @@ def render_card(meta: dict, open_loop: dict | None = None, closed_loop: dict | N
         f"| training steps | {meta.get('step')} |",
         f"| learning rate | {train.get('lr', '?')} (action side x{train.get('action_lr_scale', 1)}) |",
         f"| backbone | `{bb.get('source', '?')}`, hidden layer {bb.get('hidden_layer', '?')} |",
-        f"| preset | `{cfg.get('preset', '?')}`, seed {cfg.get('seed', '?')} |",
+        f"| data | {_dataset(prov.get('dataset'))} |",
+        f"| preset | `{prov.get('preset', '?')}`, seed {model.get('seed', '?')} |",
         f"| code | aqf {version.get('package', '?')}, commit {version.get('commit') or 'unknown'}"
         f"{' (dirty)' if version.get('dirty') else ''} |",
         "",
@@ -79,7 +88,14 @@ def render_card(meta: dict, open_loop: dict | None = None, closed_loop: dict | N
             f"{open_loop.get('num_samples')} samples): ADE {open_loop.get('ade_m', float('nan')):.3f} m, "
             f"FDE {open_loop.get('fde_m', float('nan')):.3f} m, direction agreement "
             f"{_pct(open_loop.get('direction_agreement'))}; always predicting the mean chunk: ADE "
-            f"{open_loop.get('mean_chunk_baseline_ade_m', float('nan')):.3f} m.",
+            f"{open_loop.get('mean_chunk_baseline_ade_m', float('nan')):.3f} m"
+            + (
+                f"; always answering the training rows' most common direction "
+                f"({open_loop['majority_direction']}): direction agreement "
+                f"{_pct(open_loop.get('majority_direction_baseline_agreement'))}."
+                if open_loop.get("majority_direction")
+                else "."
+            ),
             "",
         ]
     if closed_loop and closed_loop.get("closed_loop"):

@@ -140,10 +140,12 @@ class NavVLA(nn.Module):
         self.noise_step = 0  # set by the training loop each step
         self.r_loss_weight = 0.5  # set by the schedule callback each step
         self.lang_weights = LanguageLossWeights()
+        self.meta: dict | None = None  # a loaded policy's aqf_policy.json (load_policy sets it)
 
     def save_pretrained(self, save_directory: str | Path, config: Any, step: int | None = None) -> Path:
-        """Writes the policy folder (backbone, interface + head weights, metadata with ``config`` - the
-        run's AQFConfig - and a model card); :meth:`from_pretrained` reads it back."""
+        """Writes the policy folder (backbone, interface + head weights, metadata and a model card);
+        ``config`` is the run's AQFConfig, of which the model sections and the provenance are kept
+        (:mod:`aqf.model.checkpoint`). :meth:`from_pretrained` reads it back."""
         from aqf.model.checkpoint import save_policy
 
         return save_policy(self, save_directory, config, step=step)
@@ -153,16 +155,14 @@ class NavVLA(nn.Module):
         cls, path_or_repo_id: str | Path, device: str = "cpu", overrides: list[str] | None = None
     ) -> "NavVLA":
         """A saved policy, in eval mode: a local folder, or a Hub repository id (downloaded with
-        huggingface_hub; offline, only a copy already in the local cache is found). The run's config
-        is ``model.run_config``. ``overrides`` change inference-only settings (see
-        :func:`load_policy`)."""
+        huggingface_hub; offline, only a copy already in the local cache is found). Its metadata
+        (model config sections, provenance) is ``model.meta``. ``overrides`` change inference-only
+        settings (see :func:`load_policy`)."""
 
         path = Path(path_or_repo_id)
         if not path.exists():
             path = _hub_snapshot(str(path_or_repo_id))
-        lp = load_policy(path, device=device, overrides=overrides)
-        lp.model.run_config, lp.model.meta = lp.cfg, lp.meta
-        return lp.model
+        return load_policy(path, device=device, overrides=overrides).model
 
     @classmethod
     def from_config(
@@ -330,27 +330,29 @@ class NavVLA(nn.Module):
 
 @dataclass
 class LoadedPolicy:
+    """A policy read from its folder: the model (eval mode) and its metadata (``aqf_policy.json``,
+    format 2: ``model`` config sections and ``provenance``; see :mod:`aqf.model.checkpoint`)."""
+
     model: NavVLA
-    cfg: object  # AQFConfig
     meta: dict
 
 
 def load_policy(
     path: str | Path, device: str = "cpu", expect_interface: str | None = None, overrides: list[str] | None = None
 ) -> LoadedPolicy:
-    """A trained policy, ready for evaluation: ``load_policy("runs/x/policy").model.eval()``.
+    """A trained policy, ready for evaluation: ``load_policy("runs/x/policy").model``.
 
     ``expect_interface`` refuses a checkpoint of the other interface; ``overrides`` (dotted
     ``key=value``) change inference-only settings such as ``policy.head.inference_steps``."""
     from aqf.config import AQFConfig
     from aqf.model.backbone import load_backbone
-    from aqf.model.checkpoint import load_action_weights, read_policy_meta
+    from aqf.model.checkpoint import load_action_weights, model_config_tree, read_policy_meta
     from aqf.typed_config import apply_overrides, from_dict
 
     meta = read_policy_meta(path)
     if expect_interface is not None and meta["interface"] != expect_interface:
         raise AQFError(f"policy '{path}' is a {meta['interface']} checkpoint, not {expect_interface}")
-    cfg = from_dict(AQFConfig, apply_overrides(meta["config"], overrides))
+    cfg = from_dict(AQFConfig, apply_overrides(model_config_tree(meta), overrides))
     if cfg.policy.interface != meta["interface"]:
         raise AQFError(
             f"policy '{path}': an override changed the interface ({meta['interface']} -> "
@@ -360,4 +362,5 @@ def load_policy(
     model = NavVLA(bb, cfg.policy, meta["routing"], cfg.backbone, seed=cfg.seed)
     load_action_weights(model, path)
     model.to(device).eval()
-    return LoadedPolicy(model, cfg, meta)
+    model.meta = meta
+    return LoadedPolicy(model, meta)

@@ -1,5 +1,6 @@
-"""``aqf policy card DIR`` (rewrite a policy folder's model card) and ``aqf policy push DIR --repo ID``
-(upload it to the Hugging Face Hub; the one command here that needs the network)."""
+"""``aqf policy card DIR`` (rewrite a policy folder's model card), ``aqf policy migrate DIR`` (rewrite
+format-1 metadata as format 2) and ``aqf policy push DIR --repo ID`` (upload it to the Hugging Face
+Hub; the one command here that needs the network)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,21 @@ def cmd_card(args) -> int:
     from aqf.model.model_card import write_model_card
 
     print(f"wrote {write_model_card(args.dir, read_policy_meta(args.dir))}")
+    return 0
+
+
+def cmd_migrate(args) -> int:
+    """Every policy folder at or under DIR (a policy, or a run with policy/ and checkpoints/)."""
+    from aqf.model.checkpoint import META, migrate_policy
+
+    root = Path(args.dir)
+    folders = sorted({p.parent for p in root.rglob(META)}) if root.is_dir() else []
+    if not folders:
+        raise AQFError(f"'{root}' holds no policy folder (no {META} at or under it)")
+    changed = [f for f in folders if migrate_policy(f)]
+    for f in changed:
+        print(f"migrated {f} (format 1 -> 2; the old metadata is kept as {f / 'aqf_policy.v1.json'})")
+    print(f"{len(changed)} of {len(folders)} policy folder(s) migrated; the others already were format 2")
     return 0
 
 
@@ -52,11 +68,16 @@ def cmd_push(args) -> int:
 
 def register(sub) -> None:
     psub = add_command_group(
-        sub, "policy", "a trained policy folder: card (model card), push (to the Hugging Face Hub)"
+        sub, "policy", "a trained policy folder: card (model card), migrate (old metadata), push (to the Hub)"
     )
     s = psub.add_parser("card", help="(re)write DIR/README.md from the policy's metadata and known numbers")
     s.add_argument("dir", help="a policy folder (RUN/policy)")
     s.set_defaults(func=cmd_card)
+    s = psub.add_parser(
+        "migrate", help="rewrite format-1 policy metadata (whole run config) as format 2, keeping a backup"
+    )
+    s.add_argument("dir", help="a policy folder, or a run folder holding policy/ and checkpoints/")
+    s.set_defaults(func=cmd_migrate)
     s = psub.add_parser("push", help="upload a policy folder to a Hub model repository (needs the network)")
     s.add_argument("dir", help="a policy folder (RUN/policy)")
     s.add_argument("--repo", required=True, help="the repository id, e.g. me/aqf-tiny-policy")

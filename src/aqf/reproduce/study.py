@@ -109,7 +109,8 @@ class Study:
         return load_config(self.preset, self.overrides + spec.overrides + extra)
 
     def eval_overrides(self) -> list[str]:
-        """The ``eval.*`` overrides of the study's scale (values left unset keep the preset's)."""
+        """The ``eval.*`` overrides of the study: its own and those of its scale (values left unset
+        keep the preset's)."""
         rc = self.cfg.reproduce
         seeds = f"[{', '.join(str(s) for s in rc.probe_scene_seeds)}]" if rc.probe_scene_seeds else None
         pairs = (
@@ -118,7 +119,8 @@ class Study:
             ("eval.probes.views", rc.probe_views),
             ("eval.probes.scene_seeds", seeds),
         )
-        return [f"{k}={v}" for k, v in pairs if v]
+        # the study's own eval.* overrides first (a policy folder keeps no evaluation settings)
+        return [o for o in self.overrides if o.startswith("eval.")] + [f"{k}={v}" for k, v in pairs if v]
 
     def evaluated(self) -> list[RunSpec]:
         return [s for s in self.specs if s.evaluate]

@@ -54,7 +54,6 @@ def run_bench(
         mcfg = cfg
         lp = LoadedPolicy(
             NavVLA.from_config(cfg.policy, cfg.backbone, cfg.train.policy.routing, cfg.seed).eval(),
-            cfg,
             {"interface": cfg.policy.interface, "routing": cfg.train.policy.routing, "step": 0},
         )
     svc = PolicyService(lp, mcfg, checkpoint or "untrained", compile=compile)

@@ -93,7 +93,7 @@ def _run(agent, cfg, scenario: str, episodes: int, mode: str, seed: int):
     cc = cfg.eval.closed_loop
     eps, worlds, _ = generate_episodes(scenario, cc.domain, episodes, cc.episode_seed, cfg.sim)
     try:
-        return run_closed_loop(agent, eps, worlds, cfg, cc, mode, seed=seed)
+        return run_closed_loop(agent, eps, worlds, cfg.sim, cfg.data, cc, mode, seed=seed)
     finally:
         for w in worlds.values():
             w.close()
@@ -180,7 +180,13 @@ def cmd_client(args) -> int:
         from aqf.model.agent import PolicyAgent
 
         # the server's code path: compiled or eager as the server says
-        agent = PolicyAgent.for_closed_loop(lp.model, cfg, compile=bool(meta.get("compiled", False)))
+        agent = PolicyAgent.for_closed_loop(lp.model, cfg.eval.closed_loop, compile=bool(meta.get("compiled", False)))
+        if meta.get("default_num_samples") not in (None, agent.num_samples):
+            print(
+                f"warning: the server samples {meta['default_num_samples']} trajectories per step, this "
+                f"in-process loop {agent.num_samples}; pass the server's --preset / --set eval.closed_loop.* "
+                "to compare like with like"
+            )
         local = _run(agent, cfg, args.scenario, args.episodes, args.instructions, cfg.seed)
         out["compare_local"] = compare_loops(remote, local)
         c = out["compare_local"]

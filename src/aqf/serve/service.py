@@ -32,10 +32,10 @@ class PolicyService:
         cc = cfg.eval.closed_loop
         self.cfg = cfg
         self.meta = lp.meta
-        self.name = model_name(cfg, lp.meta)
+        self.name = model_name(lp.model.cfg, lp.meta["routing"])
         self.checkpoint = checkpoint
         self.default_samples = cc.num_samples
-        self.agent = PolicyAgent.for_closed_loop(lp.model, cfg, self.name, compile)
+        self.agent = PolicyAgent.for_closed_loop(lp.model, cfg.eval.closed_loop, self.name, compile)
 
     def metadata(self, limits: ServeLimits, auth_required: bool) -> dict:
         h = self.cfg.policy.head

@@ -22,6 +22,7 @@ import torch
 
 from aqf.data.provenance import load_labeled_dataset
 from aqf.data.semantics import trajectory_direction
+from aqf.data.store import read_manifest
 from aqf.errors import AQFError
 from aqf.io import atomic_write_json, ensure_writable_dir
 from aqf.model.checkpoint import load_action_weights, load_backbone_weights, read_policy_meta, save_policy
@@ -99,11 +100,13 @@ def _make_classes():
             schedule_callback: LossScheduleCallback,
             grad_norm_every: int = 0,
             action_lr_scale: float = 1.0,
+            provenance: dict | None = None,
             **kwargs,
         ):
             super().__init__(*args, **kwargs)
             self.action_lr_scale = float(action_lr_scale)
             self.run_cfg = run_cfg
+            self.provenance = dict(provenance or {})  # recorded in every checkpoint's aqf_policy.json
             self.schedule_callback = schedule_callback
             self.grad_norm_every = int(grad_norm_every)
             self._sums: dict[str, float] = {}
@@ -186,7 +189,13 @@ def _make_classes():
             if not self.args.should_save:
                 return
             model = self.accelerator.unwrap_model(self.model)
-            save_policy(model, output_dir or self.args.output_dir, self.run_cfg, step=self.state.global_step)
+            save_policy(
+                model,
+                output_dir or self.args.output_dir,
+                self.run_cfg,
+                step=self.state.global_step,
+                extra=self.provenance,
+            )
             torch.save(self.args, Path(output_dir or self.args.output_dir) / "training_args.bin")
 
         def _load_from_checkpoint(self, resume_from_checkpoint: str, model=None) -> None:
@@ -213,20 +222,28 @@ def check_run_record(out: Path, record: dict, write: bool = True) -> None:
 
 @torch.no_grad()
 def evaluate_open_loop(
-    model, builder: SequenceBuilder, table, rows: int, seed: int, mean_chunk: np.ndarray | None = None, batch: int = 16
+    model,
+    builder: SequenceBuilder,
+    table,
+    rows: int,
+    seed: int,
+    mean_chunk: np.ndarray | None = None,
+    batch: int = 16,
+    majority: str | None = None,
 ) -> dict:
     """Open-loop report on held-out rows with the labeled (oracle) instruction teacher-forced: the
     representative (medoid) of ``num_samples`` sampled chunks against the expert's chunk — ADE/FDE
     over valid steps (metres), best-of-N ADE, and whether their directions agree
     (:func:`~aqf.data.semantics.trajectory_direction`). ``mean_chunk`` (H, 4), the training rows'
-    mean chunk, gives a constant-prediction baseline ADE."""
+    mean chunk, gives a constant-prediction baseline ADE; ``majority``, the training rows' most common
+    direction, the direction agreement of always answering it."""
     model.eval()
     n = min(rows, len(table))
     idx = np.random.default_rng(seed).choice(len(table), size=n, replace=False).tolist()
     ds = PolicyDataset(table, builder)
     coll = PolicyCollator(builder)
     gen = torch.Generator().manual_seed(int(seed))
-    ade, fde, min_ade, agree, base, counted = [], [], [], [], [], 0
+    ade, fde, min_ade, agree, base, base_dir, counted = [], [], [], [], [], [], 0
     for s in range(0, n, batch):
         b = coll([ds[i] for i in idx[s : s + batch]])
         samples = model.sample_actions(model.encode(b), generator=gen)  # (B, N, H, 4)
@@ -243,7 +260,9 @@ def evaluate_open_loop(
             fde.append(err[-1])
             all_err = (samples[k, :, :, :2] - gt[k, None, :, :2]).norm(dim=-1).numpy()[:, m].mean(-1)
             min_ade.append(all_err.min())
-            agree.append(trajectory_direction(rep[k].numpy(), m) == trajectory_direction(gt[k].numpy(), m))
+            truth = trajectory_direction(gt[k].numpy(), m)
+            agree.append(trajectory_direction(rep[k].numpy(), m) == truth)
+            base_dir.append(truth == majority)
             if mean_chunk is not None:
                 base.append(np.linalg.norm(mean_chunk[:, :2] - gt[k, :, :2].numpy(), axis=-1)[m].mean())
     res = {
@@ -264,7 +283,20 @@ def evaluate_open_loop(
         )
         if base:
             res["mean_chunk_baseline_ade_m"] = float(np.mean(base))
+        if majority is not None:
+            res["majority_direction"] = majority
+            res["majority_direction_baseline_agreement"] = float(np.mean(base_dir))
     return res
+
+
+def majority_direction(table, limit: int = 4096) -> str | None:
+    """The most common expert-chunk direction among the first ``limit`` rows with motion (None: none)."""
+    from collections import Counter
+
+    rows = table.select(range(min(limit, len(table))))
+    a, m = np.asarray(rows["actions"], dtype=np.float64), np.asarray(rows["mask"], dtype=bool)
+    counts = Counter(trajectory_direction(a[i], m[i]) for i in range(len(a)) if m[i].any())
+    return counts.most_common(1)[0][0] if counts else None
 
 
 def _mean_chunk(table, limit: int = 4096) -> np.ndarray:
@@ -319,6 +351,13 @@ def train_policy(
         "data": str(Path(data).resolve()),
         "val": str(Path(val).resolve()) if val else None,
     }
+    # what every policy folder of this run records about its data (aqf_policy.json's provenance)
+    dataset = {
+        "train": record["data"],
+        "val": record["val"],
+        "train_rows": len(train_t),
+        "identity": (read_manifest(Path(data)) or {}).get("identity"),
+    }
     main_process = int(os.environ.get("RANK", "0")) == 0
     if main_process:
         check_run_record(out, record, write=False)
@@ -366,6 +405,7 @@ def train_policy(
             data_collator=PolicyCollator(builder),
             callbacks=[sched, *(callbacks or [])],
             run_cfg=cfg,
+            provenance={"dataset": dataset},
             schedule_callback=sched,
             grad_norm_every=tp.grad_norm_every,
             action_lr_scale=tp.action_lr_scale,
@@ -388,10 +428,22 @@ def train_policy(
     metrics["main_process"] = trainer.is_world_process_zero()
     if metrics["main_process"]:
         model = trainer.accelerator.unwrap_model(trainer.model)
-        save_policy(model, out / "policy", cfg, step=tp.steps, extra={"train_seconds": metrics["train_seconds"]})
+        save_policy(
+            model,
+            out / "policy",
+            cfg,
+            step=tp.steps,
+            extra={"dataset": dataset, "train_seconds": metrics["train_seconds"]},
+        )
         if len(val_t):
             metrics["open_loop"] = evaluate_open_loop(
-                model, builder, val_t, tp.eval_rows, cfg.seed, _mean_chunk(train_t)
+                model,
+                builder,
+                val_t,
+                tp.eval_rows,
+                cfg.seed,
+                _mean_chunk(train_t),
+                majority=majority_direction(train_t),
             )
             write_model_card(out / "policy", read_policy_meta(out / "policy"), open_loop=metrics["open_loop"])
         metrics["log_history"] = trainer.state.log_history
