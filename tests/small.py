@@ -52,4 +52,4 @@ def small_policy_service(tmp_dir):
 
     checkpoint = save_small_policy(tmp_dir / "run" / "policy", [])
     lp, cfg = load_for_eval(str(checkpoint), None, SERVE_FAST)
-    return checkpoint, PolicyService(lp, cfg, str(checkpoint))
+    return checkpoint, PolicyService(lp, cfg.eval.closed_loop, cfg.sim, str(checkpoint))

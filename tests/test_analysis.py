@@ -230,5 +230,5 @@ def test_analyze_bad_input(tiny_runs, tmp_path, capsys):
     with pytest.raises(AQFError, match="explicit-left"):
         select_rows(
             [{"template": "move_forward", "direction": "straight", "instruction": "move forward"}] * 3,
-            load_config("tiny"),
+            load_config("tiny").analysis,
         )

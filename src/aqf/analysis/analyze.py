@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from aqf.analysis import measures as M
+from aqf.analysis.configuration_analysis import AnalysisConfig
 from aqf.analysis.extract import TOKEN_GROUPS, Features, extract, phrase_span
 from aqf.errors import AQFError
 from aqf.io import atomic_write_json, ensure_writable_dir
@@ -110,10 +111,9 @@ def group_runs(runs: list[str | Path]) -> dict[str, dict[str, dict]]:
     return groups
 
 
-def select_rows(table, cfg) -> tuple[list[dict], list[dict]]:
+def select_rows(table, ac: AnalysisConfig) -> tuple[list[dict], list[dict]]:
     """(directional rows: explicit left / right motion instructions, balanced and capped;
     attention rows: object templates whose target noun is in the text)."""
-    ac = cfg.analysis
     left, right, att = [], [], []
     for i in range(len(table)):
         tmpl, d = table[i]["template"], table[i]["direction"]
@@ -241,21 +241,22 @@ def analyze(
     runs: list[str | Path],
     data: str | Path,
     out: str | Path,
-    cfg=None,
+    settings: AnalysisConfig | None = None,
+    seed: int = 0,
     over_training: bool = True,
     show_progress: bool = True,
 ) -> dict:
+    """The mechanism analyses of ``runs`` on the rows of ``data`` (``settings``: ``analysis.*``;
+    ``seed`` seeds the sampling noise), written to ``out``."""
     from tqdm import tqdm
 
-    from aqf.config import AQFConfig
     from aqf.data.store import load_dataset_dir
     from aqf.model.modeling_vla import load_policy
 
-    cfg = cfg or AQFConfig()
-    ac = cfg.analysis
+    ac = settings or AnalysisConfig()
     groups = group_runs(runs)
     table, _ = load_dataset_dir(data)
-    d_rows, a_rows = select_rows(table, cfg)
+    d_rows, a_rows = select_rows(table, ac)
     rows = d_rows + a_rows
     labels = [r["label"] for r in d_rows]
     out = ensure_writable_dir(out)
@@ -283,7 +284,7 @@ def analyze(
     try:
         for iface, routing, info in jobs:
             lp = load_policy(info["policy"])
-            f = extract(lp.model, rows, True, ac.num_samples, ac.batch_size, cfg.seed)
+            f = extract(lp.model, rows, True, ac.num_samples, ac.batch_size, seed)
             feats[(iface, routing)] = f
             key = f"{iface}/{routing}"
             res["runs"][key] = {
@@ -300,9 +301,7 @@ def analyze(
                 series.append(
                     {
                         "step": step,
-                        **distinction(
-                            extract(lc.model, d_rows, False, ac.num_samples, ac.batch_size, cfg.seed), labels
-                        ),
+                        **distinction(extract(lc.model, d_rows, False, ac.num_samples, ac.batch_size, seed), labels),
                     }
                 )
                 bar.update(1)
@@ -320,7 +319,7 @@ def analyze(
         bar.close()
     from aqf.analysis.report import write_outputs
 
-    write_outputs(res, out, feats, rows, len(d_rows), cfg)
+    write_outputs(res, out, feats, rows, len(d_rows))
     atomic_write_json(out / "analysis.json", res)
     return res
 

@@ -11,7 +11,13 @@ def cmd_analyze(args) -> int:
 
     cfg = config_from_args(args)
     res = analyze(
-        args.run, args.data, args.out, cfg, over_training=not args.no_over_training, show_progress=not args.no_progress
+        args.run,
+        args.data,
+        args.out,
+        cfg.analysis,
+        cfg.seed,
+        over_training=not args.no_over_training,
+        show_progress=not args.no_progress,
     )
     t = tables(res)
     print(t["distinction"])

@@ -206,7 +206,7 @@ def _save(fig, path: Path) -> Path:
     return save_figure(fig, path)
 
 
-def plots(res: dict, fig_dir: Path, feats, rows, n_dir: int, cfg) -> list[Path]:
+def plots(res: dict, fig_dir: Path, feats, rows, n_dir: int) -> list[Path]:
     plt = pyplot()
     out = []
     keys = list(res["distinction"])
@@ -370,7 +370,7 @@ def attention_overlays(res: dict, fig_dir: Path, feats, rows, n_dir: int, n: int
     return out
 
 
-def write_outputs(res: dict, out: Path, feats, rows, n_dir: int, cfg) -> None:
-    figs = plots(res, out / "figures", feats, rows, n_dir, cfg)
+def write_outputs(res: dict, out: Path, feats, rows, n_dir: int) -> None:
+    figs = plots(res, out / "figures", feats, rows, n_dir)
     atomic_write_text(out / "analysis.md", markdown(res, figs))
     atomic_write_text(out / "analysis.csv", csv_text(res))

@@ -126,7 +126,8 @@ def _analysis_stage(study: Study, seed: int):
             [study.train_dir(seed, s) for s in study.analysed()],
             study.data(study.cfg.reproduce.analysis_split),
             study.analysis_dir(seed),
-            study.cfg,
+            study.cfg.analysis,
+            study.cfg.seed,
         )
         return {"rows": res["rows"]}
 

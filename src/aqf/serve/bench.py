@@ -56,7 +56,7 @@ def run_bench(
             NavVLA.from_config(cfg.policy, cfg.backbone, cfg.train.policy.routing, cfg.seed).eval(),
             {"interface": cfg.policy.interface, "routing": cfg.train.policy.routing, "step": 0},
         )
-    svc = PolicyService(lp, mcfg, checkpoint or "untrained", compile=compile)
+    svc = PolicyService(lp, mcfg.eval.closed_loop, mcfg.sim, checkpoint or "untrained", compile=compile)
     rgb = _frame(mcfg)
     obs = Observation(rgb, "find the fridge", 0, "turn left")
     res: dict = {

@@ -32,7 +32,7 @@ def cmd_serve(args) -> int:
     )
     lp, cfg = load_for_eval(args.checkpoint, None, list(args.overrides))
     server = PolicyServer(
-        PolicyService(lp, cfg, str(args.checkpoint), compile=args.compile),
+        PolicyService(lp, cfg.eval.closed_loop, cfg.sim, str(args.checkpoint), compile=args.compile),
         args.host,
         args.port,
         token,

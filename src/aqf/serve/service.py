@@ -21,25 +21,27 @@ def checkpoint_label(checkpoint: str) -> str:
 
 
 class PolicyService:
-    """``lp``: a :class:`~aqf.model.modeling_vla.LoadedPolicy`; ``cfg``: its config (eval settings
-    give the defaults: samples, DDIM steps, decoding); ``compile``: the agent's single-observation
-    ``torch.compile`` path (see :class:`~aqf.eval.agents.PolicyAgent`). Not thread-safe: the server
-    calls it from one worker thread."""
+    """``lp``: a :class:`~aqf.model.modeling_vla.LoadedPolicy`; ``closed_loop`` (``eval.closed_loop``)
+    gives the defaults (samples, DDIM steps, decoding); ``sim``, the simulator settings the policy was
+    trained with, says what it expects (camera, waypoint spacing); ``compile``: the agent's
+    single-observation ``torch.compile`` path (see :class:`~aqf.model.agent.PolicyAgent`). Not
+    thread-safe: the server calls it from one worker thread."""
 
-    def __init__(self, lp, cfg, checkpoint: str = "", compile: bool = False) -> None:
+    def __init__(self, lp, closed_loop, sim, checkpoint: str = "", compile: bool = False) -> None:
         from aqf.eval.evaluate import model_name
 
-        cc = cfg.eval.closed_loop
-        self.cfg = cfg
+        cc = closed_loop
+        self.sim = sim
+        self.head = lp.model.cfg.head
         self.meta = lp.meta
         self.name = model_name(lp.model.cfg, lp.meta["routing"])
         self.checkpoint = checkpoint
         self.default_samples = cc.num_samples
-        self.agent = PolicyAgent.for_closed_loop(lp.model, cfg.eval.closed_loop, self.name, compile)
+        self.agent = PolicyAgent.for_closed_loop(lp.model, cc, self.name, compile)
 
     def metadata(self, limits: ServeLimits, auth_required: bool) -> dict:
-        h = self.cfg.policy.head
-        cam = self.cfg.sim.camera
+        h = self.head
+        cam = self.sim.camera
         # the run's name only: metadata goes to every connection before it authenticates, so no path
         return {
             "type": "metadata",
@@ -52,7 +54,7 @@ class PolicyService:
             "horizon": h.horizon,
             "action_dim": h.action_dim,
             "action_layout": "local frame (x forward, y left, cos yaw, sin yaw), metres, one step per "
-            f"{self.cfg.sim.controller.waypoint_dt} s",
+            f"{self.sim.controller.waypoint_dt} s",
             "default_num_samples": self.default_samples,
             "compiled": self.agent.compile,
             "camera": {"width": cam.width, "height": cam.height, "hfov_deg": cam.hfov_deg},
