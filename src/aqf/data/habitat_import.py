@@ -31,6 +31,7 @@ import numpy as np
 
 from aqf.data import store
 from aqf.data.chunks import chunk_at_time
+from aqf.data.configuration_data import SamplingConfig
 from aqf.data.generate import finalize_dataset
 from aqf.data.integrity import writer_lock
 from aqf.data.labeler import LabelInput, RuleLabeler
@@ -165,7 +166,9 @@ def import_habitat(
                     continue
                 rows: dict[str, list] = {k: [] for k in store.features(H)}
                 for ep in eps:
-                    _import_episode(ep, tdir / ep.episode_id, rows, labeler, cfg, split, step_dt, dt)
+                    _import_episode(
+                        ep, tdir / ep.episode_id, rows, labeler, cfg.data.sampling, cfg.seed, split, step_dt, dt
+                    )
                     bar.update(1)
                 store.write_shard(
                     root, si, rows, H, {"episodes": [e.episode_id for e in eps], "candidates": len(rows["task"])}
@@ -180,8 +183,18 @@ def import_habitat(
 
 
 def _import_episode(
-    ep, folder: Path, rows: dict, labeler: RuleLabeler, cfg: AQFConfig, split: str, step_dt: float, dt: float
+    ep,
+    folder: Path,
+    rows: dict,
+    labeler: RuleLabeler,
+    sampling: SamplingConfig,
+    seed: int,
+    split: str,
+    step_dt: float,
+    dt: float,
 ) -> None:
+    """Appends the rows of one episode (``sampling``: how often and how far ahead; ``dt``: the
+    waypoint spacing) to ``rows``."""
     frames, poses, times, geo = read_trajectory(folder)
     times = step_dt * np.arange(len(poses)) if times is None else times - times[0]
     if geo is None:
@@ -189,8 +202,8 @@ def _import_episode(
         geo = np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]])
     norm = float(geo[0]) if geo[0] > 1e-6 else 1.0
     e = int(store.config_digest(ep.episode_id)[:8], 16)  # stable per-episode seed (hash() is salted)
-    task = task_text(ep.object_category, np.random.default_rng([cfg.seed, e, 1]))
-    every = cfg.data.sampling.sample_every_s
+    task = task_text(ep.object_category, np.random.default_rng([seed, e, 1]))
+    every = sampling.sample_every_s
     picks, last = [], -np.inf
     for i, t in enumerate(times):
         if t - last >= every - 1e-9:
@@ -199,11 +212,9 @@ def _import_episode(
     if picks[-1] != len(times) - 1:
         picks.append(len(times) - 1)
     for k, i in enumerate(picks):
-        chunk = chunk_at_time(times, poses, float(times[i]), dt, cfg.data.sampling.horizon, geo, norm)
+        chunk = chunk_at_time(times, poses, float(times[i]), dt, sampling.horizon, geo, norm)
         pose = Pose(*poses[i])
-        lab = labeler.label(
-            LabelInput(chunk, pose, ep.object_category, task), np.random.default_rng([cfg.seed, e, 2, k])
-        )
+        lab = labeler.label(LabelInput(chunk, pose, ep.object_category, task), np.random.default_rng([seed, e, 2, k]))
         values = {
             "image": {"bytes": _frame_bytes(frames[i]), "path": None},
             "task": task,
