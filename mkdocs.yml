@@ -66,3 +66,4 @@ nav:
       - aqf.serve: api/serve.md
       - aqf.tracking: api/tracking.md
       - aqf.config: api/config.md
+      - shared helpers: api/shared.md

@@ -101,3 +101,14 @@ def test_packages_import_the_whole_config_only_to_load_it():
             if isinstance(node, ast.ImportFrom) and node.module == "aqf.config":
                 bad += [f"{_module(p)}: {a.name}" for a in node.names if a.name not in loading]
     assert bad == []
+
+
+def test_shared_helpers_are_leaves():
+    """The helpers every package uses (errors, atomic files, run folders, typed configs, figures)
+    import no package: a package that writes a figure or a run record depends on nothing else."""
+    graph = import_graph()
+    leaves = {"aqf.errors", "aqf.io", "aqf.run_folder", "aqf.typed_config", "aqf.plotting"}
+    bad = {m: sorted(graph[m] - leaves) for m in leaves if graph[m] - leaves}
+    assert bad == {}
+    users = {m for m, ts in graph.items() if "aqf.plotting" in ts}
+    assert {"aqf.eval.figures", "aqf.analysis.report", "aqf.reproduce.report_figures"} <= users

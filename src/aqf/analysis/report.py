@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 
 from aqf.analysis.extract import TOKEN_GROUPS
-from aqf.eval.figures import pyplot
 from aqf.eval.tables import markdown_table
 from aqf.io import atomic_write_text
+from aqf.plotting import pyplot
 
 ROUTING_TITLES = {
     "action_update_blocked": "Action update blocked",
@@ -201,7 +201,7 @@ def csv_text(res: dict) -> str:
 
 # --------------------------------------------------------------------------- plots
 def _save(fig, path: Path) -> Path:
-    from aqf.eval.figures import save_figure
+    from aqf.plotting import save_figure
 
     return save_figure(fig, path)
 

@@ -362,11 +362,11 @@ def _scenario_figures(out: Path, scenario: str, mode: str, res, worlds: dict, cf
         episode_frames,
         first_person_overlay,
         save_gif,
-        save_png,
         side_by_side,
         step_caption,
         topdown_overlay,
     )
+    from aqf.plotting import save_png
     from aqf.sim.robot import Pose
 
     cc = cfg.eval.closed_loop
@@ -442,8 +442,9 @@ def evaluate_probes(
 
 def _probe_figures(out: Path, res, cfg) -> None:
     """Overlays of the first items of each family (first-person frame and top-down map)."""
-    from aqf.eval.figures import Pinhole, first_person_overlay, save_png, side_by_side, topdown_overlay
+    from aqf.eval.figures import Pinhole, first_person_overlay, side_by_side, topdown_overlay
     from aqf.eval.probes import FAMILIES, item_key
+    from aqf.plotting import save_png
     from aqf.sim.probes import build_probe
     from aqf.sim.render import SceneRenderer
     from aqf.sim.robot import Pose

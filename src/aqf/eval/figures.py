@@ -11,6 +11,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from aqf.io import atomic_path
+from aqf.plotting import pyplot, save_figure
 from aqf.sim.robot import Pose, local_to_world
 from aqf.sim.topdown import draw_scene
 
@@ -128,38 +129,6 @@ def _font():
         return ImageFont.load_default(size=13)
     except TypeError:
         return ImageFont.load_default()
-
-
-def save_png(array: np.ndarray, path: str | Path) -> Path:
-    """Writes an RGB array atomically (:func:`aqf.sim.topdown.save_png`), creating the folder."""
-    from aqf.sim.topdown import save_png as write_png
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_png(array, path)
-    return path
-
-
-def pyplot():
-    """matplotlib.pyplot on the headless Agg backend (every figure writer of the project uses it)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def save_figure(fig, path: str | Path) -> Path:
-    """Writes a matplotlib figure as PNG atomically (creating the folder) and closes it."""
-    import matplotlib.pyplot as plt
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
-    return path
 
 
 def save_gif(frames: list[np.ndarray], path: str | Path, fps: float = 2.0) -> Path:

@@ -192,7 +192,7 @@ def sweep_table(summary: dict) -> str:
 
 def sweep_plot(summary: dict, path: Path) -> Path:
     """Success and action-direction correctness against DDIM steps, one line per sample count."""
-    from aqf.eval.figures import pyplot, save_figure
+    from aqf.plotting import pyplot, save_figure
 
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from aqf.eval.figures import pyplot, save_figure, save_png
+from aqf.plotting import pyplot, save_figure, save_png
 
 
 def training_curves(runs: dict[str, Path], path: Path) -> Path | None:

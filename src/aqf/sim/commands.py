@@ -76,7 +76,8 @@ def _validate_source(args) -> None:
 
 def cmd_sim_render(args) -> int:
     from aqf.io import ensure_writable_dir
-    from aqf.sim.topdown import draw_scene, save_png
+    from aqf.plotting import save_png
+    from aqf.sim.topdown import draw_scene
 
     cfg = _cfg(args)
     _validate_source(args)

@@ -115,10 +115,3 @@ def draw_scene(
     if robot is not None:
         cv.robot(robot[0], robot[1], robot[2], robot_radius)
     return cv
-
-
-def save_png(array: np.ndarray, path) -> None:
-    from aqf.io import atomic_path
-
-    with atomic_path(path) as tmp:
-        Image.fromarray(array).save(tmp, format="PNG")
