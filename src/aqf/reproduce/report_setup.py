@@ -1,0 +1,191 @@
+"""The report's "what was run" sections: the setup (preset, scale, hardware, stage times, config)
+and the backbone pretraining with its instruction competence."""
+
+from __future__ import annotations
+
+from aqf.eval.tables import markdown_table
+from aqf.machine import hardware
+from aqf.reproduce.report_format import SECTIONS, MarkdownDoc, format_seconds, json_or_none
+from aqf.reproduce.study import Study
+from aqf.typed_config import dump_yaml
+
+
+def setup_section(doc: MarkdownDoc, study: Study, state: dict) -> None:
+    cfg, rc = study.cfg, study.cfg.reproduce
+    hw = hardware()
+    stages = state.get("stages", {})
+    total = sum(v.get("seconds", 0) for v in stages.values())
+    doc.add(
+        f"## 2. {SECTIONS[1]}",
+        "",
+        f"- **Preset**: `{cfg.preset}`"
+        + (f" with overrides `{' '.join(study.overrides)}`" if study.overrides else "")
+        + f"; seeds {study.seeds}; "
+        + ("full study (all routings and the AQF ablations)." if rc.full else "default study."),
+        f"- **Hardware**: {hw['cpu']}, {hw['cores']} cores, {hw['memory_gib']} GiB; accelerator: {hw['accelerator']}; "
+        f"Python {hw['python']}, torch {hw['torch']}.",
+        f"- **Wall time of the stages**: {format_seconds(total)} in total "
+        "(summed over runs of the study, set-up not included).",
+        "",
+    )
+    ev = study.policy_config(study.seeds[0], study.specs[0])
+    tp = ev.train.policy
+    from aqf.config import AQFConfig
+    from aqf.typed_config import apply_overrides, from_dict, to_dict
+
+    evc = from_dict(AQFConfig, apply_overrides(to_dict(ev), study.eval_overrides())).eval
+    rows = [
+        ["camera", f"{cfg.sim.camera.width}x{cfg.sim.camera.height}"],
+        ["backbone", f"{cfg.backbone.source} (max_pixels {cfg.backbone.max_pixels})"],
+        [
+            "backbone pretraining steps",
+            str(rc.backbone_steps if rc.backbone_steps is not None else cfg.train.backbone.steps),
+        ],
+        [
+            "policy steps / batch (per device x accumulation)",
+            f"{tp.steps} / " + ", ".join(f"{k} {v[0]}x{v[1]}" for k, v in tp.batch_setup.items()),
+        ],
+        [
+            "interfaces",
+            f"DF d={cfg.policy.direct_fusion.d_model} x{cfg.policy.direct_fusion.num_layers}; AQF "
+            f"d={cfg.policy.action_qformer.d_model} x{cfg.policy.action_qformer.num_layers}, "
+            f"{cfg.policy.action_qformer.num_queries} queries",
+        ],
+        [
+            "diffusion head",
+            f"{cfg.policy.head.sampler}, {cfg.policy.head.inference_steps} steps, "
+            f"{cfg.policy.head.num_samples} samples, horizon {cfg.policy.head.horizon}",
+        ],
+        [
+            "closed loop",
+            f"{evc.closed_loop.episodes} episodes per scenario, {evc.closed_loop.domain} domain, at most "
+            f"{evc.closed_loop.max_control_steps} control steps",
+        ],
+        ["probes", f"{evc.probes.views} views x scene seeds {evc.probes.scene_seeds} x domains {evc.probes.domains}"],
+        ["analysis split", rc.analysis_split],
+    ]
+    doc.add("### Configuration", "", markdown_table(["Setting", "Value"], rows), "")
+    for note in rc.notes:
+        doc.add(f"- {note}")
+    doc.add("", "### Data", "")
+    drows = []
+    for split in ("train", "val", "shifted"):
+        s = stages.get(f"data/{split}", {}).get("summary") or {}
+        if s:
+            top = ", ".join(f"{k} {v}" for k, v in sorted(s["template"].items(), key=lambda kv: -kv[1])[:4])
+            dirs = ", ".join(f"{k} {v}" for k, v in sorted(s["direction"].items(), key=lambda kv: -kv[1]))
+            drows.append(
+                [
+                    split,
+                    str(s["episodes"]),
+                    str(s["scenes"]),
+                    str(s["rows"]),
+                    top,
+                    dirs,
+                    f"[card](data/{split}/README.md)",
+                ]
+            )
+    doc.add(
+        markdown_table(["Split", "Episodes", "Scenes", "Samples", "Top templates", "Directions", "Card"], drows), ""
+    )
+    doc.add("### Wall time per stage", "")
+    doc.add(
+        markdown_table(
+            ["Stage", "Seconds", "Finished (UTC)"],
+            [[v.get("title", k), f"{v.get('seconds', 0):.1f}", v.get("finished", "")] for k, v in stages.items()],
+        ),
+        "",
+    )
+    doc.add(
+        "<details><summary>Resolved configuration (YAML)</summary>",
+        "",
+        "```yaml",
+        dump_yaml(cfg).rstrip(),
+        "```",
+        "",
+        "</details>",
+        "",
+    )
+
+
+def backbone_section(doc: MarkdownDoc, study: Study) -> None:
+    doc.add(f"## 3. {SECTIONS[2]}", "")
+    m = json_or_none(study.root / "backbone" / "metrics.json")
+    if m is None:
+        doc.add(f"No pretraining in this study: the backbone is `{study.backbone_source}` as it is.", "")
+        return
+    doc.add(
+        f"{m['steps']} steps in {m['train_seconds']} s on {m['train_rows']} rows, final loss {m['train_loss']:.3f}.", ""
+    )
+    doc.add(
+        markdown_table(
+            ["Held-out images", "Rows", "Grounding accuracy", "Majority answer", "Instruction OOD"],
+            [
+                [
+                    k,
+                    str(e["rows"]),
+                    f"{100 * e['grounding_accuracy']:.1f}%",
+                    f"{100 * e['grounding_majority_baseline']:.1f}%",
+                    f"{100 * e['instruction_ood_rate']:.1f}%",
+                ]
+                for k, e in m["eval"].items()
+            ],
+        ),
+        "",
+    )
+    if m.get("instruction"):
+        doc.add(
+            "Instruction competence: greedy instructions for held-out frames, their direction (object templates "
+            "resolved through the frame's visible objects) against the label's. *Majority* always answers the most "
+            'common label direction; *name the goal* always says "move towards the {goal}" (it reads only the '
+            "task, but its direction comes from the frame).",
+            "",
+            competence_markdown(m["instruction"]),
+            "",
+        )
+
+
+def competence_markdown(instruction: dict) -> str:
+    """The competence table (one row per held-out split) and each split's confusion matrix."""
+    from aqf.data.semantics import DIRECTIONS
+
+    rows = [
+        [
+            k,
+            str(m["rows"]),
+            f"{100 * m['direction_accuracy']:.1f}%",
+            f"{100 * m['majority_direction_baseline']:.1f}% ({m['majority_direction']})",
+            f"{100 * m.get('name_the_goal_baseline', float('nan')):.1f}%",
+            f"{100 * m['ood_rate']:.1f}%",
+            f"{100 * m['unresolved_rate']:.1f}%",
+        ]
+        for k, m in instruction.items()
+    ]
+    parts = [
+        markdown_table(
+            [
+                "Held-out split",
+                "Rows",
+                "Direction accuracy",
+                "Majority direction",
+                "Name the goal",
+                "OOD",
+                "Unresolved",
+            ],
+            rows,
+        )
+    ]
+    for k, m in instruction.items():
+        cols = list(DIRECTIONS) + ["none"]
+        conf = [
+            [d] + [str(m["confusion"][d].get(c, 0)) for c in cols]
+            for d in m["confusion"]
+            if sum(m["confusion"][d].values())
+        ]
+        parts += [
+            "",
+            f"Confusion, {k} (rows: label direction; columns: generated):",
+            "",
+            markdown_table(["label \\ generated"] + cols, conf),
+        ]
+    return "\n".join(parts)
