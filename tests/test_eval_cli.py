@@ -195,7 +195,7 @@ def test_sampler_sweep_writes_a_point_per_setting_and_resumes(checkpoint, tmp_pa
         "--episodes",
         "1",
         "--no-progress",
-    ]
+    ] + _sets(FAST)
     assert main(args) == 0
     assert "| DDIM steps | samples | success |" in capsys.readouterr().out
     res = json.loads((out / "sweep.json").read_text())
