@@ -90,6 +90,12 @@ def _get(tree: dict, dotted: str):
     return tree
 
 
+def split_overrides(overrides: list[str]) -> tuple[list[str], list[str]]:
+    """(``eval.*`` overrides, the others): the evaluation's own settings, and the policy's."""
+    ev = [o for o in overrides if o.split("=", 1)[0].startswith("eval.")]
+    return ev, [o for o in overrides if o not in ev]
+
+
 def evaluation_config(meta: dict, preset: str | None, overrides: list[str]):
     """The AQFConfig an evaluation of the policy with metadata ``meta`` runs under.
 
@@ -103,8 +109,7 @@ def evaluation_config(meta: dict, preset: str | None, overrides: list[str]):
     from aqf.model.checkpoint import model_config_tree
     from aqf.typed_config import apply_overrides, from_dict, to_dict
 
-    eval_over = [o for o in overrides if o.split("=", 1)[0].startswith("eval.")]
-    model_over = [o for o in overrides if o not in eval_over]
+    eval_over, model_over = split_overrides(overrides)
     trained = meta["provenance"].get("preset")
     base = preset if preset is not None else (trained if trained in list_presets() else None)
     if preset is None and base is None:
@@ -127,7 +132,7 @@ def load_for_eval(checkpoint: str, preset: str | None, overrides: list[str], dev
 
     meta = read_policy_meta(checkpoint)  # clear errors before anything heavy
     cfg = evaluation_config(meta, preset, list(overrides))
-    lp = load_policy(checkpoint, device, overrides=[o for o in overrides if not o.startswith("eval.")])
+    lp = load_policy(checkpoint, device, overrides=split_overrides(list(overrides))[1])
     return lp, cfg
 
 

@@ -75,15 +75,14 @@ class PolicyAgent:
     def for_closed_loop(cls, model, settings, name: str | None = None, compile: bool = False) -> "PolicyAgent":
         """The agent with the sampling and decoding settings of ``settings`` (a
         :class:`~aqf.eval.configuration_eval.ClosedLoopConfig`, ``eval.closed_loop``)."""
-        cc = settings
         return cls(
             model,
             name,
-            cc.num_samples,
-            cc.sampling_steps,
-            cc.max_new_tokens,
-            cc.do_sample,
-            cc.temperature,
+            settings.num_samples,
+            settings.sampling_steps,
+            settings.max_new_tokens,
+            settings.do_sample,
+            settings.temperature,
             compile,
         )
 

@@ -30,14 +30,13 @@ class PolicyService:
     def __init__(self, lp, closed_loop, sim, checkpoint: str = "", compile: bool = False) -> None:
         from aqf.eval.evaluate import model_name
 
-        cc = closed_loop
         self.sim = sim
         self.head = lp.model.cfg.head
         self.meta = lp.meta
         self.name = model_name(lp.model.cfg, lp.meta["routing"])
         self.checkpoint = checkpoint
-        self.default_samples = cc.num_samples
-        self.agent = PolicyAgent.for_closed_loop(lp.model, cc, self.name, compile)
+        self.default_samples = closed_loop.num_samples
+        self.agent = PolicyAgent.for_closed_loop(lp.model, closed_loop, self.name, compile)
 
     def metadata(self, limits: ServeLimits, auth_required: bool) -> dict:
         h = self.head
