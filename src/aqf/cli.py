@@ -50,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     register_sim(sub)
     from aqf.data.commands import register as register_data
     from aqf.model.commands import register as register_backbone
-    from aqf.model.commands import register_bench, register_train
+    from aqf.model.commands import register_bench, register_train, register_train_vision
     from aqf.model.policy_commands import register as register_policy
     from aqf.train.commands import register_bench as register_train_bench
     from aqf.train.commands import register_train as register_policy_train
@@ -59,8 +59,12 @@ def build_parser() -> argparse.ArgumentParser:
     register_backbone(sub)
     register_policy(sub)
     tsub = add_command_group(
-        sub, "train", "training stages: backbone (vision-language pretraining), policy (joint language-action training)"
+        sub,
+        "train",
+        "training stages: vision (the tiny vision tower's dense pretraining), backbone (vision-language "
+        "pretraining), policy (joint language-action training)",
     )
+    register_train_vision(tsub)
     register_train(tsub)
     register_policy_train(tsub)
     bnsub = add_command_group(

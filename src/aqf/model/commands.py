@@ -125,6 +125,30 @@ def cmd_train_backbone(args) -> int:
     return 0
 
 
+def cmd_train_vision(args) -> int:
+    from aqf.train.pretrain_vision import pretrain_vision
+
+    cfg = config_from_args(args)
+    m = pretrain_vision(args.out, cfg, steps=args.steps)
+    print(
+        f"trained the vision tower {m['steps']} steps in {m['train_seconds']} s on {m['frames']['train']} frames "
+        f"(rendered in {m['render_seconds']} s); backbone saved to {m['backbone']}"
+    )
+    _print_vision_scores(m)
+    return 0
+
+
+def _print_vision_scores(m: dict) -> None:
+    for key in ("heldout", "shifted"):
+        e, e0 = m[key], m["untrained_tower"][key]
+        print(
+            f"  {key:8s} object-token category accuracy {100 * e['object_token_accuracy']:.1f}% "
+            f"(untrained tower {100 * e0['object_token_accuracy']:.1f}%, always '{m['majority_category']}' "
+            f"{100 * e['majority_category_baseline']:.1f}%; {e['object_tokens']} tokens of {e['frames']} frames), "
+            f"presence F1 {e['presence_f1']:.3f}"
+        )
+
+
 def _print_competence(report: dict) -> None:
     for key, m in report.get("instruction", {}).items():
         print(
@@ -194,6 +218,17 @@ def register_train(tsub) -> None:
     s.add_argument("--steps", type=positive_int, default=None, help="optimizer steps (default train.backbone.steps)")
     s.add_argument("--out", required=True, help="run folder (re-running resumes from its last checkpoint)")
     s.set_defaults(func=cmd_train_backbone)
+
+
+def register_train_vision(tsub) -> None:
+    s = tsub.add_parser(
+        "vision",
+        help="pretrain the tiny backbone's vision tower on rendered frames (per-token object categories)",
+    )
+    add_config_args(s)
+    s.add_argument("--steps", type=positive_int, default=None, help="optimizer steps (default train.vision.steps)")
+    s.add_argument("--out", required=True, help="run folder (re-running resumes from its last checkpoint)")
+    s.set_defaults(func=cmd_train_vision)
 
 
 def register_bench(bsub) -> None:

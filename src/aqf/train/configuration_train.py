@@ -39,6 +39,46 @@ class PretrainConfig:
             raise ConfigError(f"train.backbone.val_fraction must be in [0, 0.9), got {self.val_fraction}")
 
 
+@dataclass
+class VisionPretrainConfig:
+    """``aqf train vision`` settings (``train.vision``): dense pretraining of the tiny backbone's
+    vision tower on rendered frames (:mod:`aqf.train.pretrain_vision`) before its VL pretraining.
+
+    ``steps`` 0 skips the stage (a loaded Qwen2.5-VL brings its own pretrained tower). Frames:
+    ``scenes`` x ``views_per_scene`` train-domain frames to learn from, ``eval_scenes`` x
+    ``views_per_scene`` frames of other scenes (and of the shifted domain) to score on. Targets:
+    per visual token, whether each category covers at least ``min_coverage`` of it (binary
+    cross-entropy, positives weighted ``pos_weight``, since most tokens show walls and floor).
+    """
+
+    steps: int = 0
+    scenes: int = 300
+    views_per_scene: int = 40
+    eval_scenes: int = 40
+    batch_size: int = 32
+    lr: float = 1e-3
+    warmup_ratio: float = 0.05
+    weight_decay: float = 0.01
+    max_grad_norm: float = 1.0
+    min_coverage: float = 0.1
+    pos_weight: float = 3.0
+    save_steps: int = 500
+    logging_steps: int = 50
+
+    def __post_init__(self) -> None:
+        if self.steps < 0:
+            raise ConfigError(f"train.vision.steps must be >= 0 (0 skips the stage), got {self.steps}")
+        for name in ("scenes", "views_per_scene", "eval_scenes", "batch_size", "save_steps", "logging_steps"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"train.vision.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 < self.lr < 1:
+            raise ConfigError(f"train.vision.lr must be in (0, 1), got {self.lr}")
+        if not 0 < self.min_coverage <= 1:
+            raise ConfigError(f"train.vision.min_coverage must be in (0, 1], got {self.min_coverage}")
+        if self.pos_weight <= 0:
+            raise ConfigError(f"train.vision.pos_weight must be > 0, got {self.pos_weight}")
+
+
 PAPER_BATCH_SETUP: dict[str, tuple[int, int]] = {"direct_fusion": (16, 4), "action_qformer": (8, 8)}
 
 
@@ -123,6 +163,7 @@ class TrainConfig:
     """``report_to``: the experiment trackers of both trainers, evaluation and reproduce
     (:mod:`aqf.tracking`: tensorboard, wandb, mlflow; ``[none]`` for none)."""
 
+    vision: VisionPretrainConfig = field(default_factory=VisionPretrainConfig)
     backbone: PretrainConfig = field(default_factory=PretrainConfig)
     policy: PolicyTrainConfig = field(default_factory=PolicyTrainConfig)
     report_to: list[str] = field(default_factory=lambda: ["tensorboard"])

@@ -221,6 +221,8 @@ def pretrain_backbone(
     from transformers import TrainingArguments
 
     pc: PretrainConfig = cfg.train.backbone
+    vc = cfg.train.vision
+    vision_phase = vc.steps > 0 and cfg.backbone.source == "tiny"
     trackers = check_installed(cfg.train.report_to)  # before any work
     out = Path(out)
     t_all = time.time()
@@ -242,7 +244,8 @@ def pretrain_backbone(
             "seed": cfg.seed,
             "backbone": asdict(cfg.backbone),
             "data": asdict(cfg.data),
-            "train": {"backbone": asdict(pc)},
+            # the vision phase is recorded only when it runs, so runs of earlier releases still match
+            "train": {"backbone": asdict(pc)} | ({"vision": asdict(vc)} if vision_phase else {}),
         },
         **{
             role: str(Path(p).resolve()) if p is not None else None
@@ -252,14 +255,21 @@ def pretrain_backbone(
     folder = run_folder(out, "run.json", "a backbone run")
     # folders of earlier releases had no record: adopted as they are (foreign_ok=None)
     new_record = folder.check(record, run_differences, foreign_ok=None) is None
-    bb = backbone_from_config(cfg.backbone, seed=cfg.seed)  # a bad backbone fails before anything is written
-    builder = SequenceBuilder(bb.processor, cfg.backbone)
-    ids = bb.ids
     n_steps = pc.steps if steps is None else int(steps)
     if n_steps < 1:
         raise ConfigError(f"steps must be >= 1, got {n_steps}")
+    bb = backbone_from_config(cfg.backbone, seed=cfg.seed)  # a bad backbone fails before anything is written
     if new_record:
         folder.write(record)
+    vision = None
+    if vision_phase:  # phase 1: the tower's dense pretraining (reused when already finished)
+        from aqf.model.backbone import load_backbone
+        from aqf.train.pretrain_vision import pretrain_vision
+
+        vision = pretrain_vision(out / "vision", cfg)
+        bb = load_backbone(vision["backbone"], cfg.backbone)
+    builder = SequenceBuilder(bb.processor, cfg.backbone)
+    ids = bb.ids
     args = TrainingArguments(
         output_dir=str(out / "checkpoints"),
         max_steps=n_steps,
@@ -307,12 +317,21 @@ def pretrain_backbone(
         "resumed_from": str(last) if last else None,
         "train_rows": len(train_t),
         "config": {**asdict(pc), "steps": n_steps},
+        "vision": _vision_summary(vision),
         "eval": {},
     }
     metrics.update(held_out_report(bb, builder, val_t, shifted_t, pc.eval_rows, cfg.seed))
     metrics["wall_seconds"] = round(time.time() - t_all, 1)
     atomic_write_json(out / "metrics.json", metrics)
     return metrics
+
+
+def _vision_summary(vision: dict | None) -> dict | None:
+    """What the report and metrics keep of the vision phase (None when it did not run)."""
+    if vision is None:
+        return None
+    keep = ("steps", "frames", "majority_category", "render_seconds", "train_seconds", "heldout", "shifted")
+    return {k: vision[k] for k in keep} | {"untrained_tower": vision["untrained_tower"]}
 
 
 def held_out_report(bb: Backbone, builder: SequenceBuilder, val_t, shifted_t, rows: int, seed: int) -> dict:

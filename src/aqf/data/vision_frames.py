@@ -1,0 +1,131 @@
+"""Frames with dense object labels for the vision tower's pretraining (``aqf train vision``).
+
+A real Qwen2.5-VL inherits a vision encoder pretrained on billions of images; the in-project tiny
+backbone's tower starts from random weights and sees only a few thousand navigation frames. This
+module renders cheap extra frames - random free poses in freshly generated apartments, no expert,
+no labels from language - together with each frame's object-category map from the simulator's
+segmentation, so the tower can first learn *what is where* in the image (dense targets per
+visual token, :func:`token_coverage`).
+
+Scenes come from their own layout-seed stream (:func:`vision_scene_index`), disjoint from the
+episode generators' streams, so no frame shows a scene of a ``val`` or ``shifted`` data split.
+``stream`` 0 is for training, 1 for the held-out frames the tower is scored on.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from aqf.errors import AQFError, ConfigError
+from aqf.sim.configuration_sim import SimConfig
+from aqf.sim.objects import CATEGORIES
+
+BACKGROUND = -1  # walls, floor, ceiling
+# Episode generators use layout indices (seed * 16 + salt) * 100_000 + k (aqf.sim.scenarios), far
+# below this base for any seed a split can have.
+VISION_SCENE_BASE = 10**15
+STREAM_STRIDE = 10**12
+
+
+@dataclass
+class VisionFrames:
+    """``images``: (N, H, W, 3) uint8 frames; ``categories``: (N, H // d, W // d) int8 index into
+    :data:`aqf.sim.objects.CATEGORIES` per pixel of the segmentation rendered at downscale d
+    (``BACKGROUND`` = -1); ``scene_seeds``: (N,) layout seed of each frame's apartment."""
+
+    images: np.ndarray
+    categories: np.ndarray
+    scene_seeds: np.ndarray
+    domain: str
+    skipped_scenes: dict[str, int] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+
+def vision_scene_index(stream: int, seed: int, k: int) -> int:
+    """The layout index of the k-th vision-pretraining scene of ``stream`` for ``seed``."""
+    if stream < 0 or seed < 0 or k < 0:
+        raise ConfigError(f"stream, seed and k must be >= 0, got {stream}, {seed}, {k}")
+    return VISION_SCENE_BASE + stream * STREAM_STRIDE + seed * 100_000 + k
+
+
+def render_vision_frames(
+    sim: SimConfig,
+    domain: str,
+    scenes: int,
+    views_per_scene: int,
+    seed: int,
+    stream: int = 0,
+    downscale: int = 2,
+    progress: Callable[[int], None] | None = None,
+) -> VisionFrames:
+    """``scenes`` x ``views_per_scene`` frames from uniformly drawn free poses (random heading) of
+    apartments of ``domain``; a pure function of its arguments. ``progress(n)`` is called with the
+    number of frames after each scene. A scene whose layout cannot be generated is skipped and
+    counted in ``skipped_scenes`` (by reason); if every scene fails, an error names the reasons."""
+    from aqf.sim.domains import layout_seed
+    from aqf.sim.layout import generate_apartment
+    from aqf.sim.world import World
+
+    if scenes < 1 or views_per_scene < 1:
+        raise ConfigError(f"scenes and views_per_scene must be >= 1, got {scenes}, {views_per_scene}")
+    if downscale < 1:
+        raise ConfigError(f"downscale must be >= 1, got {downscale}")
+    images, cats, seeds = [], [], []
+    skipped: dict[str, int] = {}
+    for k in range(scenes):
+        s = layout_seed(domain, vision_scene_index(stream, seed, k))
+        try:
+            scene = generate_apartment(s, domain, sim.scene, sim.robot.radius, sim.planner.clearance)
+        except AQFError as exc:
+            reason = str(exc).split(":")[0]
+            skipped[reason] = skipped.get(reason, 0) + 1
+            continue
+        world = World(scene, sim)
+        try:
+            renderer = world.renderer(seed=s)
+            rng = np.random.default_rng([int(seed), int(stream), k, 5150])
+            free = np.nonzero(world.grid.free_metric)[0]
+            # object index -> category index; the extra last entry maps BACKGROUND (-1) to -1
+            lut = np.array([CATEGORIES.index(o.category) for o in scene.objects] + [BACKGROUND], dtype=np.int8)
+            for _ in range(views_per_scene):
+                x, y = world.grid.centers[free[int(rng.integers(len(free)))]] + rng.uniform(-0.5, 0.5, 2) * world.grid.cell
+                yaw = float(rng.uniform(-np.pi, np.pi))
+                images.append(renderer.rgb(x, y, yaw, rng))
+                cats.append(lut[renderer.segmentation(x, y, yaw, downscale)])
+                seeds.append(s)
+        finally:
+            world.close()
+        if progress is not None:
+            progress(len(images))
+    if not images:
+        raise AQFError(f"no vision-pretraining scene of domain '{domain}' could be generated: {skipped}")
+    return VisionFrames(np.stack(images), np.stack(cats), np.asarray(seeds, dtype=np.int64), domain, skipped)
+
+
+def token_coverage(categories: np.ndarray, grid_hw: tuple[int, int], n_categories: int = len(CATEGORIES)) -> np.ndarray:
+    """Share of each visual token's image area covered by each category.
+
+    Args:
+        categories: (N, Hs, Ws) category index per pixel (``BACKGROUND`` = -1).
+        grid_hw: the merged visual-token grid (rows, columns) the processor gives a frame.
+    Returns:
+        (N, rows * cols, n_categories) float32 in [0, 1]; each token's shares sum to <= 1.
+    """
+    n, hs, ws = categories.shape
+    gh, gw = int(grid_hw[0]), int(grid_hw[1])
+    if gh < 1 or gw < 1 or gh > hs or gw > ws:
+        raise ConfigError(f"token grid {gh}x{gw} must lie within the category map {hs}x{ws}")
+    row_bin = np.arange(hs) * gh // hs
+    col_bin = np.arange(ws) * gw // ws
+    area = np.bincount(row_bin, minlength=gh)[:, None] * np.bincount(col_bin, minlength=gw)[None, :]
+    cell = row_bin[:, None] * gw + col_bin[None, :]  # (Hs, Ws) token index of each pixel
+    out = np.zeros((n, gh * gw, n_categories), dtype=np.float32)
+    valid = categories >= 0
+    frame = np.broadcast_to(np.arange(n)[:, None, None], categories.shape)
+    np.add.at(out, (frame[valid], np.broadcast_to(cell, categories.shape)[valid], categories[valid]), 1.0)
+    return out / area.reshape(1, -1, 1).astype(np.float32)

@@ -1,0 +1,239 @@
+"""Dense pretraining of the tiny backbone's vision tower (``aqf train vision``; phase 1 of
+``aqf train backbone`` when ``train.vision.steps`` > 0).
+
+Why: the VL pretraining alone leaves the tower close to its random initialisation, and the
+language model's state carries no trace of where objects are (``docs/results/perception-probe``).
+A real Qwen2.5-VL starts from a pretrained vision encoder; this stage gives the tiny one an
+equivalent start from the simulator: per merged visual token, which object categories cover it
+(:mod:`aqf.data.vision_frames`), learnt with a linear head that is discarded afterwards. The
+language model is untouched (it keeps its initialisation).
+
+Training uses the HF ``Trainer`` (cosine schedule with warmup, clipping, checkpoints under
+``OUT/checkpoints``, a re-run resumes). Outputs: ``OUT/backbone`` (a whole backbone folder whose
+tower is the pretrained one), ``OUT/metrics.json`` (held-out per-token category accuracy against
+the majority category and against the untrained tower, both domains), ``OUT/run.json``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import Dataset
+from tqdm.auto import tqdm
+
+from aqf.data.vision_frames import VisionFrames, render_vision_frames, token_coverage
+from aqf.errors import AQFError
+from aqf.io import atomic_write_json
+from aqf.model.backbone import Backbone, backbone_from_config, save_backbone
+from aqf.sim.objects import CATEGORIES
+from aqf.train.configuration_train import VisionPretrainConfig
+from aqf.train.hf import resumable_checkpoint, run_differences, run_folder, settle_whole_run_loss, train_or_restore
+
+DOMINANT_SHARE = 2.0  # an "object token" has one category covering >= DOMINANT_SHARE x min_coverage of it
+
+
+class VisionTowerPretrainer(nn.Module):
+    """The backbone's vision tower with a linear per-token category head.
+
+    forward(pixel_values (B, P, D) patches of B equally sized frames, image_grid_thw (B, 3),
+    labels (B, T, C) in {0, 1} or None) -> {"loss", "logits" (B, T, C)}; T = merged tokens per frame.
+    """
+
+    def __init__(self, visual: nn.Module, n_categories: int, pos_weight: float) -> None:
+        super().__init__()
+        self.visual = visual
+        self.head = nn.Linear(int(visual.config.out_hidden_size), n_categories)
+        self.register_buffer("pos_weight", torch.tensor(float(pos_weight)), persistent=False)
+
+    def tokens(self, pixel_values: torch.Tensor, image_grid_thw: torch.Tensor) -> torch.Tensor:
+        """(B, T, out_hidden_size) merged visual tokens, as the language model receives them."""
+        b, p, d = pixel_values.shape
+        out = self.visual(pixel_values.reshape(b * p, d).to(self.head.weight.dtype), grid_thw=image_grid_thw)
+        return out.pooler_output.reshape(b, -1, out.pooler_output.shape[-1])
+
+    def forward(self, pixel_values, image_grid_thw, labels=None):
+        logits = self.head(self.tokens(pixel_values, image_grid_thw))
+        loss = None
+        if labels is not None:
+            loss = nn.functional.binary_cross_entropy_with_logits(
+                logits, labels.to(logits.dtype), pos_weight=self.pos_weight
+            )
+        return {"loss": loss, "logits": logits}
+
+
+class TokenTargetDataset(Dataset):
+    """Pre-processed frames (fp16 patches) with their per-token category targets."""
+
+    def __init__(self, pixel_values: torch.Tensor, grid: torch.Tensor, targets: torch.Tensor) -> None:
+        self.pixel_values, self.grid, self.targets = pixel_values, grid, targets
+
+    def __len__(self) -> int:
+        return len(self.pixel_values)
+
+    def __getitem__(self, i: int) -> dict:
+        return {"pixel_values": self.pixel_values[i].float(), "image_grid_thw": self.grid, "labels": self.targets[i]}
+
+
+def encode_frames(bb: Backbone, frames: VisionFrames, chunk: int = 256) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N, P, D) fp16 patches of every frame and the frames' common (3,) patch grid."""
+    proc = bb.processor.image_processor
+    out, grid = [], None
+    for i in range(0, len(frames), chunk):
+        part = list(frames.images[i : i + chunk])
+        enc = proc(images=part, return_tensors="pt")
+        out.append(enc["pixel_values"].reshape(len(part), -1, enc["pixel_values"].shape[-1]).half())
+        grid = enc["image_grid_thw"][0]
+    return torch.cat(out), grid
+
+
+def token_targets(frames: VisionFrames, grid: torch.Tensor, merge: int, min_coverage: float) -> np.ndarray:
+    """(N, T, C) per-token category shares of the merged-token grid of ``grid`` (t, h, w patches)."""
+    return token_coverage(frames.categories, (int(grid[1]) // merge, int(grid[2]) // merge))
+
+
+@torch.no_grad()
+def score_tower(
+    model: VisionTowerPretrainer, ds: TokenTargetDataset, coverage: np.ndarray, min_coverage: float, majority: int
+) -> dict:
+    """Held-out scores: accuracy of the top category on object tokens (one category covers
+    >= DOMINANT_SHARE x ``min_coverage``) beside always answering the ``majority`` category, and
+    the presence F1 (sigmoid >= 0.5 against share >= ``min_coverage``)."""
+    was = model.training
+    model.eval()
+    logits = []
+    for i in range(0, len(ds), 128):
+        pv = ds.pixel_values[i : i + 128].float()
+        logits.append(model(pv, ds.grid[None].repeat(len(pv), 1))["logits"])
+    model.train(was)
+    logit = torch.cat(logits).numpy()
+    dom, share = coverage.argmax(-1), coverage.max(-1)
+    obj = share >= DOMINANT_SHARE * min_coverage
+    present, predicted = coverage >= min_coverage, logit >= 0.0
+    tp = float((present & predicted).sum())
+    return {
+        "frames": len(ds),
+        "object_tokens": int(obj.sum()),
+        "object_token_accuracy": float((logit.argmax(-1) == dom)[obj].mean()) if obj.any() else float("nan"),
+        "majority_category_baseline": float((dom[obj] == majority).mean()) if obj.any() else float("nan"),
+        "presence_f1": 2 * tp / max(1.0, float(present.sum() + predicted.sum())),
+    }
+
+
+def pretrain_vision(out: str | Path, cfg, steps: int | None = None, callbacks: list | None = None) -> dict:
+    """Runs the stage (module docstring) into ``out``; returns the metrics it wrote. A finished
+    folder is reused as it is (its metrics are returned)."""
+    from transformers import Trainer, TrainingArguments
+
+    vc: VisionPretrainConfig = cfg.train.vision
+    n_steps = vc.steps if steps is None else int(steps)
+    if n_steps < 1:
+        raise AQFError(f"vision pretraining needs steps >= 1, got {n_steps} (train.vision.steps)")
+    if cfg.backbone.source != "tiny":
+        raise AQFError(
+            f"vision pretraining builds the in-project tiny backbone; backbone.source is '{cfg.backbone.source}' "
+            "(a loaded Qwen2.5-VL brings its own pretrained vision encoder: set train.vision.steps=0)"
+        )
+    out = Path(out)
+    t_all = time.time()
+    record = {
+        "config": {
+            "seed": cfg.seed,
+            "backbone": asdict(cfg.backbone),
+            "sim": asdict(cfg.sim),
+            "train": {"vision": {**asdict(vc), "steps": n_steps}},
+        }
+    }
+    folder = run_folder(out, "run.json", "a vision-pretraining run")
+    old = folder.check(record, _differences, foreign_ok=None)
+    if old is not None and (out / "metrics.json").is_file() and (out / "backbone").is_dir():
+        import json
+
+        done = json.loads((out / "metrics.json").read_text())
+        if done.get("steps") == n_steps:
+            return done
+    bb = backbone_from_config(cfg.backbone, seed=cfg.seed)
+    if old is None:
+        folder.write(record)
+    t0 = time.time()
+    sets = {}
+    with tqdm(total=(vc.scenes + 2 * vc.eval_scenes) * vc.views_per_scene, desc="render frames", unit="frame") as bar:
+        for name, domain, scenes, stream in (
+            ("train", "train", vc.scenes, 0),
+            ("heldout", "train", vc.eval_scenes, 1),
+            ("shifted", "shifted", vc.eval_scenes, 0),
+        ):
+            base = bar.n
+            sets[name] = render_vision_frames(
+                cfg.sim, domain, scenes, vc.views_per_scene, cfg.seed, stream, progress=lambda n: bar.update(base + n - bar.n)
+            )
+    render_s = time.time() - t0
+    merge = int(bb.model.config.vision_config.spatial_merge_size)
+    data, coverage = {}, {}
+    for name, frames in sets.items():
+        pv, grid = encode_frames(bb, frames)
+        coverage[name] = token_targets(frames, grid, merge, vc.min_coverage)
+        data[name] = TokenTargetDataset(pv, grid, torch.from_numpy(coverage[name] >= vc.min_coverage))
+    train_cov = coverage["train"]
+    obj = train_cov.max(-1) >= DOMINANT_SHARE * vc.min_coverage
+    majority = int(np.bincount(train_cov.argmax(-1)[obj], minlength=len(CATEGORIES)).argmax()) if obj.any() else 0
+    torch.manual_seed(cfg.seed)
+    model = VisionTowerPretrainer(bb.model.model.visual, len(CATEGORIES), vc.pos_weight)
+    before = {k: score_tower(model, data[k], coverage[k], vc.min_coverage, majority) for k in ("heldout", "shifted")}
+    args = TrainingArguments(
+        output_dir=str(out / "checkpoints"),
+        max_steps=n_steps,
+        per_device_train_batch_size=vc.batch_size,
+        learning_rate=vc.lr,
+        lr_scheduler_type="cosine",
+        warmup_steps=vc.warmup_ratio,
+        weight_decay=vc.weight_decay,
+        max_grad_norm=vc.max_grad_norm,
+        logging_steps=min(vc.logging_steps, n_steps),
+        save_steps=vc.save_steps,
+        save_total_limit=2,
+        report_to="none",
+        remove_unused_columns=False,
+        seed=cfg.seed,
+        data_seed=cfg.seed,
+        dataloader_num_workers=0,
+        use_cpu=not torch.cuda.is_available(),
+        disable_tqdm=False,
+    )
+    last = resumable_checkpoint(out / "checkpoints")
+    t0 = time.time()
+    trainer = Trainer(model=model, args=args, train_dataset=data["train"], callbacks=list(callbacks or []))
+    result = train_or_restore(trainer, last, n_steps)
+    train_s = time.time() - t0
+    model = trainer.model
+    after = {k: score_tower(model, data[k], coverage[k], vc.min_coverage, majority) for k in ("heldout", "shifted")}
+    bb.model.model.visual = model.visual
+    save_backbone(bb, out / "backbone")
+    metrics = {
+        "steps": n_steps,
+        "train_loss": settle_whole_run_loss(trainer.state.log_history, result.training_loss),
+        "frames": {k: len(v) for k, v in sets.items()},
+        "skipped_scenes": {k: v.skipped_scenes for k, v in sets.items() if v.skipped_scenes},
+        "majority_category": CATEGORIES[majority],
+        "render_seconds": round(render_s, 1),
+        "train_seconds": round(train_s, 1),
+        "resumed_from": str(last) if last else None,
+        "heldout": after["heldout"],
+        "shifted": after["shifted"],
+        "untrained_tower": before,
+        "backbone": str((out / "backbone").resolve()),
+        "wall_seconds": round(time.time() - t_all, 1),
+    }
+    atomic_write_json(out / "metrics.json", metrics)
+    return metrics
+
+
+def _differences(old: dict, new: dict) -> list[str]:
+    return [d for d in run_differences(old, new) if not d.startswith("config.train.vision.steps:")]
+
+
+__all__ = ["VisionPretrainConfig", "VisionTowerPretrainer", "pretrain_vision", "score_tower"]

@@ -1,0 +1,119 @@
+"""The vision tower's dense pretraining: frames and their per-token targets, the stage's outputs and
+resume, and its use as phase 1 of the backbone's VL pretraining."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from aqf.cli import main
+from aqf.config import load_config
+from aqf.data.generate import generate_split
+from aqf.data.vision_frames import (
+    BACKGROUND,
+    VISION_SCENE_BASE,
+    render_vision_frames,
+    token_coverage,
+    vision_scene_index,
+)
+from aqf.errors import ConfigError
+from aqf.model.backbone import build_tiny, load_backbone
+from aqf.sim.objects import CATEGORIES
+
+SMALL = ["sim.camera.width=96", "sim.camera.height=96"]
+VISION_SMALL = [
+    "train.vision.scenes=3",
+    "train.vision.views_per_scene=8",
+    "train.vision.eval_scenes=2",
+    "train.vision.batch_size=8",
+    "train.vision.save_steps=10",
+    "train.vision.logging_steps=5",
+    "train.vision.lr=3e-3",
+]
+
+
+def test_token_coverage_bins_each_pixel_into_its_token():
+    cats = np.full((2, 8, 12), BACKGROUND, dtype=np.int8)
+    cats[0, :, :6] = 3  # left half of frame 0 is category 3
+    cats[1, :4, :] = 1  # top half of frame 1 is category 1
+    cats[1, 4:, 9:] = 2  # bottom-right quarter-width block: category 2
+    cov = token_coverage(cats, (2, 2), n_categories=4)  # tokens: TL, TR, BL, BR
+    assert cov.shape == (2, 4, 4)
+    np.testing.assert_allclose(cov[0, :, 3], [1, 0, 1, 0])
+    np.testing.assert_allclose(cov[1, :, 1], [1, 1, 0, 0])
+    np.testing.assert_allclose(cov[1, :, 2], [0, 0, 0, 0.5])
+    assert (cov.sum(-1) <= 1 + 1e-6).all()
+    with pytest.raises(ConfigError, match="token grid 9x2"):
+        token_coverage(cats, (9, 2))
+
+
+def test_vision_frames_are_seeded_and_labelled_from_the_segmentation(sim_cfg):
+    a = render_vision_frames(sim_cfg, "train", 2, 3, seed=4)
+    b = render_vision_frames(sim_cfg, "train", 2, 3, seed=4)
+    c = render_vision_frames(sim_cfg, "train", 2, 3, seed=4, stream=1)
+    h, w = sim_cfg.camera.height, sim_cfg.camera.width
+    assert a.images.shape == (6, h, w, 3) and a.images.dtype == np.uint8
+    assert a.categories.shape == (6, h // 2, w // 2)
+    np.testing.assert_array_equal(a.images, b.images)
+    np.testing.assert_array_equal(a.categories, b.categories)
+    assert not set(a.scene_seeds) & set(c.scene_seeds)  # the held-out stream uses other scenes
+    assert (a.scene_seeds % 2 == 0).all()  # train-domain layout seeds (parity 0)
+    labels = set(np.unique(a.categories).tolist())
+    assert BACKGROUND in labels and labels - {BACKGROUND}  # walls and at least one object
+    assert labels <= set(range(-1, len(CATEGORIES)))
+    shifted = render_vision_frames(sim_cfg, "shifted", 1, 2, seed=4)
+    assert (shifted.scene_seeds % 2 == 1).all()
+    # far above the episode generators' layout indices ((seed * 16 + salt) * 100_000 + k)
+    assert vision_scene_index(0, 0, 0) == VISION_SCENE_BASE > (10**6 * 16 + 16) * 100_000
+    with pytest.raises(ConfigError, match="scenes and views_per_scene"):
+        render_vision_frames(sim_cfg, "train", 0, 3, seed=0)
+
+
+def test_vision_stage_learns_tokens_keeps_the_lm_and_resumes(tmp_path, capsys):
+    out = tmp_path / "vision"
+    args = ["train", "vision", "--out", str(out), *sum((["--set", o] for o in SMALL + VISION_SMALL), [])]
+    assert main(args + ["--steps", "40"]) == 0
+    assert "object-token category accuracy" in capsys.readouterr().out
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["steps"] == 40 and m["frames"] == {"train": 24, "heldout": 16, "shifted": 16}
+    losses = [h["loss"] for h in json.loads((out / "checkpoints" / "checkpoint-40" / "trainer_state.json").read_text())["log_history"] if "loss" in h]
+    assert losses[-1] < 0.7 * losses[0]  # the dense targets are being fitted
+    for key in ("heldout", "shifted"):
+        s = m[key]
+        assert s["object_tokens"] > 0 and 0 <= s["object_token_accuracy"] <= 1 and 0 <= s["presence_f1"] <= 1
+    cfg = load_config("tiny", SMALL)
+    fresh = build_tiny(cfg.backbone, seed=cfg.seed).model
+    trained = load_backbone(out / "backbone").model
+    for (name, a), (_, b) in zip(fresh.named_parameters(), trained.named_parameters()):
+        moved = not torch.equal(a, b)
+        assert moved == (".visual." in f".{name}"), name  # only the tower was trained; the LM is its init
+    # a finished folder is reused as it is; another config is refused naming the difference
+    assert main(args + ["--steps", "40"]) == 0
+    assert json.loads((out / "metrics.json").read_text()) == m
+    capsys.readouterr()
+    assert main(args + ["--steps", "40", "--set", "train.vision.min_coverage=0.3"]) != 0
+    assert "train.vision.min_coverage: 0.1 -> 0.3" in capsys.readouterr().err
+    assert main(["train", "vision", "--out", str(tmp_path / "v0")]) != 0  # tiny preset: train.vision.steps 0
+    assert "needs steps >= 1" in capsys.readouterr().err
+    v2 = ["train", "vision", "--out", str(tmp_path / "v2"), "--steps", "5", "--set", "backbone.source=/nonexistent"]
+    assert main(v2) != 0
+    assert "builds the in-project tiny backbone" in capsys.readouterr().err
+    assert not (tmp_path / "v2").exists()  # refused before anything was written
+
+
+def test_backbone_pretraining_starts_from_the_vision_phase(tmp_path):
+    data = tmp_path / "train"
+    generate_split("train", 2, data, load_config("tiny", SMALL), workers=1, show_progress=False)
+    out = tmp_path / "run"
+    overrides = SMALL + VISION_SMALL + ["train.vision.steps=10", "train.backbone.eval_rows=2"]
+    args = ["train", "backbone", "--data", str(data), "--out", str(out), "--steps", "2"]
+    assert main(args + sum((["--set", o] for o in overrides), [])) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["vision"]["steps"] == 10 and "object_token_accuracy" in m["vision"]["heldout"]
+    assert json.loads((out / "run.json").read_text())["config"]["train"]["vision"]["steps"] == 10
+    tower = load_backbone(out / "vision" / "backbone").model
+    fresh = build_tiny(load_config("tiny", SMALL).backbone, seed=0).model
+    vis = [n for n, _ in tower.named_parameters() if ".visual." in f".{n}"]
+    t, f = dict(tower.named_parameters()), dict(fresh.named_parameters())
+    assert any(not torch.equal(t[n], f[n]) for n in vis)  # the phase-1 tower is not the random init
