@@ -19,6 +19,7 @@ from aqf.data.vision_frames import (
 )
 from aqf.errors import ConfigError
 from aqf.model.backbone import build_tiny, load_backbone
+from aqf.reproduce.report_setup import vision_markdown
 from aqf.sim.objects import CATEGORIES
 
 SMALL = ["sim.camera.width=96", "sim.camera.height=96"]
@@ -77,7 +78,11 @@ def test_vision_stage_learns_tokens_keeps_the_lm_and_resumes(tmp_path, capsys):
     assert "object-token category accuracy" in capsys.readouterr().out
     m = json.loads((out / "metrics.json").read_text())
     assert m["steps"] == 40 and m["frames"] == {"train": 24, "heldout": 16, "shifted": 16}
-    losses = [h["loss"] for h in json.loads((out / "checkpoints" / "checkpoint-40" / "trainer_state.json").read_text())["log_history"] if "loss" in h]
+    losses = [
+        h["loss"]
+        for h in json.loads((out / "checkpoints" / "checkpoint-40" / "trainer_state.json").read_text())["log_history"]
+        if "loss" in h
+    ]
     assert losses[-1] < 0.7 * losses[0]  # the dense targets are being fitted
     for key in ("heldout", "shifted"):
         s = m[key]
@@ -117,3 +122,6 @@ def test_backbone_pretraining_starts_from_the_vision_phase(tmp_path):
     vis = [n for n, _ in tower.named_parameters() if ".visual." in f".{n}"]
     t, f = dict(tower.named_parameters()), dict(fresh.named_parameters())
     assert any(not torch.equal(t[n], f[n]) for n in vis)  # the phase-1 tower is not the random init
+    table = vision_markdown(m["vision"])  # the study report's phase-1 table
+    acc = f"{100 * m['vision']['heldout']['object_token_accuracy']:.1f}%"
+    assert "10 steps" in table and "| heldout |" in table and acc in table

@@ -93,7 +93,9 @@ def render_vision_frames(
             # object index -> category index; the extra last entry maps BACKGROUND (-1) to -1
             lut = np.array([CATEGORIES.index(o.category) for o in scene.objects] + [BACKGROUND], dtype=np.int8)
             for _ in range(views_per_scene):
-                x, y = world.grid.centers[free[int(rng.integers(len(free)))]] + rng.uniform(-0.5, 0.5, 2) * world.grid.cell
+                x, y = (
+                    world.grid.centers[free[int(rng.integers(len(free)))]] + rng.uniform(-0.5, 0.5, 2) * world.grid.cell
+                )
                 yaw = float(rng.uniform(-np.pi, np.pi))
                 images.append(renderer.rgb(x, y, yaw, rng))
                 cats.append(lut[renderer.segmentation(x, y, yaw, downscale)])

@@ -54,6 +54,7 @@ def _backbone_stage(study: Study):
             steps=study.cfg.reproduce.backbone_steps,
         )
         return {k: m[k] for k in ("steps", "train_loss", "train_seconds", "train_rows")} | {
+            "vision": m.get("vision"),
             "eval": m["eval"],
             "instruction": {
                 k: {
@@ -164,8 +165,15 @@ def plan(study: Study) -> list[Stage]:
     ]
     if rc.backbone_steps != 0:
         steps = rc.backbone_steps or cfg.train.backbone.steps
+        vc = cfg.train.vision
+        vision = vc.steps if cfg.backbone.source == "tiny" else 0
+        frames = (vc.scenes + 2 * vc.eval_scenes) * vc.views_per_scene if vision else 0
+        what = f"VL-pretrain the backbone ({steps} steps)"
+        if vision:
+            what = f"pretrain the vision tower ({vision} steps), then VL-pretrain the backbone ({steps} steps)"
+        # measured on the 2-core CPU: ~0.3 s per vision step (batch 32), ~18 ms per rendered frame
         stages.append(
-            Stage("backbone", f"VL-pretrain the backbone ({steps} steps)", _backbone_stage(study), 0.25 * steps + 20)
+            Stage("backbone", what, _backbone_stage(study), 0.25 * steps + 0.3 * vision + 0.018 * frames + 20)
         )
     ev = study.eval_overrides()
     probe_cfg = load_config(study.preset, study.overrides + ev).eval

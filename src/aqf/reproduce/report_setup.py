@@ -38,8 +38,9 @@ def setup_section(doc: MarkdownDoc, study: Study, state: dict) -> None:
         ["camera", f"{cfg.sim.camera.width}x{cfg.sim.camera.height}"],
         ["backbone", f"{cfg.backbone.source} (max_pixels {cfg.backbone.max_pixels})"],
         [
-            "backbone pretraining steps",
-            str(rc.backbone_steps if rc.backbone_steps is not None else cfg.train.backbone.steps),
+            "backbone pretraining steps (vision tower / VL)",
+            f"{cfg.train.vision.steps if cfg.backbone.source == 'tiny' else 0} / "
+            + str(rc.backbone_steps if rc.backbone_steps is not None else cfg.train.backbone.steps),
         ],
         [
             "policy steps / batch (per device x accumulation)",
@@ -114,6 +115,9 @@ def backbone_section(doc: MarkdownDoc, study: Study) -> None:
     if m is None:
         doc.add(f"No pretraining in this study: the backbone is `{study.backbone_source}` as it is.", "")
         return
+    vision = m.get("vision")
+    if vision:
+        doc.add(vision_markdown(vision), "")
     doc.add(
         f"{m['steps']} steps in {m['train_seconds']} s on {m['train_rows']} rows, final loss {m['train_loss']:.3f}.", ""
     )
@@ -143,6 +147,32 @@ def backbone_section(doc: MarkdownDoc, study: Study) -> None:
             competence_markdown(m["instruction"]),
             "",
         )
+
+
+def vision_markdown(vision: dict) -> str:
+    """Phase 1 of the pretraining: the vision tower's per-token category accuracy, trained and untrained."""
+    rows = [
+        [
+            k,
+            str(vision[k]["object_tokens"]),
+            f"{100 * vision[k]['object_token_accuracy']:.1f}%",
+            f"{100 * vision['untrained_tower'][k]['object_token_accuracy']:.1f}%",
+            f"{100 * vision[k]['majority_category_baseline']:.1f}% ({vision['majority_category']})",
+            f"{vision[k]['presence_f1']:.3f}",
+        ]
+        for k in ("heldout", "shifted")
+    ]
+    return "\n".join(
+        [
+            f"Phase 1, the vision tower: {vision['steps']} steps in {vision['train_seconds']} s on "
+            f"{vision['frames']['train']} rendered train-domain frames; scored on frames of other scenes.",
+            "",
+            markdown_table(
+                ["Frames", "Object tokens", "Category accuracy", "Untrained tower", "Majority category", "Presence F1"],
+                rows,
+            ),
+        ]
+    )
 
 
 def competence_markdown(instruction: dict) -> str:

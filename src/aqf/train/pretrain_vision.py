@@ -169,7 +169,13 @@ def pretrain_vision(out: str | Path, cfg, steps: int | None = None, callbacks: l
         ):
             base = bar.n
             sets[name] = render_vision_frames(
-                cfg.sim, domain, scenes, vc.views_per_scene, cfg.seed, stream, progress=lambda n: bar.update(base + n - bar.n)
+                cfg.sim,
+                domain,
+                scenes,
+                vc.views_per_scene,
+                cfg.seed,
+                stream,
+                progress=lambda n: bar.update(base + n - bar.n),
             )
     render_s = time.time() - t0
     merge = int(bb.model.config.vision_config.spatial_merge_size)
