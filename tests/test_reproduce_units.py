@@ -65,6 +65,14 @@ def test_stage_keys_cover_every_step_of_the_study(tmp_path):
         assert f"probes/seed{seed}/action_qformer-full_update" in keys
     assert not any(k.startswith("closed_loop") and "blocked" in k for k in keys)
     assert "backbone" not in [s.key for s in plan(Study.create("tiny", tmp_path / "p", ["reproduce.backbone_steps=0"]))]
+    # the backbone stage's phase 1 runs at the study's scale: the tiny demo's 600 vision steps, or none
+    assert study.cfg.train.vision.steps == 0 and study.backbone_config().train.vision.steps == 600
+    backbone = next(s for s in plan(study) if s.key == "backbone")
+    assert "vision tower (600 steps)" in backbone.title
+    no_vision = Study.create("tiny", tmp_path / "q", ["reproduce.vision_steps=0"])
+    assert "vision" not in next(s for s in plan(no_vision) if s.key == "backbone").title
+    study_scale = Study.create("study", tmp_path / "r")
+    assert study_scale.backbone_config().train.vision.steps == 2000 == study_scale.cfg.train.vision.steps
     pc = study.policy_config(1, run_specs(False)[1])
     assert pc.seed == 1 and pc.policy.interface == "action_qformer" and pc.train.policy.steps == study.policy_steps
     assert pc.backbone.source == str((tmp_path / "s" / "backbone" / "backbone").resolve())

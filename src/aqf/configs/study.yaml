@@ -14,6 +14,7 @@ reproduce:
   train_episodes: 240
   val_episodes: 32
   shifted_episodes: 32
+  vision_steps: 2000
   backbone_steps: 6000
   policy_steps: 1000
   checkpoints: 4

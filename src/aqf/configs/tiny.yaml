@@ -35,6 +35,11 @@ policy:
     # instead of 1.00 m with one draw at the same wall time order (README).
     noise_draws: 8
 train:
+  # the demo's vision phase (reproduce.vision_steps): 4000 frames of 100 scenes
+  vision:
+    scenes: 100
+    views_per_scene: 40
+    eval_scenes: 20
   backbone:
     # two instruction-generation examples per row for one caption and one grounding question: the
     # instruction is what the study needs the backbone to be competent at
@@ -71,6 +76,7 @@ reproduce:
   train_episodes: 48
   val_episodes: 8
   shifted_episodes: 12
+  vision_steps: 600
   backbone_steps: 500
   policy_steps: 250
   checkpoints: 2

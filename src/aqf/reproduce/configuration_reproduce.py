@@ -16,7 +16,9 @@ from aqf.errors import require as _check
 class ReproduceConfig:
     """``train_episodes`` / ``val_episodes`` / ``shifted_episodes``: episodes of the three data
     splits. ``backbone_steps``: VL pretraining steps of the in-project backbone; 0 skips the stage
-    and uses ``backbone.source`` as it is (the paper preset's local Qwen2.5-VL-3B). ``checkpoints``:
+    and uses ``backbone.source`` as it is (the paper preset's local Qwen2.5-VL-3B).
+    ``vision_steps``: steps of the tiny vision tower's dense pretraining, the backbone stage's
+    phase 1 (``train.vision``; 0: none). ``checkpoints``:
     saved checkpoints per policy run (the analysis' over-training curve; also where a killed run
     resumes). ``seeds``: training/evaluation repeats (seed ``cfg.seed + k``); data and backbone are
     shared. ``full``: add every routing setting and the Action QFormer ablations.
@@ -26,6 +28,7 @@ class ReproduceConfig:
     val_episodes: int = 8
     shifted_episodes: int = 24
     backbone_steps: int | None = None
+    vision_steps: int | None = None
     policy_steps: int | None = None
     checkpoints: int = 2
     seeds: int = 1
@@ -44,6 +47,10 @@ class ReproduceConfig:
         _check(
             self.backbone_steps is None or self.backbone_steps >= 0,
             f"reproduce.backbone_steps must be >= 0, got {self.backbone_steps}",
+        )
+        _check(
+            self.vision_steps is None or self.vision_steps >= 0,
+            f"reproduce.vision_steps must be >= 0, got {self.vision_steps}",
         )
         for name in ("policy_steps", "closed_loop_episodes", "max_control_steps", "probe_views"):
             v = getattr(self, name)

@@ -48,7 +48,7 @@ def _backbone_stage(study: Study):
         m = pretrain_backbone(
             study.data("train"),
             study.root / "backbone",
-            study.cfg,
+            study.backbone_config(),
             val=study.data("val"),
             shifted=study.data("shifted"),
             steps=study.cfg.reproduce.backbone_steps,
@@ -165,7 +165,7 @@ def plan(study: Study) -> list[Stage]:
     ]
     if rc.backbone_steps != 0:
         steps = rc.backbone_steps or cfg.train.backbone.steps
-        vc = cfg.train.vision
+        vc = study.backbone_config().train.vision
         vision = vc.steps if cfg.backbone.source == "tiny" else 0
         frames = (vc.scenes + 2 * vc.eval_scenes) * vc.views_per_scene if vision else 0
         what = f"VL-pretrain the backbone ({steps} steps)"

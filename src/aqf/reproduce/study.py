@@ -108,6 +108,14 @@ class Study:
         ]
         return load_config(self.preset, self.overrides + spec.overrides + extra)
 
+    def backbone_config(self) -> AQFConfig:
+        """The config of the backbone stage: the study's, with the vision phase at the study's
+        scale (``reproduce.vision_steps``; unset keeps ``train.vision.steps``)."""
+        steps = self.cfg.reproduce.vision_steps
+        if steps is None or steps == self.cfg.train.vision.steps:
+            return self.cfg
+        return load_config(self.preset, self.overrides + [f"train.vision.steps={steps}"])
+
     def eval_overrides(self) -> list[str]:
         """The ``eval.*`` overrides of the study: its own and those of its scale (values left unset
         keep the preset's)."""
