@@ -108,3 +108,47 @@ def run_differences(old: dict, new: dict) -> list[str]:
         for d in config_differences(old, new)
         if not d.startswith(("config.train.policy.steps:", "config.train.backbone.steps:"))
     ]
+
+
+def pretraining_args(
+    output_dir: Path,
+    steps: int,
+    batch_size: int,
+    lr: float,
+    warmup_ratio: float,
+    weight_decay: float,
+    max_grad_norm: float,
+    logging_steps: int,
+    save_steps: int,
+    seed: int,
+    report_to: list[str] | None = None,
+    run_name: str | None = None,
+):
+    """``TrainingArguments`` of the two pretraining stages (vision tower, backbone): cosine LR with
+    warmup, clipping, the last two checkpoints kept, seeded data order, in-process data loading.
+    ``logging_steps`` is capped at ``steps`` so a run restored at its end (``train_or_restore``)
+    still has a logged loss."""
+    import torch
+    from transformers import TrainingArguments
+
+    return TrainingArguments(
+        output_dir=str(output_dir),
+        max_steps=steps,
+        per_device_train_batch_size=batch_size,
+        learning_rate=lr,
+        lr_scheduler_type="cosine",
+        warmup_steps=warmup_ratio,
+        weight_decay=weight_decay,
+        max_grad_norm=max_grad_norm,
+        logging_steps=min(logging_steps, steps),
+        save_steps=save_steps,
+        save_total_limit=2,
+        report_to=report_to or "none",
+        run_name=run_name,
+        remove_unused_columns=False,
+        seed=seed,
+        data_seed=seed,
+        dataloader_num_workers=0,
+        use_cpu=not torch.cuda.is_available(),
+        disable_tqdm=False,
+    )

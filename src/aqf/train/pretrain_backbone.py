@@ -33,7 +33,14 @@ from aqf.model.sequence import SequenceBuilder, frame_array
 from aqf.model.tokenizer import IM_END
 from aqf.tracking import check_installed, tracker_env
 from aqf.train.configuration_train import PretrainConfig
-from aqf.train.hf import resumable_checkpoint, run_differences, run_folder, settle_whole_run_loss, train_or_restore
+from aqf.train.hf import (
+    pretraining_args,
+    resumable_checkpoint,
+    run_differences,
+    run_folder,
+    settle_whole_run_loss,
+    train_or_restore,
+)
 
 
 class VLTaskDataset(Dataset):
@@ -218,8 +225,6 @@ def pretrain_backbone(
 ) -> dict:
     """Runs the pretraining stage (see the module docstring); returns the metrics it wrote.
     ``callbacks``: extra ``TrainerCallback`` objects (tests use them to interrupt a run)."""
-    from transformers import TrainingArguments
-
     pc: PretrainConfig = cfg.train.backbone
     vc = cfg.train.vision
     vision_phase = vc.steps > 0 and cfg.backbone.source == "tiny"
@@ -270,27 +275,19 @@ def pretrain_backbone(
         bb = load_backbone(vision["backbone"], cfg.backbone)
     builder = SequenceBuilder(bb.processor, cfg.backbone)
     ids = bb.ids
-    args = TrainingArguments(
-        output_dir=str(out / "checkpoints"),
-        max_steps=n_steps,
-        per_device_train_batch_size=pc.batch_size,
-        learning_rate=pc.lr,
-        lr_scheduler_type="cosine",
-        warmup_steps=pc.warmup_ratio,
-        weight_decay=pc.weight_decay,
-        max_grad_norm=pc.max_grad_norm,
-        # at least one logged loss, so a run restored at its end (train_or_restore) reports the same train_loss
-        logging_steps=min(pc.logging_steps, n_steps),
-        save_steps=pc.save_steps,
-        save_total_limit=2,
-        report_to=trackers or "none",
+    args = pretraining_args(
+        out / "checkpoints",
+        n_steps,
+        pc.batch_size,
+        pc.lr,
+        pc.warmup_ratio,
+        pc.weight_decay,
+        pc.max_grad_norm,
+        pc.logging_steps,
+        pc.save_steps,
+        cfg.seed,
+        report_to=trackers,
         run_name=out.name,
-        remove_unused_columns=False,
-        seed=cfg.seed,
-        data_seed=cfg.seed,
-        dataloader_num_workers=0,
-        use_cpu=not torch.cuda.is_available(),
-        disable_tqdm=False,
     )
     last = resumable_checkpoint(out / "checkpoints")
     t0 = time.time()

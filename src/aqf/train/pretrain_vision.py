@@ -32,7 +32,14 @@ from aqf.io import atomic_write_json
 from aqf.model.backbone import Backbone, backbone_from_config, save_backbone
 from aqf.sim.objects import CATEGORIES
 from aqf.train.configuration_train import VisionPretrainConfig
-from aqf.train.hf import resumable_checkpoint, run_differences, run_folder, settle_whole_run_loss, train_or_restore
+from aqf.train.hf import (
+    pretraining_args,
+    resumable_checkpoint,
+    run_differences,
+    run_folder,
+    settle_whole_run_loss,
+    train_or_restore,
+)
 
 DOMINANT_SHARE = 2.0  # an "object token" has one category covering >= DOMINANT_SHARE x min_coverage of it
 
@@ -127,7 +134,7 @@ def score_tower(
 def pretrain_vision(out: str | Path, cfg, steps: int | None = None, callbacks: list | None = None) -> dict:
     """Runs the stage (module docstring) into ``out``; returns the metrics it wrote. A finished
     folder is reused as it is (its metrics are returned)."""
-    from transformers import Trainer, TrainingArguments
+    from transformers import Trainer
 
     vc: VisionPretrainConfig = cfg.train.vision
     n_steps = vc.steps if steps is None else int(steps)
@@ -190,25 +197,17 @@ def pretrain_vision(out: str | Path, cfg, steps: int | None = None, callbacks: l
     torch.manual_seed(cfg.seed)
     model = VisionTowerPretrainer(bb.model.model.visual, len(CATEGORIES), vc.pos_weight)
     before = {k: score_tower(model, data[k], coverage[k], vc.min_coverage, majority) for k in ("heldout", "shifted")}
-    args = TrainingArguments(
-        output_dir=str(out / "checkpoints"),
-        max_steps=n_steps,
-        per_device_train_batch_size=vc.batch_size,
-        learning_rate=vc.lr,
-        lr_scheduler_type="cosine",
-        warmup_steps=vc.warmup_ratio,
-        weight_decay=vc.weight_decay,
-        max_grad_norm=vc.max_grad_norm,
-        logging_steps=min(vc.logging_steps, n_steps),
-        save_steps=vc.save_steps,
-        save_total_limit=2,
-        report_to="none",
-        remove_unused_columns=False,
-        seed=cfg.seed,
-        data_seed=cfg.seed,
-        dataloader_num_workers=0,
-        use_cpu=not torch.cuda.is_available(),
-        disable_tqdm=False,
+    args = pretraining_args(
+        out / "checkpoints",
+        n_steps,
+        vc.batch_size,
+        vc.lr,
+        vc.warmup_ratio,
+        vc.weight_decay,
+        vc.max_grad_norm,
+        vc.logging_steps,
+        vc.save_steps,
+        cfg.seed,
     )
     last = resumable_checkpoint(out / "checkpoints")
     t0 = time.time()
