@@ -16,6 +16,7 @@ the majority category and against the untrained tower, both domains), ``OUT/run.
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -98,7 +99,7 @@ def encode_frames(bb: Backbone, frames: VisionFrames, chunk: int = 256) -> tuple
     return torch.cat(out), grid
 
 
-def token_targets(frames: VisionFrames, grid: torch.Tensor, merge: int, min_coverage: float) -> np.ndarray:
+def token_targets(frames: VisionFrames, grid: torch.Tensor, merge: int) -> np.ndarray:
     """(N, T, C) per-token category shares of the merged-token grid of ``grid`` (t, h, w patches)."""
     return token_coverage(frames.categories, (int(grid[1]) // merge, int(grid[2]) // merge))
 
@@ -158,8 +159,6 @@ def pretrain_vision(out: str | Path, cfg, steps: int | None = None, callbacks: l
     folder = run_folder(out, "run.json", "a vision-pretraining run")
     old = folder.check(record, _differences, foreign_ok=None)
     if old is not None and (out / "metrics.json").is_file() and (out / "backbone").is_dir():
-        import json
-
         done = json.loads((out / "metrics.json").read_text())
         if done.get("steps") == n_steps:
             return done
@@ -189,7 +188,7 @@ def pretrain_vision(out: str | Path, cfg, steps: int | None = None, callbacks: l
     data, coverage = {}, {}
     for name, frames in sets.items():
         pv, grid = encode_frames(bb, frames)
-        coverage[name] = token_targets(frames, grid, merge, vc.min_coverage)
+        coverage[name] = token_targets(frames, grid, merge)
         data[name] = TokenTargetDataset(pv, grid, torch.from_numpy(coverage[name] >= vc.min_coverage))
     train_cov = coverage["train"]
     obj = train_cov.max(-1) >= DOMINANT_SHARE * vc.min_coverage
