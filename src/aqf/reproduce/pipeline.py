@@ -166,7 +166,7 @@ def plan(study: Study) -> list[Stage]:
     if rc.backbone_steps != 0:
         steps = rc.backbone_steps or cfg.train.backbone.steps
         vc = study.backbone_config().train.vision
-        vision = vc.steps if cfg.backbone.source == "tiny" else 0
+        vision = vc.steps_for(cfg.backbone.source)
         frames = (vc.scenes + 2 * vc.eval_scenes) * vc.views_per_scene if vision else 0
         what = f"VL-pretrain the backbone ({steps} steps)"
         if vision:

@@ -39,7 +39,7 @@ def setup_section(doc: MarkdownDoc, study: Study, state: dict) -> None:
         ["backbone", f"{cfg.backbone.source} (max_pixels {cfg.backbone.max_pixels})"],
         [
             "backbone pretraining steps (vision tower / VL)",
-            f"{study.backbone_config().train.vision.steps if cfg.backbone.source == 'tiny' else 0} / "
+            f"{study.backbone_config().train.vision.steps_for(cfg.backbone.source)} / "
             + str(rc.backbone_steps if rc.backbone_steps is not None else cfg.train.backbone.steps),
         ],
         [

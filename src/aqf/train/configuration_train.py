@@ -78,6 +78,11 @@ class VisionPretrainConfig:
         if self.pos_weight <= 0:
             raise ConfigError(f"train.vision.pos_weight must be > 0, got {self.pos_weight}")
 
+    def steps_for(self, backbone_source: str) -> int:
+        """Steps of the phase for a backbone from ``backbone_source``: only the in-project tiny
+        backbone gets one (a loaded Qwen2.5-VL brings its own pretrained vision encoder)."""
+        return self.steps if backbone_source == "tiny" else 0
+
 
 PAPER_BATCH_SETUP: dict[str, tuple[int, int]] = {"direct_fusion": (16, 4), "action_qformer": (8, 8)}
 

@@ -227,7 +227,7 @@ def pretrain_backbone(
     ``callbacks``: extra ``TrainerCallback`` objects (tests use them to interrupt a run)."""
     pc: PretrainConfig = cfg.train.backbone
     vc = cfg.train.vision
-    vision_phase = vc.steps > 0 and cfg.backbone.source == "tiny"
+    vision_phase = vc.steps_for(cfg.backbone.source) > 0
     trackers = check_installed(cfg.train.report_to)  # before any work
     out = Path(out)
     t_all = time.time()
