@@ -127,6 +127,42 @@ class VisibleGoalAgent:
         return out
 
 
+class RandomAgent:
+    """Drives a random unicycle arc (speed in [0, ``max_speed``] m/s, turn rate in
+    [-``max_turn_deg``, ``max_turn_deg``] deg/s) and says stop with probability ``stop_prob``; its
+    draws come from each observation's own seed, so a step's decision does not depend on which other
+    episodes share the batch (the runner and a Gymnasium loop give the same episodes)."""
+
+    name = "random"
+
+    def __init__(
+        self,
+        max_speed: float = 0.5,
+        max_turn_deg: float = 60.0,
+        stop_prob: float = 0.05,
+        num_samples: int = 8,
+        horizon: int = DEFAULT_HORIZON,
+        dt: float = 0.5,
+    ) -> None:
+        self.max_speed, self.max_turn_deg, self.stop_prob = float(max_speed), float(max_turn_deg), float(stop_prob)
+        self.num_samples, self.horizon, self.dt = num_samples, horizon, dt
+
+    def act(self, observations: list[Observation]) -> list[Decision]:
+        out = []
+        for o in observations:
+            rng = np.random.default_rng([int(o.seed), 7411])
+            v, w = rng.uniform(0.0, self.max_speed), rng.uniform(-self.max_turn_deg, self.max_turn_deg)
+            text = "stop" if rng.random() < self.stop_prob else "move forward"
+            text = o.instruction or text
+            chunk = unicycle_chunk(v, w, self.horizon, self.dt)
+            out.append(
+                Decision(
+                    text, o.instruction is None, False, parse(text), np.repeat(chunk[None], self.num_samples, 0), 0
+                )
+            )
+        return out
+
+
 def baseline_agents(num_samples: int = 8, horizon: int = DEFAULT_HORIZON, dt: float = 0.5) -> list:
     """The reference agents every closed-loop table shows beside the policies: the ceiling (the
     oracle), an image-blind floor (always "turn left" on a left arc) and the visible-goal rule."""

@@ -49,6 +49,22 @@ def episode_key(ep: ObjectNavEpisode) -> int:
     return zlib.crc32(ep.episode_id.encode())
 
 
+def episode_task(ep: ObjectNavEpisode, seed: int) -> str:
+    """The task text an episode is run with (one phrasing of its goal, drawn from the run's seed)."""
+    return task_text(ep.object_category, np.random.default_rng([seed, episode_key(ep), 1]))
+
+
+def step_rng(seed: int, ep: ObjectNavEpisode, step: int, stream: int) -> np.random.Generator:
+    """The random stream of one control step: ``stream`` 2 = sensor noise of the frame, 3 = the
+    oracle's labeler."""
+    return np.random.default_rng([seed, episode_key(ep), int(step), stream])
+
+
+def sample_seed(seed: int, ep: ObjectNavEpisode, step: int) -> int:
+    """The seed of one control step's sampling noise (``Observation.seed``)."""
+    return int(np.random.SeedSequence([seed, episode_key(ep), int(step), 4]).generate_state(1)[0] >> 1)
+
+
 @dataclass
 class _Env:
     ep: ObjectNavEpisode
@@ -227,7 +243,7 @@ def run_closed_loop(
             env = _Env(
                 ep,
                 worlds.get(ep.scene_id),
-                task_text(ep.object_category, np.random.default_rng([seed, episode_key(ep), 1])),
+                episode_task(ep, seed),
                 None,
                 mode,
             )
@@ -247,9 +263,7 @@ def run_closed_loop(
             try:
                 p = Pose(*env.robot.pose.as_array())
                 t0 = clock()
-                rgb = env.world.renderer(seed=seed).rgb(
-                    p.x, p.y, p.yaw, rng=np.random.default_rng([seed, episode_key(env.ep), env.step, 2])
-                )
+                rgb = env.world.renderer(seed=seed).rgb(p.x, p.y, p.yaw, rng=step_rng(seed, env.ep, env.step, 2))
                 add_time("render", clock() - t0, tm)
                 lab = None
                 if score:
@@ -260,7 +274,7 @@ def run_closed_loop(
                         env.ep.object_category,
                         env.task,
                         env.ep.geodesic_distance,
-                        np.random.default_rng([seed, episode_key(env.ep), env.step, 3]),
+                        step_rng(seed, env.ep, env.step, 3),
                     )
                     add_time("oracle", clock() - t0, tm)
                 if mode == "given" and lab is None:
@@ -270,7 +284,7 @@ def run_closed_loop(
                     Observation(
                         rgb,
                         env.task,
-                        int(np.random.SeedSequence([seed, episode_key(env.ep), env.step, 4]).generate_state(1)[0] >> 1),
+                        sample_seed(seed, env.ep, env.step),
                         instr,
                         lab,
                     )
