@@ -9,7 +9,7 @@ STAMP := $(VENV)/.stamp-install
 GL_DEBS := libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6
 DEMO_OUT ?= runs/demo
 
-.PHONY: setup system-deps demo test test-slow test-openpi lint format bench docs clean
+.PHONY: setup system-deps demo test test-slow test-openpi test-lerobot lint format bench docs clean
 
 setup: system-deps $(STAMP)
 
@@ -48,6 +48,10 @@ test-slow: setup
 # The real openpi-client (0.1.2, from the registry, pins numpy<2) against aqf serve, in a throwaway venv.
 test-openpi: setup
 	$(VENV)/bin/python -m pytest -q -m slow tests/test_serve_openpi.py
+
+# LeRobot 0.4.4 (from the registry, pins torch < 2.11) loads an export, in a throwaway venv.
+test-lerobot: setup
+	$(VENV)/bin/python -m pytest -q -m slow tests/test_lerobot_export.py
 
 # ruff: lint (pyflakes, pycodestyle, import order) and the formatter's check; `make format` rewrites.
 lint: setup

@@ -1,4 +1,4 @@
-"""``aqf data`` commands: generate, inspect, import-habitat, bench."""
+"""``aqf data`` commands: generate, inspect, verify, import-habitat, export-lerobot, bench."""
 
 from __future__ import annotations
 
@@ -119,6 +119,20 @@ def cmd_import_habitat(args) -> int:
     return 0
 
 
+def cmd_export_lerobot(args) -> int:
+    from tqdm import tqdm
+
+    from aqf.data.lerobot_export import export_lerobot
+
+    with tqdm(unit="row", desc="export", disable=args.quiet, dynamic_ncols=True) as bar:
+        s = export_lerobot(args.dir, args.out, fps=args.fps, force=args.force, progress=bar.update)
+    print(
+        f"wrote LeRobot v3.0 dataset {args.out}: {s['episodes']} episodes ({s['recovery_episodes']} recovery), "
+        f"{s['frames']} frames, {s['tasks']} tasks at {s['fps']} fps"
+    )
+    return 0
+
+
 def cmd_bench(args) -> int:
     from aqf.data.bench import TARGETS, run_bench
 
@@ -129,7 +143,9 @@ def cmd_bench(args) -> int:
 
 
 def register(sub) -> None:
-    dsub = add_command_group(sub, "data", "training data: generate, inspect, verify, import-habitat, bench")
+    dsub = add_command_group(
+        sub, "data", "training data: generate, inspect, verify, import-habitat, export-lerobot, bench"
+    )
 
     s = dsub.add_parser("generate", help="generate a sample dataset (Hugging Face datasets, sharded, resumable)")
     add_config_args(s)
@@ -172,6 +188,18 @@ def register(sub) -> None:
     )
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_import_habitat)
+
+    s = dsub.add_parser("export-lerobot", help="write a dataset as a LeRobotDataset v3.0 folder (image features)")
+    s.add_argument("dir", help="dataset directory (made by aqf data generate or import-habitat)")
+    s.add_argument(
+        "--out", required=True, help="LeRobot dataset folder to write (open with LeRobotDataset(id, root=OUT))"
+    )
+    s.add_argument(
+        "--fps", type=positive_int, default=None, help="frame rate (default 1 / data.sampling.sample_every_s)"
+    )
+    s.add_argument("--force", action="store_true", help="replace a non-empty --out folder")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_export_lerobot)
 
     s = dsub.add_parser("bench", help="measure samples/s end to end and labels/s")
     add_config_args(s)
