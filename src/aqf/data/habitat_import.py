@@ -1,29 +1,44 @@
 """Import of recorded Habitat ObjectNav trajectories (e.g. HM3D) into the sample dataset format.
 
-Expected layout of the source directory::
+Layouts of the source directory (both may be combined)::
 
-    SRC/episodes.json.gz                    the Habitat ObjectNav episode file (ObjectNavDatasetV1)
-    SRC/trajectories/<episode_id>/rgb/*.png one RGB frame per recorded step (.png or .jpg, in name order)
-    SRC/trajectories/<episode_id>/poses.json
-        {"position": [[x, y, z], ...],       agent_state.position per step (Habitat frame, y up)
-         "rotation": [[x, y, z, w], ...],    agent_state.rotation per step (quaternion, Habitat order)
-         "time_s": [...],                    optional: seconds of each step (default: step * --step-dt)
-         "geodesic_distance": [...]}         optional: distance to goal per step (progress-to-go)
+    SRC/episodes.json.gz                      one Habitat ObjectNav episode file (ObjectNavDatasetV1), or
+    SRC/<split>.json.gz + SRC/content/<scene>.json.gz   HM3D's layout: an (often empty) top-level file
+                                              and one file per scene (episode ids restart in each)
+    SRC/trajectories/<scene>/<episode_id>/    a recording, keyed by scene (``<scene>`` = the basename of
+                                              the episode's ``scene_id`` up to its first dot) and id
+    SRC/trajectories/<episode_id>/            the older flat key (only when ids are unique)
 
-Poses are converted to our z-up frame (``aqf.sim.episodes``: x = x, y = -z, yaw = heading + pi/2).
-Every ``sample_every_s`` of recorded time becomes one sample: its frame, and the chunk of poses at
-t + k * waypoint_dt interpolated from the recording (steps past the recording's end are padding).
-Without geodesic distances, progress-to-go is the remaining recorded path length over the total.
-Instructions come from the rule labeler's motion rules only (no segmentation is recorded, so no
-landmark can be named); the card states the label source. Episodes without a trajectory folder
-are skipped and counted.
+A recording holds ``rgb/*.png`` (or .jpg), one frame per recorded step in name order, and the
+agent states either in ``poses.json``::
+
+    {"position": [[x, y, z], ...],       agent_state.position per step (Habitat frame, y up)
+     "rotation": [[x, y, z, w], ...],    agent_state.rotation per step (quaternion, Habitat order)
+     "time_s": [...],                    optional: seconds of each step (default: step * --step-dt)
+     "geodesic_distance": [...]}         optional: distance to goal per step (progress-to-go)
+
+or, without ``poses.json``, in the episode's ``reference_replay`` (Habitat-Web / PIRLNav
+demonstrations: a list of ``{"action": ..., "agent_state": {"position": [...], "rotation": [...]}}``,
+one per step). ``aqf sim record`` writes this layout from our simulator.
+
+Rows of a scene-keyed recording get the episode id ``<scene>:<episode_id>``, so ids that Habitat's
+loader renumbers per file do not collide. Poses are converted to our z-up frame (``aqf.sim.episodes``:
+x = x, y = -z, yaw = heading + pi/2). Every ``sample_every_s`` of recorded time becomes one sample: its
+frame, and the chunk of poses at t + k * waypoint_dt interpolated from the recording (steps past the
+recording's end are padding). Without geodesic distances, progress-to-go is the remaining recorded
+path length over the total. Instructions come from the rule labeler's motion rules only (no
+segmentation is recorded, so no landmark can be named); the card states the label source. Episodes
+without a trajectory folder are skipped and counted.
 """
 
 from __future__ import annotations
 
 import io
 import json
+import os
 import time
+from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -37,7 +52,13 @@ from aqf.data.integrity import writer_lock
 from aqf.data.labeler import LabelInput, RuleLabeler
 from aqf.data.tasks import task_text
 from aqf.errors import AQFError
-from aqf.sim.episodes import from_habitat_position, habitat_quat_to_yaw, load_episodes
+from aqf.sim.episodes import (
+    ObjectNavEpisode,
+    episodes_from_json,
+    from_habitat_position,
+    habitat_quat_to_yaw,
+    read_episode_json,
+)
 from aqf.sim.robot import Pose
 
 if TYPE_CHECKING:  # the whole config is only a type hint here
@@ -50,50 +71,143 @@ def _fail(path: Path, what: str) -> store.DatasetFileError:
     return store.DatasetFileError(f"'{path}': {what}")
 
 
-def read_trajectory(folder: Path) -> tuple[list[Path], np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """Frames, (T, 3) poses in our frame, optional times and geodesic distances of one recording."""
-    pfile = folder / "poses.json"
+def poses_from_states(pos, rot, where: str) -> np.ndarray:
+    """(T, 3) poses in our frame from Habitat agent-state positions (T, 3) and rotations (T, 4);
+    errors name ``where``."""
     try:
-        data = json.loads(pfile.read_text())
-    except FileNotFoundError:
-        raise _fail(pfile, "missing (each trajectory needs poses.json)") from None
-    except (OSError, json.JSONDecodeError) as exc:
-        raise _fail(pfile, f"not valid JSON ({exc})") from None
-    if not isinstance(data, dict) or "position" not in data or "rotation" not in data:
-        raise _fail(pfile, "needs 'position' and 'rotation' lists")
-    try:
-        pos = np.asarray(data["position"], dtype=np.float64)
-        rot = np.asarray(data["rotation"], dtype=np.float64)
+        pos = np.asarray(pos, dtype=np.float64)
+        rot = np.asarray(rot, dtype=np.float64)
     except (TypeError, ValueError):
-        raise _fail(pfile, "'position' and 'rotation' must be lists of numbers") from None
+        raise store.DatasetFileError(f"{where}: positions and rotations must be lists of numbers") from None
     if pos.ndim != 2 or pos.shape[1] != 3 or rot.ndim != 2 or rot.shape[1] != 4 or len(pos) != len(rot):
-        raise _fail(pfile, f"'position' must be (T, 3) and 'rotation' (T, 4), got {pos.shape} and {rot.shape}")
+        raise store.DatasetFileError(
+            f"{where}: 'position' must be (T, 3) and 'rotation' (T, 4), got {pos.shape} and {rot.shape}"
+        )
     if len(pos) == 0:
-        raise _fail(pfile, "holds no poses")
+        raise store.DatasetFileError(f"{where}: holds no poses")
     for name, arr in (("position", pos), ("rotation", rot)):
         bad = np.flatnonzero(~np.isfinite(arr).all(axis=1))
         if len(bad):
-            raise _fail(pfile, f"'{name}' has NaN or inf at step {int(bad[0])}")
+            raise store.DatasetFileError(f"{where}: '{name}' has NaN or inf at step {int(bad[0])}")
     norms = np.linalg.norm(rot, axis=1)
     if np.any(norms < 1e-6):
-        raise _fail(pfile, f"'rotation' has a zero quaternion at step {int(np.flatnonzero(norms < 1e-6)[0])}")
-    poses = np.array([[*from_habitat_position(p), habitat_quat_to_yaw(q / n)] for p, q, n in zip(pos, rot, norms)])
-    extras = []
-    for key in ("time_s", "geodesic_distance"):
-        v = data.get(key)
-        if v is None:
-            extras.append(None)
-            continue
-        arr = np.asarray(v, dtype=np.float64)
-        if arr.shape != (len(pos),) or not np.isfinite(arr).all():
-            raise _fail(pfile, f"'{key}' must hold {len(pos)} finite numbers")
-        extras.append(arr)
-    if extras[0] is not None and np.any(np.diff(extras[0]) <= 0):
-        raise _fail(pfile, "'time_s' must be strictly increasing")
+        raise store.DatasetFileError(
+            f"{where}: 'rotation' has a zero quaternion at step {int(np.flatnonzero(norms < 1e-6)[0])}"
+        )
+    return np.array([[*from_habitat_position(p), habitat_quat_to_yaw(q / n)] for p, q, n in zip(pos, rot, norms)])
+
+
+def read_trajectory(
+    folder: Path, replay: tuple[list, list, str] | None = None
+) -> tuple[list[Path], np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Frames, (T, 3) poses in our frame, optional times and geodesic distances of one recording.
+    ``replay``: (positions, rotations, where) of the episode's ``reference_replay``, used when the
+    folder has no ``poses.json``."""
+    pfile = folder / "poses.json"
+    if not pfile.exists() and replay is not None:
+        poses, extras = poses_from_states(replay[0], replay[1], replay[2]), [None, None]
+    else:
+        try:
+            data = json.loads(pfile.read_text())
+        except FileNotFoundError:
+            raise _fail(pfile, "missing (a trajectory needs poses.json or a reference_replay in its episode)") from None
+        except (OSError, json.JSONDecodeError) as exc:
+            raise _fail(pfile, f"not valid JSON ({exc})") from None
+        if not isinstance(data, dict) or "position" not in data or "rotation" not in data:
+            raise _fail(pfile, "needs 'position' and 'rotation' lists")
+        poses = poses_from_states(data["position"], data["rotation"], f"'{pfile}'")
+        extras = []
+        for key in ("time_s", "geodesic_distance"):
+            v = data.get(key)
+            if v is None:
+                extras.append(None)
+                continue
+            arr = np.asarray(v, dtype=np.float64)
+            if arr.shape != (len(poses),) or not np.isfinite(arr).all():
+                raise _fail(pfile, f"'{key}' must hold {len(poses)} finite numbers")
+            extras.append(arr)
+        if extras[0] is not None and np.any(np.diff(extras[0]) <= 0):
+            raise _fail(pfile, "'time_s' must be strictly increasing")
     frames = sorted(p for p in (folder / "rgb").glob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
-    if len(frames) != len(pos):
-        raise _fail(folder / "rgb", f"holds {len(frames)} frames for {len(pos)} poses")
+    if len(frames) != len(poses):
+        raise _fail(folder / "rgb", f"holds {len(frames)} frames for {len(poses)} poses")
     return frames, poses, extras[0], extras[1]
+
+
+@dataclass
+class SourceEpisode:
+    """One episode of the source with where its recording lies. ``key``: the rows' episode id."""
+
+    episode: ObjectNavEpisode
+    key: str
+    folder: Path
+    replay: tuple[list, list, str] | None
+
+
+def scene_key(scene_id: str) -> str:
+    """The scene's folder name under ``trajectories/``: the basename of ``scene_id`` up to its first
+    dot (``hm3d/train/00006-HkseAnWCgqk/HkseAnWCgqk.basis.glb`` -> ``HkseAnWCgqk``)."""
+    name = os.path.basename(str(scene_id))
+    return name.split(".")[0] or name
+
+
+def episode_files(src: Path) -> list[Path]:
+    """The top-level ``*.json.gz`` files of ``src`` and those under ``src/content/``."""
+    content = src / "content"
+    files = sorted(src.glob("*.json.gz")) + (sorted(content.glob("*.json.gz")) if content.is_dir() else [])
+    if not files:
+        raise AQFError(
+            f"no episode file in '{src}': expected episodes.json.gz, or <split>.json.gz with content/<scene>.json.gz"
+        )
+    return files
+
+
+def _replay(raw: dict, where: str) -> tuple[list, list, str] | None:
+    steps = raw.get("reference_replay")
+    if steps is None:
+        return None
+    if not isinstance(steps, list) or not steps:
+        raise store.DatasetFileError(f"{where}: 'reference_replay' must be a non-empty list of steps")
+    pos, rot = [], []
+    for j, step in enumerate(steps):
+        st = step.get("agent_state") if isinstance(step, dict) else None
+        if not isinstance(st, dict) or "position" not in st or "rotation" not in st:
+            raise store.DatasetFileError(f"{where}: reference_replay step {j} has no agent_state position and rotation")
+        pos.append(st["position"])
+        rot.append(st["rotation"])
+    return pos, rot, where
+
+
+def discover_episodes(src: Path) -> tuple[list[SourceEpisode], int]:
+    """(episodes with a recording, number of source episodes) of ``src`` (layouts in the module docstring)."""
+    tdir = src / "trajectories"
+    found: list[tuple[ObjectNavEpisode, dict, Path]] = []
+    for f in episode_files(src):
+        data = read_episode_json(f)
+        for raw, ep in zip(data["episodes"], episodes_from_json(data, f).episodes):
+            found.append((ep, raw, f))
+    ids = Counter(ep.episode_id for ep, _, _ in found)
+    pairs = Counter((scene_key(ep.scene_id), ep.episode_id) for ep, _, _ in found)
+    out = []
+    for ep, raw, f in found:
+        sk = scene_key(ep.scene_id)
+        if pairs[(sk, ep.episode_id)] > 1:
+            raise AQFError(
+                f"'{f}': episode '{ep.episode_id}' of scene '{sk}' appears {pairs[(sk, ep.episode_id)]} times"
+            )
+        where = f"'{f}': episode '{ep.episode_id}' (scene '{sk}')"
+        nested, flat = tdir / sk / ep.episode_id, tdir / ep.episode_id
+        if nested.is_dir():
+            out.append(SourceEpisode(ep, f"{sk}:{ep.episode_id}", nested, _replay(raw, where)))
+        elif flat.is_dir():
+            if ids[ep.episode_id] > 1:
+                scenes = sorted({scene_key(e.scene_id) for e, _, _ in found if e.episode_id == ep.episode_id})
+                raise AQFError(
+                    f"episode id '{ep.episode_id}' belongs to {ids[ep.episode_id]} episodes (scenes {scenes}), so "
+                    f"'{flat}' is ambiguous: key recordings by scene, trajectories/<scene>/<episode_id>"
+                )
+            out.append(SourceEpisode(ep, ep.episode_id, flat, _replay(raw, where)))
+    return out, len(found)
 
 
 def _frame_bytes(path: Path) -> bytes:
@@ -139,12 +253,13 @@ def import_habitat(
         raise AQFError(f"Habitat source '{src}' is not a directory")
     if step_dt <= 0:
         raise AQFError(f"--step-dt must be > 0, got {step_dt}")
-    ep_file = load_episodes(src / "episodes.json.gz").episodes
-    tdir = src / "trajectories"
-    present = [e for e in ep_file if (tdir / e.episode_id).is_dir()]
+    present, n_source = discover_episodes(src)
     if not present:
-        raise AQFError(f"no episode of '{src / 'episodes.json.gz'}' has a folder under '{tdir}'")
-    identity = import_identity(src, split, cfg, step_dt, [e.episode_id for e in present])
+        raise AQFError(
+            f"no episode of '{src}' has a recording under '{src / 'trajectories'}' "
+            "(<scene>/<episode_id>/ or <episode_id>/)"
+        )
+    identity = import_identity(src, split, cfg, step_dt, [e.key for e in present])
     manifest = store.prepare_output(root, identity)
     if manifest is not None and manifest.get("state") == "complete":
         table, _ = store.load_dataset_dir(root, cfg.data.sampling.horizon)
@@ -165,17 +280,15 @@ def import_habitat(
                     bar.update(len(eps))
                     continue
                 rows: dict[str, list] = {k: [] for k in store.features(H)}
-                for ep in eps:
-                    _import_episode(
-                        ep, tdir / ep.episode_id, rows, labeler, cfg.data.sampling, cfg.seed, split, step_dt, dt
-                    )
+                for se in eps:
+                    _import_episode(se, rows, labeler, cfg.data.sampling, cfg.seed, split, step_dt, dt)
                     bar.update(1)
                 store.write_shard(
-                    root, si, rows, H, {"episodes": [e.episode_id for e in eps], "candidates": len(rows["task"])}
+                    root, si, rows, H, {"episodes": [e.key for e in eps], "candidates": len(rows["task"])}
                 )
         stats = {
-            "source_episodes": len(ep_file),
-            "episodes_without_trajectory": len(ep_file) - len(present),
+            "source_episodes": n_source,
+            "episodes_without_trajectory": n_source - len(present),
             "seconds": round(time.time() - t0, 2),
         }
         n = finalize_dataset(root, len(shards), identity, H, stats)
@@ -183,8 +296,7 @@ def import_habitat(
 
 
 def _import_episode(
-    ep,
-    folder: Path,
+    se: SourceEpisode,
     rows: dict,
     labeler: RuleLabeler,
     sampling: SamplingConfig,
@@ -195,13 +307,14 @@ def _import_episode(
 ) -> None:
     """Appends the rows of one episode (``sampling``: how often and how far ahead; ``dt``: the
     waypoint spacing) to ``rows``."""
-    frames, poses, times, geo = read_trajectory(folder)
+    ep = se.episode
+    frames, poses, times, geo = read_trajectory(se.folder, se.replay)
     times = step_dt * np.arange(len(poses)) if times is None else times - times[0]
     if geo is None:
         seg = np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1)
         geo = np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]])
     norm = float(geo[0]) if geo[0] > 1e-6 else 1.0
-    e = int(store.config_digest(ep.episode_id)[:8], 16)  # stable per-episode seed (hash() is salted)
+    e = int(store.config_digest(se.key)[:8], 16)  # stable per-episode seed (hash() is salted)
     task = task_text(ep.object_category, np.random.default_rng([seed, e, 1]))
     every = sampling.sample_every_s
     picks, last = [], -np.inf
@@ -228,7 +341,7 @@ def _import_episode(
             "mask": chunk.mask.tolist(),
             "progress": chunk.progress.tolist(),
             "progress_now": chunk.progress_now,
-            "episode_id": ep.episode_id,
+            "episode_id": se.key,
             "scene_id": ep.scene_id,
             "split": split,
             "domain": "habitat",

@@ -150,7 +150,9 @@ def dataset_fps(manifest: dict | None, fps: int | None) -> int:
         if int(fps) < 1:
             raise ConfigError(f"fps must be >= 1, got {fps}")
         return int(fps)
-    every = ((manifest or {}).get("identity", {}).get("labeling", {}).get("sampling", {})).get("sample_every_s")
+    identity = (manifest or {}).get("identity", {})
+    # generated datasets record it with their labeling, imported ones (import-habitat) at the top
+    every = identity.get("labeling", {}).get("sampling", {}).get("sample_every_s", identity.get("sample_every_s"))
     if every is None:
         raise AQFError("the dataset's manifest records no sampling.sample_every_s: pass --fps")
     rate = 1.0 / float(every)

@@ -10,6 +10,7 @@ from aqf.cli_args import (
     add_config_args,
     add_json_arg,
     bench_command,
+    positive_float,
     positive_int,
     print_bench,
     seed_int,
@@ -129,6 +130,36 @@ def cmd_sim_episodes(args) -> int:
     return 0
 
 
+def cmd_sim_record(args) -> int:
+    from tqdm import tqdm
+
+    from aqf.data.habitat_record import record_habitat
+    from aqf.sim.scenarios import check_scenario
+
+    cfg = _cfg(args)
+    check_scenario(args.scenario)
+    seed = cfg.seed if args.seed is None else args.seed
+    with tqdm(total=args.episodes, desc=f"record {args.scenario}/{args.domain}", unit="ep") as bar:
+        s = record_habitat(
+            args.out,
+            cfg,
+            args.scenario,
+            args.domain,
+            args.episodes,
+            seed,
+            step_dt=args.step_dt,
+            split=args.split,
+            poses_json=args.poses_json,
+            force=args.force,
+            progress=bar.update,
+        )
+    print(
+        f"wrote {s['episodes']} recordings in {s['scenes']} scenes ({s['steps']} steps every {s['step_dt']} s) to "
+        f"{args.out}; import with: aqf data import-habitat {args.out} --step-dt {s['step_dt']} --out DATASET"
+    )
+    return 0
+
+
 def cmd_sim_rollout(args) -> int:
     from tqdm import tqdm
 
@@ -181,7 +212,7 @@ def cmd_sim_bench(args) -> int:
 
 
 def register(sub) -> None:
-    ssub = add_command_group(sub, "sim", "the MuJoCo ObjectNav simulator: render, rollout, episodes, bench")
+    ssub = add_command_group(sub, "sim", "the MuJoCo ObjectNav simulator: render, rollout, episodes, record, bench")
     s = ssub.add_parser("render", help="first-person PNG and top-down map of a scene or episode")
     add_config_args(s)
     _add_source_args(s)
@@ -206,6 +237,18 @@ def register(sub) -> None:
     s.add_argument("--episodes", type=positive_int, default=10)
     s.add_argument("--out", required=True, help="output file (.json.gz)")
     s.set_defaults(func=cmd_sim_episodes)
+    s = ssub.add_parser("record", help="expert recordings in HM3D's Habitat layout (what import-habitat reads)")
+    add_config_args(s)
+    s.add_argument("--scenario", default="objectnav", help="scenario name (default objectnav)")
+    s.add_argument("--domain", default="train")
+    s.add_argument("--seed", type=seed_int, default=None)
+    s.add_argument("--episodes", type=positive_int, default=4)
+    s.add_argument("--split", default="train", help="name of the top-level <split>.json.gz (default train)")
+    s.add_argument("--step-dt", type=positive_float, default=0.5, help="seconds between recorded steps (default 0.5)")
+    s.add_argument("--poses-json", action="store_true", help="also write poses.json (times, geodesic distances)")
+    s.add_argument("--force", action="store_true", help="replace a non-empty --out folder")
+    s.add_argument("--out", required=True, help="output folder")
+    s.set_defaults(func=cmd_sim_record)
     s = ssub.add_parser("bench", help="measure render FPS, collision checks, planning and scene build")
     add_config_args(s)
     add_json_arg(s, "runs/bench/sim_bench.json")

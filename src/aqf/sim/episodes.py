@@ -145,15 +145,24 @@ class EpisodeFile:
     meta: dict
 
 
-def load_episodes(path: str | os.PathLike) -> EpisodeFile:
-    """Reads a file written by :func:`save_episodes` (or a Habitat ObjectNav file with our blocks)."""
+def read_episode_json(path: str | os.PathLike):
+    """The decoded JSON of a ``.json.gz`` episode file."""
     p = Path(path)
     if not p.is_file():
         raise EpisodeFileError(f"episode file '{p}' does not exist")
     try:
-        data = json.loads(gzip.decompress(p.read_bytes()).decode("utf-8"))
+        return json.loads(gzip.decompress(p.read_bytes()).decode("utf-8"))
     except (OSError, EOFError, gzip.BadGzipFile, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise EpisodeFileError(f"episode file '{p}' is not valid gzipped JSON ({type(exc).__name__}: {exc})") from None
+
+
+def load_episodes(path: str | os.PathLike) -> EpisodeFile:
+    """Reads a file written by :func:`save_episodes` (or a Habitat ObjectNav file with our blocks)."""
+    return episodes_from_json(read_episode_json(path), Path(path))
+
+
+def episodes_from_json(data, p: str | os.PathLike) -> EpisodeFile:
+    """The episodes of a decoded episode file (``p`` names it in errors)."""
     if not isinstance(data, dict) or not isinstance(data.get("episodes"), list):
         raise EpisodeFileError(f"episode file '{p}' has no 'episodes' list (not an ObjectNav dataset)")
     eps = []
