@@ -43,6 +43,7 @@ nav:
   - Guide:
       - Simulator: guide/simulator.md
       - Training data: guide/data.md
+      - LeRobot, Gymnasium, Habitat: guide/interop.md
       - Backbone: guide/backbone.md
       - Policy: guide/policy.md
       - Evaluation: guide/evaluation.md
