@@ -80,7 +80,30 @@ class ConstantAgent:
         ]
 
 
-class VisibleGoalAgent:
+class RuleAgent:
+    """A scripted agent whose rule, :meth:`decide`, maps one observation to (instruction, (H, 4)
+    chunk); a given instruction replaces the rule's, and every sample is the chunk."""
+
+    def __init__(self, num_samples: int = 8, horizon: int = DEFAULT_HORIZON, dt: float = 0.5) -> None:
+        self.num_samples, self.horizon, self.dt = num_samples, horizon, dt
+
+    def decide(self, o: Observation) -> tuple[str, np.ndarray]:
+        raise NotImplementedError
+
+    def act(self, observations: list[Observation]) -> list[Decision]:
+        out = []
+        for o in observations:
+            text, chunk = self.decide(o)
+            text = o.instruction or text
+            out.append(
+                Decision(
+                    text, o.instruction is None, False, parse(text), np.repeat(chunk[None], self.num_samples, 0), 0
+                )
+            )
+        return out
+
+
+class VisibleGoalAgent(RuleAgent):
     """The visible-goal rule: when an instance of the task's goal category is segmented in view
     (privileged, from the oracle's segmentation), turn towards it ("move towards the {goal}", a unicycle
     arc whose turn rate closes the bearing in 2 s), and call stop once it is within ``stop_distance``
@@ -96,8 +119,8 @@ class VisibleGoalAgent:
         horizon: int = DEFAULT_HORIZON,
         dt: float = 0.5,
     ) -> None:
+        super().__init__(num_samples, horizon, dt)
         self.stop_distance, self.straight_deg = float(stop_distance), float(straight_deg)
-        self.num_samples, self.horizon, self.dt = num_samples, horizon, dt
 
     def decide(self, o: Observation) -> tuple[str, np.ndarray]:
         from aqf.data.grammar import OBJECT_NOUNS
@@ -114,20 +137,8 @@ class VisibleGoalAgent:
         rate = 0.0 if abs(deg) <= self.straight_deg else float(np.clip(deg / 2.0, -90.0, 90.0))
         return f"move towards the {OBJECT_NOUNS[category][0]}", unicycle_chunk(0.4, rate, self.horizon, self.dt)
 
-    def act(self, observations: list[Observation]) -> list[Decision]:
-        out = []
-        for o in observations:
-            text, chunk = self.decide(o)
-            text = o.instruction or text
-            out.append(
-                Decision(
-                    text, o.instruction is None, False, parse(text), np.repeat(chunk[None], self.num_samples, 0), 0
-                )
-            )
-        return out
 
-
-class RandomAgent:
+class RandomAgent(RuleAgent):
     """Drives a random unicycle arc (speed in [0, ``max_speed``] m/s, turn rate in
     [-``max_turn_deg``, ``max_turn_deg``] deg/s) and says stop with probability ``stop_prob``; its
     draws come from each observation's own seed, so a step's decision does not depend on which other
@@ -144,23 +155,14 @@ class RandomAgent:
         horizon: int = DEFAULT_HORIZON,
         dt: float = 0.5,
     ) -> None:
+        super().__init__(num_samples, horizon, dt)
         self.max_speed, self.max_turn_deg, self.stop_prob = float(max_speed), float(max_turn_deg), float(stop_prob)
-        self.num_samples, self.horizon, self.dt = num_samples, horizon, dt
 
-    def act(self, observations: list[Observation]) -> list[Decision]:
-        out = []
-        for o in observations:
-            rng = np.random.default_rng([int(o.seed), 7411])
-            v, w = rng.uniform(0.0, self.max_speed), rng.uniform(-self.max_turn_deg, self.max_turn_deg)
-            text = "stop" if rng.random() < self.stop_prob else "move forward"
-            text = o.instruction or text
-            chunk = unicycle_chunk(v, w, self.horizon, self.dt)
-            out.append(
-                Decision(
-                    text, o.instruction is None, False, parse(text), np.repeat(chunk[None], self.num_samples, 0), 0
-                )
-            )
-        return out
+    def decide(self, o: Observation) -> tuple[str, np.ndarray]:
+        rng = np.random.default_rng([int(o.seed), 7411])
+        v, w = rng.uniform(0.0, self.max_speed), rng.uniform(-self.max_turn_deg, self.max_turn_deg)
+        text = "stop" if rng.random() < self.stop_prob else "move forward"
+        return text, unicycle_chunk(v, w, self.horizon, self.dt)
 
 
 def baseline_agents(num_samples: int = 8, horizon: int = DEFAULT_HORIZON, dt: float = 0.5) -> list:
