@@ -77,7 +77,8 @@ class ObjectNavEnv(gym.Env):
         preset / overrides / config: the settings (simulator, labeler, caps); ``config`` wins.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
+    # one frame per control step: execute_steps (4) waypoints of waypoint_dt (0.5 s) at the defaults
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 0.5}
 
     def __init__(
         self,
