@@ -27,7 +27,6 @@ For real Habitat data, the same layout comes from habitat-sim (a sketch; ``env``
 from __future__ import annotations
 
 import dataclasses
-import gzip
 import json
 import shutil
 import tempfile
@@ -38,12 +37,8 @@ import numpy as np
 
 from aqf.data.habitat_import import scene_key
 from aqf.errors import AQFError, ConfigError
+from aqf.io import atomic_write_json
 from aqf.sim.episodes import episodes_to_json, to_habitat_position, yaw_to_habitat_quat
-
-
-def _write_json_gz(path: Path, data: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(gzip.compress(json.dumps(data).encode("utf-8")))
 
 
 def record_habitat(
@@ -128,9 +123,11 @@ def record_habitat(
                 steps += len(poses)
                 if progress:
                     progress(1)
-            _write_json_gz(tmp / "content" / f"{sk}.json.gz", {"episodes": content, "goals_by_category": goals})
+            atomic_write_json(
+                tmp / "content" / f"{sk}.json.gz", {"episodes": content, "goals_by_category": goals}, indent=None
+            )
         top = episodes_to_json([], {}, {"recorded_by": "aqf sim record", "step_dt": step_dt, "scenario": scenario})
-        _write_json_gz(tmp / f"{split}.json.gz", top)
+        atomic_write_json(tmp / f"{split}.json.gz", top, indent=None)
         if out.exists():
             shutil.rmtree(out)
         tmp.rename(out)

@@ -38,7 +38,6 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from aqf.data.chunks import DEFAULT_HORIZON
 from aqf.eval.closed_loop import episode_task, sample_seed, step_rng, stop_rule
 from aqf.eval.oracle import Oracle
 from aqf.model.decision import Decision, Observation
@@ -106,7 +105,7 @@ class ObjectNavEnv(gym.Env):
         self.scenario, self.domain, self.seed_value = scenario, domain, int(seed)
         self.mode, self.privileged, self.render_mode = mode, bool(privileged), render_mode
         self.cc = self.cfg.eval.closed_loop
-        self.horizon = int(self.cfg.policy.head.horizon or DEFAULT_HORIZON)
+        self.horizon = int(self.cfg.policy.head.horizon)
         self.episodes, self.worlds, self.generation = generate_episodes(
             scenario, domain, int(episodes), self.seed_value, self.cfg.sim
         )
