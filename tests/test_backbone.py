@@ -99,6 +99,39 @@ def test_labels_cover_exactly_the_instruction_span(bb):
     assert bb.tokenizer.decode(cap.input_ids[cap.labels != IGNORE]) == "a sofa ahead<|im_end|>"
 
 
+def test_the_builders_frame_path_gives_the_processors_values_bit_for_bit(bb):
+    """The builder skips the processor's call (its own PIL resize, lookup-table normalisation,
+    cached token ids); frames that need a resize or none must both equal its output exactly."""
+    from PIL import Image
+
+    sb = SequenceBuilder(bb.processor, CFG)
+    rng = np.random.default_rng(3)
+    cases = [((140, 140, 3), True), ((112, 168, 3), True), ((224, 224, 3), False), ((200, 150, 3), False)]
+    cases += [((30, 44, 3), False)]  # up to the 3,136 px minimum; the others fit or shrink into 19,600
+    for (shape, fast), task in zip(cases * 2, ["find the fridge"] * 5 + ["go to the chair"] * 5):
+        rgb = rng.integers(0, 256, shape, dtype=np.uint8)
+        assert (sb._patcher.target_size(*shape[:2]) == shape[:2]) == fast
+        for enc in (sb.encode_prompt(rgb, task), sb.encode_prompt(rgb, task)):  # the second from the cache
+            ref = bb.processor(text=[sb.prompt_text(task)], images=[Image.fromarray(rgb)], return_tensors="pt")
+            assert enc.pixel_values.dtype == ref["pixel_values"].dtype
+            assert torch.equal(enc.pixel_values, ref["pixel_values"])
+            assert torch.equal(enc.input_ids, ref["input_ids"][0])
+            assert torch.equal(enc.mm_token_type_ids, ref["mm_token_type_ids"][0])
+            assert torch.equal(enc.image_grid_thw, ref["image_grid_thw"])
+        full = sb.encode(rgb, task, "veer slightly left")
+        ref = bb.processor(
+            text=[sb.prompt_text(task) + sb.instruction_target("veer slightly left")],
+            images=[Image.fromarray(rgb)],
+            return_tensors="pt",
+        )
+        assert torch.equal(full.input_ids, ref["input_ids"][0]) and torch.equal(full.pixel_values, ref["pixel_values"])
+    # cached ids are handed out as copies: editing one encoding leaves the next intact
+    rgb = rng.integers(0, 256, (140, 140, 3), dtype=np.uint8)
+    a = sb.encode_prompt(rgb, "find the fridge")
+    a.input_ids[:] = 0
+    assert int(sb.encode_prompt(rgb, "find the fridge").input_ids.sum()) > 0
+
+
 def test_sequence_and_image_errors(bb):
     sb = SequenceBuilder(bb.processor, BackboneConfig(min_pixels=3136, max_pixels=19600, max_length=40))
     with pytest.raises(AQFError, match="exceeds backbone.max_length = 40"):

@@ -79,3 +79,55 @@ def visual_tokens(processor, height: int, width: int) -> int:
         height, width, factor=factor, min_pixels=ip.size["shortest_edge"], max_pixels=ip.size["longest_edge"]
     )
     return (h // factor) * (w // factor)
+
+
+class FramePatcher:
+    """The image processor's ``pixel_values`` and ``image_grid_thw`` for one RGB uint8 frame, bit for
+    bit, without the processor's per-call work.
+
+    ``Qwen2VLImageProcessorPil`` validates and converts its input, resizes with PIL, rescales in
+    float64, normalises in float32 and patchifies: 3-6 ms for a 224x224 frame on this project's CPU,
+    a tenth of one robot's control step. Here the resize is the same PIL call (same filter, skipped
+    when the size already fits, as PIL itself does); a uint8 channel takes only 256 values, so the
+    rescale and normalisation are a per-channel lookup table computed with the processor's own
+    float operations; the patch layout is the processor's reshape."""
+
+    def __init__(self, image_processor) -> None:
+        ip = image_processor
+        self.patch, self.merge, self.temporal = int(ip.patch_size), int(ip.merge_size), int(ip.temporal_patch_size)
+        self.image_processor = ip  # its pixel budget is read at each call (loading may set it later)
+        values = np.arange(256, dtype=np.uint8)[None, :].repeat(3, 0)  # (C, 256), what rescale sees
+        lut = values.astype(np.float64) * ip.rescale_factor if ip.do_rescale else values
+        lut = lut.astype(np.float32)
+        if ip.do_normalize:  # as transformers' normalize: float32 (x - mean) / std per channel
+            mean = np.array(ip.image_mean, dtype=np.float32)[:, None]
+            std = np.array(ip.image_std, dtype=np.float32)[:, None]
+            lut = (lut - mean) / std
+        self.lut = np.ascontiguousarray(lut, dtype=np.float32)  # (C, 256)
+
+    def target_size(self, height: int, width: int) -> tuple[int, int]:
+        from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import smart_resize
+
+        ip = self.image_processor
+        if not ip.do_resize:
+            return height, width
+        lo, hi = ip.size["shortest_edge"], ip.size["longest_edge"]
+        return smart_resize(height, width, factor=self.patch * self.merge, min_pixels=lo, max_pixels=hi)
+
+    def __call__(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``frame``: (H, W, 3) uint8 (see :func:`check_image`). Returns pixel values
+        (grid_h * grid_w, 3 * temporal * patch^2), float32, and the grid (1, 3) int64."""
+        from PIL import Image
+
+        H, W = self.target_size(*frame.shape[:2])
+        if (H, W) != frame.shape[:2]:  # transformers' resize: PIL, the processor's filter, no reducing gap
+            resample = self.image_processor.resample
+            frame = np.asarray(Image.fromarray(frame).resize((W, H), resample=resample, reducing_gap=None))
+        p, m, t = self.patch, self.merge, self.temporal
+        image = np.stack([self.lut[c][frame[:, :, c]] for c in range(3)])  # (C, H, W) float32
+        gh, gw = H // p, W // p
+        patches = image.reshape(3, gh // m, m, p, gw // m, m, p).transpose(
+            1, 4, 2, 5, 0, 3, 6
+        )  # (gh, gw, mh, mw, C, ph, pw)
+        patches = np.broadcast_to(patches[:, :, :, :, :, None], (*patches.shape[:5], t, p, p))
+        return patches.reshape(gh * gw, 3 * t * p * p), np.array([[1, gh, gw]], dtype=np.int64)

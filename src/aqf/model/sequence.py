@@ -20,7 +20,7 @@ import torch
 
 from aqf.errors import AQFError
 from aqf.model.configuration_backbone import BackboneConfig
-from aqf.model.processor import check_image
+from aqf.model.processor import FramePatcher, check_image
 from aqf.model.tokenizer import IM_END, INSTR_END, INSTR_START, token_ids
 from aqf.text_rules import check_plain_text
 
@@ -40,10 +40,14 @@ class Encoded:
 
 
 class SequenceBuilder:
+    TOKEN_CACHE_SIZE = 4096  # distinct (text, visual tokens) pairs whose token ids are kept
+
     def __init__(self, processor, cfg: BackboneConfig | None = None) -> None:
         self.processor = processor
         self.cfg = cfg or BackboneConfig()
         self.ids = token_ids(processor.tokenizer)
+        self._patcher = FramePatcher(processor.image_processor)
+        self._token_ids: dict[tuple[str, int], tuple[torch.Tensor, torch.Tensor]] = {}
 
     def prompt_text(self, prompt: str) -> str:
         check_plain_text(prompt, "the task text")
@@ -60,10 +64,27 @@ class SequenceBuilder:
         return f"{INSTR_START}{instruction}{INSTR_END}"
 
     def _run(self, text: str, image) -> dict:
+        """The processor's output for one text with one image, bit for bit: the pixels from
+        :class:`FramePatcher`, and the token ids - which depend on the image only through its number
+        of visual tokens - from the processor, kept per (text, tokens) after the first call. The
+        processor's own call cost 3-6 ms per control step, a tenth of one robot's step."""
         from PIL import Image
 
-        img = Image.fromarray(check_image(image))
-        return self.processor(text=[text], images=[img], return_tensors="pt")
+        arr = check_image(image)
+        pixel_values, grid = self._patcher(arr)
+        key = (text, int(grid.prod()))
+        ids = self._token_ids.get(key)
+        if ids is None:
+            enc = self.processor(text=[text], images=[Image.fromarray(arr)], return_tensors="pt")
+            ids = self._token_ids[key] = (enc["input_ids"], enc["mm_token_type_ids"])
+            if len(self._token_ids) > self.TOKEN_CACHE_SIZE:  # oldest first (dicts keep insertion order)
+                del self._token_ids[next(iter(self._token_ids))]
+        return {
+            "input_ids": ids[0].clone(),
+            "mm_token_type_ids": ids[1].clone(),
+            "pixel_values": torch.from_numpy(pixel_values),  # reshaped from a broadcast: its own copy
+            "image_grid_thw": torch.from_numpy(grid),
+        }
 
     def encode_prompt(self, image, prompt: str) -> Encoded:
         """The prompt alone (for generation): no labels."""
