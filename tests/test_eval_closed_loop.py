@@ -2,6 +2,7 @@
 per-step logs with a real (untrained) policy, crashed environments, and the probe runner."""
 
 import dataclasses
+import warnings
 
 import numpy as np
 import pytest
@@ -311,6 +312,31 @@ def test_compiled_single_observation_path_matches_eager_and_falls_back(small_pol
     np.testing.assert_allclose(d.samples, eager.samples, atol=1e-6)
 
 
+def test_compiled_interface_takes_any_instruction_length_without_recompiling(small_policy, suite):
+    """A robot's instructions change length from step to step; a recompilation would stall a
+    control step for seconds (or, where it fails, drop the agent to eager)."""
+    import torch
+
+    from aqf.eval.agents import Observation
+
+    model, c = small_policy
+    eps, worlds = suite
+    rgb = worlds[eps[0].scene_id].renderer(seed=0).rgb(*eps[0].start, rng=np.random.default_rng(0))
+    texts = ["turn left", "stop", "move towards the chair on the left", "go through the door"]
+    lengths = {len(model.processor.tokenizer(t, add_special_tokens=False)["input_ids"]) for t in texts}
+    assert len(lengths) >= 3  # the instructions really differ in length
+    agent = PolicyAgent(model, "compiled", num_samples=2, compile=True)
+    eager = PolicyAgent(model, "eager", num_samples=2)
+    agent.act([Observation(rgb, "find the chair", 1, texts[0])])  # compiles
+    with torch._dynamo.config.patch(error_on_recompile=True), warnings.catch_warnings():
+        warnings.simplefilter("error")  # a failed compile would warn and fall back to eager
+        for i, text in enumerate(texts[1:]):
+            obs = [Observation(rgb, "find the chair", 2 + i, text)]
+            got, want = agent.act(obs)[0], eager.act(obs)[0]
+            np.testing.assert_allclose(got.samples, want.samples, atol=1e-4)
+    assert agent.compile and agent._compiled is not None
+
+
 def test_latency_variants_change_one_thing_and_restore_it(small_policy):
     import torch
 
@@ -325,6 +351,7 @@ def test_latency_variants_change_one_thing_and_restore_it(small_policy):
         agent.sampling_steps,
         agent.num_samples,
         agent.compile,
+        agent.dynamic_instruction_length,
         [m.matmul_below for m in convs],
     )
     before = state()
@@ -334,8 +361,42 @@ def test_latency_variants_change_one_thing_and_restore_it(small_policy):
             seen[v] = state()
         assert state() == before, v
     assert seen["ddim_steps=4"][1] == 4 and seen["samples=1"][2] == 1 and seen["threads=1"][0] == 1
-    assert seen["eager"][3] is False and seen["conv=torch"][4] == [0] * len(convs)
+    assert seen["eager"][3] is False and seen["conv=torch"][5] == [0] * len(convs)
+    assert seen["interface=static"][4] is False and seen["interface=static"][3] is True
     assert seen["as_configured"] == before
     with pytest.raises(ValueError, match="unknown latency variant"):
         with _variant(agent, model, "warp=9"):
             pass
+
+
+def test_variant_rounds_report_medians_and_paired_ratios(monkeypatch):
+    """Rounds of every variant in turn: the median rate, each round's rate, the median of the ratios
+    to the same round's configured loop; a variant that fails is reported once and skipped after."""
+    import contextlib
+
+    from aqf.eval import bench
+
+    monkeypatch.setattr(bench, "VARIANTS", ("as_configured", "eager", "broken"))
+    speed = {"as_configured": 10.0, "eager": 8.0}
+    drift = iter([1.0, 1.0, 1.0, 1.0, 2.0, 2.0, 2.0, 2.0, 0.5, 0.5, 0.5, 0.5])  # per call (warm-up, timed)
+    current = {}
+
+    @contextlib.contextmanager
+    def fake_variant(agent, model, name):
+        if name == "broken":
+            raise RuntimeError("no C compiler\nmore")
+        current["v"] = name
+        yield
+
+    def fake_rate(agent, cfg, episodes, worlds, steps, score=False):
+        return speed[current["v"]] * next(drift), {"diffusion_sampling": 20.0}
+
+    monkeypatch.setattr(bench, "_variant", fake_variant)
+    monkeypatch.setattr(bench, "single_env_rate", fake_rate)
+    table = bench.variant_table(None, None, None, [], {}, 5, repeats=3)
+    assert table["as_configured"]["runs"] == [10.0, 20.0, 5.0] and table["as_configured"]["control_steps_per_s"] == 10.0
+    assert table["eager"]["runs"] == [8.0, 16.0, 4.0] and table["eager"]["ratio"] == pytest.approx(0.8)
+    assert table["as_configured"]["ratio"] == 1.0 and table["eager"]["ms_diffusion_sampling"] == 20.0
+    assert table["broken"] == {"failed": "RuntimeError: no C compiler"}
+    with pytest.raises(ValueError, match="repeats must be >= 1"):
+        bench.run_bench(None, repeats=0)

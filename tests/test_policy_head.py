@@ -100,6 +100,32 @@ def test_bad_head_settings_are_refused():
         DiffusionHeadConfig(horizon=6, down_dims=(8, 16, 32))
 
 
+def test_the_matmul_transposed_convolution_equals_torchs_and_trains_through_torchs():
+    from aqf.model.policy.denoiser import ConvTranspose1d
+
+    torch.manual_seed(0)
+    for kw in (
+        {"kernel_size": 4, "stride": 2, "padding": 1},  # the U-Net's upsampling
+        {"kernel_size": 3, "stride": 1, "padding": 1},
+        {"kernel_size": 4, "stride": 2, "padding": 0, "bias": False},
+    ):
+        c = ConvTranspose1d(5, 7, matmul_below=64, **kw)
+        ref = torch.nn.ConvTranspose1d(5, 7, **kw)
+        ref.load_state_dict(c.state_dict())  # same parameters and keys
+        for L in (1, 2, 5):
+            x = torch.randn(3, 5, L)
+            with torch.no_grad():
+                got, want = c(x), ref(x)
+            assert got.shape == want.shape
+            assert torch.allclose(got, want, atol=1e-6), (kw, L)
+        x = torch.randn(3, 5, 4, requires_grad=True)
+        c(x).sum().backward()  # gradients on: torch's kernel
+        assert x.grad is not None and c.weight.grad is not None
+    with torch.no_grad():  # an explicit output size is torch's business
+        c = ConvTranspose1d(5, 7, 4, stride=2, padding=1, matmul_below=64)
+        assert c(torch.randn(1, 5, 3), output_size=[7]).shape == (1, 7, 7)
+
+
 def test_small_gradient_free_batches_take_the_matmul_convolution_with_the_same_result():
     from aqf.model.policy.denoiser import Conv1d
 

@@ -51,6 +51,7 @@ def _runner(part: str, cfg, checkpoints: list[str], quick: bool):
             single_env_steps=8 if quick else 40,
             variants=not quick,
             compile=not quick,
+            repeats=1 if quick else 3,
         )
     from aqf.serve.bench import run_bench
 

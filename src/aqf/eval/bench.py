@@ -17,11 +17,14 @@ shifted domain run with generated instructions and ``envs`` environments per bat
 * ``{df,aqf}_single_env_control_steps_per_s``: one environment, generated instructions, no
   oracle - one robot's loop, as ``aqf serve`` runs it (``torch.compile``-d interface and denoiser
   unless ``compile`` is off; the compilation is in ``{df,aqf}_single_env_warmup_s``) - and its
-  stage breakdown ``{df,aqf}_single_env_ms``;
+  stage breakdown ``{df,aqf}_single_env_ms``; the rate is the median of ``repeats`` timings and
+  more (``*_runs``: the first timing, then the configured loop of each round of variants);
   ``single_env_control_steps_per_s`` is the slower of the models (target >= 15);
 * ``{df,aqf}_single_env_variants``: the same loop with one change at a time (threads, the U-Net's
-  convolution path, eager instead of compiled, fewer DDIM steps, fewer samples, the oracle
-  switched on), each as control steps/s and as a ratio to the configured loop of the same run.
+  convolution path, eager instead of compiled, the compiled interface with a static instruction
+  length - it recompiles when the length changes, as before the length was marked dynamic - fewer
+  DDIM steps, fewer samples, the oracle switched on), in ``repeats`` interleaved rounds, each as
+  the median control steps/s and the median ratio to the configured loop of the same round.
 
 Closed-loop quality against the sampler's cost is ``aqf eval sampler-sweep``.
 """
@@ -32,6 +35,7 @@ import contextlib
 import copy
 import platform
 import resource
+import statistics
 import time
 
 import torch
@@ -106,10 +110,11 @@ def single_env_rate(agent, cfg, episodes, worlds, control_steps: int, score: boo
 @contextlib.contextmanager
 def _variant(agent, model, name: str):
     """One change against the configured single-environment loop (restored on exit)."""
-    from aqf.model.policy.denoiser import Conv1d
+    from aqf.model.policy.denoiser import Conv1d, ConvTranspose1d
 
     threads, steps, samples, compiled = torch.get_num_threads(), agent.sampling_steps, agent.num_samples, agent.compile
-    convs = [(m, m.matmul_below) for m in model.head.denoiser.modules() if isinstance(m, Conv1d)]
+    dynamic = agent.dynamic_instruction_length
+    convs = [(m, m.matmul_below) for m in model.head.denoiser.modules() if isinstance(m, (Conv1d, ConvTranspose1d))]
     try:
         key, _, value = name.partition("=")
         if key == "threads":
@@ -124,12 +129,18 @@ def _variant(agent, model, name: str):
                 m.matmul_below = 0
         elif key == "eager":
             agent.compile = False
+        elif key == "interface" and value == "static":  # the compiled interface before its length was
+            torch._dynamo.reset()  # marked dynamic: recompiles at new lengths (fresh caches)
+            agent.dynamic_instruction_length, agent._compiled = False, None
         elif key not in ("as_configured", "oracle"):
             raise ValueError(f"unknown latency variant '{name}'")
         yield
     finally:
         torch.set_num_threads(threads)
         agent.sampling_steps, agent.num_samples = steps, samples
+        if agent.dynamic_instruction_length != dynamic:
+            torch._dynamo.reset()
+            agent.dynamic_instruction_length, agent._compiled = dynamic, None
         for m, below in convs:
             m.matmul_below = below
         agent.compile = compiled
@@ -140,6 +151,7 @@ VARIANTS = (
     "as_configured",
     "oracle",
     "eager",
+    "interface=static",
     "conv=torch",
     "threads=1",
     "threads=2",
@@ -150,6 +162,49 @@ VARIANTS = (
 )
 
 
+def variant_table(agent, model, cfg, episodes, worlds, control_steps: int, repeats: int) -> dict:
+    """Every variant of :data:`VARIANTS`, ``repeats`` rounds of all of them in turn, so that a drift
+    of the machine's speed hits each variant alike. Per variant: the median control steps/s, each
+    round's rate (``runs``), and the median over rounds of its ratio to the same round's configured
+    loop (``ratio``)."""
+    from tqdm import tqdm
+
+    runs: dict[str, list[float]] = {v: [] for v in VARIANTS}
+    sampling: dict[str, list[float]] = {v: [] for v in VARIANTS}
+    failed: dict[str, str] = {}
+    name = getattr(agent, "name", "policy")
+    bar = tqdm(total=repeats * len(VARIANTS), desc=f"{name}: one-robot variants", unit="variant", disable=None)
+    for _ in range(repeats):
+        for v in VARIANTS:
+            bar.update(1)
+            if v in failed:
+                continue
+            try:
+                with _variant(agent, model, v):
+                    single_env_rate(agent, cfg, episodes, worlds, 2)  # warm-up (and any compilation)
+                    rv, sv = single_env_rate(agent, cfg, episodes, worlds, control_steps, score=v == "oracle")
+            except Exception as exc:  # noqa: BLE001 — e.g. torch.compile without a C compiler
+                failed[v] = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
+                continue
+            runs[v].append(rv)
+            sampling[v].append(sv.get("diffusion_sampling", 0.0))
+    bar.close()
+    table: dict = {}
+    base = runs["as_configured"]
+    for v in VARIANTS:
+        if v in failed:
+            table[v] = {"failed": failed[v]}
+            continue
+        ratios = [r / b for r, b in zip(runs[v], base)] if base else []
+        table[v] = {
+            "control_steps_per_s": statistics.median(runs[v]),
+            "runs": runs[v],
+            "ratio": statistics.median(ratios) if ratios else None,
+            "ms_diffusion_sampling": statistics.median(sampling[v]),
+        }
+    return table
+
+
 def run_bench(
     cfg,
     checkpoints: list[str] | None = None,
@@ -158,7 +213,12 @@ def run_bench(
     single_env_steps: int = 40,
     variants: bool = True,
     compile: bool = True,
+    repeats: int = 3,
 ) -> dict:
+    """The batched closed loop and one robot's loop per model (see the module docstring);
+    ``repeats`` timings of the single-environment loop and of each variant, medians reported."""
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
     from aqf.model.agent import PolicyAgent
     from aqf.sim.scenarios import generate_episodes
 
@@ -169,6 +229,7 @@ def run_bench(
         "machine": platform.machine(),
         "episodes": episodes,
         "envs": envs,
+        "single_env_repeats": repeats,
         "scenario": "door_obstacle",
         "domain": "shifted",
     }
@@ -200,24 +261,19 @@ def run_bench(
             res[f"{short}_single_env_warmup_s"] = time.perf_counter() - t0
             rate, stages = single_env_rate(robot, mcfg, eps, worlds, single_env_steps)
             res[f"{short}_single_env_compiled"] = robot.compile
-            res[f"{short}_single_env_control_steps_per_s"] = rate
             res[f"{short}_single_env_ms"] = {k: round(v, 2) for k, v in stages.items()}
+            configured = [rate]
             if variants:
-                table = {}
-                for v in VARIANTS:
-                    try:
-                        with _variant(robot, model, v):
-                            single_env_rate(robot, mcfg, eps, worlds, 2)  # warm-up (and compilation)
-                            rv, sv = single_env_rate(robot, mcfg, eps, worlds, single_env_steps, score=v == "oracle")
-                    except Exception as exc:  # noqa: BLE001 — e.g. torch.compile without a C compiler
-                        table[v] = {"failed": f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"}
-                        continue
-                    table[v] = {
-                        "control_steps_per_s": rv,
-                        "ratio": rv / table["as_configured"]["control_steps_per_s"] if table else 1.0,
-                        "ms_diffusion_sampling": sv.get("diffusion_sampling", 0.0),
-                    }
+                table = variant_table(robot, model, mcfg, eps, worlds, single_env_steps, repeats)
                 res[f"{short}_single_env_variants"] = table
+                configured += table["as_configured"].get("runs", [])
+            else:
+                configured += [
+                    single_env_rate(robot, mcfg, eps, worlds, single_env_steps)[0] for _ in range(repeats - 1)
+                ]
+            # the median of every timing of the configured loop: single runs vary +-20% on a shared VM
+            res[f"{short}_single_env_control_steps_per_s"] = statistics.median(configured)
+            res[f"{short}_single_env_control_steps_per_s_runs"] = configured
     finally:
         for w in worlds.values():
             w.close()

@@ -166,6 +166,7 @@ def cmd_bench_inference(args) -> int:
             single_env_steps=args.single_env_steps,
             variants=not args.no_variants,
             compile=not args.eager,
+            repeats=args.repeats,
         ),
     )
 
@@ -259,6 +260,12 @@ def register_bench(bsub) -> None:
         type=positive_int,
         default=40,
         help="control steps of each single-environment latency measurement",
+    )
+    s.add_argument(
+        "--repeats",
+        type=positive_int,
+        default=3,
+        help="timings of the single-environment loop and rounds of its variants (medians are reported)",
     )
     s.add_argument(
         "--eager",

@@ -26,6 +26,24 @@ def _vision_module(model: torch.nn.Module) -> torch.nn.Module | None:
     return None
 
 
+# Inductor's C++ wrapper calls the generated kernels from C++ instead of a Python function: the
+# denoiser is ~50 small kernels per call, and its sampling loop ran 1.1x faster with it (20.4 vs
+# 22-25 ms for DDIM 10 x 8 samples, one thread, interleaved repeats, 2026-12-17)
+COMPILE_OPTIONS = {"cpp_wrapper": True}
+
+
+def _mark_instruction_length_dynamic(pack) -> None:
+    """The instruction's length changes from step to step, the image's does not. Marked dynamic,
+    the compiled interface traces the length as a symbol at the first call, so that no later call
+    stalls on a recompilation (a static first graph recompiles at the second length seen, 0.2-2 s
+    in the middle of an episode). Only the length: ``dynamic=True`` would also make every other
+    size symbolic and tie equal sizes together (an instruction as long as the image recompiles).
+    Lengths 0 and 1 (a garbled generation) stay static: torch specialises them anyway."""
+    for t in (pack.instruction, pack.instruction_mask):
+        if t.shape[1] >= 2:
+            torch._dynamo.mark_dynamic(t, 1)
+
+
 class PolicyAgent:
     """A trained :class:`~aqf.model.modeling_vla.NavVLA` (from :func:`aqf.model.modeling_vla.load_policy`).
 
@@ -64,6 +82,9 @@ class PolicyAgent:
         self.temperature = float(temperature)
         self.device = next(model.parameters()).device
         self.compile = bool(compile)
+        # mark the instruction's length dynamic for the compiled interface (see
+        # _mark_instruction_length_dynamic); off only to time the static graph it replaced
+        self.dynamic_instruction_length = True
         self._compiled: tuple | None = None  # (interface, denoiser), built on the first single call
         self._vision_s = 0.0
         vis = _vision_module(model.backbone)
@@ -93,8 +114,11 @@ class PolicyAgent:
             return self.model.interface, None
         if self._compiled is None:
             self._compiled = (
-                torch.compile(self.model.interface, dynamic=None),
-                torch.compile(self.model.head.denoiser, dynamic=None),
+                # the instruction's length is marked dynamic at every call (:meth:`_sample`)
+                torch.compile(self.model.interface, dynamic=None, options=COMPILE_OPTIONS),
+                # (B*N, H, A) is fixed by the settings: a static graph per shape (a change of
+                # num_samples adds one), never a dynamic-shape graph that would replace it
+                torch.compile(self.model.head.denoiser, dynamic=False, options=COMPILE_OPTIONS),
             )
         return self._compiled
 
@@ -105,6 +129,8 @@ class PolicyAgent:
 
         clock = time.perf_counter
         interface, denoiser = self._interface_and_sampler(len(obs))
+        if denoiser is not None and self.dynamic_instruction_length:
+            _mark_instruction_length_dynamic(pack)
         try:
             t1 = clock()
             z = interface(pack).z

@@ -56,6 +56,39 @@ class Conv1d(nn.Conv1d):
         return y.view(B, L_out, C_out).permute(0, 2, 1)
 
 
+class ConvTranspose1d(nn.ConvTranspose1d):
+    """``nn.ConvTranspose1d`` (same parameters and state-dict keys) that computes small
+    gradient-free CPU batches as one matrix multiply followed by an overlap-add (``fold``), like
+    :class:`Conv1d`. torch's transposed-convolution kernel costs about 150 us per call at these
+    sizes inside the compiled denoiser, 2 of its ~50 kernels but 15% of its time; the multiply
+    agrees exactly. Training and batches of ``matmul_below`` rows or more take torch's kernel."""
+
+    def __init__(self, *args, matmul_below: int = 0, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.matmul_below = int(matmul_below)
+
+    def forward(self, x: torch.Tensor, output_size=None) -> torch.Tensor:
+        if (
+            x.shape[0] >= self.matmul_below
+            or output_size is not None
+            or torch.is_grad_enabled()
+            or x.device.type != "cpu"
+            or self.groups != 1
+            or self.dilation[0] != 1
+            or self.output_padding[0] != 0
+            or self.padding_mode != "zeros"
+        ):
+            return super().forward(x, output_size)
+        B, C, L = x.shape
+        _, C_out, K = self.weight.shape
+        s, p = self.stride[0], self.padding[0]
+        cols = x.transpose(1, 2).reshape(B * L, C) @ self.weight.reshape(C, C_out * K)  # (B * L, C_out * K)
+        cols = cols.view(B, L, C_out * K).transpose(1, 2)  # (B, C_out * K, L)
+        full = (L - 1) * s + K
+        y = nn.functional.fold(cols, (1, full), (1, K), stride=(1, s))[:, :, 0, p : full - p]  # (B, C_out, L_out)
+        return y + self.bias[None, :, None] if self.bias is not None else y
+
+
 class Conv1dBlock(nn.Sequential):
     """Conv1d -> GroupNorm -> Mish, length preserving."""
 
@@ -134,7 +167,7 @@ class ConditionalUnet1D(nn.Module):
                     [
                         FiLMResidualBlock(2 * b, a, c, kernel, groups, mb),
                         FiLMResidualBlock(a, a, c, kernel, groups, mb),
-                        nn.ConvTranspose1d(a, a, 4, stride=2, padding=1),
+                        ConvTranspose1d(a, a, 4, stride=2, padding=1, matmul_below=mb),
                     ]
                 )
             )
