@@ -341,11 +341,12 @@ def test_latency_variants_change_one_thing_and_restore_it(small_policy):
     import torch
 
     from aqf.eval.bench import VARIANTS, _variant
-    from aqf.model.policy.denoiser import Conv1d
+    from aqf.model.policy.denoiser import Conv1d, ConvTranspose1d
 
     model, c = small_policy
     agent = PolicyAgent(model, "v", num_samples=3, compile=True)
-    convs = [m for m in model.head.denoiser.modules() if isinstance(m, Conv1d)]
+    convs = [m for m in model.head.denoiser.modules() if isinstance(m, (Conv1d, ConvTranspose1d))]
+    assert any(isinstance(m, ConvTranspose1d) for m in convs)  # the upsampling is switched too
     state = lambda: (
         torch.get_num_threads(),
         agent.sampling_steps,

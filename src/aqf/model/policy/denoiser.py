@@ -23,6 +23,20 @@ class SinusoidalStepEmbedding(nn.Module):
         return torch.cat([arg.sin(), arg.cos()], -1)
 
 
+def _takes_matmul(conv: nn.Module, x: torch.Tensor) -> bool:
+    """Whether a :class:`Conv1d` / :class:`ConvTranspose1d` call takes its matrix-multiply path:
+    a gradient-free CPU batch of fewer than ``matmul_below`` rows, plain (ungrouped, undilated,
+    zero-padded) convolution."""
+    return (
+        x.shape[0] < conv.matmul_below
+        and not torch.is_grad_enabled()
+        and x.device.type == "cpu"
+        and conv.groups == 1
+        and conv.dilation[0] == 1
+        and conv.padding_mode == "zeros"
+    )
+
+
 class Conv1d(nn.Conv1d):
     """``nn.Conv1d`` (same parameters and state-dict keys) that computes small gradient-free CPU
     batches - one robot's 8 samples - as one matrix multiply (unfold + addmm). On a 2-core CPU torch's
@@ -36,14 +50,7 @@ class Conv1d(nn.Conv1d):
         self.matmul_below = int(matmul_below)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if (
-            x.shape[0] >= self.matmul_below
-            or torch.is_grad_enabled()
-            or x.device.type != "cpu"
-            or self.groups != 1
-            or self.dilation[0] != 1
-            or self.padding_mode != "zeros"
-        ):
+        if not _takes_matmul(self, x):
             return super().forward(x)
         B, C, _ = x.shape
         C_out, _, K = self.weight.shape
@@ -61,23 +68,14 @@ class ConvTranspose1d(nn.ConvTranspose1d):
     gradient-free CPU batches as one matrix multiply followed by an overlap-add (``fold``), like
     :class:`Conv1d`. torch's transposed-convolution kernel costs about 150 us per call at these
     sizes inside the compiled denoiser, 2 of its ~50 kernels but 15% of its time; the multiply
-    agrees exactly. Training and batches of ``matmul_below`` rows or more take torch's kernel."""
+    agrees to ~1e-6. Training and batches of ``matmul_below`` rows or more take torch's kernel."""
 
     def __init__(self, *args, matmul_below: int = 0, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.matmul_below = int(matmul_below)
 
     def forward(self, x: torch.Tensor, output_size=None) -> torch.Tensor:
-        if (
-            x.shape[0] >= self.matmul_below
-            or output_size is not None
-            or torch.is_grad_enabled()
-            or x.device.type != "cpu"
-            or self.groups != 1
-            or self.dilation[0] != 1
-            or self.output_padding[0] != 0
-            or self.padding_mode != "zeros"
-        ):
+        if output_size is not None or self.output_padding[0] != 0 or not _takes_matmul(self, x):
             return super().forward(x, output_size)
         B, C, L = x.shape
         _, C_out, K = self.weight.shape
