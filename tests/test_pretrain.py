@@ -187,6 +187,25 @@ def test_train_backbone_from_a_local_checkpoint_folder(data_dir, tmp_path):
     assert moved  # training started from ck and changed it
 
 
+def test_a_vision_lr_scale_of_zero_freezes_the_tower_and_trains_the_language_model(data_dir, tmp_path, capsys):
+    ck = tmp_path / "ck"
+    assert main(["backbone", "build-tiny", "--out", str(ck)]) == 0
+    out = tmp_path / "run"
+    args = ["train", "backbone", "--backbone", str(ck), "--data", str(data_dir), "--steps", "2"]
+    common = ["--set", "train.backbone.eval_rows=2", "--set", "train.backbone.lr=0.01"]
+    assert main(args + common + ["--out", str(out), "--set", "train.backbone.vision_lr_scale=0"]) == 0
+    trained, fresh = load_backbone(out / "backbone"), load_backbone(ck)
+    before = dict(fresh.model.named_parameters())
+    moved = {n for n, p in trained.model.named_parameters() if not torch.equal(p, before[n])}
+    vision = {n for n in before if ".visual." in f".{n}"}
+    assert vision and not moved & vision  # every tower weight (patch embedding, blocks, merger) as it was
+    assert any("language_model" in n for n in moved)
+    capsys.readouterr()
+    bad = ["--set", "train.backbone.vision_lr_scale=-1"]
+    assert main(args + ["--out", str(tmp_path / "bad")] + bad) == 2
+    assert "vision_lr_scale must be in [0, 10]" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+
+
 def test_a_learnt_instruction_decodes_and_parses():
     """Overfitting one (image, task) -> instruction pair: greedy decoding reproduces it between the
     boundary tokens, and the grammar parses it (not OOD)."""

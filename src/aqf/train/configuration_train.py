@@ -15,7 +15,9 @@ class PretrainConfig:
     steps: int = 6000  # measured: 1500 steps stay at the majority answer, 6000 do not
     batch_size: int = 8
     lr: float = 1e-3
-    vision_lr_scale: float = 0.1  # the vision tower's rate relative to lr (measured: 1.0 barely learns)
+    # the vision tower's rate relative to lr (measured: 1.0 barely learns); 0 freezes the tower (no
+    # gradient reaches it, so the step skips its backward)
+    vision_lr_scale: float = 0.1
     warmup_ratio: float = 0.05
     weight_decay: float = 0.01
     max_grad_norm: float = 1.0
@@ -31,8 +33,10 @@ class PretrainConfig:
         for name in ("steps", "batch_size", "save_steps", "logging_steps", "eval_rows", "instruction_repeats"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"train.backbone.{name} must be >= 1, got {getattr(self, name)}")
-        if not 0 < self.vision_lr_scale <= 10:
-            raise ConfigError(f"train.backbone.vision_lr_scale must be in (0, 10], got {self.vision_lr_scale}")
+        if not 0 <= self.vision_lr_scale <= 10:
+            raise ConfigError(
+                f"train.backbone.vision_lr_scale must be in [0, 10] (0 freezes the tower), got {self.vision_lr_scale}"
+            )
         if not 0 < self.lr < 1:
             raise ConfigError(f"train.backbone.lr must be in (0, 1), got {self.lr}")
         if not 0 <= self.val_fraction < 0.9:

@@ -43,6 +43,11 @@ from aqf.train.hf import (
 )
 
 
+def _is_vision_parameter(name: str) -> bool:
+    """Whether a parameter of a Qwen2.5-VL model belongs to its vision tower."""
+    return ".visual." in f".{name}"
+
+
 class VLTaskDataset(Dataset):
     """Item i is row i // K of a sample dataset as task ``kinds[i % K]``, encoded for the backbone;
     the kinds are caption, grounding and ``instruction_repeats`` copies of instruction generation."""
@@ -98,18 +103,23 @@ def _make_trainer_class():
         ):
             super().__init__(*args, **kwargs)
             self.vision_lr_scale = vision_lr_scale
+            if vision_lr_scale == 0:  # a frozen tower: no gradient, so autograd skips its backward
+                for n, p in self.model.named_parameters():
+                    if _is_vision_parameter(n):
+                        p.requires_grad_(False)
             self.loss_weights = loss_weights
             self.boundary_ids = boundary_ids
 
         def create_optimizer(self, *args, **kwargs):
             """AdamW with the vision tower at ``vision_lr_scale`` times the base rate: a vision tower
-            trained from scratch at the LM's rate drifts faster than the LM can learn to read it."""
+            trained from scratch at the LM's rate drifts faster than the LM can learn to read it
+            (at 0 the tower is frozen and not in the optimizer)."""
             if self.optimizer is None:
                 decay = self.args.weight_decay
                 vis, rest = [], []
                 for n, p in self.model.named_parameters():
                     if p.requires_grad:
-                        (vis if ".visual." in f".{n}" else rest).append(p)
+                        (vis if _is_vision_parameter(n) else rest).append(p)
                 groups = [{"params": rest, "lr": self.args.learning_rate, "weight_decay": decay}]
                 if vis:
                     groups.append(
