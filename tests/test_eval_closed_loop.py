@@ -312,6 +312,39 @@ def test_compiled_single_observation_path_matches_eager_and_falls_back(small_pol
     np.testing.assert_allclose(d.samples, eager.samples, atol=1e-6)
 
 
+def test_compiled_generation_runs_the_fixed_grid_vision_tower_and_matches_eager(small_policy, suite, monkeypatch):
+    """One robot's generated-instruction step: the compiled fixed-grid vision tower gives the same
+    instruction, pack and samples as the eager loop; a failed compilation falls back to the same
+    encoder, eager, with a warning that names the vision tower."""
+    import torch
+
+    from aqf.eval.agents import Observation
+
+    model, c = small_policy
+    eps, worlds = suite
+    rgb = worlds[eps[0].scene_id].renderer(seed=0).rgb(*eps[0].start, rng=np.random.default_rng(0))
+    obs = [Observation(rgb, "find the chair", 5, None)]
+    eager = PolicyAgent(model, "eager", num_samples=3, max_new_tokens=6).act(obs)[0]
+    agent = PolicyAgent(model, "compiled", num_samples=3, max_new_tokens=6, compile=True)
+    got = agent.act(obs)[0]
+    ((compiled, _),) = agent._vision_encoders.values()  # one grid, compiled, still in use
+    assert compiled is not None and agent.compile
+    assert got.generated and got.instruction == eager.instruction and got.ood == eager.ood
+    np.testing.assert_allclose(got.samples, eager.samples, atol=1e-4)
+    assert got.timings["vision_encoder"] > 0.0  # still timed as its own stage
+
+    def broken(*_, **__):
+        return lambda *a, **k: (_ for _ in ()).throw(RuntimeError("no C++ compiler"))
+
+    monkeypatch.setattr(torch, "compile", broken)
+    fallback = PolicyAgent(model, "fallback", num_samples=3, max_new_tokens=6, compile=True)
+    with pytest.warns(RuntimeWarning, match="vision tower failed"):
+        d = fallback.act(obs)[0]
+    assert [enc[0] for enc in fallback._vision_encoders.values()] == [None]
+    assert d.instruction == eager.instruction
+    np.testing.assert_allclose(d.samples, eager.samples, atol=1e-5)
+
+
 def test_compiled_interface_takes_any_instruction_length_without_recompiling(small_policy, suite):
     """A robot's instructions change length from step to step; a recompilation would stall a
     control step for seconds (or, where it fails, drop the agent to eager)."""
@@ -354,6 +387,7 @@ def test_latency_variants_change_one_thing_and_restore_it(small_policy):
         agent.compile,
         agent.dynamic_instruction_length,
         [m.matmul_below for m in convs],
+        agent.compile_vision,
     )
     before = state()
     seen = {}
@@ -364,6 +398,7 @@ def test_latency_variants_change_one_thing_and_restore_it(small_policy):
     assert seen["ddim_steps=4"][1] == 4 and seen["samples=1"][2] == 1 and seen["threads=1"][0] == 1
     assert seen["eager"][3] is False and seen["conv=torch"][5] == [0] * len(convs)
     assert seen["interface=static"][4] is False and seen["interface=static"][3] is True
+    assert seen["vision=tower"][6] is False and seen["vision=tower"][3] is True
     assert seen["as_configured"] == before
     with pytest.raises(ValueError, match="unknown latency variant"):
         with _variant(agent, model, "warp=9"):

@@ -15,13 +15,15 @@ shifted domain run with generated instructions and ``envs`` environments per bat
   collision checks), ``oracle`` (evaluation only: expert replanning + labeler);
 * ``{df,aqf}_policy_steps_per_s``: the same without the oracle (what a deployed robot would run);
 * ``{df,aqf}_single_env_control_steps_per_s``: one environment, generated instructions, no
-  oracle - one robot's loop, as ``aqf serve`` runs it (``torch.compile``-d interface and denoiser
-  unless ``compile`` is off; the compilation is in ``{df,aqf}_single_env_warmup_s``) - and its
-  stage breakdown ``{df,aqf}_single_env_ms``; the rate is the median of ``repeats`` timings and
-  more (``*_runs``: the first timing, then the configured loop of each round of variants);
+  oracle - one robot's loop, as ``aqf serve`` runs it (``torch.compile``-d fixed-grid vision
+  tower, interface and denoiser unless ``compile`` is off; the compilation is in
+  ``{df,aqf}_single_env_warmup_s``) - and its stage breakdown ``{df,aqf}_single_env_ms``; the
+  rate is the median of ``repeats`` timings and more (``*_runs``: the first timing, then the
+  configured loop of each round of variants);
   ``single_env_control_steps_per_s`` is the slower of the models (target >= 15);
 * ``{df,aqf}_single_env_variants``: the same loop with one change at a time (threads, the U-Net's
-  convolution path, eager instead of compiled, the compiled interface with a static instruction
+  convolution path, eager instead of compiled, the vision tower's own eager forward
+  (``vision=tower``), the compiled interface with a static instruction
   length - it recompiles when the length changes, as before the length was marked dynamic - fewer
   DDIM steps, fewer samples, the oracle switched on), in ``repeats`` interleaved rounds, each as
   the median control steps/s and the median ratio to the configured loop of the same round.
@@ -113,7 +115,7 @@ def _variant(agent, model, name: str):
     from aqf.model.policy.denoiser import Conv1d, ConvTranspose1d
 
     threads, steps, samples, compiled = torch.get_num_threads(), agent.sampling_steps, agent.num_samples, agent.compile
-    dynamic = agent.dynamic_instruction_length
+    dynamic, vision = agent.dynamic_instruction_length, agent.compile_vision
     convs = [(m, m.matmul_below) for m in model.head.denoiser.modules() if isinstance(m, (Conv1d, ConvTranspose1d))]
     try:
         key, _, value = name.partition("=")
@@ -129,6 +131,8 @@ def _variant(agent, model, name: str):
                 m.matmul_below = 0
         elif key == "eager":
             agent.compile = False
+        elif key == "vision" and value == "tower":  # compiled interface and denoiser, the vision
+            agent.compile_vision = False  # tower's own (eager) forward: before 2026-12-18
         elif key == "interface" and value == "static":  # the compiled interface before its length was
             torch._dynamo.reset()  # marked dynamic: recompiles at new lengths (fresh caches)
             agent.dynamic_instruction_length, agent._compiled = False, None
@@ -143,7 +147,7 @@ def _variant(agent, model, name: str):
             agent.dynamic_instruction_length, agent._compiled = dynamic, None
         for m, below in convs:
             m.matmul_below = below
-        agent.compile = compiled
+        agent.compile, agent.compile_vision = compiled, vision
 
 
 # one change at a time against the configured loop; "oracle" adds the evaluation-only labeling
@@ -151,6 +155,7 @@ VARIANTS = (
     "as_configured",
     "oracle",
     "eager",
+    "vision=tower",
     "interface=static",
     "conv=torch",
     "threads=1",

@@ -53,9 +53,10 @@ class PolicyAgent:
     observation's initial noise drawn from its own seed (so a batch's composition does not change an
     environment's samples).
 
-    ``compile``: calls with one observation (a robot; ``aqf serve``) run the interface and the
-    denoiser through ``torch.compile`` (1.15-1.25x per control step over eager on a 2-core CPU,
-    ``aqf bench inference``; the first calls compile, results agree with eager to ~1e-6).
+    ``compile``: calls with one observation (a robot; ``aqf serve``) run the vision tower (as a
+    :class:`~aqf.model.vision_runner.FixedGridVisionEncoder` per image grid), the interface and the
+    denoiser through ``torch.compile`` (``aqf bench inference`` measures it against eager; the
+    first calls compile, results agree with eager to ~1e-6).
     Batched calls stay eager: a compiled graph would recompile for every batch size. Where
     compilation fails (e.g. no C++ compiler) the agent warns once and stays eager."""
 
@@ -86,6 +87,10 @@ class PolicyAgent:
         # _mark_instruction_length_dynamic); off only to time the static graph it replaced
         self.dynamic_instruction_length = True
         self._compiled: tuple | None = None  # (interface, denoiser), built on the first single call
+        # image grid -> (compiled or None after a failure, eager) fixed-grid vision encoder
+        self._vision_encoders: dict[tuple[int, ...], tuple] = {}
+        # off only to time the tower's own forward against the compiled fixed-grid encoder
+        self.compile_vision = True
         self._vision_s = 0.0
         vis = _vision_module(model.backbone)
         if vis is not None:  # time the vision encoder inside the prefill
@@ -121,6 +126,43 @@ class PolicyAgent:
                 torch.compile(self.model.head.denoiser, dynamic=False, options=COMPILE_OPTIONS),
             )
         return self._compiled
+
+    def _image_encoder(self, grid: torch.Tensor):
+        """The image encoder for a single observation's ``image_grid_thw`` (1, 3) on the compiled
+        path (see :func:`aqf.model.decoding.generate_instructions`), else None (the tower's own
+        forward). Built at the first call with that grid; timed as the vision encoder's stage."""
+        from aqf.model.vision_runner import FixedGridVisionEncoder
+
+        if not (self.compile and self.compile_vision and grid.shape[0] == 1):
+            return None
+        key = tuple(int(v) for v in grid.reshape(-1))
+        if key not in self._vision_encoders:
+            visual = _vision_module(self.model.backbone)
+            if visual is None:
+                return None
+            eager = FixedGridVisionEncoder(visual, grid)
+            self._vision_encoders[key] = (torch.compile(eager, dynamic=False, options=COMPILE_OPTIONS), eager)
+
+        def encode(pixel_values: torch.Tensor) -> torch.Tensor:
+            compiled, eager = self._vision_encoders[key]
+            t0 = time.perf_counter()
+            try:
+                return (eager if compiled is None else compiled)(pixel_values)
+            except Exception as exc:  # noqa: BLE001 — torch.compile errors surface at the first call
+                if compiled is None:
+                    raise
+                warnings.warn(
+                    f"torch.compile of the vision tower failed ({type(exc).__name__}: "
+                    f"{str(exc).splitlines()[0][:160]}); running it eager",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+                self._vision_encoders[key] = (None, eager)
+                return eager(pixel_values)
+            finally:
+                self._vision_s += time.perf_counter() - t0
+
+        return encode
 
     def _sample(self, pack, obs: list[Observation]):
         """(trajectories (B, N, H, 4) in metres, medoid indices (B,), interface seconds), on the
@@ -196,6 +238,7 @@ class PolicyAgent:
                 layer=self.model.backbone_cfg.hidden_layer,
                 include_boundaries=self.model.backbone_cfg.include_boundaries,
                 timings=t,
+                image_encoder=self._image_encoder(batch["image_grid_thw"]),
             )
             pack, texts, parsed, ood = g.pack, g.texts, g.instructions, g.ood
             t["lm_prefill"] = t.pop("prefill_s") - self._vision_s

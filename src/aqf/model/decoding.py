@@ -75,12 +75,18 @@ def generate_instructions(
     detach: DetachFlags = DetachFlags(),
     stop_at_end: bool = True,
     timings: dict | None = None,
+    image_encoder=None,
 ) -> Generation:
     """Generates one instruction per row of a left-padded prompt batch (see the module docstring).
 
     ``stop_at_end=False`` always generates ``max_new_tokens`` tokens (for latency benchmarks).
     ``timings``, when given, receives ``prefill_s``, ``decode_s`` (and ``decode_tokens``) and
-    ``parse_pack_s`` (wall seconds; add a synchronisation on a GPU for exact numbers)."""
+    ``parse_pack_s`` (wall seconds; add a synchronisation on a GPU for exact numbers).
+
+    ``image_encoder``, when given, maps the batch's ``pixel_values`` to the merged visual tokens
+    (N, D) in place of the backbone's own vision tower (e.g. a compiled
+    :class:`~aqf.model.vision_runner.FixedGridVisionEncoder` for one robot's camera); the tokens
+    reach the language model and the pack exactly as the tower's would."""
     clock = time.perf_counter
     t0 = clock()
     ids = token_ids(tokenizer)
@@ -89,10 +95,17 @@ def generate_instructions(
     B, T = input_ids.shape
     dev = input_ids.device
     gen = torch.Generator(device=dev).manual_seed(int(seed)) if (do_sample and seed is not None) else None
+    if image_encoder is None:
+        vision = {"pixel_values": batch["pixel_values"]}
+    else:
+        from transformers.modeling_outputs import BaseModelOutputWithPooling
+
+        tokens = image_encoder(batch["pixel_values"])
+        vision = {"mm_encoder_outputs": {"image": BaseModelOutputWithPooling(pooler_output=(tokens,))}}
     out = model(
         input_ids=input_ids,
         attention_mask=attn,
-        pixel_values=batch["pixel_values"],
+        **vision,
         image_grid_thw=batch["image_grid_thw"],
         mm_token_type_ids=batch["mm_token_type_ids"],
         use_cache=True,

@@ -1,0 +1,100 @@
+"""The Qwen2.5-VL vision tower for one image size, as a graph ``torch.compile`` can capture whole.
+
+``Qwen2_5_VisionTransformerPretrainedModel.forward`` rebuilds, at every call, the rotary positions,
+the window order and the window boundaries of the image grid (Python loops and ``.tolist()``), and
+its non-flash attention splits every windowed block into one attention call per window, sized by
+``.tolist()`` of those boundaries. For a robot's camera the grid never changes, so
+:class:`FixedGridVisionEncoder` computes all of that once, at construction, with the tower's own
+functions, and runs each block's attention as one call with a block-diagonal mask over the
+windows. The weights are the tower's own modules (nothing is copied, so a loaded or trained tower
+is what runs); the output is the tower's ``pooler_output`` for that grid, to float rounding
+(tested). With no data-dependent operation left, ``torch.compile`` captures it as one graph (the
+tower's own forward breaks into six).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+__all__ = ["FixedGridVisionEncoder"]
+
+
+def _segment_mask(cu_seqlens: torch.Tensor, seq_len: int) -> torch.Tensor:
+    """(S, S) True where two positions lie in the same segment [cu[s], cu[s + 1]): the packed
+    variable-length attention of ``cu_seqlens`` as one block-diagonal mask."""
+    segment = torch.bucketize(torch.arange(seq_len, device=cu_seqlens.device), cu_seqlens[1:], right=True)
+    return segment[:, None] == segment[None, :]
+
+
+class FixedGridVisionEncoder(torch.nn.Module):
+    """``visual``: a Qwen2.5-VL vision tower (``model.model.visual``); ``grid_thw``: (1, 3) the
+    (temporal, height, width) patch grid of the images it will see (the processor's
+    ``image_grid_thw`` for one frame).
+
+    ``forward(pixel_values)``: pixel values (t * h * w, C * temporal * patch^2) of one image ->
+    merged visual tokens (t * h * w / merge^2, out_hidden_size), in the order of
+    ``visual(pixel_values, grid_thw=grid_thw).pooler_output``."""
+
+    def __init__(self, visual: torch.nn.Module, grid_thw: torch.Tensor) -> None:
+        super().__init__()
+        from transformers.vision_utils import get_vision_cu_seqlens, get_vision_position_ids, get_vision_window_index
+
+        grid = torch.as_tensor(grid_thw, dtype=torch.long).reshape(-1, 3)
+        if grid.shape[0] != 1:
+            raise ValueError(f"FixedGridVisionEncoder takes the grid of one image, got {grid.shape[0]} rows")
+        self.visual = visual
+        self.grid = tuple(int(v) for v in grid[0])
+        unit = int(visual.spatial_merge_unit)
+        seq_len = self.grid[0] * self.grid[1] * self.grid[2]
+        device = next(visual.parameters()).device
+        grid = grid.to(device)
+        with torch.no_grad():
+            position_ids = get_vision_position_ids(grid, visual.spatial_merge_size)
+            window_index, cu_window = get_vision_window_index(
+                grid,
+                spatial_merge_size=visual.spatial_merge_size,
+                window_size=visual.window_size,
+                patch_size=visual.patch_size,
+            )
+            window_index = window_index.to(device)
+            cos, sin = visual.rotary_emb(torch.empty(seq_len, 1, device=device), position_ids)
+            cos = visual.permute_input_for_window_attn(cos, window_index, seq_len=seq_len)
+            sin = visual.permute_input_for_window_attn(sin, window_index, seq_len=seq_len)
+            window_mask = _segment_mask(cu_window.to(device), seq_len)
+            # the full-attention blocks attend within each temporal slice (one slice: everywhere)
+            slices = get_vision_cu_seqlens(grid)
+            full_mask = _segment_mask(slices.to(device), seq_len) if len(slices) > 2 else None
+        self.seq_len, self.unit = seq_len, unit
+        self.register_buffer("cos", cos, persistent=False)
+        self.register_buffer("sin", sin, persistent=False)
+        self.register_buffer("window_index", window_index, persistent=False)
+        self.register_buffer("reverse_index", torch.argsort(window_index), persistent=False)
+        self.register_buffer("window_mask", window_mask, persistent=False)
+        self.register_buffer("full_mask", full_mask, persistent=False)
+        self.full_attention = frozenset(int(i) for i in visual.fullatt_block_indexes)
+
+    def _attention(self, attn, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        """``Qwen2_5_VLVisionAttention`` over (S, D) with one masked attention call."""
+        from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import apply_rotary_pos_emb_vision
+
+        S = x.shape[0]
+        q, k, v = attn.qkv(x).reshape(S, 3, attn.num_heads, -1).permute(1, 0, 2, 3).unbind(0)
+        q, k = apply_rotary_pos_emb_vision(q, k, self.cos, self.sin)
+        q, k, v = (t.transpose(0, 1).unsqueeze(0) for t in (q, k, v))  # (1, heads, S, head_dim)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=attn.scaling)
+        return attn.proj(out.transpose(1, 2).reshape(S, -1))
+
+    def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        vis = self.visual
+        # the patch embedding is a Conv3d whose kernel equals its stride: one matrix multiply of each
+        # patch's row with the flattened kernel (the row is laid out as (C, temporal, P, P), as the
+        # convolution's view of it)
+        weight = vis.patch_embed.proj.weight
+        h = F.linear(pixel_values.to(weight.dtype), weight.reshape(weight.shape[0], -1))
+        h = h.reshape(self.seq_len // self.unit, self.unit, -1)[self.window_index].reshape(self.seq_len, -1)
+        for i, blk in enumerate(vis.blocks):
+            mask = self.full_mask if i in self.full_attention else self.window_mask
+            h = h + self._attention(blk.attn, blk.norm1(h), mask)
+            h = h + blk.mlp(blk.norm2(h))
+        return vis.merger(h)[self.reverse_index]
