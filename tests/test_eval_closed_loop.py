@@ -433,6 +433,7 @@ def test_variant_rounds_report_medians_and_paired_ratios(monkeypatch):
     assert table["as_configured"]["runs"] == [10.0, 20.0, 5.0] and table["as_configured"]["control_steps_per_s"] == 10.0
     assert table["eager"]["runs"] == [8.0, 16.0, 4.0] and table["eager"]["ratio"] == pytest.approx(0.8)
     assert table["as_configured"]["ratio"] == 1.0 and table["eager"]["ms_diffusion_sampling"] == 20.0
+    assert table["eager"]["ms"] == {"diffusion_sampling": 20.0}
     assert table["broken"] == {"failed": "RuntimeError: no C compiler"}
     with pytest.raises(ValueError, match="repeats must be >= 1"):
         bench.run_bench(None, repeats=0)

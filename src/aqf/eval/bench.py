@@ -170,12 +170,12 @@ VARIANTS = (
 def variant_table(agent, model, cfg, episodes, worlds, control_steps: int, repeats: int) -> dict:
     """Every variant of :data:`VARIANTS`, ``repeats`` rounds of all of them in turn, so that a drift
     of the machine's speed hits each variant alike. Per variant: the median control steps/s, each
-    round's rate (``runs``), and the median over rounds of its ratio to the same round's configured
-    loop (``ratio``)."""
+    round's rate (``runs``), the median over rounds of its ratio to the same round's configured
+    loop (``ratio``) and of each stage's ms per control step (``ms``)."""
     from tqdm import tqdm
 
     runs: dict[str, list[float]] = {v: [] for v in VARIANTS}
-    sampling: dict[str, list[float]] = {v: [] for v in VARIANTS}
+    stages: dict[str, list[dict]] = {v: [] for v in VARIANTS}
     failed: dict[str, str] = {}
     name = getattr(agent, "name", "policy")
     bar = tqdm(total=repeats * len(VARIANTS), desc=f"{name}: one-robot variants", unit="variant", disable=None)
@@ -192,7 +192,7 @@ def variant_table(agent, model, cfg, episodes, worlds, control_steps: int, repea
                 failed[v] = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
                 continue
             runs[v].append(rv)
-            sampling[v].append(sv.get("diffusion_sampling", 0.0))
+            stages[v].append(sv)
     bar.close()
     table: dict = {}
     base = runs["as_configured"]
@@ -205,7 +205,10 @@ def variant_table(agent, model, cfg, episodes, worlds, control_steps: int, repea
             "control_steps_per_s": statistics.median(runs[v]),
             "runs": runs[v],
             "ratio": statistics.median(ratios) if ratios else None,
-            "ms_diffusion_sampling": statistics.median(sampling[v]),
+            "ms_diffusion_sampling": statistics.median(st.get("diffusion_sampling", 0.0) for st in stages[v]),
+            # per stage, the median over rounds of its ms per control step: a change's own stage
+            # moves by more than the loop's round-to-round noise
+            "ms": {k: statistics.median(st.get(k, 0.0) for st in stages[v]) for k in sorted(set().union(*stages[v]))},
         }
     return table
 
