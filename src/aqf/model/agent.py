@@ -32,6 +32,12 @@ def _vision_module(model: torch.nn.Module) -> torch.nn.Module | None:
 COMPILE_OPTIONS = {"cpp_wrapper": True}
 
 
+def _warn_compile_failed(what: str, exc: Exception) -> None:
+    """The one warning of a compiled path that falls back to eager (``what`` failed: why)."""
+    why = f"{type(exc).__name__}: {str(exc).splitlines()[0][:160]}"
+    warnings.warn(f"{what} failed ({why}); running eager", RuntimeWarning, stacklevel=3)
+
+
 def _mark_instruction_length_dynamic(pack) -> None:
     """The instruction's length changes from step to step, the image's does not. Marked dynamic,
     the compiled interface traces the length as a symbol at the first call, so that no later call
@@ -151,12 +157,7 @@ class PolicyAgent:
             except Exception as exc:  # noqa: BLE001 — torch.compile errors surface at the first call
                 if compiled is None:
                     raise
-                warnings.warn(
-                    f"torch.compile of the vision tower failed ({type(exc).__name__}: "
-                    f"{str(exc).splitlines()[0][:160]}); running it eager",
-                    RuntimeWarning,
-                    stacklevel=2,
-                )
+                _warn_compile_failed("torch.compile of the vision tower", exc)
                 self._vision_encoders[key] = (None, eager)
                 return eager(pixel_values)
             finally:
@@ -184,11 +185,7 @@ class PolicyAgent:
         except Exception as exc:  # noqa: BLE001 — torch.compile errors surface at the first call
             if denoiser is None:
                 raise
-            warnings.warn(
-                f"torch.compile failed ({type(exc).__name__}: {str(exc).splitlines()[0][:160]}); running eager",
-                RuntimeWarning,
-                stacklevel=2,
-            )
+            _warn_compile_failed("torch.compile", exc)
             self.compile, self._compiled = False, None
             return self._sample(pack, obs)
         return samples, representative_index(samples), t_interface
