@@ -29,6 +29,7 @@ from aqf.io import atomic_write_json
 from aqf.model.backbone import Backbone, backbone_from_config, save_backbone
 from aqf.model.decoding import generate_instructions
 from aqf.model.losses import LanguageLossWeights, language_loss
+from aqf.model.routing import backbone_group
 from aqf.model.sequence import SequenceBuilder, frame_array
 from aqf.model.tokenizer import IM_END
 from aqf.tracking import check_installed, tracker_env
@@ -41,11 +42,6 @@ from aqf.train.hf import (
     settle_whole_run_loss,
     train_or_restore,
 )
-
-
-def _is_vision_parameter(name: str) -> bool:
-    """Whether a parameter of a Qwen2.5-VL model belongs to its vision tower."""
-    return ".visual." in f".{name}"
 
 
 class VLTaskDataset(Dataset):
@@ -105,7 +101,7 @@ def _make_trainer_class():
             self.vision_lr_scale = vision_lr_scale
             if vision_lr_scale == 0:  # a frozen tower: no gradient, so autograd skips its backward
                 for n, p in self.model.named_parameters():
-                    if _is_vision_parameter(n):
+                    if backbone_group(n) == "vision_encoder":
                         p.requires_grad_(False)
             self.loss_weights = loss_weights
             self.boundary_ids = boundary_ids
@@ -119,7 +115,7 @@ def _make_trainer_class():
                 vis, rest = [], []
                 for n, p in self.model.named_parameters():
                     if p.requires_grad:
-                        (vis if _is_vision_parameter(n) else rest).append(p)
+                        (vis if backbone_group(n) == "vision_encoder" else rest).append(p)
                 groups = [{"params": rest, "lr": self.args.learning_rate, "weight_decay": decay}]
                 if vis:
                     groups.append(
