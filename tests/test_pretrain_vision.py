@@ -125,3 +125,40 @@ def test_backbone_pretraining_starts_from_the_vision_phase(tmp_path):
     table = vision_markdown(m["vision"])  # the study report's phase-1 table
     acc = f"{100 * m['vision']['heldout']['object_token_accuracy']:.1f}%"
     assert "10 steps" in table and "| heldout |" in table and acc in table
+
+
+def test_the_position_target_teaches_tokens_their_own_column_and_keeps_older_folders_reusable(tmp_path, capsys):
+    out = tmp_path / "vision"
+    args = [
+        "train",
+        "vision",
+        "--out",
+        str(out),
+        "--steps",
+        "120",
+        *sum((["--set", o] for o in SMALL + VISION_SMALL), []),
+    ]
+    assert main(args + ["--set", "train.vision.position_weight=1.0"]) == 0
+    assert "own column" in capsys.readouterr().out
+    m = json.loads((out / "metrics.json").read_text())
+    # 96 x 96 frames: a 3 x 3 merged-token grid, so guessing a column is right a third of the time
+    chance = 1 / 3
+    assert m["untrained_tower"]["heldout"]["token_column_accuracy"] < chance + 0.15
+    assert m["heldout"]["token_column_accuracy"] > chance + 0.15
+    assert "Own column" in vision_markdown(m)
+    # the heads are discarded: the saved backbone is an ordinary one
+    assert not any("column" in n for n, _ in load_backbone(out / "backbone").model.named_parameters())
+    # a folder written before the target existed (no position_weight in its record) is the same run at 0
+    old = tmp_path / "old"
+    assert main(args[:3] + [str(old), "--steps", "5", *args[6:]]) == 0
+    record = json.loads((old / "run.json").read_text())
+    del record["config"]["train"]["vision"]["position_weight"]
+    (old / "run.json").write_text(json.dumps(record))
+    before = (old / "metrics.json").read_text()
+    assert main(args[:3] + [str(old), "--steps", "5", *args[6:]]) == 0
+    assert (old / "metrics.json").read_text() == before and "token_column_accuracy" not in before
+    capsys.readouterr()
+    assert main(args[:3] + [str(old), "--steps", "5", *args[6:], "--set", "train.vision.position_weight=0.5"]) != 0
+    assert "position_weight" in capsys.readouterr().err
+    assert main(args + ["--set", "train.vision.position_weight=-1"]) != 0
+    assert "position_weight must be >= 0" in capsys.readouterr().err

@@ -146,6 +146,12 @@ def _print_vision_scores(m: dict) -> None:
             f"(untrained tower {100 * e0['object_token_accuracy']:.1f}%, always '{m['majority_category']}' "
             f"{100 * e['majority_category_baseline']:.1f}%; {e['object_tokens']} tokens of {e['frames']} frames), "
             f"presence F1 {e['presence_f1']:.3f}"
+            + (
+                f", own column {100 * e['token_column_accuracy']:.1f}% "
+                f"(untrained {100 * e0['token_column_accuracy']:.1f}%)"
+                if "token_column_accuracy" in e
+                else ""
+            )
         )
 
 

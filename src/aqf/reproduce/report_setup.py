@@ -149,8 +149,15 @@ def backbone_section(doc: MarkdownDoc, study: Study) -> None:
         )
 
 
+def _column_cell(vision: dict, split: str) -> str:
+    trained, untrained = vision[split], vision["untrained_tower"][split]
+    return f"{100 * trained['token_column_accuracy']:.1f}% ({100 * untrained['token_column_accuracy']:.1f}%)"
+
+
 def vision_markdown(vision: dict) -> str:
-    """Phase 1 of the pretraining: the vision tower's per-token category accuracy, trained and untrained."""
+    """Phase 1 of the pretraining: the vision tower's per-token category accuracy, trained and untrained
+    (and, with the position target, how often a token's own column is read from it)."""
+    columns = "token_column_accuracy" in vision["heldout"]
     rows = [
         [
             k,
@@ -160,6 +167,7 @@ def vision_markdown(vision: dict) -> str:
             f"{100 * vision[k]['majority_category_baseline']:.1f}% ({vision['majority_category']})",
             f"{vision[k]['presence_f1']:.3f}",
         ]
+        + ([_column_cell(vision, k)] if columns else [])
         for k in ("heldout", "shifted")
     ]
     return "\n".join(
@@ -168,7 +176,8 @@ def vision_markdown(vision: dict) -> str:
             f"{vision['frames']['train']} rendered train-domain frames; scored on frames of other scenes.",
             "",
             markdown_table(
-                ["Frames", "Object tokens", "Category accuracy", "Untrained tower", "Majority category", "Presence F1"],
+                ["Frames", "Object tokens", "Category accuracy", "Untrained tower", "Majority category", "Presence F1"]
+                + (["Own column (untrained)"] if columns else []),
                 rows,
             ),
         ]

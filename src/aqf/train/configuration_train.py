@@ -53,6 +53,9 @@ class VisionPretrainConfig:
     ``views_per_scene`` frames of other scenes (and of the shifted domain) to score on. Targets:
     per visual token, whether each category covers at least ``min_coverage`` of it (binary
     cross-entropy, positives weighted ``pos_weight``, since most tokens show walls and floor).
+    ``position_weight`` > 0 adds, with that weight, a cross-entropy for each token's own column and
+    row on the merged-token grid, so the tokens carry where they are in their features (the
+    language model reads positions otherwise only through M-RoPE's attention patterns).
     """
 
     steps: int = 0
@@ -66,6 +69,7 @@ class VisionPretrainConfig:
     max_grad_norm: float = 1.0
     min_coverage: float = 0.1
     pos_weight: float = 3.0
+    position_weight: float = 0.0
     save_steps: int = 500
     logging_steps: int = 50
 
@@ -81,6 +85,10 @@ class VisionPretrainConfig:
             raise ConfigError(f"train.vision.min_coverage must be in (0, 1], got {self.min_coverage}")
         if self.pos_weight <= 0:
             raise ConfigError(f"train.vision.pos_weight must be > 0, got {self.pos_weight}")
+        if self.position_weight < 0:
+            raise ConfigError(
+                f"train.vision.position_weight must be >= 0 (0: no position target), got {self.position_weight}"
+            )
 
     def steps_for(self, backbone_source: str) -> int:
         """Steps of the phase for a backbone from ``backbone_source``: only the in-project tiny

@@ -46,17 +46,38 @@ DOMINANT_SHARE = 2.0  # an "object token" has one category covering >= DOMINANT_
 
 
 class VisionTowerPretrainer(nn.Module):
-    """The backbone's vision tower with a linear per-token category head.
+    """The backbone's vision tower with a linear per-token category head and, when
+    ``position_weight`` > 0, linear heads for each token's own column and row (all discarded after
+    the stage).
 
     forward(pixel_values (B, P, D) patches of B equally sized frames, image_grid_thw (B, 3),
-    labels (B, T, C) in {0, 1} or None) -> {"loss", "logits" (B, T, C)}; T = merged tokens per frame.
+    labels (B, T, C) in {0, 1} or None) -> {"loss", "logits" (B, T, C)}; T = merged tokens per frame,
+    row-major on the ``grid_hw`` = (rows, columns) merged-token grid.
     """
 
-    def __init__(self, visual: nn.Module, n_categories: int, pos_weight: float) -> None:
+    def __init__(
+        self,
+        visual: nn.Module,
+        n_categories: int,
+        pos_weight: float,
+        position_weight: float = 0.0,
+        grid_hw: tuple[int, int] | None = None,
+    ) -> None:
         super().__init__()
+        if position_weight > 0 and grid_hw is None:
+            raise AQFError("a position target needs the merged-token grid (grid_hw)")
         self.visual = visual
-        self.head = nn.Linear(int(visual.config.out_hidden_size), n_categories)
+        width = int(visual.config.out_hidden_size)
+        self.head = nn.Linear(width, n_categories)
         self.register_buffer("pos_weight", torch.tensor(float(pos_weight)), persistent=False)
+        self.position_weight = float(position_weight)
+        self.column_head = self.row_head = None
+        if self.position_weight > 0:
+            rows, cols = int(grid_hw[0]), int(grid_hw[1])
+            self.column_head, self.row_head = nn.Linear(width, cols), nn.Linear(width, rows)
+            index = torch.arange(rows * cols)
+            self.register_buffer("token_column", index % cols, persistent=False)
+            self.register_buffer("token_row", index // cols, persistent=False)
 
     def tokens(self, pixel_values: torch.Tensor, image_grid_thw: torch.Tensor) -> torch.Tensor:
         """(B, T, out_hidden_size) merged visual tokens, as the language model receives them."""
@@ -64,13 +85,29 @@ class VisionTowerPretrainer(nn.Module):
         out = self.visual(pixel_values.reshape(b * p, d).to(self.head.weight.dtype), grid_thw=image_grid_thw)
         return out.pooler_output.reshape(b, -1, out.pooler_output.shape[-1])
 
+    def position_logits(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, T, columns) and (B, T, rows) logits of each token's own place on the grid."""
+        return self.column_head(tokens), self.row_head(tokens)
+
     def forward(self, pixel_values, image_grid_thw, labels=None):
-        logits = self.head(self.tokens(pixel_values, image_grid_thw))
+        tokens = self.tokens(pixel_values, image_grid_thw)
+        logits = self.head(tokens)
         loss = None
         if labels is not None:
             loss = nn.functional.binary_cross_entropy_with_logits(
                 logits, labels.to(logits.dtype), pos_weight=self.pos_weight
             )
+            if self.column_head is not None:
+                if tokens.shape[1] != len(self.token_column):
+                    raise AQFError(
+                        f"frames of {tokens.shape[1]} tokens; the position heads expect {len(self.token_column)}"
+                    )
+                col, row = self.position_logits(tokens)
+                ce = nn.functional.cross_entropy
+                position = ce(col.flatten(0, 1), self.token_column.repeat(len(col))) + ce(
+                    row.flatten(0, 1), self.token_row.repeat(len(row))
+                )
+                loss = loss + self.position_weight * 0.5 * position
         return {"loss": loss, "logits": logits}
 
 
@@ -113,23 +150,30 @@ def score_tower(
     the presence F1 (sigmoid >= 0.5 against share >= ``min_coverage``)."""
     was = model.training
     model.eval()
-    logits = []
+    logits, columns_right = [], []
     for i in range(0, len(ds), 128):
         pv = ds.pixel_values[i : i + 128].float()
-        logits.append(model(pv, ds.grid[None].repeat(len(pv), 1))["logits"])
+        tokens = model.tokens(pv, ds.grid[None].repeat(len(pv), 1))
+        logits.append(model.head(tokens))
+        if model.column_head is not None:
+            columns_right.append((model.position_logits(tokens)[0].argmax(-1) == model.token_column).float().mean())
     model.train(was)
     logit = torch.cat(logits).numpy()
     dom, share = coverage.argmax(-1), coverage.max(-1)
     obj = share >= DOMINANT_SHARE * min_coverage
     present, predicted = coverage >= min_coverage, logit >= 0.0
     tp = float((present & predicted).sum())
-    return {
+    scores = {
         "frames": len(ds),
         "object_tokens": int(obj.sum()),
         "object_token_accuracy": float((logit.argmax(-1) == dom)[obj].mean()) if obj.any() else float("nan"),
         "majority_category_baseline": float((dom[obj] == majority).mean()) if obj.any() else float("nan"),
         "presence_f1": 2 * tp / max(1.0, float(present.sum() + predicted.sum())),
     }
+    if columns_right:  # every batch but the last is 128 frames: weight by frames
+        sizes = [min(128, len(ds) - i) for i in range(0, len(ds), 128)]
+        scores["token_column_accuracy"] = float(np.average([float(c) for c in columns_right], weights=sizes))
+    return scores
 
 
 def pretrain_vision(out: str | Path, cfg, steps: int | None = None, callbacks: list | None = None) -> dict:
@@ -194,7 +238,14 @@ def pretrain_vision(out: str | Path, cfg, steps: int | None = None, callbacks: l
     obj = train_cov.max(-1) >= DOMINANT_SHARE * vc.min_coverage
     majority = int(np.bincount(train_cov.argmax(-1)[obj], minlength=len(CATEGORIES)).argmax()) if obj.any() else 0
     torch.manual_seed(cfg.seed)
-    model = VisionTowerPretrainer(bb.model.model.visual, len(CATEGORIES), vc.pos_weight)
+    grid = data["train"].grid
+    model = VisionTowerPretrainer(
+        bb.model.model.visual,
+        len(CATEGORIES),
+        vc.pos_weight,
+        vc.position_weight,
+        (int(grid[1]) // merge, int(grid[2]) // merge),
+    )
     before = {k: score_tower(model, data[k], coverage[k], vc.min_coverage, majority) for k in ("heldout", "shifted")}
     args = pretraining_args(
         out / "checkpoints",
@@ -237,6 +288,12 @@ def pretrain_vision(out: str | Path, cfg, steps: int | None = None, callbacks: l
 
 
 def _differences(old: dict, new: dict) -> list[str]:
+    """Differences that forbid reusing or continuing a run; a folder made before the position
+    target existed is the same run as one with ``position_weight`` 0."""
+    old_vision = old.get("config", {}).get("train", {}).get("vision", {})
+    if "position_weight" not in old_vision and not new["config"]["train"]["vision"].get("position_weight"):
+        new = json.loads(json.dumps(new))
+        new["config"]["train"]["vision"].pop("position_weight", None)
     return [d for d in run_differences(old, new) if not d.startswith("config.train.vision.steps:")]
 
 
