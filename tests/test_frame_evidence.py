@@ -40,6 +40,42 @@ def test_perception_rule_by_hand():
     ]  # not in view: the most common, left
     r = perception_rule(rows)
     assert r["default"] == "left" and r["accuracy"] == pytest.approx(4 / 6)
+    assert r["predictions"] == ["stop", "left", "left", "left", "left", "left"]
+    assert r["groups"] == ["goal near", "goal visible", "goal visible"] + ["goal not visible"] * 3
+
+
+def test_accuracy_by_goal_evidence_puts_a_model_beside_the_perfect_perceiver_per_group():
+    from aqf.data.evidence import accuracy_by_goal_evidence
+    from aqf.reproduce.report_setup import competence_markdown
+
+    rows = [
+        _row("stop", [_vis("fridge", 0, distance=0.8)]),
+        _row("left", [_vis("fridge", 30, distance=3.0)]),
+        _row("straight", [_vis("fridge", 30, distance=3.0)]),
+        _row("left", []),
+        _row("left", [_vis("chair", -30)]),  # a chair is not the goal: not in view
+        _row("right", []),
+    ]
+    got = accuracy_by_goal_evidence(rows, ["straight", "left", "straight", "right", None, "right"])
+    assert list(got) == ["goal not visible", "goal visible", "goal near"]
+    blind, seen, near = got["goal not visible"], got["goal visible"], got["goal near"]
+    assert blind["rows"] == 3 and blind["direction_accuracy"] == pytest.approx(1 / 3)  # only "right" hit
+    assert blind["perception_rule_accuracy"] == pytest.approx(2 / 3)  # always the blind majority, left
+    assert blind["majority_direction"] == "left" and blind["majority_direction_baseline"] == pytest.approx(2 / 3)
+    assert seen["direction_accuracy"] == 1.0 and seen["perception_rule_accuracy"] == 0.5
+    assert near == {
+        "rows": 1,
+        "direction_accuracy": 0.0,
+        "perception_rule_accuracy": 1.0,
+        "majority_direction": "stop",
+        "majority_direction_baseline": 1.0,
+    }
+    report = direction_scores(
+        [r["direction"] for r in rows], ["straight", "left", "straight", "right", None, "right"], [False] * 6
+    )
+    report["by_goal_evidence"] = got
+    table = competence_markdown({"val": report})
+    assert "| val | goal not visible | 3 | 33.3% | 66.7% | 66.7% (left) |" in table
 
 
 def test_evidence_stats_by_hand():

@@ -104,6 +104,10 @@ def _check_competence(c: dict) -> None:
     assert c["majority_direction_baseline"] == pytest.approx(max(labels.values()) / c["rows"])
     assert c["direction_accuracy"] == pytest.approx(sum(conf[d].get(d, 0) for d in conf) / c["rows"])
     assert 0.0 <= c["ood_rate"] <= 1.0 and 0.0 <= c["name_the_goal_baseline"] <= 1.0
+    groups = c["by_goal_evidence"]  # the groups partition the rows and their hits add up to the whole
+    assert sum(g["rows"] for g in groups.values()) == c["rows"]
+    hits = sum(g["direction_accuracy"] * g["rows"] for g in groups.values())
+    assert hits == pytest.approx(c["direction_accuracy"] * c["rows"])
 
 
 def test_backbone_evaluate_reports_the_competence_of_a_saved_backbone(data_dir, tmp_path, capsys):

@@ -62,27 +62,62 @@ def evidence_stats(rows, th: MotionThresholds | None = None) -> dict:
 
 
 STOP_NEAR_M = 1.5  # perception rule: a visible goal this near (footprint distance) means stop
+EVIDENCE_GROUPS = ("goal not visible", "goal visible", "goal near")
+
+
+def goal_evidence(row: dict, th: MotionThresholds | None = None) -> tuple[str, str | None]:
+    """What a perfect perceiver of the goal sees in a row's frame: its group in ``EVIDENCE_GROUPS``
+    and the direction it implies (``stop`` when near, the goal's side when visible, None when the
+    goal is not in view)."""
+    goal = [v for v in row["visible_objects"] if v["category"] == row["object_category"]]
+    if not goal:
+        return EVIDENCE_GROUPS[0], None
+    if min(v["distance"] for v in goal) <= STOP_NEAR_M:
+        return EVIDENCE_GROUPS[2], "stop"
+    return EVIDENCE_GROUPS[1], goal_side(goal, row["object_category"], th)
 
 
 def perception_rule(rows, th: MotionThresholds | None = None) -> dict:
     """How much of the label directions a perfect perceiver of the goal could get from the frame alone:
     a visible goal within ``STOP_NEAR_M`` -> stop, a visible goal -> its side, no goal in view -> the
     most common direction of such rows (fitted on ``rows``). A diagnostic of the labels, not of a model:
-    a backbone that only reads the goal from the image tops out near it."""
+    a backbone that only reads the goal from the image tops out near it. ``predictions``: the rule's
+    direction per row, ``groups``: each row's evidence group."""
     rows = list(rows)
-    seen = [[v for v in r["visible_objects"] if v["category"] == r["object_category"]] for r in rows]
-    blind = Counter(r["direction"] for r, goal in zip(rows, seen) if not goal)
+    evidence = [goal_evidence(r, th) for r in rows]
+    blind = Counter(r["direction"] for r, (_, side) in zip(rows, evidence) if side is None)
     default = blind.most_common(1)[0][0] if blind else "straight"
-    hits = 0
-    for r, goal in zip(rows, seen):
-        if not goal:
-            pred = default
-        elif min(v["distance"] for v in goal) <= STOP_NEAR_M:
-            pred = "stop"
-        else:
-            pred = goal_side(goal, r["object_category"], th)
-        hits += int(pred == r["direction"])
-    return {"accuracy": hits / max(1, len(rows)), "default": default}
+    predictions = [default if side is None else side for _, side in evidence]
+    hits = sum(int(p == r["direction"]) for p, r in zip(predictions, rows))
+    return {
+        "accuracy": hits / max(1, len(rows)),
+        "default": default,
+        "predictions": predictions,
+        "groups": [g for g, _ in evidence],
+    }
+
+
+def accuracy_by_goal_evidence(rows, predicted: list[str | None], th: MotionThresholds | None = None) -> dict:
+    """Direction accuracy of ``predicted`` (one direction or None per row) within each evidence group
+    of ``rows``, beside the perception rule's accuracy and the group's majority direction there: where
+    a model falls short of a perfect perceiver (the goal's side, the stop call, the blind guess)."""
+    rows = list(rows)
+    rule = perception_rule(rows, th)
+    out = {}
+    for group in EVIDENCE_GROUPS:
+        idx = [i for i, g in enumerate(rule["groups"]) if g == group]
+        if not idx:
+            continue
+        labels = Counter(rows[i]["direction"] for i in idx)
+        majority, m = labels.most_common(1)[0]
+        out[group] = {
+            "rows": len(idx),
+            "direction_accuracy": sum(predicted[i] == rows[i]["direction"] for i in idx) / len(idx),
+            "perception_rule_accuracy": sum(rule["predictions"][i] == rows[i]["direction"] for i in idx) / len(idx),
+            "majority_direction": majority,
+            "majority_direction_baseline": m / len(idx),
+        }
+    return out
 
 
 def format_share(x: float) -> str:

@@ -162,6 +162,12 @@ def _print_competence(report: dict) -> None:
             f"(majority direction '{m['majority_direction']}' {100 * m['majority_direction_baseline']:.1f}%, "
             f"name-the-goal {100 * m['name_the_goal_baseline']:.1f}%), OOD {100 * m['ood_rate']:.1f}%"
         )
+        for group, g in m.get("by_goal_evidence", {}).items():
+            print(
+                f"  {group:16s} {g['rows']:5d} rows: {100 * g['direction_accuracy']:.1f}% "
+                f"(perfect perceiver of the goal {100 * g['perception_rule_accuracy']:.1f}%, "
+                f"majority '{g['majority_direction']}' {100 * g['majority_direction_baseline']:.1f}%)"
+            )
 
 
 def cmd_evaluate(args) -> int:

@@ -214,6 +214,24 @@ def competence_markdown(instruction: dict) -> str:
             rows,
         )
     ]
+    evidence = [
+        [k, group, str(g["rows"])]
+        + [f"{100 * g[key]:.1f}%" for key in ("direction_accuracy", "perception_rule_accuracy")]
+        + [f"{100 * g['majority_direction_baseline']:.1f}% ({g['majority_direction']})"]
+        for k, m in instruction.items()
+        for group, g in m.get("by_goal_evidence", {}).items()
+    ]
+    if evidence:
+        parts += [
+            "",
+            "By what the frame shows of the goal (a perfect perceiver of it: stop when near, its side when"
+            " visible, the most common direction when not in view):",
+            "",
+            markdown_table(
+                ["Held-out split", "Goal", "Rows", "Direction accuracy", "Perfect perceiver", "Majority there"],
+                evidence,
+            ),
+        ]
     for k, m in instruction.items():
         cols = list(DIRECTIONS) + ["none"]
         conf = [

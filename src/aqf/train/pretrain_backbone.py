@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from aqf.data.evidence import direction_scores, name_the_goal_baseline, row_context
+from aqf.data.evidence import accuracy_by_goal_evidence, direction_scores, name_the_goal_baseline, row_context
 from aqf.data.grammar import direction, longest_parsing_prefix
 from aqf.data.provenance import load_labeled_dataset
 from aqf.data.vl_tasks import GROUNDING_ANSWERS, TASK_KINDS, examples_for_row
@@ -192,8 +192,10 @@ def evaluate_backbone(bb: Backbone, builder: SequenceBuilder, table, rows: int, 
 def instruction_competence(model, tok, builder: SequenceBuilder, rows: list, batch: int = 16) -> dict:
     """Greedy instructions generated for ``rows`` (frame + task): direction accuracy against each
     row's label with the majority-direction baseline, OOD rate, confusion matrix, exact match and the
-    most common generated strings. A generated text is read by the longest-parsing-prefix rule and
-    an object template resolved through the objects visible in the row's frame."""
+    most common generated strings, and the accuracy within each goal-evidence group (goal not in view,
+    in view, near) beside a perfect perceiver of the goal. A generated text is read by the
+    longest-parsing-prefix rule and an object template resolved through the objects visible in the
+    row's frame."""
     label_dirs, predicted, ood, texts, exact = [], [], [], Counter(), 0
     towards = named = 0
     for s in range(0, len(rows), batch):
@@ -212,6 +214,7 @@ def instruction_competence(model, tok, builder: SequenceBuilder, rows: list, bat
             exact += int(text == r["instruction"])
     out = direction_scores(label_dirs, predicted, ood)
     out["name_the_goal_baseline"] = name_the_goal_baseline(rows)
+    out["by_goal_evidence"] = accuracy_by_goal_evidence(rows, predicted)
     # of the generated "move towards X", the share whose X is the task's goal (the noun copied from the task)
     out["move_towards_names_task_goal"] = named / towards if towards else float("nan")
     out["exact_match"] = exact / max(1, len(rows))
