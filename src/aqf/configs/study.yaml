@@ -1,29 +1,33 @@
 # CPU study scale: the `tiny` model and pipeline at a scale whose intervals can separate the two
 # interfaces: 32 closed-loop episodes per scenario and mode, 3 training seeds, 1000-step policies,
 # a backbone pretrained in two phases: the vision tower on 12,000 rendered frames (2000 steps), then
-# 750 VL steps at batch 64 on 240 short episodes (the run in docs/results/backbone-study, on this
-# 2-core machine). A few hours on a 2-core CPU (estimate in the README).
+# 1500 VL steps at batch 64 with that tower frozen, on 960 short episodes (the run in
+# docs/results/backbone-study, on this 2-core machine). A few hours on a 2-core CPU (estimate in the README).
 extends: tiny
 train:
-  # VL phase at batch 64 (750 steps, the same 48,000 examples as 6000 steps at batch 8): held-out
-  # val direction accuracy 47.6% against 36.3% at batch 8 with the same phase-1 tower and data, in
-  # about the same wall time (docs/results/backbone-study); a grounding probe on cached tokens
-  # learns at batch 32 what batch 8 does not (an answer is 1-3 tokens, so a batch of 8 gives its
-  # optimizer step a dozen tokens of signal; docs/results/backbone-study/batch.md)
+  # VL phase at batch 64 (why: docs/results/backbone-study/batch.md) with the phase-1 tower frozen
+  # (vision_lr_scale 0: a step costs 1.2 s instead of 2.1, so 1500 steps fit where 750 did) on 960
+  # training episodes (10,868 rows): held-out val (128 episodes) direction accuracy 56.1% against a
+  # 30.4% majority; the same recipe on 240 episodes gave 49.5%, and 240 episodes x 750 steps with the
+  # tower training 49.7% (docs/results/backbone-study/README.md)
   backbone:
     batch_size: 64
-    steps: 750
+    steps: 1500
+    vision_lr_scale: 0.0
+    eval_rows: 2000   # every row of a 128-episode held-out split
   vision:
     steps: 2000
     scenes: 300
     views_per_scene: 40
     eval_scenes: 40
 reproduce:
-  train_episodes: 240
-  val_episodes: 32
-  shifted_episodes: 32
+  train_episodes: 960
+  # 128 held-out episodes per domain: with 32 the majority direction is a few episodes' turns
+  # (docs/guide/data.md, "A 32-episode val is too small for the majority baseline")
+  val_episodes: 128
+  shifted_episodes: 128
   vision_steps: 2000
-  backbone_steps: 750
+  backbone_steps: 1500
   policy_steps: 1000
   checkpoints: 4
   seeds: 3
