@@ -150,13 +150,13 @@ def score_tower(
     the presence F1 (sigmoid >= 0.5 against share >= ``min_coverage``)."""
     was = model.training
     model.eval()
-    logits, columns_right = [], []
+    logits, columns_right = [], 0
     for i in range(0, len(ds), 128):
         pv = ds.pixel_values[i : i + 128].float()
         tokens = model.tokens(pv, ds.grid[None].repeat(len(pv), 1))
         logits.append(model.head(tokens))
         if model.column_head is not None:
-            columns_right.append((model.position_logits(tokens)[0].argmax(-1) == model.token_column).float().mean())
+            columns_right += int((model.position_logits(tokens)[0].argmax(-1) == model.token_column).sum())
     model.train(was)
     logit = torch.cat(logits).numpy()
     dom, share = coverage.argmax(-1), coverage.max(-1)
@@ -170,9 +170,8 @@ def score_tower(
         "majority_category_baseline": float((dom[obj] == majority).mean()) if obj.any() else float("nan"),
         "presence_f1": 2 * tp / max(1.0, float(present.sum() + predicted.sum())),
     }
-    if columns_right:  # every batch but the last is 128 frames: weight by frames
-        sizes = [min(128, len(ds) - i) for i in range(0, len(ds), 128)]
-        scores["token_column_accuracy"] = float(np.average([float(c) for c in columns_right], weights=sizes))
+    if model.column_head is not None:
+        scores["token_column_accuracy"] = columns_right / max(1, logit.shape[0] * logit.shape[1])
     return scores
 
 
