@@ -1,6 +1,9 @@
 """Small configs shared by the tests: a 56x56 camera and an action side whose step takes a fraction of a second."""
 
 SMALL_DATA = ["sim.camera.width=56", "sim.camera.height=56", "data.dataset.episodes_per_shard=2"]
+# A backbone test's VL phase: no phase 1 (the tiny preset's 600 vision steps take minutes) and the
+# tower trained from its random init at batch 8 (the preset itself freezes a phase-1 tower at batch 32).
+VL_FROM_SCRATCH = ["train.vision.steps=0", "train.backbone.vision_lr_scale=0.1", "train.backbone.batch_size=8"]
 # A small action side so that a step takes a fraction of a second.
 SMALL_MODEL = [
     "policy.direct_fusion.d_model=32",

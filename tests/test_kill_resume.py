@@ -17,7 +17,7 @@ from safetensors.torch import load_file
 
 from aqf.config import load_config
 from aqf.data.generate import generate_split
-from small import SMALL_DATA, SMALL_MODEL
+from small import SMALL_DATA, SMALL_MODEL, VL_FROM_SCRATCH
 
 STEPS = 9
 TRAINERS = {
@@ -34,7 +34,7 @@ TRAINERS = {
         "train.backbone.logging_steps=1",
         "--set",
         "backbone.max_pixels=3136",
-        *sum((["--set", s] for s in SMALL_DATA), []),
+        *sum((["--set", s] for s in SMALL_DATA + VL_FROM_SCRATCH), []),
     ],
     "policy": ["train", "policy", "--steps", str(STEPS), *sum((["--set", s] for s in SMALL_MODEL), [])],
 }
@@ -171,7 +171,13 @@ def test_a_finished_run_with_sparse_logging_keeps_its_train_loss(data_dir, tmp_p
 
     from aqf.train.pretrain_backbone import pretrain_backbone
 
-    sets = [*SMALL_DATA, "train.backbone.eval_rows=2", "train.backbone.logging_steps=50", "backbone.max_pixels=3136"]
+    sets = [
+        *SMALL_DATA,
+        *VL_FROM_SCRATCH,
+        "train.backbone.eval_rows=2",
+        "train.backbone.logging_steps=50",
+        "backbone.max_pixels=3136",
+    ]
     first = pretrain_backbone(data_dir, tmp_path / "bb", load_config("tiny", sets), steps=3)
     again = pretrain_backbone(data_dir, tmp_path / "bb", load_config("tiny", sets), steps=3)
     assert math.isfinite(first["train_loss"]) and again["train_loss"] == first["train_loss"]

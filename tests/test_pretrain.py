@@ -14,8 +14,9 @@ from aqf.model.backbone import build_tiny, load_backbone
 from aqf.model.decoding import generate_instructions
 from aqf.model.losses import language_loss
 from aqf.model.sequence import SequenceBuilder
+from small import VL_FROM_SCRATCH
 
-SMALL = ["sim.camera.width=96", "sim.camera.height=96", "data.dataset.episodes_per_shard=2"]
+SMALL = ["sim.camera.width=96", "sim.camera.height=96", "data.dataset.episodes_per_shard=2", *VL_FROM_SCRATCH]
 
 
 @pytest.fixture(scope="module")
@@ -40,6 +41,7 @@ def test_train_backbone_cli_smoke_and_resume(data_dir, tmp_path, capsys):
         "train.backbone.save_steps=3",
         "--set",
         "train.backbone.logging_steps=1",
+        *sum((["--set", s] for s in VL_FROM_SCRATCH), []),
     ]
     assert main(args + ["--steps", "3"]) == 0
     m = json.loads((out / "metrics.json").read_text())
@@ -243,7 +245,7 @@ def test_pretraining_raises_grounding_accuracy_well_above_the_majority_answer(tm
     majority answer of 37.2%; a 1500-step run stays at the majority rate."""
     from aqf.train.pretrain_backbone import pretrain_backbone
 
-    cfg = load_config("tiny")  # eval_rows 400, as measured
+    cfg = load_config("tiny", VL_FROM_SCRATCH)  # eval_rows 400, batch 8, no vision phase: as measured
     generate_split("train", 320, tmp_path / "pretrain", cfg, seed=7, show_progress=False)
     generate_split("train", 84, tmp_path / "val", cfg, seed=0, show_progress=False)
     m = pretrain_backbone(tmp_path / "pretrain", tmp_path / "run", cfg, val=tmp_path / "val", steps=6000)

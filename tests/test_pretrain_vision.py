@@ -71,6 +71,21 @@ def test_vision_frames_are_seeded_and_labelled_from_the_segmentation(sim_cfg):
         render_vision_frames(sim_cfg, "train", 0, 3, seed=0)
 
 
+def test_vision_frames_rendered_by_two_workers_equal_the_single_process_ones(sim_cfg):
+    """Each scene's draws are seeded by its global number, so splitting the scenes into chunks for
+    worker processes changes nothing (9 scenes: three chunks of up to 4, in scene order)."""
+    seen = []
+    one = render_vision_frames(sim_cfg, "train", 9, 2, seed=3)
+    two = render_vision_frames(sim_cfg, "train", 9, 2, seed=3, workers=2, progress=seen.append)
+    np.testing.assert_array_equal(one.images, two.images)
+    np.testing.assert_array_equal(one.categories, two.categories)
+    np.testing.assert_array_equal(one.scene_seeds, two.scene_seeds)
+    assert one.skipped_scenes == two.skipped_scenes
+    assert seen == sorted(seen) and seen[-1] == len(two)  # progress per finished chunk, to the end
+    with pytest.raises(ConfigError, match="workers must be >= 1"):
+        render_vision_frames(sim_cfg, "train", 2, 2, seed=3, workers=0)
+
+
 def test_vision_stage_learns_tokens_keeps_the_lm_and_resumes(tmp_path, capsys):
     out = tmp_path / "vision"
     args = ["train", "vision", "--out", str(out), *sum((["--set", o] for o in SMALL + VISION_SMALL), [])]
@@ -99,7 +114,7 @@ def test_vision_stage_learns_tokens_keeps_the_lm_and_resumes(tmp_path, capsys):
     capsys.readouterr()
     assert main(args + ["--steps", "40", "--set", "train.vision.min_coverage=0.3"]) != 0
     assert "train.vision.min_coverage: 0.1 -> 0.3" in capsys.readouterr().err
-    assert main(["train", "vision", "--out", str(tmp_path / "v0")]) != 0  # tiny preset: train.vision.steps 0
+    assert main(["train", "vision", "--out", str(tmp_path / "v0"), "--set", "train.vision.steps=0"]) != 0
     assert "needs steps >= 1" in capsys.readouterr().err
     v2 = ["train", "vision", "--out", str(tmp_path / "v2"), "--steps", "5", "--set", "backbone.source=/nonexistent"]
     assert main(v2) != 0

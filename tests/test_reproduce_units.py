@@ -66,10 +66,13 @@ def test_stage_keys_cover_every_step_of_the_study(tmp_path):
     assert not any(k.startswith("closed_loop") and "blocked" in k for k in keys)
     assert "backbone" not in [s.key for s in plan(Study.create("tiny", tmp_path / "p", ["reproduce.backbone_steps=0"]))]
     # the backbone stage's phase 1 runs at the study's scale: the tiny demo's 600 vision steps, or none
-    assert study.cfg.train.vision.steps == 0 and study.backbone_config().train.vision.steps == 600
+    assert study.cfg.train.vision.steps == 600 == study.backbone_config().train.vision.steps
     backbone = next(s for s in plan(study) if s.key == "backbone")
     assert "vision tower (600 steps)" in backbone.title
-    no_vision = Study.create("tiny", tmp_path / "q", ["reproduce.vision_steps=0"])
+    # without phase 1 the tiny preset's frozen tower would stay random: refused before any stage
+    with pytest.raises(ConfigError, match="randomly initialised"):
+        plan(Study.create("tiny", tmp_path / "q", ["reproduce.vision_steps=0"]))
+    no_vision = Study.create("tiny", tmp_path / "q", ["reproduce.vision_steps=0", "train.backbone.vision_lr_scale=0.1"])
     assert "vision" not in next(s for s in plan(no_vision) if s.key == "backbone").title
     study_scale = Study.create("study", tmp_path / "r")
     assert study_scale.backbone_config().train.vision.steps == 2000 == study_scale.cfg.train.vision.steps

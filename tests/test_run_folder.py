@@ -63,11 +63,11 @@ def test_backbone_runs_now_remember_their_config(tmp_path):
     from aqf.config import load_config
     from aqf.data.generate import generate_split
     from aqf.train.pretrain_backbone import pretrain_backbone
-    from small import SMALL_DATA
+    from small import SMALL_DATA, VL_FROM_SCRATCH
 
     data = tmp_path / "data"
     generate_split("train", 2, data, load_config("tiny", SMALL_DATA), workers=1, show_progress=False)
-    sets = SMALL_DATA + ["train.backbone.eval_rows=2", "backbone.max_pixels=3136"]
+    sets = SMALL_DATA + VL_FROM_SCRATCH + ["train.backbone.eval_rows=2", "backbone.max_pixels=3136"]
     pretrain_backbone(data, tmp_path / "bb", load_config("tiny", sets), steps=1)
     assert json.loads((tmp_path / "bb" / "run.json").read_text())["config"]["train"]["backbone"]["lr"] > 0
     with pytest.raises(AQFError, match=r"a backbone run with a different config or data \(config.train.backbone.lr"):

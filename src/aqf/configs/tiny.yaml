@@ -35,14 +35,23 @@ policy:
     # instead of 1.00 m with one draw at the same wall time order (README).
     noise_draws: 8
 train:
-  # the demo's vision phase (reproduce.vision_steps): 4000 frames of 100 scenes
+  # The tiny backbone's two-phase pretraining (what `make demo` runs): phase 1 trains the vision
+  # tower on 4000 frames of 100 scenes (600 steps); then the VL phase at batch 32 with that tower
+  # frozen. Measured on the demo's 48 training episodes, greedy, on 1391 rows of 128 held-out val
+  # episodes (majority direction 30.4%): batch 8 x 500 steps with the tower training 23.9%, batch
+  # 32 x 400 frozen 39.4% (seed 0) and 30.1% (seed 1); docs/results/backbone-demo. A loaded
+  # Qwen2.5-VL skips phase 1.
   vision:
+    steps: 600
     scenes: 100
     views_per_scene: 40
     eval_scenes: 20
   backbone:
-    # two instruction-generation examples per row for one caption and one grounding question: the
-    # instruction is what the study needs the backbone to be competent at
+    batch_size: 32
+    steps: 400
+    vision_lr_scale: 0.0
+    # two instruction-generation examples per row for one caption and one grounding question
+    # (measured: 4 gave 33.8% against 42.5% with 2 on the rows above)
     instruction_repeats: 2
   policy:
     steps: 1000
@@ -77,7 +86,7 @@ reproduce:
   val_episodes: 8
   shifted_episodes: 12
   vision_steps: 600
-  backbone_steps: 500
+  backbone_steps: 400
   policy_steps: 250
   checkpoints: 2
   seeds: 1
@@ -86,4 +95,4 @@ reproduce:
   probe_views: 2
   probe_scene_seeds: [0]
   notes:
-    - "tiny is the demo scale: 250 policy steps and 500 backbone pretraining steps, so none of the paper's differences is expected to be separated; the study preset is the scale meant to separate them."
+    - "tiny is the demo scale: 250 policy steps and 400 VL pretraining steps at batch 32, so none of the paper's differences is expected to be separated; the study preset is the scale meant to separate them."

@@ -14,6 +14,7 @@ episode generators' streams, so no frame shows a scene of a ``val`` or ``shifted
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -62,22 +63,80 @@ def render_vision_frames(
     stream: int = 0,
     downscale: int = 2,
     progress: Callable[[int], None] | None = None,
+    workers: int = 1,
+    pool=None,
 ) -> VisionFrames:
     """``scenes`` x ``views_per_scene`` frames from uniformly drawn free poses (random heading) of
-    apartments of ``domain``; a pure function of its arguments. ``progress(n)`` is called with the
-    number of frames after each scene. A scene whose layout cannot be generated is skipped and
-    counted in ``skipped_scenes`` (by reason); if every scene fails, an error names the reasons."""
-    from aqf.sim.domains import layout_seed
-    from aqf.sim.layout import generate_apartment
-    from aqf.sim.world import World
-
+    apartments of ``domain``; a pure function of its arguments except ``workers`` (processes that
+    render scenes in parallel; the frames are the same for any count; ``pool``: an executor of
+    such processes to use instead of starting one, see :func:`render_pool`). ``progress(n)`` is called
+    with the number of frames after each scene (after each chunk of scenes with workers). A scene
+    whose layout cannot be generated is skipped and counted in ``skipped_scenes`` (by reason); if
+    every scene fails, an error names the reasons."""
     if scenes < 1 or views_per_scene < 1:
         raise ConfigError(f"scenes and views_per_scene must be >= 1, got {scenes}, {views_per_scene}")
     if downscale < 1:
         raise ConfigError(f"downscale must be >= 1, got {downscale}")
+    if workers < 1:
+        raise ConfigError(f"workers must be >= 1, got {workers}")
+    args = (sim, domain, views_per_scene, seed, stream, downscale)
+    if pool is None and (workers == 1 or scenes < 2 * workers):
+        parts = [_render_scenes(range(scenes), *args, progress=progress)]
+    else:
+        # chunks of a few scenes keep the progress bar moving; map() returns them in scene order
+        chunks = [range(a, min(a + 4, scenes)) for a in range(0, scenes, 4)]
+        parts = []
+        with contextlib.nullcontext(pool) if pool is not None else render_pool(workers) as executor:
+            for part in executor.map(_render_scenes, chunks, *([a] * len(chunks) for a in args)):
+                parts.append(part)
+                if progress is not None:
+                    progress(sum(len(p[0]) for p in parts))
+    images = [im for p in parts for im in p[0]]
+    skipped: dict[str, int] = {}
+    for p in parts:
+        for reason, n in p[3].items():
+            skipped[reason] = skipped.get(reason, 0) + n
+    if not images:
+        raise AQFError(f"no vision-pretraining scene of domain '{domain}' could be generated: {skipped}")
+    return VisionFrames(
+        np.stack(images),
+        np.stack([c for p in parts for c in p[1]]),
+        np.asarray([s for p in parts for s in p[2]], dtype=np.int64),
+        domain,
+        skipped,
+    )
+
+
+def render_pool(workers: int):
+    """An executor of ``workers`` processes for :func:`render_vision_frames` (a context manager).
+    Spawned, not forked: GL contexts and forked processes do not mix (as in data generation)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    if workers < 1:
+        raise ConfigError(f"workers must be >= 1, got {workers}")
+    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+
+
+def _render_scenes(
+    ks,
+    sim: SimConfig,
+    domain: str,
+    views_per_scene: int,
+    seed: int,
+    stream: int,
+    downscale: int,
+    progress: Callable[[int], None] | None = None,
+) -> tuple[list, list, list, dict[str, int]]:
+    """The frames of scenes ``ks`` (global scene numbers, so each scene's draws do not depend on how
+    the scenes are split among workers): images, category maps, layout seeds, skipped by reason."""
+    from aqf.sim.domains import layout_seed
+    from aqf.sim.layout import generate_apartment
+    from aqf.sim.world import World
+
     images, cats, seeds = [], [], []
     skipped: dict[str, int] = {}
-    for k in range(scenes):
+    for k in ks:
         s = layout_seed(domain, vision_scene_index(stream, seed, k))
         try:
             scene = generate_apartment(s, domain, sim.scene, sim.robot.radius, sim.planner.clearance)
@@ -104,9 +163,7 @@ def render_vision_frames(
             world.close()
         if progress is not None:
             progress(len(images))
-    if not images:
-        raise AQFError(f"no vision-pretraining scene of domain '{domain}' could be generated: {skipped}")
-    return VisionFrames(np.stack(images), np.stack(cats), np.asarray(seeds, dtype=np.int64), domain, skipped)
+    return images, cats, seeds, skipped
 
 
 def token_coverage(categories: np.ndarray, grid_hw: tuple[int, int], n_categories: int = len(CATEGORIES)) -> np.ndarray:

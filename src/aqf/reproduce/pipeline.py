@@ -19,6 +19,7 @@ from aqf.errors import AQFError
 from aqf.reproduce.stages import Stage
 from aqf.reproduce.study import INTERFACES, MAIN_ROUTING, RunSpec, Study, run_specs
 from aqf.tracking import check_installed
+from aqf.train.configuration_train import check_tower_start
 
 
 # ------------------------------------------------------------------------------ stage bodies
@@ -165,16 +166,19 @@ def plan(study: Study) -> list[Stage]:
     ]
     if rc.backbone_steps != 0:
         steps = rc.backbone_steps or cfg.train.backbone.steps
-        vc = study.backbone_config().train.vision
+        bcfg = study.backbone_config()
+        check_tower_start(bcfg.train, bcfg.backbone.source)  # a frozen random tower fails before any stage
+        vc = bcfg.train.vision
         vision = vc.steps_for(cfg.backbone.source)
         frames = (vc.scenes + 2 * vc.eval_scenes) * vc.views_per_scene if vision else 0
         what = f"VL-pretrain the backbone ({steps} steps)"
         if vision:
             what = f"pretrain the vision tower ({vision} steps), then VL-pretrain the backbone ({steps} steps)"
-        # measured on the 2-core CPU: ~0.3 s per vision step (batch 32), ~18 ms per rendered frame
-        stages.append(
-            Stage("backbone", what, _backbone_stage(study), 0.25 * steps + 0.3 * vision + 0.018 * frames + 20)
-        )
+        # measured on the 2-core CPU: ~0.3 s per vision step (batch 32), ~18 ms per rendered frame, a VL
+        # example ~19 ms with the tower frozen and ~30 ms with it training
+        pc = bcfg.train.backbone
+        vl = steps * pc.batch_size * (0.019 if pc.vision_lr_scale == 0 else 0.03)
+        stages.append(Stage("backbone", what, _backbone_stage(study), vl + 0.3 * vision + 0.018 * frames + 20))
     ev = study.eval_overrides()
     probe_cfg = load_config(study.preset, study.overrides + ev).eval
     cl = probe_cfg.closed_loop

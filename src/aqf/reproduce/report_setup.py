@@ -38,9 +38,11 @@ def setup_section(doc: MarkdownDoc, study: Study, state: dict) -> None:
         ["camera", f"{cfg.sim.camera.width}x{cfg.sim.camera.height}"],
         ["backbone", f"{cfg.backbone.source} (max_pixels {cfg.backbone.max_pixels})"],
         [
-            "backbone pretraining steps (vision tower / VL)",
+            "backbone pretraining steps (vision tower / VL) and VL batch",
             f"{study.backbone_config().train.vision.steps_for(cfg.backbone.source)} / "
-            + str(rc.backbone_steps if rc.backbone_steps is not None else cfg.train.backbone.steps),
+            + str(rc.backbone_steps if rc.backbone_steps is not None else cfg.train.backbone.steps)
+            + f", batch {cfg.train.backbone.batch_size}"
+            + (", tower frozen" if cfg.train.backbone.vision_lr_scale == 0 else ""),
         ],
         [
             "policy steps / batch (per device x accumulation)",

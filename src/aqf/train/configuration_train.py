@@ -96,6 +96,17 @@ class VisionPretrainConfig:
         return self.steps if backbone_source == "tiny" else 0
 
 
+def check_tower_start(train: "TrainConfig", backbone_source: str) -> None:
+    """Refuses a VL phase that would freeze a randomly initialised vision tower: ``vision_lr_scale``
+    0 needs a pretrained tower, from phase 1 (``train.vision.steps`` > 0) or a loaded checkpoint."""
+    if train.backbone.vision_lr_scale == 0 and backbone_source == "tiny" and train.vision.steps_for("tiny") == 0:
+        raise ConfigError(
+            "train.backbone.vision_lr_scale=0 freezes the vision tower, but this tiny backbone's tower is "
+            "randomly initialised (train.vision.steps=0 and no --backbone checkpoint): set train.vision.steps "
+            "> 0 for its phase 1, or train.backbone.vision_lr_scale > 0 to train it in the VL phase"
+        )
+
+
 PAPER_BATCH_SETUP: dict[str, tuple[int, int]] = {"direct_fusion": (16, 4), "action_qformer": (8, 8)}
 
 

@@ -123,9 +123,12 @@ def pretraining_args(
     seed: int,
     report_to: list[str] | None = None,
     run_name: str | None = None,
+    loader_workers: int = 0,
 ):
     """``TrainingArguments`` of the two pretraining stages (vision tower, backbone): cosine LR with
-    warmup, clipping, the last two checkpoints kept, seeded data order, in-process data loading.
+    warmup, clipping, the last two checkpoints kept, seeded data order. ``loader_workers``: DataLoader
+    processes that encode the next batches while this one trains (0: in-process; the batches are the
+    same either way, since the sampler stays in this process and an item depends on its index only).
     ``logging_steps`` is capped at ``steps`` so a run restored at its end (``train_or_restore``)
     still has a logged loss."""
     import torch
@@ -148,7 +151,8 @@ def pretraining_args(
         remove_unused_columns=False,
         seed=seed,
         data_seed=seed,
-        dataloader_num_workers=0,
+        dataloader_num_workers=loader_workers,
+        dataloader_persistent_workers=loader_workers > 0,
         use_cpu=not torch.cuda.is_available(),
         disable_tqdm=False,
     )

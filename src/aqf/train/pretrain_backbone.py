@@ -33,7 +33,7 @@ from aqf.model.routing import backbone_group
 from aqf.model.sequence import SequenceBuilder, frame_array
 from aqf.model.tokenizer import IM_END
 from aqf.tracking import check_installed, tracker_env
-from aqf.train.configuration_train import PretrainConfig
+from aqf.train.configuration_train import PretrainConfig, check_tower_start
 from aqf.train.hf import (
     pretraining_args,
     resumable_checkpoint,
@@ -237,6 +237,7 @@ def pretrain_backbone(
     pc: PretrainConfig = cfg.train.backbone
     vc = cfg.train.vision
     vision_phase = vc.steps_for(cfg.backbone.source) > 0
+    check_tower_start(cfg.train, cfg.backbone.source)
     trackers = check_installed(cfg.train.report_to)  # before any work
     out = Path(out)
     t_all = time.time()
@@ -297,6 +298,9 @@ def pretrain_backbone(
         cfg.seed,
         report_to=trackers,
         run_name=out.name,
+        # one process encodes the next batches (frames -> patches, token ids) while this one trains:
+        # measured 0.60 s instead of 0.67 s per batch-32 step on 2 cores, the same losses
+        loader_workers=1 if cfg.data.dataset.workers > 1 else 0,
     )
     last = resumable_checkpoint(out / "checkpoints")
     t0 = time.time()

@@ -16,6 +16,7 @@ the majority category and against the untrained tower, both domains), ``OUT/run.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from dataclasses import asdict
@@ -27,7 +28,7 @@ from torch import nn
 from torch.utils.data import Dataset
 from tqdm.auto import tqdm
 
-from aqf.data.vision_frames import VisionFrames, render_vision_frames, token_coverage
+from aqf.data.vision_frames import VisionFrames, render_pool, render_vision_frames, token_coverage
 from aqf.errors import AQFError
 from aqf.io import atomic_write_json
 from aqf.model.backbone import Backbone, backbone_from_config, save_backbone
@@ -210,7 +211,11 @@ def pretrain_vision(out: str | Path, cfg, steps: int | None = None, callbacks: l
         folder.write(record)
     t0 = time.time()
     sets = {}
-    with tqdm(total=(vc.scenes + 2 * vc.eval_scenes) * vc.views_per_scene, desc="render frames", unit="frame") as bar:
+    workers = cfg.data.dataset.workers  # processes that render (the frames do not depend on it)
+    with (
+        tqdm(total=(vc.scenes + 2 * vc.eval_scenes) * vc.views_per_scene, desc="render frames", unit="frame") as bar,
+        render_pool(workers) if workers > 1 else contextlib.nullcontext() as pool,
+    ):
         for name, domain, scenes, stream in (
             ("train", "train", vc.scenes, 0),
             ("heldout", "train", vc.eval_scenes, 1),
@@ -225,6 +230,7 @@ def pretrain_vision(out: str | Path, cfg, steps: int | None = None, callbacks: l
                 cfg.seed,
                 stream,
                 progress=lambda n: bar.update(base + n - bar.n),
+                pool=pool,
             )
     render_s = time.time() - t0
     merge = int(bb.model.config.vision_config.spatial_merge_size)
