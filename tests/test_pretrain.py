@@ -71,16 +71,13 @@ def test_backbone_resume_after_interruption_is_exact(data_dir, tmp_path):
             if state.global_step == 5:  # checkpoint-3 exists, steps 4-5 are lost
                 raise KeyboardInterrupt
 
-    cfg = lambda: load_config(
-        "tiny",
-        SMALL
-        + [
-            "train.backbone.eval_rows=2",
-            "train.backbone.save_steps=3",
-            "train.backbone.logging_steps=1",
-            "backbone.max_pixels=3136",
-        ],
-    )
+    sets = SMALL + [
+        "train.backbone.eval_rows=2",
+        "train.backbone.save_steps=3",
+        "train.backbone.logging_steps=1",
+        "backbone.max_pixels=3136",
+    ]
+    cfg = lambda *extra: load_config("tiny", sets + list(extra))
     full, cut = tmp_path / "full", tmp_path / "cut"
     m_full = pretrain_backbone(data_dir, full, cfg(), steps=6)
     with pytest.raises(KeyboardInterrupt):
@@ -96,6 +93,11 @@ def test_backbone_resume_after_interruption_is_exact(data_dir, tmp_path):
     assert m_cut["train_loss"] == m_full["train_loss"]  # the whole run, not the resumed part
     a, b = load_file(full / "backbone" / "model.safetensors"), load_file(cut / "backbone" / "model.safetensors")
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    # batches encoded in this process (data.dataset.workers 1) instead of a DataLoader worker: the same run
+    inline = tmp_path / "inline"
+    pretrain_backbone(data_dir, inline, cfg("data.dataset.workers=1"), steps=6)
+    c = load_file(inline / "backbone" / "model.safetensors")
+    assert step_losses(inline) == step_losses(full) and all(torch.equal(a[k], c[k]) for k in a)
 
 
 def _check_competence(c: dict) -> None:
