@@ -36,10 +36,11 @@ policy:
     noise_draws: 8
 train:
   # The tiny backbone's two-phase pretraining (what `make demo` runs): phase 1 trains the vision
-  # tower on 4000 frames of 100 scenes (600 steps); then the VL phase at batch 32 with that tower
-  # frozen. Measured on the demo's 48 training episodes, greedy, on 1391 rows of 128 held-out val
-  # episodes (majority direction 30.4%): batch 8 x 500 steps with the tower training 23.9%, batch
-  # 32 x 400 frozen 39.4% (seed 0) and 30.1% (seed 1); docs/results/backbone-demo. A loaded
+  # tower on 4000 frames of 100 scenes (600 steps); then the VL phase at batch 32 x 600 steps with
+  # that tower frozen, on the demo's 192 training episodes. Measured greedy on 1391 rows of 128
+  # held-out val episodes (majority direction 30.4%): batch 8 x 500 with the tower training on 48
+  # episodes 23.9%; batch 32 x 400 frozen on 48 episodes 39.4% (seed 0) / 30.1% (seed 1); batch
+  # 32 x 600 frozen on 192 episodes 45.1% / 39.5%; docs/results/backbone-demo. A loaded
   # Qwen2.5-VL skips phase 1.
   vision:
     steps: 600
@@ -48,10 +49,10 @@ train:
     eval_scenes: 20
   backbone:
     batch_size: 32
-    steps: 400
+    steps: 600
     vision_lr_scale: 0.0
     # two instruction-generation examples per row for one caption and one grounding question
-    # (measured: 4 gave 33.8% against 42.5% with 2 on the rows above)
+    # (measured at 48 episodes x 400 steps: 4 gave 33.8% against 42.5% with 2 on 400 val rows)
     instruction_repeats: 2
   policy:
     steps: 1000
@@ -82,11 +83,11 @@ train:
 # minutes on a 2-core CPU after set-up (measured wall time in the README).
 reproduce:
   # the short scenario-like episodes give ~11 rows each (the long ObjectNav ones ~25)
-  train_episodes: 48
+  train_episodes: 192
   val_episodes: 8
   shifted_episodes: 12
   vision_steps: 600
-  backbone_steps: 400
+  backbone_steps: 600
   policy_steps: 250
   checkpoints: 2
   seeds: 1
@@ -95,4 +96,4 @@ reproduce:
   probe_views: 2
   probe_scene_seeds: [0]
   notes:
-    - "tiny is the demo scale: 250 policy steps and 400 VL pretraining steps at batch 32, so none of the paper's differences is expected to be separated; the study preset is the scale meant to separate them."
+    - "tiny is the demo scale: 250 policy steps and 600 VL pretraining steps at batch 32, so none of the paper's differences is expected to be separated; the study preset is the scale meant to separate them."
