@@ -36,6 +36,38 @@ def test_mean_cosine():
     assert M.mean_cosine(a, -a) == pytest.approx(-1.0)
 
 
+def test_centred_cosine_reads_opposite_and_shared_offsets_from_the_neutral_rows():
+    rng = np.random.default_rng(0)
+    ref = rng.normal(size=(20, 6)) + 10.0  # a large offset common to every class
+    e = np.eye(6)[0]
+    left, right = ref + e, ref - e
+    assert M.mean_cosine(left, right) > 0.99  # the uncentred cosine sees the shared offset only
+    assert M.centred_cosine(left, right, ref) == pytest.approx(-1.0)
+    assert M.centred_cosine(left, left + 0.0, ref) == pytest.approx(1.0)
+    assert M.centred_cosine(ref + e, ref + np.eye(6)[1], ref) == pytest.approx(0.0, abs=1e-12)
+    assert np.isnan(M.centred_cosine(left, right, ref[:0]))
+
+
+def test_probe_accuracy_separates_separable_classes_and_sits_at_chance_otherwise():
+    rng = np.random.default_rng(1)
+    shift = np.r_[3.0, np.zeros(19)]
+    a, b = rng.normal(size=(40, 20)) + shift, rng.normal(size=(40, 20)) - shift
+    res = M.probe_accuracy(a, b, folds=5, seed=0)
+    assert res["accuracy"] > 0.95 and res == {"accuracy": res["accuracy"], "folds": 5, "rows": 80}
+    same = [
+        M.probe_accuracy(rng.normal(size=(40, 20)), rng.normal(size=(40, 20)), seed=s)["accuracy"] for s in range(6)
+    ]
+    assert 0.35 < np.mean(same) < 0.65  # no signal: chance, not a fit to the training folds
+    assert M.probe_accuracy(a, b, seed=3) == M.probe_accuracy(a, b, seed=3)  # the folds come from the seed
+    assert M.probe_accuracy(a[:3], b, folds=5)["folds"] == 3  # never more folds than rows of a class
+    # a constant feature (zero spread) is harmless
+    assert M.probe_accuracy(np.c_[a, np.ones(40)], np.c_[b, np.ones(40)])["accuracy"] > 0.95
+    with pytest.raises(ValueError, match=">= 2 samples per class"):
+        M.probe_accuracy(a[:1], b)
+    sep = M.left_right_separation(a, b, rng.normal(size=(10, 20)))
+    assert set(sep) == {"fisher", "cosine", "centred_cosine", "probe_accuracy"} and sep["centred_cosine"] < -0.5
+
+
 def test_token_drift_measures():
     rng = np.random.default_rng(1)
     h = rng.normal(size=(6, 16))
@@ -171,6 +203,9 @@ def test_analyze_writes_every_table_and_plot(tiny_runs, capsys):
     ref, full = "action_qformer/action_update_blocked", "action_qformer/full_update"
     for k in (ref, full):
         assert set(res["distinction"][k]) == {"action", "action_repr", "instr_repr", "img_repr"}
+        for lv, d in res["distinction"][k].items():
+            assert set(d) == {"fisher", "cosine", "centred_cosine", "probe_accuracy"}, lv
+            assert 0.0 <= d["probe_accuracy"] <= 1.0 and -1.0 <= d["centred_cosine"] <= 1.0
         assert [s["step"] for s in res["over_training"][k]] == [2]
         assert len(res["grad_norm"][k]) == 4
     rw = res["rewriting"][full]
@@ -205,6 +240,8 @@ def test_analyze_writes_every_table_and_plot(tiny_runs, capsys):
         "control_spatial_token_rewriting.png",
     } <= figs
     assert "distinction,action_qformer,full_update" in (out / "analysis.csv").read_text()
+    assert "action_repr_probe_accuracy" in (out / "analysis.csv").read_text()
+    assert res["rows"]["neutral"] > 0 and "centred cos Action Repr." in md and "probe Action Repr." in md
 
 
 def test_analyze_bad_input(tiny_runs, tmp_path, capsys):
@@ -232,3 +269,33 @@ def test_analyze_bad_input(tiny_runs, tmp_path, capsys):
             [{"template": "move_forward", "direction": "straight", "instruction": "move forward"}] * 3,
             load_config("tiny").analysis,
         )
+
+
+def test_open_loop_report_holds_the_left_right_separation(tiny_runs):
+    from aqf.data.store import load_dataset_dir
+    from aqf.model.modeling_vla import load_policy
+    from aqf.model.sequence import SequenceBuilder
+    from aqf.train.train_policy import evaluate_open_loop, left_right_separation_report, separation_class
+
+    runs, data, _ = tiny_runs
+    table, _ = load_dataset_dir(data)
+    model = load_policy(runs["full_update"] / "policy").model
+    builder = SequenceBuilder(model.processor, model.backbone_cfg)
+    ol = evaluate_open_loop(model, builder, table, rows=len(table), seed=0)
+    classes = [separation_class(table[i]) for i in range(len(table))]
+    counts = {k: classes.count(k) for k in ("left", "right", "neutral")}
+    assert min(counts["left"], counts["right"]) >= 2, counts  # the split must exercise the report
+    lr = ol["left_right"]
+    assert lr["rows"] == counts
+    for lv in ("action", "action_repr", "instr_repr", "img_repr"):
+        assert set(lr[lv]) == {"fisher", "cosine", "centred_cosine", "probe_accuracy"}, lv
+        assert 0.0 <= lr[lv]["probe_accuracy"] <= 1.0 and -1.0 <= lr[lv]["cosine"] <= 1.0
+    # the open-loop numbers themselves are what they were without the report (same draws)
+    again = evaluate_open_loop(model, builder, table, rows=len(table), seed=0)
+    assert again["ade_m"] == ol["ade_m"] and again["left_right"] == lr
+    # fewer than two rows on a side: no report rather than a number from one sample
+    x = np.zeros((3, 4))
+    assert left_right_separation_report({"action": x}, ["left", "right", "neutral"], 0) == {}
+    assert separation_class({"template": "turn", "direction": "left"}) == "left"
+    assert separation_class({"template": "move_forward", "direction": "straight"}) == "neutral"
+    assert separation_class({"template": "move_towards", "direction": "left"}) is None

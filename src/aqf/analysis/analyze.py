@@ -5,9 +5,10 @@ both interfaces under several gradient-routing settings, and a data split. Each 
 needs its ``action_update_blocked`` run: every other setting is compared with that architecture-
 matched reference on the same inputs.
 
-* **directional distinction**: rows with an explicit left / right motion instruction; Fisher score
-  and class-mean cosine at Action (the medoid trajectory), Action Repr (z), Instr Repr and Img Repr;
-  per run, and over training from the run's saved checkpoints;
+* **directional distinction**: rows with an explicit left / right motion instruction; Fisher score,
+  class-mean cosine (the paper's), the class-mean cosine centred on "move forward" rows and a
+  cross-validated linear-probe accuracy at Action (the medoid trajectory), Action Repr (z), Instr
+  Repr and Img Repr; per run, and over training from the run's saved checkpoints;
 * **gradient norms**: the backbone's L_action gradient norm over steps, from the training log;
 * **token rewriting** of the instruction-span hidden states against the reference;
 * **attention stability** of the target-noun tokens' attention over the image tokens (object-template
@@ -25,6 +26,7 @@ import numpy as np
 from aqf.analysis import measures as M
 from aqf.analysis.configuration_analysis import AnalysisConfig
 from aqf.analysis.extract import TOKEN_GROUPS, Features, extract, phrase_span
+from aqf.data.semantics import SIDED_TEMPLATES
 from aqf.errors import AQFError
 from aqf.io import atomic_write_json, ensure_writable_dir
 
@@ -36,7 +38,8 @@ LEVEL_TITLES = {
     "instr_repr": "Instr. Repr.",
     "img_repr": "Img. Repr.",
 }
-SIDED = ("veer", "turn", "sharp_turn", "arc")
+SIDED = SIDED_TEMPLATES
+NEUTRAL = "move_forward"
 
 
 # --------------------------------------------------------------------------- inputs
@@ -111,12 +114,15 @@ def group_runs(runs: list[str | Path]) -> dict[str, dict[str, dict]]:
     return groups
 
 
-def select_rows(table, ac: AnalysisConfig) -> tuple[list[dict], list[dict]]:
+def select_rows(table, ac: AnalysisConfig) -> tuple[list[dict], list[dict], list[dict]]:
     """(directional rows: explicit left / right motion instructions, balanced and capped;
-    attention rows: object templates whose target noun is in the text)."""
-    left, right, att = [], [], []
+    attention rows: object templates whose target noun is in the text; neutral rows: "move
+    forward" instructions, capped like a class, the centre of the centred cosine)."""
+    left, right, att, neutral = [], [], [], []
     for i in range(len(table)):
         tmpl, d = table[i]["template"], table[i]["direction"]
+        if tmpl == NEUTRAL and len(neutral) < ac.max_per_class:
+            neutral.append(i)
         if tmpl in SIDED and d in ("left", "right"):
             (left if d == "left" else right).append(i)
         elif tmpl in ("move_towards", "go_around") and len(att) < ac.attention_rows:
@@ -130,17 +136,21 @@ def select_rows(table, ac: AnalysisConfig) -> tuple[list[dict], list[dict]]:
     n = min(ac.max_per_class, len(left), len(right))
     pick = left[:n] + right[:n]
     rows = [dict(table[i], label="left" if k < n else "right") for k, i in enumerate(pick)]
-    return rows, [dict(table[i], label="object") for i in att]
+    return rows, [dict(table[i], label="object") for i in att], [dict(table[i], label="neutral") for i in neutral]
 
 
 # --------------------------------------------------------------------------- measures
-def distinction(f: Features, labels: list[str]) -> dict:
+def distinction(f: Features, labels: list[str], neutral: slice | None = None, seed: int = 0) -> dict:
+    """:func:`~aqf.analysis.measures.left_right_separation` at every level; ``labels`` name the
+    first rows of ``f`` (left / right), ``neutral`` the slice of ``f``'s rows that are neutral
+    ("move forward")."""
     lab = np.asarray(labels)
     out = {}
     for lv in LEVELS:
-        x = getattr(f, lv)[: len(lab)]
-        a, b = x[lab == "left"], x[lab == "right"]
-        out[lv] = {"fisher": M.fisher_score(a, b), "cosine": M.mean_cosine(a, b)}
+        x = getattr(f, lv)
+        d = x[: len(lab)]
+        ref = x[neutral] if neutral is not None else x[:0]
+        out[lv] = M.left_right_separation(d[lab == "left"], d[lab == "right"], ref, seed)
     return out
 
 
@@ -182,10 +192,11 @@ def rewriting(f: Features, ref: Features, n_rows: int, tau: float) -> dict:
     }
 
 
-def attention_compare(f: Features, ref: Features, offset: int, top_fraction: float) -> dict:
-    """Per attention row (head- and layer-averaged) and per layer x head stability against the reference."""
+def attention_compare(f: Features, ref: Features, offset: int, end: int, top_fraction: float) -> dict:
+    """Per attention row (rows ``offset:end``; head- and layer-averaged) and per layer x head
+    stability against the reference."""
     rows, per_head = [], []
-    for b in range(offset, len(ref.attention)):
+    for b in range(offset, end):
         a, r = f.attention[b], ref.attention[b]
         if a is None or r is None:
             continue
@@ -256,8 +267,10 @@ def analyze(
     ac = settings or AnalysisConfig()
     groups = group_runs(runs)
     table, _ = load_dataset_dir(data)
-    d_rows, a_rows = select_rows(table, ac)
-    rows = d_rows + a_rows
+    d_rows, a_rows, n_rows = select_rows(table, ac)
+    # neutral rows last: the attention analysis reads the rows after the directional ones
+    rows = d_rows + a_rows + n_rows
+    neutral = slice(len(d_rows) + len(a_rows), len(rows))
     labels = [r["label"] for r in d_rows]
     out = ensure_writable_dir(out)
     jobs = [(iface, routing, info) for iface, g in groups.items() for routing, info in g.items()]
@@ -272,7 +285,12 @@ def analyze(
     feats: dict[tuple[str, str], Features] = {}
     res: dict = {
         "data": str(Path(data).resolve()),
-        "rows": {"left": labels.count("left"), "right": labels.count("right"), "attention": len(a_rows)},
+        "rows": {
+            "left": labels.count("left"),
+            "right": labels.count("right"),
+            "attention": len(a_rows),
+            "neutral": len(n_rows),
+        },
         "config": asdict(ac),
         "runs": {},
         "distinction": {},
@@ -292,7 +310,7 @@ def analyze(
                 "step": info["step"],
                 "eager_max_abs_diff": f.eager_max_abs_diff,
             }
-            res["distinction"][key] = distinction(f, labels)
+            res["distinction"][key] = distinction(f, labels, neutral, seed)
             res["grad_norm"][key] = grad_norm_curve(info["run"])
             bar.update(1)
             series = []
@@ -301,7 +319,12 @@ def analyze(
                 series.append(
                     {
                         "step": step,
-                        **distinction(extract(lc.model, d_rows, False, ac.num_samples, ac.batch_size, seed), labels),
+                        **distinction(
+                            extract(lc.model, d_rows + n_rows, False, ac.num_samples, ac.batch_size, seed),
+                            labels,
+                            slice(len(d_rows), len(d_rows) + len(n_rows)),
+                            seed,
+                        ),
                     }
                 )
                 bar.update(1)
@@ -314,7 +337,9 @@ def analyze(
                 key = f"{iface}/{routing}"
                 f = feats[(iface, routing)]
                 res["rewriting"][key] = rewriting(f, ref, len(d_rows), ac.active_threshold)
-                res["attention"][key] = attention_compare(f, ref, len(d_rows), ac.top_fraction)
+                res["attention"][key] = attention_compare(
+                    f, ref, len(d_rows), len(d_rows) + len(a_rows), ac.top_fraction
+                )
     finally:
         bar.close()
     from aqf.analysis.report import write_outputs

@@ -4,7 +4,14 @@ Directional distinction (two classes of representations ``a`` (n, d) and ``b`` (
 
 * ``fisher_score``: ||mu_a - mu_b||^2 / (tr S_a + tr S_b), the multivariate (trace) Fisher ratio
   of between-class distance to within-class spread (S = the class's covariance, 1/n normalised);
-* ``mean_cosine``: cosine similarity of the two class means (lower = clearer distinction).
+* ``mean_cosine``: cosine similarity of the two class means (lower = clearer distinction), the
+  paper's measure; uncentred, so a large offset common to both classes keeps it near 1;
+* ``centred_cosine``: the cosine of the two class means after subtracting the mean of a neutral
+  reference class ``ref`` (e.g. "move forward" rows): -1 when left and right move the representation
+  in opposite directions away from straight, +1 when they move it the same way. (Centring on the two
+  classes' own pooled mean would give exactly -1 for balanced classes, whatever the features.);
+* ``probe_accuracy``: stratified k-fold cross-validated accuracy of an L2-regularised logistic
+  regression on standardised features (chance 0.5 for balanced classes).
 
 Token rewriting of hidden states ``h`` against the reference ``h_ref`` (both (N, d), same tokens):
 
@@ -51,6 +58,73 @@ def mean_cosine(a, b) -> float:
     ma, mb = _2d(a).mean(0), _2d(b).mean(0)
     den = np.linalg.norm(ma) * np.linalg.norm(mb)
     return float(ma @ mb / den) if den > 0 else float("nan")
+
+
+def centred_cosine(a, b, ref) -> float:
+    """Cosine of ``mean(a) - mean(ref)`` and ``mean(b) - mean(ref)`` (NaN when ``ref`` is empty)."""
+    if len(ref) == 0:
+        return float("nan")
+    m = _2d(ref).mean(0)
+    ma, mb = _2d(a).mean(0) - m, _2d(b).mean(0) - m
+    den = np.linalg.norm(ma) * np.linalg.norm(mb)
+    return float(ma @ mb / den) if den > 0 else float("nan")
+
+
+def _logistic_fit(x: np.ndarray, y: np.ndarray, l2: float, iters: int = 50) -> np.ndarray:
+    """Weights (d + 1,) of an L2-regularised logistic regression (bias unpenalised), by Newton's
+    method; ``x`` (n, d) standardised, ``y`` (n,) in {0, 1}."""
+    xb = np.hstack([x, np.ones((len(x), 1))])
+    w = np.zeros(xb.shape[1])
+    pen = np.full(xb.shape[1], l2)
+    pen[-1] = 0.0
+    for _ in range(iters):
+        p = 1.0 / (1.0 + np.exp(-np.clip(xb @ w, -30, 30)))
+        grad = xb.T @ (p - y) + pen * w
+        hess = (xb * (p * (1 - p))[:, None]).T @ xb + np.diag(pen + 1e-9)
+        step = np.linalg.solve(hess, grad)
+        w -= step
+        if np.abs(step).max() < 1e-8:
+            break
+    return w
+
+
+def probe_accuracy(a, b, folds: int = 5, seed: int = 0, l2: float = 1.0) -> dict:
+    """Cross-validated left-vs-right linear-probe accuracy: ``a`` (n, d) and ``b`` (m, d) split into
+    ``min(folds, n, m)`` stratified folds (by ``seed``); on each, the features are standardised with
+    the training folds' statistics and a logistic regression with L2 weight ``l2`` (summed log-loss)
+    is fitted. Returns the pooled held-out ``accuracy``, ``folds`` and ``rows``."""
+    a, b = _2d(a), _2d(b)
+    k = min(folds, len(a), len(b))
+    if k < 2:
+        raise ValueError(f"a cross-validated probe needs >= 2 samples per class, got {len(a)} and {len(b)}")
+    x = np.vstack([a, b])
+    y = np.concatenate([np.zeros(len(a)), np.ones(len(b))])
+    rng = np.random.default_rng(seed)
+    fold = np.empty(len(x), dtype=int)
+    for cls in (0, 1):
+        idx = np.flatnonzero(y == cls)
+        fold[rng.permutation(idx)] = np.arange(len(idx)) % k
+    correct = 0
+    for f in range(k):
+        tr, te = fold != f, fold == f
+        mu, sd = x[tr].mean(0), x[tr].std(0)
+        sd[sd < 1e-12] = 1.0
+        w = _logistic_fit((x[tr] - mu) / sd, y[tr], l2)
+        logit = ((x[te] - mu) / sd) @ w[:-1] + w[-1]
+        correct += int(((logit > 0).astype(float) == y[te]).sum())
+    return {"accuracy": correct / len(x), "folds": int(k), "rows": int(len(x))}
+
+
+def left_right_separation(a, b, ref, seed: int = 0) -> dict:
+    """Left (``a``) vs right (``b``) at one representation level: ``fisher``, ``cosine`` (the
+    paper's uncentred class-mean cosine), ``centred_cosine`` (centred on the neutral rows ``ref``;
+    NaN without them) and ``probe_accuracy`` (cross-validated linear probe, chance 0.5)."""
+    return {
+        "fisher": fisher_score(a, b),
+        "cosine": mean_cosine(a, b),
+        "centred_cosine": centred_cosine(a, b, ref),
+        "probe_accuracy": probe_accuracy(a, b, seed=seed)["accuracy"],
+    }
 
 
 # --------------------------------------------------------------------------- token rewriting

@@ -44,6 +44,12 @@ def _split(key: str) -> tuple[str, str]:
     return _iface_title(i), ROUTING_TITLES.get(r, r)
 
 
+def format_or_na(x, fmt: str) -> str:
+    """``x`` formatted, or "n/a" when absent or NaN (an analysis without neutral rows, or one
+    written before the measure existed)."""
+    return "n/a" if x is None or x != x else format(x, fmt)
+
+
 def tables(res: dict) -> dict[str, str]:
     t = {}
     rows = [
@@ -55,6 +61,17 @@ def tables(res: dict) -> dict[str, str]:
         + [f"cos {LEVEL_TITLES[lv]} ↓" for lv in LEVELS]
         + [f"Fisher {LEVEL_TITLES[lv]} ↑" for lv in LEVELS],
         rows,
+    )
+    t["distinction_probe"] = markdown_table(
+        ["Interface", "Gradient setting"]
+        + [f"centred cos {LEVEL_TITLES[lv]} ↓" for lv in LEVELS]
+        + [f"probe {LEVEL_TITLES[lv]} ↑" for lv in LEVELS],
+        [
+            [*_split(k)]
+            + [format_or_na(d[lv].get("centred_cosine"), ".3f") for lv in LEVELS]
+            + [format_or_na(d[lv].get("probe_accuracy"), ".1%") for lv in LEVELS]
+            for k, d in res["distinction"].items()
+        ],
     )
     rw = res["rewriting"]
     t["tokenwise"] = markdown_table(
@@ -148,6 +165,13 @@ def markdown(res: dict, figs: list[Path]) -> str:
         "",
         t["distinction"],
         "",
+        f'Centred on the {n.get("neutral", 0)} "move forward" rows, the class-mean cosine is -1 when left '
+        "and right move a representation in opposite directions away from straight and +1 when they move it "
+        "the same way; the probe is the cross-validated accuracy of a linear (logistic) left-vs-right "
+        "classifier, chance 50%.",
+        "",
+        t["distinction_probe"],
+        "",
         "## Backbone L_action gradient norm",
         "",
         t["grad_norm"],
@@ -182,8 +206,9 @@ def csv_text(res: dict) -> str:
     for k, d in res["distinction"].items():
         i, r = k.split("/", 1)
         for lv in LEVELS:
-            for m in ("cosine", "fisher"):
-                w.writerow(["distinction", i, r, f"{lv}_{m}", d[lv][m]])
+            for m in ("cosine", "fisher", "centred_cosine", "probe_accuracy"):
+                if m in d[lv]:
+                    w.writerow(["distinction", i, r, f"{lv}_{m}", d[lv][m]])
     for k, v in res["rewriting"].items():
         i, r = k.split("/", 1)
         for m in ("cosine_mean", "cosine_std", "l2_mean", "l2_std", "drift_energy_mean", "active_dim_fraction_mean"):
@@ -210,18 +235,27 @@ def plots(res: dict, fig_dir: Path, feats, rows, n_dir: int) -> list[Path]:
     plt = pyplot()
     out = []
     keys = list(res["distinction"])
-    # Fisher / cosine bars
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.6), dpi=110)
+    # Fisher / cosine / centred cosine / probe bars
+    measures = (
+        ("fisher", "Left-right Fisher score ↑"),
+        ("cosine", "Left-right cosine of class means ↓"),
+        ("centred_cosine", "Cosine centred on move-forward rows ↓"),
+        ("probe_accuracy", "Cross-validated linear probe ↑ (chance 0.5)"),
+    )
+    fig, axes = plt.subplots(2, 2, figsize=(11, 6.6), dpi=110)
+    axes = axes.ravel()
     x = np.arange(len(LEVELS))
     wd = 0.8 / max(1, len(keys))
     for j, k in enumerate(keys):
         d = res["distinction"][k]
-        for ax, m in zip(axes, ("fisher", "cosine")):
-            ax.bar(x + (j - (len(keys) - 1) / 2) * wd, [d[lv][m] for lv in LEVELS], wd, label=" / ".join(_split(k)))
-    for ax, title in zip(axes, ("Left-right Fisher score ↑", "Left-right cosine of class means ↓")):
+        for ax, (m, _) in zip(axes, measures):
+            vals = [d[lv].get(m, np.nan) for lv in LEVELS]
+            ax.bar(x + (j - (len(keys) - 1) / 2) * wd, vals, wd, label=" / ".join(_split(k)))
+    for ax, (_, title) in zip(axes, measures):
         ax.set_xticks(x, [LEVEL_TITLES[lv] for lv in LEVELS])
         ax.set_title(title, fontsize=10)
         ax.grid(axis="y", alpha=0.3)
+    axes[3].axhline(0.5, color="grey", lw=0.8, ls="--")
     axes[1].legend(fontsize=6, loc="lower right")
     fig.tight_layout()
     out.append(_save(fig, fig_dir / "distinction_bars.png"))

@@ -86,13 +86,14 @@ def _training(doc: MarkdownDoc, study: Study, fig_dir: Path) -> None:
     from aqf.reproduce.report_figures import training_curves
 
     doc.add(f"## 4. {SECTIONS[3]}", "")
-    rows = []
+    rows, sep_rows = [], []
     for seed in study.seeds:
         for spec in study.specs:
             m = json_or_none(study.train_dir(seed, spec) / "metrics.json")
             if m is None:
                 continue
             ol = m.get("open_loop", {})
+            sep_rows += _separation_rows(spec.name, seed, ol.get("left_right"))
             rows.append(
                 [
                     spec.name,
@@ -123,11 +124,46 @@ def _training(doc: MarkdownDoc, study: Study, fig_dir: Path) -> None:
         ),
         "",
     )
+    if sep_rows:
+        doc.add(
+            "Left vs right on the same held-out rows (labels: explicit sided motion instructions, given): the "
+            'paper\'s class-mean cosine, the cosine centred on the "move forward" rows (-1: opposite '
+            "directions away from straight) and a cross-validated linear probe (chance 50%).",
+            "",
+            markdown_table(
+                ["Run", "Seed", "Level", "Rows (left / right / forward)", "Cosine", "Centred cosine", "Probe"],
+                sep_rows,
+            ),
+            "",
+        )
     s0 = study.seeds[0]
     doc.figure(
         training_curves({s.name: study.train_dir(s0, s) for s in study.specs}, fig_dir / "training_curves.png"),
         f"Training curves (seed {s0}).",
     )
+
+
+def _separation_rows(run: str, seed: int, sep: dict | None) -> list[list[str]]:
+    """Rows of the open-loop left-right separation table for one run (none without the report)."""
+    from aqf.analysis.report import LEVEL_TITLES, format_or_na
+
+    if not sep:
+        return []
+    n = sep["rows"]
+    counts = f"{n['left']} / {n['right']} / {n['neutral']}"
+    return [
+        [
+            run,
+            str(seed),
+            LEVEL_TITLES[lv],
+            counts,
+            format_or_na(sep[lv]["cosine"], ".3f"),
+            format_or_na(sep[lv].get("centred_cosine"), ".3f"),
+            format_or_na(sep[lv].get("probe_accuracy"), ".1%"),
+        ]
+        for lv in LEVEL_TITLES
+        if lv in sep
+    ]
 
 
 def _closed_loop(doc: MarkdownDoc, study: Study, results: dict[str, list[dict]], fig_dir: Path) -> None:
@@ -232,6 +268,12 @@ def _analysis(doc: MarkdownDoc, study: Study, analyses: list[dict]) -> None:
         "",
         t["distinction"],
         "",
+        'Beside the paper\'s measures: the class-mean cosine centred on the "move forward" rows (-1: left and '
+        "right move a representation in opposite directions away from straight) and the cross-validated "
+        "accuracy of a linear left-vs-right probe (chance 50%).",
+        "",
+        t["distinction_probe"],
+        "",
         "**Token-level rewriting**",
         "",
         t["tokenwise"],
@@ -255,7 +297,10 @@ def _analysis(doc: MarkdownDoc, study: Study, analyses: list[dict]) -> None:
     )
     figs = study.analysis_dir(s0) / "figures"
     for name, cap in (
-        ("distinction_bars.png", "Fisher score and cosine of the left-right distinction."),
+        (
+            "distinction_bars.png",
+            "The left-right distinction: Fisher score, cosine, centred cosine and probe accuracy.",
+        ),
         ("drift_scatter_cdf_spectrum.png", "Token drift: scatter, CDF and spectrum."),
         ("rewrite_share_and_dims.png", "Rewrite share by token group and per hidden dimension."),
         ("grad_norm_and_training.png", "Gradient norms and the distinction over training."),

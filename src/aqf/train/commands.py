@@ -68,6 +68,15 @@ def cmd_train_policy(args) -> int:
             f"direction agreement {100 * ol['direction_agreement']:.1f}% "
             f"(mean-chunk baseline ADE {ol.get('mean_chunk_baseline_ade_m', float('nan')):.3f} m)"
         )
+    lr = (ol or {}).get("left_right")
+    if lr:
+        n = lr["rows"]
+        print(
+            f"  left vs right ({n['left']} / {n['right']} rows, centred on {n['neutral']} move-forward rows) at "
+            f"Action / Action Repr.: cosine {lr['action']['cosine']:.3f} / {lr['action_repr']['cosine']:.3f}, centred "
+            f"{lr['action']['centred_cosine']:.3f} / {lr['action_repr']['centred_cosine']:.3f}, probe "
+            f"{100 * lr['action']['probe_accuracy']:.1f}% / {100 * lr['action_repr']['probe_accuracy']:.1f}%"
+        )
     return 0
 
 

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from aqf.data.provenance import load_labeled_dataset
-from aqf.data.semantics import trajectory_direction
+from aqf.data.semantics import SIDED_TEMPLATES, trajectory_direction
 from aqf.data.store import read_manifest
 from aqf.errors import AQFError
 from aqf.io import atomic_write_json, ensure_writable_dir
@@ -236,7 +236,9 @@ def evaluate_open_loop(
     over valid steps (metres), best-of-N ADE, and whether their directions agree
     (:func:`~aqf.data.semantics.trajectory_direction`). ``mean_chunk`` (H, 4), the training rows'
     mean chunk, gives a constant-prediction baseline ADE; ``majority``, the training rows' most common
-    direction, the direction agreement of always answering it."""
+    direction, the direction agreement of always answering it. ``left_right`` (when the rows hold
+    at least 2 explicit-left and 2 explicit-right labels): the left-right separation at Action (the
+    medoid), Action Repr., Instr. Repr. and Img. Repr. (:func:`left_right_separation_report`)."""
     model.eval()
     n = min(rows, len(table))
     idx = np.random.default_rng(seed).choice(len(table), size=n, replace=False).tolist()
@@ -244,11 +246,18 @@ def evaluate_open_loop(
     coll = PolicyCollator(builder)
     gen = torch.Generator().manual_seed(int(seed))
     ade, fde, min_ade, agree, base, base_dir, counted = [], [], [], [], [], [], 0
+    levels: dict[str, list[np.ndarray]] = {lv: [] for lv in SEPARATION_LEVELS}
+    labelled = {"template", "direction"} <= set(getattr(table, "column_names", ()))
+    cols = table.select_columns(["template", "direction"]) if labelled else None
+    classes = [separation_class(cols[i]) if labelled else None for i in idx]
     for s in range(0, n, batch):
         b = coll([ds[i] for i in idx[s : s + batch]])
-        samples = model.sample_actions(model.encode(b), generator=gen)  # (B, N, H, 4)
+        iface = model.interface(model.encode(b))
+        samples = model.sample_from_latent(iface.z, generator=gen)  # (B, N, H, 4)
         mask = b["action_mask"]
         rep = samples[torch.arange(len(samples)), representative_index(samples, mask)]
+        for lv, x in zip(SEPARATION_LEVELS, (rep, iface.z, iface.instruction_repr, iface.image_repr)):
+            levels[lv].append(x.flatten(1).float().numpy())
         gt = b["actions"]
         for k in range(len(gt)):
             m = mask[k].numpy()
@@ -286,7 +295,37 @@ def evaluate_open_loop(
         if majority is not None:
             res["majority_direction"] = majority
             res["majority_direction_baseline_agreement"] = float(np.mean(base_dir))
+    sep = left_right_separation_report({lv: np.concatenate(v) for lv, v in levels.items()}, classes, seed)
+    if sep:
+        res["left_right"] = sep
     return res
+
+
+SEPARATION_LEVELS = ("action", "action_repr", "instr_repr", "img_repr")
+
+
+def separation_class(row: dict) -> str | None:
+    """ "left" / "right" for a row whose label is an explicit sided motion instruction, "neutral" for
+    "move forward", None otherwise (the classes of the left-right separation)."""
+    if row["template"] in SIDED_TEMPLATES and row["direction"] in ("left", "right"):
+        return row["direction"]
+    return "neutral" if row["template"] == "move_forward" else None
+
+
+def left_right_separation_report(features: dict[str, np.ndarray], classes: list[str | None], seed: int) -> dict:
+    """Left vs right at each level of ``features`` (level -> (rows, d)), the rows labelled by
+    ``classes``: :func:`~aqf.analysis.measures.left_right_separation` per level, with the row
+    counts; empty when either side has fewer than 2 rows."""
+    from aqf.analysis.measures import left_right_separation
+
+    c = np.asarray([x or "" for x in classes])
+    counts = {k: int((c == k).sum()) for k in ("left", "right", "neutral")}
+    if min(counts["left"], counts["right"]) < 2:
+        return {}
+    out: dict = {"rows": counts}
+    for lv, x in features.items():
+        out[lv] = left_right_separation(x[c == "left"], x[c == "right"], x[c == "neutral"], seed)
+    return out
 
 
 def majority_direction(table, limit: int = 4096) -> str | None:
