@@ -67,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
     register_train_vision(tsub)
     register_train(tsub)
     register_policy_train(tsub)
+    from aqf.train.commands import register_probe
+
+    register_probe(sub)
     bnsub = add_command_group(
         sub,
         "bench",

@@ -1,4 +1,4 @@
-"""``aqf train policy`` and ``aqf bench train``."""
+"""``aqf train policy``, ``aqf probe interface`` and ``aqf bench train``."""
 
 from __future__ import annotations
 
@@ -131,3 +131,57 @@ def register_bench(bsub) -> None:
     s.add_argument("--samples", type=positive_int, default=8, help="trajectories per sampling call")
     add_json_arg(s, "runs/bench/train_bench.json")
     s.set_defaults(func=cmd_bench_train)
+
+
+def cmd_probe_interface(args) -> int:
+    from aqf.train.feature_probe import run_probe
+
+    cfg = config_from_args(args)
+    layers = [int(x) for x in args.layers.split(",")] if args.layers else None
+    interfaces = args.interfaces.split(",") if args.interfaces else None
+    res = run_probe(
+        cfg,
+        args.data,
+        args.val,
+        args.out,
+        layers,
+        interfaces,
+        args.steps,
+        show_progress=not args.quiet,
+        command=args.command_line,
+    )
+    print((Path(args.out) / "probe.md").read_text(), end="")
+    print(f"wrote {Path(args.out) / 'probe.json'} ({len(res['runs'])} probe runs)")
+    return 0
+
+
+def register_probe(sub) -> None:
+    from aqf.cli_args import add_command_group
+
+    psub = add_command_group(
+        sub, "probe", "fast diagnostics on cached features of a frozen backbone (interface: interface + head)"
+    )
+    s = psub.add_parser(
+        "interface",
+        help="train interface + diffusion head on a frozen backbone's cached parse_pack features, per hidden "
+        "layer and interface, and score them open loop",
+    )
+    add_config_args(s)
+    s.add_argument("--data", required=True, help="a train split made by `aqf data generate`")
+    s.add_argument("--val", required=True, help="a held-out split for the open-loop scores")
+    s.add_argument(
+        "--layers",
+        default=None,
+        help="comma-separated backbone.hidden_layer values (0 = embeddings, -1 = last; default the config's)",
+    )
+    s.add_argument(
+        "--interfaces",
+        default=None,
+        help="comma-separated interface names (default direct_fusion,action_qformer)",
+    )
+    s.add_argument(
+        "--steps", type=positive_int, default=None, help="optimizer steps per probe (default train.policy.steps)"
+    )
+    s.add_argument("--out", required=True, help="output folder (its cache/ is reused while backbone and data match)")
+    s.add_argument("--quiet", action="store_true", help="no progress bars")
+    s.set_defaults(func=cmd_probe_interface)

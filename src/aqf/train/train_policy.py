@@ -17,11 +17,9 @@ import os
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from aqf.data.provenance import load_labeled_dataset
-from aqf.data.semantics import SIDED_TEMPLATES, trajectory_direction
 from aqf.data.store import read_manifest
 from aqf.errors import AQFError
 from aqf.io import atomic_write_json, ensure_writable_dir
@@ -29,7 +27,6 @@ from aqf.model.checkpoint import load_action_weights, load_backbone_weights, rea
 from aqf.model.losses import LanguageLossWeights
 from aqf.model.model_card import write_model_card
 from aqf.model.modeling_vla import NavVLA
-from aqf.model.policy import representative_index
 from aqf.model.sequence import SequenceBuilder
 from aqf.tracking import check_installed, tracker_env
 from aqf.train.hf import (
@@ -40,6 +37,7 @@ from aqf.train.hf import (
     train_or_restore,
     world_size,
 )
+from aqf.train.open_loop import evaluate_open_loop, majority_direction, mean_chunk
 from aqf.train.policy_data import PolicyCollator, PolicyDataset, check_policy_table
 from aqf.train.pretrain_backbone import split_by_episode
 from aqf.train.schedules import LossSchedules, ScheduleConfig
@@ -220,133 +218,6 @@ def check_run_record(out: Path, record: dict, write: bool = True) -> None:
         folder.write(record)
 
 
-@torch.no_grad()
-def evaluate_open_loop(
-    model,
-    builder: SequenceBuilder,
-    table,
-    rows: int,
-    seed: int,
-    mean_chunk: np.ndarray | None = None,
-    batch: int = 16,
-    majority: str | None = None,
-) -> dict:
-    """Open-loop report on held-out rows with the labeled (oracle) instruction teacher-forced: the
-    representative (medoid) of ``num_samples`` sampled chunks against the expert's chunk — ADE/FDE
-    over valid steps (metres), best-of-N ADE, and whether their directions agree
-    (:func:`~aqf.data.semantics.trajectory_direction`). ``mean_chunk`` (H, 4), the training rows'
-    mean chunk, gives a constant-prediction baseline ADE; ``majority``, the training rows' most common
-    direction, the direction agreement of always answering it. ``left_right`` (when the rows hold
-    at least 2 explicit-left and 2 explicit-right labels): the left-right separation at Action (the
-    medoid), Action Repr., Instr. Repr. and Img. Repr. (:func:`left_right_separation_report`)."""
-    model.eval()
-    n = min(rows, len(table))
-    idx = np.random.default_rng(seed).choice(len(table), size=n, replace=False).tolist()
-    ds = PolicyDataset(table, builder)
-    coll = PolicyCollator(builder)
-    gen = torch.Generator().manual_seed(int(seed))
-    ade, fde, min_ade, agree, base, base_dir, counted = [], [], [], [], [], [], 0
-    levels: dict[str, list[np.ndarray]] = {lv: [] for lv in SEPARATION_LEVELS}
-    labelled = {"template", "direction"} <= set(getattr(table, "column_names", ()))
-    cols = table.select_columns(["template", "direction"]) if labelled else None
-    classes = [separation_class(cols[i]) if labelled else None for i in idx]
-    for s in range(0, n, batch):
-        b = coll([ds[i] for i in idx[s : s + batch]])
-        iface = model.interface(model.encode(b))
-        samples = model.sample_from_latent(iface.z, generator=gen)  # (B, N, H, 4)
-        mask = b["action_mask"]
-        rep = samples[torch.arange(len(samples)), representative_index(samples, mask)]
-        for lv, x in zip(SEPARATION_LEVELS, (rep, iface.z, iface.instruction_repr, iface.image_repr)):
-            levels[lv].append(x.flatten(1).float().numpy())
-        gt = b["actions"]
-        for k in range(len(gt)):
-            m = mask[k].numpy()
-            if not m.any():
-                continue
-            counted += 1
-            err = (rep[k, :, :2] - gt[k, :, :2]).norm(dim=-1).numpy()[m]
-            ade.append(err.mean())
-            fde.append(err[-1])
-            all_err = (samples[k, :, :, :2] - gt[k, None, :, :2]).norm(dim=-1).numpy()[:, m].mean(-1)
-            min_ade.append(all_err.min())
-            truth = trajectory_direction(gt[k].numpy(), m)
-            agree.append(trajectory_direction(rep[k].numpy(), m) == truth)
-            base_dir.append(truth == majority)
-            if mean_chunk is not None:
-                base.append(np.linalg.norm(mean_chunk[:, :2] - gt[k, :, :2].numpy(), axis=-1)[m].mean())
-    res = {
-        "rows": int(n),
-        "rows_with_motion": counted,
-        "num_samples": int(model.cfg.head.num_samples),
-        "sampler": model.cfg.head.sampler,
-        "inference_steps": int(model.cfg.head.inference_steps),
-    }
-    if counted:
-        res.update(
-            {
-                "ade_m": float(np.mean(ade)),
-                "fde_m": float(np.mean(fde)),
-                "min_ade_m": float(np.mean(min_ade)),
-                "direction_agreement": float(np.mean(agree)),
-            }
-        )
-        if base:
-            res["mean_chunk_baseline_ade_m"] = float(np.mean(base))
-        if majority is not None:
-            res["majority_direction"] = majority
-            res["majority_direction_baseline_agreement"] = float(np.mean(base_dir))
-    sep = left_right_separation_report({lv: np.concatenate(v) for lv, v in levels.items()}, classes, seed)
-    if sep:
-        res["left_right"] = sep
-    return res
-
-
-SEPARATION_LEVELS = ("action", "action_repr", "instr_repr", "img_repr")
-
-
-def separation_class(row: dict) -> str | None:
-    """ "left" / "right" for a row whose label is an explicit sided motion instruction, "neutral" for
-    "move forward", None otherwise (the classes of the left-right separation)."""
-    if row["template"] in SIDED_TEMPLATES and row["direction"] in ("left", "right"):
-        return row["direction"]
-    return "neutral" if row["template"] == "move_forward" else None
-
-
-def left_right_separation_report(features: dict[str, np.ndarray], classes: list[str | None], seed: int) -> dict:
-    """Left vs right at each level of ``features`` (level -> (rows, d)), the rows labelled by
-    ``classes``: :func:`~aqf.analysis.measures.left_right_separation` per level, with the row
-    counts; empty when either side has fewer than 2 rows."""
-    from aqf.analysis.measures import left_right_separation
-
-    c = np.asarray([x or "" for x in classes])
-    counts = {k: int((c == k).sum()) for k in ("left", "right", "neutral")}
-    if min(counts["left"], counts["right"]) < 2:
-        return {}
-    out: dict = {"rows": counts}
-    for lv, x in features.items():
-        out[lv] = left_right_separation(x[c == "left"], x[c == "right"], x[c == "neutral"], seed)
-    return out
-
-
-def majority_direction(table, limit: int = 4096) -> str | None:
-    """The most common expert-chunk direction among the first ``limit`` rows with motion (None: none)."""
-    from collections import Counter
-
-    rows = table.select(range(min(limit, len(table))))
-    a, m = np.asarray(rows["actions"], dtype=np.float64), np.asarray(rows["mask"], dtype=bool)
-    counts = Counter(trajectory_direction(a[i], m[i]) for i in range(len(a)) if m[i].any())
-    return counts.most_common(1)[0][0] if counts else None
-
-
-def _mean_chunk(table, limit: int = 4096) -> np.ndarray:
-    n = min(limit, len(table))
-    rows = table.select(range(n))
-    a = np.asarray(rows["actions"], dtype=np.float64)
-    m = np.asarray(rows["mask"], dtype=bool)
-    w = m[..., None].astype(np.float64)
-    return (a * w).sum(0) / np.maximum(w.sum(0), 1.0)
-
-
 def train_policy(
     data: str | Path,
     out: str | Path,
@@ -481,7 +352,7 @@ def train_policy(
                 val_t,
                 tp.eval_rows,
                 cfg.seed,
-                _mean_chunk(train_t),
+                mean_chunk(train_t),
                 majority=majority_direction(train_t),
             )
             write_model_card(out / "policy", read_policy_meta(out / "policy"), open_loop=metrics["open_loop"])
