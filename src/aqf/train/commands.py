@@ -87,14 +87,17 @@ def cmd_bench_train(args) -> int:
     return bench_command(args, TARGETS, lambda: run_bench(cfg, steps=args.steps, samples=args.samples))
 
 
-def register_train(tsub) -> None:
-    s = tsub.add_parser("policy", help="joint language-action training of an interface + diffusion policy head")
+def _add_split_args(s, val_help: str, val_required: bool = False) -> None:
+    """The config options, ``--data`` (a train split) and ``--val`` of a training-like command."""
     add_config_args(s)
     s.add_argument("--data", required=True, help="a train split made by `aqf data generate`")
-    s.add_argument(
-        "--val",
-        default=None,
-        help="held-out split for the open-loop report (default: train.policy.val_fraction of --data episodes)",
+    s.add_argument("--val", required=val_required, default=None, help=val_help)
+
+
+def register_train(tsub) -> None:
+    s = tsub.add_parser("policy", help="joint language-action training of an interface + diffusion policy head")
+    _add_split_args(
+        s, "held-out split for the open-loop report (default: train.policy.val_fraction of --data episodes)"
     )
     s.add_argument(
         "--interface",
@@ -166,19 +169,9 @@ def register_probe(sub) -> None:
         help="train interface + diffusion head on a frozen backbone's cached parse_pack features, per hidden "
         "layer and interface, and score them open loop",
     )
-    add_config_args(s)
-    s.add_argument("--data", required=True, help="a train split made by `aqf data generate`")
-    s.add_argument("--val", required=True, help="a held-out split for the open-loop scores")
-    s.add_argument(
-        "--layers",
-        default=None,
-        help="comma-separated backbone.hidden_layer values (0 = embeddings, -1 = last; default the config's)",
-    )
-    s.add_argument(
-        "--interfaces",
-        default=None,
-        help="comma-separated interface names (default direct_fusion,action_qformer)",
-    )
+    _add_split_args(s, "a held-out split for the open-loop scores", val_required=True)
+    s.add_argument("--layers", help="comma-separated backbone.hidden_layer values (0 = embeddings, -1 = last)")
+    s.add_argument("--interfaces", help="comma-separated interface names (default direct_fusion,action_qformer)")
     s.add_argument(
         "--steps", type=positive_int, default=None, help="optimizer steps per probe (default train.policy.steps)"
     )
