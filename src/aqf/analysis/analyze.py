@@ -26,9 +26,9 @@ import numpy as np
 from aqf.analysis import measures as M
 from aqf.analysis.configuration_analysis import AnalysisConfig
 from aqf.analysis.extract import TOKEN_GROUPS, Features, extract, phrase_span
-from aqf.data.semantics import SIDED_TEMPLATES
 from aqf.errors import AQFError
 from aqf.io import atomic_write_json, ensure_writable_dir
+from aqf.train.open_loop import separation_class
 
 REFERENCE = "action_update_blocked"
 LEVELS = ("action", "action_repr", "instr_repr", "img_repr")
@@ -38,8 +38,6 @@ LEVEL_TITLES = {
     "instr_repr": "Instr. Repr.",
     "img_repr": "Img. Repr.",
 }
-SIDED = SIDED_TEMPLATES
-NEUTRAL = "move_forward"
 
 
 # --------------------------------------------------------------------------- inputs
@@ -120,11 +118,11 @@ def select_rows(table, ac: AnalysisConfig) -> tuple[list[dict], list[dict], list
     forward" instructions, capped like a class, the centre of the centred cosine)."""
     left, right, att, neutral = [], [], [], []
     for i in range(len(table)):
-        tmpl, d = table[i]["template"], table[i]["direction"]
-        if tmpl == NEUTRAL and len(neutral) < ac.max_per_class:
+        tmpl, cls = table[i]["template"], separation_class(table[i])
+        if cls == "neutral" and len(neutral) < ac.max_per_class:
             neutral.append(i)
-        if tmpl in SIDED and d in ("left", "right"):
-            (left if d == "left" else right).append(i)
+        if cls in ("left", "right"):
+            (left if cls == "left" else right).append(i)
         elif tmpl in ("move_towards", "go_around") and len(att) < ac.attention_rows:
             if phrase_span(table[i]["instruction"].split(), table[i]["instruction"]):
                 att.append(i)

@@ -54,7 +54,9 @@ class ParsePack:
         raise AQFError(f"unknown visual source '{source}' (choose from vision_encoder, image_latent)")
 
 
-def _pad(parts: list[torch.Tensor], dim: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def pad_parts(parts: list[torch.Tensor], dim: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(len(parts), N, dim) zero-padded copies of the (n_i, dim) ``parts`` with their (len(parts), N)
+    bool mask, N = the longest part (at least 1); dtype and device of ``like``."""
     n = max([len(p) for p in parts] + [1])
     out = like.new_zeros((len(parts), n, dim))
     mask = torch.zeros((len(parts), n), dtype=torch.bool, device=like.device)
@@ -141,9 +143,9 @@ def build_parse_pack(
         lat.append(hidden[b, ip])
         ins.append(hidden[b, sp])
     D = hidden.shape[-1]
-    image_tokens, image_mask = _pad(vis, image_features[0].shape[-1], hidden)
-    image_latent, _ = _pad(lat, D, hidden)
-    instruction, instruction_mask = _pad(ins, D, hidden)
+    image_tokens, image_mask = pad_parts(vis, image_features[0].shape[-1], hidden)
+    image_latent, _ = pad_parts(lat, D, hidden)
+    instruction, instruction_mask = pad_parts(ins, D, hidden)
     if detach.image:
         image_tokens = image_tokens.detach()
     if detach.image_latent:

@@ -7,7 +7,7 @@ policy run's half hour.
    vision encoder's image tokens and, for every requested ``backbone.hidden_layer``, the language
    model's hidden states at the image positions and over the instruction span, plus the action
    chunk. Written once per split to ``OUT/cache/SPLIT.safetensors`` and reused while the backbone,
-   the data and the layers are the same (``cache.json`` records them).
+   the data and the layers are the same (the file's header records them).
 2. **Train** (:func:`train_on_cache`): interface + head from scratch on the cached packs with the
    policy's own loss (:meth:`NavVLA.action_branch`: the masked denoising loss over ``noise_draws``
    draws per sample), AdamW at the action side's rate (``train.policy.lr x action_lr_scale``), cosine
@@ -35,10 +35,9 @@ import torch
 
 from aqf.errors import AQFError
 from aqf.io import atomic_write_json, ensure_writable_dir
-from aqf.model.parse_pack import DetachFlags, ParsePack, build_parse_pack
+from aqf.model.parse_pack import DetachFlags, ParsePack, build_parse_pack, pad_parts
 
 CACHE_FORMAT = 1
-BACKBONE_INPUTS = ("input_ids", "attention_mask", "pixel_values", "image_grid_thw", "mm_token_type_ids")
 
 
 @dataclass
@@ -87,13 +86,7 @@ class FeatureCache:
 
 
 def _pad_stack(parts: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-    n = max([len(p) for p in parts] + [1])
-    out = parts[0].new_zeros((len(parts), n, parts[0].shape[-1]))
-    mask = torch.zeros((len(parts), n), dtype=torch.bool)
-    for i, p in enumerate(parts):
-        out[i, : len(p)] = p
-        mask[i, : len(p)] = True
-    return out, mask
+    return pad_parts(parts, parts[0].shape[-1], parts[0])
 
 
 @torch.no_grad()
@@ -101,6 +94,7 @@ def cache_features(model, table, layers: list[int], batch: int = 16, show_progre
     """Features of every row of ``table`` under ``model``'s (frozen) backbone at ``layers``."""
     from tqdm import tqdm
 
+    from aqf.model.modeling_vla import BACKBONE_INPUTS
     from aqf.model.sequence import SequenceBuilder
     from aqf.train.open_loop import separation_classes
     from aqf.train.policy_data import PolicyCollator, PolicyDataset
