@@ -39,7 +39,7 @@ def _runner(part: str, cfg, checkpoints: list[str], quick: bool):
     if part == "train":
         from aqf.train.bench import run_bench
 
-        return lambda: run_bench(cfg, steps=2 if quick else 6)
+        return lambda: run_bench(cfg, steps=2 if quick else 6, variants=not quick)
     if part == "inference":
         from aqf.eval.bench import run_bench
 

@@ -84,7 +84,18 @@ def cmd_bench_train(args) -> int:
     from aqf.train.bench import TARGETS, run_bench
 
     cfg = config_from_args(args)
-    return bench_command(args, TARGETS, lambda: run_bench(cfg, steps=args.steps, samples=args.samples))
+    res: dict = {}
+
+    def run() -> dict:
+        res.update(run_bench(cfg, steps=args.steps, samples=args.samples, variants=args.variants))
+        return res
+
+    rc = bench_command(args, TARGETS, run)
+    if "aqf_step_variants" in res:
+        from aqf.train.bench_variants import variant_lines
+
+        print("\n".join(variant_lines(res["aqf_step_variants"])))
+    return rc
 
 
 def _add_split_args(s, val_help: str, val_required: bool = False) -> None:
@@ -132,6 +143,12 @@ def register_bench(bsub) -> None:
     add_config_args(s)
     s.add_argument("--steps", type=positive_int, default=6, help="timed optimizer steps per interface")
     s.add_argument("--samples", type=positive_int, default=8, help="trajectories per sampling call")
+    s.add_argument(
+        "--variants",
+        action="store_true",
+        help="also time the Action QFormer's step with one change at a time (threads, micro-batch, noise "
+        "draws, frozen vision tower, reference routing, cached features, torch.compile), as speedups",
+    )
     add_json_arg(s, "runs/bench/train_bench.json")
     s.set_defaults(func=cmd_bench_train)
 

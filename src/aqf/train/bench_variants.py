@@ -1,0 +1,162 @@
+"""One change at a time against the configured policy-training step (``aqf bench train``'s
+``step_variants``): what buys step time on this machine.
+
+Every variant times the same optimizer step as ``aqf bench train`` (the joint objective at
+r = 0.5, the preset's micro-batch x accumulation, forward + backward + clipping + AdamW) on the
+Action QFormer with one change; all variants run in turn for ``repeats`` rounds, so a drift of the
+machine's speed hits each alike, and each reports its median step time and the median over rounds
+of its **speedup** (the configured step's time over the variant's, same round; > 1 is faster).
+
+Variants (``name``: what changes, and whether it changes the training itself):
+
+* ``threads=N``: torch's intra-op threads (not the result);
+* ``micro_batch=N``: the same 16 samples split as N x (16 / N) (the gradient, up to rounding);
+* ``noise_draws=K``: K (noise, step) draws per sample instead of the preset's (the loss's variance);
+* ``vision_frozen``: no gradient into the vision tower (the ``vision_encoder_frozen`` routing);
+* ``action_update_blocked``: the reference routing (no action gradient into the backbone);
+* ``cached_features``: interface + head trained on a frozen backbone's cached parse_pack (what
+  ``aqf probe interface`` does; valid only where the backbone receives no gradient at all);
+* ``compile``: ``torch.compile`` of the interface and the denoiser (not the result).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import statistics
+
+import torch
+
+from aqf.model.bench import median_time
+from aqf.model.routing import GradientRouting
+
+VARIANTS = (
+    "as_configured",
+    "threads=1",
+    "micro_batch=16",
+    "micro_batch=4",
+    "noise_draws=4",
+    "noise_draws=1",
+    "vision_frozen",
+    "action_update_blocked",
+    "cached_features",
+    "compile",
+)
+
+
+@contextlib.contextmanager
+def _variant(model, name: str):
+    """Applies one change to ``model`` (restored on exit); yields the step's micro-batch size or None."""
+    threads, draws, routing = torch.get_num_threads(), model.cfg.head.noise_draws, model.routing
+    interface, denoiser = model.interface.forward, model.head.denoiser.forward
+    vision = [p for n, p in model.backbone.named_parameters() if ".visual." in f".{n}." and p.requires_grad]
+    micro = None
+    try:
+        key, _, value = name.partition("=")
+        if key == "threads":
+            torch.set_num_threads(int(value))
+        elif key == "micro_batch":
+            micro = int(value)
+        elif key == "noise_draws":
+            model.cfg.head.noise_draws = int(value)
+        elif key == "vision_frozen":
+            for p in vision:
+                p.requires_grad_(False)
+        elif key == "action_update_blocked":
+            model.routing = GradientRouting.from_name("action_update_blocked")
+        elif key == "compile":
+            model.interface.forward = torch.compile(model.interface.forward, dynamic=True)
+            model.head.denoiser.forward = torch.compile(model.head.denoiser.forward, dynamic=True)
+        elif key not in ("as_configured", "cached_features"):
+            raise ValueError(f"unknown training-step variant '{name}'")
+        yield micro
+    finally:
+        torch.set_num_threads(threads)
+        model.cfg.head.noise_draws, model.routing = draws, routing
+        model.interface.forward, model.head.denoiser.forward = interface, denoiser
+        for p in vision:
+            p.requires_grad_(True)
+        if name == "compile":
+            torch._dynamo.reset()
+
+
+def _step_fn(model, name: str, batches: list[dict], max_grad_norm: float, lr: float):
+    """The optimizer step of one variant over ``batches`` (the micro-batches of one step)."""
+    params = [p for p in model.parameters() if p.requires_grad]
+    if name == "cached_features":
+        params = list(model.interface.parameters()) + list(model.head.parameters())
+        packs = [model.encode(b) for b in batches]  # once, like the probe's cache
+    opt = torch.optim.AdamW(params, lr=lr)
+
+    def step():
+        opt.zero_grad(set_to_none=True)
+        for i, b in enumerate(batches):
+            if name == "cached_features":
+                head, _ = model.action_branch(packs[i], b["actions"], b["action_mask"], b["progress"], b["sample_ids"])
+                loss = head.total
+            else:
+                loss = model(**b).loss
+            (loss / len(batches)).backward()
+        torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
+        opt.step()
+
+    return step
+
+
+def step_variants(
+    model, make_batches, micro: int, accum: int, steps: int, repeats: int, tp, names: tuple[str, ...] = VARIANTS
+) -> dict:
+    """Every variant in ``names`` (default :data:`VARIANTS`; ``as_configured`` is always timed) on
+    ``model`` (an Action QFormer NavVLA in train mode, at r = 0.5), ``repeats`` rounds;
+    ``make_batches(micro, accum)`` gives one step's micro-batches. Returns, per variant, ``step_s``
+    (median), ``runs`` and ``speedup`` (median over rounds of the configured step's time over the
+    variant's), or ``failed`` with the reason."""
+    from tqdm import tqdm
+
+    names = ("as_configured",) + tuple(v for v in names if v != "as_configured")
+    state = copy.deepcopy(model.state_dict())  # every variant starts from the same weights
+    runs: dict[str, list[float]] = {v: [] for v in names}
+    failed: dict[str, str] = {}
+    bar = tqdm(total=repeats * len(names), desc="training-step variants", unit="variant", disable=None)
+    for _ in range(repeats):
+        for v in names:
+            bar.update(1)
+            if v in failed:
+                continue
+            model.load_state_dict(state)
+            try:
+                with _variant(model, v) as m:
+                    n = m or micro
+                    step = _step_fn(model, v, make_batches(n, max(1, micro * accum // n)), tp.max_grad_norm, tp.lr)
+                    step()  # warm-up (and any compilation)
+                    runs[v].append(median_time(step, steps))
+            except Exception as exc:  # noqa: BLE001 - e.g. torch.compile without a C compiler
+                failed[v] = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
+    bar.close()
+    model.load_state_dict(state)
+    base = runs["as_configured"]
+    table: dict = {}
+    for v in names:
+        if v in failed:
+            table[v] = {"failed": failed[v]}
+            continue
+        table[v] = {
+            "step_s": statistics.median(runs[v]),
+            "runs": runs[v],
+            "speedup": statistics.median(b / r for r, b in zip(runs[v], base)),
+        }
+    return table
+
+
+def variant_lines(table: dict) -> list[str]:
+    """The variant table as aligned text rows (median step time and speedup over the configured step)."""
+    lines = ["Action QFormer training step, one change at a time (speedup > 1: faster than configured)"]
+    for v, row in table.items():
+        if "failed" in row:
+            lines.append(f"  {v:24s} failed: {row['failed']}")
+        else:
+            lines.append(f"  {v:24s} {row['step_s']:8.3f} s   x{row['speedup']:.2f}")
+    return lines
+
+
+__all__ = ["VARIANTS", "step_variants", "variant_lines"]

@@ -1,0 +1,70 @@
+"""``aqf bench train --variants``: one change at a time against the configured training step, each
+restored afterwards, and the table's speedups relative to the configured step of the same round."""
+
+import copy
+
+import pytest
+import torch
+
+from aqf.config import load_config
+from aqf.model.backbone import backbone_from_config
+from aqf.model.modeling_vla import NavVLA
+from aqf.model.sequence import SequenceBuilder
+from aqf.train.bench import _batch
+from aqf.train.bench_variants import VARIANTS, _variant, step_variants, variant_lines
+from small import SMALL_MODEL
+
+
+@pytest.fixture(scope="module")
+def small():
+    cfg = load_config("tiny", SMALL_MODEL)
+    bb = backbone_from_config(cfg.backbone, seed=0)
+    model = NavVLA(bb, copy.deepcopy(cfg.policy), "full_update", cfg.backbone, seed=0).train()
+    model.r_loss_weight = 0.5
+    builder = SequenceBuilder(bb.processor, cfg.backbone)
+
+    def make_batches(m, a):
+        return [_batch(builder, m, 56, 56, i, cfg.policy.head.horizon) for i in range(a)]
+
+    return cfg, model, make_batches
+
+
+def test_every_variant_is_timed_and_the_model_is_left_as_it_was(small):
+    cfg, model, make_batches = small
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    grads = {n: p.requires_grad for n, p in model.named_parameters()}
+    draws, threads = model.cfg.head.noise_draws, torch.get_num_threads()
+    names = tuple(v for v in VARIANTS if v != "compile")  # compiling takes minutes on 2 cores
+    table = step_variants(model, make_batches, 2, 2, steps=1, repeats=1, tp=cfg.train.policy, names=names)
+    assert list(table) == list(names)
+    for v, row in table.items():
+        assert "failed" not in row, (v, row)
+        assert row["step_s"] > 0 and len(row["runs"]) == 1
+    assert table["as_configured"]["speedup"] == 1.0
+    # caching the features skips the backbone's forward and backward: it must be the cheapest step
+    assert table["cached_features"]["step_s"] < table["as_configured"]["step_s"]
+    for k, v in model.state_dict().items():
+        torch.testing.assert_close(v, before[k])
+    assert {n: p.requires_grad for n, p in model.named_parameters()} == grads
+    assert model.cfg.head.noise_draws == draws and torch.get_num_threads() == threads
+    assert model.routing.name == "full_update"
+    lines = variant_lines(table)
+    assert any(line.strip().startswith("cached_features") for line in lines)
+
+
+def test_each_change_is_applied_inside_and_undone_after(small):
+    _, model, _ = small
+    vision = [p for n, p in model.backbone.named_parameters() if ".visual." in f".{n}."]
+    with _variant(model, "noise_draws=1"):
+        assert model.cfg.head.noise_draws == 1
+    with _variant(model, "vision_frozen"):
+        assert not any(p.requires_grad for p in vision)
+    assert all(p.requires_grad for p in vision)
+    with _variant(model, "action_update_blocked"):
+        assert model.routing.detach.instruction and model.routing.detach.image
+    with _variant(model, "micro_batch=4") as micro:
+        assert micro == 4
+    with pytest.raises(ValueError, match="unknown training-step variant 'warp=9'"):
+        with _variant(model, "warp=9"):
+            pass
+    assert model.cfg.head.noise_draws == 8 and model.routing.name == "full_update"
