@@ -12,6 +12,12 @@ data:
 backbone:
   max_pixels: 19600          # 140 x 140 after rounding: 25 visual tokens per image
   min_pixels: 3136
+  # parse_pack reads the instruction (and image-latent) states at the embedding layer: the
+  # frozen-feature probe of the demo backbone (aqf probe interface, 500 steps, val128) gives 67-69%
+  # direction agreement from layer 0 against 38-42% from any of the tiny LM's layers 1-4, where
+  # left vs right is a weak direction beside a large common component
+  # (docs/results/policy-probe). The paper leaves the layer open; the paper preset keeps the last.
+  hidden_layer: 0
 # The action side, scaled to the tiny backbone (width 256): both interfaces at width 128, the
 # Action QFormer with the paper's 16 queries and 4 layers, a small 1D U-Net denoiser.
 policy:
@@ -61,10 +67,11 @@ train:
     warmup_ratio: 0.05
     max_grad_norm: 0.5
     # The paper splits 64 as 16 x 4 (DF) and 8 x 8 (AQF) for GPU memory; on a CPU both fit the
-    # same micro-batch, so both use 8 x 2 (effective batch 16) and step times compare directly.
+    # same micro-batch, so both use one micro-batch of 16 (effective batch 16, step times compare
+    # directly): 1.33x faster per step than 8 x 2 (aqf bench train --variants, same run).
     batch_setup:
-      direct_fusion: [8, 2]
-      action_qformer: [8, 2]
+      direct_fusion: [16, 1]
+      action_qformer: [16, 1]
     routing: full_update
     logging_steps: 10
     save_steps: 250
@@ -88,7 +95,9 @@ reproduce:
   shifted_episodes: 12
   vision_steps: 600
   backbone_steps: 600
-  policy_steps: 250
+  # 500 policy steps: the frozen-feature probe's direction agreement (val128, layer 0) is 31-34% at
+  # 250 steps, 48-53% at 350 and 67-69% at 500 (docs/results/policy-probe)
+  policy_steps: 500
   checkpoints: 2
   seeds: 1
   closed_loop_episodes: 12
@@ -96,4 +105,4 @@ reproduce:
   probe_views: 2
   probe_scene_seeds: [0]
   notes:
-    - "tiny is the demo scale: 250 policy steps and 600 VL pretraining steps at batch 32, so none of the paper's differences is expected to be separated; the study preset is the scale meant to separate them."
+    - "tiny is the demo scale: 500 policy steps and 600 VL pretraining steps at batch 32, so none of the paper's differences is expected to be separated; the study preset is the scale meant to separate them."

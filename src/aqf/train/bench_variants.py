@@ -16,7 +16,9 @@ Variants (``name``: what changes, and whether it changes the training itself):
 * ``action_update_blocked``: the reference routing (no action gradient into the backbone);
 * ``cached_features``: interface + head trained on a frozen backbone's cached parse_pack (what
   ``aqf probe interface`` does; valid only where the backbone receives no gradient at all);
-* ``compile``: ``torch.compile`` of the interface and the denoiser (not the result).
+* ``compile``: ``torch.compile`` of the interface and the denoiser (not the result);
+* ``encode_rows``: the step also encodes its rows (image processor + tokenizer + collation), as a
+  data loader without ``train.policy.encode_cache_mb`` does on every access (not the result).
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ VARIANTS = (
     "action_update_blocked",
     "cached_features",
     "compile",
+    "encode_rows",
 )
 
 
@@ -67,7 +70,7 @@ def _variant(model, name: str):
         elif key == "compile":
             model.interface.forward = torch.compile(model.interface.forward, dynamic=True)
             model.head.denoiser.forward = torch.compile(model.head.denoiser.forward, dynamic=True)
-        elif key not in ("as_configured", "cached_features"):
+        elif key not in ("as_configured", "cached_features", "encode_rows"):
             raise ValueError(f"unknown training-step variant '{name}'")
         yield micro
     finally:
@@ -80,8 +83,9 @@ def _variant(model, name: str):
             torch._dynamo.reset()
 
 
-def _step_fn(model, name: str, batches: list[dict], max_grad_norm: float, lr: float):
-    """The optimizer step of one variant over ``batches`` (the micro-batches of one step)."""
+def _step_fn(model, name: str, batches: list[dict], max_grad_norm: float, lr: float, make_batches=None):
+    """The optimizer step of one variant over ``batches`` (the micro-batches of one step);
+    ``encode_rows`` re-makes them with ``make_batches`` inside the step."""
     params = [p for p in model.parameters() if p.requires_grad]
     if name == "cached_features":
         params = list(model.interface.parameters()) + list(model.head.parameters())
@@ -90,7 +94,8 @@ def _step_fn(model, name: str, batches: list[dict], max_grad_norm: float, lr: fl
 
     def step():
         opt.zero_grad(set_to_none=True)
-        for i, b in enumerate(batches):
+        todo = make_batches(len(batches[0]["sample_ids"]), len(batches)) if name == "encode_rows" else batches
+        for i, b in enumerate(todo):
             if name == "cached_features":
                 head, _ = model.action_branch(packs[i], b["actions"], b["action_mask"], b["progress"], b["sample_ids"])
                 loss = head.total
@@ -127,7 +132,8 @@ def step_variants(
             try:
                 with _variant(model, v) as m:
                     n = m or micro
-                    step = _step_fn(model, v, make_batches(n, max(1, micro * accum // n)), tp.max_grad_norm, tp.lr)
+                    batches = make_batches(n, max(1, micro * accum // n))
+                    step = _step_fn(model, v, batches, tp.max_grad_norm, tp.lr, make_batches)
                     step()  # warm-up (and any compilation)
                     runs[v].append(median_time(step, steps))
             except Exception as exc:  # noqa: BLE001 - e.g. torch.compile without a C compiler

@@ -139,6 +139,9 @@ class PolicyTrainConfig:
     val_fraction: float = 0.1  # of the episodes held out when no --val is given
     eval_rows: int = 64  # held-out rows of the open-loop report after training
     max_train_rows: int = 0  # > 0: train on the first this many rows only (debugging, overfit checks)
+    # encoded training rows kept in memory (MB; 0 = encode every access): about 0.47 MB a row at
+    # the tiny preset's 25 visual tokens, so the demo's 2135 rows take 1 GB
+    encode_cache_mb: int = 2048
 
     def __post_init__(self) -> None:
         from aqf.model.interfaces.registry import interface_names
@@ -149,6 +152,8 @@ class PolicyTrainConfig:
                 raise ConfigError(f"train.policy.{name} must be >= 1, got {getattr(self, name)}")
         if self.max_train_rows < 0:
             raise ConfigError(f"train.policy.max_train_rows must be >= 0, got {self.max_train_rows}")
+        if self.encode_cache_mb < 0:
+            raise ConfigError(f"train.policy.encode_cache_mb must be >= 0, got {self.encode_cache_mb}")
         if self.grad_norm_every < 0:
             raise ConfigError(f"train.policy.grad_norm_every must be >= 0, got {self.grad_norm_every}")
         if not 0 < self.lr < 1:

@@ -102,11 +102,14 @@ def run_folder(out: Path, record: str = "run.json", what: str = "a run") -> RunF
 
 def run_differences(old: dict, new: dict) -> list[str]:
     """The config and data differences that forbid continuing a run; a longer or shorter run may
-    continue the same one (the LR schedule then follows the new length)."""
+    continue the same one (the LR schedule then follows the new length), and the size of the
+    in-memory encode cache changes no result."""
     return [
         d
         for d in config_differences(old, new)
-        if not d.startswith(("config.train.policy.steps:", "config.train.backbone.steps:"))
+        if not d.startswith(
+            ("config.train.policy.steps:", "config.train.backbone.steps:", "config.train.policy.encode_cache_mb")
+        )
     ]
 
 

@@ -26,17 +26,45 @@ def check_policy_table(table, where: str) -> None:
         raise DatasetFileError(f"dataset '{where}' has no rows")
 
 
-class PolicyDataset(Dataset):
-    """Item i: ``{"encoded": Encoded, "actions": (H, 4), "mask": (H,), "progress": (H,), "sample_id": i}``."""
+def _item_bytes(item: dict) -> int:
+    enc = item["encoded"]
+    tensors = [v for v in vars(enc).values() if isinstance(v, torch.Tensor)]
+    tensors += [item["actions"], item["mask"], item["progress"]]
+    return sum(t.numel() * t.element_size() for t in tensors)
 
-    def __init__(self, table, builder: SequenceBuilder, id_offset: int = 0) -> None:
+
+class PolicyDataset(Dataset):
+    """Item i: ``{"encoded": Encoded, "actions": (H, 4), "mask": (H,), "progress": (H,), "sample_id": i}``.
+
+    ``cache_mb`` > 0 keeps encoded items in memory up to that many MB (first come), so later epochs
+    skip reading the row and running the image processor (about 8 ms a row on the 2-core CPU, a
+    fifth of a tiny-preset step at 16 rows); encoding is deterministic, so a cached item equals a
+    fresh one. Items beyond the budget are encoded on every access."""
+
+    def __init__(self, table, builder: SequenceBuilder, id_offset: int = 0, cache_mb: float = 0.0) -> None:
         self.table, self.builder, self.id_offset = table, builder, int(id_offset)
+        self.cache_bytes = int(cache_mb * 2**20)
+        self._cache: dict[int, dict] = {}
+        self._cached_bytes = 0
 
     def __len__(self) -> int:
         return len(self.table)
 
     def __getitem__(self, i: int) -> dict:
-        row = self.table[int(i)]
+        i = int(i)
+        hit = self._cache.get(i)
+        if hit is not None:
+            return hit
+        item = self._encode(i)
+        if self.cache_bytes:
+            size = _item_bytes(item)
+            if self._cached_bytes + size <= self.cache_bytes:
+                self._cache[i] = item
+                self._cached_bytes += size
+        return item
+
+    def _encode(self, i: int) -> dict:
+        row = self.table[i]
         actions = np.asarray(row["actions"], dtype=np.float32)
         if not np.isfinite(actions).all():
             raise DatasetFileError(f"row {i} (episode {row['episode_id']}) has non-finite actions")

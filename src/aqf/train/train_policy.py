@@ -311,7 +311,7 @@ def train_policy(
         trainer = PolicyTrainer(
             model=model,
             args=args,
-            train_dataset=PolicyDataset(train_t, builder),
+            train_dataset=PolicyDataset(train_t, builder, cache_mb=tp.encode_cache_mb),
             data_collator=PolicyCollator(builder),
             callbacks=[sched, *(callbacks or [])],
             run_cfg=cfg,
