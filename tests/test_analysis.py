@@ -153,10 +153,10 @@ def tiny_runs(tmp_path_factory):
         model = NavVLA.from_config(cfg.policy, cfg.backbone, cfg.train.policy.routing, cfg.seed).eval()
         model.routing = type(model.routing).from_name(routing)
         if routing == "full_update":  # stands in for training: rewrite the backbone a little
-            g = torch.Generator().manual_seed(5)
-            with torch.no_grad():
+            g = torch.Generator().manual_seed(5)  # (its layers and, read at the tiny preset's
+            with torch.no_grad():  # hidden layer 0, its token embeddings)
                 for n, p in model.backbone.named_parameters():
-                    if "layers" in n:
+                    if "layers" in n or "embed_tokens" in n:
                         p.add_(0.02 * torch.randn(p.shape, generator=g))
         save_policy(model, root / routing / "policy", cfg, step=4)
         save_policy(model, root / routing / "checkpoints" / "checkpoint-2", cfg, step=2)

@@ -76,8 +76,10 @@ def test_probe_grid_scores_every_interface_and_layer_and_reuses_its_cache(probe_
     model = load_policy(policy).model
     builder = SequenceBuilder(model.processor, model.backbone_cfg)
     batch = PolicyCollator(builder)([PolicyDataset(table, builder)[i] for i in range(2)])
-    pack = model.encode(batch)  # the policy's hidden_layer is -1 = 4
-    got = cache.pack([0, 1], 4)
+    pack = model.encode(batch)
+    n_layers = model.backbone.config.text_config.num_hidden_layers
+    layer = model.backbone_cfg.hidden_layer % (n_layers + 1)  # the tiny preset's 0 (-1 would be 4)
+    got = cache.pack([0, 1], layer)
     for b in range(2):
         n = int(pack.instruction_mask[b].sum())
         assert torch.allclose(got.instruction[b, :n], pack.instruction[b, :n], atol=1e-5)

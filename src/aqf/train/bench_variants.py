@@ -36,6 +36,7 @@ VARIANTS = (
     "as_configured",
     "threads=1",
     "micro_batch=16",
+    "micro_batch=8",
     "micro_batch=4",
     "noise_draws=4",
     "noise_draws=1",
