@@ -54,6 +54,7 @@ def test_help_lists_commands(capsys):
             "reproduce.analysis_split must be",
         ),
         (["serve", "--checkpoint", "{tmp}/nothing"], "nothing' is not a directory"),
+        (["bench", "train", "--variants", "warp=9"], "unknown training-step variant(s) warp=9; choose from"),
     ],
 )
 def test_bad_input_is_one_line_error(argv, msg, tmp_path, capsys):

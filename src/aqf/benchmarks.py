@@ -38,8 +38,9 @@ def _runner(part: str, cfg, checkpoints: list[str], quick: bool):
         return lambda: run_bench(cfg, steps=3 if quick else 10)
     if part == "train":
         from aqf.train.bench import run_bench
+        from aqf.train.bench_variants import VARIANTS
 
-        return lambda: run_bench(cfg, steps=2 if quick else 6, variants=not quick)
+        return lambda: run_bench(cfg, steps=2 if quick else 6, variants=() if quick else VARIANTS)
     if part == "inference":
         from aqf.eval.bench import run_bench
 

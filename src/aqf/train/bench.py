@@ -10,10 +10,10 @@
 * ``sample_{few,full}_ms``: sampling ``samples`` trajectories for one observation (interface +
   projector + denoising loop) with the configured few-step sampler and with the full DDPM chain;
 * ``peak_rss_mb``: the process's peak resident memory;
-* ``aqf_step_variants`` (``variants``): the Action QFormer's step with one change at a time
-  (threads, micro-batch split, noise draws, frozen vision tower, reference routing, cached features,
-  ``torch.compile``) as speedups over the configured step in the same round
-  (:mod:`aqf.train.bench_variants`).
+* ``aqf_step_variants`` (``variants``: names of :data:`aqf.train.bench_variants.VARIANTS`): the
+  Action QFormer's step with one change at a time (threads, micro-batch split, noise draws, frozen
+  vision tower, reference routing, cached features, ``torch.compile``, row encoding) as speedups
+  over the configured step in the same round (:mod:`aqf.train.bench_variants`).
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ def _batch(builder, n: int, H: int, W: int, seed: int, horizon: int) -> dict:
     return b
 
 
-def run_bench(cfg, steps: int = 6, samples: int = 8, variants: bool = False, repeats: int = 3) -> dict:
+def run_bench(cfg, steps: int = 6, samples: int = 8, variants: tuple[str, ...] = (), repeats: int = 3) -> dict:
     from aqf.model.backbone import backbone_from_config
     from aqf.model.bench import median_time
     from aqf.model.modeling_vla import NavVLA
@@ -114,7 +114,7 @@ def run_bench(cfg, steps: int = 6, samples: int = 8, variants: bool = False, rep
             return [_batch(builder, m, H, W, cfg.seed + i, horizon) for i in range(a)]
 
         aqf = models["action_qformer"]
-        res["aqf_step_variants"] = step_variants(aqf, make_batches, micro, accum, steps, repeats, tp)
+        res["aqf_step_variants"] = step_variants(aqf, make_batches, micro, accum, steps, repeats, tp, variants)
     model = models["action_qformer"].eval()
     b = _batch(builder, 1, H, W, cfg.seed, cfg.policy.head.horizon)
     pack = model.encode(b)

@@ -80,6 +80,23 @@ def cmd_train_policy(args) -> int:
     return 0
 
 
+def _variant_names(text: str | None) -> tuple[str, ...]:
+    """``--variants`` as variant names (empty: none); an unknown name is an error naming the known ones."""
+    from aqf.errors import AQFError
+    from aqf.train.bench_variants import VARIANTS
+
+    if text is None:
+        return ()
+    if text == "all":
+        return VARIANTS
+    names = tuple(v.strip() for v in text.split(",") if v.strip())
+    unknown = [v for v in names if v not in VARIANTS]
+    if unknown or not names:
+        what = ", ".join(unknown) or repr(text)
+        raise AQFError(f"unknown training-step variant(s) {what}; choose from {', '.join(VARIANTS)}")
+    return names
+
+
 def cmd_bench_train(args) -> int:
     from aqf.train.bench import TARGETS, run_bench
 
@@ -87,7 +104,7 @@ def cmd_bench_train(args) -> int:
     res: dict = {}
 
     def run() -> dict:
-        res.update(run_bench(cfg, steps=args.steps, samples=args.samples, variants=args.variants))
+        res.update(run_bench(cfg, steps=args.steps, samples=args.samples, variants=_variant_names(args.variants)))
         return res
 
     rc = bench_command(args, TARGETS, run)
@@ -145,9 +162,12 @@ def register_bench(bsub) -> None:
     s.add_argument("--samples", type=positive_int, default=8, help="trajectories per sampling call")
     s.add_argument(
         "--variants",
-        action="store_true",
+        nargs="?",
+        const="all",
+        default=None,
         help="also time the Action QFormer's step with one change at a time (threads, micro-batch, noise "
-        "draws, frozen vision tower, reference routing, cached features, torch.compile), as speedups",
+        "draws, frozen vision tower, reference routing, cached features, torch.compile, row encoding), as "
+        "speedups; optionally a comma-separated subset, e.g. --variants micro_batch=8,encode_rows",
     )
     add_json_arg(s, "runs/bench/train_bench.json")
     s.set_defaults(func=cmd_bench_train)
