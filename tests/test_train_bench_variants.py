@@ -54,7 +54,8 @@ def test_every_variant_is_timed_and_the_model_is_left_as_it_was(small):
 
 def test_each_change_is_applied_inside_and_undone_after(small):
     _, model, _ = small
-    vision = [p for n, p in model.backbone.named_parameters() if ".visual." in f".{n}."]
+    vision = [p for _, p in model.parameter_groups()["vision_encoder"]]
+    assert vision
     with _variant(model, "noise_draws=1"):
         assert model.cfg.head.noise_draws == 1
     with _variant(model, "vision_frozen"):
@@ -68,3 +69,7 @@ def test_each_change_is_applied_inside_and_undone_after(small):
         with _variant(model, "warp=9"):
             pass
     assert model.cfg.head.noise_draws == 8 and model.routing.name == "full_update"
+    with _variant(model, "compile"):  # wrapping is lazy: nothing compiles until a call
+        assert "forward" in vars(model.interface) and "forward" in vars(model.head.denoiser)
+    # no variant leaves an instance-level forward behind (compile sets one and removes it)
+    assert "forward" not in vars(model.interface) and "forward" not in vars(model.head.denoiser)

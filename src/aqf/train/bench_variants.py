@@ -52,8 +52,7 @@ VARIANTS = (
 def _variant(model, name: str):
     """Applies one change to ``model`` (restored on exit); yields the step's micro-batch size or None."""
     threads, draws, routing = torch.get_num_threads(), model.cfg.head.noise_draws, model.routing
-    interface, denoiser = model.interface.forward, model.head.denoiser.forward
-    vision = [p for n, p in model.backbone.named_parameters() if ".visual." in f".{n}." and p.requires_grad]
+    vision = [p for _, p in model.parameter_groups()["vision_encoder"] if p.requires_grad]
     micro = None
     try:
         key, _, value = name.partition("=")
@@ -77,10 +76,11 @@ def _variant(model, name: str):
     finally:
         torch.set_num_threads(threads)
         model.cfg.head.noise_draws, model.routing = draws, routing
-        model.interface.forward, model.head.denoiser.forward = interface, denoiser
         for p in vision:
             p.requires_grad_(True)
-        if name == "compile":
+        if name == "compile":  # drop the compiled instance attributes: the class's forward again
+            for module in (model.interface, model.head.denoiser):
+                module.__dict__.pop("forward", None)
             torch._dynamo.reset()
 
 
