@@ -11,7 +11,7 @@ from aqf.model.backbone import backbone_from_config
 from aqf.model.modeling_vla import NavVLA
 from aqf.model.sequence import SequenceBuilder
 from aqf.train.bench import _batch
-from aqf.train.bench_variants import VARIANTS, _variant, step_variants, variant_lines
+from aqf.train.bench_variants import VARIANTS, _step_fn, _variant, step_variants, variant_lines
 from small import SMALL_MODEL
 
 
@@ -41,13 +41,12 @@ def test_every_variant_is_timed_and_the_model_is_left_as_it_was(small):
         assert "failed" not in row, (v, row)
         assert row["step_s"] > 0 and len(row["runs"]) == 1
     assert table["as_configured"]["speedup"] == 1.0
-    # caching the features skips the backbone's forward and backward: it must be the cheapest step
-    assert table["cached_features"]["step_s"] < table["as_configured"]["step_s"]
     for k, v in model.state_dict().items():
         torch.testing.assert_close(v, before[k])
     assert {n: p.requires_grad for n, p in model.named_parameters()} == grads
     assert model.cfg.head.noise_draws == draws and torch.get_num_threads() == threads
     assert model.routing.name == "full_update"
+    assert all(p.grad is None for p in model.parameters())
     lines = variant_lines(table)
     assert any(line.strip().startswith("cached_features") for line in lines)
 
@@ -73,3 +72,32 @@ def test_each_change_is_applied_inside_and_undone_after(small):
         assert "forward" in vars(model.interface) and "forward" in vars(model.head.denoiser)
     # no variant leaves an instance-level forward behind (compile sets one and removes it)
     assert "forward" not in vars(model.interface) and "forward" not in vars(model.head.denoiser)
+
+
+def test_cached_features_steps_never_run_the_backbone_and_train_only_interface_and_head(small):
+    """What the cached-features variant saves is checked by what it runs, not by a clock (a timing
+    comparison flakes on a shared 2-core machine)."""
+    _, model, make_batches = small
+    state = copy.deepcopy(model.state_dict())
+    calls = []
+    hook = model.backbone.register_forward_hook(lambda *_: calls.append(1))
+    try:
+        step = _step_fn(model, "cached_features", make_batches(2, 2), 1.0, 1e-3)
+        encoded = len(calls)
+        assert encoded == 2  # the cache: one backbone pass per micro-batch, before any step
+        backbone_before = {n: p.detach().clone() for n, p in model.backbone.named_parameters()}
+        head_before = [p.detach().clone() for p in model.head.parameters()]
+        step()
+        step()
+        assert len(calls) == encoded  # the steps themselves never call the backbone
+        for n, p in model.backbone.named_parameters():
+            assert p.grad is None, n
+            torch.testing.assert_close(p.detach(), backbone_before[n])
+        assert any(not torch.equal(p.detach(), q) for p, q in zip(model.head.parameters(), head_before))
+        step_full = _step_fn(model, "as_configured", make_batches(2, 2), 1.0, 1e-3)
+        step_full()
+        assert len(calls) == encoded + 2  # the configured step runs it once per micro-batch
+    finally:
+        hook.remove()
+        model.load_state_dict(state)
+        model.zero_grad(set_to_none=True)

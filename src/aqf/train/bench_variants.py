@@ -90,7 +90,8 @@ def _step_fn(model, name: str, batches: list[dict], max_grad_norm: float, lr: fl
     params = [p for p in model.parameters() if p.requires_grad]
     if name == "cached_features":
         params = list(model.interface.parameters()) + list(model.head.parameters())
-        packs = [model.encode(b) for b in batches]  # once, like the probe's cache
+        with torch.no_grad():  # once and detached, like the probe's cache: no backbone backward
+            packs = [model.encode(b) for b in batches]
     opt = torch.optim.AdamW(params, lr=lr)
 
     def step():
@@ -141,6 +142,7 @@ def step_variants(
                 failed[v] = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
     bar.close()
     model.load_state_dict(state)
+    model.zero_grad(set_to_none=True)  # no variant's gradients left behind
     base = runs["as_configured"]
     table: dict = {}
     for v in names:
