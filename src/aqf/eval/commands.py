@@ -1,4 +1,4 @@
-"""``aqf eval closed-loop | baselines | probes | sampler-sweep | compare`` and ``aqf bench inference``."""
+"""``aqf eval closed-loop | baselines | probes | open-loop | sampler-sweep | compare`` and ``aqf bench inference``."""
 
 from __future__ import annotations
 
@@ -122,6 +122,26 @@ def cmd_probes(args) -> int:
     return 0
 
 
+def cmd_open_loop(args) -> int:
+    from aqf.eval.open_loop_report import open_loop_report, report_markdown
+
+    out = args.out or _default_out(args.checkpoint)
+    res = open_loop_report(
+        args.checkpoint,
+        args.data,
+        out,
+        args.rows,
+        args.train_data,
+        args.preset,
+        args.overrides,
+        args.device,
+        not args.no_progress,
+    )
+    print(report_markdown(res))
+    print(f"report in {res['path']} (and .md)")
+    return 0
+
+
 def cmd_sampler_sweep(args) -> int:
     from aqf.eval.sampler_sweep import run_sampler_sweep, sweep_table
 
@@ -205,6 +225,22 @@ def register(sub) -> None:
         help="comma list of directional_control, object_grounding, motion_templates (default all)",
     )
     s.set_defaults(func=cmd_probes)
+    s = esub.add_parser(
+        "open-loop",
+        help="the open-loop report (labeled instruction given: direction agreement, ADE, left-right "
+        "separation) on every row of a dataset split, with intervals and baselines",
+    )
+    _eval_args(s)
+    s.add_argument("--data", required=True, help="a dataset folder (e.g. runs/NAME/data/val from `aqf data generate`)")
+    s.add_argument(
+        "--rows", type=int, default=0, help="rows to score, drawn by the config's seed (default 0: every row)"
+    )
+    s.add_argument(
+        "--train-data",
+        default=None,
+        help="the policy's training data, for the baselines (default: the folder its metadata records)",
+    )
+    s.set_defaults(func=cmd_open_loop)
     s = esub.add_parser(
         "sampler-sweep",
         help="given-instruction success and action direction against DDIM steps x "

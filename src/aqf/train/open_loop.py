@@ -25,9 +25,11 @@ def evaluate_open_loop(
     mean_chunk: np.ndarray | None = None,
     batch: int = 16,
     majority: str | None = None,
+    progress=None,
 ) -> dict:
     """Open-loop report on ``rows`` held-out rows of ``table`` (drawn by ``seed``) with the labeled
-    (oracle) instruction teacher-forced through ``model``'s backbone: :func:`open_loop_scores`."""
+    (oracle) instruction teacher-forced through ``model``'s backbone: :func:`open_loop_scores`.
+    ``progress(n)``, when given, is called with each batch's row count."""
     from aqf.train.policy_data import PolicyCollator, PolicyDataset
 
     model.eval()
@@ -41,6 +43,8 @@ def evaluate_open_loop(
         for s in range(0, n, batch):
             b = coll([ds[i] for i in idx[s : s + batch]])
             yield model.encode(b), b["actions"], b["action_mask"], classes[s : s + batch]
+            if progress is not None:
+                progress(len(b["actions"]))
 
     return {"rows": int(n), **open_loop_scores(model, batches(), seed, mean_chunk, majority)}
 
