@@ -116,6 +116,7 @@ def test_killed_run_resumes_where_it_stopped(study):
         "data",
         "backbone",
         "train",
+        "open_loop",
         "closed_loop",
         "probes",
         "compare",
@@ -259,6 +260,26 @@ def test_report_has_every_section_and_is_self_contained(study):
     ev.Reload()
     assert any(t.startswith("action_qformer/success_given") for t in ev.Tags()["scalars"]), ev.Tags()["scalars"]
     assert "<table>" in html and "missing figure" not in html
+
+
+def test_every_policy_has_its_given_instruction_numbers_on_the_whole_val_split(study):
+    out, _, _ = study
+    pol = json.loads((out / "report" / "policies.json").read_text())
+    assert {"reference", "df_reference", "df_full", "aqf_full"} <= set(pol) and pol["seed"] == 0
+    assert pol["command"].startswith("aqf reproduce --preset tiny --set ")
+    for key in ("reference", "df_reference", "df_full", "aqf_full"):
+        e = pol[key]
+        ol = json.loads((out / "seed0" / "eval" / e["run"] / "open_loop-val.json").read_text())["open_loop"]
+        assert e["val"]["source"].startswith("every val row") and e["val"]["rows"] == ol["rows"]
+        assert e["val"]["direction_agreement"] == ol["direction_agreement"]
+        assert e["val"]["majority_direction_baseline"] == ol["majority_direction_baseline_agreement"]
+        assert e["steps"] == 4 and e["seconds"]["train"] > 0 and e["seconds"]["open_loop"] > 0
+        assert set(e["probes"]) == {"directional_control", "object_grounding", "motion_templates", "all"}
+        assert all(0.0 <= v <= 1.0 for v in e["probes"].values())
+    # the whole val split, not the training run's 64-row cap (a 1-episode split: fewer rows than that)
+    m = json.loads((out / "seed0" / "train" / "action_qformer-full_update" / "metrics.json").read_text())
+    assert pol["aqf_full"]["val"]["rows"] == m["val_rows"]
+    assert "Probe: directional control" in (out / "report.md").read_text()
 
 
 def test_rerun_skips_everything_and_a_different_config_is_refused(study, capsys):

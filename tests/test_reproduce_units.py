@@ -64,6 +64,13 @@ def test_stage_keys_cover_every_step_of_the_study(tmp_path):
         assert f"closed_loop/seed{seed}/direct_fusion-full_update" in keys
         assert f"probes/seed{seed}/action_qformer-full_update" in keys
     assert not any(k.startswith("closed_loop") and "blocked" in k for k in keys)
+    # every run gets its open-loop report on the whole val split; the references are probed too
+    for run in ("direct_fusion-full_update", "action_qformer-action_update_blocked"):
+        assert f"open_loop/seed0/{run}" in keys and f"probes/seed0/{run}" in keys
+    assert keys.index("open_loop/seed0/direct_fusion-full_update") > keys.index(
+        "train/seed0/action_qformer-action_update_blocked"
+    )
+    assert next(s for s in plan(study) if s.key == "report").refresh
     assert "backbone" not in [s.key for s in plan(Study.create("tiny", tmp_path / "p", ["reproduce.backbone_steps=0"]))]
     # the backbone stage's phase 1 runs at the study's scale: the tiny demo's 600 vision steps, or none
     assert study.cfg.train.vision.steps == 600 == study.backbone_config().train.vision.steps
@@ -100,6 +107,21 @@ def test_stage_runner_skips_complete_stages_and_never_marks_a_failed_one(tmp_pat
     run_stages(tmp_path, stages, echo=lines.append)
     assert ran == ["a", "b", "c"] and "1 of 3 stages are complete" in lines[0]
     assert set(json.loads((tmp_path / STATE_FILE).read_text())["stages"]) == {"a", "b", "c"}
+
+
+def test_a_refresh_stage_reruns_only_when_a_stage_before_it_ran(tmp_path):
+    ran = []
+
+    def ok(name):
+        return lambda: ran.append(name) or {}
+
+    stages = [Stage("a", "A", ok("a")), Stage("report", "R", ok("report"), refresh=True)]
+    run_stages(tmp_path, stages, echo=lambda s: None)
+    run_stages(tmp_path, stages, echo=lambda s: None)  # nothing new: the report is not rewritten
+    assert ran == ["a", "report"]
+    # a study that gained a stage (a newer release's plan) rewrites its report after it
+    run_stages(tmp_path, [stages[0], Stage("b", "B", ok("b")), stages[1]], echo=lambda s: None)
+    assert ran == ["a", "report", "b", "report"]
 
 
 def test_a_study_folder_refuses_another_config_unless_forced(tmp_path):

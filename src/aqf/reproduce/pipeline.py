@@ -98,6 +98,26 @@ def _closed_loop_stage(study: Study, seed: int, spec: RunSpec):
     return run
 
 
+def _open_loop_stage(study: Study, seed: int, spec: RunSpec):
+    def run() -> dict:
+        from aqf.eval.open_loop_report import open_loop_report
+
+        rep = open_loop_report(
+            str(study.train_dir(seed, spec) / "policy"),
+            str(study.data("val")),
+            study.eval_dir(seed, spec),
+            rows=0,
+            train_data=str(study.data("train")),
+            overrides=study.eval_overrides(),
+        )
+        ol = rep["open_loop"]
+        return {
+            k: ol.get(k) for k in ("rows_with_motion", "direction_agreement", "majority_direction_baseline_agreement")
+        }
+
+    return run
+
+
 def _probe_stage(study: Study, seed: int, spec: RunSpec):
     def run() -> dict:
         from aqf.eval.evaluate import evaluate_probes
@@ -194,6 +214,17 @@ def plan(study: Study) -> list[Stage]:
                     0.6 * study.policy_steps + 15,
                 )
             )
+        # every policy's open-loop report on the whole val split (training reports its first
+        # train.policy.eval_rows rows): the given-instruction bars of each run, reference included
+        for spec in study.specs:
+            stages.append(
+                Stage(
+                    f"open_loop/seed{seed}/{spec.name}",
+                    f"open-loop report of {spec.name} on every val row (seed {seed})",
+                    _open_loop_stage(study, seed, spec),
+                    11 * rc.val_episodes * 0.05 + 10,
+                )
+            )
         for spec in study.evaluated():
             stages.append(
                 Stage(
@@ -211,6 +242,17 @@ def plan(study: Study) -> list[Stage]:
                     pr_cost,
                 )
             )
+        # the routing runs that are not evaluated closed loop (the references) are probed too: their
+        # fixed-instruction behaviour is what the full-update runs keep or lose
+        for spec in (s for s in study.analysed() if not s.evaluate):
+            stages.append(
+                Stage(
+                    f"probes/seed{seed}/{spec.name}",
+                    f"fixed-instruction probes of {spec.name} (seed {seed})",
+                    _probe_stage(study, seed, spec),
+                    pr_cost,
+                )
+            )
         stages.append(Stage(f"compare/seed{seed}", f"comparison tables (seed {seed})", _compare_stage(study, seed), 5))
         stages.append(
             Stage(
@@ -220,7 +262,7 @@ def plan(study: Study) -> list[Stage]:
                 25.0 * len(study.analysed()) * (1 + rc.checkpoints) / 2,
             )
         )
-    stages.append(Stage("report", "write report.md and report.html", _report_stage(study), 15))
+    stages.append(Stage("report", "write report.md and report.html", _report_stage(study), 15, refresh=True))
     return stages
 
 

@@ -136,6 +136,19 @@ def _training(doc: MarkdownDoc, study: Study, fig_dir: Path) -> None:
             ),
             "",
         )
+    from aqf.reproduce.report_policies import POLICY_HEADER, policy_numbers, policy_rows
+
+    prow = policy_rows(policy_numbers(study))
+    if prow:
+        doc.add(
+            f"Every policy with the labeled instruction given (seed {study.seeds[0]}): open loop on every "
+            "held-out val row with motion (Wilson 95% intervals), beside always answering the training "
+            "rows' majority direction; the left-right cosine at Action; the fixed-instruction probes "
+            "(all samples). The same numbers, with steps and wall times, are in `report/policies.json`.",
+            "",
+            markdown_table(POLICY_HEADER, prow),
+            "",
+        )
     s0 = study.seeds[0]
     doc.figure(
         training_curves({s.name: study.train_dir(s0, s) for s in study.specs}, fig_dir / "training_curves.png"),
@@ -345,13 +358,17 @@ def build_markdown(study: Study) -> str:
 
 
 def write_report(study: Study) -> dict[str, Path]:
+    from aqf.io import atomic_write_json
+    from aqf.reproduce.report_policies import policy_numbers
+
+    policies = atomic_write_json(study.root / "report" / "policies.json", policy_numbers(study))
     md_text = build_markdown(study)
     md = atomic_write_text(study.root / "report.md", md_text)
     page = atomic_write_text(
         study.root / "report.html",
         render_html(md_text, study.root, f"Action QFormer reproduction ({study.cfg.preset})"),
     )
-    return {"markdown": md, "html": page}
+    return {"markdown": md, "html": page, "policies": policies}
 
 
 __all__ = ["SECTIONS", "build_markdown", "render_html", "summary_numbers", "write_report"]

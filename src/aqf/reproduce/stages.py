@@ -27,12 +27,15 @@ STATE_FILE = "stages.json"
 class Stage:
     """One step of the study. ``key`` is stable across runs ("train/seed0/action_qformer-full_update");
     ``cost`` is the expected wall time in seconds (only for the ETA); ``run`` does the work and
-    returns a small JSON-able summary kept in the state file."""
+    returns a small JSON-able summary kept in the state file. ``refresh``: run again, though
+    complete, when a stage before it ran in this invocation (the report of a resumed study that
+    gained stages)."""
 
     key: str
     title: str
     run: Callable[[], dict | None]
     cost: float = 1.0
+    refresh: bool = False
 
 
 def _now() -> str:
@@ -87,7 +90,11 @@ def run_stages(root: str | Path, stages: list[Stage], echo: Callable[[str], None
         raise AQFError("internal error: two stages share a key")
     state = read_state(root)
     done = state.setdefault("stages", {})
-    todo = [s for s in stages if not done.get(s.key, {}).get("complete")]
+    todo, ran = [], False
+    for s in stages:
+        if not done.get(s.key, {}).get("complete") or (s.refresh and ran):
+            todo.append(s)
+            ran = True
     skipped = len(stages) - len(todo)
     if skipped:
         echo(f"resuming: {skipped} of {len(stages)} stages are complete and skipped")

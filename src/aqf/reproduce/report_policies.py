@@ -1,0 +1,152 @@
+"""Every policy of a study with the given instruction: its open-loop numbers on the held-out val
+split beside the trivial baselines, its left-right separation and its fixed-instruction probes
+(``report/policies.json`` and the report's policy table).
+
+The open-loop numbers come from the ``open_loop`` stage's report on every val row
+(``seedS/eval/RUN/open_loop-val.json``, :mod:`aqf.eval.open_loop_report`); a study from before that
+stage falls back to the training run's report on its first ``train.policy.eval_rows`` rows, and
+``val.source`` says which. Keys: ``reference`` (the Action QFormer under ``action_update_blocked``),
+``df_reference``, ``df_full``, ``aqf_full``; other runs (routing sweep, ablations) by run name."""
+
+from __future__ import annotations
+
+from aqf.reproduce.report_format import json_or_none
+from aqf.reproduce.stages import read_state
+from aqf.reproduce.study import RunSpec, Study
+
+POLICY_KEYS = {
+    "action_qformer-action_update_blocked": "reference",
+    "direct_fusion-action_update_blocked": "df_reference",
+    "direct_fusion-full_update": "df_full",
+    "action_qformer-full_update": "aqf_full",
+}
+VAL_KEYS = (
+    "rows",
+    "rows_with_motion",
+    "direction_agreement",
+    "direction_agreement_interval",
+    "majority_direction",
+    "majority_direction_baseline_interval",
+    "ade_m",
+    "fde_m",
+    "min_ade_m",
+    "mean_chunk_baseline_ade_m",
+)
+
+
+def _open_loop(study: Study, seed: int, spec: RunSpec, train: dict) -> tuple[dict | None, str]:
+    rep = json_or_none(study.eval_dir(seed, spec) / f"open_loop-{study.data('val').name}.json")
+    if rep is not None:
+        return rep["open_loop"], "every val row (open_loop stage, aqf eval open-loop)"
+    ol = train.get("open_loop")
+    if ol:
+        return ol, f"the first {ol.get('rows')} val rows (aqf train policy's report)"
+    return None, ""
+
+
+def policy_entry(study: Study, seed: int, spec: RunSpec) -> dict | None:
+    """One run's numbers (None before it has trained)."""
+    train = json_or_none(study.train_dir(seed, spec) / "metrics.json")
+    if train is None:
+        return None
+    stages = read_state(study.root).get("stages", {})
+    ol, source = _open_loop(study, seed, spec, train)
+    entry: dict = {
+        "run": spec.name,
+        "interface": spec.interface,
+        "routing": spec.routing,
+        "ablation": spec.ablation,
+        "seed": seed,
+        "steps": train.get("steps"),
+        "effective_batch": train.get("effective_batch"),
+        "train_seconds": train.get("train_seconds"),
+        "seconds": {  # wall seconds of the run's stages (train, open_loop, closed_loop, probes)
+            k.split("/")[0]: v.get("seconds")
+            for k, v in stages.items()
+            if k.endswith(f"/seed{seed}/{spec.name}") and v.get("complete")
+        },
+    }
+    if ol is not None:
+        val = {k: ol[k] for k in VAL_KEYS if k in ol}
+        val["majority_direction_baseline"] = ol.get("majority_direction_baseline_agreement")
+        val["source"] = source
+        entry["val"] = val
+        lr = ol.get("left_right") or {}
+        act = lr.get("action") or {}
+        entry["lr_cosine_action"] = act.get("cosine")
+        entry["lr_centred_cosine_action"] = act.get("centred_cosine")
+        entry["lr_probe_action"] = act.get("probe_accuracy")
+        entry["left_right"] = lr
+    pr = json_or_none(study.eval_dir(seed, spec) / "probes" / "metrics.json")
+    if pr is not None:
+        fams = pr.get("families", {})
+        entry["probes"] = {f: v["correctness"]["value"] for f, v in fams.items()}
+        entry["probes"]["all"] = pr["overall"]["correctness"]["value"]
+        entry["probe_intervals"] = {f: v["correctness"] for f, v in fams.items()}
+    return entry
+
+
+def policy_numbers(study: Study) -> dict:
+    """``{"seed": first seed, KEY: entry, ..., "other_seeds": {seed: {KEY: entry}}, "command"}``."""
+    out: dict = {"seed": study.seeds[0]}
+    rest: dict = {}
+    for seed in study.seeds:
+        for spec in study.specs:
+            e = policy_entry(study, seed, spec)
+            if e is None:
+                continue
+            key = POLICY_KEYS.get(spec.name, spec.name)
+            (out if seed == study.seeds[0] else rest.setdefault(str(seed), {}))[key] = e
+    if rest:
+        out["other_seeds"] = rest
+    sets = "".join(f" --set {o}" for o in study.overrides)
+    seeds = f" --seeds {len(study.seeds)}" if len(study.seeds) != study.cfg.reproduce.seeds else ""
+    out["command"] = f"aqf reproduce --preset {study.preset}{sets}{seeds} --out {study.root}"
+    return out
+
+
+def _pct(x: float | None) -> str:
+    return "–" if x is None else f"{100 * x:.1f}%"
+
+
+def _interval(iv: dict | None) -> str:
+    if not iv:
+        return "–"
+    return f"{100 * iv['rate']:.1f}% [{100 * iv['lo']:.1f}, {100 * iv['hi']:.1f}]"
+
+
+def policy_rows(numbers: dict) -> list[list[str]]:
+    """Table rows of :func:`policy_numbers`' first seed."""
+    rows = []
+    for key, e in numbers.items():
+        if not isinstance(e, dict) or "run" not in e:
+            continue
+        val, pr = e.get("val", {}), e.get("probes", {})
+        cos = e.get("lr_cosine_action")
+        rows.append(
+            [
+                f"{e['run']} (`{key}`)",
+                str(e.get("steps")),
+                f"{e.get('train_seconds')}",
+                str(val.get("rows_with_motion", "–")),
+                _interval(val.get("direction_agreement_interval")),
+                _interval(val.get("majority_direction_baseline_interval")),
+                "–" if cos is None else f"{cos:.3f}",
+                _pct(pr.get("directional_control")),
+                _pct(pr.get("object_grounding")),
+            ]
+        )
+    return rows
+
+
+POLICY_HEADER = [
+    "Run",
+    "Steps",
+    "Train s",
+    "Val rows (motion)",
+    "Direction agreement",
+    "Always the majority direction",
+    "L/R cosine at Action",
+    "Probe: directional control",
+    "Probe: object grounding",
+]
