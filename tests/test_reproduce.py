@@ -81,8 +81,8 @@ def reference(tmp_path_factory):
 
 
 def _kill_targets(out: Path) -> list[str]:
-    """The first stage of each stage type (data, backbone, train, closed_loop, probes, compare,
-    analysis, report), in plan order."""
+    """The first stage of each stage type (data, backbone, train, open_loop, probes, closed_loop,
+    compare, analysis, report), in plan order."""
     from aqf.reproduce.pipeline import Study, plan
 
     keys = [st.key for st in plan(Study.create("tiny", out, SMOKE))]
@@ -117,8 +117,8 @@ def test_killed_run_resumes_where_it_stopped(study):
         "backbone",
         "train",
         "open_loop",
-        "closed_loop",
         "probes",
+        "closed_loop",
         "compare",
         "analysis",
         "report",

@@ -3,9 +3,10 @@ train -> eval -> analysis -> report).
 
 Default study: data (train, val, shifted) -> VL pretraining of the backbone -> direct fusion and the
 Action QFormer under ``full_update`` (evaluated) and under ``action_update_blocked`` (each
-interface's reference for the mechanistic analysis) -> closed-loop evaluation on the four scenarios
-in the shifted domain, generated and given instructions -> fixed-instruction probes -> analysis ->
-report. ``reproduce.full`` adds the other two routing settings (analysed) and the four Action
+interface's reference for the mechanistic analysis) -> each policy's open-loop report on the whole
+val split -> fixed-instruction probes (the evaluated runs and the references) -> closed-loop
+evaluation on the four scenarios in the shifted domain, generated and given instructions ->
+comparison -> analysis -> report. ``reproduce.full`` adds the other two routing settings (analysed) and the four Action
 QFormer ablations (evaluated). ``reproduce.seeds`` repeats training and evaluation per seed.
 
     study = Study.create("tiny", "runs/demo", overrides=[])
@@ -225,6 +226,19 @@ def plan(study: Study) -> list[Stage]:
                     11 * rc.val_episodes * 0.05 + 10,
                 )
             )
+        # the probes first (minutes), then the closed loop (the longest evaluation): a study cut short
+        # has every policy's given-instruction numbers. The routing runs that are not evaluated
+        # closed loop (the references) are probed too: their fixed-instruction behaviour is what the
+        # full-update runs keep or lose.
+        for spec in study.evaluated() + [s for s in study.analysed() if not s.evaluate]:
+            stages.append(
+                Stage(
+                    f"probes/seed{seed}/{spec.name}",
+                    f"fixed-instruction probes of {spec.name} (seed {seed})",
+                    _probe_stage(study, seed, spec),
+                    pr_cost,
+                )
+            )
         for spec in study.evaluated():
             stages.append(
                 Stage(
@@ -232,25 +246,6 @@ def plan(study: Study) -> list[Stage]:
                     f"closed-loop evaluation of {spec.name} (seed {seed})",
                     _closed_loop_stage(study, seed, spec),
                     cl_cost,
-                )
-            )
-            stages.append(
-                Stage(
-                    f"probes/seed{seed}/{spec.name}",
-                    f"fixed-instruction probes of {spec.name} (seed {seed})",
-                    _probe_stage(study, seed, spec),
-                    pr_cost,
-                )
-            )
-        # the routing runs that are not evaluated closed loop (the references) are probed too: their
-        # fixed-instruction behaviour is what the full-update runs keep or lose
-        for spec in (s for s in study.analysed() if not s.evaluate):
-            stages.append(
-                Stage(
-                    f"probes/seed{seed}/{spec.name}",
-                    f"fixed-instruction probes of {spec.name} (seed {seed})",
-                    _probe_stage(study, seed, spec),
-                    pr_cost,
                 )
             )
         stages.append(Stage(f"compare/seed{seed}", f"comparison tables (seed {seed})", _compare_stage(study, seed), 5))
