@@ -191,8 +191,22 @@ def cmd_bench_inference(args) -> int:
     )
 
 
+def _open_loop_args(s) -> None:
+    s.add_argument("--data", required=True, help="a dataset folder (e.g. runs/NAME/data/val from `aqf data generate`)")
+    s.add_argument(
+        "--rows", type=int, default=0, help="rows to score, drawn by the config's seed (default 0: every row)"
+    )
+    s.add_argument(
+        "--train-data",
+        default=None,
+        help="the policy's training data, for the baselines (default: the folder its metadata records)",
+    )
+
+
 def register(sub) -> None:
-    esub = add_command_group(sub, "eval", "evaluation: closed-loop ObjectNav, fixed-instruction probes, comparisons")
+    esub = add_command_group(
+        sub, "eval", "evaluation: closed-loop ObjectNav, fixed-instruction probes, open-loop reports, comparisons"
+    )
     s = esub.add_parser(
         "closed-loop", help="closed-loop runs of a policy on the test scenarios (both instruction modes)"
     )
@@ -231,15 +245,7 @@ def register(sub) -> None:
         "separation) on every row of a dataset split, with intervals and baselines",
     )
     _eval_args(s)
-    s.add_argument("--data", required=True, help="a dataset folder (e.g. runs/NAME/data/val from `aqf data generate`)")
-    s.add_argument(
-        "--rows", type=int, default=0, help="rows to score, drawn by the config's seed (default 0: every row)"
-    )
-    s.add_argument(
-        "--train-data",
-        default=None,
-        help="the policy's training data, for the baselines (default: the folder its metadata records)",
-    )
+    _open_loop_args(s)
     s.set_defaults(func=cmd_open_loop)
     s = esub.add_parser(
         "sampler-sweep",
