@@ -273,9 +273,9 @@ def test_analyze_bad_input(tiny_runs, tmp_path, capsys):
 
 def test_open_loop_report_holds_the_left_right_separation(tiny_runs):
     from aqf.data.store import load_dataset_dir
+    from aqf.eval.open_loop import evaluate_open_loop, left_right_separation_report, separation_class
     from aqf.model.modeling_vla import load_policy
     from aqf.model.sequence import SequenceBuilder
-    from aqf.train.open_loop import evaluate_open_loop, left_right_separation_report, separation_class
 
     runs, data, _ = tiny_runs
     table, _ = load_dataset_dir(data)

@@ -13,8 +13,8 @@ from aqf.data.generate import generate_split
 from aqf.data.provenance import load_labeled_dataset
 from aqf.data.semantics import trajectory_direction
 from aqf.eval.evaluate import load_for_eval
+from aqf.eval.open_loop import evaluate_open_loop, majority_direction, mean_chunk
 from aqf.model.sequence import SequenceBuilder
-from aqf.train.open_loop import evaluate_open_loop, majority_direction, mean_chunk
 from small import SMALL_DATA, save_small_policy
 
 

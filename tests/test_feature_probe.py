@@ -43,9 +43,9 @@ def _args(root, policy, out, *extra):
 def test_probe_grid_scores_every_interface_and_layer_and_reuses_its_cache(probe_inputs, capsys):
     from aqf.data.store import load_dataset_dir
     from aqf.model.modeling_vla import load_policy
+    from aqf.model.policy_data import PolicyCollator, PolicyDataset
     from aqf.model.sequence import SequenceBuilder
     from aqf.train.feature_probe import load_cache
-    from aqf.train.policy_data import PolicyCollator, PolicyDataset
 
     root, policy = probe_inputs
     out = root / "out"

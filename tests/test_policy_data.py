@@ -9,8 +9,8 @@ from aqf.data.generate import generate_split
 from aqf.data.store import load_dataset_dir
 from aqf.errors import ConfigError
 from aqf.model.backbone import backbone_from_config
+from aqf.model.policy_data import PolicyCollator, PolicyDataset, _item_bytes
 from aqf.model.sequence import SequenceBuilder
-from aqf.train.policy_data import PolicyCollator, PolicyDataset, _item_bytes
 from small import SMALL_DATA, SMALL_MODEL
 
 

@@ -27,8 +27,8 @@ from aqf.analysis import measures as M
 from aqf.analysis.configuration_analysis import AnalysisConfig
 from aqf.analysis.extract import TOKEN_GROUPS, Features, extract, phrase_span
 from aqf.errors import AQFError
+from aqf.eval.open_loop import separation_class
 from aqf.io import atomic_write_json, ensure_writable_dir
-from aqf.train.open_loop import separation_class
 
 REFERENCE = "action_update_blocked"
 LEVELS = ("action", "action_repr", "instr_repr", "img_repr")

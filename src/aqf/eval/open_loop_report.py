@@ -1,4 +1,4 @@
-"""``aqf eval open-loop``: the open-loop report of a trained policy (:mod:`aqf.train.open_loop`:
+"""``aqf eval open-loop``: the open-loop report of a trained policy (:mod:`aqf.eval.open_loop`:
 the labeled instruction teacher-forced, the medoid chunk against the expert's) on every row of a
 dataset split, or a seeded subset, with Wilson intervals beside the trivial baselines.
 
@@ -62,15 +62,15 @@ def open_loop_report(
     else a subset drawn by the config's seed) and writes ``OUT/open_loop-DATANAME.json`` and its
     Markdown twin (``out``: an evaluation folder). Returns ``{"identity", "model", "open_loop",
     "path"}``; ``open_loop`` is
-    :func:`aqf.train.open_loop.open_loop_scores`'s dict plus ``direction_agreement_interval`` and
+    :func:`aqf.eval.open_loop.open_loop_scores`'s dict plus ``direction_agreement_interval`` and
     ``majority_direction_baseline_interval`` (Wilson 95% over the rows with motion)."""
     from tqdm import tqdm
 
     from aqf.data.provenance import load_labeled_dataset
     from aqf.eval.evaluate import load_for_eval, model_name
+    from aqf.eval.open_loop import evaluate_open_loop, majority_direction, mean_chunk
+    from aqf.model.policy_data import check_policy_table
     from aqf.model.sequence import SequenceBuilder
-    from aqf.train.open_loop import evaluate_open_loop, majority_direction, mean_chunk
-    from aqf.train.policy_data import check_policy_table
 
     if rows < 0:
         raise AQFError(f"rows must be >= 0 (0: every row), got {rows}")

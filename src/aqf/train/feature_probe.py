@@ -12,7 +12,7 @@ policy run's half hour.
    policy's own loss (:meth:`NavVLA.action_branch`: the masked denoising loss over ``noise_draws``
    draws per sample), AdamW at the action side's rate (``train.policy.lr x action_lr_scale``), cosine
    schedule with warmup, gradient clipping, the configured effective batch. The backbone never runs.
-3. **Score** (:func:`aqf.train.open_loop.open_loop_scores`, the open-loop report of ``aqf train
+3. **Score** (:func:`aqf.eval.open_loop.open_loop_scores`, the open-loop report of ``aqf train
    policy``): medoid direction agreement and ADE on the held-out split with the majority-direction
    and mean-chunk baselines, and the left-right separation at the four levels.
 
@@ -94,10 +94,10 @@ def cache_features(model, table, layers: list[int], batch: int = 16, show_progre
     """Features of every row of ``table`` under ``model``'s (frozen) backbone at ``layers``."""
     from tqdm import tqdm
 
+    from aqf.eval.open_loop import separation_classes
     from aqf.model.modeling_vla import BACKBONE_INPUTS
+    from aqf.model.policy_data import PolicyCollator, PolicyDataset
     from aqf.model.sequence import SequenceBuilder
-    from aqf.train.open_loop import separation_classes
-    from aqf.train.policy_data import PolicyCollator, PolicyDataset
 
     model.eval()
     builder = SequenceBuilder(model.processor, model.backbone_cfg)
@@ -295,11 +295,11 @@ def run_probe(
     ``val``; writes ``OUT/probe.json`` and ``OUT/probe.md`` and returns the JSON's content."""
     from aqf.data.provenance import load_labeled_dataset
     from aqf.errors import check_choice
+    from aqf.eval.open_loop import majority_direction, mean_chunk, open_loop_scores
     from aqf.model.backbone import backbone_from_config
     from aqf.model.interfaces import interface_names
     from aqf.model.modeling_vla import NavVLA
-    from aqf.train.open_loop import majority_direction, mean_chunk, open_loop_scores
-    from aqf.train.policy_data import check_policy_table
+    from aqf.model.policy_data import check_policy_table
 
     source = Path(str(cfg.backbone.source))
     if not (source / "config.json").is_file():

@@ -22,11 +22,13 @@ import torch
 from aqf.data.provenance import load_labeled_dataset
 from aqf.data.store import read_manifest
 from aqf.errors import AQFError
+from aqf.eval.open_loop import evaluate_open_loop, majority_direction, mean_chunk
 from aqf.io import atomic_write_json, ensure_writable_dir
 from aqf.model.checkpoint import load_action_weights, load_backbone_weights, read_policy_meta, save_policy
 from aqf.model.losses import LanguageLossWeights
 from aqf.model.model_card import write_model_card
 from aqf.model.modeling_vla import NavVLA
+from aqf.model.policy_data import PolicyCollator, PolicyDataset, check_policy_table
 from aqf.model.sequence import SequenceBuilder
 from aqf.tracking import check_installed, tracker_env
 from aqf.train.hf import (
@@ -37,8 +39,6 @@ from aqf.train.hf import (
     train_or_restore,
     world_size,
 )
-from aqf.train.open_loop import evaluate_open_loop, majority_direction, mean_chunk
-from aqf.train.policy_data import PolicyCollator, PolicyDataset, check_policy_table
 from aqf.train.pretrain_backbone import split_by_episode
 from aqf.train.schedules import LossSchedules, ScheduleConfig
 

@@ -1,7 +1,8 @@
 """The open-loop report of a policy on held-out rows (oracle instruction teacher-forced): how far
 its representative trajectory lies from the expert's, whether their directions agree, the trivial
 baselines beside them, and the left-right separation of its representations. Used by ``aqf train
-policy`` (``RUN/metrics.json``) and by the frozen-feature probe (:mod:`aqf.train.feature_probe`)."""
+policy`` (``RUN/metrics.json``), ``aqf eval open-loop`` (:mod:`aqf.eval.open_loop_report`) and the
+frozen-feature probe (:mod:`aqf.train.feature_probe`)."""
 
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ def evaluate_open_loop(
     """Open-loop report on ``rows`` held-out rows of ``table`` (drawn by ``seed``) with the labeled
     (oracle) instruction teacher-forced through ``model``'s backbone: :func:`open_loop_scores`.
     ``progress(n)``, when given, is called with each batch's row count."""
-    from aqf.train.policy_data import PolicyCollator, PolicyDataset
+    from aqf.model.policy_data import PolicyCollator, PolicyDataset
 
     model.eval()
     n = min(rows, len(table))

@@ -1,5 +1,7 @@
 """Rows of a sample dataset as joint training examples: the instruction sequence (language labels
-on the B_S..E_S span) plus the action chunk, its mask and the progress-to-go targets."""
+on the B_S..E_S span) plus the action chunk, its mask and the progress-to-go targets. The policy's
+input processing, shared by training (:mod:`aqf.train.train_policy`) and the open-loop evaluation
+(:mod:`aqf.eval.open_loop`)."""
 
 from __future__ import annotations
 
