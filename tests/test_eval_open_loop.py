@@ -66,6 +66,11 @@ def test_every_row_is_scored_like_the_training_runs_report_with_its_baselines(se
     iv = ol["direction_agreement_interval"]
     assert iv["k"] / iv["n"] == pytest.approx(ol["direction_agreement"]) and iv["lo"] <= iv["rate"] <= iv["hi"]
     assert (out / f"open_loop-{data.name}.md").read_text().startswith("# Open loop:")
+    # the per-template split covers every row with motion and averages back to the whole
+    by = ol["direction_agreement_by_template"]
+    assert set(by) <= set(table["template"]) and sum(v["rows"] for v in by.values()) == ol["rows_with_motion"]
+    mean = sum(v["rows"] * v["direction_agreement"] for v in by.values()) / ol["rows_with_motion"]
+    assert mean == pytest.approx(ol["direction_agreement"])
 
     # a re-run returns the report as it is; other settings in the same folder are refused
     stamp = path.stat().st_mtime_ns

@@ -39,6 +39,7 @@ def evaluate_open_loop(
     ds = PolicyDataset(table, builder)
     coll = PolicyCollator(builder)
     classes = separation_classes(table, idx)
+    templates = row_templates(table, idx)
 
     def batches():
         for s in range(0, n, batch):
@@ -47,12 +48,25 @@ def evaluate_open_loop(
             if progress is not None:
                 progress(len(b["actions"]))
 
-    return {"rows": int(n), **open_loop_scores(model, batches(), seed, mean_chunk, majority)}
+    return {"rows": int(n), **open_loop_scores(model, batches(), seed, mean_chunk, majority, templates)}
+
+
+def row_templates(table, idx: list[int]) -> list[str | None]:
+    """The label template of rows ``idx`` of ``table`` (all None when it has no ``template`` column)."""
+    if "template" not in set(getattr(table, "column_names", ())):
+        return [None] * len(idx)
+    cols = table.select_columns(["template"])
+    return [cols[int(i)]["template"] for i in idx]
 
 
 @torch.no_grad()
 def open_loop_scores(
-    model, batches: Iterable[tuple], seed: int, mean_chunk: np.ndarray | None = None, majority: str | None = None
+    model,
+    batches: Iterable[tuple],
+    seed: int,
+    mean_chunk: np.ndarray | None = None,
+    majority: str | None = None,
+    groups: list[str | None] | None = None,
 ) -> dict:
     """Scores of ``model``'s interface and head on ``batches`` of (parse_pack, actions (B, H, 4),
     action_mask (B, H), separation classes): the representative (medoid) of ``num_samples``
@@ -62,11 +76,15 @@ def open_loop_scores(
     ``majority``, the training rows' most common direction, the direction agreement of always
     answering it. ``left_right`` (when the rows hold at least 2 explicit-left and 2 explicit-right
     labels): the left-right separation at Action (the medoid), Action Repr., Instr. Repr. and Img.
-    Repr. (:func:`left_right_separation_report`). The sampling noise comes from ``seed``."""
+    Repr. (:func:`left_right_separation_report`). ``groups``, one label per row in batch order
+    (e.g. the label template), adds ``direction_agreement_by_template``: rows with motion and
+    agreement per label. The sampling noise comes from ``seed``."""
     gen = torch.Generator().manual_seed(int(seed))
     ade, fde, min_ade, agree, base, base_dir, counted = [], [], [], [], [], [], 0
     levels: dict[str, list[np.ndarray]] = {lv: [] for lv in SEPARATION_LEVELS}
     classes: list[str | None] = []
+    by_group: dict[str, list[bool]] = {}
+    row = -1
     for pack, gt, mask, cls in batches:
         iface = model.interface(pack)
         samples = model.sample_from_latent(iface.z, generator=gen)  # (B, N, H, 4)
@@ -75,6 +93,7 @@ def open_loop_scores(
             levels[lv].append(x.flatten(1).float().numpy())
         classes += list(cls)
         for k in range(len(gt)):
+            row += 1
             m = mask[k].numpy()
             if not m.any():
                 continue
@@ -86,6 +105,8 @@ def open_loop_scores(
             min_ade.append(all_err.min())
             truth = trajectory_direction(gt[k].numpy(), m)
             agree.append(trajectory_direction(rep[k].numpy(), m) == truth)
+            if groups is not None and groups[row] is not None:
+                by_group.setdefault(groups[row], []).append(agree[-1])
             base_dir.append(truth == majority)
             if mean_chunk is not None:
                 base.append(np.linalg.norm(mean_chunk[:, :2] - gt[k, :, :2].numpy(), axis=-1)[m].mean())
@@ -109,6 +130,10 @@ def open_loop_scores(
         if majority is not None:
             res["majority_direction"] = majority
             res["majority_direction_baseline_agreement"] = float(np.mean(base_dir))
+    if by_group:
+        res["direction_agreement_by_template"] = {
+            g: {"rows": len(v), "direction_agreement": float(np.mean(v))} for g, v in sorted(by_group.items())
+        }
     if classes:
         sep = left_right_separation_report({lv: np.concatenate(v) for lv, v in levels.items()}, classes, seed)
         if sep:

@@ -159,6 +159,11 @@ def report_markdown(report: dict) -> str:
         base = r.get("mean_chunk_baseline_ade_m")
         lines.append(f"| ADE (m) | {r['ade_m']:.3f} | mean chunk: {'n/a' if base is None else f'{base:.3f}'} |")
         lines.append(f"| FDE (m) / best-of-N ADE (m) | {r['fde_m']:.3f} / {r['min_ade_m']:.3f} | |")
+    groups = r.get("direction_agreement_by_template")
+    if groups:
+        lines += ["", "By label template (rows with motion):", "", "| template | rows | direction agreement |"]
+        lines.append("|---|---|---|")
+        lines += [f"| {g} | {v['rows']} | {100 * v['direction_agreement']:.1f}% |" for g, v in groups.items()]
     lr = r.get("left_right")
     if lr:
         c = lr["rows"]

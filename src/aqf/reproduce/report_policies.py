@@ -31,6 +31,7 @@ VAL_KEYS = (
     "fde_m",
     "min_ade_m",
     "mean_chunk_baseline_ade_m",
+    "direction_agreement_by_template",
 )
 
 
