@@ -206,6 +206,22 @@ def test_parse_pack_selects_the_expected_positions(bb, pad_left, boundaries):
     assert p.image_tokens[0, 0, 0] == 7 and p.image_tokens[1, 0, 0] == 8 and p.has_end.all() and p.has_start.all()
 
 
+def test_parse_pack_keeps_the_merged_image_grid_and_checks_it(bb):
+    from aqf.model.parse_pack import merged_image_grid
+
+    x, mask, hidden, feats, _ = _hand_built(bb.ids, False)
+    grid = merged_image_grid(torch.tensor([[1, 2, 6], [1, 6, 2]]), 2)  # 1 x 3 and 3 x 1 merged tokens
+    assert grid.tolist() == [[1, 3], [3, 1]]
+    p = build_parse_pack(x, hidden, feats, bb.ids, attention_mask=mask, image_grid=grid)
+    assert p.image_grid.tolist() == [[1, 3], [3, 1]]
+    with pytest.raises(AQFError, match="3 visual tokens but a 2 x 2 merged grid"):
+        build_parse_pack(x, hidden, feats, bb.ids, attention_mask=mask, image_grid=torch.tensor([[1, 3], [2, 2]]))
+    with pytest.raises(AQFError, match="not divisible by the merge size"):
+        merged_image_grid(torch.tensor([[1, 3, 6]]), 2)
+    with pytest.raises(AQFError, match="one frame per image"):
+        merged_image_grid(torch.tensor([[2, 2, 6]]), 2)
+
+
 def test_parse_pack_without_end_marker_runs_to_the_last_token(bb):
     ids = bb.ids
     x = torch.tensor([[ids.vision_start, ids.image, ids.vision_end, ids.instr_start, 30, 31, ids.pad]])

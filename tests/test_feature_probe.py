@@ -86,6 +86,10 @@ def test_probe_grid_scores_every_interface_and_layer_and_reuses_its_cache(probe_
         assert int(got.instruction_mask[b].sum()) == n
         assert torch.allclose(got.image_tokens[b], pack.image_tokens[b][pack.image_mask[b]], atol=1e-5)
         assert torch.allclose(got.image_latent[b], pack.image_latent[b][pack.image_mask[b]], atol=1e-5)
+    # the frames' token grids travel with the cache (the tiny preset's interfaces encode positions)
+    assert pack.image_grid is not None and torch.equal(got.image_grid, pack.image_grid)
+    assert all(r["image_position"] == "sincos_2d" for r in res["runs"])
+    assert "By label template" in (out / "probe.md").read_text()
     # a rerun reuses the cache and reproduces every number
     stamp = (out / "cache" / "train.safetensors").stat().st_mtime_ns
     assert main(_args(root, policy, out, "--layers", "0,-1", "--steps", "3")) == 0

@@ -1,10 +1,13 @@
 """The action-facing interfaces: shapes, the Action QFormer layer's query slice and visual source,
 and each ablation switch."""
 
+import math
+
 import pytest
 import torch
 
 from aqf.model.interfaces import ABLATIONS, ActionQFormer, ActionQFormerConfig, DirectFusion, DirectFusionConfig
+from aqf.model.interfaces.modeling_interfaces import InputProjection
 from aqf.model.parse_pack import ParsePack
 
 D = 32
@@ -100,7 +103,7 @@ def test_cross_attention_keys_are_the_chosen_visual_source(source):
         lambda mod, args, kwargs, out: keys.append(args[1]), with_kwargs=True
     )
     z = m(pack).z
-    want = m.layers[0].cross_attn.norm_kv(m.image_in(pack.image(source)))
+    want = m.layers[0].cross_attn.norm_kv(InputProjection.forward(m.image_in, pack.image(source)))
     torch.testing.assert_close(keys[0], want)
     other = fake_pack()
     if source == "vision_encoder":
@@ -173,3 +176,68 @@ def test_bad_interface_settings_are_refused():
         ActionQFormerConfig(d_model=30, num_heads=4)
     with pytest.raises(ConfigError, match="num_queries"):
         ActionQFormerConfig(num_queries=0)
+
+
+# --------------------------------------------------------------------------- image position encoding
+def _with_grid(pack: ParsePack, rows: int, cols: int) -> ParsePack:
+    pack.image_grid = torch.tensor([[rows, cols]] * len(pack.image_tokens))
+    return pack
+
+
+def test_grid_sincos_features_place_each_token_row_major_and_zero_the_padding():
+    from aqf.model.interfaces.layers import grid_sincos_features
+
+    grid = torch.tensor([[2, 3], [1, 2]])  # 6 tokens and 2 tokens (the rest padding)
+    f = grid_sincos_features(grid, 6, num_frequencies=1)  # (B, N, 4): sin r, cos r, sin c, cos c
+    assert f.shape == (2, 6, 4)
+    k = 4  # row 1, column 1 of a 2 x 3 grid: centre (0.75, 0.5)
+    want = torch.tensor([math.sin(math.pi * 0.75), math.cos(math.pi * 0.75), 1.0, 0.0])
+    torch.testing.assert_close(f[0, k], want, atol=1e-6, rtol=0)
+    assert torch.equal(f[1, 2:], torch.zeros(4, 4))
+    # the two columns of the 1 x 2 grid differ only in the column features
+    torch.testing.assert_close(f[1, 0, :2], f[1, 1, :2])
+    assert not torch.allclose(f[1, 0, 2:], f[1, 1, 2:])
+
+
+@pytest.mark.parametrize("interface", ["direct_fusion", "action_qformer"])
+def test_without_a_position_encoding_the_interfaces_cannot_tell_left_from_right(interface):
+    """Why ``image_position`` exists: both interfaces are invariant to the order of the image
+    tokens, so mirroring the frame's columns leaves z unchanged unless positions are encoded."""
+
+    def build(position: str):
+        torch.manual_seed(0)
+        if interface == "direct_fusion":
+            cfg = DirectFusionConfig(d_model=16, num_heads=2, num_layers=1, ffn_mult=2, image_position=position)
+            return DirectFusion(cfg, D, D).eval()
+        return aqf(image_position=position)
+
+    pack = _with_grid(fake_pack(n_img=6), 2, 3)
+    mirrored = _with_grid(fake_pack(n_img=6), 2, 3)
+    order = torch.tensor([2, 1, 0, 5, 4, 3])  # each row's columns reversed
+    mirrored.image_tokens = pack.image_tokens[:, order]
+    mirrored.image_latent = pack.image_latent[:, order]
+    plain, placed = build("none"), build("sincos_2d")
+    torch.testing.assert_close(plain(mirrored).z, plain(pack).z)
+    assert (placed(mirrored).z - placed(pack).z).abs().max() > 1e-3
+
+
+def test_a_position_encoding_needs_the_pack_grid_and_keeps_the_checkpoint_keys():
+    from aqf.errors import AQFError
+
+    m = aqf(image_position="sincos_2d")
+    with pytest.raises(AQFError, match="image_grid"):
+        m(fake_pack())
+    assert m(_with_grid(fake_pack(), 2, 3)).z.shape == (2, 16)
+    plain_keys = {k for k in aqf().state_dict() if k.startswith("image_in.")}
+    assert plain_keys == {"image_in.norm.weight", "image_in.norm.bias", "image_in.proj.weight", "image_in.proj.bias"}
+    extra = {k for k in m.state_dict() if k.startswith("image_in.")} - plain_keys
+    assert extra == {"image_in.position.proj.weight", "image_in.position.proj.bias"}
+
+
+def test_image_position_is_validated():
+    from aqf.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="image_position 'learned'"):
+        ActionQFormerConfig(image_position="learned")
+    with pytest.raises(ConfigError, match="image_position_frequencies"):
+        DirectFusionConfig(image_position="sincos_2d", image_position_frequencies=0)

@@ -131,7 +131,7 @@ def extract(
         hs = out.hidden_states[layer]
         if attention:
             max_diff = max(max_diff, float((hs - ref).abs().max()))
-        pack = model.parse(batch["input_ids"], out, batch["attention_mask"])
+        pack = model.parse(batch["input_ids"], out, batch["attention_mask"], batch["image_grid_thw"])
         iface = model.interface(pack)
         noise = seeded_noise([seed * 100_003 + lo + i for i in range(len(chunk))], num_samples, h)
         samples = model.sample_from_latent(iface.z, num_samples, None, None, noise)

@@ -20,17 +20,25 @@ backbone:
   hidden_layer: 0
 # The action side, scaled to the tiny backbone (width 256): both interfaces at width 128, the
 # Action QFormer with the paper's 16 queries and 4 layers, a small 1D U-Net denoiser.
+# image_position: the tiny vision tower's tokens carry their row but hardly their column (a linear
+# probe reads the column from a token in 30% of cases, chance 20%), and both interfaces ignore the
+# tokens' order, so without positions "move towards the tv" cannot say on which side the tv is:
+# classifiers on the study backbone's tokens find the goal's direction on held-out move_towards rows
+# in 53% (attention, no positions; majority 57%) against 63% (attention with positions) and 77%
+# (tokens in grid order) (docs/results/position). The paper preset keeps the tokens as they come.
 policy:
   interface: action_qformer
   direct_fusion:
     d_model: 128
     num_layers: 2
     ffn_mult: 2
+    image_position: sincos_2d
   action_qformer:
     d_model: 128
     num_queries: 16
     num_layers: 4
     ffn_mult: 2
+    image_position: sincos_2d
   head:
     cond_dim: 128
     down_dims: [32, 64, 128]

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 
 from aqf.data.grammar import Instruction, normalize, parse
-from aqf.model.parse_pack import DetachFlags, ParsePack, build_parse_pack
+from aqf.model.parse_pack import DetachFlags, ParsePack, build_parse_pack, merged_image_grid
 from aqf.model.tokenizer import token_ids
 
 
@@ -164,6 +164,7 @@ def generate_instructions(
             include_boundaries=include_boundaries,
             detach=detach,
             generated_from=T,
+            image_grid=merged_image_grid(batch["image_grid_thw"], int(model.config.vision_config.spatial_merge_size)),
         )
     if timings is not None:
         timings["prefill_s"] = timings.get("prefill_s", 0.0) + (t1 - t0)

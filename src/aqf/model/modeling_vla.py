@@ -31,7 +31,7 @@ from aqf.model.configuration_backbone import BackboneConfig
 from aqf.model.configuration_vla import PolicyConfig
 from aqf.model.interfaces import InterfaceOutput, build_interface
 from aqf.model.losses import LanguageLoss, LanguageLossWeights, language_loss
-from aqf.model.parse_pack import ParsePack, build_parse_pack
+from aqf.model.parse_pack import ParsePack, build_parse_pack, merged_image_grid
 from aqf.model.policy import ActionNormalizer, DiffusionPolicyHead, HeadLoss
 from aqf.model.routing import PARAMETER_GROUPS, GradientRouting, backbone_group, freeze_for_routing
 from aqf.model.tokenizer import token_ids
@@ -194,8 +194,22 @@ class NavVLA(nn.Module):
     def backbone_parameters(self) -> list[nn.Parameter]:
         return [p for p in self.backbone.parameters() if p.requires_grad]
 
-    def parse(self, input_ids: torch.Tensor, backbone_out, attention_mask: torch.Tensor | None) -> ParsePack:
-        """parse_pack of a teacher-forced forward, with the routing's detach flags."""
+    def image_grid(self, image_grid_thw: torch.Tensor | None) -> torch.Tensor | None:
+        """(B, 2) merged visual-token grid (rows, columns) per frame from the processor's
+        ``image_grid_thw`` (B, 3); None passes through."""
+        if image_grid_thw is None:
+            return None
+        return merged_image_grid(image_grid_thw, int(self.backbone.config.vision_config.spatial_merge_size))
+
+    def parse(
+        self,
+        input_ids: torch.Tensor,
+        backbone_out,
+        attention_mask: torch.Tensor | None,
+        image_grid_thw: torch.Tensor | None = None,
+    ) -> ParsePack:
+        """parse_pack of a teacher-forced forward, with the routing's detach flags (and the frames'
+        token grids when ``image_grid_thw`` is given)."""
         return build_parse_pack(
             input_ids,
             backbone_out.hidden_states[self.backbone_cfg.hidden_layer],
@@ -204,6 +218,7 @@ class NavVLA(nn.Module):
             attention_mask=attention_mask,
             include_boundaries=self.backbone_cfg.include_boundaries,
             detach=self.routing.detach,
+            image_grid=self.image_grid(image_grid_thw),
         )
 
     @torch.no_grad()
@@ -211,7 +226,7 @@ class NavVLA(nn.Module):
         """parse_pack of a collated batch whose sequences already hold their instruction (teacher
         forcing: a labeled or given instruction), without the language-model head."""
         out = self.backbone(**{k: batch[k] for k in BACKBONE_INPUTS}, output_hidden_states=True, logits_to_keep=1)
-        return self.parse(batch["input_ids"], out, batch["attention_mask"])
+        return self.parse(batch["input_ids"], out, batch["attention_mask"], batch.get("image_grid_thw"))
 
     def noise_for(self, sample_ids: torch.Tensor | None, batch: int, device) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-sample diffusion noise (B * K, H, A) and steps (B * K,), K = ``head.noise_draws``
@@ -288,7 +303,7 @@ class NavVLA(nn.Module):
         lang = self.compute_language_loss(out.logits, labels) if need_lang else None
         head = iface = pack = None
         if need_action:
-            pack = self.parse(input_ids, out, attention_mask)
+            pack = self.parse(input_ids, out, attention_mask, image_grid_thw)
             head, iface = self.action_branch(pack, actions, action_mask, progress, sample_ids)
         if r == 0.0:
             loss = head.total

@@ -33,7 +33,9 @@ class DetachFlags:
 @dataclass
 class ParsePack:
     """Shapes: ``image_tokens`` / ``image_latent`` (B, N_I, D), ``image_mask`` (B, N_I) bool,
-    ``instruction`` (B, N_S, D), ``instruction_mask`` (B, N_S) bool, ``has_start`` / ``has_end`` (B,)."""
+    ``instruction`` (B, N_S, D), ``instruction_mask`` (B, N_S) bool, ``has_start`` / ``has_end`` (B,).
+    ``image_grid`` (B, 2) long, when known: the rows and columns of each image's merged token grid
+    (its tokens come in row-major order), which an interface with an image position encoding reads."""
 
     image_tokens: torch.Tensor
     image_latent: torch.Tensor
@@ -45,6 +47,7 @@ class ParsePack:
     image_positions: list[torch.Tensor] = field(default_factory=list)
     instruction_positions: list[torch.Tensor] = field(default_factory=list)
     detached: DetachFlags = field(default_factory=DetachFlags)
+    image_grid: torch.Tensor | None = None
 
     def image(self, source: str = "vision_encoder") -> torch.Tensor:
         if source == "vision_encoder":
@@ -64,6 +67,17 @@ def pad_parts(parts: list[torch.Tensor], dim: int, like: torch.Tensor) -> tuple[
         out[i, : len(p)] = p
         mask[i, : len(p)] = True
     return out, mask
+
+
+def merged_image_grid(image_grid_thw: torch.Tensor, merge_size: int) -> torch.Tensor:
+    """(B, 2) rows and columns of the merged visual-token grid of each frame, from the processor's
+    ``image_grid_thw`` (B, 3) patch grid and the vision tower's ``spatial_merge_size``."""
+    thw = torch.as_tensor(image_grid_thw, dtype=torch.long).reshape(-1, 3)
+    if (thw[:, 0] != 1).any():
+        raise AQFError(f"one frame per image expected, got temporal grid sizes {thw[:, 0].tolist()}")
+    if ((thw[:, 1:] % merge_size) != 0).any():
+        raise AQFError(f"patch grids {thw[:, 1:].tolist()} are not divisible by the merge size {merge_size}")
+    return thw[:, 1:] // merge_size
 
 
 def span_positions(
@@ -110,6 +124,7 @@ def build_parse_pack(
     include_boundaries: bool = True,
     detach: DetachFlags = DetachFlags(),
     generated_from: int | None = None,
+    image_grid: torch.Tensor | None = None,
 ) -> ParsePack:
     """Builds the pack of a batch.
 
@@ -120,6 +135,8 @@ def build_parse_pack(
             or one (sum N_I, D) tensor split by the image-token counts.
         attention_mask: (B, T), 1 on real tokens.
         generated_from: index of the first generated position (used when a generation has no B_S).
+        image_grid: (B, 2) rows and columns of each image's merged token grid
+            (:func:`merged_image_grid`), kept in the pack for position-aware interfaces.
     """
     B = input_ids.shape[0]
     if isinstance(image_features, torch.Tensor):
@@ -127,6 +144,15 @@ def build_parse_pack(
         image_features = list(torch.split(image_features, counts, dim=0))
     if len(image_features) != B:
         raise AQFError(f"{len(image_features)} images for {B} sequences (one image per sequence)")
+    if image_grid is not None:
+        image_grid = torch.as_tensor(image_grid, dtype=torch.long, device=hidden.device).reshape(-1, 2)
+        if len(image_grid) != B:
+            raise AQFError(f"{len(image_grid)} image grids for {B} sequences")
+        for b, (rows, cols) in enumerate(image_grid.tolist()):
+            if rows * cols != len(image_features[b]):
+                raise AQFError(
+                    f"image {b} has {len(image_features[b])} visual tokens but a {rows} x {cols} merged grid"
+                )
     img_pos, ins_pos, starts, ends, vis, lat, ins = [], [], [], [], [], [], []
     for b in range(B):
         valid = attention_mask[b].bool() if attention_mask is not None else None
@@ -164,4 +190,5 @@ def build_parse_pack(
         img_pos,
         ins_pos,
         detach,
+        image_grid,
     )

@@ -37,7 +37,7 @@ from aqf.errors import AQFError
 from aqf.io import atomic_write_json, ensure_writable_dir
 from aqf.model.parse_pack import DetachFlags, ParsePack, build_parse_pack, pad_parts
 
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2  # 2: image_grid
 
 
 @dataclass
@@ -45,7 +45,8 @@ class FeatureCache:
     """One split's cached features. ``image_tokens`` (R, N_I, D_v) and ``image_mask`` (R, N_I);
     per layer ``latent[layer]`` (R, N_I, D) and ``instruction[layer]`` (R, N_S, D) with
     ``instruction_mask`` (R, N_S); ``has_start`` / ``has_end`` (R,); ``actions`` (R, H, 4),
-    ``action_mask`` (R, H), ``progress`` (R, H); ``classes`` the rows' left-right separation classes."""
+    ``action_mask`` (R, H), ``progress`` (R, H); ``classes`` the rows' left-right separation classes;
+    ``image_grid`` (R, 2) each frame's merged token grid (rows, columns)."""
 
     image_tokens: torch.Tensor
     image_mask: torch.Tensor
@@ -58,6 +59,7 @@ class FeatureCache:
     action_mask: torch.Tensor
     progress: torch.Tensor
     classes: list[str | None]
+    image_grid: torch.Tensor
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -76,6 +78,7 @@ class FeatureCache:
             self.has_start[idx],
             self.has_end[idx],
             detached=DetachFlags(True, True, True),
+            image_grid=self.image_grid[idx],
         )
 
     def batches(self, layer: int, batch: int):
@@ -103,7 +106,7 @@ def cache_features(model, table, layers: list[int], batch: int = 16, show_progre
     builder = SequenceBuilder(model.processor, model.backbone_cfg)
     ds, coll = PolicyDataset(table, builder), PolicyCollator(builder)
     img, lat, ins = [], {la: [] for la in layers}, {la: [] for la in layers}
-    starts, ends, acts, amask, prog = [], [], [], [], []
+    starts, ends, acts, amask, prog, grids = [], [], [], [], [], []
     bar = tqdm(total=len(table), unit="row", desc="cache features", disable=not show_progress, dynamic_ncols=True)
     for s in range(0, len(table), batch):
         b = coll([ds[i] for i in range(s, min(s + batch, len(table)))])
@@ -116,6 +119,7 @@ def cache_features(model, table, layers: list[int], batch: int = 16, show_progre
                 model.ids,
                 attention_mask=b["attention_mask"],
                 include_boundaries=model.backbone_cfg.include_boundaries,
+                image_grid=model.image_grid(b["image_grid_thw"]),
             )
             for r in range(len(b["input_ids"])):
                 if j == 0:
@@ -127,6 +131,7 @@ def cache_features(model, table, layers: list[int], batch: int = 16, show_progre
         acts.append(b["actions"])
         amask.append(b["action_mask"])
         prog.append(b["progress"])
+        grids.append(model.image_grid(b["image_grid_thw"]))
         bar.update(len(b["input_ids"]))
     bar.close()
     image_tokens, image_mask = _pad_stack(img)
@@ -145,6 +150,7 @@ def cache_features(model, table, layers: list[int], batch: int = 16, show_progre
         torch.cat(amask),
         torch.cat(prog),
         separation_classes(table, list(range(len(table)))),
+        torch.cat(grids),
     )
 
 
@@ -161,6 +167,7 @@ def save_cache(cache: FeatureCache, path: Path, meta: dict) -> None:
         "actions": cache.actions,
         "action_mask": cache.action_mask,
         "progress": cache.progress,
+        "image_grid": cache.image_grid,
     }
     for la in cache.latent:
         t[f"latent.{la}"] = cache.latent[la]
@@ -199,6 +206,7 @@ def load_cache(path: Path, meta: dict) -> FeatureCache | None:
         t["action_mask"],
         t["progress"],
         classes,
+        t["image_grid"],
     )
 
 
@@ -295,7 +303,7 @@ def run_probe(
     ``val``; writes ``OUT/probe.json`` and ``OUT/probe.md`` and returns the JSON's content."""
     from aqf.data.provenance import load_labeled_dataset
     from aqf.errors import check_choice
-    from aqf.eval.open_loop import majority_direction, mean_chunk, open_loop_scores
+    from aqf.eval.open_loop import majority_direction, mean_chunk, open_loop_scores, row_templates
     from aqf.model.backbone import backbone_from_config
     from aqf.model.interfaces import interface_names
     from aqf.model.modeling_vla import NavVLA
@@ -343,6 +351,7 @@ def run_probe(
         caches[split] = c
     cache_s = round(time.time() - t0, 1)
     chunk, majority = mean_chunk(tables["train"]), majority_direction(tables["train"])
+    val_templates = row_templates(tables["val"], list(range(len(tables["val"]))))
     runs = []
     for name in interfaces:
         c = copy.deepcopy(cfg)
@@ -354,13 +363,16 @@ def run_probe(
             lr = tp.lr * tp.action_lr_scale
             fit = train_on_cache(model, caches["train"], la, steps, per_device * accum, lr, cfg.seed, tp, show_progress)
             with torch.no_grad():
-                scores = open_loop_scores(model, caches["val"].batches(la, 16), cfg.seed, chunk, majority)
+                scores = open_loop_scores(
+                    model, caches["val"].batches(la, 16), cfg.seed, chunk, majority, groups=val_templates
+                )
             runs.append(
                 {
                     "interface": name,
                     "hidden_layer": la,
                     "d_model": int(c.policy.interface_config.d_model),
                     "visual_source": c.policy.interface_config.visual_source,
+                    "image_position": c.policy.interface_config.image_position,
                     "steps": steps,
                     "batch": per_device * accum,
                     "lr": lr,
@@ -399,6 +411,7 @@ def probe_markdown(res: dict) -> str:
                 r["interface"],
                 str(r["hidden_layer"]),
                 str(r["d_model"]),
+                r.get("image_position", "none"),
                 f"{r['loss_last_50']:.3f}",
                 format_or_na(v.get("direction_agreement"), ".1%"),
                 format_or_na(v.get("majority_direction_baseline_agreement"), ".1%"),
@@ -431,6 +444,7 @@ def probe_markdown(res: dict) -> str:
             "Interface",
             "Hidden layer",
             "d_model",
+            "Image position",
             "Final loss",
             "Direction agreement",
             "Majority",
@@ -444,7 +458,23 @@ def probe_markdown(res: dict) -> str:
         ],
         rows,
     )
-    return head + "\n\n" + table + "\n"
+    return head + "\n\n" + table + "\n" + _by_template_markdown(res["runs"])
+
+
+def _by_template_markdown(runs: list[dict]) -> str:
+    """Direction agreement per label template (rows with motion), one column per probe run."""
+    from aqf.eval.tables import markdown_table
+
+    groups = [r["val"].get("direction_agreement_by_template") or {} for r in runs]
+    templates = sorted({t for g in groups for t in g})
+    if not templates:
+        return ""
+    cols = [f"{r['interface']}, layer {r['hidden_layer']}, {r.get('image_position', 'none')}" for r in runs]
+    rows = []
+    for t in templates:
+        n = next(g[t]["rows"] for g in groups if t in g)
+        rows.append([t, str(n)] + [f"{100 * g[t]['direction_agreement']:.1f}%" if t in g else "n/a" for g in groups])
+    return "\nBy label template:\n\n" + markdown_table(["Template", "Rows"] + cols, rows) + "\n"
 
 
 __all__ = [

@@ -8,6 +8,11 @@ values here (``ABLATIONS`` names them as config overrides):
   ``image_latent`` (the language model's hidden states at the image positions);
 * ``query_only``: ``z`` from the pooled queries alone, without the instruction representation;
 * reduced depth (``num_layers``) and reduced queries (``num_queries``).
+
+``image_position`` (both interfaces) says whether the image tokens carry their place in the
+frame: ``none`` (the paper's equations read the tokens as the backbone gives them) or ``sincos_2d``
+(a learned map of 2-D sine-cosine features of each token's grid position added to the projected
+tokens; :class:`~aqf.model.interfaces.layers.ImagePositionEncoding`).
 """
 
 from __future__ import annotations
@@ -18,11 +23,13 @@ from aqf.errors import require as _check
 
 VISUAL_SOURCES: tuple[str, ...] = ("vision_encoder", "image_latent")
 POOLINGS: tuple[str, ...] = ("mean", "first")
+IMAGE_POSITIONS: tuple[str, ...] = ("none", "sincos_2d")
 
 
 @dataclass
 class AttentionStackConfig:
-    """What both interfaces share: width, depth, heads, FFN width multiple, dropout, visual source."""
+    """What both interfaces share: width, depth, heads, FFN width multiple, dropout, visual source,
+    the image tokens' position encoding."""
 
     d_model: int = 256
     num_layers: int = 2
@@ -30,6 +37,8 @@ class AttentionStackConfig:
     ffn_mult: int = 4
     dropout: float = 0.0
     visual_source: str = "vision_encoder"
+    image_position: str = "none"
+    image_position_frequencies: int = 4
 
     def _check_stack(self, prefix: str) -> None:
         _check(self.num_heads >= 1, f"{prefix}.num_heads must be >= 1, got {self.num_heads}")
@@ -43,6 +52,14 @@ class AttentionStackConfig:
         _check(
             self.visual_source in VISUAL_SOURCES,
             f"unknown {prefix}.visual_source '{self.visual_source}' (choose from {', '.join(VISUAL_SOURCES)})",
+        )
+        _check(
+            self.image_position in IMAGE_POSITIONS,
+            f"unknown {prefix}.image_position '{self.image_position}' (choose from {', '.join(IMAGE_POSITIONS)})",
+        )
+        _check(
+            1 <= self.image_position_frequencies <= 16,
+            f"{prefix}.image_position_frequencies must be in [1, 16], got {self.image_position_frequencies}",
         )
 
 

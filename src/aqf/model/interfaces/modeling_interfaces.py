@@ -7,8 +7,9 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from aqf.errors import AQFError
 from aqf.model.interfaces.configuration_interfaces import ActionQFormerConfig, DirectFusionConfig
-from aqf.model.interfaces.layers import AttentionBlock, FeedForward, masked_mean
+from aqf.model.interfaces.layers import AttentionBlock, FeedForward, ImagePositionEncoding, masked_mean
 from aqf.model.parse_pack import ParsePack
 
 
@@ -40,6 +41,33 @@ class InputProjection(nn.Module):
         return self.proj(self.norm(x))
 
 
+class ImageInput(InputProjection):
+    """The image side of an interface: the :class:`InputProjection` of the chosen visual source
+    (same parameters, so checkpoints without a position encoding load unchanged), plus the tokens'
+    grid position when ``cfg.image_position`` asks for it (the pack must then carry ``image_grid``)."""
+
+    def __init__(self, cfg, d_image: int) -> None:
+        super().__init__(d_image, cfg.d_model)
+        self.source = cfg.visual_source
+        self.position = (
+            ImagePositionEncoding(cfg.d_model, cfg.image_position_frequencies)
+            if cfg.image_position == "sincos_2d"
+            else None
+        )
+
+    def forward(self, pack: ParsePack) -> torch.Tensor:
+        """(B, N_I, d_model) projected image tokens of ``pack``."""
+        x = super().forward(pack.image(self.source))
+        if self.position is None:
+            return x
+        if pack.image_grid is None:
+            raise AQFError(
+                "this interface encodes the image tokens' positions (image_position: sincos_2d) but the "
+                "parse_pack carries no image_grid; build it with build_parse_pack(..., image_grid=...)"
+            )
+        return x + self.position(pack.image_grid, x.shape[1]).to(x.dtype)
+
+
 class DirectFusion(nn.Module):
     """``z = Pool(SelfAttn(Concat(H_I, H_S)))`` (paper §3.2).
 
@@ -51,7 +79,7 @@ class DirectFusion(nn.Module):
         super().__init__()
         self.cfg = cfg
         d = cfg.d_model
-        self.image_in = InputProjection(d_image, d)
+        self.image_in = ImageInput(cfg, d_image)
         self.instruction_in = InputProjection(d_text, d)
         self.type_embedding = nn.Parameter(torch.zeros(2, d))  # 0: image token, 1: instruction token
         nn.init.normal_(self.type_embedding, std=0.02)
@@ -62,7 +90,7 @@ class DirectFusion(nn.Module):
         self.out_norm = nn.LayerNorm(d)
 
     def forward(self, pack: ParsePack, need_weights: bool = False) -> InterfaceOutput:
-        img = self.image_in(pack.image(self.cfg.visual_source)) + self.type_embedding[0]
+        img = self.image_in(pack) + self.type_embedding[0]
         ins = self.instruction_in(pack.instruction) + self.type_embedding[1]
         x = torch.cat([img, ins], 1)  # (B, N_I + N_S, d)
         mask = torch.cat([pack.image_mask, pack.instruction_mask], 1)
@@ -114,7 +142,7 @@ class ActionQFormer(nn.Module):
         self.cfg = cfg
         d = cfg.d_model
         self.queries = nn.Parameter(torch.randn(cfg.num_queries, d) * 0.02)  # Q^0
-        self.image_in = InputProjection(d_image, d)
+        self.image_in = ImageInput(cfg, d_image)
         self.instruction_in = InputProjection(d_text, d)
         self.layers = nn.ModuleList(
             QFormerLayer(d, cfg.num_heads, cfg.ffn_mult, cfg.dropout) for _ in range(cfg.num_layers)
@@ -127,7 +155,7 @@ class ActionQFormer(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """Final query states Q^K (B, M, d), projected instruction (B, N_S, d) and image (B, N_I, d)
         tokens, and the per-layer cross-attention (B, K, M, N_I) when ``need_weights``."""
-        img = self.image_in(pack.image(self.cfg.visual_source))
+        img = self.image_in(pack)
         ins = self.instruction_in(pack.instruction)
         q = self.queries.unsqueeze(0).expand(img.shape[0], -1, -1)
         maps = []
