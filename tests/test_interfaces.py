@@ -31,7 +31,13 @@ def fake_pack(B=2, n_img=6, n_ins=(4, 2), seed=0) -> ParsePack:
         ins_mask,
         torch.ones(B, dtype=torch.bool),
         torch.ones(B, dtype=torch.bool),
+        image_grid=torch.tensor([[1, n_img]] * B),  # one row of n_img merged tokens
     )
+
+
+def shifted(x: torch.Tensor, seed: int = 1) -> torch.Tensor:
+    """``x`` plus unit noise: a change the input LayerNorms cannot undo (a scaled copy they would)."""
+    return x + torch.randn(x.shape, generator=torch.Generator().manual_seed(seed))
 
 
 def aqf(**kw) -> ActionQFormer:
@@ -149,8 +155,8 @@ def test_each_ablation_changes_what_it_should():
     with torch.no_grad():
         base = latent(pack).z
     p_tokens, p_latent = fake_pack(), fake_pack()
-    p_tokens.image_tokens = p_tokens.image_tokens * 3  # what the full model reads
-    p_latent.image_latent = p_latent.image_latent * 3  # what the ablation reads
+    p_tokens.image_tokens = shifted(p_tokens.image_tokens)  # what the full model reads
+    p_latent.image_latent = shifted(p_latent.image_latent)  # what the ablation reads
     with torch.no_grad():
         assert torch.equal(latent(p_tokens).z, base) and not torch.allclose(latent(p_latent).z, base)
         assert not torch.allclose(full(p_tokens).z, full(pack).z) and torch.equal(full(p_latent).z, full(pack).z)
@@ -161,9 +167,9 @@ def test_direct_fusion_uses_image_and_instruction():
     pack = fake_pack()
     z = df(pack).z
     p2 = fake_pack()
-    p2.instruction = p2.instruction * 2
+    p2.instruction = shifted(p2.instruction) * p2.instruction_mask.unsqueeze(-1)
     p3 = fake_pack()
-    p3.image_tokens = p3.image_tokens * 2
+    p3.image_tokens = shifted(p3.image_tokens)
     assert not torch.allclose(df(p2).z, z) and not torch.allclose(df(p3).z, z)
 
 
@@ -225,8 +231,10 @@ def test_a_position_encoding_needs_the_pack_grid_and_keeps_the_checkpoint_keys()
     from aqf.errors import AQFError
 
     m = aqf(image_position="sincos_2d")
+    no_grid = fake_pack()
+    no_grid.image_grid = None
     with pytest.raises(AQFError, match="image_grid"):
-        m(fake_pack())
+        m(no_grid)
     assert m(_with_grid(fake_pack(), 2, 3)).z.shape == (2, 16)
     plain_keys = {k for k in aqf().state_dict() if k.startswith("image_in.")}
     assert plain_keys == {"image_in.norm.weight", "image_in.norm.bias", "image_in.proj.weight", "image_in.proj.bias"}

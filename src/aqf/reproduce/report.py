@@ -82,7 +82,7 @@ def _headline(doc: MarkdownDoc, rows: list[dict], study: Study) -> None:
     )
 
 
-def _training(doc: MarkdownDoc, study: Study, fig_dir: Path) -> None:
+def _training(doc: MarkdownDoc, study: Study, fig_dir: Path, policies: dict) -> None:
     from aqf.reproduce.report_figures import training_curves
 
     doc.add(f"## 4. {SECTIONS[3]}", "")
@@ -136,9 +136,9 @@ def _training(doc: MarkdownDoc, study: Study, fig_dir: Path) -> None:
             ),
             "",
         )
-    from aqf.reproduce.report_policies import POLICY_HEADER, policy_numbers, policy_rows
+    from aqf.reproduce.report_policies import POLICY_HEADER, policy_rows
 
-    prow = policy_rows(policy_numbers(study))
+    prow = policy_rows(policies)
     if prow:
         doc.add(
             f"Every policy with the labeled instruction given (seed {study.seeds[0]}): open loop on every "
@@ -329,8 +329,13 @@ def summary_numbers(study: Study) -> dict:
     return study_numbers(_results(study))
 
 
-def build_markdown(study: Study) -> str:
+def build_markdown(study: Study, policies: dict | None = None) -> str:
+    """The report's Markdown; ``policies``: :func:`~aqf.reproduce.report_policies.policy_numbers`
+    of the study when the caller already has it (read from the run folders otherwise)."""
+    from aqf.reproduce.report_policies import policy_numbers
+
     state = read_state(study.root)
+    policies = policy_numbers(study, state) if policies is None else policies
     fig_dir = study.root / "report" / "figures"
     results = _results(study)
     analyses = [a for a in (json_or_none(study.analysis_dir(s) / "analysis.json") for s in study.seeds) if a]
@@ -350,7 +355,7 @@ def build_markdown(study: Study) -> str:
     _headline(doc, rows, study)
     setup_section(doc, study, state)
     backbone_section(doc, study)
-    _training(doc, study, fig_dir)
+    _training(doc, study, fig_dir, policies)
     _closed_loop(doc, study, results, fig_dir)
     _probes(doc, study, results)
     _analysis(doc, study, analyses)
@@ -361,8 +366,9 @@ def write_report(study: Study) -> dict[str, Path]:
     from aqf.io import atomic_write_json
     from aqf.reproduce.report_policies import policy_numbers
 
-    policies = atomic_write_json(study.root / "report" / "policies.json", policy_numbers(study))
-    md_text = build_markdown(study)
+    numbers = policy_numbers(study)
+    policies = atomic_write_json(study.root / "report" / "policies.json", numbers)
+    md_text = build_markdown(study, numbers)
     md = atomic_write_text(study.root / "report.md", md_text)
     page = atomic_write_text(
         study.root / "report.html",

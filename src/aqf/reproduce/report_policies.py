@@ -45,12 +45,13 @@ def _open_loop(study: Study, seed: int, spec: RunSpec, train: dict) -> tuple[dic
     return None, ""
 
 
-def policy_entry(study: Study, seed: int, spec: RunSpec) -> dict | None:
-    """One run's numbers (None before it has trained)."""
+def policy_entry(study: Study, seed: int, spec: RunSpec, state: dict | None = None) -> dict | None:
+    """One run's numbers (None before it has trained); ``state``: the study's ``stages.json``
+    content when the caller has read it."""
     train = json_or_none(study.train_dir(seed, spec) / "metrics.json")
     if train is None:
         return None
-    stages = read_state(study.root).get("stages", {})
+    stages = (read_state(study.root) if state is None else state).get("stages", {})
     ol, source = _open_loop(study, seed, spec, train)
     entry: dict = {
         "run": spec.name,
@@ -87,13 +88,15 @@ def policy_entry(study: Study, seed: int, spec: RunSpec) -> dict | None:
     return entry
 
 
-def policy_numbers(study: Study) -> dict:
-    """``{"seed": first seed, KEY: entry, ..., "other_seeds": {seed: {KEY: entry}}, "command"}``."""
+def policy_numbers(study: Study, state: dict | None = None) -> dict:
+    """``{"seed": first seed, KEY: entry, ..., "other_seeds": {seed: {KEY: entry}}, "command"}``
+    (``state``: the study's ``stages.json`` content, read here when not given)."""
+    state = read_state(study.root) if state is None else state
     out: dict = {"seed": study.seeds[0]}
     rest: dict = {}
     for seed in study.seeds:
         for spec in study.specs:
-            e = policy_entry(study, seed, spec)
+            e = policy_entry(study, seed, spec, state)
             if e is None:
                 continue
             key = POLICY_KEYS.get(spec.name, spec.name)
