@@ -24,13 +24,13 @@ LEVEL_NAMES = {
 
 
 def _interval(fraction: float | None, n: int) -> dict | None:
-    from aqf.eval.metrics import wilson_interval
+    """``fraction`` of ``n`` rows as k / n with its Wilson interval (the file keeps the key ``rate``)."""
+    from aqf.eval.metrics import rate
 
     if fraction is None or not n:
         return None
-    k = int(round(fraction * n))
-    lo, hi = wilson_interval(k, n)
-    return {"k": k, "n": n, "rate": k / n, "lo": lo, "hi": hi}
+    r = rate(int(round(fraction * n)), n)
+    return {"k": r.k, "n": r.n, "rate": r.value, "lo": r.lo, "hi": r.hi}
 
 
 def _training_table(lp, train_data: str | None, cfg):

@@ -111,6 +111,7 @@ def cache_features(model, table, layers: list[int], batch: int = 16, show_progre
     for s in range(0, len(table), batch):
         b = coll([ds[i] for i in range(s, min(s + batch, len(table)))])
         out = model.backbone(**{k: b[k] for k in BACKBONE_INPUTS}, output_hidden_states=True, logits_to_keep=1)
+        grid = model.image_grid(b["image_grid_thw"])  # (B, 2), the same for every cached layer
         for j, la in enumerate(layers):
             p = build_parse_pack(
                 b["input_ids"],
@@ -119,7 +120,7 @@ def cache_features(model, table, layers: list[int], batch: int = 16, show_progre
                 model.ids,
                 attention_mask=b["attention_mask"],
                 include_boundaries=model.backbone_cfg.include_boundaries,
-                image_grid=model.image_grid(b["image_grid_thw"]),
+                image_grid=grid,
             )
             for r in range(len(b["input_ids"])):
                 if j == 0:
@@ -131,7 +132,7 @@ def cache_features(model, table, layers: list[int], batch: int = 16, show_progre
         acts.append(b["actions"])
         amask.append(b["action_mask"])
         prog.append(b["progress"])
-        grids.append(model.image_grid(b["image_grid_thw"]))
+        grids.append(grid)
         bar.update(len(b["input_ids"]))
     bar.close()
     image_tokens, image_mask = _pad_stack(img)
