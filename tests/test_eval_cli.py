@@ -84,10 +84,24 @@ def test_closed_loop_probes_and_compare_write_every_output(checkpoint, tmp_path,
         )
         == 0
     )
-    assert "Directional control" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "Directional control" in printed and "baselines, scored with the same rules" in printed
     res = json.loads((out / "results.json").read_text())
     assert set(res["probes"]["families"]) == {"directional_control", "object_grounding", "motion_templates"}
     assert "## Fixed-instruction probes" in (out / "results.md").read_text()
+    base = res["probes"]["baselines"]
+    assert base["object_grounding"]["rates"]["aim_at_target"]["value"] == 1.0
+    assert "### Probe baselines" in (out / "results.md").read_text()
+    # a folder scored before the baselines existed gets them on a rerun, its samples untouched
+    pm = out / "probes" / "metrics.json"
+    old = {k: v for k, v in json.loads(pm.read_text()).items() if k != "baselines"}
+    pm.write_text(json.dumps(old))
+    samples = (out / "probes" / "samples.jsonl").read_bytes()
+    rerun = ["eval", "probes", "--checkpoint", str(checkpoint), "--out", str(out), "--no-progress", "--name", "small"]
+    assert main(rerun + _sets(FAST)) == 0
+    again = json.loads(pm.read_text())
+    assert again["baselines"] == base and again["families"] == old["families"]
+    assert (out / "probes" / "samples.jsonl").read_bytes() == samples
     assert (out / "figures" / "probe_object_grounding_0.png").is_file()
     assert (out / "figures" / "bars_probe_correctness.png").is_file()
     # the summary numbers went to the default tracker (TensorBoard) as well

@@ -276,10 +276,13 @@ def test_every_policy_has_its_given_instruction_numbers_on_the_whole_val_split(s
         assert e["steps"] == 4 and e["seconds"]["train"] > 0 and e["seconds"]["open_loop"] > 0
         assert set(e["probes"]) == {"directional_control", "object_grounding", "motion_templates", "all"}
         assert all(0.0 <= v <= 1.0 for v in e["probes"].values())
+        blind = e["probe_blind_baselines"]["object_grounding"]
+        assert blind["baseline"] in ("straight", "left", "right", "random_object") and 0 < blind["correctness"] < 1
     # the whole val split, not the training run's 64-row cap (a 1-episode split: fewer rows than that)
     m = json.loads((out / "seed0" / "train" / "action_qformer-full_update" / "metrics.json").read_text())
     assert pol["aqf_full"]["val"]["rows"] == m["val_rows"]
     assert "Probe: directional control" in (out / "report.md").read_text()
+    assert "(blind " in (out / "report.md").read_text()
 
 
 def test_rerun_skips_everything_and_a_different_config_is_refused(study, capsys):

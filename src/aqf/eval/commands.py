@@ -110,7 +110,7 @@ def _scenario_args(s) -> None:
 
 def cmd_probes(args) -> int:
     from aqf.eval.evaluate import evaluate_probes
-    from aqf.eval.tables import probe_table
+    from aqf.eval.tables import probe_baseline_table, probe_table
 
     over = list(args.overrides)
     if args.families:
@@ -118,6 +118,7 @@ def cmd_probes(args) -> int:
     out = args.out or _default_out(args.checkpoint)
     res = evaluate_probes(args.checkpoint, out, args.preset, over, args.name, args.device, not args.no_progress)
     print(probe_table([res]))
+    print("\nbaselines, scored with the same rules (one chunk per pair):\n" + probe_baseline_table([res]))
     print(f"results in {out}/results.md")
     return 0
 

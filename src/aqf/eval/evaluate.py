@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from aqf.errors import ConfigError
-from aqf.io import atomic_write_json, atomic_write_text, ensure_writable_dir
+from aqf.io import atomic_write_json, atomic_write_text, ensure_writable_dir, read_json
 from aqf.run_folder import RunFolder
 from aqf.tracking import check_installed
 
@@ -441,8 +441,21 @@ def evaluate_probes(
         _write_jsonl(d / "samples.jsonl", res.samples)
         atomic_write_json(d / "items.json", {"items": res.items}, indent=None)
         _probe_figures(out, res, cfg)
-        atomic_write_json(d / "metrics.json", probe_metrics(res.samples, cfg.seed))  # last: marks the block done
+        metrics = {**probe_metrics(res.samples, cfg.seed), "baselines": _probe_baselines(items, cfg)}
+        atomic_write_json(d / "metrics.json", metrics)  # last: marks the block done
+    else:
+        metrics = read_json(d / "metrics.json")
+        if "baselines" not in metrics:  # a folder from before the baselines: add them (no policy needed)
+            atomic_write_json(d / "metrics.json", {**metrics, "baselines": _probe_baselines(items, cfg)})
     return write_results(out, cfg.train.report_to)
+
+
+def _probe_baselines(items, cfg) -> dict:
+    """The probes' trivial baselines (:mod:`aqf.eval.probe_baselines`) on the same items."""
+    from aqf.eval.probe_baselines import probe_baselines
+
+    step_m = cfg.sim.robot.max_speed * cfg.sim.controller.waypoint_dt  # one chunk step at top speed
+    return probe_baselines(items, cfg.eval.probes, cfg.data.motion, cfg.policy.head.horizon, step_m)
 
 
 def _probe_figures(out: Path, res, cfg) -> None:

@@ -229,6 +229,29 @@ def probe_table(results: list[dict]) -> str:
     )
 
 
+PROBE_BASELINE_TITLES = {
+    "straight": "straight ahead",
+    "left": "45° left",
+    "right": "45° right",
+    "random_object": "an object at random",
+    "aim_at_target": "at the named object (oracle)",
+}
+
+
+def probe_baseline_table(results: list[dict]) -> str:
+    """The probes' trivial baselines (:mod:`aqf.eval.probe_baselines`) of the first run that has them
+    (runs scored on the same probe items share them): one row per family, one column per baseline."""
+    base = next((r["probes"]["baselines"] for r in results if (r.get("probes") or {}).get("baselines")), None)
+    if not base:
+        return ""
+    names = [n for n in PROBE_BASELINE_TITLES if any(n in b["rates"] for b in base.values())]
+    rows = [
+        [PROBE_TITLES.get(fam, fam), *(pct(b["rates"].get(n)) for n in names), PROBE_BASELINE_TITLES[b["best_blind"]]]
+        for fam, b in base.items()
+    ]
+    return markdown_table(["Family"] + [PROBE_BASELINE_TITLES[n] for n in names] + ["best instruction-blind"], rows)
+
+
 def results_markdown(results: list[dict], title: str = "Evaluation results") -> str:
     """The whole Markdown report of tables."""
     parts = [f"# {title}", ""]
@@ -271,6 +294,18 @@ def results_markdown(results: list[dict], title: str = "Evaluation results") -> 
             "representative = the medoid sample of each pair; quality = smoothness in [0, 1].",
             "",
             pt,
+            "",
+        ]
+    bt = probe_baseline_table(results)
+    if bt:
+        parts += [
+            "### Probe baselines",
+            "",
+            "One chunk per pair at the robot's top speed, scored with the same rules: straight lines ahead, "
+            "45° to a side, at each object in turn (an object at random), or at the named object (an oracle "
+            "that knows the target); the first four ignore the instruction.",
+            "",
+            bt,
             "",
         ]
     return "\n".join(parts)
@@ -321,4 +356,9 @@ def results_csv(results: list[dict]) -> str:
                             v.get("n"),
                         ]
                     )
+    base = next((r["probes"]["baselines"] for r in results if (r.get("probes") or {}).get("baselines")), {})
+    for fam, b in base.items():
+        for name, v in b["rates"].items():
+            row = [v["value"], v["lo"], v["hi"], v["k"], v["n"]]
+            w.writerow([f"Baseline: {name}", "probes", "given", fam, "correctness", *row])
     return buf.getvalue()

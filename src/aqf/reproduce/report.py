@@ -144,7 +144,8 @@ def _training(doc: MarkdownDoc, study: Study, fig_dir: Path, policies: dict) -> 
             f"Every policy with the labeled instruction given (seed {study.seeds[0]}): open loop on every "
             "held-out val row with motion (Wilson 95% intervals), beside always answering the training "
             "rows' majority direction; the left-right cosine at Action; the fixed-instruction probes "
-            "(all samples). The same numbers, with steps and wall times, are in `report/policies.json`.",
+            "(all samples; in brackets the best chunk that ignores the instruction, scored the same "
+            "way). The same numbers, with steps and wall times, are in `report/policies.json`.",
             "",
             markdown_table(POLICY_HEADER, prow),
             "",

@@ -85,6 +85,11 @@ def policy_entry(study: Study, seed: int, spec: RunSpec, state: dict | None = No
         entry["probes"] = {f: v["correctness"]["value"] for f, v in fams.items()}
         entry["probes"]["all"] = pr["overall"]["correctness"]["value"]
         entry["probe_intervals"] = {f: v["correctness"] for f, v in fams.items()}
+        if pr.get("baselines"):  # the best instruction-blind chunk per family (aqf.eval.probe_baselines)
+            entry["probe_blind_baselines"] = {
+                f: {"baseline": b["best_blind"], "correctness": b["rates"][b["best_blind"]]["value"]}
+                for f, b in pr["baselines"].items()
+            }
     return entry
 
 
@@ -119,13 +124,19 @@ def _interval(iv: dict | None) -> str:
     return f"{100 * iv['rate']:.1f}% [{100 * iv['lo']:.1f}, {100 * iv['hi']:.1f}]"
 
 
+def _with_blind(probes: dict, blind: dict, family: str) -> str:
+    """A probe family's correctness, with the best instruction-blind baseline's in brackets."""
+    b = blind.get(family)
+    return _pct(probes.get(family)) + ("" if not b else f" (blind {_pct(b['correctness'])})")
+
+
 def policy_rows(numbers: dict) -> list[list[str]]:
     """Table rows of :func:`policy_numbers`' first seed."""
     rows = []
     for key, e in numbers.items():
         if not isinstance(e, dict) or "run" not in e:
             continue
-        val, pr = e.get("val", {}), e.get("probes", {})
+        val, pr, blind = e.get("val", {}), e.get("probes", {}), e.get("probe_blind_baselines", {})
         cos = e.get("lr_cosine_action")
         rows.append(
             [
@@ -136,8 +147,8 @@ def policy_rows(numbers: dict) -> list[list[str]]:
                 _interval(val.get("direction_agreement_interval")),
                 _interval(val.get("majority_direction_baseline_interval")),
                 "–" if cos is None else f"{cos:.3f}",
-                _pct(pr.get("directional_control")),
-                _pct(pr.get("object_grounding")),
+                _with_blind(pr, blind, "directional_control"),
+                _with_blind(pr, blind, "object_grounding"),
             ]
         )
     return rows

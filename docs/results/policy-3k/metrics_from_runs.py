@@ -1,0 +1,86 @@
+"""metrics.json of docs/results/policy-3k from standalone policy runs (``aqf train policy --out RUN``,
+then ``aqf eval open-loop --checkpoint RUN/policy --data VAL`` and ``aqf eval probes --checkpoint
+RUN/policy``, both writing to RUN/eval), in the layout of docs/results/policy-study/metrics.json and
+with issue 17's bars evaluated per policy:
+
+    python3 docs/results/policy-3k/metrics_from_runs.py OUT.json "WHAT RAN" reference=RUN [df_full=RUN ...]
+"""
+
+import json
+import platform
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "policy-study"))
+from metrics_from_study import bars  # noqa: E402  (the same bars as the study's metrics.json)
+
+VAL_KEYS = (
+    "rows",
+    "rows_with_motion",
+    "direction_agreement",
+    "direction_agreement_interval",
+    "majority_direction",
+    "majority_direction_baseline_interval",
+    "ade_m",
+    "fde_m",
+    "min_ade_m",
+    "mean_chunk_baseline_ade_m",
+    "direction_agreement_by_template",
+)
+
+
+def read(path: Path) -> dict:
+    if not path.is_file():
+        sys.exit(f"error: {path} is missing (train, then run aqf eval open-loop and aqf eval probes)")
+    return json.loads(path.read_text())
+
+
+def entry(run: Path) -> dict:
+    train = read(run / "metrics.json")
+    config = read(run / "run.json")["config"]
+    ol = read(run / "eval" / "open_loop-val.json")["open_loop"]
+    probes = read(run / "eval" / "probes" / "metrics.json")
+    iface = train["interface"]
+    val = {k: ol[k] for k in VAL_KEYS if k in ol}
+    val["majority_direction_baseline"] = ol.get("majority_direction_baseline_agreement")
+    val["source"] = "every val row (aqf eval open-loop)"
+    act = (ol.get("left_right") or {}).get("action") or {}
+    out = {
+        "run": run.name,
+        "interface": iface,
+        "routing": train["routing"],
+        "image_position": config["policy"][iface]["image_position"],
+        "steps": train["steps"],
+        "effective_batch": train["effective_batch"],
+        "train_seconds": train["train_seconds"],
+        "val": val,
+        "lr_cosine_action": act.get("cosine"),
+        "lr_centred_cosine_action": act.get("centred_cosine"),
+        "lr_probe_action": act.get("probe_accuracy"),
+        "left_right": ol.get("left_right"),
+        "probes": {f: v["correctness"]["value"] for f, v in probes["families"].items()},
+        "probe_intervals": {f: v["correctness"] for f, v in probes["families"].items()},
+    }
+    out["probes"]["all"] = probes["overall"]["correctness"]["value"]
+    out["probe_baselines"] = probes.get("baselines")  # aqf.eval.probe_baselines, the same probe items
+    out["bars"] = bars(out)
+    return out
+
+
+def main(out: str, what: str, *runs: str) -> None:
+    res: dict = {"what": what}
+    for arg in runs:
+        key, sep, path = arg.partition("=")
+        if not sep:
+            sys.exit(f"error: expected KEY=RUN_DIR, got {arg!r}")
+        res[key] = entry(Path(path))
+    res["machine"] = {"cpu_cores": 2, "gpu": None, "platform": platform.platform()}
+    Path(out).write_text(json.dumps(res, indent=1))
+    keys = [a.partition("=")[0] for a in runs]
+    print(json.dumps({k: {b: x["met"] for b, x in res[k]["bars"].items()} for k in keys}, indent=1))
+
+
+if __name__ == "__main__":
+    if len(sys.argv) < 4:
+        sys.exit(__doc__)
+    main(*sys.argv[1:])

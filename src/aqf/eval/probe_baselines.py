@@ -1,0 +1,80 @@
+"""Trivial baselines of the fixed-instruction probes, scored with the probes' own rules.
+
+A probe rate means little without what an agent that ignores the instruction gets on the same
+pairs, and without a check that the rule can be met at all. For every probe item this module
+scores geometric chunks that need no policy and no rendering:
+
+* instruction-blind: ``straight`` (straight ahead), ``left`` / ``right`` (a straight line 45 degrees
+  to that side) on every family, and on ``object_grounding`` ``random_object`` (a straight line at
+  each object in the room in turn: the rate of picking an object at random);
+* ``aim_at_target`` on ``object_grounding``: a straight line at the named object's endpoint region
+  (an oracle: how much of the rule a chunk that knows the target can meet).
+
+Every chunk moves at the robot's top speed (``max_speed * waypoint_dt`` per step) with a constant
+heading, in the chunk convention of :mod:`aqf.data.chunks`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from aqf.eval.configuration_eval import ProbeConfig
+from aqf.eval.metrics import rate
+from aqf.sim.robot import world_to_local
+
+BLIND = ("straight", "left", "right", "random_object")
+ORACLE = ("aim_at_target",)
+SIDE_ANGLE = np.pi / 4
+
+
+def line_chunk(bearing: float, horizon: int, step_m: float) -> np.ndarray:
+    """(H, 4) chunk: ``horizon`` steps of ``step_m`` metres along ``bearing`` (radians, left > 0),
+    heading turned to the bearing from the first step on."""
+    if horizon < 1 or step_m <= 0:
+        raise ValueError(f"need horizon >= 1 and step_m > 0, got {horizon}, {step_m}")
+    k = np.arange(1, horizon + 1, dtype=np.float64)[:, None]
+    c, s = np.cos(bearing), np.sin(bearing)
+    return np.concatenate([k * step_m * np.array([[c, s]]), np.tile([[c, s]], (horizon, 1))], axis=1)
+
+
+def _bearing(item, region) -> float:
+    x, y = world_to_local(item.pose, np.asarray(region, dtype=np.float64).mean(axis=0)[None])[0]
+    return float(np.arctan2(y, x))
+
+
+def baseline_chunks(item, horizon: int, step_m: float) -> dict[str, list[np.ndarray]]:
+    """Each baseline's chunks for one probe item (several for ``random_object``: one per object)."""
+    out = {
+        "straight": [line_chunk(0.0, horizon, step_m)],
+        "left": [line_chunk(SIDE_ANGLE, horizon, step_m)],
+        "right": [line_chunk(-SIDE_ANGLE, horizon, step_m)],
+    }
+    if item.family == "object_grounding":
+        regions = item.scene.regions
+        objects = [k for k in regions if k.startswith("endpoint_")]
+        out["random_object"] = [line_chunk(_bearing(item, regions[k]), horizon, step_m) for k in objects]
+        out["aim_at_target"] = [line_chunk(_bearing(item, regions[item.target]), horizon, step_m)]
+    return out
+
+
+def probe_baselines(items: list, pcfg: ProbeConfig, motion=None, horizon: int = 8, step_m: float = 0.25) -> dict:
+    """``{family: {"rates": {baseline: Rate dict}, "best_blind": name}}`` over ``items``
+    (:func:`aqf.eval.probes.probe_items`), each chunk scored by :func:`aqf.eval.probes.score_sample`;
+    ``best_blind`` names the best instruction-blind baseline (``motion``: the direction thresholds;
+    ``step_m``: metres per chunk step)."""
+    from aqf.eval.probes import score_sample
+
+    hits: dict[str, dict[str, list[bool]]] = {}
+    for it in items:
+        fam = hits.setdefault(it.family, {})
+        for name, chunks in baseline_chunks(it, horizon, step_m).items():
+            fam.setdefault(name, []).extend(score_sample(it, c, pcfg, motion)["correct"] for c in chunks)
+    out: dict = {}
+    for fam, by_name in hits.items():
+        rates = {n: rate(sum(v), len(v)).as_dict() for n, v in by_name.items()}
+        blind = [n for n in BLIND if n in rates]
+        out[fam] = {"rates": rates, "best_blind": max(blind, key=lambda n: rates[n]["value"])}
+    return out
+
+
+__all__ = ["BLIND", "ORACLE", "line_chunk", "baseline_chunks", "probe_baselines"]
