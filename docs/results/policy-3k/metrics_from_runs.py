@@ -3,7 +3,7 @@ then ``aqf eval open-loop --checkpoint RUN/policy --data VAL`` and ``aqf eval pr
 RUN/policy``, both writing to RUN/eval), in the layout of docs/results/policy-study/metrics.json and
 with issue 17's bars evaluated per policy:
 
-    python3 docs/results/policy-3k/metrics_from_runs.py OUT.json "WHAT RAN" reference=RUN [df_full=RUN ...]
+    .venv/bin/python docs/results/policy-3k/metrics_from_runs.py OUT.json "WHAT RAN" reference=RUN [df_full=RUN ...]
 """
 
 import json
@@ -14,19 +14,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "policy-study"))
 from metrics_from_study import bars  # noqa: E402  (the same bars as the study's metrics.json)
 
-VAL_KEYS = (
-    "rows",
-    "rows_with_motion",
-    "direction_agreement",
-    "direction_agreement_interval",
-    "majority_direction",
-    "majority_direction_baseline_interval",
-    "ade_m",
-    "fde_m",
-    "min_ade_m",
-    "mean_chunk_baseline_ade_m",
-    "direction_agreement_by_template",
-)
+from aqf.reproduce.report_policies import VAL_KEYS  # noqa: E402  (the study's val fields)
 
 
 def read(path: Path) -> dict:
