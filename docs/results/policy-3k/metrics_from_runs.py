@@ -16,6 +16,17 @@ from metrics_from_study import bars  # noqa: E402  (the same bars as the study's
 
 from aqf.reproduce.report_policies import VAL_KEYS  # noqa: E402  (the study's val fields)
 
+COMMANDS = (
+    "aqf train policy --preset study --backbone runs/study/backbone/backbone --data runs/study/data/train "
+    "--val runs/study/data/val --interface action_qformer --routing action_update_blocked --steps 3000 "
+    "--out runs/pe-e2e/aqf-ref-3k  # at 25d08ba",
+    "OMP_NUM_THREADS=1 aqf train policy ... --interface {direct_fusion,action_qformer} --routing full_update "
+    "--steps 3000 --out runs/pe-e2e/{direct_fusion,action_qformer}-full-3k  # at 3b934d8, both at once",
+    "aqf eval open-loop --checkpoint RUN/policy --data runs/study/data/val --train-data runs/study/data/train",
+    "aqf eval probes --checkpoint RUN/policy  # rerun at 08966f4 on the reference to add the probe baselines",
+    "python docs/results/policy-3k/metrics_from_runs.py docs/results/policy-3k/metrics.json WHAT reference=RUN ...",
+)
+
 
 def read(path: Path) -> dict:
     if not path.is_file():
@@ -62,6 +73,7 @@ def main(out: str, what: str, *runs: str) -> None:
         if not sep:
             sys.exit(f"error: expected KEY=RUN_DIR, got {arg!r}")
         res[key] = entry(Path(path))
+    res["commands"] = list(COMMANDS)
     res["machine"] = {"cpu_cores": 2, "gpu": None, "platform": platform.platform()}
     Path(out).write_text(json.dumps(res, indent=1))
     keys = [a.partition("=")[0] for a in runs]
