@@ -10,9 +10,7 @@ on X's tokens when X is named than when another object is (paired difference > 0
     .venv/bin/python docs/results/policy-3k/object_attention.py OUT.json NAME=RUN/policy [NAME=RUN/policy ...]
 """
 
-import json
 import sys
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -86,14 +84,9 @@ def attention_stats(checkpoint: str) -> dict:
 
 
 def main(out: str, *runs: str) -> None:
-    res = {}
-    for arg in runs:
-        name, sep, path = arg.partition("=")
-        if not sep:
-            sys.exit(f"error: expected NAME=RUN/policy, got {arg!r}")
-        res[name] = attention_stats(path)
-    Path(out).write_text(json.dumps(res, indent=1))
-    print(json.dumps(res, indent=1))
+    from object_heading import measure_named  # the sibling script (its folder is on sys.path)
+
+    measure_named(out, runs, attention_stats, "RUN/policy")
 
 
 if __name__ == "__main__":

@@ -49,15 +49,21 @@ def heading_stats(eval_dir: Path, preset: str = "study") -> dict:
     }
 
 
-def main(out: str, *runs: str) -> None:
+def measure_named(out: str, runs: tuple[str, ...], measure, what: str) -> dict:
+    """``measure(PATH)`` for every ``NAME=PATH`` of ``runs``, written to ``out`` as ``{NAME: ...}``."""
     res = {}
     for arg in runs:
         name, sep, path = arg.partition("=")
         if not sep:
-            sys.exit(f"error: expected NAME=RUN/eval, got {arg!r}")
-        res[name] = heading_stats(Path(path))
+            sys.exit(f"error: expected NAME={what}, got {arg!r}")
+        res[name] = measure(path)
     Path(out).write_text(json.dumps(res, indent=1))
     print(json.dumps(res, indent=1))
+    return res
+
+
+def main(out: str, *runs: str) -> None:
+    measure_named(out, runs, lambda path: heading_stats(Path(path)), "RUN/eval")
 
 
 if __name__ == "__main__":
