@@ -20,6 +20,7 @@ import numpy as np
 
 from aqf.eval.configuration_eval import ProbeConfig
 from aqf.eval.metrics import rate
+from aqf.eval.probes import score_sample
 from aqf.sim.robot import world_to_local
 
 BLIND = ("straight", "left", "right", "random_object")
@@ -62,8 +63,6 @@ def probe_baselines(items: list, pcfg: ProbeConfig, motion=None, horizon: int = 
     (:func:`aqf.eval.probes.probe_items`), each chunk scored by :func:`aqf.eval.probes.score_sample`;
     ``best_blind`` names the best instruction-blind baseline (``motion``: the direction thresholds;
     ``step_m``: metres per chunk step)."""
-    from aqf.eval.probes import score_sample
-
     hits: dict[str, dict[str, list[bool]]] = {}
     for it in items:
         fam = hits.setdefault(it.family, {})

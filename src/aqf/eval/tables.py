@@ -238,10 +238,15 @@ PROBE_BASELINE_TITLES = {
 }
 
 
-def probe_baseline_table(results: list[dict]) -> str:
+def _probe_baselines(results: list[dict]) -> dict:
     """The probes' trivial baselines (:mod:`aqf.eval.probe_baselines`) of the first run that has them
-    (runs scored on the same probe items share them): one row per family, one column per baseline."""
-    base = next((r["probes"]["baselines"] for r in results if (r.get("probes") or {}).get("baselines")), None)
+    (runs scored on the same probe items share them); {} when none has."""
+    return next((r["probes"]["baselines"] for r in results if (r.get("probes") or {}).get("baselines")), {})
+
+
+def probe_baseline_table(results: list[dict]) -> str:
+    """The probes' trivial baselines: one row per family, one column per baseline."""
+    base = _probe_baselines(results)
     if not base:
         return ""
     names = [n for n in PROBE_BASELINE_TITLES if any(n in b["rates"] for b in base.values())]
@@ -356,8 +361,7 @@ def results_csv(results: list[dict]) -> str:
                             v.get("n"),
                         ]
                     )
-    base = next((r["probes"]["baselines"] for r in results if (r.get("probes") or {}).get("baselines")), {})
-    for fam, b in base.items():
+    for fam, b in _probe_baselines(results).items():
         for name, v in b["rates"].items():
             row = [v["value"], v["lo"], v["hi"], v["k"], v["n"]]
             w.writerow([f"Baseline: {name}", "probes", "given", fam, "correctness", *row])
