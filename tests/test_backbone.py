@@ -279,17 +279,17 @@ def test_detached_image_tokens_leave_the_vision_tower_without_gradient(bb):
 
 
 # ----------------------------------------------------------------------------- decoding
-def test_hidden_states_from_generation_match_a_teacher_forced_forward(bb):
+def _two_prompts(bb):
     sb = SequenceBuilder(bb.processor, CFG)
-    batch = sb.collate(
+    return sb.collate(
         [sb.encode_prompt(f, p) for f, p in zip(frames(2, seed=1), ["find the fridge", "go to the chair on the left"])],
         padding_side="left",
     )
-    g = generate_instructions(bb.model, bb.tokenizer, batch, max_new_tokens=6, keep_hidden=True, stop_at_end=False)
-    assert g.generated.shape == (2, 6) and len(g.texts) == 2
-    assert all(isinstance(o, bool) for o in g.ood)  # random model: OOD, no crash
+
+
+def _teacher_forced(bb, g, batch):
     with torch.no_grad():
-        out = bb.model(
+        return bb.model(
             input_ids=g.sequences,
             attention_mask=g.attention_mask,
             pixel_values=batch["pixel_values"],
@@ -297,11 +297,22 @@ def test_hidden_states_from_generation_match_a_teacher_forced_forward(bb):
             mm_token_type_ids=(g.sequences == bb.ids.image).long(),
             output_hidden_states=True,
         )
+
+
+@pytest.mark.parametrize("layer", [-1, 0])
+def test_hidden_states_from_generation_match_a_teacher_forced_forward(bb, layer):
+    batch = _two_prompts(bb)
+    g = generate_instructions(
+        bb.model, bb.tokenizer, batch, max_new_tokens=6, keep_hidden=True, stop_at_end=False, layer=layer
+    )
+    assert g.generated.shape == (2, 6) and len(g.texts) == 2
+    assert all(isinstance(o, bool) for o in g.ood)  # random model: OOD, no crash
+    out = _teacher_forced(bb, g, batch)
     m = g.attention_mask.bool()
-    torch.testing.assert_close(g.hidden[m], out.hidden_states[-1][m], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(g.hidden[m], out.hidden_states[layer][m], atol=1e-4, rtol=1e-4)
     ref = build_parse_pack(
         g.sequences,
-        out.hidden_states[-1],
+        out.hidden_states[layer],
         list(out.image_outputs.pooler_output),
         bb.ids,
         attention_mask=g.attention_mask,
@@ -309,6 +320,33 @@ def test_hidden_states_from_generation_match_a_teacher_forced_forward(bb):
     )
     torch.testing.assert_close(g.pack.instruction, ref.instruction, atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(g.pack.image_tokens, ref.image_tokens)
+
+
+@pytest.mark.parametrize("layer, forwards", [(-1, 3), (0, 2)])
+def test_generation_read_at_the_embedding_layer_skips_the_last_tokens_forward(bb, layer, forwards):
+    """The last token is fed only for its hidden state; at the embedding layer that is its
+    embedding, so generation ends without that forward and gives the same states."""
+    batch = _two_prompts(bb)
+    end = bb.ids.instr_end
+    calls = []
+
+    def end_after_one_token(_module, _args, logits):
+        calls.append(1)
+        if len(calls) >= 2:  # prefill, then one decode step: E_S next
+            logits = logits.clone()
+            logits[..., end] += 1e4
+        return logits
+
+    handle = bb.model.lm_head.register_forward_hook(end_after_one_token)
+    try:
+        g = generate_instructions(bb.model, bb.tokenizer, batch, max_new_tokens=6, keep_hidden=True, layer=layer)
+    finally:
+        handle.remove()
+    assert len(calls) == forwards
+    assert g.generated.shape == (2, 2) and (g.generated[:, -1] == end).all()
+    out = _teacher_forced(bb, g, batch)
+    m = g.attention_mask.bool()
+    torch.testing.assert_close(g.hidden[m], out.hidden_states[layer][m], atol=1e-4, rtol=1e-4)
 
 
 # ----------------------------------------------------------------------------- losses

@@ -59,6 +59,13 @@ def _decode_positions(model, attn: torch.Tensor) -> torch.Tensor:
     return pos[None].expand(3, -1, -1)
 
 
+def _is_embedding_layer(model, layer: int) -> bool:
+    """Whether ``hidden_states[layer]`` is the embedding layer's output (index 0 of the
+    ``num_hidden_layers + 1`` states)."""
+    cfg = getattr(model.config, "text_config", model.config)
+    return layer % (int(cfg.num_hidden_layers) + 1) == 0
+
+
 @torch.no_grad()
 def generate_instructions(
     model,
@@ -117,7 +124,8 @@ def generate_instructions(
     t1 = clock()
     done = torch.zeros(B, dtype=torch.bool, device=dev)
     new = []
-    for _ in range(max_new_tokens):
+    embed = model.get_input_embeddings() if _is_embedding_layer(model, layer) else None
+    for step in range(max_new_tokens):
         nxt = torch.where(
             done, torch.full_like(done, tok_pad, dtype=torch.long), _pick(logits, do_sample, temperature, gen)
         )
@@ -125,6 +133,12 @@ def generate_instructions(
         attn = torch.cat([attn, (~done).long()[:, None]], dim=1)
         if stop_at_end:
             done = done | (nxt == ids.instr_end) | (nxt == ids.im_end)
+        if embed is not None and (step == max_new_tokens - 1 or bool(done.all())):
+            # the last token is fed only for its hidden state (its logits pick nothing); at the
+            # embedding layer that state is the token's embedding, so the forward is skipped
+            # (one of the ~6 decode forwards of a control step; tested equal to the forward's)
+            hs.append(embed(nxt[:, None]))
+            break
         out = model(
             input_ids=nxt[:, None],
             attention_mask=attn,
