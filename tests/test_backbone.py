@@ -322,8 +322,8 @@ def test_hidden_states_from_generation_match_a_teacher_forced_forward(bb, layer)
     torch.testing.assert_close(g.pack.image_tokens, ref.image_tokens)
 
 
-@pytest.mark.parametrize("layer, forwards", [(-1, 3), (0, 2)])
-def test_generation_read_at_the_embedding_layer_skips_the_last_tokens_forward(bb, layer, forwards):
+@pytest.mark.parametrize("layer, feed_last, forwards", [(-1, False, 3), (0, False, 2), (0, True, 3)])
+def test_generation_read_at_the_embedding_layer_skips_the_last_tokens_forward(bb, layer, feed_last, forwards):
     """The last token is fed only for its hidden state; at the embedding layer that is its
     embedding, so generation ends without that forward and gives the same states."""
     batch = _two_prompts(bb)
@@ -339,7 +339,9 @@ def test_generation_read_at_the_embedding_layer_skips_the_last_tokens_forward(bb
 
     handle = bb.model.lm_head.register_forward_hook(end_after_one_token)
     try:
-        g = generate_instructions(bb.model, bb.tokenizer, batch, max_new_tokens=6, keep_hidden=True, layer=layer)
+        g = generate_instructions(
+            bb.model, bb.tokenizer, batch, max_new_tokens=6, keep_hidden=True, layer=layer, feed_last_token=feed_last
+        )
     finally:
         handle.remove()
     assert len(calls) == forwards

@@ -388,6 +388,7 @@ def test_latency_variants_change_one_thing_and_restore_it(small_policy):
         agent.dynamic_instruction_length,
         [m.matmul_below for m in convs],
         agent.compile_vision,
+        agent.feed_last_token,
     )
     before = state()
     seen = {}
@@ -399,6 +400,7 @@ def test_latency_variants_change_one_thing_and_restore_it(small_policy):
     assert seen["eager"][3] is False and seen["conv=torch"][5] == [0] * len(convs)
     assert seen["interface=static"][4] is False and seen["interface=static"][3] is True
     assert seen["vision=tower"][6] is False and seen["vision=tower"][3] is True
+    assert seen["decode=feed_last"][7] is True and seen["decode=feed_last"][:7] == before[:7]
     assert seen["as_configured"] == before
     with pytest.raises(ValueError, match="unknown latency variant"):
         with _variant(agent, model, "warp=9"):

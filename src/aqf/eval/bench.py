@@ -23,7 +23,8 @@ shifted domain run with generated instructions and ``envs`` environments per bat
   ``single_env_control_steps_per_s`` is the slower of the models (target >= 15);
 * ``{df,aqf}_single_env_variants``: the same loop with one change at a time (threads, the U-Net's
   convolution path, eager instead of compiled, the vision tower's own eager forward
-  (``vision=tower``), the compiled interface with a static instruction
+  (``vision=tower``), the last generated token's decode forward that the embedding layer makes
+  unnecessary (``decode=feed_last``), the compiled interface with a static instruction
   length - it recompiles when the length changes, as before the length was marked dynamic - fewer
   DDIM steps, fewer samples, the oracle switched on), in ``repeats`` interleaved rounds, each as
   the median control steps/s and the median ratio to the configured loop of the same round.
@@ -115,7 +116,7 @@ def _variant(agent, model, name: str):
     from aqf.model.policy.denoiser import Conv1d, ConvTranspose1d
 
     threads, steps, samples, compiled = torch.get_num_threads(), agent.sampling_steps, agent.num_samples, agent.compile
-    dynamic, vision = agent.dynamic_instruction_length, agent.compile_vision
+    dynamic, vision, feed_last = agent.dynamic_instruction_length, agent.compile_vision, agent.feed_last_token
     convs = [(m, m.matmul_below) for m in model.head.denoiser.modules() if isinstance(m, (Conv1d, ConvTranspose1d))]
     try:
         key, _, value = name.partition("=")
@@ -133,6 +134,8 @@ def _variant(agent, model, name: str):
             agent.compile = False
         elif key == "vision" and value == "tower":  # compiled interface and denoiser, the vision
             agent.compile_vision = False  # tower's own (eager) forward: before 2026-12-18
+        elif key == "decode" and value == "feed_last":  # the last generated token fed for its
+            agent.feed_last_token = True  # hidden state, the embedding already (before 2026-12-21)
         elif key == "interface" and value == "static":  # the compiled interface before its length was
             torch._dynamo.reset()  # marked dynamic: recompiles at new lengths (fresh caches)
             agent.dynamic_instruction_length, agent._compiled = False, None
@@ -147,7 +150,7 @@ def _variant(agent, model, name: str):
             agent.dynamic_instruction_length, agent._compiled = dynamic, None
         for m, below in convs:
             m.matmul_below = below
-        agent.compile, agent.compile_vision = compiled, vision
+        agent.compile, agent.compile_vision, agent.feed_last_token = compiled, vision, feed_last
 
 
 # one change at a time against the configured loop; "oracle" adds the evaluation-only labeling
@@ -156,6 +159,7 @@ VARIANTS = (
     "oracle",
     "eager",
     "vision=tower",
+    "decode=feed_last",
     "interface=static",
     "conv=torch",
     "threads=1",

@@ -97,6 +97,8 @@ class PolicyAgent:
         self._vision_encoders: dict[tuple[int, ...], tuple] = {}
         # off only to time the tower's own forward against the compiled fixed-grid encoder
         self.compile_vision = True
+        # on only to time the decode forward of the last token that the embedding layer skips
+        self.feed_last_token = False
         self._vision_s = 0.0
         vis = _vision_module(model.backbone)
         if vis is not None:  # time the vision encoder inside the prefill
@@ -236,6 +238,7 @@ class PolicyAgent:
                 include_boundaries=self.model.backbone_cfg.include_boundaries,
                 timings=t,
                 image_encoder=self._image_encoder(batch["image_grid_thw"]),
+                feed_last_token=self.feed_last_token,
             )
             pack, texts, parsed, ood = g.pack, g.texts, g.instructions, g.ood
             t["lm_prefill"] = t.pop("prefill_s") - self._vision_s

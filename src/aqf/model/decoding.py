@@ -83,6 +83,7 @@ def generate_instructions(
     stop_at_end: bool = True,
     timings: dict | None = None,
     image_encoder=None,
+    feed_last_token: bool = False,
 ) -> Generation:
     """Generates one instruction per row of a left-padded prompt batch (see the module docstring).
 
@@ -93,7 +94,10 @@ def generate_instructions(
     ``image_encoder``, when given, maps the batch's ``pixel_values`` to the merged visual tokens
     (N, D) in place of the backbone's own vision tower (e.g. a compiled
     :class:`~aqf.model.vision_runner.FixedGridVisionEncoder` for one robot's camera); the tokens
-    reach the language model and the pack exactly as the tower's would."""
+    reach the language model and the pack exactly as the tower's would.
+
+    ``feed_last_token`` feeds the last token even where its hidden state is its embedding (``layer``
+    0): the same result one forward later, to time the forward that is otherwise skipped."""
     clock = time.perf_counter
     t0 = clock()
     ids = token_ids(tokenizer)
@@ -124,7 +128,7 @@ def generate_instructions(
     t1 = clock()
     done = torch.zeros(B, dtype=torch.bool, device=dev)
     new = []
-    embed = model.get_input_embeddings() if _is_embedding_layer(model, layer) else None
+    embed = model.get_input_embeddings() if _is_embedding_layer(model, layer) and not feed_last_token else None
     for step in range(max_new_tokens):
         nxt = torch.where(
             done, torch.full_like(done, tok_pad, dtype=torch.long), _pick(logits, do_sample, temperature, gen)
