@@ -139,8 +139,9 @@ def generate_instructions(
             done = done | (nxt == ids.instr_end) | (nxt == ids.im_end)
         if embed is not None and (step == max_new_tokens - 1 or bool(done.all())):
             # the last token is fed only for its hidden state (its logits pick nothing); at the
-            # embedding layer that state is the token's embedding, so the forward is skipped
-            # (one of the ~6 decode forwards of a control step; tested equal to the forward's)
+            # embedding layer that state is the token's embedding (Qwen2.5-VL does not scale it),
+            # so the forward is skipped: one of a control step's 3-7 decode forwards (tested
+            # equal to the forward's states)
             hs.append(embed(nxt[:, None]))
             break
         out = model(
