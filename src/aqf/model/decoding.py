@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import torch
 
 from aqf.data.grammar import Instruction, normalize, parse
+from aqf.model.modeling_vla import hidden_state_index
 from aqf.model.parse_pack import DetachFlags, ParsePack, build_parse_pack, merged_image_grid
 from aqf.model.tokenizer import token_ids
 
@@ -63,7 +64,7 @@ def _is_embedding_layer(model, layer: int) -> bool:
     """Whether ``hidden_states[layer]`` is the embedding layer's output (index 0 of the
     ``num_hidden_layers + 1`` states)."""
     cfg = getattr(model.config, "text_config", model.config)
-    return layer % (int(cfg.num_hidden_layers) + 1) == 0
+    return hidden_state_index(layer, int(cfg.num_hidden_layers)) == 0
 
 
 @torch.no_grad()

@@ -84,6 +84,13 @@ def check_hidden_layer(layer: int, num_layers: int) -> None:
         )
 
 
+def hidden_state_index(layer: int, num_layers: int) -> int:
+    """``backbone.hidden_layer`` (negative from the end) as an index 0..num_layers of the hidden
+    states (0 = the embeddings); refuses a layer the backbone does not have."""
+    check_hidden_layer(layer, num_layers)
+    return layer % (num_layers + 1)
+
+
 def _hub_snapshot(repo_id: str) -> Path:
     """The local folder of a Hub model repository (from the cache when offline)."""
     from huggingface_hub import snapshot_download

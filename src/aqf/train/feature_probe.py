@@ -276,12 +276,11 @@ def train_on_cache(
 # --------------------------------------------------------------------------- the command
 def resolve_layers(layers: list[int], num_layers: int) -> list[int]:
     """``backbone.hidden_layer`` values (negative from the end) as indices 0..num_layers, unique, in order."""
-    from aqf.model.modeling_vla import check_hidden_layer
+    from aqf.model.modeling_vla import hidden_state_index
 
     out = []
     for la in layers:
-        check_hidden_layer(la, num_layers)
-        la = la % (num_layers + 1)
+        la = hidden_state_index(la, num_layers)
         if la not in out:
             out.append(la)
     return out
