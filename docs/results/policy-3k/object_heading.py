@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from aqf.config import load_config
+from aqf.eval.probe_baselines import region_bearing
 from aqf.eval.probes import probe_items
-from aqf.sim.robot import world_to_local
 
 
 def heading_stats(eval_dir: Path, preset: str = "study") -> dict:
@@ -34,9 +34,11 @@ def heading_stats(eval_dir: Path, preset: str = "study") -> dict:
         if rec["family"] != "object_grounding":
             continue
         it = items[(rec["scene"], rec["view"], rec["instruction"])]
-        x, y = world_to_local(it.pose, np.asarray(it.scene.regions[it.target]).mean(axis=0)[None])[0]
         end = np.asarray(rec["samples"])[:, -1, :2]
-        t, p = np.degrees(np.arctan2(y, x)), float(np.degrees(np.arctan2(end[:, 1], end[:, 0])).mean())
+        t, p = (
+            float(np.degrees(region_bearing(it, it.scene.regions[it.target]))),
+            float(np.degrees(np.arctan2(end[:, 1], end[:, 0])).mean()),
+        )
         target.append(t)
         policy.append(p)
         views.setdefault((rec["scene"], rec["view"]), []).append((t, p))

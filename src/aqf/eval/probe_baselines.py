@@ -38,7 +38,9 @@ def line_chunk(bearing: float, horizon: int, step_m: float) -> np.ndarray:
     return np.concatenate([k * step_m * np.array([[c, s]]), np.tile([[c, s]], (horizon, 1))], axis=1)
 
 
-def _bearing(item, region) -> float:
+def region_bearing(item, region) -> float:
+    """Bearing (rad, counter-clockwise from the robot's heading) of a region's centre in a probe
+    item's robot frame; ``region`` is the (N, 2) outline of a probe scene's ``regions``."""
     x, y = world_to_local(item.pose, np.asarray(region, dtype=np.float64).mean(axis=0)[None])[0]
     return float(np.arctan2(y, x))
 
@@ -53,8 +55,8 @@ def baseline_chunks(item, horizon: int, step_m: float) -> dict[str, list[np.ndar
     if item.family == "object_grounding":
         regions = item.scene.regions
         objects = [k for k in regions if k.startswith("endpoint_")]
-        out["random_object"] = [line_chunk(_bearing(item, regions[k]), horizon, step_m) for k in objects]
-        out["aim_at_target"] = [line_chunk(_bearing(item, regions[item.target]), horizon, step_m)]
+        out["random_object"] = [line_chunk(region_bearing(item, regions[k]), horizon, step_m) for k in objects]
+        out["aim_at_target"] = [line_chunk(region_bearing(item, regions[item.target]), horizon, step_m)]
     return out
 
 
