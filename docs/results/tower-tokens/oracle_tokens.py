@@ -1,0 +1,112 @@
+"""Is the tower's token content what limits reading the named goal's side? (issue 17)
+
+The same three classifiers as ``../position/position_probe.py`` (attention from the goal category
+to the tokens with / without the attended grid positions, an MLP on the tokens in grid order),
+trained on the same ``move_towards`` rows, but fed *oracle tokens*: each merged token is the share
+of its cell that each object category's bounding box covers (from the rows' ``visible_objects``),
+on the 5 x 5 grid of 140-pixel frames and the 8 x 8 grid of 224-pixel frames. A perfect category
+detector at that grid gives about these tokens (boxes, not masks), so their accuracy is what the
+readers can get from these rows when the tokens are not the limit.
+
+Usage: python oracle_tokens.py TRAIN_SPLIT VAL_SPLIT OUT.json
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "position"))
+from position_probe import DIRECTIONS, CategoryAttention, OrderedTokens, accuracy, fit, rows  # noqa: E402
+
+FRAME_PX = 224  # the rows' boxes are in the rendered frame's pixels
+
+
+def oracle_tokens(rs: list[dict], cats: list[str], grid: int) -> torch.Tensor:
+    """(N, grid * grid, len(cats)) box coverage of each cell by each category."""
+    out = np.zeros((len(rs), grid * grid, len(cats)), dtype=np.float32)
+    edges = np.linspace(0, FRAME_PX, grid + 1)
+    for n, r in enumerate(rs):
+        for o in r["visible_objects"]:
+            if o["category"] not in cats:
+                continue
+            x0, y0, x1, y1 = o["box"]
+            ox = np.clip(np.minimum(edges[1:], x1) - np.maximum(edges[:-1], x0), 0, None)
+            oy = np.clip(np.minimum(edges[1:], y1) - np.maximum(edges[:-1], y0), 0, None)
+            cover = np.outer(oy, ox).reshape(-1) / (FRAME_PX / grid) ** 2
+            c = cats.index(o["category"])
+            out[n, :, c] = np.maximum(out[n, :, c], cover)
+    return torch.from_numpy(out)
+
+
+def main(train_split: str, val_split: str, out: str, seed: int = 0) -> dict:
+    import ast
+
+    def load(split):
+        rs = rows(split)
+        for r in rs:
+            vo = r["visible_objects"]
+            r["visible_objects"] = ast.literal_eval(vo) if isinstance(vo, str) else (vo or [])
+        return [r for r in rs if r["template"] == "move_towards" and r["direction"] in DIRECTIONS]
+
+    rtr, rva = load(train_split), load(val_split)
+    cats = sorted({o["category"] for r in rtr + rva for o in r["visible_objects"]})
+    goal_cats = sorted({r["object_category"] for r in rtr})
+    ca = torch.tensor([goal_cats.index(r["object_category"]) for r in rtr])
+    cb = torch.tensor([goal_cats.index(r["object_category"]) for r in rva])
+    ya = torch.tensor([DIRECTIONS.index(r["direction"]) for r in rtr])
+    yb = torch.tensor([DIRECTIONS.index(r["direction"]) for r in rva])
+    majority = collections.Counter(ya.tolist()).most_common(1)[0][0]
+    res = {
+        "train_rows": len(ya),
+        "val_rows": len(yb),
+        "categories": cats,
+        "majority_baseline": float((yb == majority).float().mean()),
+        "goal_pixels_val": {
+            q: float(
+                np.percentile(
+                    [
+                        max(o["pixels"] for o in r["visible_objects"] if o["category"] == r["object_category"])
+                        for r in rva
+                    ],
+                    q,
+                )
+            )
+            for q in (10, 25, 50, 75)
+        },
+    }
+    for grid in (5, 8):
+        a, b = oracle_tokens(rtr, cats, grid), oracle_tokens(rva, cats, grid)
+        k = torch.arange(grid * grid)
+        pos = torch.stack([(k // grid + 0.5) / grid, (k % grid + 0.5) / grid], -1)
+        builders = {
+            "attention_with_positions": lambda: CategoryAttention(a.shape[-1], len(goal_cats), pos),
+            "attention_without_positions": lambda: CategoryAttention(a.shape[-1], len(goal_cats), None),
+            "mlp_on_tokens_in_grid_order": lambda: OrderedTokens(a.shape[-1], grid * grid, len(goal_cats)),
+        }
+        block = {}
+        for name, build in builders.items():
+            val, train = [], []
+            for s in (seed, seed + 1, seed + 2):
+                torch.manual_seed(s)
+                m = build()
+                fit(m, [a, ca], ya, 1500, s)
+                val.append(accuracy(m, [b, cb], yb))
+                train.append(accuracy(m, [a, ca], ya))
+            block[name] = {"val_per_seed": val, "val_mean": float(np.mean(val)), "train_per_seed": train}
+        res[f"grid_{grid}x{grid}"] = block
+    with open(out, "w") as f:
+        json.dump(res, f, indent=2)
+    print(json.dumps(res, indent=2))
+    return res
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 4:
+        raise SystemExit(__doc__)
+    main(*sys.argv[1:])
