@@ -177,3 +177,46 @@ def test_the_position_target_teaches_tokens_their_own_column_and_keeps_older_fol
     assert "position_weight" in capsys.readouterr().err
     assert main(args + ["--set", "train.vision.position_weight=-1"]) != 0
     assert "position_weight must be >= 0" in capsys.readouterr().err
+
+
+def test_token_labels_are_the_presence_label_or_the_shares_themselves():
+    from aqf.train.pretrain_vision import token_labels
+
+    cov = np.array([[[0.0, 0.05, 0.4], [1.0, 0.1, 0.0]]], dtype=np.float32)  # (1 frame, 2 tokens, 3 categories)
+    presence = token_labels(cov, "presence", 0.1)
+    assert presence.dtype == torch.bool and presence.tolist() == [[[False, False, True], [True, True, False]]]
+    coverage = token_labels(cov, "coverage", 0.1)
+    assert coverage.dtype == torch.float16
+    assert torch.allclose(coverage.float(), torch.from_numpy(cov), atol=1e-3)
+    with pytest.raises(ConfigError, match="unknown train.vision.target 'masks'"):
+        load_config("tiny", ["train.vision.target=masks"])
+
+
+def test_the_coverage_target_trains_and_keeps_folders_from_before_it_reusable(tmp_path, capsys):
+    out = tmp_path / "vision"
+    args = [
+        "train",
+        "vision",
+        "--out",
+        str(out),
+        "--steps",
+        "5",
+        *sum((["--set", o] for o in SMALL + VISION_SMALL), []),
+    ]
+    assert main(args + ["--set", "train.vision.target=coverage"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert json.loads((out / "run.json").read_text())["config"]["train"]["vision"]["target"] == "coverage"
+    assert np.isfinite(m["train_loss"]) and 0 <= m["heldout"]["object_token_accuracy"] <= 1
+    capsys.readouterr()
+    # the same folder with the other target is another run: refused, naming the setting
+    assert main(args) != 0
+    assert "target" in capsys.readouterr().err
+    # a folder written before the setting existed is the same run as one at the default (presence)
+    old = tmp_path / "old"
+    assert main(["train", "vision", "--out", str(old), *args[4:]]) == 0
+    record = json.loads((old / "run.json").read_text())
+    del record["config"]["train"]["vision"]["target"]
+    (old / "run.json").write_text(json.dumps(record))
+    before = (old / "metrics.json").read_text()
+    assert main(["train", "vision", "--out", str(old), *args[4:]]) == 0
+    assert (old / "metrics.json").read_text() == before

@@ -43,6 +43,9 @@ class PretrainConfig:
             raise ConfigError(f"train.backbone.val_fraction must be in [0, 0.9), got {self.val_fraction}")
 
 
+VISION_TARGETS: tuple[str, ...] = ("presence", "coverage")
+
+
 @dataclass
 class VisionPretrainConfig:
     """``aqf train vision`` settings (``train.vision``): dense pretraining of the tiny backbone's
@@ -56,6 +59,9 @@ class VisionPretrainConfig:
     ``position_weight`` > 0 adds, with that weight, a cross-entropy for each token's own column and
     row on the merged-token grid, so the tokens carry where they are in their features (the
     language model reads positions otherwise only through M-RoPE's attention patterns).
+    ``target``: ``presence`` (the label above) or ``coverage`` (the share of the token each
+    category covers, a soft target of the same cross-entropy), so a token can also say how much of
+    its cell an object fills (docs/results/tower-tokens).
     """
 
     steps: int = 0
@@ -70,6 +76,7 @@ class VisionPretrainConfig:
     min_coverage: float = 0.1
     pos_weight: float = 3.0
     position_weight: float = 0.0
+    target: str = "presence"
     save_steps: int = 500
     logging_steps: int = 50
 
@@ -89,6 +96,8 @@ class VisionPretrainConfig:
             raise ConfigError(
                 f"train.vision.position_weight must be >= 0 (0: no position target), got {self.position_weight}"
             )
+        if self.target not in VISION_TARGETS:
+            raise ConfigError(f"unknown train.vision.target '{self.target}' (choose from {', '.join(VISION_TARGETS)})")
 
     def steps_for(self, backbone_source: str) -> int:
         """Steps of the phase for a backbone from ``backbone_source``: only the in-project tiny

@@ -43,6 +43,8 @@ from aqf.train.hf import (
     train_or_restore,
 )
 
+# train.vision settings added after runs were made, with the value those runs had
+LATER_SETTINGS: dict = {"position_weight": 0.0, "target": "presence"}
 DOMINANT_SHARE = 2.0  # an "object token" has one category covering >= DOMINANT_SHARE x min_coverage of it
 
 
@@ -142,6 +144,16 @@ def token_targets(frames: VisionFrames, grid: torch.Tensor, merge: int) -> np.nd
     return token_coverage(frames.categories, (int(grid[1]) // merge, int(grid[2]) // merge))
 
 
+def token_labels(coverage: np.ndarray, target: str, min_coverage: float) -> torch.Tensor:
+    """(N, T, C) training targets from the per-token category shares: ``presence`` (bool, share >=
+    ``min_coverage``) or ``coverage`` (the shares themselves, fp16)."""
+    if target == "coverage":
+        return torch.from_numpy(coverage.astype(np.float16))
+    if target == "presence":
+        return torch.from_numpy(coverage >= min_coverage)
+    raise AQFError(f"unknown train.vision.target '{target}'")
+
+
 @torch.no_grad()
 def score_tower(
     model: VisionTowerPretrainer, ds: TokenTargetDataset, coverage: np.ndarray, min_coverage: float, majority: int
@@ -238,7 +250,7 @@ def pretrain_vision(out: str | Path, cfg, steps: int | None = None, callbacks: l
     for name, frames in sets.items():
         pv, grid = encode_frames(bb, frames)
         coverage[name] = token_targets(frames, grid, merge)
-        data[name] = TokenTargetDataset(pv, grid, torch.from_numpy(coverage[name] >= vc.min_coverage))
+        data[name] = TokenTargetDataset(pv, grid, token_labels(coverage[name], vc.target, vc.min_coverage))
     train_cov = coverage["train"]
     obj = train_cov.max(-1) >= DOMINANT_SHARE * vc.min_coverage
     majority = int(np.bincount(train_cov.argmax(-1)[obj], minlength=len(CATEGORIES)).argmax()) if obj.any() else 0
@@ -293,12 +305,15 @@ def pretrain_vision(out: str | Path, cfg, steps: int | None = None, callbacks: l
 
 
 def _differences(old: dict, new: dict) -> list[str]:
-    """Differences that forbid reusing or continuing a run; a folder made before the position
-    target existed is the same run as one with ``position_weight`` 0."""
+    """Differences that forbid reusing or continuing a run; a folder made before a setting of
+    :data:`LATER_SETTINGS` existed is the same run as one with that setting at its default."""
     old_vision = old.get("config", {}).get("train", {}).get("vision", {})
-    if "position_weight" not in old_vision and not new["config"]["train"]["vision"].get("position_weight"):
+    new_vision = new["config"]["train"]["vision"]
+    absent = [k for k, default in LATER_SETTINGS.items() if k not in old_vision and new_vision.get(k) == default]
+    if absent:
         new = json.loads(json.dumps(new))
-        new["config"]["train"]["vision"].pop("position_weight", None)
+        for k in absent:
+            new["config"]["train"]["vision"].pop(k, None)
     return [d for d in run_differences(old, new) if not d.startswith("config.train.vision.steps:")]
 
 
