@@ -34,6 +34,20 @@ VISION_SMALL = [
 ]
 
 
+def vision_args(out, steps: int) -> list[str]:
+    """``aqf train vision`` arguments for a small run into ``out``: ``args[:3] + [other, ...args[4:]]``
+    points the same run at another folder."""
+    return [
+        "train",
+        "vision",
+        "--out",
+        str(out),
+        "--steps",
+        str(steps),
+        *sum((["--set", o] for o in SMALL + VISION_SMALL), []),
+    ]
+
+
 def test_token_coverage_bins_each_pixel_into_its_token():
     cats = np.full((2, 8, 12), BACKGROUND, dtype=np.int8)
     cats[0, :, :6] = 3  # left half of frame 0 is category 3
@@ -144,15 +158,7 @@ def test_backbone_pretraining_starts_from_the_vision_phase(tmp_path):
 
 def test_the_position_target_teaches_tokens_their_own_column_and_keeps_older_folders_reusable(tmp_path, capsys):
     out = tmp_path / "vision"
-    args = [
-        "train",
-        "vision",
-        "--out",
-        str(out),
-        "--steps",
-        "120",
-        *sum((["--set", o] for o in SMALL + VISION_SMALL), []),
-    ]
+    args = vision_args(out, 120)
     assert main(args + ["--set", "train.vision.position_weight=1.0"]) == 0
     assert "own column" in capsys.readouterr().out
     m = json.loads((out / "metrics.json").read_text())
@@ -194,15 +200,7 @@ def test_token_labels_are_the_presence_label_or_the_shares_themselves():
 
 def test_the_coverage_target_trains_and_keeps_folders_from_before_it_reusable(tmp_path, capsys):
     out = tmp_path / "vision"
-    args = [
-        "train",
-        "vision",
-        "--out",
-        str(out),
-        "--steps",
-        "5",
-        *sum((["--set", o] for o in SMALL + VISION_SMALL), []),
-    ]
+    args = vision_args(out, 5)
     assert main(args + ["--set", "train.vision.target=coverage"]) == 0
     m = json.loads((out / "metrics.json").read_text())
     assert json.loads((out / "run.json").read_text())["config"]["train"]["vision"]["target"] == "coverage"
@@ -213,10 +211,10 @@ def test_the_coverage_target_trains_and_keeps_folders_from_before_it_reusable(tm
     assert "target" in capsys.readouterr().err
     # a folder written before the setting existed is the same run as one at the default (presence)
     old = tmp_path / "old"
-    assert main(["train", "vision", "--out", str(old), *args[4:]]) == 0
+    assert main([*args[:3], str(old), *args[4:]]) == 0
     record = json.loads((old / "run.json").read_text())
     del record["config"]["train"]["vision"]["target"]
     (old / "run.json").write_text(json.dumps(record))
     before = (old / "metrics.json").read_text()
-    assert main(["train", "vision", "--out", str(old), *args[4:]]) == 0
+    assert main([*args[:3], str(old), *args[4:]]) == 0
     assert (old / "metrics.json").read_text() == before

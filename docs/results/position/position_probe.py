@@ -118,6 +118,35 @@ class OrderedTokens(torch.nn.Module):
         return self.out(torch.cat([self.red(x).flatten(1), self.cat(c)], -1))
 
 
+def goal_side_readers(a, ca, ya, b, cb, yb, pos: torch.Tensor, categories: int, seed: int = 0) -> dict:
+    """The three goal-side classifiers, each trained on tokens ``a`` (N, T, D), goal categories
+    ``ca`` and directions ``ya`` from three initialisations, scored on ``(b, cb, yb)``; ``pos``
+    (T, 2) the tokens' grid places."""
+    builders = {
+        "attention_with_positions": lambda: CategoryAttention(a.shape[-1], categories, pos),
+        "attention_without_positions": lambda: CategoryAttention(a.shape[-1], categories, None),
+        "mlp_on_tokens_in_grid_order": lambda: OrderedTokens(a.shape[-1], a.shape[1], categories),
+    }
+    out = {}
+    for name, build in builders.items():
+        val, train = [], []
+        for s in (seed, seed + 1, seed + 2):  # three initialisations and batch orders
+            torch.manual_seed(s)
+            m = build()
+            fit(m, [a, ca], ya, 1500, s)
+            val.append(accuracy(m, [b, cb], yb))
+            train.append(accuracy(m, [a, ca], ya))
+        out[name] = {"val_per_seed": val, "val_mean": float(np.mean(val)), "train_per_seed": train}
+    return out
+
+
+def write_result(res: dict, out: str) -> dict:
+    with open(out, "w") as f:
+        json.dump(res, f, indent=2)
+    print(json.dumps(res, indent=2))
+    return res
+
+
 def main(probe_out: str, train_split: str, val_split: str, out: str, seed: int = 0) -> dict:
     xtr, grid = tokens(f"{probe_out}/cache/train.safetensors")
     xva, _ = tokens(f"{probe_out}/cache/val.safetensors")
@@ -153,20 +182,7 @@ def main(probe_out: str, train_split: str, val_split: str, out: str, seed: int =
         "majority_direction": DIRECTIONS[majority],
         "majority_baseline": float((yb == majority).float().mean()),
     }
-    builders = {
-        "attention_with_positions": lambda: CategoryAttention(a.shape[-1], len(cats), pos),
-        "attention_without_positions": lambda: CategoryAttention(a.shape[-1], len(cats), None),
-        "mlp_on_tokens_in_grid_order": lambda: OrderedTokens(a.shape[-1], n, len(cats)),
-    }
-    for name, build in builders.items():
-        val, train = [], []
-        for s in (seed, seed + 1, seed + 2):  # three initialisations and batch orders
-            torch.manual_seed(s)
-            m = build()
-            fit(m, [a, ca], ya, 1500, s)
-            val.append(accuracy(m, [b, cb], yb))
-            train.append(accuracy(m, [a, ca], ya))
-        goal[name] = {"val_per_seed": val, "val_mean": float(np.mean(val)), "train_per_seed": train}
+    goal.update(goal_side_readers(a, ca, ya, b, cb, yb, pos, len(cats), seed))
 
     def bearing_rule(t):
         return lambda be: 0 if be > t else (2 if be < -t else 1)
@@ -179,10 +195,7 @@ def main(probe_out: str, train_split: str, val_split: str, out: str, seed: int =
         "val": float(np.mean([bearing_rule(t)(r["goal_bearing"]) == y for r, y in zip(rb, yb.tolist())])),
     }
     res["direction_of_the_named_goal"] = goal
-    with open(out, "w") as f:
-        json.dump(res, f, indent=2)
-    print(json.dumps(res, indent=2))
-    return res
+    return write_result(res, out)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,6 @@ the cache was made with.)
 from __future__ import annotations
 
 import collections
-import json
 import sys
 from pathlib import Path
 
@@ -27,7 +26,7 @@ from safetensors import safe_open
 from aqf.sim.objects import CATEGORIES
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "position"))
-from position_probe import DIRECTIONS, CategoryAttention, OrderedTokens, accuracy, fit, rows, tokens  # noqa: E402
+from position_probe import DIRECTIONS, goal_side_readers, rows, tokens, write_result  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from oracle_tokens import oracle_tokens  # noqa: E402
@@ -121,24 +120,8 @@ def main(probe_out: str, checkpoint: str, train_split: str, val_split: str, out:
             a, [cats[int(c)] for c in ca], ya, b, [cats[int(c)] for c in cb], yb, side
         ),
     }
-    builders = {
-        "attention_with_positions": lambda: CategoryAttention(a.shape[-1], len(cats), pos),
-        "attention_without_positions": lambda: CategoryAttention(a.shape[-1], len(cats), None),
-        "mlp_on_tokens_in_grid_order": lambda: OrderedTokens(a.shape[-1], n, len(cats)),
-    }
-    for name, build in builders.items():
-        val, train = [], []
-        for s in (seed, seed + 1, seed + 2):
-            torch.manual_seed(s)
-            m = build()
-            fit(m, [a, ca], ya, 1500, s)
-            val.append(accuracy(m, [b, cb], yb))
-            train.append(accuracy(m, [a, ca], ya))
-        res[name] = {"val_per_seed": val, "val_mean": float(np.mean(val)), "train_per_seed": train}
-    with open(out, "w") as f:
-        json.dump(res, f, indent=2)
-    print(json.dumps(res, indent=2))
-    return res
+    res.update(goal_side_readers(a, ca, ya, b, cb, yb, pos, len(cats), seed))
+    return write_result(res, out)
 
 
 if __name__ == "__main__":

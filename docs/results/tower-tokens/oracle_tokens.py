@@ -14,7 +14,6 @@ Usage: python oracle_tokens.py TRAIN_SPLIT VAL_SPLIT OUT.json
 from __future__ import annotations
 
 import collections
-import json
 import sys
 from pathlib import Path
 
@@ -22,7 +21,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "position"))
-from position_probe import DIRECTIONS, CategoryAttention, OrderedTokens, accuracy, fit, rows  # noqa: E402
+from position_probe import DIRECTIONS, goal_side_readers, rows, write_result  # noqa: E402
 
 FRAME_PX = 224  # the rows' boxes are in the rendered frame's pixels
 
@@ -84,26 +83,8 @@ def main(train_split: str, val_split: str, out: str, seed: int = 0) -> dict:
         a, b = oracle_tokens(rtr, cats, grid), oracle_tokens(rva, cats, grid)
         k = torch.arange(grid * grid)
         pos = torch.stack([(k // grid + 0.5) / grid, (k % grid + 0.5) / grid], -1)
-        builders = {
-            "attention_with_positions": lambda: CategoryAttention(a.shape[-1], len(goal_cats), pos),
-            "attention_without_positions": lambda: CategoryAttention(a.shape[-1], len(goal_cats), None),
-            "mlp_on_tokens_in_grid_order": lambda: OrderedTokens(a.shape[-1], grid * grid, len(goal_cats)),
-        }
-        block = {}
-        for name, build in builders.items():
-            val, train = [], []
-            for s in (seed, seed + 1, seed + 2):
-                torch.manual_seed(s)
-                m = build()
-                fit(m, [a, ca], ya, 1500, s)
-                val.append(accuracy(m, [b, cb], yb))
-                train.append(accuracy(m, [a, ca], ya))
-            block[name] = {"val_per_seed": val, "val_mean": float(np.mean(val)), "train_per_seed": train}
-        res[f"grid_{grid}x{grid}"] = block
-    with open(out, "w") as f:
-        json.dump(res, f, indent=2)
-    print(json.dumps(res, indent=2))
-    return res
+        res[f"grid_{grid}x{grid}"] = goal_side_readers(a, ca, ya, b, cb, yb, pos, len(goal_cats), seed)
+    return write_result(res, out)
 
 
 if __name__ == "__main__":
