@@ -44,8 +44,19 @@ def rows(split: str) -> list[dict]:
         vo = x["visible_objects"]
         vo = ast.literal_eval(vo) if isinstance(vo, str) else (vo or [])
         goal = [o for o in vo if o["category"] == x["object_category"]]
-        out.append({**x, "goal_bearing": goal[0]["bearing"] if goal else None})
+        out.append({**x, "visible_objects": vo, "goal_bearing": goal[0]["bearing"] if goal else None})
     return out
+
+
+def is_goal_row(r: dict) -> bool:
+    """A ``move_towards`` row whose expert direction is one of :data:`DIRECTIONS`."""
+    return r["template"] == "move_towards" and r["direction"] in DIRECTIONS
+
+
+def grid_positions(rows_: int, cols: int) -> torch.Tensor:
+    """(rows_ * cols, 2) normalised (row, column) centres of a row-major token grid."""
+    k = torch.arange(rows_ * cols)
+    return torch.stack([(k // cols + 0.5) / rows_, (k % cols + 0.5) / cols], -1)
 
 
 def fit(model, x_train, y_train, epochs: int, seed: int) -> None:
@@ -163,7 +174,7 @@ def main(probe_out: str, train_split: str, val_split: str, out: str, seed: int =
     cats = sorted({r["object_category"] for r in rtr if r["template"] == "move_towards"})
 
     def select(x, rs):
-        idx = [i for i, r in enumerate(rs) if r["template"] == "move_towards" and r["direction"] in DIRECTIONS]
+        idx = [i for i, r in enumerate(rs) if is_goal_row(r)]
         return (
             x[idx],
             torch.tensor([cats.index(rs[i]["object_category"]) for i in idx]),
@@ -174,8 +185,7 @@ def main(probe_out: str, train_split: str, val_split: str, out: str, seed: int =
     a, ca, ya, ra = select(xtr, rtr)
     b, cb, yb, rb = select(xva, rva)
     majority = collections.Counter(ya.tolist()).most_common(1)[0][0]
-    k = torch.arange(n)
-    pos = torch.stack([(k // cols + 0.5) / rows_, (k % cols + 0.5) / cols], -1)
+    pos = grid_positions(rows_, cols)
     goal = {
         "train_rows": len(ya),
         "val_rows": len(yb),

@@ -26,10 +26,18 @@ from safetensors import safe_open
 from aqf.sim.objects import CATEGORIES
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "position"))
-from position_probe import DIRECTIONS, goal_side_readers, rows, tokens, write_result  # noqa: E402
+from position_probe import (  # noqa: E402
+    DIRECTIONS,
+    goal_side_readers,
+    grid_positions,
+    is_goal_row,
+    rows,
+    tokens,
+    write_result,
+)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from oracle_tokens import oracle_tokens  # noqa: E402
+from oracle_tokens import goal_pixels, oracle_tokens  # noqa: E402
 
 
 def detections(cache: str, checkpoint: str) -> torch.Tensor:
@@ -40,28 +48,22 @@ def detections(cache: str, checkpoint: str) -> torch.Tensor:
     return torch.sigmoid(x @ w.t() + b)
 
 
-def _is_goal_row(r: dict) -> bool:
-    return r["template"] == "move_towards" and r["direction"] in DIRECTIONS
+def goal_probabilities(det: torch.Tensor, goal_categories: list[str]) -> torch.Tensor:
+    """(N, T) each row's detection probability of its goal category per token (the head's outputs
+    follow aqf.sim.objects.CATEGORIES)."""
+    return torch.stack([det[i, :, CATEGORIES.index(c)] for i, c in enumerate(goal_categories)])
 
 
 def goal_localisation(det: torch.Tensor, cat: torch.Tensor, rs: list[dict], cats: list[str], side: int) -> dict:
     """How often the token where the detector is surest of the goal category lies on the goal's
     box (oracle coverage > 0), overall and by the goal's size quartile; beside it the share of the
     frame's tokens the box touches (what a token picked at random would score)."""
-    import ast
-
-    for r in rs:
-        vo = r["visible_objects"]
-        r["visible_objects"] = ast.literal_eval(vo) if isinstance(vo, str) else (vo or [])
     all_cats = sorted({o["category"] for r in rs for o in r["visible_objects"]} | set(cats))
     box = oracle_tokens(rs, all_cats, side)  # (N, T, C')
     goal_box = box[torch.arange(len(rs)), :, [all_cats.index(cats[int(c)]) for c in cat]] > 0  # (N, T)
-    # the head's outputs follow aqf.sim.objects.CATEGORIES
-    probs = torch.stack([det[i, :, CATEGORIES.index(cats[int(c)])] for i, c in enumerate(cat)])  # (N, T)
+    probs = goal_probabilities(det, [cats[int(c)] for c in cat])
     hit = goal_box[torch.arange(len(rs)), probs.argmax(-1)].float()
-    size = np.array(
-        [max(o["pixels"] for o in r["visible_objects"] if o["category"] == r["object_category"]) for r in rs]
-    )
+    size = np.array([goal_pixels(r) for r in rs])
     edges = np.percentile(size, [25, 50, 75])
     quart = np.digitize(size, edges)
     out = {"hit": float(hit.mean()), "random_token": float(goal_box.float().mean())}
@@ -77,8 +79,7 @@ def argmax_column_rule(det_train, cat_train, y_train, det_val, cat_val, y_val, s
     the goal category, mapped to the direction most common for that column on the training rows."""
 
     def column(det, cat):
-        p = torch.stack([det[i, :, CATEGORIES.index(c)] for i, c in enumerate(cat)])
-        return (p.argmax(-1) % side).numpy()
+        return (goal_probabilities(det, cat).argmax(-1) % side).numpy()
 
     ct, cv = column(det_train, cat_train), column(det_val, cat_val)
     yt, yv = y_train.numpy(), y_val.numpy()
@@ -102,20 +103,19 @@ def main(probe_out: str, checkpoint: str, train_split: str, val_split: str, out:
     cats = sorted({r["object_category"] for r in rtr if r["template"] == "move_towards"})
 
     def select(x, rs):
-        idx = [i for i, r in enumerate(rs) if _is_goal_row(r)]
+        idx = [i for i, r in enumerate(rs) if is_goal_row(r)]
         cat = torch.tensor([cats.index(rs[i]["object_category"]) for i in idx])
         return x[idx], cat, torch.tensor([DIRECTIONS.index(rs[i]["direction"]) for i in idx])
 
     a, ca, ya = select(xtr, rtr)
     b, cb, yb = select(xva, rva)
     majority = collections.Counter(ya.tolist()).most_common(1)[0][0]
-    k = torch.arange(n)
-    pos = torch.stack([(k // side + 0.5) / side, (k % side + 0.5) / side], -1)
+    pos = grid_positions(side, side)
     res = {
         "train_rows": len(ya),
         "val_rows": len(yb),
         "majority_baseline": float((yb == majority).float().mean()),
-        "goal_localisation_val": goal_localisation(b, cb, [r for r in rva if _is_goal_row(r)], cats, side),
+        "goal_localisation_val": goal_localisation(b, cb, [r for r in rva if is_goal_row(r)], cats, side),
         "argmax_column_rule": argmax_column_rule(
             a, [cats[int(c)] for c in ca], ya, b, [cats[int(c)] for c in cb], yb, side
         ),

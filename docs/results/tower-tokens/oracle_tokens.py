@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "position"))
-from position_probe import DIRECTIONS, goal_side_readers, rows, write_result  # noqa: E402
+from position_probe import DIRECTIONS, goal_side_readers, grid_positions, is_goal_row, rows, write_result  # noqa: E402
 
 FRAME_PX = 224  # the rows' boxes are in the rendered frame's pixels
 
@@ -43,17 +43,13 @@ def oracle_tokens(rs: list[dict], cats: list[str], grid: int) -> torch.Tensor:
     return torch.from_numpy(out)
 
 
+def goal_pixels(r: dict) -> int:
+    """Pixels of the row's largest visible object of its goal category."""
+    return max(o["pixels"] for o in r["visible_objects"] if o["category"] == r["object_category"])
+
+
 def main(train_split: str, val_split: str, out: str, seed: int = 0) -> dict:
-    import ast
-
-    def load(split):
-        rs = rows(split)
-        for r in rs:
-            vo = r["visible_objects"]
-            r["visible_objects"] = ast.literal_eval(vo) if isinstance(vo, str) else (vo or [])
-        return [r for r in rs if r["template"] == "move_towards" and r["direction"] in DIRECTIONS]
-
-    rtr, rva = load(train_split), load(val_split)
+    rtr, rva = ([r for r in rows(split) if is_goal_row(r)] for split in (train_split, val_split))
     cats = sorted({o["category"] for r in rtr + rva for o in r["visible_objects"]})
     goal_cats = sorted({r["object_category"] for r in rtr})
     ca = torch.tensor([goal_cats.index(r["object_category"]) for r in rtr])
@@ -66,23 +62,11 @@ def main(train_split: str, val_split: str, out: str, seed: int = 0) -> dict:
         "val_rows": len(yb),
         "categories": cats,
         "majority_baseline": float((yb == majority).float().mean()),
-        "goal_pixels_val": {
-            q: float(
-                np.percentile(
-                    [
-                        max(o["pixels"] for o in r["visible_objects"] if o["category"] == r["object_category"])
-                        for r in rva
-                    ],
-                    q,
-                )
-            )
-            for q in (10, 25, 50, 75)
-        },
+        "goal_pixels_val": {q: float(np.percentile([goal_pixels(r) for r in rva], q)) for q in (10, 25, 50, 75)},
     }
     for grid in (5, 8):
         a, b = oracle_tokens(rtr, cats, grid), oracle_tokens(rva, cats, grid)
-        k = torch.arange(grid * grid)
-        pos = torch.stack([(k // grid + 0.5) / grid, (k % grid + 0.5) / grid], -1)
+        pos = grid_positions(grid, grid)
         res[f"grid_{grid}x{grid}"] = goal_side_readers(a, ca, ya, b, cb, yb, pos, len(goal_cats), seed)
     return write_result(res, out)
 
