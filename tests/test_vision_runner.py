@@ -7,7 +7,7 @@ import torch
 
 from aqf.config import load_config
 from aqf.model.backbone import build_tiny
-from aqf.model.vision_runner import FixedGridVisionEncoder
+from aqf.model.vision_runner import FixedGridVisionEncoder, SharedGridTower
 
 
 @pytest.fixture(scope="module")
@@ -58,3 +58,42 @@ def test_fixed_grid_encoder_runs_the_towers_own_weights(visual):
 def test_fixed_grid_encoder_takes_one_image_grid(visual):
     with pytest.raises(ValueError, match="grid of one image, got 2 rows"):
         FixedGridVisionEncoder(visual, torch.tensor([[1, 10, 10], [1, 10, 10]]))
+
+
+def test_fixed_grid_encoder_takes_a_batch_of_frames_with_its_gradients(visual):
+    """Training batches: N frames of one grid at once give the tower's tokens for the N frames and
+    the same parameter gradients (to float rounding)."""
+    thw = torch.tensor([[1, 8, 12]])
+    n, row = 3, visual.patch_embed.proj.weight[0].numel()
+    pixels = torch.randn(n * 96, row, generator=torch.Generator().manual_seed(4))
+    weights = torch.randn(n * 24, visual.merger.mlp[-1].out_features, generator=torch.Generator().manual_seed(5))
+
+    def tokens_and_grads(run):
+        visual.zero_grad(set_to_none=True)
+        tokens = run()
+        (tokens * weights).sum().backward()
+        grads = {k: p.grad.clone() for k, p in visual.named_parameters()}
+        visual.zero_grad(set_to_none=True)
+        return tokens.detach(), grads
+
+    want, want_grads = tokens_and_grads(lambda: visual(pixels, grid_thw=thw.repeat(n, 1)).pooler_output)
+    got, got_grads = tokens_and_grads(lambda: FixedGridVisionEncoder(visual, thw)(pixels))
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    assert want_grads.keys() == got_grads.keys()
+    for k in want_grads:
+        torch.testing.assert_close(got_grads[k], want_grads[k], atol=1e-4, rtol=1e-4, msg=k)
+
+
+def test_fixed_grid_encoder_rejects_pixels_that_are_not_whole_images(visual):
+    enc = FixedGridVisionEncoder(visual, torch.tensor([[1, 10, 10]]))
+    with pytest.raises(ValueError, match="not whole images of 100 patches"):
+        enc(torch.zeros(150, visual.patch_embed.proj.weight[0].numel()))
+
+
+def test_shared_grid_tower_keeps_one_encoder_per_grid_and_declines_mixed_grids(visual):
+    shared = SharedGridTower(visual)
+    a = shared.encoder_for(torch.tensor([[1, 10, 10]] * 4))
+    assert isinstance(a, FixedGridVisionEncoder) and a.grid == (1, 10, 10)
+    assert shared.encoder_for(torch.tensor([[1, 10, 10]])) is a
+    assert shared.encoder_for(torch.tensor([[1, 8, 12]])) is not a
+    assert shared.encoder_for(torch.tensor([[1, 10, 10], [1, 8, 12]])) is None

@@ -197,3 +197,28 @@ def test_several_noise_draws_average_the_single_draw_losses(bb):
     m = batch["action_mask"].repeat_interleave(3, 0)
     eps = model.head.denoiser(model.head.train_scheduler.add_noise(a, noise, steps), steps, model.head.projector(z))
     torch.testing.assert_close(out.loss, masked_mse(eps, noise, m))
+
+
+@pytest.mark.parametrize("interface", ["action_qformer", "direct_fusion"])
+def test_the_batched_fixed_grid_tower_trains_as_the_towers_own_forward(bb, interface):
+    """backbone.vision_runner: the batch's frames through one fixed-grid graph give the same loss and
+    the same gradients in every parameter group as the tower's own forward, and the same pack."""
+    import dataclasses
+
+    batch = make_batch(bb)
+    runs = {}
+    for runner in ("tower", "fixed_grid"):
+        model = fresh(bb, "full_update", interface)
+        model.backbone_cfg = dataclasses.replace(CFG, vision_runner=runner)
+        assert (model.shared_grid_encoder(batch["image_grid_thw"], "cpu") is None) == (runner == "tower")
+        out = model(**batch)
+        out.loss.backward()
+        grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+        runs[runner] = (out.loss.detach(), out.pack.image_tokens, grads, model.encode(batch).image_tokens)
+    (loss_t, img_t, g_t, enc_t), (loss_f, img_f, g_f, enc_f) = runs["tower"], runs["fixed_grid"]
+    torch.testing.assert_close(loss_f, loss_t, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(img_f, img_t, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(enc_f, enc_t, atol=1e-5, rtol=1e-5)
+    assert g_f.keys() == g_t.keys() and any(n.startswith("backbone.model.visual") for n in g_f)
+    for n in g_t:
+        torch.testing.assert_close(g_f[n], g_t[n], atol=1e-4, rtol=1e-3, msg=n)

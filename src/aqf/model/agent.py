@@ -17,14 +17,7 @@ import torch
 
 from aqf.data.grammar import normalize, parse
 from aqf.model.decision import Decision, Observation
-
-
-def _vision_module(model: torch.nn.Module) -> torch.nn.Module | None:
-    for name, m in model.named_modules():
-        if name.endswith("visual") and not name.endswith(".visual.visual"):
-            return m
-    return None
-
+from aqf.model.vision_runner import FixedGridVisionEncoder, vision_tower
 
 # Inductor's C++ wrapper calls the generated kernels from C++ instead of a Python function: the
 # denoiser is ~50 small kernels per call, and its sampling loop ran 1.1x faster with it (20.4 vs
@@ -100,7 +93,7 @@ class PolicyAgent:
         # on only to time the decode forward of the last token that the embedding layer skips
         self.feed_last_token = False
         self._vision_s = 0.0
-        vis = _vision_module(model.backbone)
+        vis = vision_tower(model.backbone)
         if vis is not None:  # time the vision encoder inside the prefill
             vis.register_forward_pre_hook(self._vision_start)
             vis.register_forward_hook(self._vision_end)
@@ -136,16 +129,19 @@ class PolicyAgent:
         return self._compiled
 
     def _image_encoder(self, grid: torch.Tensor):
-        """The image encoder for a single observation's ``image_grid_thw`` (1, 3) on the compiled
-        path (see :func:`aqf.model.decoding.generate_instructions`), else None (the tower's own
-        forward). Built at the first call with that grid; timed as the vision encoder's stage."""
-        from aqf.model.vision_runner import FixedGridVisionEncoder
-
-        if not (self.compile and self.compile_vision and grid.shape[0] == 1):
+        """The image encoder for a call's ``image_grid_thw`` (B, 3) (see
+        :func:`aqf.model.decoding.generate_instructions`), timed as the vision encoder's stage: for a
+        single observation on the compiled path the compiled fixed-grid encoder (built at the first
+        call with that grid), else the model's batched fixed-grid runner where it applies, else None
+        (the tower's own forward)."""
+        if not (self.compile and grid.shape[0] == 1):
+            shared = self.model.shared_grid_encoder(grid, self.device)
+            return None if shared is None else self._timed(shared)
+        if not self.compile_vision:
             return None
         key = tuple(int(v) for v in grid.reshape(-1))
         if key not in self._vision_encoders:
-            visual = _vision_module(self.model.backbone)
+            visual = vision_tower(self.model.backbone)
             if visual is None:
                 return None
             eager = FixedGridVisionEncoder(visual, grid)
@@ -153,7 +149,6 @@ class PolicyAgent:
 
         def encode(pixel_values: torch.Tensor) -> torch.Tensor:
             compiled, eager = self._vision_encoders[key]
-            t0 = time.perf_counter()
             try:
                 return (eager if compiled is None else compiled)(pixel_values)
             except Exception as exc:  # noqa: BLE001 — torch.compile errors surface at the first call
@@ -162,10 +157,20 @@ class PolicyAgent:
                 _warn_compile_failed("torch.compile of the vision tower", exc)
                 self._vision_encoders[key] = (None, eager)
                 return eager(pixel_values)
+
+        return self._timed(encode)
+
+    def _timed(self, encoder):
+        """``encoder`` with its wall time added to the vision encoder's stage."""
+
+        def timed(pixel_values: torch.Tensor) -> torch.Tensor:
+            t0 = time.perf_counter()
+            try:
+                return encoder(pixel_values)
             finally:
                 self._vision_s += time.perf_counter() - t0
 
-        return encode
+        return timed
 
     def _sample(self, pack, obs: list[Observation]):
         """(trajectories (B, N, H, 4) in metres, medoid indices (B,), interface seconds), on the
@@ -251,7 +256,7 @@ class PolicyAgent:
             batch = {k: v.to(self.device) for k, v in batch.items()}
             t["processor"] = clock() - t0
             t1 = clock()
-            pack = self.model.encode(batch)
+            pack = self.model.encode(batch, self._image_encoder(batch["image_grid_thw"]))
             t["lm_prefill"] = clock() - t1 - self._vision_s
             parsed = [parse(x) for x in texts]
             ood = [p is None for p in parsed]

@@ -81,7 +81,12 @@ class BackboneConfig:
     ``source``: ``tiny`` (build the in-project model) or a local Qwen2.5-VL directory.
     ``min_pixels`` / ``max_pixels``: the processor's pixel budget (the paper uses max 200,000; the
     tiny preset 140 x 140 = 19,600, i.e. 25 visual tokens). ``hidden_layer``: which hidden-state
-    layer feeds parse_pack's instruction side and image latent (-1 = last).
+    layer feeds parse_pack's instruction side and image latent (-1 = last). ``vision_runner``: how
+    a batch's frames go through the vision tower when they share one image grid (a camera's frames):
+    ``fixed_grid`` as one batch through :class:`~aqf.model.vision_runner.FixedGridVisionEncoder`
+    (the same tokens to float rounding, one attention call per block instead of one per window and
+    frame), ``tower`` the tower's own forward; ``auto`` is ``fixed_grid`` on a CPU and ``tower`` on a
+    GPU (where FlashAttention-2's variable-length kernels serve the tower's own forward).
     """
 
     source: str = "tiny"
@@ -92,6 +97,7 @@ class BackboneConfig:
     attn_implementation: Literal["auto", "sdpa", "eager", "flash_attention_2"] = "auto"
     hidden_layer: int = -1
     include_boundaries: bool = True  # B_S / E_S positions belong to the instruction side
+    vision_runner: Literal["auto", "fixed_grid", "tower"] = "auto"
     bridge: str = ""  # short generation bridge before B_S (not supervised)
     system_prompt: str = "You are a navigation assistant."
     max_length: int = 512

@@ -110,10 +110,11 @@ def generate_instructions(
     if image_encoder is None:
         vision = {"pixel_values": batch["pixel_values"]}
     else:
-        from transformers.modeling_outputs import BaseModelOutputWithPooling
+        from aqf.model.vision_runner import encoder_outputs
 
         tokens = image_encoder(batch["pixel_values"])
-        vision = {"mm_encoder_outputs": {"image": BaseModelOutputWithPooling(pooler_output=(tokens,))}}
+        merge = int(model.config.vision_config.spatial_merge_size)
+        vision = {"mm_encoder_outputs": encoder_outputs(tokens, batch["image_grid_thw"], merge)}
     out = model(
         input_ids=input_ids,
         attention_mask=attn,

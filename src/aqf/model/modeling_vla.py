@@ -143,6 +143,12 @@ class NavVLA(nn.Module):
         self.head = DiffusionPolicyHead(cfg.head, icfg.d_model)
         self.normalizer = ActionNormalizer(cfg.head.position_scale)
         freeze_for_routing(self.backbone, self.routing)
+        from aqf.model.vision_runner import SharedGridTower, vision_tower
+
+        # the tower's batched fixed-grid runner (backbone.vision_runner); not a module: its
+        # parameters are the backbone's
+        visual = vision_tower(self.backbone)
+        self._shared_grid_tower = None if visual is None else SharedGridTower(visual)
         self.seed = int(seed)
         self.noise_step = 0  # set by the training loop each step
         self.r_loss_weight = 0.5  # set by the schedule callback each step
@@ -228,11 +234,41 @@ class NavVLA(nn.Module):
             image_grid=self.image_grid(image_grid_thw),
         )
 
+    def shared_grid_encoder(self, image_grid_thw: torch.Tensor, device: torch.device | str):
+        """The batched fixed-grid runner of the vision tower for a batch's ``image_grid_thw``
+        (B, 3): a callable ``pixel_values -> merged tokens (N, D)`` where ``backbone.vision_runner``
+        picks it (``auto``: on a CPU) and the frames share one grid, else None (the tower's own
+        forward; the same tokens to float rounding)."""
+        runner = self.backbone_cfg.vision_runner
+        if runner == "auto":
+            runner = "tower" if torch.device(device).type == "cuda" else "fixed_grid"
+        if runner != "fixed_grid" or self._shared_grid_tower is None:
+            return None
+        return self._shared_grid_tower.encoder_for(image_grid_thw)
+
+    def visual_inputs(self, pixel_values: torch.Tensor, image_grid_thw: torch.Tensor, image_encoder=None) -> dict:
+        """The backbone's visual arguments for a batch: ``mm_encoder_outputs`` holding the tokens
+        of ``image_encoder`` (default: :meth:`shared_grid_encoder`) where there is one, else
+        ``pixel_values`` for the tower's own forward."""
+        encoder = image_encoder or self.shared_grid_encoder(image_grid_thw, pixel_values.device)
+        if encoder is None:
+            return {"pixel_values": pixel_values}
+        from aqf.model.vision_runner import encoder_outputs
+
+        merge = int(self.backbone.config.vision_config.spatial_merge_size)
+        return {"mm_encoder_outputs": encoder_outputs(encoder(pixel_values), image_grid_thw, merge)}
+
     @torch.no_grad()
-    def encode(self, batch: dict[str, torch.Tensor]) -> ParsePack:
+    def encode(self, batch: dict[str, torch.Tensor], image_encoder=None) -> ParsePack:
         """parse_pack of a collated batch whose sequences already hold their instruction (teacher
-        forcing: a labeled or given instruction), without the language-model head."""
-        out = self.backbone(**{k: batch[k] for k in BACKBONE_INPUTS}, output_hidden_states=True, logits_to_keep=1)
+        forcing: a labeled or given instruction), without the language-model head
+        (``image_encoder``: see :meth:`visual_inputs`)."""
+        out = self.backbone(
+            **{k: batch[k] for k in BACKBONE_INPUTS if k != "pixel_values"},
+            **self.visual_inputs(batch["pixel_values"], batch["image_grid_thw"], image_encoder),
+            output_hidden_states=True,
+            logits_to_keep=1,
+        )
         return self.parse(batch["input_ids"], out, batch["attention_mask"], batch.get("image_grid_thw"))
 
     def noise_for(self, sample_ids: torch.Tensor | None, batch: int, device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -301,7 +337,7 @@ class NavVLA(nn.Module):
         out = self.backbone(
             input_ids=input_ids,
             attention_mask=attention_mask,
-            pixel_values=pixel_values,
+            **self.visual_inputs(pixel_values, image_grid_thw),
             image_grid_thw=image_grid_thw,
             mm_token_type_ids=mm_token_type_ids,
             output_hidden_states=need_action,

@@ -10,6 +10,10 @@ windows. The weights are the tower's own modules (nothing is copied, so a loaded
 is what runs); the output is the tower's ``pooler_output`` for that grid, to float rounding
 (tested). With no data-dependent operation left, ``torch.compile`` captures it as one graph (the
 tower's own forward breaks into six).
+
+Training batches hold many frames of the same camera: the encoder takes any number of images of
+its grid at once, as one (images, S, D) batch through every block (one attention call per block
+for the whole batch, where the tower's own forward makes one per window and image).
 """
 
 from __future__ import annotations
@@ -17,7 +21,16 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-__all__ = ["FixedGridVisionEncoder"]
+__all__ = ["FixedGridVisionEncoder", "SharedGridTower", "encoder_outputs", "vision_tower"]
+
+
+def vision_tower(model: torch.nn.Module) -> torch.nn.Module | None:
+    """The vision tower (``visual``) of a Qwen2.5-VL model, also under a PEFT (LoRA) wrapper; None
+    for a model without one."""
+    for name, m in model.named_modules():
+        if name.endswith("visual") and not name.endswith(".visual.visual"):
+            return m
+    return None
 
 
 def _segment_mask(cu_seqlens: torch.Tensor, seq_len: int) -> torch.Tensor:
@@ -32,9 +45,9 @@ class FixedGridVisionEncoder(torch.nn.Module):
     (temporal, height, width) patch grid of the images it will see (the processor's
     ``image_grid_thw`` for one frame).
 
-    ``forward(pixel_values)``: pixel values (t * h * w, C * temporal * patch^2) of one image ->
-    merged visual tokens (t * h * w / merge^2, out_hidden_size), in the order of
-    ``visual(pixel_values, grid_thw=grid_thw).pooler_output``."""
+    ``forward(pixel_values)``: pixel values (N * t * h * w, C * temporal * patch^2) of N images of
+    that grid, image after image -> merged visual tokens (N * t * h * w / merge^2, out_hidden_size),
+    in the order of ``visual(pixel_values, grid_thw=grid_thw.repeat(N, 1)).pooler_output``."""
 
     def __init__(self, visual: torch.nn.Module, grid_thw: torch.Tensor) -> None:
         super().__init__()
@@ -75,26 +88,67 @@ class FixedGridVisionEncoder(torch.nn.Module):
         self.full_attention = frozenset(int(i) for i in visual.fullatt_block_indexes)
 
     def _attention(self, attn, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-        """``Qwen2_5_VLVisionAttention`` over (S, D) with one masked attention call."""
+        """``Qwen2_5_VLVisionAttention`` over (N, S, D) with one masked attention call."""
         from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import apply_rotary_pos_emb_vision
 
-        S = x.shape[0]
-        q, k, v = attn.qkv(x).reshape(S, 3, attn.num_heads, -1).permute(1, 0, 2, 3).unbind(0)
-        q, k = apply_rotary_pos_emb_vision(q, k, self.cos, self.sin)
-        q, k, v = (t.transpose(0, 1).unsqueeze(0) for t in (q, k, v))  # (1, heads, S, head_dim)
+        N, S = x.shape[:2]
+        q, k, v = attn.qkv(x).reshape(N, S, 3, attn.num_heads, -1).permute(2, 0, 1, 3, 4).unbind(0)
+        q, k = apply_rotary_pos_emb_vision(q, k, self.cos, self.sin)  # (N, S, heads, head_dim)
+        q, k, v = (t.transpose(1, 2) for t in (q, k, v))  # (N, heads, S, head_dim)
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=attn.scaling)
-        return attn.proj(out.transpose(1, 2).reshape(S, -1))
+        return attn.proj(out.transpose(1, 2).reshape(N, S, -1))
 
     def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
         vis = self.visual
+        if pixel_values.ndim != 2 or pixel_values.shape[0] % self.seq_len:
+            raise ValueError(
+                f"pixel values {tuple(pixel_values.shape)} are not whole images of {self.seq_len} patches "
+                f"(grid {self.grid})"
+            )
+        n = pixel_values.shape[0] // self.seq_len
         # the patch embedding is a Conv3d whose kernel equals its stride: one matrix multiply of each
         # patch's row with the flattened kernel (the row is laid out as (C, temporal, P, P), as the
         # convolution's view of it)
         weight = vis.patch_embed.proj.weight
         h = F.linear(pixel_values.to(weight.dtype), weight.reshape(weight.shape[0], -1))
-        h = h.reshape(self.seq_len // self.unit, self.unit, -1)[self.window_index].reshape(self.seq_len, -1)
+        h = h.reshape(n, self.seq_len // self.unit, self.unit, -1)[:, self.window_index].reshape(n, self.seq_len, -1)
         for i, blk in enumerate(vis.blocks):
             mask = self.full_mask if i in self.full_attention else self.window_mask
             h = h + self._attention(blk.attn, blk.norm1(h), mask)
             h = h + blk.mlp(blk.norm2(h))
-        return vis.merger(h)[self.reverse_index]
+        merged = vis.merger(h.reshape(n * self.seq_len, -1)).reshape(n, self.seq_len // self.unit, -1)
+        return merged[:, self.reverse_index].reshape(n * (self.seq_len // self.unit), -1)
+
+
+def encoder_outputs(tokens: torch.Tensor, image_grid_thw: torch.Tensor, merge_size: int) -> dict:
+    """The backbone's ``mm_encoder_outputs`` for merged visual tokens (N, D) computed outside its
+    own tower forward, split per image as its ``get_image_features`` splits them (the rows of
+    ``image_grid_thw`` (B, 3)); passed in place of ``pixel_values``."""
+    from transformers.modeling_outputs import BaseModelOutputWithPooling
+
+    per_image = (image_grid_thw.prod(-1) // merge_size**2).tolist()
+    return {"image": BaseModelOutputWithPooling(pooler_output=tuple(torch.split(tokens, per_image)))}
+
+
+class SharedGridTower:
+    """:class:`FixedGridVisionEncoder` s of one tower for batches of frames that share one image grid
+    (a camera's frames; every training batch of the simulator's data), built at the first batch of
+    a grid and kept per (grid, device, dtype). Not a module: it holds the tower, whose parameters
+    stay the backbone's."""
+
+    def __init__(self, visual: torch.nn.Module) -> None:
+        self.visual = visual
+        self._encoders: dict[tuple, FixedGridVisionEncoder] = {}
+
+    def encoder_for(self, image_grid_thw: torch.Tensor) -> FixedGridVisionEncoder | None:
+        """The encoder for a batch with ``image_grid_thw`` (B, 3), or None when its rows differ
+        (the tower's own forward then runs). It maps the batch's ``pixel_values`` to its merged
+        tokens (sum of the frames' tokens, out_hidden_size)."""
+        grid = image_grid_thw.reshape(-1, 3)
+        if not bool((grid == grid[:1]).all()):
+            return None
+        weight = self.visual.patch_embed.proj.weight
+        key = (tuple(int(v) for v in grid[0]), weight.device, weight.dtype)
+        if key not in self._encoders:
+            self._encoders[key] = FixedGridVisionEncoder(self.visual, grid[:1])
+        return self._encoders[key]
