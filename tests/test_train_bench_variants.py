@@ -34,7 +34,7 @@ def test_every_variant_is_timed_and_the_model_is_left_as_it_was(small):
     before = {k: v.clone() for k, v in model.state_dict().items()}
     grads = {n: p.requires_grad for n, p in model.named_parameters()}
     draws, threads = model.cfg.head.noise_draws, torch.get_num_threads()
-    names = tuple(v for v in VARIANTS if v != "compile")  # compiling takes minutes on 2 cores
+    names = tuple(v for v in VARIANTS if not v.startswith("compile"))  # compiling takes minutes on 2 cores
     table = step_variants(model, make_batches, 2, 2, steps=1, repeats=1, tp=cfg.train.policy, names=names)
     assert list(table) == list(names)
     for v, row in table.items():
@@ -52,7 +52,7 @@ def test_every_variant_is_timed_and_the_model_is_left_as_it_was(small):
 
 
 def test_each_change_is_applied_inside_and_undone_after(small):
-    _, model, _ = small
+    _, model, make_batches = small
     vision = [p for _, p in model.parameter_groups()["vision_encoder"]]
     assert vision
     with _variant(model, "noise_draws=1"):
@@ -72,6 +72,19 @@ def test_each_change_is_applied_inside_and_undone_after(small):
         assert "forward" in vars(model.interface) and "forward" in vars(model.head.denoiser)
     # no variant leaves an instance-level forward behind (compile sets one and removes it)
     assert "forward" not in vars(model.interface) and "forward" not in vars(model.head.denoiser)
+    grid = make_batches(2, 1)[0]["image_grid_thw"]
+    lm, encoder = model.backbone.model.language_model, model.shared_grid_encoder(grid, "cpu")
+    assert encoder is not None
+    with _variant(model, "compile=all", grid):
+        assert all("forward" in vars(m) for m in (model.interface, model.head.denoiser, lm, encoder))
+    assert not any("forward" in vars(m) for m in (model.interface, model.head.denoiser, lm, encoder))
+    with _variant(model, "vision_runner=tower"):
+        assert model.shared_grid_encoder(grid, "cpu") is None
+    assert model.backbone_cfg.vision_runner == "auto" and model.shared_grid_encoder(grid, "cpu") is encoder
+    for bad in ("compile=some", "adamw=sgd"):
+        with pytest.raises(ValueError, match=f"unknown training-step variant '{bad}'"):
+            with _variant(model, bad):
+                pass
 
 
 def test_cached_features_steps_never_run_the_backbone_and_train_only_interface_and_head(small):
@@ -101,3 +114,28 @@ def test_cached_features_steps_never_run_the_backbone_and_train_only_interface_a
         hook.remove()
         model.load_state_dict(state)
         model.zero_grad(set_to_none=True)
+
+
+def test_the_training_optimizer_is_the_fused_adamw_with_the_same_update():
+    """aqf.train.hf.adamw: torch's fused kernel for CPU/CUDA parameters, AdamW's update to rounding."""
+    from aqf.train.hf import adamw
+
+    g = torch.Generator().manual_seed(0)
+    start = [torch.randn(5, 3, generator=g), torch.randn(7, generator=g)]
+    grads = [[torch.randn(p.shape, generator=g) for p in start] for _ in range(3)]
+    runs = []
+    for make in (
+        lambda ps: adamw([{"params": ps, "weight_decay": 0.1}], lr=1e-2),
+        lambda ps: torch.optim.AdamW([{"params": ps, "weight_decay": 0.1}], lr=1e-2, foreach=False),
+    ):
+        ps = [p.clone().requires_grad_() for p in start]
+        opt = make(ps)
+        for step in grads:
+            for p, gr in zip(ps, step):
+                p.grad = gr.clone()
+            opt.step()
+        runs.append((opt, ps))
+    (fused, a), (_, b) = runs
+    assert fused.defaults["fused"] is True
+    for x, y in zip(a, b):
+        torch.testing.assert_close(x, y, atol=1e-6, rtol=1e-6)

@@ -26,6 +26,8 @@ import time
 import numpy as np
 import torch
 
+from aqf.train.hf import adamw
+
 TARGETS: dict = {"aqf_df_step_ratio": ("<=", 1.15)}
 INSTRUCTIONS = ("move towards the chair on the left", "turn right", "go through the doorway", "follow the hallway")
 
@@ -74,7 +76,7 @@ def run_bench(cfg, steps: int = 6, samples: int = 8, variants: tuple[str, ...] =
         model = NavVLA(type(bb)(copy.deepcopy(bb.model), bb.processor, bb.path), pc, tp.routing, cfg.backbone, cfg.seed)
         model.train()
         model.r_loss_weight = 0.5
-        opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=tp.lr)
+        opt = adamw([p for p in model.parameters() if p.requires_grad], lr=tp.lr)
         models[name] = model
         micro, accum = tp.batch_for(name)
         df_micro = tp.batch_for("direct_fusion")[0]

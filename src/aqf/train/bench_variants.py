@@ -17,6 +17,11 @@ Variants (``name``: what changes, and whether it changes the training itself):
 * ``cached_features``: interface + head trained on a frozen backbone's cached parse_pack (what
   ``aqf probe interface`` does; valid only where the backbone receives no gradient at all);
 * ``compile``: ``torch.compile`` of the interface and the denoiser (not the result);
+* ``compile=all``: ``torch.compile`` of the language model, the fixed-grid vision tower, the
+  interface and the denoiser (not the result);
+* ``vision_runner=tower``: the vision tower's own forward (one attention call per window and
+  frame) instead of the batched fixed-grid graph (``backbone.vision_runner``; not the result);
+* ``adamw=foreach``: torch's default (unfused) AdamW instead of the fused kernel (not the result);
 * ``encode_rows``: the step also encodes its rows (image processor + tokenizer + collation), as a
   data loader without ``train.policy.encode_cache_mb`` does on every access (not the result).
 """
@@ -25,12 +30,14 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import statistics
 
 import torch
 
 from aqf.model.bench import median_time
 from aqf.model.routing import GradientRouting
+from aqf.train.hf import adamw
 
 VARIANTS = (
     "as_configured",
@@ -44,15 +51,21 @@ VARIANTS = (
     "action_update_blocked",
     "cached_features",
     "compile",
+    "compile=all",
+    "vision_runner=tower",
+    "adamw=foreach",
     "encode_rows",
 )
 
 
 @contextlib.contextmanager
-def _variant(model, name: str):
-    """Applies one change to ``model`` (restored on exit); yields the step's micro-batch size or None."""
+def _variant(model, name: str, grid: torch.Tensor | None = None):
+    """Applies one change to ``model`` (restored on exit; ``grid``: the batches' ``image_grid_thw``,
+    for the fixed-grid tower's compilation); yields the step's micro-batch size or None."""
     threads, draws, routing = torch.get_num_threads(), model.cfg.head.noise_draws, model.routing
     vision = [p for _, p in model.parameter_groups()["vision_encoder"] if p.requires_grad]
+    backbone_cfg = model.backbone_cfg
+    compiled = []  # modules whose forward a variant replaced with a compiled one
     micro = None
     try:
         key, _, value = name.partition("=")
@@ -68,9 +81,23 @@ def _variant(model, name: str):
         elif key == "action_update_blocked":
             model.routing = GradientRouting.from_name("action_update_blocked")
         elif key == "compile":
-            model.interface.forward = torch.compile(model.interface.forward, dynamic=True)
-            model.head.denoiser.forward = torch.compile(model.head.denoiser.forward, dynamic=True)
-        elif key not in ("as_configured", "cached_features", "encode_rows"):
+            if value not in ("", "all"):
+                raise ValueError(f"unknown training-step variant '{name}'")
+            # dynamic: the sequence and instruction lengths vary between batches; the fixed-grid
+            # tower's shapes do not (one grid, one micro-batch)
+            targets = [(model.interface, True), (model.head.denoiser, True)]
+            if value == "all":
+                targets.append((model.backbone.model.language_model, True))
+                encoder = None if grid is None else model.shared_grid_encoder(grid, "cpu")
+                targets += [(encoder, False)] if encoder is not None else []
+            for module, dynamic in targets:
+                module.forward = torch.compile(module.forward, dynamic=dynamic)
+                compiled.append(module)
+        elif key == "vision_runner":
+            model.backbone_cfg = dataclasses.replace(backbone_cfg, vision_runner=value)
+        elif key == "adamw" and value != "foreach":
+            raise ValueError(f"unknown training-step variant '{name}'")
+        elif key not in ("as_configured", "cached_features", "encode_rows", "adamw"):
             raise ValueError(f"unknown training-step variant '{name}'")
         yield micro
     finally:
@@ -78,8 +105,9 @@ def _variant(model, name: str):
         model.cfg.head.noise_draws, model.routing = draws, routing
         for p in vision:
             p.requires_grad_(True)
-        if name == "compile":  # drop the compiled instance attributes: the class's forward again
-            for module in (model.interface, model.head.denoiser):
+        model.backbone_cfg = backbone_cfg
+        if compiled:  # drop the compiled instance attributes: the class's forward again
+            for module in compiled:
                 module.__dict__.pop("forward", None)
             torch._dynamo.reset()
 
@@ -92,7 +120,7 @@ def _step_fn(model, name: str, batches: list[dict], max_grad_norm: float, lr: fl
         params = list(model.interface.parameters()) + list(model.head.parameters())
         with torch.no_grad():  # once and detached, like the probe's cache: no backbone backward
             packs = [model.encode(b) for b in batches]
-    opt = torch.optim.AdamW(params, lr=lr)
+    opt = torch.optim.AdamW(params, lr=lr) if name == "adamw=foreach" else adamw(params, lr=lr)
 
     def step():
         opt.zero_grad(set_to_none=True)
@@ -132,7 +160,8 @@ def step_variants(
                 continue
             model.load_state_dict(state)
             try:
-                with _variant(model, v) as m:
+                grid = make_batches(micro, 1)[0]["image_grid_thw"]
+                with _variant(model, v, grid) as m:
                     n = m or micro
                     batches = make_batches(n, max(1, micro * accum // n))
                     step = _step_fn(model, v, batches, tp.max_grad_norm, tp.lr, make_batches)

@@ -13,6 +13,19 @@ from aqf.run_folder import RunFolder, config_differences
 log = logging.getLogger(__name__)
 
 
+def adamw(groups: list, lr: float):
+    """``torch.optim.AdamW`` over parameter ``groups`` (or a parameter list), with torch's fused
+    kernel where every parameter lives on a CPU or CUDA device (the ``Trainer``'s own default,
+    ``adamw_torch_fused``): one kernel per parameter group instead of a loop of small ops - the
+    optimizer step of a study policy (6.6 M parameters in 378 tensors, clipping included) took
+    15 ms instead of 36-39 on this 2-core CPU (2026-12-21). The update is AdamW's, to float rounding."""
+    import torch
+
+    params = [p for g in groups for p in (g["params"] if isinstance(g, dict) else [g])]
+    fused = all(p.device.type in ("cpu", "cuda") for p in params) or None
+    return torch.optim.AdamW(groups, lr=lr, fused=fused)
+
+
 def checkpoint_is_complete(ck: Path) -> bool:
     """The Trainer writes ``trainer_state.json`` after the weights, optimizer and RNG states, so a
     checkpoint whose state file is missing or unreadable was cut by a kill while it was saved."""

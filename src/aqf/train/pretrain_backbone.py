@@ -35,6 +35,7 @@ from aqf.model.tokenizer import IM_END
 from aqf.tracking import check_installed, tracker_env
 from aqf.train.configuration_train import PretrainConfig, check_tower_start
 from aqf.train.hf import (
+    adamw,
     pretraining_args,
     resumable_checkpoint,
     run_differences,
@@ -121,7 +122,7 @@ def _make_trainer_class():
                     groups.append(
                         {"params": vis, "lr": self.args.learning_rate * self.vision_lr_scale, "weight_decay": decay}
                     )
-                self.optimizer = torch.optim.AdamW(groups, lr=self.args.learning_rate)
+                self.optimizer = adamw(groups, lr=self.args.learning_rate)
             return self.optimizer
 
         def _load_from_checkpoint(self, resume_from_checkpoint, model=None):

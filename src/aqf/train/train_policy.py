@@ -32,6 +32,7 @@ from aqf.model.policy_data import PolicyCollator, PolicyDataset, check_policy_ta
 from aqf.model.sequence import SequenceBuilder
 from aqf.tracking import check_installed, tracker_env
 from aqf.train.hf import (
+    adamw,
     resumable_checkpoint,
     run_differences,
     run_folder,
@@ -119,7 +120,7 @@ def _make_classes():
                 wd, lr = self.args.weight_decay, self.args.learning_rate
                 backbone = [p for g in ("vision_encoder", "language_backbone") for _, p in groups[g] if p.requires_grad]
                 action = [p for g in ("interface", "head") for _, p in groups[g] if p.requires_grad]
-                self.optimizer = torch.optim.AdamW(
+                self.optimizer = adamw(
                     [
                         {"params": backbone, "lr": lr, "weight_decay": wd},
                         {"params": action, "lr": lr * self.action_lr_scale, "weight_decay": wd},
