@@ -142,6 +142,22 @@ def test_a_study_folder_refuses_another_config_unless_forced(tmp_path):
         open_study(other, {"config": {}})
 
 
+def test_a_study_recorded_before_a_new_config_field_reopens(tmp_path):
+    """A study folder written before a field existed reopens while that field keeps its default
+    (its stages ran that way) and is refused once the field is set otherwise."""
+    from aqf.config import load_config, to_dict
+
+    config = to_dict(load_config("tiny"))
+    recorded = json.loads(json.dumps(config))
+    del recorded["backbone"]["vision_runner"]
+    root = tmp_path / "study"
+    open_study(root, {"config": recorded})
+    assert open_study(root, {"config": config}) == root
+    config["backbone"]["vision_runner"] = "tower"
+    with pytest.raises(AQFError, match=r"config.backbone.vision_runner: None -> 'tower'"):
+        open_study(root, {"config": config})
+
+
 def test_seed_interval_pooled_rates_and_separation():
     s = seed_interval([0.2, 0.4, 0.6])
     h = stats.t.ppf(0.975, 2) * stats.tstd([0.2, 0.4, 0.6]) / math.sqrt(3)

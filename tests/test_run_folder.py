@@ -73,3 +73,40 @@ def test_backbone_runs_now_remember_their_config(tmp_path):
     with pytest.raises(AQFError, match=r"a backbone run with a different config or data \(config.train.backbone.lr"):
         pretrain_backbone(data, tmp_path / "bb", load_config("tiny", sets + ["train.backbone.lr=1e-2"]), steps=1)
     pretrain_backbone(data, tmp_path / "bb", load_config("tiny", sets), steps=2)  # a longer run continues it
+
+
+def test_a_field_added_since_the_record_at_its_default_is_no_difference():
+    """Records written before a config field existed still match while the new field keeps its
+    default; a non-default value, a changed value and a removed field are still differences."""
+    defaults = {"backbone": {"layer": -1, "runner": "auto"}, "train": {"compile": False}}
+    old = {"backbone": {"layer": 0}}
+    assert (
+        config_differences(
+            old, {"backbone": {"layer": 0, "runner": "auto"}, "train": {"compile": False}}, defaults=defaults
+        )
+        == []
+    )
+    assert config_differences(old, {"backbone": {"layer": 0, "runner": "tower"}}, defaults=defaults) == [
+        "backbone.runner: None -> 'tower'"
+    ]
+    assert config_differences(old, {"backbone": {"layer": 1, "runner": "auto"}}, defaults=defaults) == [
+        "backbone.layer: 0 -> 1"
+    ]
+    assert config_differences({"backbone": {"layer": 0, "gone": 1}}, {"backbone": {"layer": 0}}, defaults=defaults) == [
+        "backbone.gone: 1 -> None"
+    ]
+    # without defaults every added key is a difference (the old behaviour, for callers that want it)
+    assert config_differences(old, {"backbone": {"layer": 0, "runner": "auto"}}) == ["backbone.runner: None -> 'auto'"]
+
+
+def test_a_training_run_recorded_before_a_new_field_still_resumes():
+    from aqf.config import load_config, to_dict
+    from aqf.train.hf import run_differences
+
+    new = {"config": to_dict(load_config("tiny")), "data": {"episodes": 4}}
+    old = json.loads(json.dumps(new))
+    del old["config"]["backbone"]["vision_runner"]
+    assert run_differences(old, new) == []
+    changed = json.loads(json.dumps(new))
+    changed["config"]["backbone"]["vision_runner"] = "tower"
+    assert run_differences(old, changed) == ["config.backbone.vision_runner: None -> 'tower'"]

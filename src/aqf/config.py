@@ -67,6 +67,13 @@ class AQFConfig:
             _set_attr_path(self, derived, _get_attr_path(self, source))
 
 
+def config_defaults() -> dict:
+    """The schema's own default values as a config tree (``to_dict(AQFConfig())``): what a field
+    added since a run was recorded holds when no preset or override sets it
+    (:func:`~aqf.run_folder.config_differences`' ``defaults``)."""
+    return to_dict(AQFConfig())
+
+
 def config_dir() -> Path:
     """Directory holding the YAML presets: ``$AQF_CONFIG_DIR`` when set, else the presets shipped inside
     the package (``aqf/configs``, read with :mod:`importlib.resources`, so a wheel install finds them)."""
@@ -196,5 +203,6 @@ __all__ = [
     "packaged_path",
     "merge_trees",
     "read_preset_tree",
+    "config_defaults",
     "config_differences",
 ]

@@ -25,12 +25,19 @@ from aqf.io import atomic_write_json, ensure_writable_dir
 Differences = Callable[[dict, dict], list[str]]
 
 
-def config_differences(a, b, prefix: str = "") -> list[str]:
-    """``"dotted.key: old -> new"`` for every leaf where two nested mappings differ."""
+def config_differences(a, b, prefix: str = "", defaults=None) -> list[str]:
+    """``"dotted.key: old -> new"`` for every leaf where two nested mappings differ.
+
+    ``defaults`` (optional, nested like ``b``): the schema's default values. A key that the old
+    mapping ``a`` lacks while ``b`` holds its default is no difference: a field added to the config
+    since ``a`` was recorded, whose default keeps the behaviour the old run had."""
     if isinstance(a, dict) and isinstance(b, dict):
+        known = defaults if isinstance(defaults, dict) else {}
         out = []
         for k in sorted(set(a) | set(b)):
-            out += config_differences(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else str(k))
+            if k not in a and k in known and b.get(k) == known[k]:
+                continue
+            out += config_differences(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else str(k), known.get(k))
         return out
     if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
         a, b = list(a), list(b)

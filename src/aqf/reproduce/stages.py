@@ -66,7 +66,9 @@ def open_study(root: str | Path, identity: dict, force: bool = False) -> Path:
 
 
 def _config_only(old: dict, identity: dict) -> list[str]:
-    return config_differences(old.get("config"), identity.get("config"), "config")
+    from aqf.config import config_defaults
+
+    return config_differences(old.get("config"), identity.get("config"), "config", config_defaults())
 
 
 def read_state(root: str | Path) -> dict:
