@@ -125,6 +125,12 @@ def test_the_builders_frame_path_gives_the_processors_values_bit_for_bit(bb):
             return_tensors="pt",
         )
         assert torch.equal(full.input_ids, ref["input_ids"][0]) and torch.equal(full.pixel_values, ref["pixel_values"])
+        # the frame at the processor's size stands for the original (what the encode cache keeps)
+        small = sb.processor_frame(rgb)
+        assert small.dtype == np.uint8 and small.shape[:2] == tuple(sb._patcher.target_size(*shape[:2]))
+        again = sb.encode(small, task, "veer slightly left")
+        assert torch.equal(again.input_ids, full.input_ids) and torch.equal(again.pixel_values, full.pixel_values)
+        assert torch.equal(sb.pixel_values(small), full.pixel_values)
     # cached ids are handed out as copies: editing one encoding leaves the next intact
     rgb = rng.integers(0, 256, (140, 140, 3), dtype=np.uint8)
     a = sb.encode_prompt(rgb, "find the fridge")
@@ -402,3 +408,9 @@ def test_lora_adapts_only_the_language_model(bb):
     trainable = [n for n, p in peft_model.named_parameters() if p.requires_grad]
     assert trainable and all("lora_" in n for n in trainable)
     assert not any("visual" in n for n in trainable)
+
+
+def test_pixel_values_want_a_frame_at_the_processors_size(bb):
+    sb = SequenceBuilder(bb.processor, CFG)
+    with pytest.raises(AQFError, match=r"a 200 x 150 frame is not at the processor's size .*resize it first"):
+        sb.pixel_values(np.zeros((200, 150, 3), dtype=np.uint8))

@@ -32,19 +32,45 @@ def _same(a: dict, b: dict) -> None:
     assert a["sample_id"] == b["sample_id"]
 
 
+class _CountingTable:
+    """A table that counts its row reads (a cache hit reads no row)."""
+
+    def __init__(self, table):
+        self.table, self.reads = table, 0
+
+    def __len__(self):
+        return len(self.table)
+
+    def __getitem__(self, i):
+        self.reads += 1
+        return self.table[i]
+
+
 def test_cached_items_equal_fresh_ones_and_the_budget_holds(table_and_builder):
     table, builder = table_and_builder
     assert len(table) >= 4
     fresh = PolicyDataset(table, builder)
-    per_row = _item_bytes(fresh[0])
+    probe = PolicyDataset(table, builder, cache_mb=64)
+    probe[0]
+    per_row = _item_bytes(probe._cache[0])
+    # the cache keeps the frame at the processor's size, not the float pixel values
+    assert probe._cache[0]["encoded"].pixel_values is None
+    pixel_bytes = fresh[0]["encoded"].pixel_values.numel() * 4
+    assert per_row < pixel_bytes / 4
     budget_rows = 3
-    cached = PolicyDataset(table, builder, cache_mb=budget_rows * per_row / 2**20 * 1.01)
+    counting = _CountingTable(table)
+    cached = PolicyDataset(counting, builder, cache_mb=budget_rows * per_row / 2**20 * 1.01)
     for _ in range(2):  # the second pass reads the cache
         for i in range(len(table)):
             _same(cached[i], fresh[i])
     assert len(cached._cache) == budget_rows and cached._cached_bytes <= cached.cache_bytes
-    assert cached[0] is cached[0]  # served from memory, not re-encoded
+    reads = counting.reads
+    _same(cached[0], fresh[0])
+    assert counting.reads == reads  # served from memory: the row is not read again
     assert fresh[0] is not fresh[0] and not fresh._cache  # 0 MB: no cache
+    # a cached item handed out and altered leaves the cache as it was
+    cached[0]["encoded"].pixel_values.fill_(0)
+    _same(cached[0], fresh[0])
     # collating cached items does not alter them (the batch is a copy)
     before = cached[0]["encoded"].input_ids.clone()
     batch = PolicyCollator(builder)([cached[0], cached[1]])

@@ -5,6 +5,8 @@ input processing, shared by training (:mod:`aqf.train.train_policy`) and the ope
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import torch
 from torch.utils.data import Dataset
@@ -32,16 +34,20 @@ def _item_bytes(item: dict) -> int:
     enc = item["encoded"]
     tensors = [v for v in vars(enc).values() if isinstance(v, torch.Tensor)]
     tensors += [item["actions"], item["mask"], item["progress"]]
-    return sum(t.numel() * t.element_size() for t in tensors)
+    return sum(t.numel() * t.element_size() for t in tensors) + item["frame"].nbytes
 
 
 class PolicyDataset(Dataset):
     """Item i: ``{"encoded": Encoded, "actions": (H, 4), "mask": (H,), "progress": (H,), "sample_id": i}``.
 
     ``cache_mb`` > 0 keeps encoded items in memory up to that many MB (first come), so later epochs
-    skip reading the row and running the image processor (about 8 ms a row on the 2-core CPU, a
-    fifth of a tiny-preset step at 16 rows); encoding is deterministic, so a cached item equals a
-    fresh one. Items beyond the budget are encoded on every access."""
+    skip reading the row, decoding its PNG and resizing it (about 10 ms a row on the 2-core CPU, 0.17 s
+    of a 16-row study step); encoding is deterministic, so a cached item equals a fresh one. A cached
+    item keeps the frame at the processor's size (uint8, 59 KB at 140 x 140) instead of its float
+    pixel values (470 KB, 3 channels x 2 temporal copies x 4 bytes), which are expanded again at each
+    access (well under a millisecond): the study's 10,868 training rows fit in 0.7 GB, where their
+    pixel values would take 5.1 GB and 2 GB held 4,360 of them. Items beyond the budget are encoded
+    on every access."""
 
     def __init__(self, table, builder: SequenceBuilder, id_offset: int = 0, cache_mb: float = 0.0) -> None:
         self.table, self.builder, self.id_offset = table, builder, int(id_offset)
@@ -54,15 +60,21 @@ class PolicyDataset(Dataset):
 
     def __getitem__(self, i: int) -> dict:
         i = int(i)
-        hit = self._cache.get(i)
-        if hit is not None:
-            return hit
-        item = self._encode(i)
-        if self.cache_bytes:
-            size = _item_bytes(item)
-            if self._cached_bytes + size <= self.cache_bytes:
-                self._cache[i] = item
-                self._cached_bytes += size
+        cached = self._cache.get(i)
+        if cached is None:
+            item = self._encode(i)
+            frame = item.pop("frame")
+            if self.cache_bytes:
+                compact = {**item, "frame": frame, "encoded": dataclasses.replace(item["encoded"], pixel_values=None)}
+                size = _item_bytes(compact)
+                if self._cached_bytes + size <= self.cache_bytes:
+                    self._cache[i] = compact
+                    self._cached_bytes += size
+            return item
+        item = {k: v for k, v in cached.items() if k != "frame"}
+        item["encoded"] = dataclasses.replace(
+            cached["encoded"], pixel_values=self.builder.pixel_values(cached["frame"])
+        )
         return item
 
     def _encode(self, i: int) -> dict:
@@ -70,8 +82,10 @@ class PolicyDataset(Dataset):
         actions = np.asarray(row["actions"], dtype=np.float32)
         if not np.isfinite(actions).all():
             raise DatasetFileError(f"row {i} (episode {row['episode_id']}) has non-finite actions")
+        frame = self.builder.processor_frame(frame_array(row["image"]))
         return {
-            "encoded": self.builder.encode(frame_array(row["image"]), row["task"], row["instruction"]),
+            "frame": frame,
+            "encoded": self.builder.encode(frame, row["task"], row["instruction"]),
             "actions": torch.from_numpy(actions),
             "mask": torch.tensor(row["mask"], dtype=torch.bool),
             "progress": torch.tensor(row["progress"], dtype=torch.float32),

@@ -117,12 +117,27 @@ class FramePatcher:
     def __call__(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``frame``: (H, W, 3) uint8 (see :func:`check_image`). Returns pixel values
         (grid_h * grid_w, 3 * temporal * patch^2), float32, and the grid (1, 3) int64."""
+        return self.patchify(self.resize(frame))
+
+    def resize(self, frame: np.ndarray) -> np.ndarray:
+        """``frame`` (H, W, 3) uint8 at the processor's size (the frame itself where it fits). A
+        resized frame resizes to itself, so it stands for the original: its pixel values are the
+        original's, from a tenth of their bytes (what a cache of encoded rows keeps)."""
         from PIL import Image
 
         H, W = self.target_size(*frame.shape[:2])
         if (H, W) != frame.shape[:2]:  # transformers' resize: PIL, the processor's filter, no reducing gap
             resample = self.image_processor.resample
             frame = np.asarray(Image.fromarray(frame).resize((W, H), resample=resample, reducing_gap=None))
+        return frame
+
+    def patchify(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel values and grid (as :meth:`__call__`) of a frame already at the processor's size."""
+        H, W = frame.shape[:2]
+        if self.target_size(H, W) != (H, W):
+            raise AQFError(
+                f"a {H} x {W} frame is not at the processor's size {self.target_size(H, W)}: resize it first"
+            )
         p, m, t = self.patch, self.merge, self.temporal
         image = np.stack([self.lut[c][frame[:, :, c]] for c in range(3)])  # (C, H, W) float32
         gh, gw = H // p, W // p

@@ -49,6 +49,16 @@ class SequenceBuilder:
         self._patcher = FramePatcher(processor.image_processor)
         self._token_ids: dict[tuple[str, int], tuple[torch.Tensor, torch.Tensor]] = {}
 
+    def processor_frame(self, image) -> np.ndarray:
+        """The (H, W, 3) uint8 frame at the image processor's size: encoding it gives the same
+        sequence, bit for bit, as encoding ``image`` (a cache keeps it instead of the pixel values,
+        a tenth of their bytes; :meth:`pixel_values` expands it)."""
+        return self._patcher.resize(check_image(image))
+
+    def pixel_values(self, frame: np.ndarray) -> torch.Tensor:
+        """The pixel values (patches, C * temporal * patch^2) of a :meth:`processor_frame`."""
+        return torch.from_numpy(self._patcher.patchify(frame)[0])
+
     def prompt_text(self, prompt: str) -> str:
         check_plain_text(prompt, "the task text")
         msgs = []
