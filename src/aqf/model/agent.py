@@ -11,11 +11,11 @@ the policy server all drive it.
 from __future__ import annotations
 
 import time
-import warnings
 
 import torch
 
 from aqf.data.grammar import normalize, parse
+from aqf.model.compiled import warn_compile_failed
 from aqf.model.decision import Decision, Observation
 from aqf.model.vision_runner import FixedGridVisionEncoder, vision_tower
 
@@ -23,12 +23,6 @@ from aqf.model.vision_runner import FixedGridVisionEncoder, vision_tower
 # denoiser is ~50 small kernels per call, and its sampling loop ran 1.1x faster with it (20.4 vs
 # 22-25 ms for DDIM 10 x 8 samples, one thread, interleaved repeats, 2026-12-17)
 COMPILE_OPTIONS = {"cpp_wrapper": True}
-
-
-def _warn_compile_failed(what: str, exc: Exception) -> None:
-    """The one warning of a compiled path that falls back to eager (``what`` failed: why)."""
-    why = f"{type(exc).__name__}: {str(exc).splitlines()[0][:160]}"
-    warnings.warn(f"{what} failed ({why}); running eager", RuntimeWarning, stacklevel=3)
 
 
 def _mark_instruction_length_dynamic(pack) -> None:
@@ -154,7 +148,7 @@ class PolicyAgent:
             except Exception as exc:  # noqa: BLE001 — torch.compile errors surface at the first call
                 if compiled is None:
                     raise
-                _warn_compile_failed("torch.compile of the vision tower", exc)
+                warn_compile_failed("torch.compile of the vision tower", exc)
                 self._vision_encoders[key] = (None, eager)
                 return eager(pixel_values)
 
@@ -192,7 +186,7 @@ class PolicyAgent:
         except Exception as exc:  # noqa: BLE001 — torch.compile errors surface at the first call
             if denoiser is None:
                 raise
-            _warn_compile_failed("torch.compile", exc)
+            warn_compile_failed("torch.compile", exc)
             self.compile, self._compiled = False, None
             return self._sample(pack, obs)
         return samples, representative_index(samples), t_interface

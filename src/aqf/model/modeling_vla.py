@@ -148,7 +148,7 @@ class NavVLA(nn.Module):
         # the tower's batched fixed-grid runner (backbone.vision_runner); not a module: its
         # parameters are the backbone's
         visual = vision_tower(self.backbone)
-        self._shared_grid_tower = None if visual is None else SharedGridTower(visual)
+        self.shared_grid_tower = None if visual is None else SharedGridTower(visual)
         self.seed = int(seed)
         self.noise_step = 0  # set by the training loop each step
         self.r_loss_weight = 0.5  # set by the schedule callback each step
@@ -242,9 +242,9 @@ class NavVLA(nn.Module):
         runner = self.backbone_cfg.vision_runner
         if runner == "auto":
             runner = "tower" if torch.device(device).type == "cuda" else "fixed_grid"
-        if runner != "fixed_grid" or self._shared_grid_tower is None:
+        if runner != "fixed_grid" or self.shared_grid_tower is None:
             return None
-        return self._shared_grid_tower.encoder_for(image_grid_thw)
+        return self.shared_grid_tower.encoder_for(image_grid_thw)
 
     def visual_inputs(self, pixel_values: torch.Tensor, image_grid_thw: torch.Tensor, image_encoder=None) -> dict:
         """The backbone's visual arguments for a batch: ``mm_encoder_outputs`` holding the tokens

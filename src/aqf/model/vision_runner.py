@@ -18,6 +18,8 @@ for the whole batch, where the tower's own forward makes one per window and imag
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 import torch.nn.functional as F
 
@@ -139,6 +141,8 @@ class SharedGridTower:
     def __init__(self, visual: torch.nn.Module) -> None:
         self.visual = visual
         self._encoders: dict[tuple, FixedGridVisionEncoder] = {}
+        # applied to each encoder when it is built (e.g. compiling it in place for training)
+        self.prepare: Callable[[FixedGridVisionEncoder], None] | None = None
 
     def encoder_for(self, image_grid_thw: torch.Tensor) -> FixedGridVisionEncoder | None:
         """The encoder for a batch with ``image_grid_thw`` (B, 3), or None when its rows differ
@@ -150,5 +154,8 @@ class SharedGridTower:
         weight = self.visual.patch_embed.proj.weight
         key = (tuple(int(v) for v in grid[0]), weight.device, weight.dtype)
         if key not in self._encoders:
-            self._encoders[key] = FixedGridVisionEncoder(self.visual, grid[:1])
+            encoder = FixedGridVisionEncoder(self.visual, grid[:1])
+            if self.prepare is not None:
+                self.prepare(encoder)
+            self._encoders[key] = encoder
         return self._encoders[key]

@@ -148,9 +148,14 @@ class PolicyTrainConfig:
     val_fraction: float = 0.1  # of the episodes held out when no --val is given
     eval_rows: int = 64  # held-out rows of the open-loop report after training
     max_train_rows: int = 0  # > 0: train on the first this many rows only (debugging, overfit checks)
-    # encoded training rows kept in memory (MB; 0 = encode every access): about 0.47 MB a row at
-    # the tiny preset's 25 visual tokens, so the demo's 2135 rows take 1 GB
+    # encoded training rows kept in memory (MB; 0 = encode every access): about 0.06 MB a row at
+    # the tiny preset's 140 x 140 frames (the frame is kept, not its pixel values), so the study's
+    # 10,868 rows take 0.6 GB
     encode_cache_mb: int = 2048
+    # torch.compile the language model, interface, denoiser and fixed-grid vision tower for the
+    # run (aqf.model.compiled; minutes of compiling at the start, the same results to float
+    # rounding; a failure to compile falls back to eager with a warning)
+    compile: bool = False
 
     def __post_init__(self) -> None:
         from aqf.model.interfaces.registry import interface_names

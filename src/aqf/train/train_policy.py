@@ -278,6 +278,12 @@ def train_policy(
         ensure_writable_dir(out)
         check_run_record(out, record, write=True)
     builder = SequenceBuilder(model.processor, cfg.backbone)
+    restore_eager = None
+    if tp.compile:
+        from aqf.model.compiled import compile_for_training
+
+        parts, restore_eager = compile_for_training(model)
+        print(f"train.policy.compile: {', '.join(parts)} compile at the first steps (minutes)", flush=True)
     args = TrainingArguments(
         output_dir=str(out / "checkpoints"),
         max_steps=tp.steps,
@@ -323,6 +329,8 @@ def train_policy(
         )
         result = train_or_restore(trainer, last, args.max_steps)
     train_s = time.time() - t0
+    if restore_eager is not None:  # the evaluation below runs eager (its shapes would compile anew)
+        restore_eager()
     metrics = {
         "steps": tp.steps,
         "interface": cfg.policy.interface,
@@ -332,6 +340,7 @@ def train_policy(
         "effective_batch": per_device * accum * world_size(),
         "train_loss": settle_whole_run_loss(trainer.state.log_history, result.training_loss),
         "train_seconds": round(train_s, 1),
+        "compiled": bool(tp.compile),
         "resumed_from": str(last) if last else None,
         "train_rows": len(train_t),
         "val_rows": len(val_t),
