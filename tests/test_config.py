@@ -26,6 +26,8 @@ def test_unknown_key_is_named_with_suggestion():
         ("sim.render.backend=vulkan", r"sim.render.backend' must be one of"),
         ("sim.scene.width_range=[3]", r"sim.scene.width_range' expects 2 values"),
         ("sim.camera=5", r"'sim.camera' must be a mapping"),
+        ("backbone.vision_runner=bogus", r"backbone.vision_runner' must be one of \['auto', 'fixed_grid', 'tower'\]"),
+        ("train.policy.compile=maybe", r"train.policy.compile' expects bool"),
     ],
 )
 def test_wrong_types_name_the_key(override, pattern):

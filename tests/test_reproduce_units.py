@@ -144,7 +144,8 @@ def test_a_study_folder_refuses_another_config_unless_forced(tmp_path):
 
 def test_a_study_recorded_before_a_new_config_field_reopens(tmp_path):
     """A study folder written before a field existed reopens while that field keeps its default
-    (its stages ran that way) and is refused once the field is set otherwise."""
+    (its stages ran that way), and with a speed-only setting changed; a setting that changes
+    results is refused."""
     from aqf.config import load_config, to_dict
 
     config = to_dict(load_config("tiny"))
@@ -153,8 +154,10 @@ def test_a_study_recorded_before_a_new_config_field_reopens(tmp_path):
     root = tmp_path / "study"
     open_study(root, {"config": recorded})
     assert open_study(root, {"config": config}) == root
-    config["backbone"]["vision_runner"] = "tower"
-    with pytest.raises(AQFError, match=r"config.backbone.vision_runner: None -> 'tower'"):
+    config["train"]["policy"]["compile"] = True  # a speed-only setting (aqf.config.SPEED_ONLY_KEYS)
+    assert open_study(root, {"config": config}) == root
+    config["policy"]["head"]["noise_draws"] = 2
+    with pytest.raises(AQFError, match=r"config.policy.head.noise_draws: 8 -> 2"):
         open_study(root, {"config": config})
 
 

@@ -108,5 +108,12 @@ def test_a_training_run_recorded_before_a_new_field_still_resumes():
     del old["config"]["backbone"]["vision_runner"]
     assert run_differences(old, new) == []
     changed = json.loads(json.dumps(new))
-    changed["config"]["backbone"]["vision_runner"] = "tower"
-    assert run_differences(old, changed) == ["config.backbone.vision_runner: None -> 'tower'"]
+    changed["config"]["backbone"]["hidden_layer"] = 3
+    assert run_differences(old, changed) == ["config.backbone.hidden_layer: 0 -> 3"]
+    # settings that change only speed may differ (aqf.config.SPEED_ONLY_KEYS); the data may not
+    faster = json.loads(json.dumps(new))
+    faster["config"]["backbone"]["vision_runner"] = "tower"
+    faster["config"]["train"]["policy"]["compile"] = True
+    faster["config"]["train"]["policy"]["encode_cache_mb"] = 0
+    assert run_differences(old, faster) == []
+    assert run_differences(old, {**new, "data": {"episodes": 5}}) == ["data.episodes: 4 -> 5"]

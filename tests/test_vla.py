@@ -222,3 +222,42 @@ def test_the_batched_fixed_grid_tower_trains_as_the_towers_own_forward(bb, inter
     assert g_f.keys() == g_t.keys() and any(n.startswith("backbone.model.visual") for n in g_f)
     for n in g_t:
         torch.testing.assert_close(g_f[n], g_t[n], atol=1e-4, rtol=1e-3, msg=n)
+
+
+def test_compiling_for_training_patches_the_step_modules_and_restores_them(bb):
+    from aqf.model.compiled import compile_for_training
+
+    model = fresh(bb, "full_update")
+    lm = model.backbone.model.language_model
+    names, restore = compile_for_training(model)
+    assert names == ["language model", "interface", "denoiser", "fixed-grid vision tower"]
+    assert all("forward" in vars(m) for m in (lm, model.interface, model.head.denoiser))
+    assert model.shared_grid_tower.prepare is not None
+    restore()
+    assert not any("forward" in vars(m) for m in (lm, model.interface, model.head.denoiser))
+    assert model.shared_grid_tower.prepare is None
+    assert set(model.state_dict()) == set(fresh(bb, "full_update").state_dict())  # checkpoints unchanged
+
+
+def test_a_failed_compilation_warns_once_and_trains_eager(bb, monkeypatch):
+    """No C++ compiler (simulated): every compiled part falls back to its own forward, with one
+    warning each, and the step's loss and gradients are the eager ones."""
+    from aqf.model.compiled import compile_for_training
+
+    batch = make_batch(bb)
+    eager = fresh(bb, "full_update")
+    want = eager(**batch).loss
+    model = fresh(bb, "full_update")
+    monkeypatch.setattr(
+        torch, "compile", lambda fn, **_: lambda *a, **k: (_ for _ in ()).throw(RuntimeError("no C++ compiler"))
+    )
+    compile_for_training(model)
+    with pytest.warns(RuntimeWarning, match=r"torch.compile of the .* failed \(RuntimeError: no C\+\+ compiler\)"):
+        got = model(**batch).loss
+    torch.testing.assert_close(got, want)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no second warning: the parts run eager from now on
+        model(**batch).loss.backward()
+    assert not any("forward" in vars(m) for m in (model.interface, model.head.denoiser))

@@ -20,6 +20,11 @@ train:
     scenes: 300
     views_per_scene: 40
     eval_scenes: 40
+  # compiled policy training (aqf.model.compiled): 0.34 s per step instead of 0.58 in the same
+  # training loop after a minute or two of compiling (docs/measured.md, "Training speed"); the
+  # same results to float rounding. The demo's 500-step runs (tiny) stay eager.
+  policy:
+    compile: true
 reproduce:
   train_episodes: 960
   # 128 held-out episodes per domain: with 32 the majority direction is a few episodes' turns

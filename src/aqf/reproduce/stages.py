@@ -17,7 +17,7 @@ from typing import Callable
 
 from aqf.errors import AQFError
 from aqf.io import atomic_write_json, read_json
-from aqf.run_folder import RunFolder, config_differences
+from aqf.run_folder import RunFolder
 
 STUDY_FILE = "study.json"
 STATE_FILE = "stages.json"
@@ -66,9 +66,9 @@ def open_study(root: str | Path, identity: dict, force: bool = False) -> Path:
 
 
 def _config_only(old: dict, identity: dict) -> list[str]:
-    from aqf.config import config_defaults
+    from aqf.config import result_differences
 
-    return config_differences(old.get("config"), identity.get("config"), "config", config_defaults())
+    return result_differences(old.get("config"), identity.get("config"))
 
 
 def read_state(root: str | Path) -> dict:

@@ -115,23 +115,16 @@ def run_folder(out: Path, record: str = "run.json", what: str = "a run") -> RunF
 
 def run_differences(old: dict, new: dict) -> list[str]:
     """The config and data differences that forbid continuing a run; a longer or shorter run may
-    continue the same one (the LR schedule then follows the new length), and the size of the
-    in-memory encode cache and compiling change no result; a config field added since the old
-    record, at its default, is no difference (:func:`~aqf.run_folder.config_differences`)."""
-    from aqf.config import config_defaults
+    continue the same one (the LR schedule then follows the new length), and neither the settings
+    that change only speed (:data:`aqf.config.SPEED_ONLY_KEYS`) nor a config field added since the
+    old record, at its default, is a difference (:func:`aqf.config.result_differences`)."""
+    from aqf.config import result_differences
 
-    return [
-        d
-        for d in config_differences(old, new, defaults={"config": config_defaults()})
-        if not d.startswith(
-            (
-                "config.train.policy.steps:",
-                "config.train.backbone.steps:",
-                "config.train.policy.encode_cache_mb",
-                "config.train.policy.compile:",
-            )
-        )
-    ]
+    diffs = result_differences(old.get("config"), new.get("config"))
+    diffs += config_differences(
+        {k: v for k, v in old.items() if k != "config"}, {k: v for k, v in new.items() if k != "config"}
+    )
+    return [d for d in diffs if not d.startswith(("config.train.policy.steps:", "config.train.backbone.steps:"))]
 
 
 def pretraining_args(

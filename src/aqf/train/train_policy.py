@@ -12,6 +12,7 @@ finished policy goes to ``OUT/policy`` and an open-loop report on held-out rows 
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import time
@@ -98,6 +99,7 @@ def _make_classes():
             run_cfg,
             schedule_callback: LossScheduleCallback,
             grad_norm_every: int = 0,
+            compiled_batch: int | None = None,
             action_lr_scale: float = 1.0,
             provenance: dict | None = None,
             **kwargs,
@@ -108,6 +110,7 @@ def _make_classes():
             self.provenance = dict(provenance or {})  # recorded in every checkpoint's aqf_policy.json
             self.schedule_callback = schedule_callback
             self.grad_norm_every = int(grad_norm_every)
+            self.compiled_batch = compiled_batch  # the micro-batch the compiled graphs are for
             self._sums: dict[str, float] = {}
             self._counts: dict[str, int] = {}
             self._probed_step = -1
@@ -164,7 +167,13 @@ def _make_classes():
             )
 
         def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
-            out = model(**inputs)
+            # with train.policy.compile, an epoch's partial last batch runs eager: its new shapes
+            # would compile graphs of their own (a minute or two), and the steps after them ran at
+            # 0.85 s instead of 0.34 (study preset, measured 2026-12-21)
+            rows = len(inputs["sample_ids"])
+            eager = self.compiled_batch is not None and rows != self.compiled_batch
+            with torch.compiler.set_stance("force_eager") if eager else contextlib.nullcontext():
+                out = model(**inputs)
             if not torch.isfinite(out.loss):
                 ids = inputs["sample_ids"].tolist()
                 raise TrainingDivergedError(
@@ -325,6 +334,7 @@ def train_policy(
             provenance={"dataset": dataset},
             schedule_callback=sched,
             grad_norm_every=tp.grad_norm_every,
+            compiled_batch=per_device if tp.compile else None,
             action_lr_scale=tp.action_lr_scale,
         )
         result = train_or_restore(trainer, last, args.max_steps)
