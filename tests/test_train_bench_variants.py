@@ -78,6 +78,16 @@ def test_each_change_is_applied_inside_and_undone_after(small):
     with _variant(model, "compile=all", grid):
         assert all("forward" in vars(m) for m in (model.interface, model.head.denoiser, lm, encoder))
     assert not any("forward" in vars(m) for m in (model.interface, model.head.denoiser, lm, encoder))
+    with _variant(model, "eager"):  # nothing changes on the model: the step runs under force_eager
+        assert not any("forward" in vars(m) for m in (model.interface, model.head.denoiser, lm, encoder))
+    marker = model.interface.forward  # a configured compile's forward survives a compile variant
+    model.interface.forward = marker
+    try:
+        with _variant(model, "compile", grid):
+            assert model.interface.forward is not marker
+        assert model.interface.forward is marker
+    finally:
+        del model.interface.forward
     with _variant(model, "vision_runner=tower"):
         assert model.shared_grid_encoder(grid, "cpu") is None
     assert model.backbone_cfg.vision_runner == "auto" and model.shared_grid_encoder(grid, "cpu") is encoder

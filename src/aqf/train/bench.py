@@ -3,8 +3,8 @@
 * ``{df,aqf}_step_s`` / ``{df,aqf}_samples_per_s``: one optimizer step of the joint objective
   (r = 0.5, both branches) with each interface's ``train.policy.batch_setup`` (micro-batch x
   accumulation), forward + backward + gradient clipping + AdamW, median over ``steps`` timed steps
-  after one warm-up; batches are pre-encoded, so the image processor is not included (its cost is
-  ``encode_ms_per_sample``);
+  after one warm-up (which compiles, where ``train.policy.compile`` is on: ``compiled``); batches
+  are pre-encoded, so the image processor is not included (its cost is ``encode_ms_per_sample``);
 * ``aqf_df_step_ratio``: AQF over DF step time with their preset batch setups (target <= 1.15),
   and ``aqf_df_step_ratio_same_micro_batch`` with both at the DF micro-batch;
 * ``sample_{few,full}_ms``: sampling ``samples`` trajectories for one observation (interface +
@@ -64,6 +64,7 @@ def run_bench(cfg, steps: int = 6, samples: int = 8, variants: tuple[str, ...] =
         "torch_threads": torch.get_num_threads(),
         "machine": platform.machine(),
         "routing": tp.routing,
+        "compiled": bool(tp.compile),
     }
     t = time.perf_counter()
     _batch(builder, 16, H, W, cfg.seed, cfg.policy.head.horizon)
@@ -76,6 +77,10 @@ def run_bench(cfg, steps: int = 6, samples: int = 8, variants: tuple[str, ...] =
         model = NavVLA(type(bb)(copy.deepcopy(bb.model), bb.processor, bb.path), pc, tp.routing, cfg.backbone, cfg.seed)
         model.train()
         model.r_loss_weight = 0.5
+        if tp.compile:  # as training runs it (the warm-up step below compiles)
+            from aqf.model.compiled import compile_for_training
+
+            compile_for_training(model)
         opt = adamw([p for p in model.parameters() if p.requires_grad], lr=tp.lr)
         models[name] = model
         micro, accum = tp.batch_for(name)

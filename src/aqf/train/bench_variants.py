@@ -18,7 +18,9 @@ Variants (``name``: what changes, and whether it changes the training itself):
   ``aqf probe interface`` does; valid only where the backbone receives no gradient at all);
 * ``compile``: ``torch.compile`` of the interface and the denoiser (not the result);
 * ``compile=all``: ``torch.compile`` of the language model, the fixed-grid vision tower, the
-  interface and the denoiser (not the result);
+  interface and the denoiser (not the result; what ``train.policy.compile`` runs);
+* ``eager``: the step without compiled graphs (``torch.compiler`` stance ``force_eager``; the
+  configured step where ``train.policy.compile`` is off; not the result);
 * ``vision_runner=tower``: the vision tower's own forward (one attention call per window and
   frame) instead of the batched fixed-grid graph (``backbone.vision_runner``; not the result);
 * ``adamw=foreach``: torch's default (unfused) AdamW instead of the fused kernel (not the result);
@@ -52,6 +54,7 @@ VARIANTS = (
     "cached_features",
     "compile",
     "compile=all",
+    "eager",
     "vision_runner=tower",
     "adamw=foreach",
     "encode_rows",
@@ -65,7 +68,7 @@ def _variant(model, name: str, grid: torch.Tensor | None = None):
     threads, draws, routing = torch.get_num_threads(), model.cfg.head.noise_draws, model.routing
     vision = [p for _, p in model.parameter_groups()["vision_encoder"] if p.requires_grad]
     backbone_cfg = model.backbone_cfg
-    compiled = []  # modules whose forward a variant replaced with a compiled one
+    compiled = []  # (module, its instance forward before) for each forward a variant compiled
     micro = None
     try:
         key, _, value = name.partition("=")
@@ -91,13 +94,13 @@ def _variant(model, name: str, grid: torch.Tensor | None = None):
                 encoder = None if grid is None else model.shared_grid_encoder(grid, "cpu")
                 targets += [(encoder, False)] if encoder is not None else []
             for module, dynamic in targets:
+                compiled.append((module, vars(module).get("forward")))  # restored on exit
                 module.forward = torch.compile(module.forward, dynamic=dynamic)
-                compiled.append(module)
         elif key == "vision_runner":
             model.backbone_cfg = dataclasses.replace(backbone_cfg, vision_runner=value)
         elif key == "adamw" and value != "foreach":
             raise ValueError(f"unknown training-step variant '{name}'")
-        elif key not in ("as_configured", "cached_features", "encode_rows", "adamw"):
+        elif key not in ("as_configured", "cached_features", "encode_rows", "adamw", "eager"):
             raise ValueError(f"unknown training-step variant '{name}'")
         yield micro
     finally:
@@ -106,9 +109,11 @@ def _variant(model, name: str, grid: torch.Tensor | None = None):
         for p in vision:
             p.requires_grad_(True)
         model.backbone_cfg = backbone_cfg
-        if compiled:  # drop the compiled instance attributes: the class's forward again
-            for module in compiled:
+        if compiled:  # the forward each module had before (the class's, or a configured compile's)
+            for module, before in compiled:
                 module.__dict__.pop("forward", None)
+                if before is not None:
+                    module.forward = before
             torch._dynamo.reset()
 
 
@@ -123,6 +128,12 @@ def _step_fn(model, name: str, batches: list[dict], max_grad_norm: float, lr: fl
     opt = torch.optim.AdamW(params, lr=lr) if name == "adamw=foreach" else adamw(params, lr=lr)
 
     def step():
+        if name == "eager":
+            with torch.compiler.set_stance("force_eager"):
+                return configured_step()
+        return configured_step()
+
+    def configured_step():
         opt.zero_grad(set_to_none=True)
         todo = make_batches(len(batches[0]["sample_ids"]), len(batches)) if name == "encode_rows" else batches
         for i, b in enumerate(todo):
