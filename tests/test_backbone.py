@@ -125,11 +125,9 @@ def test_the_builders_frame_path_gives_the_processors_values_bit_for_bit(bb):
             return_tensors="pt",
         )
         assert torch.equal(full.input_ids, ref["input_ids"][0]) and torch.equal(full.pixel_values, ref["pixel_values"])
-        # the frame at the processor's size stands for the original (what the encode cache keeps)
+        # the frame at the processor's size gives the original's pixel values (what the encode cache keeps)
         small = sb.processor_frame(rgb)
         assert small.dtype == np.uint8 and small.shape[:2] == tuple(sb._patcher.target_size(*shape[:2]))
-        again = sb.encode(small, task, "veer slightly left")
-        assert torch.equal(again.input_ids, full.input_ids) and torch.equal(again.pixel_values, full.pixel_values)
         assert torch.equal(sb.pixel_values(small), full.pixel_values)
     # cached ids are handed out as copies: editing one encoding leaves the next intact
     rgb = rng.integers(0, 256, (140, 140, 3), dtype=np.uint8)
@@ -410,7 +408,20 @@ def test_lora_adapts_only_the_language_model(bb):
     assert not any("visual" in n for n in trainable)
 
 
-def test_pixel_values_want_a_frame_at_the_processors_size(bb):
+def test_pixel_values_want_a_resized_frame(bb):
     sb = SequenceBuilder(bb.processor, CFG)
-    with pytest.raises(AQFError, match=r"a 200 x 150 frame is not at the processor's size .*resize it first"):
+    with pytest.raises(AQFError, match=r"a 200 x 150 frame does not tile into 28 x 28 patches: pass a resized frame"):
         sb.pixel_values(np.zeros((200, 150, 3), dtype=np.uint8))
+
+
+def test_a_resized_frame_is_patchified_as_the_original_where_resizing_is_not_idempotent(bb):
+    """With min_pixels == max_pixels a resized frame can resize again (56 x 84 -> 28 x 56): the
+    cache's frame is patchified, never resized, so its pixel values stay the processor's."""
+    from aqf.model.processor import build_processor
+
+    proc = build_processor(bb.tokenizer, 3136, 3136)
+    sb = SequenceBuilder(proc, BackboneConfig(min_pixels=3136, max_pixels=3136))
+    rgb = np.random.default_rng(5).integers(0, 256, (40, 80, 3), dtype=np.uint8)
+    small = sb.processor_frame(rgb)
+    assert sb._patcher.target_size(*small.shape[:2]) != small.shape[:2]  # resizing again would move it
+    assert torch.equal(sb.pixel_values(small), sb.encode(rgb, "find the fridge", "turn left").pixel_values)

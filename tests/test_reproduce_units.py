@@ -154,7 +154,7 @@ def test_a_study_recorded_before_a_new_config_field_reopens(tmp_path):
     root = tmp_path / "study"
     open_study(root, {"config": recorded})
     assert open_study(root, {"config": config}) == root
-    config["train"]["policy"]["compile"] = True  # a speed-only setting (aqf.config.SPEED_ONLY_KEYS)
+    config["train"]["policy"]["compile"] = True  # a speed-only setting (aqf.typed_config.SPEED_ONLY_KEYS)
     assert open_study(root, {"config": config}) == root
     config["policy"]["head"]["noise_draws"] = 2
     with pytest.raises(AQFError, match=r"config.policy.head.noise_draws: 8 -> 2"):

@@ -110,7 +110,7 @@ def test_a_training_run_recorded_before_a_new_field_still_resumes():
     changed = json.loads(json.dumps(new))
     changed["config"]["backbone"]["hidden_layer"] = 3
     assert run_differences(old, changed) == ["config.backbone.hidden_layer: 0 -> 3"]
-    # settings that change only speed may differ (aqf.config.SPEED_ONLY_KEYS); the data may not
+    # settings that change only speed may differ (aqf.typed_config.SPEED_ONLY_KEYS); the data may not
     faster = json.loads(json.dumps(new))
     faster["config"]["backbone"]["vision_runner"] = "tower"
     faster["config"]["train"]["policy"]["compile"] = True

@@ -67,27 +67,6 @@ class AQFConfig:
             _set_attr_path(self, derived, _get_attr_path(self, source))
 
 
-# Settings that change how fast a run goes, not what it computes (the same results to float
-# rounding): a training run or a study folder may be resumed with any of them changed.
-SPEED_ONLY_KEYS = ("train.policy.encode_cache_mb", "train.policy.compile", "backbone.vision_runner")
-
-
-def result_differences(old: dict | None, new: dict | None, prefix: str = "config") -> list[str]:
-    """:func:`config_differences` of two config trees (under ``prefix``) that change a result: a
-    field added since ``old`` was recorded, at its schema default, and the :data:`SPEED_ONLY_KEYS`
-    are left out."""
-    speed_only = tuple(f"{prefix}.{k}:" for k in SPEED_ONLY_KEYS)
-    diffs = config_differences(old, new, prefix, config_defaults())
-    return [d for d in diffs if not d.startswith(speed_only)]
-
-
-def config_defaults() -> dict:
-    """The schema's own default values as a config tree (``to_dict(AQFConfig())``): what a field
-    added since a run was recorded holds when no preset or override sets it
-    (:func:`~aqf.run_folder.config_differences`' ``defaults``)."""
-    return to_dict(AQFConfig())
-
-
 def config_dir() -> Path:
     """Directory holding the YAML presets: ``$AQF_CONFIG_DIR`` when set, else the presets shipped inside
     the package (``aqf/configs``, read with :mod:`importlib.resources`, so a wheel install finds them)."""
@@ -217,8 +196,5 @@ __all__ = [
     "packaged_path",
     "merge_trees",
     "read_preset_tree",
-    "SPEED_ONLY_KEYS",
-    "config_defaults",
     "config_differences",
-    "result_differences",
 ]

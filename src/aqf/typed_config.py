@@ -202,6 +202,19 @@ def _coerce(tp: Any, value: Any, key: str) -> Any:
     raise ConfigError(f"config key '{key}' has unsupported type {_type_name(tp)}")
 
 
+# Settings that change how fast a run goes, not what it computes (the same results to float
+# rounding): a training run or a study folder may be resumed with any of them changed.
+SPEED_ONLY_KEYS = ("train.policy.encode_cache_mb", "train.policy.compile", "backbone.vision_runner")
+
+
+def result_differences(old: dict | None, new: dict | None, defaults: dict, prefix: str = "config") -> list[str]:
+    """:func:`config_differences` of two config trees (under ``prefix``) that change a result: a
+    field added since ``old`` was recorded, at its schema default (``defaults``: the tree of
+    ``AQFConfig()``), and the :data:`SPEED_ONLY_KEYS` are left out."""
+    speed_only = tuple(f"{prefix}.{k}:" for k in SPEED_ONLY_KEYS)
+    return [d for d in config_differences(old, new, prefix, defaults) if not d.startswith(speed_only)]
+
+
 def to_dict(cfg: Any) -> dict:
     """Plain nested dict of a config dataclass (for YAML dumps and run records)."""
     return dataclasses.asdict(cfg)
@@ -218,4 +231,13 @@ def dump_yaml(cfg: Any) -> str:
     return yaml.safe_dump(plain(to_dict(cfg)), sort_keys=False)
 
 
-__all__ = ["apply_overrides", "config_differences", "dump_yaml", "from_dict", "parse_override", "to_dict"]
+__all__ = [
+    "SPEED_ONLY_KEYS",
+    "apply_overrides",
+    "config_differences",
+    "dump_yaml",
+    "from_dict",
+    "parse_override",
+    "result_differences",
+    "to_dict",
+]

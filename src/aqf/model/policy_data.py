@@ -82,10 +82,10 @@ class PolicyDataset(Dataset):
         actions = np.asarray(row["actions"], dtype=np.float32)
         if not np.isfinite(actions).all():
             raise DatasetFileError(f"row {i} (episode {row['episode_id']}) has non-finite actions")
-        frame = self.builder.processor_frame(frame_array(row["image"]))
+        image = frame_array(row["image"])
         return {
-            "frame": frame,
-            "encoded": self.builder.encode(frame, row["task"], row["instruction"]),
+            "frame": self.builder.processor_frame(image),
+            "encoded": self.builder.encode(image, row["task"], row["instruction"]),
             "actions": torch.from_numpy(actions),
             "mask": torch.tensor(row["mask"], dtype=torch.bool),
             "progress": torch.tensor(row["progress"], dtype=torch.float32),

@@ -120,9 +120,10 @@ class FramePatcher:
         return self.patchify(self.resize(frame))
 
     def resize(self, frame: np.ndarray) -> np.ndarray:
-        """``frame`` (H, W, 3) uint8 at the processor's size (the frame itself where it fits). A
-        resized frame resizes to itself, so it stands for the original: its pixel values are the
-        original's, from a tenth of their bytes (what a cache of encoded rows keeps)."""
+        """``frame`` (H, W, 3) uint8 at the processor's size (the frame itself where it fits):
+        :meth:`patchify` of it gives the original's pixel values, from a tenth of their bytes (what
+        a cache of encoded rows keeps). Not idempotent in general (with ``min_pixels ==
+        max_pixels`` a resized frame can resize again), so it is patchified, never resized again."""
         from PIL import Image
 
         H, W = self.target_size(*frame.shape[:2])
@@ -132,12 +133,11 @@ class FramePatcher:
         return frame
 
     def patchify(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pixel values and grid (as :meth:`__call__`) of a frame already at the processor's size."""
+        """Pixel values and grid (as :meth:`__call__`) of a frame that :meth:`resize` returned."""
         H, W = frame.shape[:2]
-        if self.target_size(H, W) != (H, W):
-            raise AQFError(
-                f"a {H} x {W} frame is not at the processor's size {self.target_size(H, W)}: resize it first"
-            )
+        unit = self.patch * self.merge
+        if H % unit or W % unit:
+            raise AQFError(f"a {H} x {W} frame does not tile into {unit} x {unit} patches: pass a resized frame")
         p, m, t = self.patch, self.merge, self.temporal
         image = np.stack([self.lut[c][frame[:, :, c]] for c in range(3)])  # (C, H, W) float32
         gh, gw = H // p, W // p

@@ -50,9 +50,9 @@ class SequenceBuilder:
         self._token_ids: dict[tuple[str, int], tuple[torch.Tensor, torch.Tensor]] = {}
 
     def processor_frame(self, image) -> np.ndarray:
-        """The (H, W, 3) uint8 frame at the image processor's size: encoding it gives the same
-        sequence, bit for bit, as encoding ``image`` (a cache keeps it instead of the pixel values,
-        a tenth of their bytes; :meth:`pixel_values` expands it)."""
+        """The (H, W, 3) uint8 frame at the image processor's size, whose :meth:`pixel_values` are
+        those of encoding ``image``, bit for bit (a cache keeps it instead of the pixel values, a
+        tenth of their bytes)."""
         return self._patcher.resize(check_image(image))
 
     def pixel_values(self, frame: np.ndarray) -> torch.Tensor:

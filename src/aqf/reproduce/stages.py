@@ -66,9 +66,10 @@ def open_study(root: str | Path, identity: dict, force: bool = False) -> Path:
 
 
 def _config_only(old: dict, identity: dict) -> list[str]:
-    from aqf.config import result_differences
+    from aqf.config import AQFConfig
+    from aqf.typed_config import result_differences, to_dict
 
-    return result_differences(old.get("config"), identity.get("config"))
+    return result_differences(old.get("config"), identity.get("config"), to_dict(AQFConfig()))
 
 
 def read_state(root: str | Path) -> dict:

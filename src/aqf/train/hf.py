@@ -116,11 +116,12 @@ def run_folder(out: Path, record: str = "run.json", what: str = "a run") -> RunF
 def run_differences(old: dict, new: dict) -> list[str]:
     """The config and data differences that forbid continuing a run; a longer or shorter run may
     continue the same one (the LR schedule then follows the new length), and neither the settings
-    that change only speed (:data:`aqf.config.SPEED_ONLY_KEYS`) nor a config field added since the
-    old record, at its default, is a difference (:func:`aqf.config.result_differences`)."""
-    from aqf.config import result_differences
+    that change only speed (:data:`aqf.typed_config.SPEED_ONLY_KEYS`) nor a config field added since
+    the old record, at its default, is a difference (:func:`aqf.typed_config.result_differences`)."""
+    from aqf.config import AQFConfig
+    from aqf.typed_config import result_differences, to_dict
 
-    diffs = result_differences(old.get("config"), new.get("config"))
+    diffs = result_differences(old.get("config"), new.get("config"), to_dict(AQFConfig()))
     diffs += config_differences(
         {k: v for k, v in old.items() if k != "config"}, {k: v for k, v in new.items() if k != "config"}
     )
