@@ -8,6 +8,8 @@ STAMP := $(VENV)/.stamp-install
 # Debian packages for offscreen MuJoCo rendering: EGL (Mesa) first, OSMesa as the fallback.
 GL_DEBS := libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6
 DEMO_OUT ?= runs/demo
+# independent stages side by side (2 processes x 1 torch thread on a 2-core CPU: docs/measured.md)
+DEMO_JOBS ?= 2
 
 .PHONY: setup system-deps demo test test-slow test-openpi test-lerobot lint format bench docs clean
 
@@ -37,7 +39,7 @@ $(STAMP): pyproject.toml constraints.txt
 
 # The main job: the whole study at the tiny preset (resumable: rerunning continues an interrupted run).
 demo: setup
-	$(VENV)/bin/aqf reproduce --preset tiny --out $(DEMO_OUT)
+	$(VENV)/bin/aqf reproduce --preset tiny --out $(DEMO_OUT) --jobs $(DEMO_JOBS)
 
 test: setup
 	$(VENV)/bin/python -m pytest -n 2 -q

@@ -26,9 +26,9 @@ def killed_in(body):
     return run
 
 
-def run_stages_killed_in(root, plan, echo=print):
+def run_stages_killed_in(root, plan, echo=print, **kw):
     plan = [dataclasses.replace(st, run=killed_in(st.run)) if st.key == key else st for st in plan]
-    return run_stages(root, plan, echo)
+    return run_stages(root, plan, echo, **kw)
 
 
 stages.run_stages = run_stages_killed_in

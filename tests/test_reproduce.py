@@ -113,6 +113,7 @@ def study(reference, tmp_path_factory):
 def test_killed_run_resumes_where_it_stopped(study):
     out, at_kill, stdouts = study
     assert [t.split("/")[0] for t in at_kill] == [
+        "vision",
         "data",
         "backbone",
         "train",
@@ -157,6 +158,33 @@ def test_killed_run_equals_the_uninterrupted_one(study, reference):
     ref, got = _result_files(reference), _result_files(out)
     assert ref.keys() == got.keys() and len(ref) > 50
     assert [k for k in ref if ref[k] != got[k]] == []
+
+
+def test_a_study_with_jobs_2_completes_like_the_sequential_one(reference, tmp_path):
+    """--jobs 2: every stage in its own process, two at a time; the same stages, result files and
+    (to rounding: threads change the order of sums) the same weights as the run without it."""
+    import torch
+    from safetensors.torch import load_file
+
+    out = tmp_path / "study"
+    done = _aqf(_cmd(out) + ["--jobs", "2"])
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert "stages complete" in done.stdout and "up to 2 at once" in done.stdout
+    state, ref_state = _state(out), _state(reference)
+    assert state.keys() == ref_state.keys() and all(v["complete"] for v in state.values())
+    for key in state:  # each stage ran in its own process, with its log
+        assert (out / "logs" / "stages" / (key.replace("/", "__") + ".log")).is_file(), key
+    weights = sorted(
+        str(p.relative_to(reference)) for p in reference.rglob("*.safetensors") if "checkpoints" not in p.parts
+    )
+    assert weights == sorted(
+        str(p.relative_to(out)) for p in out.rglob("*.safetensors") if "checkpoints" not in p.parts
+    )
+    for rel in weights:
+        a, b = load_file(reference / rel), load_file(out / rel)
+        assert a.keys() == b.keys() and all(torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-4) for k in a), rel
+    assert _result_files(out).keys() == _result_files(reference).keys()
+    assert (out / "report.md").is_file() and (out / "report.html").is_file()
 
 
 def _step_losses(run: Path) -> dict[int, float]:

@@ -58,7 +58,7 @@ def test_run_plan_default_and_full():
 def test_stage_keys_cover_every_step_of_the_study(tmp_path):
     study = Study.create("tiny", tmp_path / "s", ["reproduce.seeds=2"])
     keys = [s.key for s in plan(study)]
-    assert keys[:4] == ["data/train", "data/val", "data/shifted", "backbone"] and keys[-1] == "report"
+    assert keys[:5] == ["vision", "data/train", "data/val", "data/shifted", "backbone"] and keys[-1] == "report"
     for seed in (0, 1):
         assert f"train/seed{seed}/action_qformer-full_update" in keys and f"analysis/seed{seed}" in keys
         assert f"closed_loop/seed{seed}/direct_fusion-full_update" in keys
@@ -74,13 +74,21 @@ def test_stage_keys_cover_every_step_of_the_study(tmp_path):
     assert "backbone" not in [s.key for s in plan(Study.create("tiny", tmp_path / "p", ["reproduce.backbone_steps=0"]))]
     # the backbone stage's phase 1 runs at the study's scale: the tiny demo's 600 vision steps, or none
     assert study.cfg.train.vision.steps == 600 == study.backbone_config().train.vision.steps
-    backbone = next(s for s in plan(study) if s.key == "backbone")
-    assert "vision tower (600 steps)" in backbone.title
+    by_key = {s.key: s for s in plan(study)}
+    assert "vision tower (600 steps on" in by_key["vision"].title and "VL-pretrain" in by_key["backbone"].title
+    # what --jobs may run side by side: the tower's own frames beside the data; a policy after the
+    # backbone, its evaluations after it; the tables, analysis and report after everything before
+    assert by_key["vision"].needs == () and by_key["data/shifted"].needs == ()
+    assert set(by_key["backbone"].needs) == {"vision", "data/train", "data/val", "data/shifted"}
+    assert "backbone" in by_key["train/seed1/direct_fusion-full_update"].needs
+    assert by_key["probes/seed0/action_qformer-full_update"].needs == ("train/seed0/action_qformer-full_update",)
+    assert "train/seed0/direct_fusion-full_update" in by_key["open_loop/seed0/direct_fusion-full_update"].needs
+    assert by_key["compare/seed0"].needs is None and by_key["report"].needs is None
     # without phase 1 the tiny preset's frozen tower would stay random: refused before any stage
     with pytest.raises(ConfigError, match="randomly initialised"):
         plan(Study.create("tiny", tmp_path / "q", ["reproduce.vision_steps=0"]))
     no_vision = Study.create("tiny", tmp_path / "q", ["reproduce.vision_steps=0", "train.backbone.vision_lr_scale=0.1"])
-    assert "vision" not in next(s for s in plan(no_vision) if s.key == "backbone").title
+    assert "vision" not in [s.key for s in plan(no_vision)]
     study_scale = Study.create("study", tmp_path / "r")
     assert study_scale.backbone_config().train.vision.steps == 2000 == study_scale.cfg.train.vision.steps
     pc = study.policy_config(1, run_specs(False)[1])

@@ -43,6 +43,17 @@ def _data_stage(study: Study, split: str, n: int):
     return run
 
 
+def _vision_stage(study: Study):
+    def run() -> dict:
+        from aqf.train.pretrain_vision import pretrain_vision
+
+        # the folder the backbone stage's phase 1 uses: it finds the tower finished and reuses it
+        m = pretrain_vision(study.root / "backbone" / "vision", study.backbone_config())
+        return {k: m.get(k) for k in ("steps", "train_seconds", "render_seconds")}
+
+    return run
+
+
 def _backbone_stage(study: Study):
     def run() -> dict:
         from aqf.train.pretrain_backbone import pretrain_backbone
@@ -182,9 +193,12 @@ def plan(study: Study) -> list[Stage]:
             f"generate the {split} data split ({n} episodes)",
             _data_stage(study, split, n),
             0.5 * n + 3,
+            needs=(),
         )
         for split, n in (("train", rc.train_episodes), ("val", rc.val_episodes), ("shifted", rc.shifted_episodes))
     ]
+    data_keys = tuple(s.key for s in stages)
+    trained_from = data_keys
     if rc.backbone_steps != 0:
         steps = rc.backbone_steps or cfg.train.backbone.steps
         bcfg = study.backbone_config()
@@ -192,14 +206,28 @@ def plan(study: Study) -> list[Stage]:
         vc = bcfg.train.vision
         vision = vc.steps_for(cfg.backbone.source)
         frames = (vc.scenes + 2 * vc.eval_scenes) * vc.views_per_scene if vision else 0
-        what = f"VL-pretrain the backbone ({steps} steps)"
         if vision:
-            what = f"pretrain the vision tower ({vision} steps), then VL-pretrain the backbone ({steps} steps)"
-        # measured on the 2-core CPU: ~0.3 s per vision step (batch 32), ~18 ms per rendered frame, a VL
-        # example ~19 ms with the tower frozen and ~30 ms with it training
+            # phase 1 renders its own frames (no data split), so it runs beside the data stages
+            # under --jobs; the backbone stage then reuses its finished folder. Measured on the
+            # 2-core CPU: ~0.3 s per vision step (batch 32), ~18 ms per rendered frame
+            stages.insert(
+                0,
+                Stage(
+                    "vision",
+                    f"pretrain the vision tower ({vision} steps on {frames} rendered frames)",
+                    _vision_stage(study),
+                    0.3 * vision + 0.018 * frames + 10,
+                    needs=(),
+                ),
+            )
+        # a VL example ~19 ms with the tower frozen and ~30 ms with it training
         pc = bcfg.train.backbone
         vl = steps * pc.batch_size * (0.019 if pc.vision_lr_scale == 0 else 0.03)
-        stages.append(Stage("backbone", what, _backbone_stage(study), vl + 0.3 * vision + 0.018 * frames + 20))
+        needs = data_keys + (("vision",) if vision else ())
+        stages.append(
+            Stage("backbone", f"VL-pretrain the backbone ({steps} steps)", _backbone_stage(study), vl + 20, needs=needs)
+        )
+        trained_from = ("data/train", "data/val", "backbone")
     ev = study.eval_overrides()
     probe_cfg = load_config(study.preset, study.overrides + ev).eval
     cl = probe_cfg.closed_loop
@@ -213,6 +241,7 @@ def plan(study: Study) -> list[Stage]:
                     f"train {spec.name} (seed {seed}, {study.policy_steps} steps)",
                     _train_stage(study, seed, spec),
                     0.6 * study.policy_steps + 15,
+                    needs=trained_from,
                 )
             )
         # every policy's open-loop report on the whole val split (training reports its first
@@ -224,6 +253,7 @@ def plan(study: Study) -> list[Stage]:
                     f"open-loop report of {spec.name} on every val row (seed {seed})",
                     _open_loop_stage(study, seed, spec),
                     11 * rc.val_episodes * 0.05 + 10,
+                    needs=(f"train/seed{seed}/{spec.name}", "data/train", "data/val"),
                 )
             )
         # the probes first (minutes), then the closed loop (the longest evaluation): a study cut short
@@ -237,6 +267,7 @@ def plan(study: Study) -> list[Stage]:
                     f"fixed-instruction probes of {spec.name} (seed {seed})",
                     _probe_stage(study, seed, spec),
                     pr_cost,
+                    needs=(f"train/seed{seed}/{spec.name}",),
                 )
             )
         for spec in study.evaluated():
@@ -246,6 +277,7 @@ def plan(study: Study) -> list[Stage]:
                     f"closed-loop evaluation of {spec.name} (seed {seed})",
                     _closed_loop_stage(study, seed, spec),
                     cl_cost,
+                    needs=(f"train/seed{seed}/{spec.name}",),
                 )
             )
         stages.append(Stage(f"compare/seed{seed}", f"comparison tables (seed {seed})", _compare_stage(study, seed), 5))

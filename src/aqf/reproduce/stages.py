@@ -29,13 +29,15 @@ class Stage:
     ``cost`` is the expected wall time in seconds (only for the ETA); ``run`` does the work and
     returns a small JSON-able summary kept in the state file. ``refresh``: run again, though
     complete, when a stage before it ran in this invocation (the report of a resumed study that
-    gained stages)."""
+    gained stages). ``needs``: the keys of the stages whose outputs it reads (``None``: every stage
+    before it); only ``aqf reproduce --jobs N`` uses it, to run stages side by side."""
 
     key: str
     title: str
     run: Callable[[], dict | None]
     cost: float = 1.0
     refresh: bool = False
+    needs: tuple[str, ...] | None = None
 
 
 def _now() -> str:
@@ -77,16 +79,40 @@ def read_state(root: str | Path) -> dict:
     return read_json(f, "move the study folder aside or choose a new --out") if f.is_file() else {"stages": {}}
 
 
-def _fmt(seconds: float) -> str:
+def fmt_seconds(seconds: float) -> str:
+    """``m:ss``, or ``h:mm:ss`` from an hour."""
     s = int(round(seconds))
     return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
 
 
-def run_stages(root: str | Path, stages: list[Stage], echo: Callable[[str], None] = print) -> dict:
+def record_stage(root: Path, state: dict, stage: Stage, seconds: float, summary: dict) -> None:
+    """Marks ``stage`` complete in ``state`` and writes the state file (atomically)."""
+    state.setdefault("stages", {})[stage.key] = {
+        "complete": True,
+        "title": stage.title,
+        "seconds": round(seconds, 1),
+        "finished": _now(),
+        "summary": summary,
+    }
+    atomic_write_json(root / STATE_FILE, state)
+
+
+def run_stages(
+    root: str | Path,
+    stages: list[Stage],
+    echo: Callable[[str], None] = print,
+    jobs: int = 1,
+    worker: Callable[[str, Path], list[str]] | None = None,
+) -> dict:
     """Runs the stages in order, skipping complete ones; returns the final state.
 
     Prints one line per stage with the elapsed time and an ETA; the ETA scales the remaining
-    stages' expected cost by how fast the stages of this run went so far."""
+    stages' expected cost by how fast the stages of this run went so far.
+
+    ``jobs`` > 1 runs up to that many stages at once, each in its own process started from
+    ``worker(key, summary_path)`` (the command line that runs stage ``key`` and writes its summary
+    there), a stage starting once the stages it ``needs`` are complete
+    (:func:`aqf.reproduce.lanes.run_in_lanes`)."""
     root = Path(root)
     keys = [s.key for s in stages]
     if len(set(keys)) != len(keys):
@@ -101,28 +127,29 @@ def run_stages(root: str | Path, stages: list[Stage], echo: Callable[[str], None
     skipped = len(stages) - len(todo)
     if skipped:
         echo(f"resuming: {skipped} of {len(stages)} stages are complete and skipped")
+    if jobs > 1 and todo:
+        if worker is None:
+            raise AQFError("internal error: jobs > 1 needs a worker command for the stages")
+        from aqf.reproduce.lanes import run_in_lanes
+
+        t_run = run_in_lanes(root, stages, todo, state, jobs, worker, echo)
+        echo(f"all {len(stages)} stages complete ({fmt_seconds(t_run)} in this run, up to {jobs} at once)")
+        return state
     t_run, cost_run = 0.0, 0.0
     for i, st in enumerate(todo):
         n = skipped + i + 1
         remaining = sum(s.cost for s in todo[i:])
         speed = t_run / cost_run if cost_run > 0 else 1.0
-        eta = f", ETA {_fmt(remaining * speed)}" if i else f", expected ~{_fmt(remaining)}"
-        echo(f"[{n}/{len(stages)}] {st.title} (elapsed {_fmt(t_run)}{eta})")
+        eta = f", ETA {fmt_seconds(remaining * speed)}" if i else f", expected ~{fmt_seconds(remaining)}"
+        echo(f"[{n}/{len(stages)}] {st.title} (elapsed {fmt_seconds(t_run)}{eta})")
         t0 = time.time()
         summary = st.run() or {}
         dt = time.time() - t0
         t_run += dt
         cost_run += st.cost
-        done[st.key] = {
-            "complete": True,
-            "title": st.title,
-            "seconds": round(dt, 1),
-            "finished": _now(),
-            "summary": summary,
-        }
-        atomic_write_json(root / STATE_FILE, state)
-    echo(f"all {len(stages)} stages complete ({_fmt(t_run)} in this run)")
+        record_stage(root, state, st, dt, summary)
+    echo(f"all {len(stages)} stages complete ({fmt_seconds(t_run)} in this run)")
     return state
 
 
-__all__ = ["Stage", "open_study", "read_state", "run_stages", "STUDY_FILE", "STATE_FILE"]
+__all__ = ["Stage", "open_study", "read_state", "record_stage", "run_stages", "fmt_seconds", "STUDY_FILE", "STATE_FILE"]
