@@ -184,7 +184,12 @@ def test_a_study_with_jobs_2_completes_like_the_sequential_one(reference, tmp_pa
         a, b = load_file(reference / rel), load_file(out / rel)
         assert a.keys() == b.keys() and all(torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-4) for k in a), rel
     assert _result_files(out).keys() == _result_files(reference).keys()
-    assert (out / "report.md").is_file() and (out / "report.html").is_file()
+    report = (out / "report.md").read_text()
+    assert (out / "report.html").is_file() and "(up to 2 stages ran at once, `--jobs 2`)" in report
+    runs = json.loads((out / "stages.json").read_text())["runs"]
+    assert (
+        len(runs) == 1 and runs[0]["jobs"] == 2 and 0 < runs[0]["seconds"] < sum(v["seconds"] for v in state.values())
+    )
 
 
 def _step_losses(run: Path) -> dict[int, float]:

@@ -114,6 +114,8 @@ def test_stage_runner_skips_complete_stages_and_never_marks_a_failed_one(tmp_pat
     stages[1] = Stage("b", "B", ok("b"))
     run_stages(tmp_path, stages, echo=lines.append)
     assert ran == ["a", "b", "c"] and "1 of 3 stages are complete" in lines[0]
+    runs = read_state(tmp_path)["runs"]  # each run's wall time, the killed one's up to its last stage
+    assert [r["jobs"] for r in runs] == [1, 1] and all(r["seconds"] >= 0 and r["started"] for r in runs)
     assert set(json.loads((tmp_path / STATE_FILE).read_text())["stages"]) == {"a", "b", "c"}
 
 

@@ -15,6 +15,20 @@ def setup_section(doc: MarkdownDoc, study: Study, state: dict) -> None:
     hw = hardware()
     stages = state.get("stages", {})
     total = sum(v.get("seconds", 0) for v in stages.values())
+    runs = state.get("runs", [])
+    if runs:  # studies of earlier releases recorded only the stages' own times
+        jobs = max(r.get("jobs", 1) for r in runs)
+        wall = (
+            f"- **Wall time**: {format_seconds(sum(r.get('seconds', 0) for r in runs))} in "
+            f"{len(runs)} run{'s' if len(runs) > 1 else ''} of `aqf reproduce` (set-up not included); "
+            f"the stages' own times sum to {format_seconds(total)}"
+            + (f" (up to {jobs} stages ran at once, `--jobs {jobs}`)." if jobs > 1 else ".")
+        )
+    else:
+        wall = (
+            f"- **Wall time of the stages**: {format_seconds(total)} in total "
+            "(summed over runs of the study, set-up not included)."
+        )
     doc.add(
         f"## 2. {SECTIONS[1]}",
         "",
@@ -24,8 +38,7 @@ def setup_section(doc: MarkdownDoc, study: Study, state: dict) -> None:
         + ("full study (all routings and the AQF ablations)." if rc.full else "default study."),
         f"- **Hardware**: {hw['cpu']}, {hw['cores']} cores, {hw['memory_gib']} GiB; accelerator: {hw['accelerator']}; "
         f"Python {hw['python']}, torch {hw['torch']}.",
-        f"- **Wall time of the stages**: {format_seconds(total)} in total "
-        "(summed over runs of the study, set-up not included).",
+        wall,
         "",
     )
     ev = study.policy_config(study.seeds[0], study.specs[0])

@@ -86,7 +86,11 @@ def fmt_seconds(seconds: float) -> str:
 
 
 def record_stage(root: Path, state: dict, stage: Stage, seconds: float, summary: dict) -> None:
-    """Marks ``stage`` complete in ``state`` and writes the state file (atomically)."""
+    """Marks ``stage`` complete in ``state`` and writes the state file (atomically); the wall time
+    of this run of the stages (``state["runs"][-1]``) is brought up to now."""
+    runs = state.get("runs")
+    if runs and "started_unix" in runs[-1]:
+        runs[-1]["seconds"] = round(time.time() - runs[-1]["started_unix"], 1)
     state.setdefault("stages", {})[stage.key] = {
         "complete": True,
         "title": stage.title,
@@ -125,6 +129,10 @@ def run_stages(
             todo.append(s)
             ran = True
     skipped = len(stages) - len(todo)
+    if todo:  # this run's wall time (stages side by side under --jobs sum to more than it)
+        state.setdefault("runs", []).append(
+            {"started": _now(), "started_unix": time.time(), "jobs": jobs, "seconds": 0.0}
+        )
     if skipped:
         echo(f"resuming: {skipped} of {len(stages)} stages are complete and skipped")
     if jobs > 1 and todo:
