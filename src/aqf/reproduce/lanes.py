@@ -20,6 +20,7 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Callable
@@ -36,13 +37,19 @@ def stage_log_name(key: str) -> str:
     return key.replace("/", "__")
 
 
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+def _die_with_parent_hook():
+    """A function for ``Popen(preexec_fn=...)`` that makes the child die with this process
+    (Linux's PR_SET_PDEATHSIG), or None elsewhere. libc is loaded here, in the parent, so that
+    between fork and exec the child only makes the one C call (nothing to import or lock)."""
+    if not sys.platform.startswith("linux"):
+        return None  # an orphaned worker finishes its stage (its outputs are written atomically)
     try:
         import ctypes
 
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass  # not Linux: an orphaned worker finishes its stage (its outputs are written atomically)
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):  # pragma: no cover - a libc without prctl
+        return None
+    return lambda: prctl(1, signal.SIGKILL)  # 1 = PR_SET_PDEATHSIG
 
 
 def _cores() -> int:
@@ -113,6 +120,7 @@ def run_in_lanes(
     (root / LOG_DIR).mkdir(parents=True, exist_ok=True)
     pending, running = list(todo), []
     cores, failed, alone = _cores(), None, _alone(stages, needs)
+    hook = _die_with_parent_hook()
     t_stages, cost_done, t_start = 0.0, 0.0, time.time()
     try:
         while pending or running:
@@ -121,7 +129,7 @@ def run_in_lanes(
                 st = ready.pop(0)
                 pending.remove(st)
                 threads = cores if st.key in alone else max(1, cores // jobs)
-                running.append(_launch(root, st, worker, threads, number[st.key]))
+                running.append(_launch(root, st, worker, threads, number[st.key], hook))
                 log = running[-1].log.relative_to(root)
                 echo(
                     f"[{number[st.key]}/{len(stages)}] {st.title}: started "
@@ -172,7 +180,7 @@ def run_in_lanes(
     return t_stages
 
 
-def _launch(root: Path, stage: Stage, worker, threads: int, n: int) -> _Running:
+def _launch(root: Path, stage: Stage, worker, threads: int, n: int, preexec) -> _Running:
     name = stage_log_name(stage.key)
     log, summary = root / LOG_DIR / f"{name}.log", root / LOG_DIR / f"{name}.summary.json"
     summary.unlink(missing_ok=True)  # a summary left by a worker of a killed run is not this run's
@@ -186,7 +194,7 @@ def _launch(root: Path, stage: Stage, worker, threads: int, n: int) -> _Running:
         stderr=subprocess.STDOUT,
         stdin=subprocess.DEVNULL,
         env=env,
-        preexec_fn=_die_with_parent if os.name == "posix" else None,
+        preexec_fn=preexec,
     )
     return _Running(stage, proc, log, summary, log_file, n)
 
