@@ -22,8 +22,9 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import IO, Callable
 
 from aqf.errors import AQFError
 from aqf.io import read_json
@@ -94,10 +95,17 @@ def _tail(path: Path, lines: int = 15) -> str:
     return "\n".join([line for line in text.splitlines() if line.strip()][-lines:])
 
 
+@dataclass
 class _Running:
-    def __init__(self, stage: Stage, proc: subprocess.Popen, log: Path, summary: Path, log_file, n: int):
-        self.stage, self.proc, self.log, self.summary, self.log_file, self.n = stage, proc, log, summary, log_file, n
-        self.t0 = time.time()
+    """A stage's worker process: its log (open for the worker's output) and summary file."""
+
+    stage: Stage
+    proc: subprocess.Popen
+    log: Path
+    summary: Path
+    log_file: IO[str]
+    n: int  # the stage's number in the plan
+    t0: float = field(default_factory=time.time)
 
 
 def run_in_lanes(
