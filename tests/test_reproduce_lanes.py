@@ -106,6 +106,22 @@ def test_a_failed_stage_stops_new_starts_keeps_the_finished_ones_and_a_rerun_res
     assert log.count("===== ") == 2 and "boom-marker" in log  # the failed attempt's log is kept
 
 
+def test_threads_follow_from_the_plan(tmp_path):
+    """On the tiny study's plan with 4 cores and --jobs 2: the vision tower's phase 1 runs beside the
+    data splits only (their work runs in worker processes), so it keeps every core; so does every
+    stage nothing can run beside; the policies' stages share."""
+    from aqf.reproduce.pipeline import Study, plan
+
+    stages = plan(Study.create("tiny", tmp_path / "s"))
+    threads = lanes._threads(stages, lanes._needs(stages), cores=4, jobs=2)
+    assert threads["vision"] == 4 and threads["backbone"] == 4 and threads["data/train"] == 2
+    assert (
+        threads["train/seed0/direct_fusion-full_update"] == 2 == threads["closed_loop/seed0/action_qformer-full_update"]
+    )
+    assert threads["compare/seed0"] == threads["analysis/seed0"] == threads["report"] == 4
+    assert lanes._threads(stages, lanes._needs(stages), cores=1, jobs=2)["train/seed0/direct_fusion-full_update"] == 1
+
+
 def test_a_stage_that_needs_one_planned_after_it_is_an_internal_error(tmp_path):
     stages = [Stage("a", "A", _noop, needs=("b",)), Stage("b", "B", _noop, needs=())]
     with pytest.raises(AQFError, match="needs \\['b'\\], which are not planned before it"):

@@ -4,9 +4,10 @@ Each stage runs in its own process (the worker command line: ``aqf reproduce ...
 so two trainings share the CPU's cores instead of one using them all: on the 2-core machine two
 1-thread policy trainings finished in 108 s where one 2-thread training took 71-86 s (1.5x the
 throughput; docs/measured.md). A stage starts once the stages it ``needs`` are complete; it gets
-``cores // jobs`` torch threads, or every core where the plan lets nothing run beside it (every
-other stage comes before or after it: the backbone stage, the tables, the analysis, the report).
-The threads follow from the plan, not from timing, so the same study and ``--jobs`` reproduce the
+``cores // jobs`` torch threads where the plan lets a stage that computes in torch's threads run
+beside it, else every core (the backbone stage, the tables, the analysis, the report; the vision
+tower's phase 1, beside which only the data splits run, in worker processes of their own). The
+threads follow from the plan, not from timing, so the same study and ``--jobs`` reproduce the
 same numbers. Only this parent process writes the state file:
 a worker writes its summary to its own file and the parent records the stage after the worker
 exited cleanly, so a killed run repeats only the stages that were running (each resumes inside,
@@ -72,9 +73,9 @@ def _needs(stages: list[Stage]) -> dict[str, tuple[str, ...]]:
     return out
 
 
-def _alone(stages: list[Stage], needs: dict[str, tuple[str, ...]]) -> set[str]:
-    """The stages that no schedule runs beside another: every other stage is one they need
-    (transitively) or one that needs them."""
+def _threads(stages: list[Stage], needs: dict[str, tuple[str, ...]], cores: int, jobs: int) -> dict[str, int]:
+    """Each stage's torch threads: ``cores // jobs`` where some stage that computes in torch's
+    threads can run beside it (neither needs the other, directly or not), else ``cores``."""
     before: dict[str, set[str]] = {}
     for s in stages:
         before[s.key] = set(needs[s.key]).union(*(before[k] for k in needs[s.key]))
@@ -82,8 +83,9 @@ def _alone(stages: list[Stage], needs: dict[str, tuple[str, ...]]) -> set[str]:
     for k, ancestors in before.items():
         for a in ancestors:
             after[a].add(k)
-    keys = set(before)
-    return {k for k in keys if before[k] | after[k] | {k} == keys}
+    torch_keys = {s.key for s in stages if s.torch_threads}
+    share = max(1, cores // jobs)
+    return {k: share if torch_keys - before[k] - after[k] - {k} else cores for k in before}
 
 
 def _tail(path: Path, lines: int = 15) -> str:
@@ -127,7 +129,7 @@ def run_in_lanes(
     number = {s.key: i + 1 for i, s in enumerate(stages)}
     (root / LOG_DIR).mkdir(parents=True, exist_ok=True)
     pending, running = list(todo), []
-    cores, failed, alone = _cores(), None, _alone(stages, needs)
+    failed, threads_of = None, _threads(stages, needs, _cores(), jobs)
     hook = _die_with_parent_hook()
     t_stages, cost_done, t_start = 0.0, 0.0, time.time()
     try:
@@ -136,7 +138,7 @@ def run_in_lanes(
             while ready and len(running) < jobs:
                 st = ready.pop(0)
                 pending.remove(st)
-                threads = cores if st.key in alone else max(1, cores // jobs)
+                threads = threads_of[st.key]
                 running.append(_launch(root, st, worker, threads, number[st.key], hook))
                 log = running[-1].log.relative_to(root)
                 echo(
