@@ -237,6 +237,16 @@ def test_compiling_for_training_patches_the_step_modules_and_restores_them(bb):
     assert not any("forward" in vars(m) for m in (lm, model.interface, model.head.denoiser))
     assert model.shared_grid_tower.prepare is None
     assert set(model.state_dict()) == set(fresh(bb, "full_update").state_dict())  # checkpoints unchanged
+    # an encoder built before the call is compiled too; restore gives back the forward before it
+    encoder = model.shared_grid_encoder(make_batch(bb)["image_grid_thw"], "cpu")
+    assert encoder is not None and model.shared_grid_tower.encoders() == [encoder]
+    marker = model.interface.forward
+    model.interface.forward = marker
+    names, restore = compile_for_training(model)
+    assert "forward" in vars(encoder) and model.interface.forward is not marker
+    restore()
+    assert "forward" not in vars(encoder) and model.interface.forward is marker
+    del model.interface.forward
 
 
 def test_a_failed_compilation_warns_once_and_trains_eager(bb, monkeypatch):

@@ -44,14 +44,15 @@ def compile_in_place(module: torch.nn.Module, name: str, dynamic: bool | None) -
 def compile_for_training(model) -> tuple[list[str], Callable[[], None]]:
     """Compiles ``model``'s (a :class:`~aqf.model.modeling_vla.NavVLA`) language model, interface,
     denoiser and fixed-grid vision tower in place (see the module docstring). Returns the names of
-    the parts compiled and a function that makes them eager again (e.g. before an evaluation,
-    whose gradient-free shapes would compile graphs of their own)."""
-    modules: list[torch.nn.Module] = []
+    the parts compiled and a function that gives them back the forward they had before the call
+    (eager, e.g. before an evaluation, whose gradient-free shapes would compile graphs of their
+    own). Fixed-grid encoders built before the call are compiled too."""
+    saved: list[tuple[torch.nn.Module, Callable | None]] = []  # each module's instance forward before
     names: list[str] = []
 
     def add(module: torch.nn.Module, name: str, dynamic: bool) -> None:
+        saved.append((module, vars(module).get("forward")))
         compile_in_place(module, name, dynamic)
-        modules.append(module)
 
     holder = next(
         (m for m in model.backbone.modules() if isinstance(getattr(m, "language_model", None), torch.nn.Module)), None
@@ -63,14 +64,19 @@ def compile_for_training(model) -> tuple[list[str], Callable[[], None]]:
     add(model.head.denoiser, "denoiser", False)
     names += ["interface", "denoiser"]
     tower = model.shared_grid_tower
-    if tower is not None:  # its encoders are built at the first batch of a grid
-        tower.prepare = lambda encoder: add(encoder, "fixed-grid vision tower", False)
+    prepare_before = None if tower is None else tower.prepare
+    if tower is not None:
+        for encoder in tower.encoders():  # built before this call
+            add(encoder, "fixed-grid vision tower", False)
+        tower.prepare = lambda encoder: add(encoder, "fixed-grid vision tower", False)  # built later
         names.append("fixed-grid vision tower")
 
     def restore() -> None:
         if tower is not None:
-            tower.prepare = None
-        for module in modules:
-            module.__dict__.pop("forward", None)  # the class's forward again
+            tower.prepare = prepare_before
+        for module, before in reversed(saved):
+            module.__dict__.pop("forward", None)  # the class's forward again,
+            if before is not None:  # or the one it had before (e.g. a configured compile's)
+                module.forward = before
 
     return names, restore

@@ -159,3 +159,7 @@ class SharedGridTower:
                 self.prepare(encoder)
             self._encoders[key] = encoder
         return self._encoders[key]
+
+    def encoders(self) -> list[FixedGridVisionEncoder]:
+        """The encoders built so far (one per grid, device and dtype seen)."""
+        return list(self._encoders.values())

@@ -18,7 +18,8 @@ Variants (``name``: what changes, and whether it changes the training itself):
   ``aqf probe interface`` does; valid only where the backbone receives no gradient at all);
 * ``compile``: ``torch.compile`` of the interface and the denoiser (not the result);
 * ``compile=all``: ``torch.compile`` of the language model, the fixed-grid vision tower, the
-  interface and the denoiser (not the result; what ``train.policy.compile`` runs);
+  interface and the denoiser as ``train.policy.compile`` runs it (``compile_for_training``; not
+  the result; the configured step itself where that is on);
 * ``eager``: the step without compiled graphs (``torch.compiler`` stance ``force_eager``; the
   configured step where ``train.policy.compile`` is off; not the result);
 * ``vision_runner=tower``: the vision tower's own forward (one attention call per window and
@@ -69,6 +70,7 @@ def _variant(model, name: str, grid: torch.Tensor | None = None):
     vision = [p for _, p in model.parameter_groups()["vision_encoder"] if p.requires_grad]
     backbone_cfg = model.backbone_cfg
     compiled = []  # (module, its instance forward before) for each forward a variant compiled
+    restore_compile = None  # compile=all's way back
     micro = None
     try:
         key, _, value = name.partition("=")
@@ -83,19 +85,20 @@ def _variant(model, name: str, grid: torch.Tensor | None = None):
                 p.requires_grad_(False)
         elif key == "action_update_blocked":
             model.routing = GradientRouting.from_name("action_update_blocked")
+        elif key == "compile" and value == "all":  # what train.policy.compile runs, restored on exit
+            from aqf.model.compiled import compile_for_training
+
+            if "forward" not in vars(model.interface):  # else compiled as configured already
+                if grid is not None:
+                    model.shared_grid_encoder(grid, "cpu")  # built now: compiled with the rest
+                restore_compile = compile_for_training(model)[1]
         elif key == "compile":
-            if value not in ("", "all"):
+            if value:
                 raise ValueError(f"unknown training-step variant '{name}'")
-            # dynamic: the sequence and instruction lengths vary between batches; the fixed-grid
-            # tower's shapes do not (one grid, one micro-batch)
-            targets = [(model.interface, True), (model.head.denoiser, True)]
-            if value == "all":
-                targets.append((model.backbone.model.language_model, True))
-                encoder = None if grid is None else model.shared_grid_encoder(grid, "cpu")
-                targets += [(encoder, False)] if encoder is not None else []
-            for module, dynamic in targets:
+            # dynamic: the sequence and instruction lengths vary between batches
+            for module in (model.interface, model.head.denoiser):
                 compiled.append((module, vars(module).get("forward")))  # restored on exit
-                module.forward = torch.compile(module.forward, dynamic=dynamic)
+                module.forward = torch.compile(module.forward, dynamic=True)
         elif key == "vision_runner":
             model.backbone_cfg = dataclasses.replace(backbone_cfg, vision_runner=value)
         elif key == "adamw" and value != "foreach":
@@ -109,6 +112,9 @@ def _variant(model, name: str, grid: torch.Tensor | None = None):
         for p in vision:
             p.requires_grad_(True)
         model.backbone_cfg = backbone_cfg
+        if restore_compile is not None:
+            restore_compile()
+            torch._dynamo.reset()
         if compiled:  # the forward each module had before (the class's, or a configured compile's)
             for module, before in compiled:
                 module.__dict__.pop("forward", None)
