@@ -29,7 +29,7 @@ from typing import IO, Callable
 
 from aqf.errors import AQFError
 from aqf.io import read_json
-from aqf.reproduce.stages import Stage, fmt_seconds, record_stage
+from aqf.reproduce.stage_state import Stage, fmt_seconds, record_stage
 
 LOG_DIR = Path("logs") / "stages"
 

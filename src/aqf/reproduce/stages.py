@@ -9,42 +9,21 @@ tool can: data shards, training checkpoints, evaluation blocks) and skips the co
 
 from __future__ import annotations
 
-import datetime as _dt
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 from aqf.errors import AQFError
-from aqf.io import atomic_write_json, read_json
+from aqf.reproduce.stage_state import (
+    STATE_FILE,
+    STUDY_FILE,
+    Stage,
+    fmt_seconds,
+    now,
+    read_state,
+    record_stage,
+)
 from aqf.run_folder import RunFolder
-
-STUDY_FILE = "study.json"
-STATE_FILE = "stages.json"
-
-
-@dataclass(frozen=True)
-class Stage:
-    """One step of the study. ``key`` is stable across runs ("train/seed0/action_qformer-full_update");
-    ``cost`` is the expected wall time in seconds (only for the ETA); ``run`` does the work and
-    returns a small JSON-able summary kept in the state file. ``refresh``: run again, though
-    complete, when a stage before it ran in this invocation (the report of a resumed study that
-    gained stages). ``needs``: the keys of the stages whose outputs it reads (``None``: every stage
-    before it); ``torch_threads``: whether its work runs in torch's threads (False: in worker
-    processes of its own, as data generation); only ``aqf reproduce --jobs N`` uses these two, to
-    run stages side by side and share the cores."""
-
-    key: str
-    title: str
-    run: Callable[[], dict | None]
-    cost: float = 1.0
-    refresh: bool = False
-    needs: tuple[str, ...] | None = None
-    torch_threads: bool = True
-
-
-def _now() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
 
 def open_study(root: str | Path, identity: dict, force: bool = False) -> Path:
@@ -66,7 +45,7 @@ def open_study(root: str | Path, identity: dict, force: bool = False) -> Path:
         if not force:
             raise
         print(f"moved the previous folder to {folder.move_aside()}")
-    folder.write({**identity, "created": _now()})
+    folder.write({**identity, "created": now()})
     return folder.root
 
 
@@ -75,33 +54,6 @@ def _config_only(old: dict, identity: dict) -> list[str]:
     from aqf.typed_config import result_differences, to_dict
 
     return result_differences(old.get("config"), identity.get("config"), to_dict(AQFConfig()))
-
-
-def read_state(root: str | Path) -> dict:
-    f = Path(root) / STATE_FILE
-    return read_json(f, "move the study folder aside or choose a new --out") if f.is_file() else {"stages": {}}
-
-
-def fmt_seconds(seconds: float) -> str:
-    """``m:ss``, or ``h:mm:ss`` from an hour."""
-    s = int(round(seconds))
-    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
-
-
-def record_stage(root: Path, state: dict, stage: Stage, seconds: float, summary: dict) -> None:
-    """Marks ``stage`` complete in ``state`` and writes the state file (atomically); the wall time
-    of this run of the stages (``state["runs"][-1]``) is brought up to now."""
-    runs = state.get("runs")
-    if runs and "started_unix" in runs[-1]:
-        runs[-1]["seconds"] = round(time.time() - runs[-1]["started_unix"], 1)
-    state.setdefault("stages", {})[stage.key] = {
-        "complete": True,
-        "title": stage.title,
-        "seconds": round(seconds, 1),
-        "finished": _now(),
-        "summary": summary,
-    }
-    atomic_write_json(root / STATE_FILE, state)
 
 
 def run_stages(
@@ -134,7 +86,7 @@ def run_stages(
     skipped = len(stages) - len(todo)
     if todo:  # this run's wall time (stages side by side under --jobs sum to more than it)
         state.setdefault("runs", []).append(
-            {"started": _now(), "started_unix": time.time(), "jobs": jobs, "seconds": 0.0}
+            {"started": now(), "started_unix": time.time(), "jobs": jobs, "seconds": 0.0}
         )
     if skipped:
         echo(f"resuming: {skipped} of {len(stages)} stages are complete and skipped")
