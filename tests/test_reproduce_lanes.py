@@ -107,14 +107,13 @@ def test_a_failed_stage_stops_new_starts_keeps_the_finished_ones_and_a_rerun_res
 
 
 def test_threads_follow_from_the_plan(tmp_path):
-    """On the tiny study's plan with 4 cores and --jobs 2: the vision tower's phase 1 runs beside the
-    data splits only (their work runs in worker processes), so it keeps every core; so does every
-    stage nothing can run beside; the policies' stages share."""
+    """On the tiny study's plan with 4 cores and --jobs 2: the stages nothing can run beside keep
+    every core; phase 1 beside the data splits and the policies' stages share."""
     from aqf.reproduce.pipeline import Study, plan
 
     stages = plan(Study.create("tiny", tmp_path / "s"))
     threads = lanes._threads(stages, lanes._needs(stages), cores=4, jobs=2)
-    assert threads["vision"] == 4 and threads["backbone"] == 4 and threads["data/train"] == 2
+    assert threads["vision"] == 2 == threads["data/train"] and threads["backbone"] == 4
     assert (
         threads["train/seed0/direct_fusion-full_update"] == 2 == threads["closed_loop/seed0/action_qformer-full_update"]
     )

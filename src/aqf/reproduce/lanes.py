@@ -4,9 +4,10 @@ Each stage runs in its own process (the worker command line: ``aqf reproduce ...
 so two trainings share the CPU's cores instead of one using them all: on the 2-core machine two
 1-thread policy trainings finished in 108 s where one 2-thread training took 71-86 s (1.5x the
 throughput; docs/measured.md). A stage starts once the stages it ``needs`` are complete; it gets
-``cores // jobs`` torch threads where the plan lets a stage that computes in torch's threads run
-beside it, else every core (the backbone stage, the tables, the analysis, the report; the vision
-tower's phase 1, beside which only the data splits run, in worker processes of their own). The
+``cores // jobs`` torch threads where the plan lets another stage run beside it, else every core
+(the backbone stage, the tables, the analysis, the report). Phase 1 of the vision tower shares
+too: given both cores beside the data splits' worker processes, it oversubscribed the 2-core
+machine (data/train 3:46 instead of 1:53, phase 1 10:10 instead of 5:52 in the demo). The
 threads follow from the plan, not from timing, so the same study and ``--jobs`` reproduce the
 same numbers. Only this parent process writes the state file:
 a worker writes its summary to its own file and the parent records the stage after the worker
@@ -74,8 +75,8 @@ def _needs(stages: list[Stage]) -> dict[str, tuple[str, ...]]:
 
 
 def _threads(stages: list[Stage], needs: dict[str, tuple[str, ...]], cores: int, jobs: int) -> dict[str, int]:
-    """Each stage's torch threads: ``cores // jobs`` where some stage that computes in torch's
-    threads can run beside it (neither needs the other, directly or not), else ``cores``."""
+    """Each stage's torch threads: ``cores // jobs`` where another stage can run beside it
+    (neither needs the other, directly or not), else ``cores``."""
     before: dict[str, set[str]] = {}
     for s in stages:
         before[s.key] = set(needs[s.key]).union(*(before[k] for k in needs[s.key]))
@@ -83,9 +84,8 @@ def _threads(stages: list[Stage], needs: dict[str, tuple[str, ...]], cores: int,
     for k, ancestors in before.items():
         for a in ancestors:
             after[a].add(k)
-    torch_keys = {s.key for s in stages if s.torch_threads}
-    share = max(1, cores // jobs)
-    return {k: share if torch_keys - before[k] - after[k] - {k} else cores for k in before}
+    keys, share = set(before), max(1, cores // jobs)
+    return {k: share if keys - before[k] - after[k] - {k} else cores for k in before}
 
 
 def _tail(path: Path, lines: int = 15) -> str:

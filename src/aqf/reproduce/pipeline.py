@@ -194,7 +194,6 @@ def plan(study: Study) -> list[Stage]:
             _data_stage(study, split, n),
             0.5 * n + 3,
             needs=(),
-            torch_threads=False,  # rendering and the expert run in data.dataset.workers processes
         )
         for split, n in (("train", rc.train_episodes), ("val", rc.val_episodes), ("shifted", rc.shifted_episodes))
     ]

@@ -23,9 +23,7 @@ class Stage:
     returns a small JSON-able summary kept in the state file. ``refresh``: run again, though
     complete, when a stage before it ran in this invocation (the report of a resumed study that
     gained stages). ``needs``: the keys of the stages whose outputs it reads (``None``: every stage
-    before it); ``torch_threads``: whether its work runs in torch's threads (False: in worker
-    processes of its own, as data generation); only ``aqf reproduce --jobs N`` uses these two, to
-    run stages side by side and share the cores."""
+    before it); only ``aqf reproduce --jobs N`` uses it, to run stages side by side."""
 
     key: str
     title: str
@@ -33,7 +31,6 @@ class Stage:
     cost: float = 1.0
     refresh: bool = False
     needs: tuple[str, ...] | None = None
-    torch_threads: bool = True
 
 
 def now() -> str:
