@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from aqf.cli import main
+from aqf.reproduce.lanes import LOG_DIR, stage_log_name
 from aqf.reproduce.report import SECTIONS
 from small import SMALL_MODEL
 
@@ -173,7 +174,7 @@ def test_a_study_with_jobs_2_completes_like_the_sequential_one(reference, tmp_pa
     state, ref_state = _state(out), _state(reference)
     assert state.keys() == ref_state.keys() and all(v["complete"] for v in state.values())
     for key in state:  # each stage ran in its own process, with its log
-        assert (out / "logs" / "stages" / (key.replace("/", "__") + ".log")).is_file(), key
+        assert (out / LOG_DIR / f"{stage_log_name(key)}.log").is_file(), key
     weights = sorted(
         str(p.relative_to(reference)) for p in reference.rglob("*.safetensors") if "checkpoints" not in p.parts
     )

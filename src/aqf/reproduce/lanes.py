@@ -106,7 +106,6 @@ class _Running:
     log: Path
     summary: Path
     log_file: IO[str]
-    n: int  # the stage's number in the plan
     t0: float = field(default_factory=time.time)
 
 
@@ -139,7 +138,7 @@ def run_in_lanes(
                 st = ready.pop(0)
                 pending.remove(st)
                 threads = threads_of[st.key]
-                running.append(_launch(root, st, worker, threads, number[st.key], hook))
+                running.append(_launch(root, st, worker, threads, hook))
                 log = running[-1].log.relative_to(root)
                 echo(
                     f"[{number[st.key]}/{len(stages)}] {st.title}: started "
@@ -168,7 +167,7 @@ def run_in_lanes(
                 speed = (time.time() - t_start) / cost_done if cost_done else 1.0
                 eta = sum(s.cost for s in left) * speed
                 echo(
-                    f"[{r.n}/{len(stages)}] {r.stage.title}: done in {fmt_seconds(dt)} "
+                    f"[{number[r.stage.key]}/{len(stages)}] {r.stage.title}: done in {fmt_seconds(dt)} "
                     f"(elapsed {fmt_seconds(time.time() - t_start)}, ETA {fmt_seconds(eta)})"
                 )
     finally:
@@ -190,7 +189,7 @@ def run_in_lanes(
     return t_stages
 
 
-def _launch(root: Path, stage: Stage, worker, threads: int, n: int, preexec) -> _Running:
+def _launch(root: Path, stage: Stage, worker, threads: int, preexec) -> _Running:
     name = stage_log_name(stage.key)
     log, summary = root / LOG_DIR / f"{name}.log", root / LOG_DIR / f"{name}.summary.json"
     summary.unlink(missing_ok=True)  # a summary left by a worker of a killed run is not this run's
@@ -206,7 +205,7 @@ def _launch(root: Path, stage: Stage, worker, threads: int, n: int, preexec) -> 
         env=env,
         preexec_fn=preexec,
     )
-    return _Running(stage, proc, log, summary, log_file, n)
+    return _Running(stage, proc, log, summary, log_file)
 
 
 __all__ = ["run_in_lanes", "stage_log_name", "LOG_DIR"]
