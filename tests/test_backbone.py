@@ -86,6 +86,30 @@ def test_bad_backbone_folders_are_clear_errors(tmp_path, saved):
         load_backbone(tmp_path / "bert")
 
 
+def test_a_backbone_is_refused_with_other_sequence_settings_than_it_was_trained_with(bb, tmp_path):
+    """save_backbone records the system turn and bridge it was trained with; loading it with others
+    is an error naming the override that fits; folders without the record load as before."""
+    import dataclasses
+    import json
+
+    out = save_backbone(bb, tmp_path / "trained", CFG)
+    assert json.loads((out / "aqf_sequence.json").read_text()) == {
+        "system_prompt": CFG.system_prompt,
+        "bridge": CFG.bridge,
+    }
+    assert load_backbone(out, CFG).path == str(out)
+    with pytest.raises(AQFError, match=r"trained with backbone.system_prompt = 'You are a navigation assistant.'") as e:
+        load_backbone(out, dataclasses.replace(CFG, system_prompt=""))
+    assert "--set 'backbone.system_prompt=You are a navigation assistant.'" in str(e.value)
+    with pytest.raises(AQFError, match=r"backbone.bridge = ''"):
+        load_backbone(out, dataclasses.replace(CFG, bridge="Go: "))
+    (out / "aqf_sequence.json").write_text("[1, 2")
+    with pytest.raises(AQFError, match="aqf_sequence.json cannot be read"):
+        load_backbone(out, CFG)
+    (out / "aqf_sequence.json").unlink()  # an older folder, or a downloaded Qwen2.5-VL: not checked
+    load_backbone(out, dataclasses.replace(CFG, system_prompt=""))
+
+
 def test_labels_cover_exactly_the_instruction_span(bb):
     sb = SequenceBuilder(bb.processor, CFG)
     e = sb.encode(frames(1)[0], "find the fridge", "veer slightly left")

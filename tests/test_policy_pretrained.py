@@ -44,6 +44,11 @@ def test_from_pretrained_gives_bit_identical_samples(saved):
     assert "eval" not in json.dumps(sorted(meta)) and "eval" not in meta["provenance"]
     for mode in ("given", "generated"):
         assert np.array_equal(_samples(model, mode), _samples(loaded, mode)), mode
+    # the policy's backbone keeps the sequence settings it was trained with; others are refused
+    recorded = json.loads((out / "backbone" / "aqf_sequence.json").read_text())
+    assert recorded["system_prompt"] == cfg.backbone.system_prompt
+    with pytest.raises(AQFError, match="was trained with backbone.system_prompt"):
+        NavVLA.from_pretrained(out, overrides=["backbone.system_prompt=something else"])
 
 
 def test_a_format_1_folder_loads_and_migrates(tmp_path, capsys):

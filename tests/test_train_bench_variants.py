@@ -23,8 +23,9 @@ def small():
     model.r_loss_weight = 0.5
     builder = SequenceBuilder(bb.processor, cfg.backbone)
 
-    def make_batches(m, a):
-        return [_batch(builder, m, 56, 56, i, cfg.policy.head.horizon) for i in range(a)]
+    def make_batches(m, a, backbone_cfg=None):
+        b = builder if backbone_cfg is None else SequenceBuilder(bb.processor, backbone_cfg)
+        return [_batch(b, m, 56, 56, i, cfg.policy.head.horizon) for i in range(a)]
 
     return cfg, model, make_batches
 
@@ -95,6 +96,27 @@ def test_each_change_is_applied_inside_and_undone_after(small):
         with pytest.raises(ValueError, match=f"unknown training-step variant '{bad}'"):
             with _variant(model, bad):
                 pass
+
+
+def test_the_system_prompt_variants_encode_their_batches_with_and_without_the_system_turn(small):
+    """system_prompt=on / off change what the language model sees: the same rows with the default
+    system turn are longer by its tokens, and the model's sequence settings come back afterwards."""
+    from aqf.model.configuration_backbone import DEFAULT_SYSTEM_PROMPT
+
+    _, model, make_batches = small
+    before = model.backbone_cfg
+    lengths = {}
+    for v in ("system_prompt=on", "system_prompt=off"):
+        with _variant(model, v):
+            lengths[v] = make_batches(2, 1, model.backbone_cfg)[0]["input_ids"].shape[1]
+            assert model.backbone_cfg.system_prompt == (DEFAULT_SYSTEM_PROMPT if v.endswith("on") else "")
+        assert model.backbone_cfg is before
+    tok = model.processor.tokenizer
+    turn = tok.apply_chat_template([{"role": "system", "content": DEFAULT_SYSTEM_PROMPT}], tokenize=False)
+    assert lengths["system_prompt=on"] - lengths["system_prompt=off"] == len(tok(turn)["input_ids"])
+    with pytest.raises(ValueError, match="unknown training-step variant 'system_prompt=maybe'"):
+        with _variant(model, "system_prompt=maybe"):
+            pass
 
 
 def test_cached_features_steps_never_run_the_backbone_and_train_only_interface_and_head(small):

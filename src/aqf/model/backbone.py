@@ -163,8 +163,17 @@ def build_random(shape: str, tokenizer, device: str = "cpu", dtype: torch.dtype 
     return model
 
 
-def save_backbone(bb: Backbone, out: str | Path) -> Path:
-    """Writes model (safetensors), tokenizer and image processor into ``out`` (a standard HF folder)."""
+# the sequence settings a backbone's language model was trained with, kept beside its weights
+SEQUENCE_FILE = "aqf_sequence.json"
+SEQUENCE_KEYS = ("system_prompt", "bridge")
+
+
+def save_backbone(bb: Backbone, out: str | Path, sequence: BackboneConfig | None = None) -> Path:
+    """Writes model (safetensors), tokenizer and image processor into ``out`` (a standard HF folder).
+    ``sequence``: the config whose sequence settings (system turn, bridge) the language model was
+    trained with, recorded in ``aqf_sequence.json`` so that a load with other settings is refused."""
+    from aqf.io import atomic_write_json
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     model = bb.model
@@ -172,7 +181,31 @@ def save_backbone(bb: Backbone, out: str | Path) -> Path:
         model = model.merge_and_unload()
     model.save_pretrained(str(out), safe_serialization=True)
     bb.processor.save_pretrained(str(out))
+    if sequence is not None:
+        atomic_write_json(out / SEQUENCE_FILE, {k: getattr(sequence, k) for k in SEQUENCE_KEYS})
     return out
+
+
+def check_sequence_settings(path: str | Path, cfg: BackboneConfig) -> None:
+    """Refuses to use a backbone folder with other sequence settings than its language model was
+    trained with (its ``aqf_sequence.json``; folders without one are not checked): with another
+    system turn every prompt would be one the model never saw, and nothing would say so."""
+    f = Path(path) / SEQUENCE_FILE
+    if not f.is_file():
+        return
+    try:
+        recorded = json.loads(f.read_text())
+        if not isinstance(recorded, dict):
+            raise ValueError("not a JSON object")
+    except (OSError, ValueError) as exc:
+        raise AQFError(f"backbone '{path}': {SEQUENCE_FILE} cannot be read ({exc}); the folder is damaged") from None
+    for key in SEQUENCE_KEYS:
+        if key in recorded and recorded[key] != getattr(cfg, key):
+            raise AQFError(
+                f"backbone '{path}' was trained with backbone.{key} = {recorded[key]!r}, but this config has "
+                f"{getattr(cfg, key)!r}: its language model would see prompts it was not trained on; pass "
+                f"--set 'backbone.{key}={recorded[key]}' (or train a backbone with this config)"
+            )
 
 
 def _device_defaults(cfg: BackboneConfig, device: str) -> tuple[torch.dtype, str]:
@@ -224,6 +257,7 @@ def load_backbone(path: str | Path, cfg: BackboneConfig | None = None, device: s
 
     cfg = cfg or BackboneConfig()
     check_backbone_dir(path)
+    check_sequence_settings(path, cfg)
     proc = NavProcessor.from_pretrained(path)
     ip = proc.image_processor
     ip.size = {"shortest_edge": int(cfg.min_pixels), "longest_edge": int(cfg.max_pixels)}

@@ -87,7 +87,7 @@ def save_policy(model, out: str | Path, cfg, step: int | None = None, extra: dic
     (out / META).unlink(missing_ok=True)  # incomplete until the metadata is back
     tmp = out / ".backbone.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
-    save_backbone(Backbone(model.backbone, model.processor, "policy"), tmp)
+    save_backbone(Backbone(model.backbone, model.processor, "policy"), tmp, model.backbone_cfg)
     shutil.rmtree(out / "backbone", ignore_errors=True)
     tmp.rename(out / "backbone")
     with atomic_path(out / ACTION_WEIGHTS) as p:

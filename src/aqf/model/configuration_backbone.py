@@ -8,6 +8,10 @@ from typing import Literal
 
 from aqf.errors import require as _check
 
+# the system turn of every sequence unless a preset sets ``backbone.system_prompt`` (the tiny and
+# study presets leave it out: 11 of a sequence's ~53 tokens, the same in every row)
+DEFAULT_SYSTEM_PROMPT = "You are a navigation assistant."
+
 
 @dataclass
 class TinyShape:
@@ -99,7 +103,7 @@ class BackboneConfig:
     include_boundaries: bool = True  # B_S / E_S positions belong to the instruction side
     vision_runner: Literal["auto", "fixed_grid", "tower"] = "auto"
     bridge: str = ""  # short generation bridge before B_S (not supervised)
-    system_prompt: str = "You are a navigation assistant."
+    system_prompt: str = DEFAULT_SYSTEM_PROMPT  # "" leaves the system turn out of every sequence
     max_length: int = 512
     max_new_tokens: int = 24
     lora: LoRAConfig = field(default_factory=LoRAConfig)

@@ -5,6 +5,8 @@
     <|im_start|>user\\n<|vision_start|><|image_pad|> x N<|vision_end|>{task}<|im_end|>\\n
     <|im_start|>assistant\\n{bridge}<|instr_start|>{instruction}<|instr_end|>
 
+The system turn is left out where ``backbone.system_prompt`` is empty (the tiny and study presets).
+
 B_I / E_I are the vision markers; the processor expands ``<|image_pad|>`` to the image's N visual
 tokens. Labels are -100 everywhere except the supervised span: B_S, the instruction and E_S (the
 special-token branch supervises its boundary tokens). Other pretraining answers are supervised up to

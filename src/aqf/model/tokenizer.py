@@ -97,8 +97,9 @@ def training_corpus(seed: int = 0, n_random: int = 4000) -> list[str]:
     from aqf.data.grammar import COLORS, DOORWAY_NOUNS, OBJECT_NOUNS, PATHWAY_NOUNS, QUALIFIERS, SURFACES
     from aqf.data.tasks import TASK_FORMS
     from aqf.data.vl_tasks import answer_vocabulary, question_forms
+    from aqf.model.configuration_backbone import DEFAULT_SYSTEM_PROMPT
 
-    out: list[str] = ["system", "user", "assistant", "You are a navigation assistant."]
+    out: list[str] = ["system", "user", "assistant", DEFAULT_SYSTEM_PROMPT]
     nouns = [n for ns in OBJECT_NOUNS.values() for n in ns]
     for form in TASK_FORMS:
         out += [form.format(noun=n) for n in nouns]

@@ -12,7 +12,8 @@
 * ``peak_rss_mb``: the process's peak resident memory;
 * ``aqf_step_variants`` (``variants``: names of :data:`aqf.train.bench_variants.VARIANTS`): the
   Action QFormer's step with one change at a time (threads, micro-batch split, noise draws, frozen
-  vision tower, reference routing, cached features, ``torch.compile``, row encoding) as speedups
+  vision tower, reference routing, cached features, ``torch.compile``, row encoding, the system
+  turn) as speedups
   over the configured step in the same round (:mod:`aqf.train.bench_variants`).
 """
 
@@ -117,8 +118,13 @@ def run_bench(cfg, steps: int = 6, samples: int = 8, variants: tuple[str, ...] =
         micro, accum = tp.batch_for("action_qformer")
         horizon = cfg.policy.head.horizon
 
-        def make_batches(m: int, a: int) -> list[dict]:
-            return [_batch(builder, m, H, W, cfg.seed + i, horizon) for i in range(a)]
+        builders = {cfg.backbone.system_prompt: builder}  # per system turn (the system_prompt variants)
+
+        def make_batches(m: int, a: int, backbone_cfg=None) -> list[dict]:
+            bc = backbone_cfg or cfg.backbone
+            if bc.system_prompt not in builders:
+                builders[bc.system_prompt] = SequenceBuilder(bb.processor, bc)
+            return [_batch(builders[bc.system_prompt], m, H, W, cfg.seed + i, horizon) for i in range(a)]
 
         aqf = models["action_qformer"]
         res["aqf_step_variants"] = step_variants(aqf, make_batches, micro, accum, steps, repeats, tp, variants)

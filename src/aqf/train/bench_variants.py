@@ -26,7 +26,11 @@ Variants (``name``: what changes, and whether it changes the training itself):
   frame) instead of the batched fixed-grid graph (``backbone.vision_runner``; not the result);
 * ``adamw=foreach``: torch's default (unfused) AdamW instead of the fused kernel (not the result);
 * ``encode_rows``: the step also encodes its rows (image processor + tokenizer + collation), as a
-  data loader without ``train.policy.encode_cache_mb`` does on every access (not the result).
+  data loader without ``train.policy.encode_cache_mb`` does on every access (not the result);
+* ``system_prompt=on`` / ``system_prompt=off``: every sequence with the default system turn
+  (``"You are a navigation assistant."``, 11 tokens) or without it (``backbone.system_prompt``
+  empty, as the tiny and study presets run); the language model sees other inputs, so this changes
+  the training (the batches are encoded anew for it).
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ import statistics
 import torch
 
 from aqf.model.bench import median_time
+from aqf.model.configuration_backbone import DEFAULT_SYSTEM_PROMPT
 from aqf.model.routing import GradientRouting
 from aqf.train.hf import adamw
 
@@ -59,6 +64,8 @@ VARIANTS = (
     "vision_runner=tower",
     "adamw=foreach",
     "encode_rows",
+    "system_prompt=on",
+    "system_prompt=off",
 )
 
 
@@ -101,6 +108,11 @@ def _variant(model, name: str, grid: torch.Tensor | None = None):
                 module.forward = torch.compile(module.forward, dynamic=True)
         elif key == "vision_runner":
             model.backbone_cfg = dataclasses.replace(backbone_cfg, vision_runner=value)
+        elif key == "system_prompt":
+            if value not in ("on", "off"):
+                raise ValueError(f"unknown training-step variant '{name}'")
+            text = DEFAULT_SYSTEM_PROMPT if value == "on" else ""
+            model.backbone_cfg = dataclasses.replace(backbone_cfg, system_prompt=text)
         elif key == "adamw" and value != "foreach":
             raise ValueError(f"unknown training-step variant '{name}'")
         elif key not in ("as_configured", "cached_features", "encode_rows", "adamw", "eager"):
@@ -141,7 +153,8 @@ def _step_fn(model, name: str, batches: list[dict], max_grad_norm: float, lr: fl
 
     def configured_step():
         opt.zero_grad(set_to_none=True)
-        todo = make_batches(len(batches[0]["sample_ids"]), len(batches)) if name == "encode_rows" else batches
+        n, a = len(batches[0]["sample_ids"]), len(batches)
+        todo = make_batches(n, a, model.backbone_cfg) if name == "encode_rows" else batches
         for i, b in enumerate(todo):
             if name == "cached_features":
                 head, _ = model.action_branch(packs[i], b["actions"], b["action_mask"], b["progress"], b["sample_ids"])
@@ -160,7 +173,8 @@ def step_variants(
 ) -> dict:
     """Every variant in ``names`` (default :data:`VARIANTS`; ``as_configured`` is always timed) on
     ``model`` (an Action QFormer NavVLA in train mode, at r = 0.5), ``repeats`` rounds;
-    ``make_batches(micro, accum)`` gives one step's micro-batches. Returns, per variant, ``step_s``
+    ``make_batches(micro, accum, backbone_cfg)`` gives one step's micro-batches, encoded with
+    ``backbone_cfg``'s sequence settings. Returns, per variant, ``step_s``
     (median), ``runs`` and ``speedup`` (median over rounds of the configured step's time over the
     variant's), or ``failed`` with the reason."""
     from tqdm import tqdm
@@ -177,10 +191,11 @@ def step_variants(
                 continue
             model.load_state_dict(state)
             try:
-                grid = make_batches(micro, 1)[0]["image_grid_thw"]
+                grid = make_batches(micro, 1, model.backbone_cfg)[0]["image_grid_thw"]
                 with _variant(model, v, grid) as m:
                     n = m or micro
-                    batches = make_batches(n, max(1, micro * accum // n))
+                    # encoded with the variant's sequence settings (system_prompt=...)
+                    batches = make_batches(n, max(1, micro * accum // n), model.backbone_cfg)
                     step = _step_fn(model, v, batches, tp.max_grad_norm, tp.lr, make_batches)
                     step()  # warm-up (and any compilation)
                     runs[v].append(median_time(step, steps))

@@ -319,7 +319,7 @@ def pretrain_backbone(
         result = train_or_restore(trainer, last, args.max_steps)
     train_s = time.time() - t0
     bb.model = trainer.model
-    save_backbone(bb, out / "backbone")
+    save_backbone(bb, out / "backbone", cfg.backbone)
     metrics = {
         "command": command or command_line(),
         "steps": n_steps,
