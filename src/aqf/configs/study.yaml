@@ -9,7 +9,8 @@ train:
   # (vision_lr_scale 0: a step costs 1.2 s instead of 2.1, so 1500 steps fit where 750 did) on 960
   # training episodes (10,868 rows): held-out val (128 episodes) direction accuracy 56.1% against a
   # 30.4% majority; the same recipe on 240 episodes gave 49.5%, and 240 episodes x 750 steps with the
-  # tower training 49.7% (docs/results/backbone-study/README.md)
+  # tower training 49.7% (docs/results/backbone-study/README.md). Those runs had the system turn in
+  # every sequence, which tiny (and so study) now leaves out (docs/results/system-turn-2026-12-21).
   backbone:
     batch_size: 64
     steps: 1500

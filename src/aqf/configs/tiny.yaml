@@ -12,6 +12,10 @@ data:
 backbone:
   max_pixels: 19600          # 140 x 140 after rounding: 25 visual tokens per image
   min_pixels: 3136
+  # no system turn: "You are a navigation assistant." is the same 11 of a sequence's ~53 tokens in
+  # every row, which the language model computes in every training step and control step and which
+  # says nothing (measured speedups: README, "Speed"). The paper preset keeps it.
+  system_prompt: ""
   # parse_pack reads the instruction (and image-latent) states at the embedding layer: the
   # frozen-feature probe of the demo backbone (aqf probe interface, 500 steps, val128) gives 67-69%
   # direction agreement from layer 0 against 38-42% from any of the tiny LM's layers 1-4, where
