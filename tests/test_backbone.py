@@ -103,6 +103,7 @@ def test_a_backbone_is_refused_with_other_sequence_settings_than_it_was_trained_
     assert "--set 'backbone.system_prompt=You are a navigation assistant.'" in str(e.value)
     with pytest.raises(AQFError, match=r"backbone.bridge = ''"):
         load_backbone(out, dataclasses.replace(CFG, bridge="Go: "))
+    assert load_backbone(out).path == str(out)  # no config given: only the model is asked for
     (out / "aqf_sequence.json").write_text("[1, 2")
     with pytest.raises(AQFError, match="aqf_sequence.json cannot be read"):
         load_backbone(out, CFG)

@@ -182,7 +182,8 @@ def variant_table(agent, model, cfg, episodes, worlds, control_steps: int, repea
     stages: dict[str, list[dict]] = {v: [] for v in VARIANTS}
     failed: dict[str, str] = {}
     name = getattr(agent, "name", "policy")
-    bar = tqdm(total=repeats * len(VARIANTS), desc=f"{name}: one-robot variants", unit="variant", disable=None)
+    # shown in a log file too: the variants run for minutes (a bar hidden off a terminal showed nothing)
+    bar = tqdm(total=repeats * len(VARIANTS), desc=f"{name}: one-robot variants", unit="variant", disable=False)
     for _ in range(repeats):
         for v in VARIANTS:
             bar.update(1)

@@ -252,12 +252,15 @@ def check_backbone_dir(path: str | Path) -> dict:
 
 
 def load_backbone(path: str | Path, cfg: BackboneConfig | None = None, device: str = "cpu") -> Backbone:
-    """Loads a local Qwen2.5-VL directory for use in this project (see the module docstring)."""
+    """Loads a local Qwen2.5-VL directory for use in this project (see the module docstring).
+    A ``cfg`` given is checked against the sequence settings the folder records
+    (:func:`check_sequence_settings`); without one only the model is asked for."""
     from transformers import Qwen2_5_VLForConditionalGeneration
 
-    cfg = cfg or BackboneConfig()
     check_backbone_dir(path)
-    check_sequence_settings(path, cfg)
+    if cfg is not None:
+        check_sequence_settings(path, cfg)
+    cfg = cfg or BackboneConfig()
     proc = NavProcessor.from_pretrained(path)
     ip = proc.image_processor
     ip.size = {"shortest_edge": int(cfg.min_pixels), "longest_edge": int(cfg.max_pixels)}

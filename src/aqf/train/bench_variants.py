@@ -183,7 +183,8 @@ def step_variants(
     state = copy.deepcopy(model.state_dict())  # every variant starts from the same weights
     runs: dict[str, list[float]] = {v: [] for v in names}
     failed: dict[str, str] = {}
-    bar = tqdm(total=repeats * len(names), desc="training-step variants", unit="variant", disable=None)
+    # shown in a log file too: the variants run for minutes (a bar hidden off a terminal showed nothing)
+    bar = tqdm(total=repeats * len(names), desc="training-step variants", unit="variant", disable=False)
     for _ in range(repeats):
         for v in names:
             bar.update(1)
