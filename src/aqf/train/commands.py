@@ -166,8 +166,9 @@ def register_bench(bsub) -> None:
         const="all",
         default=None,
         help="also time the Action QFormer's step with one change at a time (threads, micro-batch, noise "
-        "draws, frozen vision tower, reference routing, cached features, torch.compile, row encoding), as "
-        "speedups; optionally a comma-separated subset, e.g. --variants micro_batch=8,encode_rows",
+        "draws, frozen vision tower, reference routing, cached features, torch.compile, row encoding, the "
+        "system turn), as speedups; optionally a comma-separated subset, e.g. --variants "
+        "micro_batch=8,system_prompt=on",
     )
     add_json_arg(s, "runs/bench/train_bench.json")
     s.set_defaults(func=cmd_bench_train)
