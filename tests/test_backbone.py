@@ -105,7 +105,10 @@ def test_a_backbone_is_refused_with_other_sequence_settings_than_it_was_trained_
         load_backbone(out, dataclasses.replace(CFG, bridge="Go: "))
     assert load_backbone(out).path == str(out)  # no config given: only the model is asked for
     (out / "aqf_sequence.json").write_text("[1, 2")
-    with pytest.raises(AQFError, match="aqf_sequence.json cannot be read"):
+    with pytest.raises(AQFError, match="aqf_sequence.json' is unreadable .*the backbone folder is damaged"):
+        load_backbone(out, CFG)
+    (out / "aqf_sequence.json").write_text("[1, 2]")
+    with pytest.raises(AQFError, match="aqf_sequence.json' is not a JSON object"):
         load_backbone(out, CFG)
     (out / "aqf_sequence.json").unlink()  # an older folder, or a downloaded Qwen2.5-VL: not checked
     load_backbone(out, dataclasses.replace(CFG, system_prompt=""))

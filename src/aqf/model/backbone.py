@@ -190,15 +190,14 @@ def check_sequence_settings(path: str | Path, cfg: BackboneConfig) -> None:
     """Refuses to use a backbone folder with other sequence settings than its language model was
     trained with (its ``aqf_sequence.json``; folders without one are not checked): with another
     system turn every prompt would be one the model never saw, and nothing would say so."""
+    from aqf.io import read_json
+
     f = Path(path) / SEQUENCE_FILE
     if not f.is_file():
         return
-    try:
-        recorded = json.loads(f.read_text())
-        if not isinstance(recorded, dict):
-            raise ValueError("not a JSON object")
-    except (OSError, ValueError) as exc:
-        raise AQFError(f"backbone '{path}': {SEQUENCE_FILE} cannot be read ({exc}); the folder is damaged") from None
+    recorded = read_json(f, "the backbone folder is damaged")
+    if not isinstance(recorded, dict):
+        raise AQFError(f"'{f}' is not a JSON object; the backbone folder is damaged")
     for key in SEQUENCE_KEYS:
         if key in recorded and recorded[key] != getattr(cfg, key):
             raise AQFError(
