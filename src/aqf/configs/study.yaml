@@ -10,7 +10,8 @@ train:
   # training episodes (10,868 rows): held-out val (128 episodes) direction accuracy 56.1% against a
   # 30.4% majority; the same recipe on 240 episodes gave 49.5%, and 240 episodes x 750 steps with the
   # tower training 49.7% (docs/results/backbone-study/README.md). Those runs had the system turn in
-  # every sequence, which tiny (and so study) now leaves out (docs/results/system-turn-2026-12-21).
+  # every sequence, which tiny (and so study) now leaves out (docs/results/system-turn-2026-12-21);
+  # rebuilt without it: 56.1% again, VL phase 1480 s of training (docs/results/goal-side).
   backbone:
     batch_size: 64
     steps: 1500
