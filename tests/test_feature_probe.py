@@ -73,6 +73,12 @@ def test_probe_grid_scores_every_interface_and_layer_and_reuses_its_cache(probe_
         meta = json.loads(f.metadata()["meta"])
     cache = load_cache(out / "cache" / "val.safetensors", meta)
     assert len(cache) == rows and sorted(cache.latent) == [0, 4]
+    # batches over chosen rows hand out those rows, in that order, with their classes
+    picked = [rows - 1, 0]
+    (p, acts, amask, cls), *rest = list(cache.batches(0, 16, picked))
+    assert not rest and torch.equal(acts, cache.actions[picked]) and torch.equal(amask, cache.action_mask[picked])
+    assert cls == [cache.classes[i] for i in picked] and len(p.instruction) == 2
+    assert sum(len(b[1]) for b in cache.batches(0, 2)) == rows  # default: every row
     model = load_policy(policy).model
     builder = SequenceBuilder(model.processor, model.backbone_cfg)
     batch = PolicyCollator(builder)([PolicyDataset(table, builder)[i] for i in range(2)])

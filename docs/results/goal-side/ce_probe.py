@@ -76,13 +76,6 @@ def latents(iface, cache, idx: list[int], layer: int) -> torch.Tensor:
         return torch.cat([iface(cache.pack(idx[s : s + 64], layer)).z for s in range(0, len(idx), 64)])
 
 
-def subset_batches(cache, idx: list[int], batch: int = 16):
-    """(pack, actions, action_mask, classes) of rows ``idx`` (for ``open_loop_scores``)."""
-    for s in range(0, len(idx), batch):
-        b = idx[s : s + batch]
-        yield cache.pack(b, 0), cache.actions[b], cache.action_mask[b], [cache.classes[i] for i in b]
-
-
 def accuracy(logits: torch.Tensor, y: torch.Tensor) -> float:
     return float((logits.argmax(-1) == y).float().mean())
 
@@ -196,7 +189,7 @@ def main(
             entry["policy_loss_then_linear"] = {"steps": policy_steps, **fit, **readout}
             with torch.no_grad():  # the policy's own answer on the same rows: its medoid's direction
                 groups = ["side_word" if f else "no_side_word" for f in side_va.tolist()]
-                scores = open_loop_scores(model, subset_batches(cache_va, iva), seed, groups=groups)
+                scores = open_loop_scores(model, cache_va.batches(0, 16, iva), seed, groups=groups)
             entry["policy_loss_then_linear"]["policy_medoid_direction"] = {
                 "all": scores["direction_agreement"],
                 **{g: v["direction_agreement"] for g, v in scores["direction_agreement_by_template"].items()},

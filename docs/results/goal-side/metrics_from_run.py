@@ -8,12 +8,11 @@ loss are read (it was not evaluated).
 """
 
 import json
-import platform
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "policy-3k"))
-from metrics_from_runs import entry  # noqa: E402  (the same fields and bars as policy-3k)
+from metrics_from_runs import entry, write_metrics  # noqa: E402  (the same fields and bars as policy-3k)
 
 COMMANDS = (
     "aqf reproduce --preset study --seeds 1 --jobs 2 --out runs/study  # stopped after its backbone stage",
@@ -34,16 +33,8 @@ def warm_entry(run: Path) -> dict:
 
 
 def main(out: str, *runs: str) -> None:
-    res: dict = {"what": "issue 17: the study's reference policy at 3000 steps, backbone without the system turn"}
-    for arg in runs:
-        key, sep, path = arg.partition("=")
-        if not sep:
-            sys.exit(f"error: expected KEY=RUN_DIR, got {arg!r}")
-        res[key] = entry(Path(path)) if key != "warm" else warm_entry(Path(path))
-    res["commands"] = list(COMMANDS)
-    res["machine"] = {"cpu_cores": 2, "gpu": None, "platform": platform.platform()}
-    Path(out).write_text(json.dumps(res, indent=1) + "\n")
-    print(json.dumps({k: {b: x["met"] for b, x in res[k]["bars"].items()} for k in res if "bars" in res[k]}))
+    what = "issue 17: the study's reference policy at 3000 steps, backbone without the system turn"
+    write_metrics(out, what, runs, COMMANDS, lambda key, run: warm_entry(run) if key == "warm" else entry(run))
 
 
 if __name__ == "__main__":

@@ -66,18 +66,25 @@ def entry(run: Path) -> dict:
     return out
 
 
-def main(out: str, what: str, *runs: str) -> None:
+def write_metrics(out: str, what: str, runs: tuple[str, ...], commands, read=lambda key, run: entry(run)) -> dict:
+    """OUT.json from KEY=RUN_DIR arguments (``read(key, run)`` gives each one's entry), the
+    commands and the machine; prints each entry's bars."""
     res: dict = {"what": what}
     for arg in runs:
         key, sep, path = arg.partition("=")
         if not sep:
             sys.exit(f"error: expected KEY=RUN_DIR, got {arg!r}")
-        res[key] = entry(Path(path))
-    res["commands"] = list(COMMANDS)
+        res[key] = read(key, Path(path))
+    res["commands"] = list(commands)
     res["machine"] = {"cpu_cores": 2, "gpu": None, "platform": platform.platform()}
     Path(out).write_text(json.dumps(res, indent=1))
-    keys = [a.partition("=")[0] for a in runs]
+    keys = [a.partition("=")[0] for a in runs if "bars" in res[a.partition("=")[0]]]
     print(json.dumps({k: {b: x["met"] for b, x in res[k]["bars"].items()} for k in keys}, indent=1))
+    return res
+
+
+def main(out: str, what: str, *runs: str) -> None:
+    write_metrics(out, what, runs, COMMANDS)
 
 
 if __name__ == "__main__":

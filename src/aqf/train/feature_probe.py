@@ -81,11 +81,13 @@ class FeatureCache:
             image_grid=self.image_grid[idx],
         )
 
-    def batches(self, layer: int, batch: int):
-        """(pack, actions, action_mask, classes) over all rows in order (for ``open_loop_scores``)."""
-        for s in range(0, len(self), batch):
-            idx = list(range(s, min(s + batch, len(self))))
-            yield self.pack(idx, layer), self.actions[idx], self.action_mask[idx], self.classes[s : s + batch]
+    def batches(self, layer: int, batch: int, rows: list[int] | None = None):
+        """(pack, actions, action_mask, classes) over ``rows`` (default all) in order (for
+        ``open_loop_scores``)."""
+        rows = list(range(len(self))) if rows is None else list(rows)
+        for s in range(0, len(rows), batch):
+            idx = rows[s : s + batch]
+            yield self.pack(idx, layer), self.actions[idx], self.action_mask[idx], [self.classes[i] for i in idx]
 
 
 def _pad_stack(parts: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
