@@ -92,6 +92,21 @@ def test_probe_grid_scores_every_interface_and_layer_and_reuses_its_cache(probe_
         assert int(got.instruction_mask[b].sum()) == n
         assert torch.allclose(got.image_tokens[b], pack.image_tokens[b][pack.image_mask[b]], atol=1e-5)
         assert torch.allclose(got.image_latent[b], pack.image_latent[b][pack.image_mask[b]], atol=1e-5)
+    # training draws its batches from the rows it is given (all by default)
+    from aqf.errors import AQFError
+    from aqf.train.feature_probe import train_on_cache
+
+    tp = load_config("tiny", SMALL_MODEL).train.policy
+    drawn, branch = [], model.action_branch
+    model.action_branch = lambda *a: drawn.append(a[-1].tolist()) or branch(*a)
+    fit = train_on_cache(model, cache, 0, 2, 4, 1e-3, 0, tp, show_progress=False, rows=[rows - 1])
+    assert drawn == [[rows - 1], [rows - 1]] and fit["loss_last_50"] > 0
+    drawn.clear()
+    train_on_cache(model, cache, 0, 1, 4, 1e-3, 0, tp, show_progress=False)
+    assert len(drawn[0]) == min(4, rows) and len(set(drawn[0])) == len(drawn[0])
+    with pytest.raises(AQFError, match="no rows"):
+        train_on_cache(model, cache, 0, 1, 4, 1e-3, 0, tp, show_progress=False, rows=[])
+    model.action_branch = branch
     # the frames' token grids travel with the cache (the tiny preset's interfaces encode positions)
     assert pack.image_grid is not None and torch.equal(got.image_grid, pack.image_grid)
     assert all(r["image_position"] == "sincos_2d" for r in res["runs"])

@@ -1,4 +1,4 @@
-"""The diffusion policy head: masked MSE, the epsilon objective, batched sampling, progress head,
+"""The diffusion policy head: masked MSE, the epsilon (and sample / v) objective, batched sampling, progress head,
 normalisation and the representative sample."""
 
 import pytest
@@ -38,6 +38,38 @@ def test_loss_is_the_epsilon_mse_of_the_denoiser():
     eps = h.denoiser(noisy, t, h.projector(z))
     torch.testing.assert_close(out.total, masked_mse(eps, noise, mask))
     assert out.progress is None
+
+
+@pytest.mark.parametrize("kind", ["sample", "v_prediction"])
+def test_loss_regresses_the_configured_target(kind):
+    torch.manual_seed(0)
+    h = DiffusionPolicyHead(DiffusionHeadConfig(**SMALL, prediction_type=kind), 8)
+    z, a = torch.randn(3, 8), torch.randn(3, 8, 4) * 0.3
+    mask = torch.ones(3, 8, dtype=torch.bool)
+    noise, t = h.draw_noise(3, torch.Generator().manual_seed(1))
+    out = h.loss(z, a, mask, noise=noise, timesteps=t)
+    ab = h.train_scheduler.alphas_cumprod[t].view(-1, 1, 1)
+    want = a if kind == "sample" else ab.sqrt() * noise - (1 - ab).sqrt() * a
+    pred = h.denoiser(h.train_scheduler.add_noise(a, noise, t), t, h.projector(z))
+    torch.testing.assert_close(out.total, masked_mse(pred, want, mask))
+
+
+@pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
+@pytest.mark.parametrize("kind", ["epsilon", "sample", "v_prediction"])
+def test_sampling_reads_the_denoiser_output_as_its_prediction_type(kind, sampler):
+    """An oracle denoiser that knows the clean chunk and answers in the configured parametrisation
+    leads the sampler to that chunk, whatever the parametrisation."""
+    h = DiffusionPolicyHead(DiffusionHeadConfig(**SMALL, prediction_type=kind, sampler=sampler), 8).eval()
+    x0 = torch.linspace(-0.8, 0.8, 32).view(1, 8, 4)
+    ab_all = h.sample_scheduler.alphas_cumprod
+
+    def oracle(x, t, cond):
+        ab = ab_all[t].view(-1, 1, 1)
+        eps = (x - ab.sqrt() * x0) / (1 - ab).sqrt()
+        return {"epsilon": eps, "sample": x0.expand_as(x), "v_prediction": ab.sqrt() * eps - (1 - ab).sqrt() * x0}[kind]
+
+    out = h.sample(torch.randn(2, 8), 3, torch.Generator().manual_seed(0), denoiser=oracle)
+    torch.testing.assert_close(out, x0.expand(2, 3, 8, 4).reshape(2, 3, 8, 4), atol=2e-3, rtol=0)
 
 
 def test_progress_head_adds_its_weighted_masked_loss():
@@ -96,6 +128,8 @@ def test_bad_head_settings_are_refused():
         DiffusionHeadConfig(sampler="euler")
     with pytest.raises(ConfigError, match="inference_steps"):
         DiffusionHeadConfig(train_timesteps=10, inference_steps=20)
+    with pytest.raises(ConfigError, match="prediction_type 'x0'"):
+        DiffusionHeadConfig(prediction_type="x0")
     with pytest.raises(ConfigError, match="divisible"):
         DiffusionHeadConfig(horizon=6, down_dims=(8, 16, 32))
 

@@ -86,7 +86,7 @@ def split_accuracy(logits: torch.Tensor, y: torch.Tensor, side: torch.Tensor) ->
     return {"all": float(hit.mean()), "no_side_word": float(hit[~side].mean()), "side_word": float(hit[side].mean())}
 
 
-def ce_readout(model, train: tuple, val: tuple, steps: int, lr: float, wd: float, seed: int) -> dict:
+def ce_readout(model, train: tuple, val: tuple, steps: int, lr: float, wd: float, seed: int, layer: int = 0) -> dict:
     """Interface + linear layer trained with cross-entropy on the side; held-out accuracy every 250
     steps. ``train``: (cache, row indices, classes); ``val``: the same and the side-word flags."""
     (cache_tr, itr, ytr), (cache_va, iva, yva, side_va) = train, val
@@ -99,7 +99,7 @@ def ce_readout(model, train: tuple, val: tuple, steps: int, lr: float, wd: float
     for step in range(1, steps + 1):
         iface.train()
         b = rng.choice(len(itr), size=min(64, len(itr)), replace=False)
-        loss = torch.nn.functional.cross_entropy(clf(iface(cache_tr.pack([itr[j] for j in b], 0)).z), ytr[b])
+        loss = torch.nn.functional.cross_entropy(clf(iface(cache_tr.pack([itr[j] for j in b], layer)).z), ytr[b])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
@@ -107,12 +107,12 @@ def ce_readout(model, train: tuple, val: tuple, steps: int, lr: float, wd: float
         if step % 250 == 0 or step == steps:
             iface.eval()
             with torch.no_grad():
-                va = accuracy(clf(latents(iface, cache_va, iva, 0)), yva)
-                tr = accuracy(clf(latents(iface, cache_tr, itr[:2000], 0)), ytr[:2000])
+                va = accuracy(clf(latents(iface, cache_va, iva, layer)), yva)
+                tr = accuracy(clf(latents(iface, cache_tr, itr[:2000], layer)), ytr[:2000])
             curve.append({"step": step, "val": va, "train": tr, "loss": loss.item()})
             print(f"  ce step {step}: val {va:.3f} train {tr:.3f}", flush=True)
     with torch.no_grad():
-        final = split_accuracy(clf(latents(iface, cache_va, iva, 0)), yva, side_va)
+        final = split_accuracy(clf(latents(iface, cache_va, iva, layer)), yva, side_va)
     return {"steps": steps, "lr": lr, "batch": 64, "curve": curve, "val": final, "seconds": time.time() - t0}
 
 
@@ -135,11 +135,33 @@ def linear_readout(ztr, ytr, zva, yva, side_va: torch.Tensor, seed: int) -> dict
         return {"val": split_accuracy(lin(b), yva, side_va), "train": accuracy(lin(a), ytr)}
 
 
+PROBE_OPTIONS = {"rows": ("all", "move_towards"), "layer": None}
+
+
+def probe_options(overrides) -> tuple[dict, list[str]]:
+    """The script's own ``probe.KEY=VALUE`` options (``probe.rows=move_towards``: the policy's loss
+    on the goal rows only; ``probe.layer=N``: a cached hidden layer other than 0), and the config
+    overrides left."""
+    opts, rest = {}, []
+    for o in overrides:
+        if not o.startswith("probe."):
+            rest.append(o)
+            continue
+        key, _, value = o[len("probe.") :].partition("=")
+        allowed = PROBE_OPTIONS.get(key, ())
+        if key not in PROBE_OPTIONS or not (value.isdigit() if allowed is None else value in allowed):
+            raise SystemExit(f"unknown probe option '{o}' (probe.rows=all|move_towards, probe.layer=N)")
+        opts[key] = value
+    return opts, rest
+
+
 def main(
     probe_out, train_split, val_split, backbone, out, ce_steps=3000, policy_steps=1000, interfaces="", *overrides
 ) -> dict:
     torch.set_num_threads(2)
     seed = 0
+    opts, overrides = probe_options(overrides)
+    layer = int(opts.get("layer", 0))
     cfg = load_config("study", [f"backbone.source={backbone}", *overrides])
     tp = cfg.train.policy
     cache_tr = read_cache(f"{probe_out}/cache/train.safetensors")
@@ -155,8 +177,9 @@ def main(
         "majority_baseline": float((yva == majority).float().mean()),
         "val_rows_with_side_word": int(side_va.sum()),
         "majority_baseline_no_side_word": float((yva[~side_va] == majority).float().mean()),
-        "hidden_layer": 0,
+        "hidden_layer": layer,
         "overrides": list(overrides),
+        "policy_rows": opts.get("rows", "all"),
         "interfaces": {},
     }
     bb = backbone_from_config(cfg.backbone, seed=cfg.seed)
@@ -175,21 +198,31 @@ def main(
                 tp.lr * tp.action_lr_scale,
                 tp.weight_decay,
                 seed,
+                layer,
             )
         if policy_steps:
             torch.manual_seed(cfg.seed)
             model = NavVLA(bb, cfg.policy, "action_update_blocked", cfg.backbone, seed=cfg.seed)
             print(f"{name}: the policy's loss, {policy_steps} steps", flush=True)
             per_device, accum = tp.batch_for(name)
+            rows = itr if opts.get("rows") == "move_towards" else None
             fit = train_on_cache(
-                model, cache_tr, 0, policy_steps, per_device * accum, tp.lr * tp.action_lr_scale, seed, tp
+                model,
+                cache_tr,
+                layer,
+                policy_steps,
+                per_device * accum,
+                tp.lr * tp.action_lr_scale,
+                seed,
+                tp,
+                rows=rows,
             )
-            ztr, zva = latents(model.interface, cache_tr, itr, 0), latents(model.interface, cache_va, iva, 0)
+            ztr, zva = latents(model.interface, cache_tr, itr, layer), latents(model.interface, cache_va, iva, layer)
             readout = linear_readout(ztr, ytr, zva, yva, side_va, seed)
             entry["policy_loss_then_linear"] = {"steps": policy_steps, **fit, **readout}
             with torch.no_grad():  # the policy's own answer on the same rows: its medoid's direction
                 groups = ["side_word" if f else "no_side_word" for f in side_va.tolist()]
-                scores = open_loop_scores(model, cache_va.batches(0, 16, iva), seed, groups=groups)
+                scores = open_loop_scores(model, cache_va.batches(layer, 16, iva), seed, groups=groups)
             entry["policy_loss_then_linear"]["policy_medoid_direction"] = {
                 "all": scores["direction_agreement"],
                 **{g: v["direction_agreement"] for g, v in scores["direction_agreement_by_template"].items()},

@@ -228,11 +228,20 @@ def backbone_fingerprint(folder: str | Path) -> str:
 
 
 def train_on_cache(
-    model, cache: FeatureCache, layer: int, steps: int, batch: int, lr: float, seed: int, tp, show_progress: bool = True
+    model,
+    cache: FeatureCache,
+    layer: int,
+    steps: int,
+    batch: int,
+    lr: float,
+    seed: int,
+    tp,
+    show_progress: bool = True,
+    rows: list[int] | None = None,
 ) -> dict:
     """Trains ``model``'s interface and head on ``cache`` at ``layer`` for ``steps`` optimizer steps
-    of ``batch`` rows (``tp``: ``train.policy``, for warmup, weight decay and clipping); returns the
-    loss curve and the wall time."""
+    of ``batch`` rows drawn from ``rows`` (default: all of the cache's; ``tp``: ``train.policy``, for
+    warmup, weight decay and clipping); returns the loss curve and the wall time."""
     from tqdm import tqdm
     from transformers import get_cosine_schedule_with_warmup
 
@@ -245,8 +254,11 @@ def train_on_cache(
     model.head.train()
     losses, t0 = [], time.time()
     bar = tqdm(range(steps), desc=f"probe layer {layer}", unit="step", disable=not show_progress, dynamic_ncols=True)
+    pool = np.arange(len(cache)) if rows is None else np.asarray(rows, dtype=np.int64)
+    if len(pool) == 0:
+        raise AQFError("the probe was given no rows to train on")
     for step in bar:
-        idx = rng.choice(len(cache), size=min(batch, len(cache)), replace=False)
+        idx = pool[rng.choice(len(pool), size=min(batch, len(pool)), replace=False)]
         model.noise_step = step
         head, _ = model.action_branch(
             cache.pack(idx, layer),

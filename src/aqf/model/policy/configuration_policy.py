@@ -10,6 +10,7 @@ from aqf.errors import require as _check
 
 SAMPLERS: tuple[str, ...] = ("ddim", "ddpm")
 BETA_SCHEDULES: tuple[str, ...] = ("squaredcos_cap_v2", "linear", "scaled_linear")
+PREDICTION_TYPES: tuple[str, ...] = ("epsilon", "sample", "v_prediction")
 
 
 @dataclass
@@ -18,7 +19,12 @@ class DiffusionHeadConfig:
 
     ``cond_dim``: width of the projected action-facing representation that conditions every FiLM
     block of the 1D temporal U-Net (``down_dims`` channels per level, ``kernel_size`` along time).
-    Training: DDPM epsilon-prediction over ``train_timesteps`` steps (diffusers ``DDPMScheduler``).
+    Training: DDPM over ``train_timesteps`` steps (diffusers ``DDPMScheduler``); the denoiser predicts
+    ``prediction_type``: ``epsilon`` (the noise, the paper's objective), ``sample`` (the clean chunk)
+    or ``v_prediction`` (``sqrt(a) eps - sqrt(1 - a) x0``), with the MSE taken against that target.
+    The three differ in how the loss weighs the diffusion steps: the noise's error counts the clean
+    chunk's error with weight ``a / (1 - a)``, which vanishes at the noisiest steps, where only the
+    condition can say where the chunk goes.
     Sampling: ``sampler`` ``ddim`` (default, ``inference_steps`` steps) or ``ddpm`` (the ancestral
     chain on ``inference_steps`` of the training steps; ``inference_steps = train_timesteps`` is the
     full chain). ``num_samples`` trajectories per observation are drawn in one batched call.
@@ -44,6 +50,7 @@ class DiffusionHeadConfig:
     step_embed_dim: int = 64
     train_timesteps: int = 100
     beta_schedule: str = "squaredcos_cap_v2"
+    prediction_type: str = "epsilon"
     clip_sample: bool = True
     sampler: str = "ddim"
     inference_steps: int = 10
@@ -74,6 +81,10 @@ class DiffusionHeadConfig:
         _check(
             self.beta_schedule in BETA_SCHEDULES,
             f"unknown {p}.beta_schedule '{self.beta_schedule}' (choose from {', '.join(BETA_SCHEDULES)})",
+        )
+        _check(
+            self.prediction_type in PREDICTION_TYPES,
+            f"unknown {p}.prediction_type '{self.prediction_type}' (choose from {', '.join(PREDICTION_TYPES)})",
         )
         _check(self.sampler in SAMPLERS, f"unknown {p}.sampler '{self.sampler}' (choose from {', '.join(SAMPLERS)})")
         _check(

@@ -52,7 +52,7 @@ def make_schedulers(cfg: DiffusionHeadConfig):
         num_train_timesteps=cfg.train_timesteps,
         beta_schedule=cfg.beta_schedule,
         clip_sample=cfg.clip_sample,
-        prediction_type="epsilon",
+        prediction_type=cfg.prediction_type,
     )
     train = DDPMScheduler(**common, variance_type="fixed_small")
     sample = (
@@ -123,9 +123,10 @@ class DiffusionPolicyHead(nn.Module):
             noise, timesteps = self.draw_noise(z.shape[0], generator, z.device)
         cond = self.projector(z)
         x = actions.to(cond.dtype)
-        noisy = self.train_scheduler.add_noise(x, noise.to(x), timesteps)
-        eps = self.denoiser(noisy, timesteps, cond)
-        action_loss = masked_mse(eps, noise, mask)
+        noise = noise.to(x)
+        noisy = self.train_scheduler.add_noise(x, noise, timesteps)
+        pred = self.denoiser(noisy, timesteps, cond)
+        action_loss = masked_mse(pred, self.target(x, noise, timesteps), mask)
         total = action_loss
         prog = None
         if self.progress_head is not None and progress is not None:
@@ -133,6 +134,15 @@ class DiffusionPolicyHead(nn.Module):
             total = total + self.cfg.progress_weight * prog
             prog = prog.detach()
         return HeadLoss(total, action_loss.detach(), prog)
+
+    def target(self, actions: torch.Tensor, noise: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
+        """What the denoiser regresses (B, H, A): the noise, the clean chunk or the velocity."""
+        kind = self.cfg.prediction_type
+        if kind == "epsilon":
+            return noise
+        if kind == "sample":
+            return actions
+        return self.train_scheduler.get_velocity(actions, noise, timesteps)
 
     @torch.no_grad()
     def sample(
@@ -168,8 +178,8 @@ class DiffusionPolicyHead(nn.Module):
         sched.set_timesteps(int(steps or self.cfg.inference_steps), device=z.device)
         denoiser = self.denoiser if denoiser is None else denoiser
         for t in sched.timesteps:
-            eps = denoiser(x, t.expand(B * n).to(z.device), cond)
-            x = sched.step(eps, t, x, generator=generator).prev_sample
+            pred = denoiser(x, t.expand(B * n).to(z.device), cond)
+            x = sched.step(pred, t, x, generator=generator).prev_sample
         return x.view(B, n, self.cfg.horizon, self.cfg.action_dim)
 
     @torch.no_grad()
