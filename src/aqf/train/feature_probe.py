@@ -241,14 +241,14 @@ def train_on_cache(
 ) -> dict:
     """Trains ``model``'s interface and head on ``cache`` at ``layer`` for ``steps`` optimizer steps
     of ``batch`` rows drawn from ``rows`` (default: all of the cache's; ``tp``: ``train.policy``, for
-    warmup, weight decay and clipping); returns the loss curve and the wall time."""
+    the rate schedule, warmup, weight decay and clipping); returns the loss curve and the wall time."""
     from tqdm import tqdm
-    from transformers import get_cosine_schedule_with_warmup
+    from transformers import get_scheduler
 
     params = [p for m in (model.interface, model.head) for p in m.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=tp.weight_decay)
     warm = int(math.ceil(tp.warmup_ratio * steps)) if tp.warmup_ratio < 1 else int(tp.warmup_ratio)
-    sched = get_cosine_schedule_with_warmup(opt, warm, steps)
+    sched = get_scheduler(tp.lr_scheduler, opt, num_warmup_steps=warm, num_training_steps=steps)  # as a policy run
     rng = np.random.default_rng(seed)
     model.interface.train()
     model.head.train()

@@ -25,6 +25,7 @@ RUNS = [
     ("eps-4000.json", "4000 steps"),
     ("pred-sample.json", "`prediction_type=sample` (the clean chunk)"),
     ("pred-v.json", "`prediction_type=v_prediction`"),
+    ("constant-lr.json", "constant rate after warm-up (`lr_scheduler=constant_with_warmup`)"),
     ("lr15.json", "action side's rate x3 (`action_lr_scale=15`, 3e-3)"),
     ("batch64.json", "batch 64 (4x the rows per step)"),
     ("goal-rows.json", "trained on the 3219 `move_towards` rows only"),
