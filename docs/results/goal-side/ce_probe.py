@@ -135,6 +135,18 @@ def linear_readout(ztr, ytr, zva, yva, side_va: torch.Tensor, seed: int) -> dict
         return {"val": split_accuracy(lin(b), yva, side_va), "train": accuracy(lin(a), ytr)}
 
 
+def medoid_direction(model, batches, side: torch.Tensor, seed: int) -> dict:
+    """The policy's own answer on the goal rows of ``batches``: its medoid chunk's direction
+    agreement with the expert's, in all and split by whether the words name the side."""
+    groups = ["side_word" if f else "no_side_word" for f in side.tolist()]
+    with torch.no_grad():
+        scores = open_loop_scores(model, batches, seed, groups=groups)
+    return {
+        "all": scores["direction_agreement"],
+        **{g: v["direction_agreement"] for g, v in scores["direction_agreement_by_template"].items()},
+    }
+
+
 PROBE_OPTIONS = {"rows": ("all", "move_towards"), "layer": None}
 
 
@@ -220,13 +232,9 @@ def main(
             ztr, zva = latents(model.interface, cache_tr, itr, layer), latents(model.interface, cache_va, iva, layer)
             readout = linear_readout(ztr, ytr, zva, yva, side_va, seed)
             entry["policy_loss_then_linear"] = {"steps": policy_steps, **fit, **readout}
-            with torch.no_grad():  # the policy's own answer on the same rows: its medoid's direction
-                groups = ["side_word" if f else "no_side_word" for f in side_va.tolist()]
-                scores = open_loop_scores(model, cache_va.batches(layer, 16, iva), seed, groups=groups)
-            entry["policy_loss_then_linear"]["policy_medoid_direction"] = {
-                "all": scores["direction_agreement"],
-                **{g: v["direction_agreement"] for g, v in scores["direction_agreement_by_template"].items()},
-            }
+            entry["policy_loss_then_linear"]["policy_medoid_direction"] = medoid_direction(
+                model, cache_va.batches(layer, 16, iva), side_va, seed
+            )
             print(f"  {entry['policy_loss_then_linear']}", flush=True)
         res["interfaces"][name] = entry
     Path(out).write_text(json.dumps(res, indent=2) + "\n")

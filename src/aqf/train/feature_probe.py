@@ -245,6 +245,9 @@ def train_on_cache(
     from tqdm import tqdm
     from transformers import get_scheduler
 
+    pool = np.arange(len(cache)) if rows is None else np.asarray(rows, dtype=np.int64)
+    if len(pool) == 0:
+        raise AQFError("the probe was given no rows to train on")
     params = [p for m in (model.interface, model.head) for p in m.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=tp.weight_decay)
     warm = int(math.ceil(tp.warmup_ratio * steps)) if tp.warmup_ratio < 1 else int(tp.warmup_ratio)
@@ -254,9 +257,6 @@ def train_on_cache(
     model.head.train()
     losses, t0 = [], time.time()
     bar = tqdm(range(steps), desc=f"probe layer {layer}", unit="step", disable=not show_progress, dynamic_ncols=True)
-    pool = np.arange(len(cache)) if rows is None else np.asarray(rows, dtype=np.int64)
-    if len(pool) == 0:
-        raise AQFError("the probe was given no rows to train on")
     for step in bar:
         idx = pool[rng.choice(len(pool), size=min(batch, len(pool)), replace=False)]
         model.noise_step = step

@@ -15,7 +15,6 @@ from pathlib import Path
 from aqf.eval.metrics import wilson_interval
 
 HERE = Path(__file__).resolve().parent
-NO_SIDE_ROWS, ALL_ROWS, STRAIGHT_NO_SIDE, STRAIGHT_ALL = 348, 413, 0.575, 0.567
 
 # (file, what changed against the reference probe: 1000 steps of the study preset's policy loss)
 RUNS = [
@@ -59,12 +58,16 @@ def entry(path: Path) -> dict:
 
 
 def main() -> str:
+    ref = json.loads((HERE / RUNS[1][0]).read_text())  # the rows and majority baselines of every run
+    no_side_rows = ref["val_rows"] - ref["val_rows_with_side_word"]
+    majority, majority_no_side = ref["majority_baseline"], ref["majority_baseline_no_side_word"]
     lines = [
-        "| run (AQF, study preset, frozen cached features) | z readout, 348 rows naming only the object "
-        "| z readout, all 413 | medoid direction, 348 rows | medoid, all 413 | loss, last 50 steps | train s |",
+        "| run (AQF, study preset, frozen cached features) "
+        f"| z readout, {no_side_rows} rows naming only the object | z readout, all {ref['val_rows']} "
+        f"| medoid direction, {no_side_rows} rows | medoid, all {ref['val_rows']} | loss, last 50 steps | train s |",
         "|---|---|---|---|---|---|---|",
-        f'| always "straight" | {pct(STRAIGHT_NO_SIDE)} | {pct(STRAIGHT_ALL)} | {pct(STRAIGHT_NO_SIDE)} '
-        f"| {pct(STRAIGHT_ALL)} | | |",
+        f'| always "{ref["majority_direction"]}" | {pct(majority_no_side)} | {pct(majority)} '
+        f"| {pct(majority_no_side)} | {pct(majority)} | | |",
     ]
     for name, what in RUNS:
         path = HERE / name
@@ -74,8 +77,8 @@ def main() -> str:
         e = entry(path)
         val, med = e.get("val", {}), e["policy_medoid_direction"]
         lines.append(
-            f"| {what} | {interval(val.get('no_side_word'), NO_SIDE_ROWS)} | {pct(val.get('all'))} "
-            f"| {interval(med['no_side_word'], NO_SIDE_ROWS)} | {pct(med['all'])} "
+            f"| {what} | {interval(val.get('no_side_word'), no_side_rows)} | {pct(val.get('all'))} "
+            f"| {interval(med['no_side_word'], no_side_rows)} | {pct(med['all'])} "
             f"| {e['loss_last_50']:.4f} | {e['train_seconds']:.0f} |"
         )
     text = "\n".join(lines) + "\n"

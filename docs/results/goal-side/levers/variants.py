@@ -134,7 +134,6 @@ def oracle(probe_out, train_split, val_split, backbone, out, steps, overrides) -
     from datasets import load_from_disk
 
     from aqf.config import load_config
-    from aqf.eval.open_loop import open_loop_scores
     from aqf.model.backbone import backbone_from_config
     from aqf.train.feature_probe import train_on_cache
 
@@ -169,18 +168,12 @@ def oracle(probe_out, train_split, val_split, backbone, out, steps, overrides) -
             iface.current = lab_va[iva[s : s + 16]]
             yield from cache_va.batches(0, 16, iva[s : s + 16])
 
-    with torch.no_grad():
-        groups = ["side_word" if f else "no_side_word" for f in side.tolist()]
-        scores = open_loop_scores(model, batches(), 0, groups=groups)
     res = {
         "variant": "oracle",
         "steps": steps,
         "overrides": list(overrides),
         **fit,
-        "policy_medoid_direction": {
-            "all": scores["direction_agreement"],
-            **{g: v["direction_agreement"] for g, v in scores["direction_agreement_by_template"].items()},
-        },
+        "policy_medoid_direction": ce_probe.medoid_direction(model, batches(), side, 0),
     }
     Path(out).write_text(json.dumps(res, indent=1) + "\n")
     return res
