@@ -6,9 +6,17 @@ sim:
     height: 224
 # Labels: one surface form per template (the tiny backbone cannot afford the lexical variety; every
 # form parses under the same grammar as the paper preset's varied ones).
+# Every object instruction names its target's side ("move towards the fridge on the left", "go
+# through the doorway ahead"; the default gives a side to one unambiguous target in eight): without
+# it a policy given "move towards the fridge" must find the fridge in the frame itself, which the
+# study's policies did not learn (direction agreement 38-49% on those rows against 57.5% for always
+# straight, docs/results/goal-side/levers), while they follow side words in 72-98% of rows. The
+# paper preset keeps the default.
 data:
   labeler:
     canonical: true
+    detail_prob: 1.0
+    detail_side_prob: 1.0
 backbone:
   max_pixels: 19600          # 140 x 140 after rounding: 25 visual tokens per image
   min_pixels: 3136

@@ -115,6 +115,11 @@ class LabelerConfig:
     min_pixel_frac: float = 0.004  # of the frame, for an object to count as visible
     segmentation_downscale: int = 2  # visibility is read from a segmentation this many times smaller
     detail_prob: float = 0.25  # chance of an optional colour / qualifier on an unambiguous target
+    # Of those optional details, the share that names the target's side ("on your left", "ahead")
+    # rather than its colour (a target without a colour always gets the side). With ``detail_prob``
+    # 1 and this 1, every object instruction says where its target is, so a policy can follow the
+    # words alone, and a backbone that generates them has to read the side off the frame.
+    detail_side_prob: float = 0.5
     # What the instruction describes: the first ``horizon_steps`` steps of the action chunk (null =
     # the whole chunk). Measured on a 32-episode val split: a perception-only rule beats the majority
     # direction by 34 points with the whole chunk, 33 with 6 steps, 21 with 4 and 12 with 2 (README).
@@ -138,7 +143,7 @@ class LabelerConfig:
             self.horizon_steps is None or 1 <= self.horizon_steps <= 64,
             f"data.labeler.horizon_steps must be in [1, 64] or null, got {self.horizon_steps}",
         )
-        for name in ("object_prob", "min_pixel_frac", "detail_prob", "goal_object_prob"):
+        for name in ("object_prob", "min_pixel_frac", "detail_prob", "detail_side_prob", "goal_object_prob"):
             v = getattr(self, name)
             _check(0.0 <= v <= 1.0, f"{name} must be in [0, 1], got {v}")
         _check(

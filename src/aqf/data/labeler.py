@@ -119,6 +119,7 @@ def _qualified(
     make,
     rng: np.random.Generator,
     detail_prob: float,
+    detail_side_prob: float,
 ) -> Target | None:
     """A target phrase for ``v`` that no other visible instance matches (None if impossible)."""
     margin = np.deg2rad(15.0)
@@ -133,7 +134,7 @@ def _qualified(
     if rng.random() < detail_prob:
         side = bearing_direction(v.bearing, th)
         qual = {"left": "left", "right": "right", "straight": "ahead"}.get(side)
-        return make(qualifier=qual) if rng.random() < 0.5 or not v.color else make(color=v.color)
+        return make(qualifier=qual) if rng.random() < detail_side_prob or not v.color else make(color=v.color)
     return make()
 
 
@@ -202,7 +203,10 @@ class RuleLabeler:
         if door is not None:
             others = [v for v in near if v.category == "door" and v.object_id != door.object_id]
             add(
-                "go_through", _qualified(door, others, self.th, lambda **kw: doorway_target(**kw), rng, cfg.detail_prob)
+                "go_through",
+                _qualified(
+                    door, others, self.th, lambda **kw: doorway_target(**kw), rng, cfg.detail_prob, cfg.detail_side_prob
+                ),
             )
         obst = obstacle_bypassed(scene, x.pose, path, near, x.robot_radius, exclude_category=x.goal_category)
         if obst is not None:
@@ -210,7 +214,13 @@ class RuleLabeler:
             add(
                 "go_around",
                 _qualified(
-                    obst, others, self.th, lambda **kw: object_target(obst.category, **kw), rng, cfg.detail_prob
+                    obst,
+                    others,
+                    self.th,
+                    lambda **kw: object_target(obst.category, **kw),
+                    rng,
+                    cfg.detail_prob,
+                    cfg.detail_side_prob,
                 ),
             )
         if pathway_followed(scene, x.pose, path) is not None:
@@ -222,7 +232,13 @@ class RuleLabeler:
             add(
                 "move_towards",
                 _qualified(
-                    goal, others, self.th, lambda **kw: object_target(goal.category, **kw), rng, cfg.detail_prob
+                    goal,
+                    others,
+                    self.th,
+                    lambda **kw: object_target(goal.category, **kw),
+                    rng,
+                    cfg.detail_prob,
+                    cfg.detail_side_prob,
                 ),
             )
         return out
