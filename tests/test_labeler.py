@@ -149,6 +149,27 @@ def test_ambiguous_instances_need_a_qualifier(scene):
     assert out.text.endswith(("on the right", "on your right", "to the right"))
 
 
+def test_detail_side_prob_decides_side_against_colour_for_an_unambiguous_target(scene):
+    """One fridge, straight ahead (the tiny and study presets' setting names its side every time;
+    with detail_side_prob 0 the optional detail is its colour; with detail_prob 0 there is none)."""
+    pose, path, seen = CASES["move_towards"]
+    x = LabelInput(_chunk_through(pose, path), pose, "fridge", "t", _seen(scene, pose, seen), scene)
+
+    def targets(**kw):
+        lab = RuleLabeler(LabelerConfig(object_prob=1.0, canonical=True, **kw))
+        outs = [lab.label(x, np.random.default_rng(s)) for s in range(30)]
+        assert {o.instruction.template for o in outs} == {"move_towards"}
+        assert all(parse(o.text) == o.instruction for o in outs)
+        return {(o.instruction.target.qualifier, o.instruction.target.color) for o in outs}
+
+    assert targets(detail_prob=1.0, detail_side_prob=1.0) == {("ahead", None)}
+    assert targets(detail_prob=1.0, detail_side_prob=0.0) == {(None, "white")}
+    assert targets(detail_prob=0.0, detail_side_prob=1.0) == {(None, None)}
+    assert targets(detail_prob=1.0, detail_side_prob=0.5) == {("ahead", None), (None, "white")}
+    with pytest.raises(Exception, match="detail_side_prob"):
+        LabelerConfig(detail_side_prob=1.5)
+
+
 # ----------------------------------------------------------------------------- chunks
 def test_terminal_padding_mask_and_progress():
     poses = np.array([[0.1 * k, 0.0, 0.0] for k in range(31)])  # 31 poses, stride 10 -> 3 real steps
