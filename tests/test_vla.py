@@ -271,3 +271,44 @@ def test_a_failed_compilation_warns_once_and_trains_eager(bb, monkeypatch):
         warnings.simplefilter("error")  # no second warning: the parts run eager from now on
         model(**batch).loss.backward()
     assert not any("forward" in vars(m) for m in (model.interface, model.head.denoiser))
+
+
+@pytest.mark.slow  # compiles the tiny model twice: 6 min on 2 busy cores
+def test_a_compiled_step_differentiated_twice_trains_inside_gradients_taken_twice(bb):
+    """The policy trainer's gradient-norm probe takes ``autograd.grad(retain_graph=True)`` of the
+    action loss w.r.t. the backbone before ``backward()``. With AOT autograd's donated buffers (its
+    default) the compiled step refuses that; inside ``gradients_taken_twice(True)`` (what
+    ``aqf train policy`` enters with ``train.policy.compile`` and ``grad_norm_every``) both run and
+    give the eager gradients."""
+    from aqf.model.compiled import compile_for_training, gradients_taken_twice
+
+    batch = make_batch(bb)
+
+    def step(model):
+        out = model(**batch)
+        backbone = [p for _, p in model.parameter_groups()["language_backbone"]]
+        probe = torch.autograd.grad(out.action_loss, backbone, retain_graph=True, allow_unused=True)
+        out.loss.backward()
+        grads = {n: p.grad for n, p in model.named_parameters() if p.grad is not None}
+        return [g for g in probe if g is not None], grads
+
+    want_probe, want_grads = step(fresh(bb, "full_update"))
+    assert want_probe  # the action loss reaches the language model under full_update
+    model = fresh(bb, "full_update")
+    _, restore = compile_for_training(model)
+    try:
+        with gradients_taken_twice(True):
+            probe, grads = step(model)
+        donating = fresh(bb, "full_update")
+        _, restore_donating = compile_for_training(donating)
+        with gradients_taken_twice(False), pytest.raises(RuntimeError, match="donated buffers"):
+            step(donating)
+        restore_donating()
+    finally:
+        restore()
+        torch._dynamo.reset()
+    for got, want in zip(probe, want_probe):
+        torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-3)
+    assert grads.keys() == want_grads.keys()
+    for n in grads:
+        torch.testing.assert_close(grads[n], want_grads[n], atol=1e-4, rtol=1e-3, msg=n)

@@ -11,12 +11,26 @@ compiler, an operator Inductor cannot lower - a module warns once and runs eager
 
 from __future__ import annotations
 
+import contextlib
 import warnings
 from collections.abc import Callable
 
 import torch
+import torch._functorch.config as functorch_config
 
-__all__ = ["compile_for_training", "warn_compile_failed"]
+__all__ = ["compile_for_training", "gradients_taken_twice", "warn_compile_failed"]
+
+
+def gradients_taken_twice(enabled: bool) -> contextlib.AbstractContextManager:
+    """A context for training compiled graphs whose loss is differentiated twice per step (a
+    gradient-norm probe's ``autograd.grad(..., retain_graph=True)``, then ``backward()``). AOT
+    autograd donates the saved activations' buffers to the backward by default, which makes a
+    second backward of the same graph fail ("compiled with non-empty donated buffers"); inside the
+    context graphs compile without donation (more memory, the same numbers). A no-op when not
+    ``enabled``. Scoped: the setting is restored on exit."""
+    if not enabled:
+        return contextlib.nullcontext()
+    return functorch_config.patch(donated_buffer=False)
 
 
 def warn_compile_failed(what: str, exc: Exception, stacklevel: int = 3) -> None:

@@ -26,6 +26,7 @@ from aqf.errors import AQFError
 from aqf.eval.open_loop import evaluate_open_loop, majority_direction, mean_chunk
 from aqf.io import atomic_write_json, ensure_writable_dir
 from aqf.model.checkpoint import load_action_weights, load_backbone_weights, read_policy_meta, save_policy
+from aqf.model.compiled import gradients_taken_twice
 from aqf.model.losses import LanguageLossWeights
 from aqf.model.model_card import write_model_card
 from aqf.model.modeling_vla import NavVLA
@@ -337,7 +338,9 @@ def train_policy(
             compiled_batch=per_device if tp.compile else None,
             action_lr_scale=tp.action_lr_scale,
         )
-        result = train_or_restore(trainer, last, args.max_steps)
+        # the gradient-norm probe differentiates the action loss before backward() does
+        with gradients_taken_twice(bool(tp.compile and tp.grad_norm_every)):
+            result = train_or_restore(trainer, last, args.max_steps)
     train_s = time.time() - t0
     if restore_eager is not None:  # the evaluation below runs eager (its shapes would compile anew)
         restore_eager()
