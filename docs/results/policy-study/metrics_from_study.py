@@ -2,7 +2,10 @@
 by the study's report stage, :mod:`aqf.reproduce.report_policies`) and ``stages.json``, with issue
 17's bars evaluated per policy:
 
-    python3 docs/results/policy-study/metrics_from_study.py runs/study docs/results/policy-study/metrics.json "WHAT RAN"
+    python3 docs/results/policy-study/metrics_from_study.py runs/study docs/results/policy-study/metrics.json \
+        "WHAT RAN" ["COMMAND THAT MADE THE STUDY" ...]
+
+The commands default to those of the 2026-12-20/21 study (object-only labels).
 """
 
 import json
@@ -17,7 +20,7 @@ BARS = (
     ("probes.object_grounding", ">=", 0.50),
 )
 KEYS = ("reference", "df_reference", "df_full", "aqf_full")
-COMMANDS = (
+OBJECT_ONLY_COMMANDS = (
     "aqf reproduce --preset study --seeds 1 --out runs/study  # at 51431ea: data, backbone, four 1000-step policies",
     "aqf reproduce --preset study --seeds 1 --out runs/study  # resumed at 8265579: every policy's open_loop "
     "stage (aqf eval open-loop on every val row) and the probes of all four; stopped before the closed loop",
@@ -42,7 +45,7 @@ def bars(entry: dict) -> dict:
     return out
 
 
-def main(root: str, out: str, what: str) -> None:
+def main(root: str, out: str, what: str, *commands: str) -> None:
     files = {name: Path(root) / name for name in ("report/policies.json", "stages.json")}
     missing = [str(p) for p in files.values() if not p.is_file()]
     if missing:
@@ -56,13 +59,13 @@ def main(root: str, out: str, what: str) -> None:
             res[key] = {**entry, "bars": bars(entry)}
     res["backbone"] = stages.get("backbone", {}).get("summary")
     res["stage_seconds"] = {k: v.get("seconds") for k, v in stages.items()}
-    res["commands"] = [*COMMANDS, "equivalent: " + policies["command"]]
+    res["commands"] = [*(commands or OBJECT_ONLY_COMMANDS), "equivalent: " + policies["command"]]
     res["machine"] = {"cpu_cores": 2, "gpu": None, "platform": platform.platform()}
     Path(out).write_text(json.dumps(res, indent=1))
     print(json.dumps({k: {b: x["met"] for b, x in res[k]["bars"].items()} for k in KEYS if k in res}, indent=1))
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 4:
+    if len(sys.argv) < 4:
         sys.exit(__doc__)
     main(*sys.argv[1:])
