@@ -329,6 +329,18 @@ def test_rerun_skips_everything_and_a_different_config_is_refused(study, capsys)
     assert "different config" in err and "reproduce.policy_steps: 4 -> 5" in err and "--force" in err
 
 
+def test_list_stages_writes_nothing_and_until_stops_after_the_named_stage(tmp_path, capsys):
+    out = tmp_path / "until"
+    assert main(_args(out) + ["--list-stages", "--until", "backbone"]) == 0
+    listed = [line.split()[0] for line in capsys.readouterr().out.splitlines()]
+    assert listed == ["vision", "data/train", "data/val", "data/shifted", "backbone"] and not out.exists()
+    assert main(_args(out) + ["--until", "bakbone"]) == 2
+    assert "no stage 'bakbone'" in capsys.readouterr().err and not out.exists()
+    assert main(_args(out) + ["--until", "data/val"]) == 0
+    assert "stopped after 'data/val'" in capsys.readouterr().out
+    assert set(_state(out)) == {"data/val"} and not (out / "report.md").exists()
+
+
 @pytest.mark.slow
 def test_full_study_over_two_seeds_reports_ablations_and_seed_intervals(tmp_path, capsys):
     out = tmp_path / "full"

@@ -15,6 +15,7 @@ import pytest
 
 import aqf.reproduce.lanes as lanes
 from aqf.errors import AQFError
+from aqf.reproduce.stage_state import stage_needs
 from aqf.reproduce.stages import Stage, read_state, run_stages
 
 # a stand-in stage: logs its start and end (wall clock), sleeps, writes its summary; FAIL_KEYS fail
@@ -112,13 +113,13 @@ def test_threads_follow_from_the_plan(tmp_path):
     from aqf.reproduce.pipeline import Study, plan
 
     stages = plan(Study.create("tiny", tmp_path / "s"))
-    threads = lanes._threads(stages, lanes._needs(stages), cores=4, jobs=2)
+    threads = lanes._threads(stages, stage_needs(stages), cores=4, jobs=2)
     assert threads["vision"] == 2 == threads["data/train"] and threads["backbone"] == 4
     assert (
         threads["train/seed0/direct_fusion-full_update"] == 2 == threads["closed_loop/seed0/action_qformer-full_update"]
     )
     assert threads["compare/seed0"] == threads["analysis/seed0"] == threads["report"] == 4
-    assert lanes._threads(stages, lanes._needs(stages), cores=1, jobs=2)["train/seed0/direct_fusion-full_update"] == 1
+    assert lanes._threads(stages, stage_needs(stages), cores=1, jobs=2)["train/seed0/direct_fusion-full_update"] == 1
 
 
 def test_a_stage_that_needs_one_planned_after_it_is_an_internal_error(tmp_path):

@@ -13,6 +13,7 @@ from aqf.reproduce import claims as C
 from aqf.reproduce.aggregate import pooled_rate, seed_interval, separated, study_numbers
 from aqf.reproduce.pipeline import MAIN_ROUTING, Study, plan, run_specs
 from aqf.reproduce.report import render_html
+from aqf.reproduce.stage_state import stages_until
 from aqf.reproduce.stages import STATE_FILE, Stage, open_study, read_state, run_stages
 
 
@@ -94,6 +95,35 @@ def test_stage_keys_cover_every_step_of_the_study(tmp_path):
     pc = study.policy_config(1, run_specs(False)[1])
     assert pc.seed == 1 and pc.policy.interface == "action_qformer" and pc.train.policy.steps == study.policy_steps
     assert pc.backbone.source == str((tmp_path / "s" / "backbone" / "backbone").resolve())
+
+
+def test_until_keeps_a_stage_and_what_it_needs_in_plan_order(tmp_path):
+    stages = plan(Study.create("tiny", tmp_path / "s"))
+    keys = [s.key for s in stages_until(stages, "backbone")]
+    assert keys == ["vision", "data/train", "data/val", "data/shifted", "backbone"]
+    # a probe of the reference needs its own training, and through it the backbone and data, nothing else
+    probe = "probes/seed0/action_qformer-action_update_blocked"
+    keys = [s.key for s in stages_until(stages, probe)]
+    assert keys[-2:] == ["train/seed0/action_qformer-action_update_blocked", probe] and "backbone" in keys
+    assert not any(k.startswith(("train/seed0/direct", "open_loop", "closed_loop")) for k in keys)
+    # a stage with needs=None (the report) needs every stage before it
+    assert [s.key for s in stages_until(stages, "report")] == [s.key for s in stages]
+    with pytest.raises(AQFError, match="no stage 'bakbone'.*backbone"):
+        stages_until(stages, "bakbone")
+
+
+def test_until_runs_only_those_stages_and_a_later_run_resumes_the_rest(tmp_path):
+    ran = []
+    stages = [
+        Stage("a", "A", lambda: ran.append("a"), needs=()),
+        Stage("b", "B", lambda: ran.append("b"), needs=()),
+        Stage("c", "C", lambda: ran.append("c"), needs=("a",)),
+        Stage("d", "D", lambda: ran.append("d")),
+    ]
+    run_stages(tmp_path, stages_until(stages, "c"), echo=lambda s: None)
+    assert ran == ["a", "c"] and set(read_state(tmp_path)["stages"]) == {"a", "c"}
+    run_stages(tmp_path, stages, echo=lambda s: None)
+    assert ran == ["a", "c", "b", "d"]
 
 
 def test_stage_runner_skips_complete_stages_and_never_marks_a_failed_one(tmp_path):

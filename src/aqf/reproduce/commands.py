@@ -41,6 +41,7 @@ def cmd_reproduce(args) -> int:
     import time
 
     from aqf.reproduce.pipeline import Study, plan
+    from aqf.reproduce.stage_state import stages_until
     from aqf.reproduce.stages import open_study, run_stages
 
     overrides = list(args.overrides)
@@ -54,10 +55,22 @@ def cmd_reproduce(args) -> int:
     stages = plan(study)
     if args.run_stage:  # a worker of a --jobs run: its parent opened the study and records the stage
         return _run_one_stage(stages, args.run_stage, args.stage_summary)
+    if args.until:  # checked before the folder is opened
+        stages = stages_until(stages, args.until)
+    if args.list_stages:
+        for s in stages:
+            print(f"{s.key:<58} {s.title}")
+        return 0
     open_study(study.root, study.identity, force=args.force)
     t0 = time.time()
     worker = _worker(args.preset, str(study.root), overrides) if args.jobs > 1 else None
     run_stages(study.root, stages, jobs=args.jobs, worker=worker)
+    if args.until:
+        print(
+            f"stopped after '{args.until}' as asked ({time.time() - t0:.0f} s in this run); "
+            "rerun without --until to go on"
+        )
+        return 0
     print(f"report: {study.root / 'report.html'} and {study.root / 'report.md'} ({time.time() - t0:.0f} s in this run)")
     return 0
 
@@ -92,6 +105,16 @@ def register(sub) -> None:
         "pretraining, the policies' trainings and evaluations), each in its own process with "
         "cores/N torch threads; 2 on a 2-core CPU is what make demo runs (the stages' logs go to "
         "OUT/logs/stages/)",
+    )
+    s.add_argument(
+        "--until",
+        metavar="STAGE",
+        default=None,
+        help="run only STAGE and the stages it needs, then stop (e.g. 'backbone': the data splits, the "
+        "vision tower and the backbone; keys as --list-stages prints them); a rerun resumes",
+    )
+    s.add_argument(
+        "--list-stages", action="store_true", help="print the study's stages (key, title) and exit; writes nothing"
     )
     s.add_argument("--run-stage", default=None, help=argparse.SUPPRESS)  # a --jobs worker: one stage
     s.add_argument("--stage-summary", default=None, help=argparse.SUPPRESS)

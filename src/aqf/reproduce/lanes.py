@@ -30,7 +30,7 @@ from typing import IO, Callable
 
 from aqf.errors import AQFError
 from aqf.io import read_json
-from aqf.reproduce.stage_state import Stage, fmt_seconds, record_stage
+from aqf.reproduce.stage_state import Stage, fmt_seconds, record_stage, stage_needs
 
 LOG_DIR = Path("logs") / "stages"
 
@@ -60,18 +60,6 @@ def _cores() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover - not Linux
         return os.cpu_count() or 1
-
-
-def _needs(stages: list[Stage]) -> dict[str, tuple[str, ...]]:
-    keys = [s.key for s in stages]
-    out = {}
-    for i, s in enumerate(stages):
-        needs = tuple(keys[:i]) if s.needs is None else s.needs
-        unknown = [k for k in needs if k not in keys[:i]]
-        if unknown:
-            raise AQFError(f"internal error: stage '{s.key}' needs {unknown}, which are not planned before it")
-        out[s.key] = needs
-    return out
 
 
 def _threads(stages: list[Stage], needs: dict[str, tuple[str, ...]], cores: int, jobs: int) -> dict[str, int]:
@@ -123,7 +111,7 @@ def run_in_lanes(
     records each in ``state``; returns the summed stage seconds of this run. A failed stage stops
     new starts; the running ones finish and are recorded, then the failure is raised with the end
     of its log."""
-    needs = _needs(stages)
+    needs = stage_needs(stages)
     complete = {k for k, v in state.get("stages", {}).items() if v.get("complete")} - {s.key for s in todo}
     number = {s.key: i + 1 for i, s in enumerate(stages)}
     (root / LOG_DIR).mkdir(parents=True, exist_ok=True)

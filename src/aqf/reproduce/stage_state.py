@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from aqf.errors import AQFError
 from aqf.io import atomic_write_json, read_json
 
 STUDY_FILE = "study.json"
@@ -31,6 +32,35 @@ class Stage:
     cost: float = 1.0
     refresh: bool = False
     needs: tuple[str, ...] | None = None
+
+
+def stage_needs(stages: list[Stage]) -> dict[str, tuple[str, ...]]:
+    """Each stage's direct needs by key, ``needs=None`` resolved to every stage planned before it;
+    a stage that needs one not planned before it is an internal error."""
+    keys = [s.key for s in stages]
+    out = {}
+    for i, s in enumerate(stages):
+        needs = tuple(keys[:i]) if s.needs is None else s.needs
+        unknown = [k for k in needs if k not in keys[:i]]
+        if unknown:
+            raise AQFError(f"internal error: stage '{s.key}' needs {unknown}, which are not planned before it")
+        out[s.key] = needs
+    return out
+
+
+def stages_until(stages: list[Stage], key: str) -> list[Stage]:
+    """The stage ``key`` and every stage it needs, directly or not, in plan order (``aqf reproduce
+    --until KEY``: e.g. ``backbone`` keeps the data splits, the vision tower and the backbone)."""
+    needs = stage_needs(stages)
+    if key not in needs:
+        raise AQFError(f"--until: this study's plan has no stage '{key}' (its stages: {', '.join(needs)})")
+    keep, todo = set(), [key]
+    while todo:
+        k = todo.pop()
+        if k not in keep:
+            keep.add(k)
+            todo.extend(needs[k])
+    return [s for s in stages if s.key in keep]
 
 
 def now() -> str:
