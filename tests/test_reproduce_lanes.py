@@ -4,6 +4,7 @@ failure stops new starts and shows its log, a rerun resumes, workers die with th
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -81,6 +82,11 @@ def test_independent_stages_overlap_and_a_stage_waits_for_what_it_needs(tmp_path
     assert "working on train/c" in (tmp_path / "logs" / "stages" / "train__c.log").read_text()
     assert not list((tmp_path / "logs" / "stages").glob("*.summary.json"))  # recorded, then removed
     assert "5 stages complete" in lines[-1] and "up to 2 at once" in lines[-1]
+    # the run's wall time and the summed stage time are both named (stages side by side sum to more)
+    m = re.search(r"\((\d+):(\d\d) in this run; (\d+):(\d\d) of stage time", lines[-1])
+    wall, summed = int(m[1]) * 60 + int(m[2]), int(m[3]) * 60 + int(m[4])
+    assert abs(summed - sum(v["seconds"] for v in done.values())) <= 1
+    assert abs(wall - read_state(tmp_path)["runs"][-1]["seconds"]) <= 1
 
 
 def test_a_failed_stage_stops_new_starts_keeps_the_finished_ones_and_a_rerun_resumes(tmp_path, four_cores, monkeypatch):

@@ -95,8 +95,13 @@ def run_stages(
             raise AQFError("internal error: jobs > 1 needs a worker command for the stages")
         from aqf.reproduce.lanes import run_in_lanes
 
-        t_run = run_in_lanes(root, stages, todo, state, jobs, worker, echo)
-        echo(f"all {len(stages)} stages complete ({fmt_seconds(t_run)} in this run, up to {jobs} at once)")
+        t0 = time.time()
+        t_stages = run_in_lanes(root, stages, todo, state, jobs, worker, echo)
+        # wall time and summed stage time differ by the overlap: report both, named
+        echo(
+            f"all {len(stages)} stages complete ({fmt_seconds(time.time() - t0)} in this run; "
+            f"{fmt_seconds(t_stages)} of stage time, up to {jobs} at once)"
+        )
         return state
     t_run, cost_run = 0.0, 0.0
     for i, st in enumerate(todo):
