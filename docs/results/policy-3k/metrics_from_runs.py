@@ -1,6 +1,6 @@
 """metrics.json of docs/results/policy-3k from standalone policy runs (``aqf train policy --out RUN``,
 then ``aqf eval open-loop --checkpoint RUN/policy --data VAL`` and ``aqf eval probes --checkpoint
-RUN/policy``, both writing to RUN/eval), in the layout of docs/results/policy-study/metrics.json and
+RUN/policy``, both writing to RUN/eval), in the layout of docs/results/policy-study-2026-12-21/metrics.json and
 with issue 17's bars evaluated per policy:
 
     .venv/bin/python docs/results/policy-3k/metrics_from_runs.py OUT.json "WHAT RAN" reference=RUN [df_full=RUN ...]
@@ -11,7 +11,7 @@ import platform
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "policy-study"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "policy-study-2026-12-21"))
 from metrics_from_study import bars  # noqa: E402  (the same bars as the study's metrics.json)
 
 from aqf.reproduce.report_policies import VAL_KEYS  # noqa: E402  (the study's val fields)

@@ -1,8 +1,8 @@
-"""metrics.json of docs/results/policy-study from a study folder's ``report/policies.json`` (written
+"""metrics.json of docs/results/policy-study-2026-12-21 from a study folder's ``report/policies.json`` (written
 by the study's report stage, :mod:`aqf.reproduce.report_policies`) and ``stages.json``, with issue
 17's bars evaluated per policy:
 
-    python3 docs/results/policy-study/metrics_from_study.py runs/study docs/results/policy-study/metrics.json \
+    python3 docs/results/policy-study-2026-12-21/metrics_from_study.py runs/study docs/results/policy-study-2026-12-21/metrics.json \
         "WHAT RAN" ["COMMAND THAT MADE THE STUDY" ...]
 
 The commands default to those of the 2026-12-20/21 study (object-only labels).
@@ -24,7 +24,7 @@ OBJECT_ONLY_COMMANDS = (
     "aqf reproduce --preset study --seeds 1 --out runs/study  # at 51431ea: data, backbone, four 1000-step policies",
     "aqf reproduce --preset study --seeds 1 --out runs/study  # resumed at 8265579: every policy's open_loop "
     "stage (aqf eval open-loop on every val row) and the probes of all four; stopped before the closed loop",
-    "python3 docs/results/policy-study/metrics_from_study.py runs/study docs/results/policy-study/metrics.json WHAT",
+    "python3 docs/results/policy-study-2026-12-21/metrics_from_study.py runs/study docs/results/policy-study-2026-12-21/metrics.json WHAT",
 )
 
 
