@@ -453,3 +453,41 @@ def test_a_resized_frame_is_patchified_as_the_original_where_resizing_is_not_ide
     small = sb.processor_frame(rgb)
     assert sb._patcher.target_size(*small.shape[:2]) != small.shape[:2]  # resizing again would move it
     assert torch.equal(sb.pixel_values(small), sb.encode(rgb, "find the fridge", "turn left").pixel_values)
+    # encode given that frame (the policy dataset's path: one resize per row) is the same encoding
+    a, b = sb.encode(rgb, "find the fridge", "turn left"), sb.encode(rgb, "find the fridge", "turn left", frame=small)
+    for k in ("input_ids", "labels", "mm_token_type_ids", "pixel_values", "image_grid_thw"):
+        assert torch.equal(getattr(a, k), getattr(b, k)), k
+
+
+def test_the_prompt_is_templated_and_tokenized_once_per_task(bb, monkeypatch):
+    """A row's prompt (chat template, then its ids for the prefix check) is kept per task text and
+    visual-token count: a second row of the same task neither renders nor tokenizes it again, and
+    its encoding is the processor's, bit for bit."""
+    from PIL import Image
+
+    sb = SequenceBuilder(bb.processor, CFG)
+    rgb = np.random.default_rng(6).integers(0, 256, (140, 140, 3), dtype=np.uint8)
+    first = sb.encode(rgb, "find the fridge", "turn left")
+    calls = []
+    real_template, real_tok = bb.tokenizer.apply_chat_template, type(bb.tokenizer).__call__
+    monkeypatch.setattr(
+        bb.tokenizer, "apply_chat_template", lambda *a, **k: calls.append("t") or real_template(*a, **k)
+    )
+    monkeypatch.setattr(
+        type(bb.tokenizer), "__call__", lambda self, *a, **k: calls.append("i") or real_tok(self, *a, **k)
+    )
+    again = sb.encode(rgb, "find the fridge", "turn left")
+    assert calls == []  # from the caches (the (text, tokens) ids too)
+    other = sb.encode(rgb, "find the fridge", "turn right")  # new text: the processor runs, the prompt is kept
+    assert "t" not in calls
+    ref = bb.processor(
+        text=[sb.prompt_text("find the fridge") + sb.instruction_target("turn right")],
+        images=[Image.fromarray(rgb)],
+        return_tensors="pt",
+    )
+    assert torch.equal(other.input_ids, ref["input_ids"][0]) and torch.equal(
+        other.labels[-3:], ref["input_ids"][0][-3:]
+    )
+    assert torch.equal(first.input_ids, again.input_ids) and torch.equal(first.labels, again.labels)
+    with pytest.raises(AQFError, match="the task text contains the special token"):
+        sb.encode(rgb, "find the <|im_end|> fridge", "turn left")  # a new, bad task text is still checked

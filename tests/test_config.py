@@ -28,6 +28,7 @@ def test_unknown_key_is_named_with_suggestion():
         ("sim.camera=5", r"'sim.camera' must be a mapping"),
         ("backbone.vision_runner=bogus", r"backbone.vision_runner' must be one of \['auto', 'fixed_grid', 'tower'\]"),
         ("train.policy.compile=maybe", r"train.policy.compile' expects bool"),
+        ("train.policy.compile_parts=[language_model,lm]", r"train.policy.compile_parts has unknown part 'lm'"),
     ],
 )
 def test_wrong_types_name_the_key(override, pattern):

@@ -2,6 +2,7 @@
 restored afterwards, and the table's speedups relative to the configured step of the same round."""
 
 import copy
+import re
 
 import pytest
 import torch
@@ -11,7 +12,7 @@ from aqf.model.backbone import backbone_from_config
 from aqf.model.modeling_vla import NavVLA
 from aqf.model.sequence import SequenceBuilder
 from aqf.train.bench import _batch
-from aqf.train.bench_variants import VARIANTS, _step_fn, _variant, step_variants, variant_lines
+from aqf.train.bench_variants import VARIANTS, _step_fn, _variant, is_variant, step_variants, variant_lines
 from small import SMALL_MODEL
 
 
@@ -89,11 +90,21 @@ def test_each_change_is_applied_inside_and_undone_after(small):
         assert model.interface.forward is marker
     finally:
         del model.interface.forward
+    # exactly the named parts compiled, the others eager - a configured compile's forward included
+    model.interface.forward = marker
+    try:
+        with _variant(model, "compile=language_model+vision_tower", grid):
+            assert "forward" in vars(lm) and "forward" in vars(encoder)
+            assert "forward" not in vars(model.interface) and "forward" not in vars(model.head.denoiser)
+        assert model.interface.forward is marker and "forward" not in vars(lm)
+    finally:
+        del model.interface.forward
+    assert is_variant("compile=denoiser+interface") and not is_variant("compile=lm") and not is_variant("compile=")
     with _variant(model, "vision_runner=tower"):
         assert model.shared_grid_encoder(grid, "cpu") is None
     assert model.backbone_cfg.vision_runner == "auto" and model.shared_grid_encoder(grid, "cpu") is encoder
-    for bad in ("compile=some", "adamw=sgd"):
-        with pytest.raises(ValueError, match=f"unknown training-step variant '{bad}'"):
+    for bad in ("compile=some", "compile=denoiser+denoiser", "adamw=sgd"):
+        with pytest.raises(ValueError, match=re.escape(f"unknown training-step variant '{bad}'")):
             with _variant(model, bad):
                 pass
 

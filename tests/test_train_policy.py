@@ -150,6 +150,24 @@ def test_resume_after_interruption_gives_the_same_losses(data_dir, tmp_path):
         train_policy(data_dir, cut, cfg_of("train.policy.routing=full_update", "train.policy.lr=1e-3"), steps=6)
 
 
+def test_a_loader_worker_gives_the_same_losses_as_encoding_in_process(data_dir, tmp_path):
+    """train.policy.loader_workers: the rows are encoded (and cached) in a DataLoader process;
+    the batches, and so every logged loss, are the in-process run's, across epochs (3 episodes'
+    rows at batch 2 make several); a bad worker count is refused with the setting's name."""
+    from aqf.errors import ConfigError
+    from aqf.train.train_policy import train_policy
+
+    here = train_policy(data_dir, tmp_path / "here", cfg_of(), steps=6)
+    there = train_policy(data_dir, tmp_path / "there", cfg_of("train.policy.loader_workers=1"), steps=6)
+    a, b = losses(tmp_path / "here"), losses(tmp_path / "there")
+    assert sorted(a) == sorted(b) == [1, 2, 3, 4, 5, 6]
+    for step in a:
+        assert b[step] == pytest.approx(a[step], rel=1e-6, abs=1e-7), step
+    assert there["train_loss"] == pytest.approx(here["train_loss"], rel=1e-6)
+    with pytest.raises(ConfigError, match=r"train.policy.loader_workers must be in \[0, 16\], got -1"):
+        cfg_of("train.policy.loader_workers=-1")
+
+
 def test_nan_loss_stops_with_the_step_and_keeps_the_last_checkpoint(data_dir, tmp_path):
     from transformers import TrainerCallback
 

@@ -249,6 +249,34 @@ def test_compiling_for_training_patches_the_step_modules_and_restores_them(bb):
     del model.interface.forward
 
 
+def test_compiling_some_parts_runs_the_others_eager_and_refuses_unknown_parts(bb):
+    """train.policy.compile_parts: exactly the named parts get a compiled forward, the others run
+    their class's forward - even one a configured compile had patched - until restore; an
+    unknown, repeated or empty list of parts is refused with the setting's name."""
+    from aqf.errors import ConfigError
+    from aqf.model.compiled import compile_for_training
+
+    model = fresh(bb, "full_update")
+    lm = model.backbone.model.language_model
+    encoder = model.shared_grid_encoder(make_batch(bb)["image_grid_thw"], "cpu")
+    marker = model.interface.forward
+    model.interface.forward = marker  # as a configured compile leaves it
+    names, restore = compile_for_training(model, ["vision_tower", "language_model"])
+    assert names == ["language model", "fixed-grid vision tower"]  # in COMPILE_PARTS order
+    assert "forward" in vars(lm) and "forward" in vars(encoder)
+    assert "forward" not in vars(model.interface) and "forward" not in vars(model.head.denoiser)
+    restore()
+    assert model.interface.forward is marker and "forward" not in vars(lm) and "forward" not in vars(encoder)
+    del model.interface.forward
+    names, restore = compile_for_training(model, ["denoiser"])
+    assert names == ["denoiser"] and model.shared_grid_tower.prepare is None  # new encoders: eager
+    restore()
+    for bad, why in (([], "is empty"), (["lm"], "has unknown part 'lm'"), (["denoiser", "denoiser"], "names a part twice")):
+        with pytest.raises(ConfigError, match=f"train.policy.compile_parts {why}"):
+            compile_for_training(model, bad)
+    assert not any("forward" in vars(m) for m in (lm, model.interface, model.head.denoiser, encoder))
+
+
 def test_a_failed_compilation_warns_once_and_trains_eager(bb, monkeypatch):
     """No C++ compiler (simulated): every compiled part falls back to its own forward, with one
     warning each, and the step's loss and gradients are the eager ones."""

@@ -204,7 +204,13 @@ def _coerce(tp: Any, value: Any, key: str) -> Any:
 
 # Settings that change how fast a run goes, not what it computes (the same results to float
 # rounding): a training run or a study folder may be resumed with any of them changed.
-SPEED_ONLY_KEYS = ("train.policy.encode_cache_mb", "train.policy.compile", "backbone.vision_runner")
+SPEED_ONLY_KEYS = (
+    "train.policy.encode_cache_mb",
+    "train.policy.compile",
+    "train.policy.compile_parts",
+    "train.policy.loader_workers",
+    "backbone.vision_runner",
+)
 
 
 def result_differences(old: dict | None, new: dict | None, defaults: dict, prefix: str = "config") -> list[str]:

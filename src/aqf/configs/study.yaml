@@ -22,11 +22,14 @@ train:
     scenes: 300
     views_per_scene: 40
     eval_scenes: 40
-  # compiled policy training (aqf.model.compiled): 0.34 s per step instead of 0.58 in the same
-  # training loop after a minute or two of compiling (docs/measured.md, "Training speed"); the
-  # same results to float rounding. The demo's 500-step runs (tiny) stay eager.
+  # compiled policy training (aqf.model.compiled), the same results to float rounding: only the
+  # language model and the fixed-grid vision tower. Compiling the interface and the denoiser too
+  # cost 219 s of a cold start instead of about 75 and did not make the step faster (`aqf bench
+  # train --preset study --variants compile=language_model+vision_tower`: x1.17 over all four
+  # compiled, eager x0.85; docs/results/speed-3k). The demo's 500-step runs (tiny) stay eager.
   policy:
     compile: true
+    compile_parts: [language_model, vision_tower]
 reproduce:
   train_episodes: 960
   # 128 held-out episodes per domain: with 32 the majority direction is a few episodes' turns

@@ -18,7 +18,38 @@ from collections.abc import Callable
 import torch
 import torch._functorch.config as functorch_config
 
-__all__ = ["compile_for_training", "gradients_taken_twice", "warn_compile_failed"]
+__all__ = [
+    "COMPILE_PARTS",
+    "check_compile_parts",
+    "compile_for_training",
+    "gradients_taken_twice",
+    "warn_compile_failed",
+]
+
+# the modules ``compile_for_training`` can compile, by the name ``train.policy.compile_parts`` uses
+COMPILE_PARTS = ("language_model", "interface", "denoiser", "vision_tower")
+_PART_TITLES = {
+    "language_model": "language model",
+    "interface": "interface",
+    "denoiser": "denoiser",
+    "vision_tower": "fixed-grid vision tower",
+}
+
+
+def check_compile_parts(parts, where: str = "train.policy.compile_parts") -> tuple[str, ...]:
+    """``parts`` as a tuple of :data:`COMPILE_PARTS` names (in that order); refuses an unknown or
+    repeated name and an empty list with a message naming the setting."""
+    from aqf.errors import ConfigError
+
+    parts = list(parts)
+    if not parts:
+        raise ConfigError(f"{where} is empty (name at least one of {', '.join(COMPILE_PARTS)})")
+    bad = [p for p in parts if p not in COMPILE_PARTS]
+    if bad:
+        raise ConfigError(f"{where} has unknown part '{bad[0]}' (choose from {', '.join(COMPILE_PARTS)})")
+    if len(set(parts)) != len(parts):
+        raise ConfigError(f"{where} names a part twice: {parts}")
+    return tuple(p for p in COMPILE_PARTS if p in parts)
 
 
 def gradients_taken_twice(enabled: bool) -> contextlib.AbstractContextManager:
@@ -55,35 +86,45 @@ def compile_in_place(module: torch.nn.Module, name: str, dynamic: bool | None) -
     module.forward = forward
 
 
-def compile_for_training(model) -> tuple[list[str], Callable[[], None]]:
-    """Compiles ``model``'s (a :class:`~aqf.model.modeling_vla.NavVLA`) language model, interface,
-    denoiser and fixed-grid vision tower in place (see the module docstring). Returns the names of
-    the parts compiled and a function that gives them back the forward they had before the call
-    (eager, e.g. before an evaluation, whose gradient-free shapes would compile graphs of their
-    own). Fixed-grid encoders built before the call are compiled too."""
+def compile_for_training(model, parts=COMPILE_PARTS) -> tuple[list[str], Callable[[], None]]:
+    """Runs exactly ``parts`` of ``model`` (a :class:`~aqf.model.modeling_vla.NavVLA`) compiled,
+    in place: names of :data:`COMPILE_PARTS`, default all (the language model, interface, denoiser
+    and fixed-grid vision tower; see the module docstring); the other parts run eager, whatever
+    they ran before. Returns the titles of the parts compiled and a function that gives every part
+    back the forward it had before the call (eager, e.g. before an evaluation, whose gradient-free
+    shapes would compile graphs of their own; or a configured compile's). Fixed-grid encoders built
+    before the call are compiled too."""
+    parts = check_compile_parts(parts)
     saved: list[tuple[torch.nn.Module, Callable | None]] = []  # each module's instance forward before
     names: list[str] = []
 
-    def add(module: torch.nn.Module, name: str, dynamic: bool) -> None:
+    def add(module: torch.nn.Module, part: str, dynamic: bool) -> None:
         saved.append((module, vars(module).get("forward")))
-        compile_in_place(module, name, dynamic)
+        module.__dict__.pop("forward", None)  # the class's forward: compiled, or eager
+        if part in parts:
+            compile_in_place(module, _PART_TITLES[part], dynamic)
 
     holder = next(
         (m for m in model.backbone.modules() if isinstance(getattr(m, "language_model", None), torch.nn.Module)), None
     )
+    # dynamic: a batch's sequence and instruction lengths vary; static: the micro-batch and camera
+    # fix the denoiser's and the tower's shapes
     if holder is not None:
-        add(holder.language_model, "language model", True)
-        names.append("language model")
+        add(holder.language_model, "language_model", True)
     add(model.interface, "interface", True)
     add(model.head.denoiser, "denoiser", False)
-    names += ["interface", "denoiser"]
     tower = model.shared_grid_tower
     prepare_before = None if tower is None else tower.prepare
     if tower is not None:
         for encoder in tower.encoders():  # built before this call
-            add(encoder, "fixed-grid vision tower", False)
-        tower.prepare = lambda encoder: add(encoder, "fixed-grid vision tower", False)  # built later
-        names.append("fixed-grid vision tower")
+            add(encoder, "vision_tower", False)
+        # encoders built later: compiled with the rest, or eager
+        tower.prepare = (lambda encoder: add(encoder, "vision_tower", False)) if "vision_tower" in parts else None
+    names = [
+        _PART_TITLES[p]
+        for p in parts
+        if not (p == "language_model" and holder is None) and not (p == "vision_tower" and tower is None)
+    ]
 
     def restore() -> None:
         if tower is not None:

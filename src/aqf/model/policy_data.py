@@ -83,9 +83,10 @@ class PolicyDataset(Dataset):
         if not np.isfinite(actions).all():
             raise DatasetFileError(f"row {i} (episode {row['episode_id']}) has non-finite actions")
         image = frame_array(row["image"])
+        frame = self.builder.processor_frame(image)
         return {
-            "frame": self.builder.processor_frame(image),
-            "encoded": self.builder.encode(image, row["task"], row["instruction"]),
+            "frame": frame,
+            "encoded": self.builder.encode(image, row["task"], row["instruction"], frame=frame),
             "actions": torch.from_numpy(actions),
             "mask": torch.tensor(row["mask"], dtype=torch.bool),
             "progress": torch.tensor(row["progress"], dtype=torch.float32),

@@ -50,6 +50,18 @@ class SequenceBuilder:
         self.ids = token_ids(processor.tokenizer)
         self._patcher = FramePatcher(processor.image_processor)
         self._token_ids: dict[tuple[str, int], tuple[torch.Tensor, torch.Tensor]] = {}
+        # per task text: its chat-templated prompt; per (prompt, visual tokens): the prompt's ids
+        # (a training row re-rendered the template and re-tokenized the prompt, ~0.7 ms a row)
+        self._prompt_texts: dict[str, str] = {}
+        self._prompt_ids: dict[tuple[str, int], list[int]] = {}
+
+    def _keep(self, cache: dict, key, value):
+        """``value`` kept under ``key`` in ``cache``, the oldest entry dropped past
+        ``TOKEN_CACHE_SIZE`` (dicts keep insertion order); returns ``value``."""
+        cache[key] = value
+        if len(cache) > self.TOKEN_CACHE_SIZE:
+            del cache[next(iter(cache))]
+        return value
 
     def processor_frame(self, image) -> np.ndarray:
         """The (H, W, 3) uint8 frame at the image processor's size, whose :meth:`pixel_values` are
@@ -62,6 +74,10 @@ class SequenceBuilder:
         return torch.from_numpy(self._patcher.patchify(frame)[0])
 
     def prompt_text(self, prompt: str) -> str:
+        text = self._prompt_texts.get(prompt)
+        return text if text is not None else self._keep(self._prompt_texts, prompt, self._render_prompt(prompt))
+
+    def _render_prompt(self, prompt: str) -> str:
         check_plain_text(prompt, "the task text")
         msgs = []
         if self.cfg.system_prompt:
@@ -75,22 +91,22 @@ class SequenceBuilder:
         check_plain_text(instruction, "the instruction")
         return f"{INSTR_START}{instruction}{INSTR_END}"
 
-    def _run(self, text: str, image) -> dict:
+    def _run(self, text: str, image, frame: np.ndarray | None = None) -> dict:
         """The processor's output for one text with one image, bit for bit: the pixels from
-        :class:`FramePatcher`, and the token ids - which depend on the image only through its number
-        of visual tokens - from the processor, kept per (text, tokens) after the first call. The
-        processor's own call cost 3-6 ms per control step, a tenth of one robot's step."""
+        :class:`FramePatcher` (patchified from ``frame``, the image's :meth:`processor_frame`, where
+        the caller has it: no second resize), and the token ids - which depend on the image only
+        through its number of visual tokens - from the processor, kept per (text, tokens) after the
+        first call. The processor's own call cost 3-6 ms per control step, a tenth of one robot's
+        step."""
         from PIL import Image
 
         arr = check_image(image)
-        pixel_values, grid = self._patcher(arr)
+        pixel_values, grid = self._patcher(arr) if frame is None else self._patcher.patchify(frame)
         key = (text, int(grid.prod()))
         ids = self._token_ids.get(key)
         if ids is None:
             enc = self.processor(text=[text], images=[Image.fromarray(arr)], return_tensors="pt")
-            ids = self._token_ids[key] = (enc["input_ids"], enc["mm_token_type_ids"])
-            if len(self._token_ids) > self.TOKEN_CACHE_SIZE:  # oldest first (dicts keep insertion order)
-                del self._token_ids[next(iter(self._token_ids))]
+            ids = self._keep(self._token_ids, key, (enc["input_ids"], enc["mm_token_type_ids"]))
         return {
             "input_ids": ids[0].clone(),
             "mm_token_type_ids": ids[1].clone(),
@@ -107,17 +123,23 @@ class SequenceBuilder:
             ids, torch.full_like(ids, IGNORE), enc["mm_token_type_ids"][0], enc["pixel_values"], enc["image_grid_thw"]
         )
 
-    def encode(self, image, prompt: str, answer: str, kind: str = "instruction") -> Encoded:
-        """Prompt + answer with labels on the answer span (see the module docstring)."""
+    def encode(
+        self, image, prompt: str, answer: str, kind: str = "instruction", frame: np.ndarray | None = None
+    ) -> Encoded:
+        """Prompt + answer with labels on the answer span (see the module docstring). ``frame``:
+        the image's :meth:`processor_frame`, where the caller has made it (the same result, one
+        resize fewer)."""
         ptxt = self.prompt_text(prompt)
         target = self.instruction_target(answer) if kind == "instruction" else answer + IM_END
-        full = self._run(ptxt + target, image)
+        full = self._run(ptxt + target, image, frame)
         ids = full["input_ids"][0]
         self._check_length(len(ids))
         n_img = int((ids == self.ids.image).sum())
-        prompt_ids = self.processor.tokenizer(
-            ptxt.replace("<|image_pad|>", "<|image_pad|>" * n_img), add_special_tokens=False
-        )["input_ids"]
+        prompt_ids = self._prompt_ids.get((ptxt, n_img))
+        if prompt_ids is None:
+            expanded = ptxt.replace("<|image_pad|>", "<|image_pad|>" * n_img)
+            ids_of = self.processor.tokenizer(expanded, add_special_tokens=False)["input_ids"]
+            prompt_ids = self._keep(self._prompt_ids, (ptxt, n_img), ids_of)
         n_prompt = len(prompt_ids)
         if ids[:n_prompt].tolist() != prompt_ids:
             raise AQFError(f"the prompt does not tokenize as a prefix of the sequence for {answer!r}")

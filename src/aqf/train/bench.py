@@ -66,6 +66,7 @@ def run_bench(cfg, steps: int = 6, samples: int = 8, variants: tuple[str, ...] =
         "machine": platform.machine(),
         "routing": tp.routing,
         "compiled": bool(tp.compile),
+        "compile_parts": list(tp.compile_parts) if tp.compile else [],
     }
     t = time.perf_counter()
     _batch(builder, 16, H, W, cfg.seed, cfg.policy.head.horizon)
@@ -81,7 +82,7 @@ def run_bench(cfg, steps: int = 6, samples: int = 8, variants: tuple[str, ...] =
         if tp.compile:  # as training runs it (the warm-up step below compiles)
             from aqf.model.compiled import compile_for_training
 
-            compile_for_training(model)
+            compile_for_training(model, tp.compile_parts)
         opt = adamw([p for p in model.parameters() if p.requires_grad], lr=tp.lr)
         models[name] = model
         micro, accum = tp.batch_for(name)

@@ -16,10 +16,13 @@ Variants (``name``: what changes, and whether it changes the training itself):
 * ``action_update_blocked``: the reference routing (no action gradient into the backbone);
 * ``cached_features``: interface + head trained on a frozen backbone's cached parse_pack (what
   ``aqf probe interface`` does; valid only where the backbone receives no gradient at all);
-* ``compile``: ``torch.compile`` of the interface and the denoiser (not the result);
+* ``compile``: ``torch.compile`` of the interface and the denoiser only (not the result);
 * ``compile=all``: ``torch.compile`` of the language model, the fixed-grid vision tower, the
-  interface and the denoiser as ``train.policy.compile`` runs it (``compile_for_training``; not
-  the result; the configured step itself where that is on);
+  interface and the denoiser as ``train.policy.compile`` runs it with its default
+  ``compile_parts`` (``compile_for_training``; not the result);
+* ``compile=PART+PART``: exactly those parts compiled, the others eager (names of
+  ``train.policy.compile_parts``: language_model, interface, denoiser, vision_tower; not the
+  result). Each variant's ``first_step_s`` is its warm-up step's time, the compiling included;
 * ``eager``: the step without compiled graphs (``torch.compiler`` stance ``force_eager``; the
   configured step where ``train.policy.compile`` is off; not the result);
 * ``vision_runner=tower``: the vision tower's own forward (one attention call per window and
@@ -39,6 +42,7 @@ import contextlib
 import copy
 import dataclasses
 import statistics
+import time
 
 import torch
 
@@ -60,6 +64,9 @@ VARIANTS = (
     "cached_features",
     "compile",
     "compile=all",
+    "compile=language_model",
+    "compile=vision_tower",
+    "compile=language_model+vision_tower",
     "eager",
     "vision_runner=tower",
     "adamw=foreach",
@@ -69,6 +76,24 @@ VARIANTS = (
 )
 
 
+def is_variant(name: str) -> bool:
+    """Whether ``name`` is a variant :func:`step_variants` can time: one of :data:`VARIANTS`, or
+    ``compile=`` with a '+'-separated list of compile parts."""
+    from aqf.errors import ConfigError
+    from aqf.model.compiled import check_compile_parts
+
+    if name in VARIANTS:
+        return True
+    key, _, value = name.partition("=")
+    if key != "compile" or not value:
+        return False
+    try:
+        check_compile_parts(value.split("+"))
+    except ConfigError:
+        return False
+    return True
+
+
 @contextlib.contextmanager
 def _variant(model, name: str, grid: torch.Tensor | None = None):
     """Applies one change to ``model`` (restored on exit; ``grid``: the batches' ``image_grid_thw``,
@@ -76,7 +101,6 @@ def _variant(model, name: str, grid: torch.Tensor | None = None):
     threads, draws, routing = torch.get_num_threads(), model.cfg.head.noise_draws, model.routing
     vision = [p for _, p in model.parameter_groups()["vision_encoder"] if p.requires_grad]
     backbone_cfg = model.backbone_cfg
-    compiled = []  # (module, its instance forward before) for each forward a variant compiled
     restore_compile = None  # compile=all's way back
     micro = None
     try:
@@ -92,20 +116,20 @@ def _variant(model, name: str, grid: torch.Tensor | None = None):
                 p.requires_grad_(False)
         elif key == "action_update_blocked":
             model.routing = GradientRouting.from_name("action_update_blocked")
-        elif key == "compile" and value == "all":  # what train.policy.compile runs, restored on exit
-            from aqf.model.compiled import compile_for_training
+        elif key == "compile":  # exactly these parts compiled (the rest eager), restored on exit
+            from aqf.model.compiled import COMPILE_PARTS, check_compile_parts, compile_for_training
 
-            if "forward" not in vars(model.interface):  # else compiled as configured already
-                if grid is not None:
-                    model.shared_grid_encoder(grid, "cpu")  # built now: compiled with the rest
-                restore_compile = compile_for_training(model)[1]
-        elif key == "compile":
-            if value:
-                raise ValueError(f"unknown training-step variant '{name}'")
-            # dynamic: the sequence and instruction lengths vary between batches
-            for module in (model.interface, model.head.denoiser):
-                compiled.append((module, vars(module).get("forward")))  # restored on exit
-                module.forward = torch.compile(module.forward, dynamic=True)
+            if value == "all":  # what train.policy.compile runs with its default parts
+                parts = COMPILE_PARTS
+            elif value:
+                if not is_variant(name):
+                    raise ValueError(f"unknown training-step variant '{name}'")
+                parts = check_compile_parts(value.split("+"))
+            else:  # the bare variant: the action side only
+                parts = ("interface", "denoiser")
+            if grid is not None:
+                model.shared_grid_encoder(grid, "cpu")  # built now: compiled with the rest
+            restore_compile = compile_for_training(model, parts)[1]
         elif key == "vision_runner":
             model.backbone_cfg = dataclasses.replace(backbone_cfg, vision_runner=value)
         elif key == "system_prompt":
@@ -124,14 +148,8 @@ def _variant(model, name: str, grid: torch.Tensor | None = None):
         for p in vision:
             p.requires_grad_(True)
         model.backbone_cfg = backbone_cfg
-        if restore_compile is not None:
+        if restore_compile is not None:  # the forward each part had before (eager, or configured)
             restore_compile()
-            torch._dynamo.reset()
-        if compiled:  # the forward each module had before (the class's, or a configured compile's)
-            for module, before in compiled:
-                module.__dict__.pop("forward", None)
-                if before is not None:
-                    module.forward = before
             torch._dynamo.reset()
 
 
@@ -182,6 +200,7 @@ def step_variants(
     names = ("as_configured",) + tuple(v for v in names if v != "as_configured")
     state = copy.deepcopy(model.state_dict())  # every variant starts from the same weights
     runs: dict[str, list[float]] = {v: [] for v in names}
+    first: dict[str, list[float]] = {v: [] for v in names}  # warm-up steps (compiling included)
     failed: dict[str, str] = {}
     # shown in a log file too: the variants run for minutes (a bar hidden off a terminal showed nothing)
     bar = tqdm(total=repeats * len(names), desc="training-step variants", unit="variant", disable=False)
@@ -198,7 +217,9 @@ def step_variants(
                     # encoded with the variant's sequence settings (system_prompt=...)
                     batches = make_batches(n, max(1, micro * accum // n), model.backbone_cfg)
                     step = _step_fn(model, v, batches, tp.max_grad_norm, tp.lr, make_batches)
+                    t = time.perf_counter()
                     step()  # warm-up (and any compilation)
+                    first[v].append(time.perf_counter() - t)
                     runs[v].append(median_time(step, steps))
             except Exception as exc:  # noqa: BLE001 - e.g. torch.compile without a C compiler
                 failed[v] = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
@@ -214,6 +235,9 @@ def step_variants(
         table[v] = {
             "step_s": statistics.median(runs[v]),
             "runs": runs[v],
+            # the first round compiles (from Inductor's cache where it holds the graphs); later
+            # rounds of a compile variant reuse it
+            "first_step_s": first[v],
             "speedup": statistics.median(b / r for r, b in zip(runs[v], base)),
         }
     return table
@@ -221,13 +245,17 @@ def step_variants(
 
 def variant_lines(table: dict) -> list[str]:
     """The variant table as aligned text rows (median step time and speedup over the configured step)."""
-    lines = ["Action QFormer training step, one change at a time (speedup > 1: faster than configured)"]
+    lines = [
+        "Action QFormer training step, one change at a time (speedup > 1: faster than configured;"
+        " first: the first round's warm-up step, compiling included)"
+    ]
     for v, row in table.items():
         if "failed" in row:
-            lines.append(f"  {v:24s} failed: {row['failed']}")
+            lines.append(f"  {v:36s} failed: {row['failed']}")
         else:
-            lines.append(f"  {v:24s} {row['step_s']:8.3f} s   x{row['speedup']:.2f}")
+            first = row.get("first_step_s") or [float("nan")]
+            lines.append(f"  {v:36s} {row['step_s']:8.3f} s   x{row['speedup']:.2f}   first {first[0]:7.1f} s")
     return lines
 
 
-__all__ = ["VARIANTS", "step_variants", "variant_lines"]
+__all__ = ["VARIANTS", "is_variant", "step_variants", "variant_lines"]

@@ -83,17 +83,20 @@ def cmd_train_policy(args) -> int:
 def _variant_names(text: str | None) -> tuple[str, ...]:
     """``--variants`` as variant names (empty: none); an unknown name is an error naming the known ones."""
     from aqf.errors import AQFError
-    from aqf.train.bench_variants import VARIANTS
+    from aqf.train.bench_variants import VARIANTS, is_variant
 
     if text is None:
         return ()
     if text == "all":
         return VARIANTS
     names = tuple(v.strip() for v in text.split(",") if v.strip())
-    unknown = [v for v in names if v not in VARIANTS]
+    unknown = [v for v in names if not is_variant(v)]
     if unknown or not names:
         what = ", ".join(unknown) or repr(text)
-        raise AQFError(f"unknown training-step variant(s) {what}; choose from {', '.join(VARIANTS)}")
+        raise AQFError(
+            f"unknown training-step variant(s) {what}; choose from {', '.join(VARIANTS)} "
+            "(or compile=PART+PART with parts language_model, interface, denoiser, vision_tower)"
+        )
     return names
 
 

@@ -152,10 +152,19 @@ class PolicyTrainConfig:
     # the tiny preset's 140 x 140 frames (the frame is kept, not its pixel values), so the study's
     # 10,868 rows take 0.6 GB
     encode_cache_mb: int = 2048
-    # torch.compile the language model, interface, denoiser and fixed-grid vision tower for the
-    # run (aqf.model.compiled; minutes of compiling at the start, the same results to float
-    # rounding; a failure to compile falls back to eager with a warning)
+    # DataLoader processes that encode the next batches while this one trains (0: in-process; the
+    # batches are the same either way: the sampler stays in this process and an item depends on
+    # its index only); with workers the encode cache lives in them (persistent across epochs)
+    loader_workers: int = 0
+    # torch.compile the modules of compile_parts for the run (aqf.model.compiled; minutes of
+    # compiling at the start, the same results to float rounding; a failure to compile falls back
+    # to eager with a warning)
     compile: bool = False
+    # which modules `compile` compiles (the others run eager): language_model, interface,
+    # denoiser, vision_tower; what each buys and costs: `aqf bench train --variants compile=PART+PART`
+    compile_parts: list[str] = field(
+        default_factory=lambda: ["language_model", "interface", "denoiser", "vision_tower"]
+    )
 
     def __post_init__(self) -> None:
         from aqf.model.interfaces.registry import interface_names
@@ -166,6 +175,8 @@ class PolicyTrainConfig:
                 raise ConfigError(f"train.policy.{name} must be >= 1, got {getattr(self, name)}")
         if self.max_train_rows < 0:
             raise ConfigError(f"train.policy.max_train_rows must be >= 0, got {self.max_train_rows}")
+        if not 0 <= self.loader_workers <= 16:
+            raise ConfigError(f"train.policy.loader_workers must be in [0, 16], got {self.loader_workers}")
         if self.encode_cache_mb < 0:
             raise ConfigError(f"train.policy.encode_cache_mb must be >= 0, got {self.encode_cache_mb}")
         if self.grad_norm_every < 0:
@@ -183,6 +194,9 @@ class PolicyTrainConfig:
                 f"unknown train.policy.lr_scheduler '{self.lr_scheduler}' "
                 "(choose from cosine, linear, constant_with_warmup)"
             )
+        from aqf.model.compiled import check_compile_parts
+
+        self.compile_parts = list(check_compile_parts(self.compile_parts))
         if self.routing not in ROUTINGS:
             raise ConfigError(f"unknown gradient routing '{self.routing}' (choose from {', '.join(ROUTINGS)})")
         self.batch_setup = {**PAPER_BATCH_SETUP, **self.batch_setup}  # an override of one entry keeps the other

@@ -292,7 +292,7 @@ def train_policy(
     if tp.compile:
         from aqf.model.compiled import compile_for_training
 
-        parts, restore_eager = compile_for_training(model)
+        parts, restore_eager = compile_for_training(model, tp.compile_parts)
         print(f"train.policy.compile: {', '.join(parts)} compile at the first steps (minutes)", flush=True)
     args = TrainingArguments(
         output_dir=str(out / "checkpoints"),
@@ -312,7 +312,8 @@ def train_policy(
         remove_unused_columns=False,
         seed=cfg.seed,
         data_seed=cfg.seed,
-        dataloader_num_workers=0,
+        dataloader_num_workers=tp.loader_workers,
+        dataloader_persistent_workers=tp.loader_workers > 0,  # their encode caches live on
         use_cpu=not cuda,
         bf16=cuda and cfg.backbone.dtype in ("auto", "bfloat16"),
         ddp_backend="gloo" if (world_size() > 1 and not cuda) else None,
