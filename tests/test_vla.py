@@ -271,7 +271,11 @@ def test_compiling_some_parts_runs_the_others_eager_and_refuses_unknown_parts(bb
     names, restore = compile_for_training(model, ["denoiser"])
     assert names == ["denoiser"] and model.shared_grid_tower.prepare is None  # new encoders: eager
     restore()
-    for bad, why in (([], "is empty"), (["lm"], "has unknown part 'lm'"), (["denoiser", "denoiser"], "names a part twice")):
+    for bad, why in (
+        ([], "is empty"),
+        (["lm"], "has unknown part 'lm'"),
+        (["denoiser", "denoiser"], "names a part twice"),
+    ):
         with pytest.raises(ConfigError, match=f"train.policy.compile_parts {why}"):
             compile_for_training(model, bad)
     assert not any("forward" in vars(m) for m in (lm, model.interface, model.head.denoiser, encoder))

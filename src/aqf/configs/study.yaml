@@ -24,7 +24,7 @@ train:
     eval_scenes: 40
   # compiled policy training (aqf.model.compiled), the same results to float rounding: only the
   # language model and the fixed-grid vision tower. Compiling the interface and the denoiser too
-  # cost 219 s of a cold start instead of about 75 and did not make the step faster (`aqf bench
+  # cost 222 s of a cold start instead of 66 and did not make the step faster (`aqf bench
   # train --preset study --variants compile=language_model+vision_tower`: x1.17 over all four
   # compiled, eager x0.85; docs/results/speed-3k). The demo's 500-step runs (tiny) stay eager.
   policy:
