@@ -1,7 +1,8 @@
 """``torch.compile`` for policy training, with a fallback to eager execution.
 
-``train.policy.compile`` compiles the modules that one training step runs in place (their
-``forward`` becomes a compiled one; parameters, state-dict keys and checkpoints are unchanged):
+``train.policy.compile`` compiles the modules of ``train.policy.compile_parts`` that one training
+step runs, in place (their ``forward`` becomes a compiled one; parameters, state-dict keys and
+checkpoints are unchanged; the parts not named run eager):
 the language model and the interface with dynamic shapes (a batch's sequence and instruction
 lengths vary), the denoiser and the fixed-grid vision tower with static ones (their shapes are
 fixed by the micro-batch and the camera). Inductor compiles each graph at its first call (1-3 min
@@ -96,7 +97,6 @@ def compile_for_training(model, parts=COMPILE_PARTS) -> tuple[list[str], Callabl
     before the call are compiled too."""
     parts = check_compile_parts(parts)
     saved: list[tuple[torch.nn.Module, Callable | None]] = []  # each module's instance forward before
-    names: list[str] = []
 
     def add(module: torch.nn.Module, part: str, dynamic: bool) -> None:
         saved.append((module, vars(module).get("forward")))

@@ -101,7 +101,7 @@ def _variant(model, name: str, grid: torch.Tensor | None = None):
     threads, draws, routing = torch.get_num_threads(), model.cfg.head.noise_draws, model.routing
     vision = [p for _, p in model.parameter_groups()["vision_encoder"] if p.requires_grad]
     backbone_cfg = model.backbone_cfg
-    restore_compile = None  # compile=all's way back
+    restore_compile = None  # a compile variant's way back
     micro = None
     try:
         key, _, value = name.partition("=")
