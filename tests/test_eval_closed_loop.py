@@ -345,6 +345,61 @@ def test_compiled_generation_runs_the_fixed_grid_vision_tower_and_matches_eager(
     np.testing.assert_allclose(d.samples, eager.samples, atol=1e-5)
 
 
+def test_compiled_language_model_generates_as_eager_and_is_scoped_to_single_calls(small_policy, suite, monkeypatch):
+    """One robot's generated and given steps with the language model compiled: the same
+    instruction, samples and medoid as eager; the model's own forward is back after every call
+    (a batched call never runs the compiled one); a failed compilation warns naming the language
+    model and leaves the agent eager with the same results."""
+    import torch
+
+    from aqf.eval.agents import Observation
+    from aqf.model.compiled import language_model
+
+    model, c = small_policy
+    eps, worlds = suite
+    lm = language_model(model.backbone)
+    rgb = worlds[eps[0].scene_id].renderer(seed=0).rgb(*eps[0].start, rng=np.random.default_rng(0))
+    obs = [Observation(rgb, "find the chair", 5, None), Observation(rgb, "find the chair", 6, "turn left")]
+    eager = PolicyAgent(model, "eager", num_samples=3, max_new_tokens=6)
+    want = [eager.act([o])[0] for o in obs]
+    agent = PolicyAgent(model, "compiled", num_samples=3, max_new_tokens=6, compile=True)
+    calls = []
+    real = torch.compile
+
+    def counting(fn, *a, **k):
+        compiled = real(fn, *a, **k)
+        if getattr(fn, "__self__", None) is lm:
+
+            def wrapped(*args, **kwargs):
+                calls.append(1)
+                return compiled(*args, **kwargs)
+
+            return wrapped
+        return compiled
+
+    monkeypatch.setattr(torch, "compile", counting)
+    for o, w in zip(obs, want):
+        got = agent.act([o])[0]
+        assert got.instruction == w.instruction and got.ood == w.ood and got.chosen == w.chosen
+        np.testing.assert_allclose(got.samples, w.samples, atol=1e-4)
+        assert "forward" not in vars(lm)  # the class's forward again after the call
+    assert calls and agent._language_model_forward[0] is not None  # the compiled forward ran
+    n = len(calls)
+    agent.act(obs[:1] * 2)  # a batch: eager
+    assert len(calls) == n and "forward" not in vars(lm)
+
+    def broken(*_, **__):
+        return lambda *a, **k: (_ for _ in ()).throw(RuntimeError("no C++ compiler"))
+
+    monkeypatch.setattr(torch, "compile", broken)
+    fallback = PolicyAgent(model, "fallback", num_samples=3, max_new_tokens=6, compile=True)
+    with pytest.warns(RuntimeWarning, match="language model failed"):
+        d = fallback.act(obs[:1])[0]
+    assert fallback._language_model_forward == (None,) and "forward" not in vars(lm)
+    assert d.instruction == want[0].instruction
+    np.testing.assert_allclose(d.samples, want[0].samples, atol=1e-5)
+
+
 def test_compiled_interface_takes_any_instruction_length_without_recompiling(small_policy, suite):
     """A robot's instructions change length from step to step; a recompilation would stall a
     control step for seconds (or, where it fails, drop the agent to eager)."""
@@ -389,6 +444,7 @@ def test_latency_variants_change_one_thing_and_restore_it(small_policy):
         [m.matmul_below for m in convs],
         agent.compile_vision,
         agent.feed_last_token,
+        agent.compile_language_model,
     )
     before = state()
     seen = {}
@@ -401,6 +457,7 @@ def test_latency_variants_change_one_thing_and_restore_it(small_policy):
     assert seen["interface=static"][4] is False and seen["interface=static"][3] is True
     assert seen["vision=tower"][6] is False and seen["vision=tower"][3] is True
     assert seen["decode=feed_last"][7] is True and seen["decode=feed_last"][:7] == before[:7]
+    assert seen["lm=eager"][8] is False and seen["lm=eager"][:8] == before[:8]
     assert seen["as_configured"] == before
     with pytest.raises(ValueError, match="unknown latency variant"):
         with _variant(agent, model, "warp=9"):

@@ -16,18 +16,19 @@ shifted domain run with generated instructions and ``envs`` environments per bat
 * ``{df,aqf}_policy_steps_per_s``: the same without the oracle (what a deployed robot would run);
 * ``{df,aqf}_single_env_control_steps_per_s``: one environment, generated instructions, no
   oracle - one robot's loop, as ``aqf serve`` runs it (``torch.compile``-d fixed-grid vision
-  tower, interface and denoiser unless ``compile`` is off; the compilation is in
+  tower, language model, interface and denoiser unless ``compile`` is off; the compilation is in
   ``{df,aqf}_single_env_warmup_s``) - and its stage breakdown ``{df,aqf}_single_env_ms``; the
   rate is the median of ``repeats`` timings and more (``*_runs``: the first timing, then the
   configured loop of each round of variants);
   ``single_env_control_steps_per_s`` is the slower of the models (target >= 15);
 * ``{df,aqf}_single_env_variants``: the same loop with one change at a time (threads, the U-Net's
   convolution path, eager instead of compiled, the vision tower's own eager forward
-  (``vision=tower``), the last generated token's decode forward that the embedding layer makes
-  unnecessary (``decode=feed_last``), the compiled interface with a static instruction
-  length - it recompiles when the length changes, as before the length was marked dynamic - fewer
-  DDIM steps, fewer samples, the oracle switched on), in ``repeats`` interleaved rounds, each as
-  the median control steps/s and the median ratio to the configured loop of the same round.
+  (``vision=tower``), the language model's eager prefill and decoding (``lm=eager``), the last
+  generated token's decode forward that the embedding layer makes unnecessary
+  (``decode=feed_last``), the compiled interface with a static instruction length - it recompiles
+  when the length changes, as before the length was marked dynamic - fewer DDIM steps, fewer
+  samples, the oracle switched on), in ``repeats`` interleaved rounds, each as the median control
+  steps/s and the median ratio to the configured loop of the same round.
 
 Closed-loop quality against the sampler's cost is ``aqf eval sampler-sweep``.
 """
@@ -117,6 +118,7 @@ def _variant(agent, model, name: str):
 
     threads, steps, samples, compiled = torch.get_num_threads(), agent.sampling_steps, agent.num_samples, agent.compile
     dynamic, vision, feed_last = agent.dynamic_instruction_length, agent.compile_vision, agent.feed_last_token
+    compiled_lm = agent.compile_language_model
     convs = [(m, m.matmul_below) for m in model.head.denoiser.modules() if isinstance(m, (Conv1d, ConvTranspose1d))]
     try:
         key, _, value = name.partition("=")
@@ -134,6 +136,8 @@ def _variant(agent, model, name: str):
             agent.compile = False
         elif key == "vision" and value == "tower":  # compiled interface and denoiser, the vision
             agent.compile_vision = False  # tower's own (eager) forward: before 2026-12-18
+        elif key == "lm" and value == "eager":  # everything else compiled, the language model's
+            agent.compile_language_model = False  # prefill and decode eager (before 2026-12-22)
         elif key == "decode" and value == "feed_last":  # the last generated token fed for its
             agent.feed_last_token = True  # hidden state, the embedding already (before 2026-12-21)
         elif key == "interface" and value == "static":  # the compiled interface before its length was
@@ -151,6 +155,7 @@ def _variant(agent, model, name: str):
         for m, below in convs:
             m.matmul_below = below
         agent.compile, agent.compile_vision, agent.feed_last_token = compiled, vision, feed_last
+        agent.compile_language_model = compiled_lm
 
 
 # one change at a time against the configured loop; "oracle" adds the evaluation-only labeling
@@ -159,6 +164,7 @@ VARIANTS = (
     "oracle",
     "eager",
     "vision=tower",
+    "lm=eager",
     "decode=feed_last",
     "interface=static",
     "conv=torch",

@@ -10,12 +10,13 @@ the policy server all drive it.
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import torch
 
 from aqf.data.grammar import normalize, parse
-from aqf.model.compiled import warn_compile_failed
+from aqf.model.compiled import language_model, warn_compile_failed
 from aqf.model.decision import Decision, Observation
 from aqf.model.vision_runner import FixedGridVisionEncoder, vision_tower
 
@@ -47,9 +48,10 @@ class PolicyAgent:
     environment's samples).
 
     ``compile``: calls with one observation (a robot; ``aqf serve``) run the vision tower (as a
-    :class:`~aqf.model.vision_runner.FixedGridVisionEncoder` per image grid), the interface and the
-    denoiser through ``torch.compile`` (``aqf bench inference`` measures it against eager; the
-    first calls compile, results agree with eager to ~1e-6).
+    :class:`~aqf.model.vision_runner.FixedGridVisionEncoder` per image grid), the language model
+    (prefill and decode forwards, dynamic shapes: the prompt's length and the KV cache's change),
+    the interface and the denoiser through ``torch.compile`` (``aqf bench inference`` measures it
+    against eager; the first calls compile, results agree with eager to ~1e-5).
     Batched calls stay eager: a compiled graph would recompile for every batch size. Where
     compilation fails (e.g. no C++ compiler) the agent warns once and stays eager."""
 
@@ -86,6 +88,10 @@ class PolicyAgent:
         self.compile_vision = True
         # on only to time the decode forward of the last token that the embedding layer skips
         self.feed_last_token = False
+        # off only to time the language model's eager forward on the compiled path
+        self.compile_language_model = True
+        # the language model's compiled forward (None after a failure), built on the first single call
+        self._language_model_forward: tuple | None = None
         self._vision_s = 0.0
         vis = vision_tower(model.backbone)
         if vis is not None:  # time the vision encoder inside the prefill
@@ -153,6 +159,46 @@ class PolicyAgent:
                 return eager(pixel_values)
 
         return self._timed(encode)
+
+    @contextlib.contextmanager
+    def _language_model_for(self, batch: int):
+        """Within the context, a call of ``batch`` observations runs the backbone's language model
+        compiled where the compiled path applies (one observation, ``compile`` and
+        ``compile_language_model`` on), else as it is; its own forward is back on exit, so batched
+        calls, other agents and training never see the compiled one. Dynamic shapes: the prompt
+        (image, task, a given instruction) and the KV cache change length from call to call, and a
+        static graph would recompile at each new length. A failed compilation warns once, and the
+        agent's language model runs eager from then on."""
+        lm = language_model(self.model.backbone)
+        if lm is None or not (self.compile and self.compile_language_model and batch == 1):
+            yield
+            return
+        if self._language_model_forward is None:  # the class's forward, whatever the instance runs now
+            own = type(lm).forward.__get__(lm)
+            self._language_model_forward = (torch.compile(own, dynamic=True, options=COMPILE_OPTIONS),)
+        if self._language_model_forward[0] is None:
+            yield
+            return
+        eager, before = lm.forward, vars(lm).get("forward")
+
+        def forward(*args, **kwargs):
+            (current,) = self._language_model_forward
+            if current is None:
+                return eager(*args, **kwargs)
+            try:
+                return current(*args, **kwargs)
+            except Exception as exc:  # noqa: BLE001 - Inductor's errors surface at the first call of a shape
+                warn_compile_failed("torch.compile of the language model", exc)
+                self._language_model_forward = (None,)
+                return eager(*args, **kwargs)
+
+        lm.forward = forward
+        try:
+            yield
+        finally:
+            del lm.forward  # the class's forward again, or the instance's own before the call
+            if before is not None:
+                lm.forward = before
 
     def _timed(self, encoder):
         """``encoder`` with its wall time added to the vision encoder's stage."""
@@ -225,20 +271,21 @@ class PolicyAgent:
             batch = self.builder.collate([self.builder.encode_prompt(o.rgb, o.task) for o in obs], "left")
             batch = {k: v.to(self.device) for k, v in batch.items()}
             t["processor"] = clock() - t0
-            g = generate_instructions(
-                self.model.backbone,
-                self.model.processor.tokenizer,
-                batch,
-                max_new_tokens=self.max_new_tokens,
-                do_sample=self.do_sample,
-                temperature=self.temperature,
-                seed=int(obs[0].seed),
-                layer=self.model.backbone_cfg.hidden_layer,
-                include_boundaries=self.model.backbone_cfg.include_boundaries,
-                timings=t,
-                image_encoder=self._image_encoder(batch["image_grid_thw"]),
-                feed_last_token=self.feed_last_token,
-            )
+            with self._language_model_for(B):
+                g = generate_instructions(
+                    self.model.backbone,
+                    self.model.processor.tokenizer,
+                    batch,
+                    max_new_tokens=self.max_new_tokens,
+                    do_sample=self.do_sample,
+                    temperature=self.temperature,
+                    seed=int(obs[0].seed),
+                    layer=self.model.backbone_cfg.hidden_layer,
+                    include_boundaries=self.model.backbone_cfg.include_boundaries,
+                    timings=t,
+                    image_encoder=self._image_encoder(batch["image_grid_thw"]),
+                    feed_last_token=self.feed_last_token,
+                )
             pack, texts, parsed, ood = g.pack, g.texts, g.instructions, g.ood
             t["lm_prefill"] = t.pop("prefill_s") - self._vision_s
             t["instruction_generation"] = t.pop("decode_s")
@@ -250,7 +297,8 @@ class PolicyAgent:
             batch = {k: v.to(self.device) for k, v in batch.items()}
             t["processor"] = clock() - t0
             t1 = clock()
-            pack = self.model.encode(batch, self._image_encoder(batch["image_grid_thw"]))
+            with self._language_model_for(B):
+                pack = self.model.encode(batch, self._image_encoder(batch["image_grid_thw"]))
             t["lm_prefill"] = clock() - t1 - self._vision_s
             parsed = [parse(x) for x in texts]
             ood = [p is None for p in parsed]

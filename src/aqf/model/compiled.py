@@ -24,6 +24,7 @@ __all__ = [
     "check_compile_parts",
     "compile_for_training",
     "gradients_taken_twice",
+    "language_model",
     "warn_compile_failed",
 ]
 
@@ -87,6 +88,15 @@ def compile_in_place(module: torch.nn.Module, name: str, dynamic: bool | None) -
     module.forward = forward
 
 
+def language_model(backbone: torch.nn.Module) -> torch.nn.Module | None:
+    """The text decoder (``language_model``) of a Qwen2.5-VL backbone, also under a PEFT wrapper;
+    None for a model without one."""
+    holder = next(
+        (m for m in backbone.modules() if isinstance(getattr(m, "language_model", None), torch.nn.Module)), None
+    )
+    return None if holder is None else holder.language_model
+
+
 def compile_for_training(model, parts=COMPILE_PARTS) -> tuple[list[str], Callable[[], None]]:
     """Runs exactly ``parts`` of ``model`` (a :class:`~aqf.model.modeling_vla.NavVLA`) compiled,
     in place: names of :data:`COMPILE_PARTS`, default all (the language model, interface, denoiser
@@ -104,13 +114,11 @@ def compile_for_training(model, parts=COMPILE_PARTS) -> tuple[list[str], Callabl
         if part in parts:
             compile_in_place(module, _PART_TITLES[part], dynamic)
 
-    holder = next(
-        (m for m in model.backbone.modules() if isinstance(getattr(m, "language_model", None), torch.nn.Module)), None
-    )
+    lm = language_model(model.backbone)
     # dynamic: a batch's sequence and instruction lengths vary; static: the micro-batch and camera
     # fix the denoiser's and the tower's shapes
-    if holder is not None:
-        add(holder.language_model, "language_model", True)
+    if lm is not None:
+        add(lm, "language_model", True)
     add(model.interface, "interface", True)
     add(model.head.denoiser, "denoiser", False)
     tower = model.shared_grid_tower
@@ -123,7 +131,7 @@ def compile_for_training(model, parts=COMPILE_PARTS) -> tuple[list[str], Callabl
     names = [
         _PART_TITLES[p]
         for p in parts
-        if not (p == "language_model" and holder is None) and not (p == "vision_tower" and tower is None)
+        if not (p == "language_model" and lm is None) and not (p == "vision_tower" and tower is None)
     ]
 
     def restore() -> None:

@@ -259,8 +259,8 @@ def register(sub) -> None:
     s.add_argument(
         "--compile",
         action="store_true",
-        help="torch.compile the vision tower, interface and denoiser (speed-up measured by aqf bench "
-        "inference; the first requests compile for up to a minute)",
+        help="torch.compile the vision tower, language model, interface and denoiser (speed-up measured "
+        "by aqf bench inference; the first requests compile for up to a minute or two)",
     )
     s.set_defaults(func=cmd_serve)
 
