@@ -19,8 +19,8 @@ if mode == "synth":
     batches = [_batch(builder, 16, H, W, i, cfg.policy.head.horizon) for i in range(4)] * (N // 4)
 else:
     s = time.perf_counter()
-    batches = real_batches(cfg, builder, N)  # rows read, encoded and collated
-    print("encode + collate per step", (time.perf_counter() - s) / N, flush=True)
+    batches = real_batches(cfg, builder, N)  # the split loaded, rows read, encoded and collated
+    print("load + encode + collate per step", (time.perf_counter() - s) / N, flush=True)
     lens = [b["input_ids"].shape[1] for b in batches]
     print("T range", min(lens), max(lens), flush=True)
     if mode == "realpad":  # every batch padded to one length T
