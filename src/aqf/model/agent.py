@@ -90,7 +90,9 @@ class PolicyAgent:
         self.feed_last_token = False
         # off only to time the language model's eager forward on the compiled path
         self.compile_language_model = True
-        # the language model's compiled forward (None after a failure), built on the first single call
+        # the backbone's language model (found once: the lookup walks every module) and its compiled
+        # forward (None after a failure), built on the first single call
+        self._language_model = language_model(model.backbone)
         self._language_model_forward: tuple | None = None
         self._vision_s = 0.0
         vis = vision_tower(model.backbone)
@@ -169,7 +171,7 @@ class PolicyAgent:
         (image, task, a given instruction) and the KV cache change length from call to call, and a
         static graph would recompile at each new length. A failed compilation warns once, and the
         agent's language model runs eager from then on."""
-        lm = language_model(self.model.backbone)
+        lm = self._language_model
         if lm is None or not (self.compile and self.compile_language_model and batch == 1):
             yield
             return
