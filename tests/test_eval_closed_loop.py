@@ -452,7 +452,12 @@ def test_latency_variants_change_one_thing_and_restore_it(small_policy):
         with _variant(agent, model, v):
             seen[v] = state()
         assert state() == before, v
-    assert seen["ddim_steps=4"][1] == 4 and seen["samples=1"][2] == 1 and seen["threads=1"][0] == 1
+    assert (
+        seen["ddim_steps=10"][1] == 10
+        and seen["ddim_steps=4"][1] == 4
+        and seen["samples=1"][2] == 1
+        and seen["threads=1"][0] == 1
+    )
     assert seen["eager"][3] is False and seen["conv=torch"][5] == [0] * len(convs)
     assert seen["interface=static"][4] is False and seen["interface=static"][3] is True
     assert seen["vision=tower"][6] is False and seen["vision=tower"][3] is True
@@ -471,7 +476,7 @@ def test_variant_rounds_report_medians_and_paired_ratios(monkeypatch):
 
     from aqf.eval import bench
 
-    monkeypatch.setattr(bench, "VARIANTS", ("as_configured", "eager", "broken"))
+    monkeypatch.setattr(bench, "VARIANTS", ("as_configured", "eager", "broken", "ddim_steps=4"))
     speed = {"as_configured": 10.0, "eager": 8.0}
     drift = iter([1.0, 1.0, 1.0, 1.0, 2.0, 2.0, 2.0, 2.0, 0.5, 0.5, 0.5, 0.5])  # per call (warm-up, timed)
     current = {}
@@ -488,7 +493,11 @@ def test_variant_rounds_report_medians_and_paired_ratios(monkeypatch):
 
     monkeypatch.setattr(bench, "_variant", fake_variant)
     monkeypatch.setattr(bench, "single_env_rate", fake_rate)
-    table = bench.variant_table(None, None, None, [], {}, 5, repeats=3)
+    from types import SimpleNamespace
+
+    agent = SimpleNamespace(sampling_steps=4)  # the configured DDIM step count: not timed again
+    table = bench.variant_table(agent, None, None, [], {}, 5, repeats=3)
+    assert table["ddim_steps=4"] == {"same_as": "as_configured"}
     assert table["as_configured"]["runs"] == [10.0, 20.0, 5.0] and table["as_configured"]["control_steps_per_s"] == 10.0
     assert table["eager"]["runs"] == [8.0, 16.0, 4.0] and table["eager"]["ratio"] == pytest.approx(0.8)
     assert table["as_configured"]["ratio"] == 1.0 and table["eager"]["ms_diffusion_sampling"] == 20.0

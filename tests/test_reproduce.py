@@ -82,8 +82,8 @@ def reference(tmp_path_factory):
 
 
 def _kill_targets(out: Path) -> list[str]:
-    """The first stage of each stage type (data, backbone, train, open_loop, probes, closed_loop,
-    compare, analysis, report), in plan order."""
+    """The first stage of each stage type (data, baselines, backbone, train, open_loop, probes,
+    closed_loop, compare, analysis, report), in plan order."""
     from aqf.reproduce.pipeline import Study, plan
 
     keys = [st.key for st in plan(Study.create("tiny", out, SMOKE))]
@@ -116,6 +116,7 @@ def test_killed_run_resumes_where_it_stopped(study):
     assert [t.split("/")[0] for t in at_kill] == [
         "vision",
         "data",
+        "baselines",
         "backbone",
         "train",
         "open_loop",
@@ -271,6 +272,10 @@ def test_report_has_every_section_and_is_self_contained(study):
         "Baseline: visible-goal rule",
     ):
         assert needle in md, needle
+    # the reference agents ran once, in their own stage and folder, not beside a policy
+    assert (out / "baselines" / "closed_loop" / "baselines" / "oracle").is_dir()
+    assert not (out / "seed0" / "eval" / "direct_fusion-full_update" / "closed_loop" / "baselines").exists()
+    assert "Baseline: oracle" in (out / "seed0" / "eval" / "compare" / "compare.md").read_text()
     figs = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
     assert len(figs) >= 8 and all((out / f).is_file() for f in figs)
     kinds = " ".join(figs)

@@ -16,7 +16,7 @@ import pytest
 
 import aqf.reproduce.lanes as lanes
 from aqf.errors import AQFError
-from aqf.reproduce.stage_state import stage_needs
+from aqf.reproduce.stage_state import stage_order
 from aqf.reproduce.stages import Stage, read_state, run_stages
 
 # a stand-in stage: logs its start and end (wall clock), sleeps, writes its summary; FAIL_KEYS fail
@@ -89,6 +89,27 @@ def test_independent_stages_overlap_and_a_stage_waits_for_what_it_needs(tmp_path
     assert abs(wall - read_state(tmp_path)["runs"][-1]["seconds"]) <= 1
 
 
+def test_after_orders_stages_under_jobs_and_takes_the_whole_core_when_nothing_can_run_beside(tmp_path, four_cores):
+    """``after``: a stage waits for one it does not read (only where that one is part of the run),
+    and the thread plan counts the order: nothing can run beside the waiting stage."""
+    from aqf.reproduce.stage_state import stages_until
+
+    stages = [
+        Stage("data/a", "A", _noop, needs=()),
+        Stage("extra", "X", _noop, needs=()),
+        Stage("model", "M", _noop, needs=("data/a",), after=("extra",)),
+        Stage("train", "T", _noop, needs=("model",)),
+    ]
+    assert stage_order(stages)["model"] == ("data/a", "extra")
+    assert [s.key for s in stages_until(stages, "model")] == ["data/a", "model"]  # not read: not kept
+    assert stage_order(stages_until(stages, "model"))["model"] == ("data/a",)
+    ev = tmp_path / "ev"
+    run_stages(tmp_path, stages, echo=lambda s: None, jobs=2, worker=_worker(ev, sleep=0.3))
+    assert _times(ev, "model")[0] >= max(_times(ev, "extra")[1], _times(ev, "data/a")[1])
+    threads = {k: v["summary"]["threads"] for k, v in read_state(tmp_path)["stages"].items()}
+    assert threads == {"data/a": 2, "extra": 2, "model": 4, "train": 4}
+
+
 def test_a_failed_stage_stops_new_starts_keeps_the_finished_ones_and_a_rerun_resumes(tmp_path, four_cores, monkeypatch):
     stages = [
         Stage("a", "A", _noop, needs=()),
@@ -119,13 +140,13 @@ def test_threads_follow_from_the_plan(tmp_path):
     from aqf.reproduce.pipeline import Study, plan
 
     stages = plan(Study.create("tiny", tmp_path / "s"))
-    threads = lanes._threads(stages, stage_needs(stages), cores=4, jobs=2)
-    assert threads["vision"] == 2 == threads["data/train"] and threads["backbone"] == 4
+    threads = lanes._threads(stages, stage_order(stages), cores=4, jobs=2)
+    assert threads["vision"] == 2 == threads["data/train"] == threads["baselines"] and threads["backbone"] == 4
     assert (
         threads["train/seed0/direct_fusion-full_update"] == 2 == threads["closed_loop/seed0/action_qformer-full_update"]
     )
     assert threads["compare/seed0"] == threads["analysis/seed0"] == threads["report"] == 4
-    assert lanes._threads(stages, stage_needs(stages), cores=1, jobs=2)["train/seed0/direct_fusion-full_update"] == 1
+    assert lanes._threads(stages, stage_order(stages), cores=1, jobs=2)["train/seed0/direct_fusion-full_update"] == 1
 
 
 def test_a_stage_that_needs_one_planned_after_it_is_an_internal_error(tmp_path):

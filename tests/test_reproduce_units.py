@@ -59,7 +59,8 @@ def test_run_plan_default_and_full():
 def test_stage_keys_cover_every_step_of_the_study(tmp_path):
     study = Study.create("tiny", tmp_path / "s", ["reproduce.seeds=2"])
     keys = [s.key for s in plan(study)]
-    assert keys[:5] == ["vision", "data/train", "data/val", "data/shifted", "backbone"] and keys[-1] == "report"
+    assert keys[:6] == ["vision", "data/train", "data/val", "data/shifted", "baselines", "backbone"]
+    assert keys[-1] == "report"
     for seed in (0, 1):
         assert f"train/seed{seed}/action_qformer-full_update" in keys and f"analysis/seed{seed}" in keys
         assert f"closed_loop/seed{seed}/direct_fusion-full_update" in keys
@@ -81,6 +82,9 @@ def test_stage_keys_cover_every_step_of_the_study(tmp_path):
     # backbone, its evaluations after it; the tables, analysis and report after everything before
     assert by_key["vision"].needs == () and by_key["data/shifted"].needs == ()
     assert set(by_key["backbone"].needs) == {"vision", "data/train", "data/val", "data/shifted"}
+    assert by_key["backbone"].after == ("baselines",)
+    # the closed-loop reference agents need no policy: beside phase 1, once the data splits are done
+    assert by_key["baselines"].needs == () and "reference agents" in by_key["baselines"].title
     assert "backbone" in by_key["train/seed1/direct_fusion-full_update"].needs
     assert by_key["probes/seed0/action_qformer-full_update"].needs == ("train/seed0/action_qformer-full_update",)
     assert "train/seed0/direct_fusion-full_update" in by_key["open_loop/seed0/direct_fusion-full_update"].needs
@@ -99,7 +103,7 @@ def test_stage_keys_cover_every_step_of_the_study(tmp_path):
 
 def test_until_keeps_a_stage_and_what_it_needs_in_plan_order(tmp_path):
     stages = plan(Study.create("tiny", tmp_path / "s"))
-    keys = [s.key for s in stages_until(stages, "backbone")]
+    keys = [s.key for s in stages_until(stages, "backbone")]  # the baselines: an order, not read
     assert keys == ["vision", "data/train", "data/val", "data/shifted", "backbone"]
     # a probe of the reference needs its own training, and through it the backbone and data, nothing else
     probe = "probes/seed0/action_qformer-action_update_blocked"

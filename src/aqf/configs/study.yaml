@@ -30,6 +30,11 @@ train:
   policy:
     compile: true
     compile_parts: [language_model, vision_tower]
+# DDIM 10: the study's measured bars (docs/results/policy-study) sampled with 10 steps; tiny's 4 comes
+# from a sweep of the demo's policies, not of these
+policy:
+  head:
+    inference_steps: 10
 reproduce:
   train_episodes: 960
   # 128 held-out episodes per domain: with 32 the majority direction is a few episodes' turns

@@ -55,7 +55,13 @@ policy:
     cond_dim: 128
     down_dims: [32, 64, 128]
     sampler: ddim
-    inference_steps: 10
+    # DDIM 4, not 10 (the paper preset keeps 10): the sampler sweep of the demo's instruction-
+    # following policies (aqf eval sampler-sweep, 64 given-instruction episodes per point and model,
+    # 2026-12-24) gives, DF and AQF pooled, success 49.2% with 4 steps against 43.0% with 10 and
+    # action direction 92.2% against 93.6%, for 14 instead of 34 ms of sampling per control step;
+    # 2 steps lose the direction (78.0%). The rule was fixed before the sweep ran
+    # (docs/results/sampler-sweep-2026-12-24). The study preset keeps 10 (its policies were not swept).
+    inference_steps: 4
     num_samples: 8
     # 8 (noise, step) draws per sample: measured on 600 AQF steps, held-out open-loop ADE 0.48 m
     # instead of 1.00 m with one draw at the same wall time order (README).

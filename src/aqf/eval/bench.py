@@ -170,6 +170,7 @@ VARIANTS = (
     "conv=torch",
     "threads=1",
     "threads=2",
+    "ddim_steps=10",
     "ddim_steps=4",
     "ddim_steps=2",
     "samples=4",
@@ -187,13 +188,16 @@ def variant_table(agent, model, cfg, episodes, worlds, control_steps: int, repea
     runs: dict[str, list[float]] = {v: [] for v in VARIANTS}
     stages: dict[str, list[dict]] = {v: [] for v in VARIANTS}
     failed: dict[str, str] = {}
+    # a DDIM step count that is the configured one is the configured loop: not timed twice
+    configured = int(agent.sampling_steps or model.cfg.head.inference_steps)
+    same = {v for v in VARIANTS if v.startswith("ddim_steps=") and int(v.partition("=")[2]) == configured}
     name = getattr(agent, "name", "policy")
     # shown in a log file too: the variants run for minutes (a bar hidden off a terminal showed nothing)
     bar = tqdm(total=repeats * len(VARIANTS), desc=f"{name}: one-robot variants", unit="variant", disable=False)
     for _ in range(repeats):
         for v in VARIANTS:
             bar.update(1)
-            if v in failed:
+            if v in failed or v in same:
                 continue
             try:
                 with _variant(agent, model, v):
@@ -210,6 +214,9 @@ def variant_table(agent, model, cfg, episodes, worlds, control_steps: int, repea
     for v in VARIANTS:
         if v in failed:
             table[v] = {"failed": failed[v]}
+            continue
+        if v in same:
+            table[v] = {"same_as": "as_configured"}
             continue
         ratios = [r / b for r, b in zip(runs[v], base)] if base else []
         table[v] = {

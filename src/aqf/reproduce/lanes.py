@@ -30,7 +30,7 @@ from typing import IO, Callable
 
 from aqf.errors import AQFError
 from aqf.io import read_json
-from aqf.reproduce.stage_state import Stage, fmt_seconds, record_stage, stage_needs
+from aqf.reproduce.stage_state import Stage, fmt_seconds, record_stage, stage_order
 
 LOG_DIR = Path("logs") / "stages"
 
@@ -111,7 +111,7 @@ def run_in_lanes(
     records each in ``state``; returns the summed stage seconds of this run. A failed stage stops
     new starts; the running ones finish and are recorded, then the failure is raised with the end
     of its log."""
-    needs = stage_needs(stages)
+    needs = stage_order(stages)
     complete = {k for k, v in state.get("stages", {}).items() if v.get("complete")} - {s.key for s in todo}
     number = {s.key: i + 1 for i, s in enumerate(stages)}
     (root / LOG_DIR).mkdir(parents=True, exist_ok=True)

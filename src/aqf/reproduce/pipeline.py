@@ -1,7 +1,8 @@
 """Which stages a study has, and what each one runs (DESIGN data flow: sim -> data -> model ->
 train -> eval -> analysis -> report).
 
-Default study: data (train, val, shifted) -> VL pretraining of the backbone -> direct fusion and the
+Default study: data (train, val, shifted) -> the closed-loop reference agents (no policy) -> VL
+pretraining of the backbone -> direct fusion and the
 Action QFormer under ``full_update`` (evaluated) and under ``action_update_blocked`` (each
 interface's reference for the mechanistic analysis) -> each policy's open-loop report on the whole
 val split -> fixed-instruction probes (the evaluated runs and the references) -> closed-loop
@@ -21,6 +22,8 @@ from aqf.reproduce.stages import Stage
 from aqf.reproduce.study import INTERFACES, MAIN_ROUTING, RunSpec, Study, run_specs
 from aqf.tracking import check_installed
 from aqf.train.configuration_train import check_tower_start
+
+BASELINES_KEY = "baselines"
 
 
 # ------------------------------------------------------------------------------ stage bodies
@@ -97,15 +100,24 @@ def _closed_loop_stage(study: Study, seed: int, spec: RunSpec):
     def run() -> dict:
         from aqf.eval.evaluate import evaluate_closed_loop
 
-        # the reference agents run once, beside the first evaluated policy of the first seed (same
-        # episodes for every policy); the tables take them from there
-        first = seed == study.seeds[0] and spec == study.evaluated()[0]
+        # the reference agents run in their own stage (_baselines_stage), on the same episodes
         res = evaluate_closed_loop(
             str(study.train_dir(seed, spec) / "policy"),
             study.eval_dir(seed, spec),
-            overrides=study.eval_overrides() + [f"eval.closed_loop.baselines={str(first).lower()}"],
+            overrides=study.eval_overrides() + ["eval.closed_loop.baselines=false"],
         )
         return {"timing": res.get("timing"), "episodes_per_scenario": res.get("episodes_per_scenario")}
+
+    return run
+
+
+def _baselines_stage(study: Study):
+    def run() -> dict:
+        from aqf.eval.evaluate import evaluate_baselines
+
+        # no policy: the study's own settings and eval scale, the episodes every policy runs
+        res = evaluate_baselines(study.baselines_dir(), study.preset, study.overrides + study.eval_overrides())
+        return {"episodes_per_scenario": res.get("episodes_per_scenario"), "agents": sorted(res.get("baselines", {}))}
 
     return run
 
@@ -146,7 +158,12 @@ def _compare_stage(study: Study, seed: int):
     def run() -> dict:
         from aqf.eval.results import compare_runs
 
-        compare_runs([str(study.eval_dir(seed, s)) for s in study.evaluated()], study.compare_dir(seed))
+        runs = [study.eval_dir(seed, s) for s in study.evaluated()]
+        base = study.baselines_dir()
+        # the reference agents' folder last: the tables take the baselines of the first run that has them
+        compare_runs(
+            [str(d) for d in runs + ([base] if (base / "eval.json").is_file() else [])], study.compare_dir(seed)
+        )
         return {}
 
     return run
@@ -199,6 +216,20 @@ def plan(study: Study) -> list[Stage]:
     ]
     data_keys = tuple(s.key for s in stages)
     trained_from = data_keys
+    ev = study.eval_overrides()
+    probe_cfg = load_config(study.preset, study.overrides + ev).eval
+    cl = probe_cfg.closed_loop
+    # one control step of a scripted agent ~20 ms, most of it rendering (the demo: 110 s for the
+    # three agents, 4 scenarios x 2 modes x 12 episodes each)
+    stages.append(
+        Stage(
+            BASELINES_KEY,
+            "closed-loop reference agents (oracle, always turn left, visible-goal rule)",
+            _baselines_stage(study),
+            3 * len(cl.scenarios) * 2 * cl.episodes * cl.max_control_steps * 0.02 + 10,
+            needs=(),
+        )
+    )
     if rc.backbone_steps != 0:
         steps = rc.backbone_steps or cfg.train.backbone.steps
         bcfg = study.backbone_config()
@@ -224,13 +255,20 @@ def plan(study: Study) -> list[Stage]:
         pc = bcfg.train.backbone
         vl = steps * pc.batch_size * (0.019 if pc.vision_lr_scale == 0 else 0.03)
         needs = data_keys + (("vision",) if vision else ())
+        # the backbone waits for the closed-loop reference agents (it does not read them): under
+        # --jobs they fill the core that phase 1 leaves idle once the data splits are done, and the
+        # backbone keeps every core (a stage that could run beside it would halve its threads)
         stages.append(
-            Stage("backbone", f"VL-pretrain the backbone ({steps} steps)", _backbone_stage(study), vl + 20, needs=needs)
+            Stage(
+                "backbone",
+                f"VL-pretrain the backbone ({steps} steps)",
+                _backbone_stage(study),
+                vl + 20,
+                needs=needs,
+                after=(BASELINES_KEY,),
+            )
         )
         trained_from = ("data/train", "data/val", "backbone")
-    ev = study.eval_overrides()
-    probe_cfg = load_config(study.preset, study.overrides + ev).eval
-    cl = probe_cfg.closed_loop
     cl_cost = len(cl.scenarios) * 2 * cl.episodes * cl.max_control_steps / 15.0 + 20
     pr_cost = 3 * len(probe_cfg.probes.scene_seeds) * probe_cfg.probes.views * len(probe_cfg.probes.domains) * 2.0 + 10
     for seed in study.seeds:

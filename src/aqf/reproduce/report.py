@@ -42,6 +42,15 @@ def _results(study: Study) -> dict[str, list[dict]]:
     return out
 
 
+def _baseline_results(study: Study) -> list[dict]:
+    """The reference agents' results (their own folder), or none where the study has not run them
+    (a study made before they had their own stage keeps them in its first policy's folder)."""
+    from aqf.eval.results import collect_results
+
+    d = study.baselines_dir()
+    return [collect_results(d)] if (d / "eval.json").is_file() else []
+
+
 def _headline(doc: MarkdownDoc, rows: list[dict], study: Study) -> None:
     doc.add(
         f"## 1. {SECTIONS[0]}",
@@ -188,7 +197,7 @@ def _closed_loop(doc: MarkdownDoc, study: Study, results: dict[str, list[dict]],
     if not first:
         doc.add("No closed-loop results.", "")
         return
-    t = closed_loop_tables(first)
+    t = closed_loop_tables(first + _baseline_results(study))
     doc.add(
         f"Seed {study.seeds[0]}, {first[0].get('episodes_per_scenario')} episodes per scenario, "
         f"{first[0].get('domain')} domain. Rates with Wilson 95% intervals, means with bootstrap intervals.",

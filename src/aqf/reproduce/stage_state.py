@@ -24,7 +24,9 @@ class Stage:
     returns a small JSON-able summary kept in the state file. ``refresh``: run again, though
     complete, when a stage before it ran in this invocation (the report of a resumed study that
     gained stages). ``needs``: the keys of the stages whose outputs it reads (``None``: every stage
-    before it); only ``aqf reproduce --jobs N`` uses it, to run stages side by side."""
+    before it); ``aqf reproduce --jobs N`` uses it to run stages side by side, ``--until`` to keep
+    what a stage reads. ``after``: stages it does not read but waits for under ``--jobs`` when they
+    are part of the run (an order, for the threads: see :func:`stage_order`)."""
 
     key: str
     title: str
@@ -32,6 +34,7 @@ class Stage:
     cost: float = 1.0
     refresh: bool = False
     needs: tuple[str, ...] | None = None
+    after: tuple[str, ...] = ()
 
 
 def stage_needs(stages: list[Stage]) -> dict[str, tuple[str, ...]]:
@@ -46,6 +49,13 @@ def stage_needs(stages: list[Stage]) -> dict[str, tuple[str, ...]]:
             raise AQFError(f"internal error: stage '{s.key}' needs {unknown}, which are not planned before it")
         out[s.key] = needs
     return out
+
+
+def stage_order(stages: list[Stage]) -> dict[str, tuple[str, ...]]:
+    """Each stage's direct predecessors under ``--jobs``: its needs, then the stages of its
+    ``after`` that are part of ``stages`` (``--until`` may have left them out)."""
+    needs, planned = stage_needs(stages), {s.key for s in stages}
+    return {s.key: needs[s.key] + tuple(k for k in s.after if k in planned and k not in needs[s.key]) for s in stages}
 
 
 def stages_until(stages: list[Stage], key: str) -> list[Stage]:
@@ -94,4 +104,15 @@ def record_stage(root: Path, state: dict, stage: Stage, seconds: float, summary:
     atomic_write_json(root / STATE_FILE, state)
 
 
-__all__ = ["Stage", "now", "read_state", "record_stage", "fmt_seconds", "STUDY_FILE", "STATE_FILE"]
+__all__ = [
+    "Stage",
+    "stage_needs",
+    "stage_order",
+    "stages_until",
+    "now",
+    "read_state",
+    "record_stage",
+    "fmt_seconds",
+    "STUDY_FILE",
+    "STATE_FILE",
+]

@@ -85,6 +85,11 @@ class Study:
     def eval_dir(self, seed: int, spec: RunSpec) -> Path:
         return self.root / f"seed{seed}" / "eval" / spec.name
 
+    def baselines_dir(self) -> Path:
+        """The closed-loop reference agents' evaluation folder (one per study: no policy, the same
+        episodes as every policy's closed loop)."""
+        return self.root / "baselines"
+
     def compare_dir(self, seed: int) -> Path:
         return self.root / f"seed{seed}" / "eval" / "compare"
 
