@@ -59,8 +59,10 @@ policy:
     # following policies (aqf eval sampler-sweep, 64 given-instruction episodes per point and model,
     # 2026-12-24) gives, DF and AQF pooled, success 49.2% with 4 steps against 43.0% with 10 and
     # action direction 92.2% against 93.6%, for 14 instead of 34 ms of sampling per control step;
-    # 2 steps lose the direction (78.0%). The rule was fixed before the sweep ran
-    # (docs/results/sampler-sweep-2026-12-24). The study preset keeps 10 (its policies were not swept).
+    # 2 steps lose the direction (78.0%). The rule was fixed before the sweep finished
+    # (docs/results/sampler-sweep-2026-12-24). Its cost on the same policies: open-loop direction
+    # agreement 3-5 points lower, probe correctness 2-9 (docs/results/demo-2026-12-24). The study
+    # preset keeps 10 (its policies were not swept).
     inference_steps: 4
     num_samples: 8
     # 8 (noise, step) draws per sample: measured on 600 AQF steps, held-out open-loop ADE 0.48 m
