@@ -158,12 +158,9 @@ def _compare_stage(study: Study, seed: int):
     def run() -> dict:
         from aqf.eval.results import compare_runs
 
-        runs = [study.eval_dir(seed, s) for s in study.evaluated()]
-        base = study.baselines_dir()
+        runs = [study.eval_dir(seed, s) for s in study.evaluated()] + study.baseline_runs()
         # the reference agents' folder last: the tables take the baselines of the first run that has them
-        compare_runs(
-            [str(d) for d in runs + ([base] if (base / "eval.json").is_file() else [])], study.compare_dir(seed)
-        )
+        compare_runs([str(d) for d in runs], study.compare_dir(seed))
         return {}
 
     return run
@@ -219,8 +216,8 @@ def plan(study: Study) -> list[Stage]:
     ev = study.eval_overrides()
     probe_cfg = load_config(study.preset, study.overrides + ev).eval
     cl = probe_cfg.closed_loop
-    # one control step of a scripted agent ~20 ms, most of it rendering (the demo: 110 s for the
-    # three agents, 4 scenarios x 2 modes x 12 episodes each)
+    # one control step of a scripted agent ~20 ms, most of it rendering (the demo: 132 s for the
+    # three agents, 4 scenarios x 2 modes x 12 episodes each, beside phase 1)
     stages.append(
         Stage(
             BASELINES_KEY,

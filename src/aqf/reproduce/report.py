@@ -42,15 +42,6 @@ def _results(study: Study) -> dict[str, list[dict]]:
     return out
 
 
-def _baseline_results(study: Study) -> list[dict]:
-    """The reference agents' results (their own folder), or none where the study has not run them
-    (a study made before they had their own stage keeps them in its first policy's folder)."""
-    from aqf.eval.results import collect_results
-
-    d = study.baselines_dir()
-    return [collect_results(d)] if (d / "eval.json").is_file() else []
-
-
 def _headline(doc: MarkdownDoc, rows: list[dict], study: Study) -> None:
     doc.add(
         f"## 1. {SECTIONS[0]}",
@@ -190,6 +181,7 @@ def _separation_rows(run: str, seed: int, sep: dict | None) -> list[list[str]]:
 
 
 def _closed_loop(doc: MarkdownDoc, study: Study, results: dict[str, list[dict]], fig_dir: Path) -> None:
+    from aqf.eval.results import collect_results
     from aqf.reproduce.report_figures import frame_strip, seed_success_bars
 
     doc.add(f"## 5. {SECTIONS[4]}", "")
@@ -197,7 +189,7 @@ def _closed_loop(doc: MarkdownDoc, study: Study, results: dict[str, list[dict]],
     if not first:
         doc.add("No closed-loop results.", "")
         return
-    t = closed_loop_tables(first + _baseline_results(study))
+    t = closed_loop_tables(first + [collect_results(d) for d in study.baseline_runs()])
     doc.add(
         f"Seed {study.seeds[0]}, {first[0].get('episodes_per_scenario')} episodes per scenario, "
         f"{first[0].get('domain')} domain. Rates with Wilson 95% intervals, means with bootstrap intervals.",

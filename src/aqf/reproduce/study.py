@@ -90,6 +90,12 @@ class Study:
         episodes as every policy's closed loop)."""
         return self.root / "baselines"
 
+    def baseline_runs(self) -> list[Path]:
+        """``[baselines_dir()]`` once that stage has written its evaluation folder, else ``[]`` (a
+        study made before the agents had their own stage keeps them in its first policy's folder)."""
+        d = self.baselines_dir()
+        return [d] if (d / "eval.json").is_file() else []
+
     def compare_dir(self, seed: int) -> Path:
         return self.root / f"seed{seed}" / "eval" / "compare"
 
