@@ -11,6 +11,7 @@ import numpy as np
 from aqf.sim.configuration_sim import CameraConfig, RenderConfig
 from aqf.sim.gl import import_mujoco, render_error, require_gl
 from aqf.sim.mjcf import scene_to_mjcf
+from aqf.sim.offscreen import ModelRenderer
 from aqf.sim.scene import SceneSpec
 
 BACKGROUND = -1  # segmentation label of walls, floor, ceiling
@@ -38,10 +39,11 @@ class SceneRenderer:
         self.model = mujoco.MjModel.from_xml_string(scene_to_mjcf(scene, camera, render.shadows))
         self.data = mujoco.MjData(self.model)
         try:
-            self._renderer = mujoco.Renderer(self.model, camera.height, camera.width)
+            # one MjrContext on this thread's shared GL context draws RGB and segmentation at
+            # every size (aqf.sim.offscreen: a fresh GL context per renderer cost ~0.12 s each)
+            self._renderer = ModelRenderer(mujoco, self.model)
         except Exception as exc:  # GL start failures surface as assorted exception types
             raise render_error(exc) from None
-        self._small: dict[int, object] = {}  # downscaled renderers for segmentation
         self._cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, "rgb")
         self._rng = np.random.default_rng([int(seed), int(scene.seed), 31337])
         # geom id -> scene object index (BACKGROUND for walls / floor / ceiling)
@@ -61,8 +63,7 @@ class SceneRenderer:
     def render_clean(self, x: float, y: float, yaw: float) -> np.ndarray:
         """RGB frame (H, W, 3) uint8 without sensor effects."""
         self._set_pose(x, y, yaw)
-        self._renderer.update_scene(self.data, camera=self._cam)
-        return self._renderer.render()
+        return self._renderer.render(self.data, self._cam, self.camera.height, self.camera.width)
 
     def rgb(self, x: float, y: float, yaw: float, rng: np.random.Generator | None = None) -> np.ndarray:
         """RGB frame (H, W, 3) uint8 with the domain's sensor noise and blur.
@@ -84,35 +85,17 @@ class SceneRenderer:
         """(H, W) int32 scene-object index per pixel, BACKGROUND (-1) for walls, floor and ceiling.
 
         ``downscale`` > 1 renders at (H // downscale, W // downscale), which is faster when only
-        which objects are visible matters (a separate, lazily created renderer)."""
+        which objects are visible matters."""
         self._set_pose(x, y, yaw)
-        r = self._seg_renderer(int(downscale))
-        r.enable_segmentation_rendering()
-        try:
-            r.update_scene(self.data, camera=self._cam)
-            seg = r.render()
-        finally:
-            r.disable_segmentation_rendering()
+        ds = max(1, int(downscale))
+        h, w = max(1, self.camera.height // ds), max(1, self.camera.width // ds)
+        seg = self._renderer.render(self.data, self._cam, h, w, segmentation=True)
         geom = seg[..., 0]
         obj_type = seg[..., 1]
         geom = np.where(obj_type == int(self._mj.mjtObj.mjOBJ_GEOM), geom, -1)
         return self._geom_to_object[np.clip(geom, -1, None)]
 
-    def _seg_renderer(self, downscale: int):
-        if downscale <= 1:
-            return self._renderer
-        if downscale not in self._small:
-            h, w = max(1, self.camera.height // downscale), max(1, self.camera.width // downscale)
-            try:
-                self._small[downscale] = self._mj.Renderer(self.model, h, w)
-            except Exception as exc:  # GL start failures surface as assorted exception types
-                raise render_error(exc) from None
-        return self._small[downscale]
-
     def close(self) -> None:
-        for r in self._small.values():
-            r.close()
-        self._small.clear()
         self._renderer.close()
 
     def __enter__(self) -> "SceneRenderer":
