@@ -12,6 +12,7 @@ collision-free segments that keep the clearance.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -105,10 +106,10 @@ class NavGrid:
     # ------------------------------------------------------------------ indexing
     def cell_of(self, xy) -> int:
         """Flat index of the cell containing ``xy`` (clipped to the grid)."""
-        ij = np.floor((np.asarray(xy, dtype=np.float64) - self.origin) / self.cell).astype(int)
-        i = int(np.clip(ij[0], 0, self.nx - 1))
-        j = int(np.clip(ij[1], 0, self.ny - 1))
-        return j * self.nx + i
+        # scalar arithmetic: np.clip on two scalars cost ~25 us, this runs ~10^5 times per split
+        i = math.floor((float(xy[0]) - float(self.origin[0])) / self.cell)
+        j = math.floor((float(xy[1]) - float(self.origin[1])) / self.cell)
+        return min(max(j, 0), self.ny - 1) * self.nx + min(max(i, 0), self.nx - 1)
 
     def cells_within(self, xy, radius: float) -> np.ndarray:
         d = np.linalg.norm(self.centers - np.asarray(xy, dtype=np.float64)[None], axis=1)
