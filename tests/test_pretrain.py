@@ -208,6 +208,20 @@ def test_a_vision_lr_scale_of_zero_freezes_the_tower_and_trains_the_language_mod
     vision = {n for n in before if ".visual." in f".{n}"}
     assert vision and not moved & vision  # every tower weight (patch embedding, blocks, merger) as it was
     assert any("language_model" in n for n in moved)
+    # the frozen tower ran once per distinct frame; without its feature cache the run is the same
+    cached = json.loads((out / "metrics.json").read_text())
+    tf = cached["frozen_tower_features"]
+    batch = load_config("tiny", []).train.backbone.batch_size
+    assert tf["frames"] == tf["misses"] >= 1 and tf["hits"] + tf["misses"] == 2 * batch
+    plain = tmp_path / "plain"
+    no_cache = ["--set", "train.backbone.frozen_tower_cache_mb=0"]
+    assert main(args + common + ["--out", str(plain), "--set", "train.backbone.vision_lr_scale=0"] + no_cache) == 0
+    uncached = json.loads((plain / "metrics.json").read_text())
+    assert uncached["frozen_tower_features"] is None
+    assert uncached["train_loss"] == pytest.approx(cached["train_loss"], rel=1e-5)
+    weights = dict(trained.model.named_parameters())
+    for n, p in load_backbone(plain / "backbone").model.named_parameters():  # the same to float rounding
+        torch.testing.assert_close(p, weights[n], rtol=1e-4, atol=1e-5)
     capsys.readouterr()
     bad = ["--set", "train.backbone.vision_lr_scale=-1"]
     assert main(args + ["--out", str(tmp_path / "bad")] + bad) == 2

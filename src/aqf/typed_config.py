@@ -210,6 +210,7 @@ SPEED_ONLY_KEYS = (
     "train.policy.compile_parts",
     "train.policy.loader_workers",
     "backbone.vision_runner",
+    "train.backbone.frozen_tower_cache_mb",
 )
 
 

@@ -28,11 +28,18 @@ class PretrainConfig:
     format_weight: float = 0.0
     # copies of the instruction-generation example per row (caption and grounding get one each)
     instruction_repeats: int = 1
+    # with the tower frozen (vision_lr_scale 0): megabytes of per-frame tower features kept so that a
+    # frame seen again skips the tower's forward (aqf.model.frozen_tower; speed only, 0 turns it off)
+    frozen_tower_cache_mb: float = 1024.0
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "save_steps", "logging_steps", "eval_rows", "instruction_repeats"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"train.backbone.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= self.frozen_tower_cache_mb <= 2**20:
+            raise ConfigError(
+                f"train.backbone.frozen_tower_cache_mb must be in [0, 1048576], got {self.frozen_tower_cache_mb}"
+            )
         if not 0 <= self.vision_lr_scale <= 10:
             raise ConfigError(
                 f"train.backbone.vision_lr_scale must be in [0, 10] (0 freezes the tower), got {self.vision_lr_scale}"

@@ -28,6 +28,7 @@ from aqf.errors import AQFError, ConfigError
 from aqf.io import atomic_write_json
 from aqf.model.backbone import Backbone, backbone_from_config, save_backbone
 from aqf.model.decoding import generate_instructions
+from aqf.model.frozen_tower import FrozenTowerFeatures
 from aqf.model.losses import LanguageLossWeights, language_loss
 from aqf.model.routing import backbone_group
 from aqf.model.sequence import SequenceBuilder, frame_array
@@ -96,14 +97,18 @@ def _make_trainer_class():
             loss_weights: LanguageLossWeights,
             boundary_ids: tuple[int, int],
             vision_lr_scale: float = 1.0,
+            tower_cache_mb: float = 0.0,
             **kwargs,
         ):
             super().__init__(*args, **kwargs)
             self.vision_lr_scale = vision_lr_scale
+            self.tower_features = None
             if vision_lr_scale == 0:  # a frozen tower: no gradient, so autograd skips its backward
                 for n, p in self.model.named_parameters():
                     if backbone_group(n) == "vision_encoder":
                         p.requires_grad_(False)
+                if tower_cache_mb > 0:  # and its features are computed once per frame
+                    self.tower_features = FrozenTowerFeatures(self.model.model.visual, tower_cache_mb)
             self.loss_weights = loss_weights
             self.boundary_ids = boundary_ids
 
@@ -139,6 +144,11 @@ def _make_trainer_class():
 
         def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
             labels = inputs.pop("labels")
+            if self.tower_features is not None and "pixel_values" in inputs:
+                from transformers.modeling_outputs import BaseModelOutputWithPooling
+
+                feats = self.tower_features(inputs.pop("pixel_values"), inputs["image_grid_thw"])
+                inputs["mm_encoder_outputs"] = {"image": BaseModelOutputWithPooling(pooler_output=feats)}
             out = model(**inputs)
             loss = language_loss(out.logits, labels, *self.boundary_ids, self.loss_weights)
             return (loss.total, out) if return_outputs else loss.total
@@ -314,6 +324,7 @@ def pretrain_backbone(
             loss_weights=LanguageLossWeights(format_weight=pc.format_weight),
             boundary_ids=(ids.instr_start, ids.instr_end),
             vision_lr_scale=pc.vision_lr_scale,
+            tower_cache_mb=pc.frozen_tower_cache_mb,
             callbacks=list(callbacks or []),
         )
         result = train_or_restore(trainer, last, args.max_steps)
@@ -327,6 +338,7 @@ def pretrain_backbone(
         "train_seconds": round(train_s, 1),
         "resumed_from": str(last) if last else None,
         "train_rows": len(train_t),
+        "frozen_tower_features": trainer.tower_features.stats() if trainer.tower_features else None,
         "config": {**asdict(pc), "steps": n_steps},
         "vision": _vision_summary(vision),
         "eval": {},
