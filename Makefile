@@ -34,7 +34,10 @@ $(STAMP): pyproject.toml constraints.txt
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (Python 3.11 is required)"; exit 1; }
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PIP) install -q --upgrade "pip>=24" setuptools wheel
-	$(PIP) install -q -c constraints.txt -e ".[dev]"
+	$(PIP) install -q --no-compile -c constraints.txt -e ".[dev]"
+	@# byte-compiled on every core instead of by pip, one file at a time (41 + 44 s instead of 108 s,
+	@# 2026-12-24); like pip, it skips the few files that do not parse (exit status 1 for them)
+	@$(PY) -m compileall -q -j 0 "$$($(PY) -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')" >/dev/null || true
 	@touch $(STAMP)
 
 # The main job: the whole study at the tiny preset (resumable: rerunning continues an interrupted run).

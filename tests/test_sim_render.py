@@ -84,3 +84,25 @@ def test_scene_renderers_share_one_gl_context_per_thread(sim_cfg):
     t.start()
     t.join()
     assert out["ctx"] is not ctx and np.array_equal(out["img"], img)
+
+
+def test_renderers_open_at_once_draw_what_each_draws_alone(sim_cfg):
+    """A batched closed loop keeps one renderer per environment open on the thread's one context."""
+    scenes = [generate_apartment(layout_seed(d, k), d, sim_cfg.scene) for d, k in (("train", 1), ("shifted", 2))]
+
+    def frames(r, s):
+        c = s.rooms[0].center
+        return [r.rgb(c[0], c[1], a) for a in (0.0, 1.0)] + [r.segmentation(c[0], c[1], 1.0, 4)]
+
+    alone = []
+    for s in scenes:
+        with SceneRenderer(s, sim_cfg.camera, seed=1) as r:
+            alone.append(frames(r, s))
+    open_at_once = [SceneRenderer(s, sim_cfg.camera, seed=1) for s in scenes]
+    try:
+        for _ in range(2):  # interleaved
+            for r, s, ref in zip(open_at_once, scenes, alone):
+                assert all(np.array_equal(a, b) for a, b in zip(frames(r, s), ref))
+    finally:
+        for r in open_at_once:
+            r.close()

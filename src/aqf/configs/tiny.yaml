@@ -80,7 +80,10 @@ train:
     steps: 600
     scenes: 100
     views_per_scene: 40
-    eval_scenes: 20
+    # the tower's held-out score (a diagnostic: the training frames do not depend on it) on 10
+    # scenes per domain, 400 frames each: rendering and scoring 1600 frames before and after
+    # training cost the demo's critical path ~60 s (2026-12-24); 20 before
+    eval_scenes: 10
   backbone:
     batch_size: 32
     steps: 600
