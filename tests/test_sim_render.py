@@ -92,7 +92,9 @@ def test_renderers_open_at_once_draw_what_each_draws_alone(sim_cfg):
 
     def frames(r, s):
         c = s.rooms[0].center
-        return [r.rgb(c[0], c[1], a) for a in (0.0, 1.0)] + [r.segmentation(c[0], c[1], 1.0, 4)]
+        # the sensor noise from a generator of its own per frame (the renderer's own runs on)
+        rgb = [r.rgb(c[0], c[1], a, rng=np.random.default_rng(7)) for a in (0.0, 1.0)]
+        return rgb + [r.segmentation(c[0], c[1], 1.0, 4)]
 
     alone = []
     for s in scenes:
