@@ -206,7 +206,7 @@ def plan(study: Study) -> list[Stage]:
             f"data/{split}",
             f"generate the {split} data split ({n} episodes)",
             _data_stage(study, split, n),
-            0.5 * n + 3,
+            0.35 * n + 3,  # the demo's 192 train episodes: 67 s (2026-12-24)
             needs=(),
         )
         for split, n in (("train", rc.train_episodes), ("val", rc.val_episodes), ("shifted", rc.shifted_episodes))
@@ -237,20 +237,22 @@ def plan(study: Study) -> list[Stage]:
         if vision:
             # phase 1 renders its own frames (no data split), so it runs beside the data stages
             # under --jobs; the backbone stage then reuses its finished folder. Measured on the
-            # 2-core CPU: ~0.3 s per vision step (batch 32), ~18 ms per rendered frame
+            # 2-core CPU (the demo, 2026-12-24): ~0.53 s per vision step (batch 32, 1 thread), ~9 ms
+            # per rendered frame (2 render processes)
             stages.insert(
                 0,
                 Stage(
                     "vision",
                     f"pretrain the vision tower ({vision} steps on {frames} rendered frames)",
                     _vision_stage(study),
-                    0.3 * vision + 0.018 * frames + 10,
+                    0.53 * vision + 0.009 * frames + 10,
                     needs=(),
                 ),
             )
-        # a VL example ~19 ms with the tower frozen and ~30 ms with it training
+        # a VL example ~15 ms with the tower frozen (its features cached: 282.5 s for the demo's
+        # 600 x 32, 2026-12-24) and ~30 ms with it training
         pc = bcfg.train.backbone
-        vl = steps * pc.batch_size * (0.019 if pc.vision_lr_scale == 0 else 0.03)
+        vl = steps * pc.batch_size * (0.015 if pc.vision_lr_scale == 0 else 0.03)
         needs = data_keys + (("vision",) if vision else ())
         # the backbone waits for the closed-loop reference agents (it does not read them): under
         # --jobs they fill the core that phase 1 leaves idle once the data splits are done, and the
