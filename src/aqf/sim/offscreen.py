@@ -11,7 +11,8 @@ to the calling thread's shared GL context (:func:`shared_gl_context`), and draws
 segmentation at any size up to the model's offscreen buffer from that one ``MjrContext``.
 
 A GL context is current in one thread, so the shared context is per thread, and per process: a
-forked child (the data splits' render workers) opens its own instead of using its parent's.
+forked child opens its own instead of using its parent's (the project's render workers are spawned,
+so this is a guard, not a path they take).
 """
 
 from __future__ import annotations
@@ -64,6 +65,7 @@ class ModelRenderer:
         self._scene = mujoco.MjvScene(model=model, maxgeom=max_geom)
         self._option = mujoco.MjvOption()
         self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._context)
         self._context.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
@@ -74,7 +76,6 @@ class ModelRenderer:
             raise RuntimeError("render called after close")
         if not (0 < width <= self._buffer[0] and 0 < height <= self._buffer[1]):
             raise ValueError(f"frame {width}x{height} outside the model's offscreen buffer {self._buffer}")
-        self._camera.type = mj.mjtCamera.mjCAMERA_FIXED
         self._camera.fixedcamid = int(camera)
         everything = mj.mjtCatBit.mjCAT_ALL.value
         mj.mjv_updateScene(self._model, data, self._option, None, self._camera, everything, self._scene)

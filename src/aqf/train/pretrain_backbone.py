@@ -87,6 +87,7 @@ def split_by_episode(table, fraction: float, seed: int):
 
 def _make_trainer_class():
     from transformers import Trainer
+    from transformers.modeling_outputs import BaseModelOutputWithPooling
 
     class BackboneTrainer(Trainer):
         """Trainer whose loss is :func:`language_loss` with settable weights."""
@@ -145,8 +146,6 @@ def _make_trainer_class():
         def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
             labels = inputs.pop("labels")
             if self.tower_features is not None and "pixel_values" in inputs:
-                from transformers.modeling_outputs import BaseModelOutputWithPooling
-
                 feats = self.tower_features(inputs.pop("pixel_values"), inputs["image_grid_thw"])
                 inputs["mm_encoder_outputs"] = {"image": BaseModelOutputWithPooling(pooler_output=feats)}
             out = model(**inputs)
