@@ -87,7 +87,12 @@ def test_closed_loop_probes_and_compare_write_every_output(checkpoint, tmp_path,
     printed = capsys.readouterr().out
     assert "Directional control" in printed and "baselines, scored with the same rules" in printed
     res = json.loads((out / "results.json").read_text())
-    assert set(res["probes"]["families"]) == {"directional_control", "object_grounding", "motion_templates"}
+    assert set(res["probes"]["families"]) == {
+        "directional_control",
+        "object_grounding",
+        "motion_templates",
+        "object_located",
+    }
     assert "## Fixed-instruction probes" in (out / "results.md").read_text()
     base = res["probes"]["baselines"]
     assert base["object_grounding"]["rates"]["aim_at_target"]["value"] == 1.0

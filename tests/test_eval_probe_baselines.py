@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from aqf.eval.configuration_eval import ProbeConfig
-from aqf.eval.probe_baselines import BLIND, baseline_chunks, line_chunk, probe_baselines
-from aqf.eval.probes import probe_items, probe_metrics, score_sample
+from aqf.eval.probe_baselines import BLIND, SIDE_WORD_BEARING_DEG, baseline_chunks, line_chunk, probe_baselines
+from aqf.eval.probes import PAPER_FAMILIES, probe_items, probe_metrics, score_sample, target_side
 from aqf.eval.tables import probe_baseline_table, results_csv, results_markdown
 
 
@@ -30,8 +30,8 @@ def items():
 
 def test_object_baselines_one_chunk_per_object_and_the_oracle_meets_the_rule(items):
     pcfg, its = items
-    obj = [it for it in its if it.family == "object_grounding"]
-    assert obj
+    obj = [it for it in its if it.family in ("object_grounding", "object_located")]
+    assert {it.family for it in obj} == {"object_grounding", "object_located"}
     for it in obj:
         chunks = baseline_chunks(it, 8, 0.25)
         n_objects = sum(k.startswith("endpoint_") for k in it.scene.regions)
@@ -46,7 +46,7 @@ def test_object_baselines_one_chunk_per_object_and_the_oracle_meets_the_rule(ite
 def test_probe_baselines_rates(items):
     pcfg, its = items
     base = probe_baselines(its, pcfg)
-    assert set(base) == {"directional_control", "object_grounding", "motion_templates"}
+    assert set(base) == {"directional_control", "object_grounding", "motion_templates", "object_located"}
     dc, og, mt = (base[f] for f in ("directional_control", "object_grounding", "motion_templates"))
     # half of the directional instructions say left: a blind side chunk meets half, straight none
     assert dc["rates"]["left"]["value"] == pytest.approx(0.5) and dc["rates"]["straight"]["value"] == 0.0
@@ -57,6 +57,8 @@ def test_probe_baselines_rates(items):
     assert og["rates"]["aim_at_target"]["value"] == 1.0
     assert og["best_blind"] in BLIND and og["best_blind"] != "aim_at_target"
     assert mt["rates"]["straight"]["value"] == pytest.approx(0.5)  # 2 of the 4 motion instructions go straight
+    # the side word's frame-blind line exists only where the words say the side
+    assert "side_word_line" not in og["rates"] and "side_word_line" in base["object_located"]["rates"]
 
     sample = {"family": "object_grounding", "domain": "train", "representative": True, "correct": True}
     res = {
@@ -68,3 +70,40 @@ def test_probe_baselines_rates(items):
     assert "### Probe baselines" in results_markdown([{**res, "checkpoint": "c"}])
     assert "Baseline: aim_at_target,probes,given,object_grounding,correctness,1.0" in results_csv([res])
     assert probe_baseline_table([{"model": "m"}]) == ""
+
+
+def test_object_located_names_the_side_the_labeler_would(items):
+    """The located family is the grounding family's items with the side word of the target's
+    centre (15-degree rule): same scenes, poses, targets and task; only the words differ."""
+    pcfg, its = items
+    bare = [it for it in its if it.family == "object_grounding"]
+    located = [it for it in its if it.family == "object_located"]
+    assert len(bare) == len(located)
+    words = {"left": "on the left", "right": "on the right", "straight": "ahead"}
+    sides = set()
+    for b, lo in zip(bare, located):
+        assert (b.scene.name, b.view, b.target, b.task) == (lo.scene.name, lo.view, lo.target, lo.task)
+        obj = next(o for o in lo.scene.objects if lo.target == f"endpoint_{o.index}_{o.category}")
+        x, y = lo.pose.xy
+        local = np.array(obj.center) - np.array([x, y])
+        c, s = np.cos(-lo.pose.yaw), np.sin(-lo.pose.yaw)
+        deg = np.rad2deg(np.arctan2(s * local[0] + c * local[1], c * local[0] - s * local[1]))
+        side = "straight" if abs(deg) <= 15 else ("left" if deg > 0 else "right")
+        assert target_side(lo.pose, obj) == side
+        assert lo.instruction == f"{b.instruction} {words[side]}"
+        sides.add(side)
+        # the frame-blind line at the side word's bearing
+        (line,) = baseline_chunks(lo, 8, 0.25)["side_word_line"]
+        sign = {"left": 1, "straight": 0, "right": -1}[side]
+        np.testing.assert_allclose(np.arctan2(line[-1, 1], line[-1, 0]), sign * np.deg2rad(SIDE_WORD_BEARING_DEG))
+    assert len(sides) >= 2  # the views see targets on more than one side
+
+
+def test_overall_pools_the_paper_families_only():
+    """``object_located`` is a diagnostic: its samples do not move ``overall``."""
+    row = {"domain": "train", "representative": True, "collision": False, "quality": 1.0}
+    paper = [{**row, "family": f, "correct": True} for f in PAPER_FAMILIES]
+    extra = [{**row, "family": "object_located", "correct": False}] * 5
+    m = probe_metrics(paper + extra)
+    assert m["overall"]["samples"] == 3 and m["overall"]["correctness"]["value"] == 1.0
+    assert m["families"]["object_located"]["correctness"]["value"] == 0.0

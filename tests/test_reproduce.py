@@ -313,7 +313,13 @@ def test_every_policy_has_its_given_instruction_numbers_on_the_whole_val_split(s
         assert e["val"]["direction_agreement"] == ol["direction_agreement"]
         assert e["val"]["majority_direction_baseline"] == ol["majority_direction_baseline_agreement"]
         assert e["steps"] == 4 and e["seconds"]["train"] > 0 and e["seconds"]["open_loop"] > 0
-        assert set(e["probes"]) == {"directional_control", "object_grounding", "motion_templates", "all"}
+        assert set(e["probes"]) == {
+            "directional_control",
+            "object_grounding",
+            "motion_templates",
+            "object_located",
+            "all",
+        }
         assert all(0.0 <= v <= 1.0 for v in e["probes"].values())
         blind = e["probe_blind_baselines"]["object_grounding"]
         assert blind["baseline"] in ("straight", "left", "right", "random_object") and 0 < blind["correctness"] < 1

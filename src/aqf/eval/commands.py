@@ -237,7 +237,7 @@ def register(sub) -> None:
     s.add_argument(
         "--families",
         default=None,
-        help="comma list of directional_control, object_grounding, motion_templates (default all)",
+        help="comma list of directional_control, object_grounding, motion_templates, object_located (default all)",
     )
     s.set_defaults(func=cmd_probes)
     s = esub.add_parser(

@@ -91,7 +91,9 @@ class ProbeConfig:
     """Fixed-instruction probes (paper §4.3, Supplement B.1): every (scene, view, instruction) pair
     is sampled ``num_samples`` times."""
 
-    families: list[str] = field(default_factory=lambda: ["directional_control", "object_grounding", "motion_templates"])
+    families: list[str] = field(
+        default_factory=lambda: ["directional_control", "object_grounding", "motion_templates", "object_located"]
+    )
     domains: list[str] = field(default_factory=lambda: ["train", "shifted"])
     scene_seeds: list[int] = field(default_factory=lambda: [0, 1])
     views: int = 4  # start poses per probe scene

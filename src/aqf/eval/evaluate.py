@@ -426,7 +426,7 @@ def evaluate_probes(
 
     lp, cfg = load_for_eval(checkpoint, preset, list(overrides or []), device)
     pc = cfg.eval.probes
-    items = probe_items(pc, cfg.sim.robot.radius)  # validates families and domains first
+    items = probe_items(pc, cfg.sim.robot.radius, cfg.data.motion)  # validates families and domains first
     check_installed(cfg.train.report_to)
     name = name or model_name(lp.model.cfg, lp.meta["routing"])
     out = prepare_run(out, _identity("probes", checkpoint, lp, cfg, name))

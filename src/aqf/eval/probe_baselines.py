@@ -5,9 +5,13 @@ pairs, and without a check that the rule can be met at all. For every probe item
 scores geometric chunks that need no policy and no rendering:
 
 * instruction-blind: ``straight`` (straight ahead), ``left`` / ``right`` (a straight line 45 degrees
-  to that side) on every family, and on ``object_grounding`` ``random_object`` (a straight line at
+  to that side) on every family, and on the object families (``object_grounding``,
+  ``object_located``) ``random_object`` (a straight line at
   each object in the room in turn: the rate of picking an object at random);
-* ``aim_at_target`` on ``object_grounding``: a straight line at the named object's endpoint region
+* ``side_word_line`` on ``object_located``: a straight line at the bearing of the instruction's
+  side word (0 for "ahead", +-``side_bearing_deg`` for "on the left / right"): it follows the words
+  and is blind to the frame, so it says how much of that family the words alone can meet;
+* ``aim_at_target`` on the object families: a straight line at the named object's endpoint region
   (an oracle: how much of the rule a chunk that knows the target can meet).
 
 Every chunk moves at the robot's top speed (``max_speed * waypoint_dt`` per step) with a constant
@@ -20,12 +24,16 @@ import numpy as np
 
 from aqf.eval.configuration_eval import ProbeConfig
 from aqf.eval.metrics import rate
-from aqf.eval.probes import score_sample
+from aqf.eval.probes import OBJECT_FAMILIES, score_sample, target_side
 from aqf.sim.robot import world_to_local
 
 BLIND = ("straight", "left", "right", "random_object")
+WORDS_ONLY = ("side_word_line",)
 ORACLE = ("aim_at_target",)
 SIDE_ANGLE = np.pi / 4
+# the side word's line: midway between the labeler's 15-degree "ahead" band and the tiny camera's
+# 39.5-degree half field of view
+SIDE_WORD_BEARING_DEG = 27.0
 
 
 def line_chunk(bearing: float, horizon: int, step_m: float) -> np.ndarray:
@@ -45,18 +53,25 @@ def region_bearing(item, region) -> float:
     return float(np.arctan2(y, x))
 
 
-def baseline_chunks(item, horizon: int, step_m: float) -> dict[str, list[np.ndarray]]:
-    """Each baseline's chunks for one probe item (several for ``random_object``: one per object)."""
+def baseline_chunks(
+    item, horizon: int, step_m: float, motion=None, side_bearing_deg: float = SIDE_WORD_BEARING_DEG
+) -> dict[str, list[np.ndarray]]:
+    """Each baseline's chunks for one probe item (several for ``random_object``: one per object;
+    ``motion``: the thresholds that name the target's side on ``object_located``)."""
     out = {
         "straight": [line_chunk(0.0, horizon, step_m)],
         "left": [line_chunk(SIDE_ANGLE, horizon, step_m)],
         "right": [line_chunk(-SIDE_ANGLE, horizon, step_m)],
     }
-    if item.family == "object_grounding":
+    if item.family in OBJECT_FAMILIES:
         regions = item.scene.regions
         objects = [k for k in regions if k.startswith("endpoint_")]
         out["random_object"] = [line_chunk(region_bearing(item, regions[k]), horizon, step_m) for k in objects]
         out["aim_at_target"] = [line_chunk(region_bearing(item, regions[item.target]), horizon, step_m)]
+    if item.family == "object_located":
+        obj = next(o for o in item.scene.objects if item.target == f"endpoint_{o.index}_{o.category}")
+        sign = {"left": 1.0, "straight": 0.0, "right": -1.0}[target_side(item.pose, obj, motion)]
+        out["side_word_line"] = [line_chunk(sign * np.deg2rad(side_bearing_deg), horizon, step_m)]
     return out
 
 
@@ -68,7 +83,7 @@ def probe_baselines(items: list, pcfg: ProbeConfig, motion=None, horizon: int = 
     hits: dict[str, dict[str, list[bool]]] = {}
     for it in items:
         fam = hits.setdefault(it.family, {})
-        for name, chunks in baseline_chunks(it, horizon, step_m).items():
+        for name, chunks in baseline_chunks(it, horizon, step_m, motion).items():
             fam.setdefault(name, []).extend(score_sample(it, c, pcfg, motion)["correct"] for c in chunks)
     out: dict = {}
     for fam, by_name in hits.items():
@@ -78,4 +93,4 @@ def probe_baselines(items: list, pcfg: ProbeConfig, motion=None, horizon: int = 
     return out
 
 
-__all__ = ["BLIND", "ORACLE", "line_chunk", "baseline_chunks", "probe_baselines"]
+__all__ = ["BLIND", "WORDS_ONLY", "ORACLE", "line_chunk", "baseline_chunks", "probe_baselines"]

@@ -1,13 +1,24 @@
 """Fixed-instruction action-generation probes (paper §4.3, Supplement B.1).
 
-Three families on the probe scenes of :mod:`aqf.sim.probes`, each scene built in every configured
-domain and scene seed, from ``views`` start poses:
+The paper's three families, and one diagnostic family, on the probe scenes of
+:mod:`aqf.sim.probes`, each scene built in every configured domain and scene seed, from ``views``
+start poses:
 
 * ``directional_control`` on ``bifurcation``: "turn left|right", "make a sharp left|right turn";
 * ``object_grounding`` on ``object_grounding``: "move towards the {category}" for every object
-  in the room (the task names the same object);
+  in the room (the task names the same object): the policy must find the named object in the frame;
 * ``motion_templates`` on ``hallway``: "move forward", "follow the hallway", "veer slightly
-  left|right".
+  left|right";
+* ``object_located`` (a diagnostic, not one of the paper's): the ``object_grounding`` items with
+  the target's side in the labeler's words ("move towards the fridge on the left" / "ahead" / "on
+  the right": :func:`target_side`, the labeler's 15-degree rule on the bearing of the object's
+  centre), the form every object instruction of the tiny and study presets' data takes. The
+  paper's probe targets are "visually specified" (Supplement B.1, e.g. "move towards the
+  whiteboard in the corner"), but in these scenes of 3-4 objects in a row the side word nearly
+  names the target: a straight line at the side word's bearing, blind to the frame, meets the rule
+  in most items (``side_word_line`` in :mod:`aqf.eval.probe_baselines`). So this family measures
+  following the words, and ``object_grounding`` finding the object; scored by the same rule, it is
+  kept out of ``overall``, which pools the paper's three families (:data:`PAPER_FAMILIES`).
 
 The instruction is given (teacher-forced) and every image-instruction pair is sampled
 ``num_samples`` times; each sample is scored by :mod:`aqf.eval.probe_rules` (correctness,
@@ -23,7 +34,7 @@ from typing import Callable
 import numpy as np
 
 from aqf.data.grammar import Instruction, object_target, pathway_target, realize
-from aqf.data.semantics import MotionThresholds
+from aqf.data.semantics import MotionThresholds, bearing_direction
 from aqf.data.tasks import task_text
 from aqf.errors import check_choice
 from aqf.eval import probe_rules as rules
@@ -33,15 +44,24 @@ from aqf.model.decision import Agent, Observation
 from aqf.sim.configuration_sim import SimConfig
 from aqf.sim.domains import get_domain
 from aqf.sim.probes import build_probe
-from aqf.sim.robot import Pose
+from aqf.sim.robot import Pose, world_to_local
 from aqf.sim.scene import SceneSpec
 
-FAMILIES = {"directional_control": "bifurcation", "object_grounding": "object_grounding", "motion_templates": "hallway"}
+FAMILIES = {
+    "directional_control": "bifurcation",
+    "object_grounding": "object_grounding",
+    "motion_templates": "hallway",
+    "object_located": "object_grounding",
+}
+PAPER_FAMILIES = ("directional_control", "object_grounding", "motion_templates")
+OBJECT_FAMILIES = ("object_grounding", "object_located")  # scored by the endpoint-region rule
 FAMILY_TITLES = {
     "directional_control": "Directional control",
     "object_grounding": "Object grounding",
     "motion_templates": "Motion templates",
+    "object_located": "Object located by its side (diagnostic)",
 }
+SIDE_QUALIFIER = {"left": "left", "right": "right", "straight": "ahead"}  # the labeler's words
 DIRECTIONAL = [
     (Instruction("turn", "left"), "left"),
     (Instruction("turn", "right"), "right"),
@@ -83,8 +103,31 @@ def item_key(scene_name: str, view: int, instruction: str) -> int:
     return zlib.crc32(f"{scene_name}/v{view}/{instruction}".encode())
 
 
-def probe_items(pcfg: ProbeConfig, robot_radius: float = 0.18) -> list[ProbeItem]:
-    """Every (family, domain, scene seed, view, instruction) pair of the config, in a fixed order."""
+def target_side(pose: Pose, obj, motion: MotionThresholds | None = None) -> str:
+    """``left`` / ``straight`` / ``right``: the side of ``obj``'s centre seen from ``pose``, by the
+    rule the labeler names a target's side with (:func:`aqf.data.semantics.bearing_direction`)."""
+    x, y = world_to_local(pose, np.asarray(obj.center, dtype=np.float64)[None])[0]
+    side = bearing_direction(float(np.arctan2(y, x)), motion)
+    if side not in SIDE_QUALIFIER:
+        raise ValueError(f"probe object {obj.category!r} is behind the view pose ({side})")
+    return side
+
+
+def _object_pairs(fam: str, scene: SceneSpec, pose: Pose, motion) -> list[tuple[str, str, str]]:
+    """(instruction, endpoint region, category) for every object of an object-probe scene."""
+    pairs = []
+    for o in scene.objects:
+        where = SIDE_QUALIFIER[target_side(pose, o, motion)] if fam == "object_located" else None
+        text = realize(Instruction("move_towards", target=object_target(o.category, qualifier=where)))
+        pairs.append((text, f"endpoint_{o.index}_{o.category}", o.category))
+    return pairs
+
+
+def probe_items(
+    pcfg: ProbeConfig, robot_radius: float = 0.18, motion: MotionThresholds | None = None
+) -> list[ProbeItem]:
+    """Every (family, domain, scene seed, view, instruction) pair of the config, in a fixed order
+    (``motion``: the direction thresholds that name an object's side; default the data's)."""
     items = []
     for fam in pcfg.families:
         check_family(fam)
@@ -92,22 +135,15 @@ def probe_items(pcfg: ProbeConfig, robot_radius: float = 0.18) -> list[ProbeItem
             get_domain(domain)
             for sseed in pcfg.scene_seeds:
                 scene = build_probe(FAMILIES[fam], domain, int(sseed), robot_radius, pcfg.views)
-                if fam == "object_grounding":
-                    pairs = [
-                        (
-                            realize(Instruction("move_towards", target=object_target(o.category))),
-                            f"endpoint_{o.index}_{o.category}",
-                            o.category,
-                        )
-                        for o in scene.objects
-                    ]
-                else:
+                if fam not in OBJECT_FAMILIES:
                     table = DIRECTIONAL if fam == "directional_control" else MOTION
                     pairs = [(realize(i), t, PROBE_TASK_CATEGORY) for i, t in table]
                 for v, (x, y, yaw) in enumerate(scene.views):
+                    pose = Pose(x, y, yaw)
+                    if fam in OBJECT_FAMILIES:  # the located family's words depend on the view
+                        pairs = _object_pairs(fam, scene, pose, motion)
                     for text, target, cat in pairs:
-                        task = task_text(cat)
-                        items.append(ProbeItem(fam, scene, v, Pose(x, y, yaw), text, task, target))
+                        items.append(ProbeItem(fam, scene, v, pose, text, task_text(cat), target))
     return items
 
 
@@ -116,7 +152,7 @@ def score_sample(item: ProbeItem, trajectory: np.ndarray, pcfg: ProbeConfig, th=
     regions = item.scene.regions
     if item.family == "directional_control":
         correct = rules.commits_to_side(item.pose, trajectory, item.target, regions, th)
-    elif item.family == "object_grounding":
+    elif item.family in OBJECT_FAMILIES:
         correct = rules.reaches_endpoint(item.pose, trajectory, item.target, regions, pcfg.ray_length_m)
     else:
         correct = rules.forward_traversal(trajectory, item.target, pcfg.min_forward_m, th)
@@ -148,7 +184,7 @@ def run_probes(
     already)."""
     from aqf.sim.render import SceneRenderer
 
-    items = probe_items(pcfg, sim.robot.radius) if items is None else items
+    items = probe_items(pcfg, sim.robot.radius, motion) if items is None else items
     renderers: dict[str, SceneRenderer] = {}
     samples, records = [], []
     try:
@@ -209,8 +245,9 @@ def run_probes(
 
 
 def probe_metrics(samples: list[dict], seed: int = 0) -> dict:
-    """Per family and overall: correctness and collision rates over all samples (Wilson), the
-    representative samples' correctness, and mean quality (bootstrap); also per domain."""
+    """Per family and overall (the paper's three families pooled, :data:`PAPER_FAMILIES`):
+    correctness and collision rates over all samples (Wilson), the representative samples'
+    correctness, and mean quality (bootstrap); also per domain."""
 
     def block(rows: list[dict]) -> dict:
         rep = [r for r in rows if r["representative"]]
@@ -223,7 +260,7 @@ def probe_metrics(samples: list[dict], seed: int = 0) -> dict:
             "quality": bootstrap_mean([r["quality"] for r in rows], seed=seed).as_dict(),
         }
 
-    out: dict = {"families": {}, "overall": block(samples)}
+    out: dict = {"families": {}, "overall": block([r for r in samples if r["family"] in PAPER_FAMILIES])}
     for fam in dict.fromkeys(r["family"] for r in samples):
         rows = [r for r in samples if r["family"] == fam]
         out["families"][fam] = block(rows)

@@ -30,7 +30,8 @@ PROBE_TITLES = {
     "directional_control": "Directional control",
     "object_grounding": "Object grounding",
     "motion_templates": "Motion templates",
-    "overall": "Overall",
+    "object_located": "Object located by its side (diagnostic)",
+    "overall": "Overall (the paper's three families)",
 }
 
 
@@ -234,6 +235,7 @@ PROBE_BASELINE_TITLES = {
     "left": "45° left",
     "right": "45° right",
     "random_object": "an object at random",
+    "side_word_line": "at the side word, frame-blind",
     "aim_at_target": "at the named object (oracle)",
 }
 

@@ -95,7 +95,7 @@ def study_numbers(results: dict[str, list[dict]]) -> dict:
             [closed_loop_rate(r, "generated", "instruction_direction") for r in per_seed]
         )
         row["probe_correctness"] = across_seeds([probe_rate(r) for r in per_seed])
-        for fam in ("directional_control", "object_grounding", "motion_templates"):
+        for fam in ("directional_control", "object_grounding", "motion_templates", "object_located"):
             row[f"probe_{fam}"] = across_seeds([probe_rate(r, fam) for r in per_seed])
         out[name] = row
     return out

@@ -149,6 +149,7 @@ def policy_rows(numbers: dict) -> list[list[str]]:
                 "–" if cos is None else f"{cos:.3f}",
                 _with_blind(pr, blind, "directional_control"),
                 _with_blind(pr, blind, "object_grounding"),
+                _with_blind(pr, blind, "object_located"),
             ]
         )
     return rows
@@ -164,4 +165,5 @@ POLICY_HEADER = [
     "L/R cosine at Action",
     "Probe: directional control",
     "Probe: object grounding",
+    "Probe: object located by its side (diagnostic)",
 ]
