@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 
 from aqf.eval.configuration_eval import ProbeConfig
-from aqf.eval.probe_baselines import BLIND, SIDE_WORD_BEARING_DEG, baseline_chunks, line_chunk, probe_baselines
+from aqf.eval.probe_baselines import (
+    BLIND,
+    SIDE_WORD_BEARING_DEG,
+    baseline_chunks,
+    line_chunk,
+    probe_baselines,
+    side_word_bearing_deg,
+)
 from aqf.eval.probes import PAPER_FAMILIES, probe_items, probe_metrics, score_sample, target_side
 from aqf.eval.tables import probe_baseline_table, results_csv, results_markdown
 
@@ -97,6 +104,8 @@ def test_object_located_names_the_side_the_labeler_would(items):
         sign = {"left": 1, "straight": 0, "right": -1}[side]
         np.testing.assert_allclose(np.arctan2(line[-1, 1], line[-1, 0]), sign * np.deg2rad(SIDE_WORD_BEARING_DEG))
     assert len(sides) >= 2  # the views see targets on more than one side
+    # the default bearing is the one the shipped camera and thresholds give
+    assert side_word_bearing_deg(15.0, 79.0) == pytest.approx(SIDE_WORD_BEARING_DEG, abs=0.3)
 
 
 def test_overall_pools_the_paper_families_only():

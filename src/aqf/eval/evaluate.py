@@ -452,10 +452,11 @@ def evaluate_probes(
 
 def _probe_baselines(items, cfg) -> dict:
     """The probes' trivial baselines (:mod:`aqf.eval.probe_baselines`) on the same items."""
-    from aqf.eval.probe_baselines import probe_baselines
+    from aqf.eval.probe_baselines import probe_baselines, side_word_bearing_deg
 
     step_m = cfg.sim.robot.max_speed * cfg.sim.controller.waypoint_dt  # one chunk step at top speed
-    return probe_baselines(items, cfg.eval.probes, cfg.data.motion, cfg.policy.head.horizon, step_m)
+    side_deg = side_word_bearing_deg(cfg.data.motion.straight_deg, cfg.sim.camera.hfov_deg)
+    return probe_baselines(items, cfg.eval.probes, cfg.data.motion, cfg.policy.head.horizon, step_m, side_deg)
 
 
 def _probe_figures(out: Path, res, cfg) -> None:

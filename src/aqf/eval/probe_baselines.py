@@ -31,9 +31,15 @@ BLIND = ("straight", "left", "right", "random_object")
 WORDS_ONLY = ("side_word_line",)
 ORACLE = ("aim_at_target",)
 SIDE_ANGLE = np.pi / 4
-# the side word's line: midway between the labeler's 15-degree "ahead" band and the tiny camera's
-# 39.5-degree half field of view
+# the side word's line (default): midway between the labeler's 15-degree "ahead" band and the
+# 79-degree camera's half field of view (:func:`side_word_bearing_deg` for other settings)
 SIDE_WORD_BEARING_DEG = 27.0
+
+
+def side_word_bearing_deg(straight_deg: float, hfov_deg: float) -> float:
+    """The bearing of ``side_word_line``: midway between the "ahead" band's edge and the edge of the
+    camera's view, where a target named "on the left / right" can be."""
+    return (float(straight_deg) + float(hfov_deg) / 2) / 2
 
 
 def line_chunk(bearing: float, horizon: int, step_m: float) -> np.ndarray:
@@ -75,15 +81,22 @@ def baseline_chunks(
     return out
 
 
-def probe_baselines(items: list, pcfg: ProbeConfig, motion=None, horizon: int = 8, step_m: float = 0.25) -> dict:
+def probe_baselines(
+    items: list,
+    pcfg: ProbeConfig,
+    motion=None,
+    horizon: int = 8,
+    step_m: float = 0.25,
+    side_bearing_deg: float = SIDE_WORD_BEARING_DEG,
+) -> dict:
     """``{family: {"rates": {baseline: Rate dict}, "best_blind": name}}`` over ``items``
     (:func:`aqf.eval.probes.probe_items`), each chunk scored by :func:`aqf.eval.probes.score_sample`;
     ``best_blind`` names the best instruction-blind baseline (``motion``: the direction thresholds;
-    ``step_m``: metres per chunk step)."""
+    ``step_m``: metres per chunk step; ``side_bearing_deg``: ``side_word_line``'s bearing)."""
     hits: dict[str, dict[str, list[bool]]] = {}
     for it in items:
         fam = hits.setdefault(it.family, {})
-        for name, chunks in baseline_chunks(it, horizon, step_m, motion).items():
+        for name, chunks in baseline_chunks(it, horizon, step_m, motion, side_bearing_deg).items():
             fam.setdefault(name, []).extend(score_sample(it, c, pcfg, motion)["correct"] for c in chunks)
     out: dict = {}
     for fam, by_name in hits.items():
@@ -93,4 +106,4 @@ def probe_baselines(items: list, pcfg: ProbeConfig, motion=None, horizon: int = 
     return out
 
 
-__all__ = ["BLIND", "WORDS_ONLY", "ORACLE", "line_chunk", "baseline_chunks", "probe_baselines"]
+__all__ = ["BLIND", "WORDS_ONLY", "ORACLE", "line_chunk", "baseline_chunks", "probe_baselines", "side_word_bearing_deg"]
