@@ -14,7 +14,7 @@ from aqf.eval.probe_baselines import (
     probe_baselines,
     side_word_bearing_deg,
 )
-from aqf.eval.probes import PAPER_FAMILIES, probe_items, probe_metrics, score_sample, target_side
+from aqf.eval.probes import PAPER_FAMILIES, probe_items, probe_metrics, score_sample, target_object, target_side
 from aqf.eval.tables import probe_baseline_table, results_csv, results_markdown
 
 
@@ -90,7 +90,7 @@ def test_object_located_names_the_side_the_labeler_would(items):
     sides = set()
     for b, lo in zip(bare, located):
         assert (b.scene.name, b.view, b.target, b.task) == (lo.scene.name, lo.view, lo.target, lo.task)
-        obj = next(o for o in lo.scene.objects if lo.target == f"endpoint_{o.index}_{o.category}")
+        obj = target_object(lo)
         x, y = lo.pose.xy
         local = np.array(obj.center) - np.array([x, y])
         c, s = np.cos(-lo.pose.yaw), np.sin(-lo.pose.yaw)

@@ -85,7 +85,7 @@ def _geometry(items, cfg, pc, th):
     from aqf.data.chunks import chunk_at
     from aqf.data.semantics import bearing_direction
     from aqf.eval.probe_baselines import SIDE_WORD_BEARING_DEG, line_chunk, region_bearing
-    from aqf.eval.probes import score_sample, target_side
+    from aqf.eval.probes import score_sample, target_object, target_side
     from aqf.sim.expert import run_expert
     from aqf.sim.world import World
 
@@ -96,7 +96,7 @@ def _geometry(items, cfg, pc, th):
     hits: dict[str, list[float]] = {n: [] for n in names}
     side_of, bearing_of, worlds = {}, {}, {}
     for it in items:
-        target = next(o for o in it.scene.objects if it.target == f"endpoint_{o.index}_{o.category}")
+        target = target_object(it)
         side = side_of[it.key] = target_side(it.pose, target, th)
         regs = {k: v for k, v in it.scene.regions.items() if k.startswith("endpoint_")}
         b = {k: region_bearing(it, v) for k, v in regs.items()}

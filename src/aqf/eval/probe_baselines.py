@@ -22,24 +22,27 @@ from __future__ import annotations
 
 import numpy as np
 
+from aqf.data.semantics import MotionThresholds
 from aqf.eval.configuration_eval import ProbeConfig
 from aqf.eval.metrics import rate
-from aqf.eval.probes import OBJECT_FAMILIES, score_sample, target_side
+from aqf.eval.probes import OBJECT_FAMILIES, score_sample, target_object, target_side
+from aqf.sim.configuration_sim import CameraConfig
 from aqf.sim.robot import world_to_local
 
 BLIND = ("straight", "left", "right", "random_object")
 WORDS_ONLY = ("side_word_line",)
 ORACLE = ("aim_at_target",)
 SIDE_ANGLE = np.pi / 4
-# the side word's line (default): midway between the labeler's 15-degree "ahead" band and the
-# 79-degree camera's half field of view (:func:`side_word_bearing_deg` for other settings)
-SIDE_WORD_BEARING_DEG = 27.0
 
 
 def side_word_bearing_deg(straight_deg: float, hfov_deg: float) -> float:
     """The bearing of ``side_word_line``: midway between the "ahead" band's edge and the edge of the
     camera's view, where a target named "on the left / right" can be."""
     return (float(straight_deg) + float(hfov_deg) / 2) / 2
+
+
+# the default: the labeler's 15-degree "ahead" band and the 79-degree camera (27.25 degrees)
+SIDE_WORD_BEARING_DEG = side_word_bearing_deg(MotionThresholds().straight_deg, CameraConfig().hfov_deg)
 
 
 def line_chunk(bearing: float, horizon: int, step_m: float) -> np.ndarray:
@@ -75,8 +78,7 @@ def baseline_chunks(
         out["random_object"] = [line_chunk(region_bearing(item, regions[k]), horizon, step_m) for k in objects]
         out["aim_at_target"] = [line_chunk(region_bearing(item, regions[item.target]), horizon, step_m)]
     if item.family == "object_located":
-        obj = next(o for o in item.scene.objects if item.target == f"endpoint_{o.index}_{o.category}")
-        sign = {"left": 1.0, "straight": 0.0, "right": -1.0}[target_side(item.pose, obj, motion)]
+        sign = {"left": 1.0, "straight": 0.0, "right": -1.0}[target_side(item.pose, target_object(item), motion)]
         out["side_word_line"] = [line_chunk(sign * np.deg2rad(side_bearing_deg), horizon, step_m)]
     return out
 

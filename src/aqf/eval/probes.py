@@ -103,6 +103,16 @@ def item_key(scene_name: str, view: int, instruction: str) -> int:
     return zlib.crc32(f"{scene_name}/v{view}/{instruction}".encode())
 
 
+def endpoint_region(obj) -> str:
+    """The name of ``obj``'s endpoint region in an object-probe scene (:mod:`aqf.sim.probes`)."""
+    return f"endpoint_{obj.index}_{obj.category}"
+
+
+def target_object(item: "ProbeItem"):
+    """The scene object an object-probe item names (its ``target`` is the object's endpoint region)."""
+    return next(o for o in item.scene.objects if endpoint_region(o) == item.target)
+
+
 def target_side(pose: Pose, obj, motion: MotionThresholds | None = None) -> str:
     """``left`` / ``straight`` / ``right``: the side of ``obj``'s centre seen from ``pose``, by the
     rule the labeler names a target's side with (:func:`aqf.data.semantics.bearing_direction`)."""
@@ -119,7 +129,7 @@ def _object_pairs(fam: str, scene: SceneSpec, pose: Pose, motion) -> list[tuple[
     for o in scene.objects:
         where = SIDE_QUALIFIER[target_side(pose, o, motion)] if fam == "object_located" else None
         text = realize(Instruction("move_towards", target=object_target(o.category, qualifier=where)))
-        pairs.append((text, f"endpoint_{o.index}_{o.category}", o.category))
+        pairs.append((text, endpoint_region(o), o.category))
     return pairs
 
 

@@ -13,6 +13,7 @@ import math
 import numpy as np
 
 from aqf.eval.metrics import wilson_interval
+from aqf.eval.probes import FAMILIES as PROBE_FAMILIES
 
 
 def seed_interval(values: list[float]) -> dict:
@@ -95,7 +96,7 @@ def study_numbers(results: dict[str, list[dict]]) -> dict:
             [closed_loop_rate(r, "generated", "instruction_direction") for r in per_seed]
         )
         row["probe_correctness"] = across_seeds([probe_rate(r) for r in per_seed])
-        for fam in ("directional_control", "object_grounding", "motion_templates", "object_located"):
+        for fam in PROBE_FAMILIES:
             row[f"probe_{fam}"] = across_seeds([probe_rate(r, fam) for r in per_seed])
         out[name] = row
     return out
