@@ -181,6 +181,25 @@ def test_probe_runner_scores_a_scripted_agent(cfg):
     assert len(res.items) == sum(f["pairs"] for f in m["families"].values())
 
 
+def test_probe_renderer_gives_each_item_its_own_reproducible_frame(cfg):
+    from aqf.eval.probes import ProbeRenderer, probe_items
+
+    pc = dataclasses.replace(cfg.eval.probes, scene_seeds=[0], views=2, domains=["shifted"])
+    its = [it for it in probe_items(pc, cfg.sim.robot.radius, cfg.data.motion) if it.family == "object_grounding"]
+    a, b = its[0], its[1]  # one scene and view, two named objects: the same pose, other keys
+    assert a.scene.visual.noise_std > 0  # the shifted domain's sensor noise, drawn per item
+    with ProbeRenderer(cfg.sim, seed=0) as r0, ProbeRenderer(cfg.sim, seed=0) as again:
+        fa = r0.frame(a)
+        assert fa.shape == (cfg.sim.camera.height, cfg.sim.camera.width, 3) and fa.dtype == np.uint8
+        assert np.array_equal(fa, again.frame(a))  # same seed and item: the same frame
+        given, generated = r0.observation(a), r0.observation(a, given_instruction=False)
+        assert given.instruction == a.instruction and generated.instruction is None
+        assert given.seed == generated.seed and given.task == a.task
+        assert r0.observation(b).seed != given.seed  # the sampling seed follows the item
+    with ProbeRenderer(cfg.sim, seed=1) as r1:
+        assert not np.array_equal(fa, r1.frame(a))  # the render noise follows the seed
+
+
 # --------------------------------------------------------------------------- stop rules and baselines
 def _decision(text, traj):
     from aqf.data.grammar import parse

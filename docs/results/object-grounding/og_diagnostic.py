@@ -144,39 +144,27 @@ def _summary(items, samples, records, side_of, bearing_of, th, rate) -> dict:
 
 
 def _frames(items, cfg):
-    from aqf.sim.render import SceneRenderer
+    """The items' frames exactly as ``aqf eval probes`` renders them."""
+    from aqf.eval.probes import ProbeRenderer
 
-    renderers, frames = {}, []
-    try:
-        for it in items:
-            r = renderers.get(it.scene.name)
-            if r is None:
-                r = renderers[it.scene.name] = SceneRenderer(it.scene, cfg.sim.camera, cfg.sim.render, seed=cfg.seed)
-            frames.append(r.rgb(it.pose.x, it.pose.y, it.pose.yaw, rng=np.random.default_rng([cfg.seed, it.key, 1])))
-    finally:
-        for r in renderers.values():
-            r.close()
-    return frames
+    with ProbeRenderer(cfg.sim, cfg.seed) as frames:
+        return [frames.frame(it) for it in items]
 
 
 def _run_generated(agent, items, cfg, pc, th):
     """The probe items in the paper's generated mode: the backbone writes the instruction from the
     task, on the probe's own frames and noise seeds."""
-    from aqf.eval.probes import score_sample
-    from aqf.model.decision import Observation
+    from aqf.eval.probes import ProbeRenderer, score_sample
 
-    frames = _frames(items, cfg)
     samples, records, texts = [], [], Counter()
-    for lo in range(0, len(items), 8):
-        chunk = items[lo : lo + 8]
-        obs = [
-            Observation(f, it.task, int(np.random.SeedSequence([cfg.seed, it.key, 2]).generate_state(1)[0] >> 1))
-            for f, it in zip(frames[lo : lo + 8], chunk)
-        ]
-        for it, d in zip(chunk, agent.act(obs)):
-            texts[d.instruction] += 1
-            samples += [score_sample(it, s, pc, th) for s in d.samples]
-            records.append({"samples": d.samples.tolist(), "chosen": d.chosen})
+    with ProbeRenderer(cfg.sim, cfg.seed) as frames:
+        for lo in range(0, len(items), 8):
+            chunk = items[lo : lo + 8]
+            obs = [frames.observation(it, given_instruction=False) for it in chunk]
+            for it, d in zip(chunk, agent.act(obs)):
+                texts[d.instruction] += 1
+                samples += [score_sample(it, s, pc, th) for s in d.samples]
+                records.append({"samples": d.samples.tolist(), "chosen": d.chosen})
     return samples, records, texts
 
 

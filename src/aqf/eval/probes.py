@@ -179,6 +179,45 @@ class ProbeResult:
     items: list[dict]  # one per image-instruction pair (with all samples, for figures)
 
 
+class ProbeRenderer:
+    """Each probe item's frame and observation as ``aqf eval probes`` gives them: one renderer per
+    scene, and per item its own render-noise seed and sampling seed (from ``seed`` and the item's
+    key), so that diagnostics asking other questions of the same items see the same frames."""
+
+    def __init__(self, sim: SimConfig, seed: int = 0) -> None:
+        self.sim, self.seed = sim, int(seed)
+        self._renderers: dict = {}
+
+    def frame(self, item: ProbeItem) -> np.ndarray:
+        """(H, W, 3) uint8: the item's camera frame."""
+        from aqf.sim.render import SceneRenderer
+
+        r = self._renderers.get(item.scene.name)
+        if r is None:
+            r = self._renderers[item.scene.name] = SceneRenderer(
+                item.scene, self.sim.camera, self.sim.render, seed=self.seed
+            )
+        p = item.pose
+        return r.rgb(p.x, p.y, p.yaw, rng=np.random.default_rng([self.seed, item.key, 1]))
+
+    def observation(self, item: ProbeItem, given_instruction: bool = True) -> Observation:
+        """The item's observation; without ``given_instruction`` the agent generates its own
+        instruction from the task (the paper's closed-loop mode)."""
+        noise = int(np.random.SeedSequence([self.seed, item.key, 2]).generate_state(1)[0] >> 1)
+        return Observation(self.frame(item), item.task, noise, item.instruction if given_instruction else None)
+
+    def close(self) -> None:
+        for r in self._renderers.values():
+            r.close()
+        self._renderers.clear()
+
+    def __enter__(self) -> "ProbeRenderer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 def run_probes(
     agent: Agent,
     sim: SimConfig,
@@ -192,29 +231,12 @@ def run_probes(
     """Scores ``agent`` on every probe item (``sim``: camera, renderer and robot; ``motion``: the
     direction thresholds; ``items``: :func:`probe_items` of ``pcfg``, when the caller has built them
     already)."""
-    from aqf.sim.render import SceneRenderer
-
     items = probe_items(pcfg, sim.robot.radius, motion) if items is None else items
-    renderers: dict[str, SceneRenderer] = {}
     samples, records = [], []
-    try:
+    with ProbeRenderer(sim, seed) as frames:
         for lo in range(0, len(items), batch):
             chunk = items[lo : lo + batch]
-            obs = []
-            for it in chunk:
-                r = renderers.get(it.scene.name)
-                if r is None:
-                    r = renderers[it.scene.name] = SceneRenderer(it.scene, sim.camera, sim.render, seed=seed)
-                key = it.key
-                rgb = r.rgb(it.pose.x, it.pose.y, it.pose.yaw, rng=np.random.default_rng([seed, key, 1]))
-                obs.append(
-                    Observation(
-                        rgb,
-                        it.task,
-                        int(np.random.SeedSequence([seed, key, 2]).generate_state(1)[0] >> 1),
-                        it.instruction,
-                    )
-                )
+            obs = [frames.observation(it) for it in chunk]
             for it, d in zip(chunk, agent.act(obs)):
                 scores = [score_sample(it, s, pcfg, motion) for s in d.samples]
                 for k, sc in enumerate(scores):
@@ -248,9 +270,6 @@ def run_probes(
                 )
             if progress:
                 progress(len(chunk))
-    finally:
-        for r in renderers.values():
-            r.close()
     return ProbeResult(samples, records)
 
 
