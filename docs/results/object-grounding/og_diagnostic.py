@@ -173,6 +173,7 @@ def _side_likelihood(model, builder, items, side_of, cfg, rate) -> dict:
     """Which side continuation of the probe's words the backbone's language model prefers."""
     from aqf.data.grammar import Instruction, object_target, realize
     from aqf.eval.probes import SIDE_QUALIFIER
+    from aqf.model.modeling_vla import BACKBONE_INPUTS
 
     hits, picks = [], Counter()
     for frame, it in zip(_frames(items, cfg), items):
@@ -181,13 +182,7 @@ def _side_likelihood(model, builder, items, side_of, cfg, rate) -> dict:
         for side, word in SIDE_QUALIFIER.items():
             text = realize(Instruction("move_towards", target=object_target(category, qualifier=word)))
             batch = builder.collate([builder.encode(frame, it.task, text)], "right")
-            logits = model.backbone(
-                input_ids=batch["input_ids"],
-                attention_mask=batch["attention_mask"],
-                pixel_values=batch["pixel_values"],
-                image_grid_thw=batch["image_grid_thw"],
-                mm_token_type_ids=batch["mm_token_type_ids"],
-            ).logits[0, :-1]
+            logits = model.backbone(**{k: batch[k] for k in BACKBONE_INPUTS}).logits[0, :-1]
             labels = batch["labels"][0, 1:]
             keep = labels >= 0
             scores[side] = float(torch.log_softmax(logits.float(), -1)[keep].gather(1, labels[keep][:, None]).sum())

@@ -104,15 +104,6 @@ def zs(iface, cache, layer: int) -> torch.Tensor:
         )
 
 
-def acc(logits: torch.Tensor, y: torch.Tensor, groups: list[str] | None = None) -> dict:
-    hit = (logits.argmax(-1) == y).float()
-    out = {"all": float(hit.mean())}
-    for g in sorted(set(groups or [])):
-        m = torch.tensor([x == g for x in groups])
-        out[g] = float(hit[m].mean())
-    return out
-
-
 def interface_ce(iface0, caches, ys, layer, steps, lr, seed) -> dict:
     iface = copy.deepcopy(iface0)
     for p in iface.parameters():
@@ -133,14 +124,11 @@ def interface_ce(iface0, caches, ys, layer, steps, lr, seed) -> dict:
         opt.step()
         if step % 250 == 0 or step == steps:
             with torch.no_grad():
-                va, pr = (
-                    float((clf(zs(iface, cva, layer)).argmax(-1) == yva).float().mean()),
-                    float((clf(zs(iface, cpr, layer)).argmax(-1) == ypr).float().mean()),
-                )
+                logits = [clf(zs(iface, c, layer)) for c in (cva, cpr)]  # the last ones are returned
+            va, pr = (float((lg.argmax(-1) == y).float().mean()) for lg, y in zip(logits, (yva, ypr)))
             curve.append({"step": step, "val": va, "probe": pr, "loss": float(loss.detach())})
             print(f"  interface ce {step}: val {va:.3f} probe {pr:.3f}", flush=True)
-    with torch.no_grad():
-        return {"curve": curve, "logits": [clf(zs(iface, c, layer)) for c in (cva, cpr)]}
+    return {"curve": curve, "logits": logits}
 
 
 def logistic(xtr, ytr, xs, seed, l2=1e-3) -> list[torch.Tensor]:
