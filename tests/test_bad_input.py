@@ -305,7 +305,7 @@ CASES += [
     Case(
         "unknown closed-loop domain",
         lambda p: ["client", "--url", "ws://127.0.0.1:1", "--domain", "mars"],
-        "eval.closed_loop.domain must be one of train, shifted",
+        "eval.closed_loop.domain must be one of train, shifted, randomized",
     ),
     Case(
         "missing DeepSpeed file",

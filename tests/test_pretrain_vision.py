@@ -218,3 +218,54 @@ def test_the_coverage_target_trains_and_keeps_folders_from_before_it_reusable(tm
     before = (old / "metrics.json").read_text()
     assert main([*args[:3], str(old), *args[4:]]) == 0
     assert (old / "metrics.json").read_text() == before
+
+
+def test_a_tower_learns_from_several_domains_and_older_folders_stay_reusable(tmp_path, capsys):
+    out = tmp_path / "vision"
+    args = vision_args(out, 5)
+    mixed = ["--set", "train.vision.domains=[train,randomized]"]
+    assert main(args + mixed) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    # 3 scenes split 2 + 1 between the domains, 8 views each; the held-out sets do not change
+    assert m["frames"] == {"train": 24, "heldout": 16, "shifted": 16}
+    record = json.loads((out / "run.json").read_text())
+    assert record["config"]["train"]["vision"]["domains"] == ["train", "randomized"]
+    capsys.readouterr()
+    assert main(args) != 0  # the same folder with the training domain only is another run
+    assert "domains" in capsys.readouterr().err
+    # a folder written before the setting existed is the same run as one at the default (train only)
+    old = tmp_path / "old"
+    assert main([*args[:3], str(old), *args[4:]]) == 0
+    record = json.loads((old / "run.json").read_text())
+    del record["config"]["train"]["vision"]["domains"]
+    (old / "run.json").write_text(json.dumps(record))
+    before = (old / "metrics.json").read_text()
+    assert main([*args[:3], str(old), *args[4:]]) == 0
+    assert (old / "metrics.json").read_text() == before
+
+
+@pytest.mark.parametrize(
+    ("domains", "message"),
+    [
+        ("[train,shifted]", "may not hold 'shifted'"),
+        ("[train,indoor]", "unknown domain"),
+        ("[]", "one or more distinct domains"),
+        ("[train,train]", "one or more distinct domains"),
+    ],
+)
+def test_the_tower_refuses_bad_pretraining_domains(domains, message):
+    with pytest.raises(ConfigError, match=message):
+        load_config("tiny", [f"train.vision.domains={domains}"])
+
+
+def test_frames_of_several_domains_concatenate_in_order(sim_cfg):
+    from aqf.data.vision_frames import concat_frames
+
+    a = render_vision_frames(sim_cfg, "train", 1, 2, seed=3)
+    b = render_vision_frames(sim_cfg, "randomized", 1, 3, seed=3)
+    both = concat_frames([a, b])
+    assert len(both) == 5 and both.domain == "train+randomized"
+    assert np.array_equal(both.images[:2], a.images) and np.array_equal(both.categories[2:], b.categories)
+    assert concat_frames([a]) is a
+    # the same layout in another look: same scene seed, other pixels
+    assert a.scene_seeds[0] == b.scene_seeds[0] and not np.array_equal(a.images[0], b.images[0])

@@ -210,3 +210,25 @@ def test_fast_robot_stepping_agrees_with_exact_sweeps(sim_cfg):
         assert fast.collisions == hits_ref
         total_hits += hits_ref
     assert total_hits > 0  # contacts were part of what was compared
+
+
+def test_the_randomized_domain_is_broad_and_shares_no_look_with_the_shifted_one():
+    from aqf.data.grammar import COLORS
+    from aqf.sim.domains import _randomized_domain
+
+    rz, tr, sh = DOMAINS["randomized"], DOMAINS["train"], DOMAINS["shifted"]
+    assert rz == _randomized_domain()  # drawn from a fixed seed: the same on every import
+    looks = {t.key() for t in rz.floor_textures + rz.wall_textures}
+    assert len(looks) == 64 and len(rz.palette) == 48
+    for other in (tr, sh):
+        assert not looks & {t.key() for t in other.floor_textures + other.wall_textures}
+        assert not {c for _, c in rz.palette} & {c for _, c in other.palette}
+    # the training domain's object instances and layouts, so only the look is new
+    assert rz.object_variants == tr.object_variants and not set(rz.object_variants) & set(sh.object_variants)
+    assert layout_seed("randomized", 7) == layout_seed("train", 7)
+    # its colours are named with words the grammar already has (the vocabulary does not change)
+    assert {n for n, _ in rz.palette} <= {n for d in (tr, sh) for n, _ in d.palette} == set(COLORS)
+    # its nuisance ranges span both other domains'
+    for field in ("light_intensity", "ambient", "camera_height_jitter", "hfov_jitter_deg", "noise_std"):
+        lo, hi = getattr(rz, field)
+        assert all(lo <= getattr(d, field)[0] and getattr(d, field)[1] <= hi for d in (tr, sh)), field

@@ -107,6 +107,25 @@ def render_vision_frames(
     )
 
 
+def concat_frames(parts: list[VisionFrames]) -> VisionFrames:
+    """The frames of ``parts`` in order, as one set (its ``domain``: the parts' joined by "+")."""
+    if not parts:
+        raise AQFError("concat_frames needs at least one set of frames")
+    if len(parts) == 1:
+        return parts[0]
+    skipped: dict[str, int] = {}
+    for p in parts:
+        for reason, n in p.skipped_scenes.items():
+            skipped[f"{p.domain}: {reason}"] = skipped.get(f"{p.domain}: {reason}", 0) + n
+    return VisionFrames(
+        np.concatenate([p.images for p in parts]),
+        np.concatenate([p.categories for p in parts]),
+        np.concatenate([p.scene_seeds for p in parts]),
+        "+".join(p.domain for p in parts),
+        skipped,
+    )
+
+
 def render_pool(workers: int):
     """An executor of ``workers`` processes for :func:`render_vision_frames` (a context manager).
     Spawned, not forked: GL contexts and forked processes do not mix (as in data generation)."""

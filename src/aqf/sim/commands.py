@@ -27,7 +27,7 @@ def _add_source_args(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument("--probe", help="probe scene (bifurcation, object_grounding, hallway)")
     g.add_argument("--scene-index", type=int, help="plain apartment: index into the domain's layout seeds")
-    p.add_argument("--domain", default="train", help="visual domain: train or shifted (default train)")
+    p.add_argument("--domain", default="train", help="visual domain: train, shifted or randomized (default train)")
     p.add_argument("--seed", type=seed_int, default=None, help="generator seed (default: config seed)")
 
 

@@ -1,4 +1,5 @@
-"""Visual domains: ``train`` and the held-out ``shifted`` domain (stand-in for the real-scene test).
+"""Visual domains: ``train``, the held-out ``shifted`` domain (stand-in for the real-scene test) and
+``randomized`` (broad appearance for the vision tower's pretraining).
 
 A domain fixes the *sets* that scenes draw from: floor and wall textures, object colour palette,
 lighting ranges, camera height / field-of-view jitter, sensor noise and blur, which shape variants
@@ -6,6 +7,13 @@ lighting ranges, camera height / field-of-view jitter, sensor noise and blur, wh
 none of its textures, palette entries, object variants or layout seeds with ``train``, so a policy
 trained on ``train`` meets every one of them for the first time. ``sample_visual_params`` turns a
 domain and a seed into the concrete values of one scene (pure function of its arguments).
+
+``randomized`` stands in for the breadth of a real vision encoder's pretraining images: 32 floor
+and 32 wall textures and 48 object colours drawn once from a fixed seed, lighting, camera and
+sensor ranges that span both other domains. It keeps the training domain's object instances
+(shape variants) and layout seeds, and shares no texture or palette entry with ``shifted``, so
+a tower pretrained on it has seen many looks but none of the shifted domain's
+(docs/results/tower-shift).
 """
 
 from __future__ import annotations
@@ -16,7 +24,7 @@ import numpy as np
 
 from aqf.errors import ConfigError, check_choice
 
-DOMAIN_NAMES = ("train", "shifted")
+DOMAIN_NAMES = ("train", "shifted", "randomized")
 
 
 @dataclass(frozen=True)
@@ -165,7 +173,73 @@ SHIFTED = DomainSpec(
     blur_prob=0.5,
 )
 
-DOMAINS = {"train": TRAIN, "shifted": SHIFTED}
+
+def _randomized_domain(seed: int = 20261224) -> DomainSpec:
+    """The ``randomized`` domain (module docstring); a pure function of ``seed``."""
+    rng = np.random.default_rng(seed)
+    named = TRAIN.palette + SHIFTED.palette
+    taken = {
+        t.key() for t in TRAIN.floor_textures + TRAIN.wall_textures + SHIFTED.floor_textures + SHIFTED.wall_textures
+    }
+
+    def colour(lo: float = 0.08, hi: float = 0.95) -> tuple[float, float, float]:
+        return tuple(round(float(v), 3) for v in rng.uniform(lo, hi, 3))
+
+    def textures(kind: str, n: int) -> tuple[TextureSpec, ...]:
+        out = []
+        while len(out) < n:
+            builtin = str(rng.choice(["checker", "flat", "gradient"]))
+            mark = str(rng.choice(["none", "edge", "cross", "random"])) if builtin != "gradient" else "none"
+            rgb1 = colour()
+            # a second colour near the first (a pattern) or anywhere (a bold one), as the named ones
+            rgb2 = tuple(round(float(np.clip(v * rng.uniform(0.75, 1.0), 0, 1)), 3) for v in rgb1)
+            if rng.random() < 0.3:
+                rgb2 = colour()
+            t = _t(
+                f"random_{kind}_{len(out):02d}",
+                builtin,
+                mark,
+                rgb1,
+                rgb2,
+                colour(0.05, 0.9),
+                random=round(float(rng.uniform(0.05, 0.3)), 3) if mark == "random" else 0.0,
+                repeat=round(float(rng.uniform(1.0, 5.0)), 2),
+            )
+            if t.key() not in taken:
+                out.append(t)
+                taken.add(t.key())
+        return tuple(out)
+
+    shifted_rgb = {c for _, c in SHIFTED.palette}
+    palette = []
+    while len(palette) < 48:
+        rgb = colour(0.05, 0.97)
+        if rgb in shifted_rgb:
+            continue
+        # named after the nearest named colour, so instructions use words the grammar knows
+        name = min(named, key=lambda nc: sum((a - b) ** 2 for a, b in zip(nc[1], rgb, strict=True)))[0]
+        palette.append((name, rgb))
+    tints = tuple(tuple(round(float(v), 3) for v in rng.uniform(0.75, 1.0, 3)) for _ in range(8))
+    return DomainSpec(
+        name="randomized",
+        layout_parity=TRAIN.layout_parity,  # the training domain's layouts, in other looks
+        floor_textures=textures("floor", 32),
+        wall_textures=textures("wall", 32),
+        palette=tuple(palette),
+        object_variants=TRAIN.object_variants,
+        light_intensity=(0.3, 1.05),
+        light_tints=((1.0, 1.0, 1.0), *tints),
+        ambient=(0.1, 0.55),
+        camera_height_jitter=(0.0, 0.15),
+        hfov_jitter_deg=(0.0, 8.0),
+        noise_std=(0.0, 8.0),
+        blur_prob=0.5,
+    )
+
+
+RANDOMIZED = _randomized_domain()
+
+DOMAINS = {"train": TRAIN, "shifted": SHIFTED, "randomized": RANDOMIZED}
 
 
 def get_domain(name: str) -> DomainSpec:

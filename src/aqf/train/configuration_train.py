@@ -69,6 +69,10 @@ class VisionPretrainConfig:
     ``target``: ``presence`` (the label above) or ``coverage`` (the share of the token each
     category covers, a soft target of the same cross-entropy), so a token can also say how much of
     its cell an object fills (docs/results/tower-tokens).
+    ``domains``: the visual domains whose frames the tower learns from, the ``scenes`` split evenly
+    among them; ``randomized`` adds broad appearance (many textures, colours, lights) in the training
+    domain's layouts and object instances, as a real encoder's pretraining images would
+    (docs/results/tower-shift). ``shifted`` is refused: it is the held-out test look.
     """
 
     steps: int = 0
@@ -84,6 +88,7 @@ class VisionPretrainConfig:
     pos_weight: float = 3.0
     position_weight: float = 0.0
     target: str = "presence"
+    domains: list[str] = field(default_factory=lambda: ["train"])
     save_steps: int = 500
     logging_steps: int = 50
 
@@ -105,6 +110,21 @@ class VisionPretrainConfig:
             )
         if self.target not in VISION_TARGETS:
             raise ConfigError(f"unknown train.vision.target '{self.target}' (choose from {', '.join(VISION_TARGETS)})")
+        from aqf.sim.domains import DOMAIN_NAMES
+
+        if not self.domains or len(set(self.domains)) != len(self.domains):
+            raise ConfigError(f"train.vision.domains must name one or more distinct domains, got {self.domains}")
+        bad = [d for d in self.domains if d not in DOMAIN_NAMES]
+        if bad:
+            raise ConfigError(f"train.vision.domains: unknown domain(s) {bad} (choose from {', '.join(DOMAIN_NAMES)})")
+        if "shifted" in self.domains:
+            raise ConfigError(
+                "train.vision.domains may not hold 'shifted': it is the held-out test look the tower is scored on"
+            )
+        if self.scenes < len(self.domains):
+            raise ConfigError(
+                f"train.vision.scenes ({self.scenes}) must be at least one per domain of train.vision.domains"
+            )
 
     def steps_for(self, backbone_source: str) -> int:
         """Steps of the phase for a backbone from ``backbone_source``: only the in-project tiny

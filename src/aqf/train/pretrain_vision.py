@@ -28,7 +28,7 @@ from torch import nn
 from torch.utils.data import Dataset
 from tqdm.auto import tqdm
 
-from aqf.data.vision_frames import VisionFrames, render_pool, render_vision_frames, token_coverage
+from aqf.data.vision_frames import VisionFrames, concat_frames, render_pool, render_vision_frames, token_coverage
 from aqf.errors import AQFError
 from aqf.io import atomic_write_json
 from aqf.model.backbone import Backbone, backbone_from_config, save_backbone
@@ -44,7 +44,7 @@ from aqf.train.hf import (
 )
 
 # train.vision settings added after runs were made, with the value those runs had
-LATER_SETTINGS: dict = {"position_weight": 0.0, "target": "presence"}
+LATER_SETTINGS: dict = {"position_weight": 0.0, "target": "presence", "domains": ["train"]}
 DOMINANT_SHARE = 2.0  # an "object token" has one category covering >= DOMINANT_SHARE x min_coverage of it
 
 
@@ -228,8 +228,12 @@ def pretrain_vision(out: str | Path, cfg, steps: int | None = None, callbacks: l
         tqdm(total=(vc.scenes + 2 * vc.eval_scenes) * vc.views_per_scene, desc="render frames", unit="frame") as bar,
         render_pool(workers) if workers > 1 else contextlib.nullcontext() as pool,
     ):
+        parts = [
+            (f"train:{d}", d, vc.scenes // len(vc.domains) + (i < vc.scenes % len(vc.domains)), 0)
+            for i, d in enumerate(vc.domains)
+        ]
         for name, domain, scenes, stream in (
-            ("train", "train", vc.scenes, 0),
+            *parts,
             ("heldout", "train", vc.eval_scenes, 1),
             ("shifted", "shifted", vc.eval_scenes, 0),
         ):
@@ -244,6 +248,8 @@ def pretrain_vision(out: str | Path, cfg, steps: int | None = None, callbacks: l
                 progress=lambda n: bar.update(base + n - bar.n),
                 pool=pool,
             )
+    # one training set; with the default single domain it is that domain's frames, as before
+    sets = {"train": concat_frames([sets.pop(name) for name, *_ in parts]), **sets}
     render_s = time.time() - t0
     merge = int(bb.model.config.vision_config.spatial_merge_size)
     data, coverage = {}, {}
