@@ -228,6 +228,8 @@ def test_a_tower_learns_from_several_domains_and_older_folders_stay_reusable(tmp
     m = json.loads((out / "metrics.json").read_text())
     # 3 scenes split 2 + 1 between the domains, 8 views each; the held-out sets do not change
     assert m["frames"] == {"train": 24, "heldout": 16, "shifted": 16}
+    assert m["training_domains"] == ["train", "randomized"]
+    assert "24 rendered train- and randomized-domain frames" in vision_markdown(m)
     record = json.loads((out / "run.json").read_text())
     assert record["config"]["train"]["vision"]["domains"] == ["train", "randomized"]
     capsys.readouterr()

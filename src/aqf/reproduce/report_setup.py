@@ -169,6 +169,13 @@ def _column_cell(vision: dict, split: str) -> str:
     return f"{100 * trained['token_column_accuracy']:.1f}% ({100 * untrained['token_column_accuracy']:.1f}%)"
 
 
+def _domains_phrase(vision: dict) -> str:
+    """ "train-domain", or e.g. "train- and randomized-domain" for a tower that learnt from several
+    (runs from before ``train.vision.domains`` learnt from the training domain)."""
+    domains = vision.get("training_domains", ["train"])
+    return " and ".join(f"{d}-" for d in domains[:-1]) + (" and " if len(domains) > 1 else "") + f"{domains[-1]}-domain"
+
+
 def vision_markdown(vision: dict) -> str:
     """Phase 1 of the pretraining: the vision tower's per-token category accuracy, trained and untrained
     (and, with the position target, how often a token's own column is read from it)."""
@@ -188,7 +195,7 @@ def vision_markdown(vision: dict) -> str:
     return "\n".join(
         [
             f"Phase 1, the vision tower: {vision['steps']} steps in {vision['train_seconds']} s on "
-            f"{vision['frames']['train']} rendered train-domain frames; scored on frames of other scenes.",
+            f"{vision['frames']['train']} rendered {_domains_phrase(vision)} frames; scored on frames of other scenes.",
             "",
             markdown_table(
                 ["Frames", "Object tokens", "Category accuracy", "Untrained tower", "Majority category", "Presence F1"]

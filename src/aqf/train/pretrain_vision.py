@@ -295,6 +295,7 @@ def pretrain_vision(out: str | Path, cfg, steps: int | None = None, callbacks: l
         "steps": n_steps,
         "train_loss": settle_whole_run_loss(trainer.state.log_history, result.training_loss),
         "frames": {k: len(v) for k, v in sets.items()},
+        "training_domains": list(vc.domains),
         "skipped_scenes": {k: v.skipped_scenes for k, v in sets.items() if v.skipped_scenes},
         "majority_category": CATEGORIES[majority],
         "render_seconds": round(render_s, 1),
