@@ -63,6 +63,18 @@ def test_token_coverage_bins_each_pixel_into_its_token():
         token_coverage(cats, (9, 2))
 
 
+def assert_a_folder_from_before_the_setting_is_reused(args: list[str], old, setting: str) -> None:
+    """Runs ``args`` (from :func:`vision_args`) into ``old``, deletes ``train.vision.<setting>`` from
+    its record as a folder made before the setting existed, and checks that a re-run reuses it."""
+    assert main([*args[:3], str(old), *args[4:]]) == 0
+    record = json.loads((old / "run.json").read_text())
+    del record["config"]["train"]["vision"][setting]
+    (old / "run.json").write_text(json.dumps(record))
+    before = (old / "metrics.json").read_text()
+    assert main([*args[:3], str(old), *args[4:]]) == 0
+    assert (old / "metrics.json").read_text() == before
+
+
 def test_vision_frames_are_seeded_and_labelled_from_the_segmentation(sim_cfg):
     a = render_vision_frames(sim_cfg, "train", 2, 3, seed=4)
     b = render_vision_frames(sim_cfg, "train", 2, 3, seed=4)
@@ -210,14 +222,7 @@ def test_the_coverage_target_trains_and_keeps_folders_from_before_it_reusable(tm
     assert main(args) != 0
     assert "target" in capsys.readouterr().err
     # a folder written before the setting existed is the same run as one at the default (presence)
-    old = tmp_path / "old"
-    assert main([*args[:3], str(old), *args[4:]]) == 0
-    record = json.loads((old / "run.json").read_text())
-    del record["config"]["train"]["vision"]["target"]
-    (old / "run.json").write_text(json.dumps(record))
-    before = (old / "metrics.json").read_text()
-    assert main([*args[:3], str(old), *args[4:]]) == 0
-    assert (old / "metrics.json").read_text() == before
+    assert_a_folder_from_before_the_setting_is_reused(args, tmp_path / "old", "target")
 
 
 def test_a_tower_learns_from_several_domains_and_older_folders_stay_reusable(tmp_path, capsys):
@@ -236,14 +241,7 @@ def test_a_tower_learns_from_several_domains_and_older_folders_stay_reusable(tmp
     assert main(args) != 0  # the same folder with the training domain only is another run
     assert "domains" in capsys.readouterr().err
     # a folder written before the setting existed is the same run as one at the default (train only)
-    old = tmp_path / "old"
-    assert main([*args[:3], str(old), *args[4:]]) == 0
-    record = json.loads((old / "run.json").read_text())
-    del record["config"]["train"]["vision"]["domains"]
-    (old / "run.json").write_text(json.dumps(record))
-    before = (old / "metrics.json").read_text()
-    assert main([*args[:3], str(old), *args[4:]]) == 0
-    assert (old / "metrics.json").read_text() == before
+    assert_a_folder_from_before_the_setting_is_reused(args, tmp_path / "old", "domains")
 
 
 @pytest.mark.parametrize(

@@ -30,15 +30,7 @@ from aqf.io import atomic_write_json
 from aqf.model.backbone import backbone_from_config
 from aqf.sim import domains
 from aqf.sim.objects import CATEGORIES
-from aqf.train.pretrain_vision import (
-    DOMINANT_SHARE,
-    TokenTargetDataset,
-    VisionTowerPretrainer,
-    encode_frames,
-    score_tower,
-    token_labels,
-    token_targets,
-)
+from aqf.train.pretrain_vision import DOMINANT_SHARE, frames_dataset, score_tower, tower_pretrainer
 
 # factor -> the DomainSpec fields taken from the shifted domain
 FACTORS: dict[str, tuple[str, ...]] = {
@@ -81,8 +73,12 @@ def main() -> None:
     cfg = load_config("study", args.set)
     vc = cfg.train.vision
     bb = backbone_from_config(cfg.backbone, seed=cfg.seed)
-    merge = int(bb.model.config.vision_config.spatial_merge_size)
     model = None
+    # phase 1's training-majority category, from the stage's metrics beside its checkpoints
+    stage_metrics = Path(args.checkpoint).resolve().parent.parent / "metrics.json"
+    if not stage_metrics.is_file():
+        raise SystemExit(f"error: {stage_metrics} not found: CHECKPOINT_DIR must lie in a finished phase-1 folder")
+    stage_majority = json.loads(stage_metrics.read_text())["majority_category"]
     results, t0 = {}, time.time()
     runs = [(name, fields, "train") for name, fields in FACTORS.items()]
     if args.also_shifted:
@@ -95,17 +91,9 @@ def main() -> None:
             frames = render_vision_frames(
                 cfg.sim, domain, args.scenes, args.views, cfg.seed, 1 if domain == "train" else 0
             )
-            pv, grid = encode_frames(bb, frames)
-            coverage = token_targets(frames, grid, merge)
-            ds = TokenTargetDataset(pv, grid, token_labels(coverage, vc.target, vc.min_coverage))
+            ds, coverage = frames_dataset(bb, frames, vc)
             if model is None:
-                model = VisionTowerPretrainer(
-                    bb.model.model.visual,
-                    len(CATEGORIES),
-                    vc.pos_weight,
-                    vc.position_weight,
-                    (int(grid[1]) // merge, int(grid[2]) // merge),
-                )
+                model = tower_pretrainer(bb, vc, ds.grid)
                 missing, unexpected = model.load_state_dict(
                     load_file(str(Path(args.checkpoint) / "model.safetensors")), strict=False
                 )
@@ -114,7 +102,7 @@ def main() -> None:
                         f"error: checkpoint keys differ: missing {missing[:3]}, unexpected {unexpected[:3]}"
                     )
             obj = coverage.max(-1) >= DOMINANT_SHARE * vc.min_coverage
-            majority = CATEGORIES.index("door")  # phase 1's training majority
+            majority = CATEGORIES.index(stage_majority)
             scores = score_tower(model, ds, coverage, vc.min_coverage, majority)
             scores["fields_from_shifted"] = list(fields)
             scores["domain"] = domain

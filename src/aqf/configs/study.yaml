@@ -22,6 +22,10 @@ train:
     scenes: 300
     views_per_scene: 40
     eval_scenes: 40
+    # half the frames in the broad `randomized` look (since 2026-12-24): shifted-domain object tokens
+    # named 57.4% instead of 43.1%, the backbone's generated directions under the shift 46.6% instead
+    # of 39.5%, the reference policy's bars unchanged (direction 89.9% vs 88.9%; docs/results/tower-shift)
+    domains: [train, randomized]
   # compiled policy training (aqf.model.compiled), the same results to float rounding: only the
   # language model and the fixed-grid vision tower. Compiling the interface and the denoiser too
   # cost 222 s of a cold start instead of 66 and did not make the step faster (`aqf bench

@@ -154,6 +154,28 @@ def token_labels(coverage: np.ndarray, target: str, min_coverage: float) -> torc
     raise AQFError(f"unknown train.vision.target '{target}'")
 
 
+def frames_dataset(
+    bb: Backbone, frames: VisionFrames, vc: VisionPretrainConfig
+) -> tuple[TokenTargetDataset, np.ndarray]:
+    """The frames encoded for the tower with their per-token targets, and the (N, T, C) category
+    shares the targets came from (what :func:`score_tower` scores against)."""
+    pv, grid = encode_frames(bb, frames)
+    coverage = token_targets(frames, grid, int(bb.model.config.vision_config.spatial_merge_size))
+    return TokenTargetDataset(pv, grid, token_labels(coverage, vc.target, vc.min_coverage)), coverage
+
+
+def tower_pretrainer(bb: Backbone, vc: VisionPretrainConfig, grid: torch.Tensor) -> VisionTowerPretrainer:
+    """The stage's model around ``bb``'s tower for frames of patch grid ``grid`` (t, h, w)."""
+    merge = int(bb.model.config.vision_config.spatial_merge_size)
+    return VisionTowerPretrainer(
+        bb.model.model.visual,
+        len(CATEGORIES),
+        vc.pos_weight,
+        vc.position_weight,
+        (int(grid[1]) // merge, int(grid[2]) // merge),
+    )
+
+
 @torch.no_grad()
 def score_tower(
     model: VisionTowerPretrainer, ds: TokenTargetDataset, coverage: np.ndarray, min_coverage: float, majority: int
@@ -251,24 +273,14 @@ def pretrain_vision(out: str | Path, cfg, steps: int | None = None, callbacks: l
     # one training set; with the default single domain it is that domain's frames, as before
     sets = {"train": concat_frames([sets.pop(name) for name, *_ in parts]), **sets}
     render_s = time.time() - t0
-    merge = int(bb.model.config.vision_config.spatial_merge_size)
     data, coverage = {}, {}
     for name, frames in sets.items():
-        pv, grid = encode_frames(bb, frames)
-        coverage[name] = token_targets(frames, grid, merge)
-        data[name] = TokenTargetDataset(pv, grid, token_labels(coverage[name], vc.target, vc.min_coverage))
+        data[name], coverage[name] = frames_dataset(bb, frames, vc)
     train_cov = coverage["train"]
     obj = train_cov.max(-1) >= DOMINANT_SHARE * vc.min_coverage
     majority = int(np.bincount(train_cov.argmax(-1)[obj], minlength=len(CATEGORIES)).argmax()) if obj.any() else 0
     torch.manual_seed(cfg.seed)
-    grid = data["train"].grid
-    model = VisionTowerPretrainer(
-        bb.model.model.visual,
-        len(CATEGORIES),
-        vc.pos_weight,
-        vc.position_weight,
-        (int(grid[1]) // merge, int(grid[2]) // merge),
-    )
+    model = tower_pretrainer(bb, vc, data["train"].grid)
     before = {k: score_tower(model, data[k], coverage[k], vc.min_coverage, majority) for k in ("heldout", "shifted")}
     args = pretraining_args(
         out / "checkpoints",
@@ -324,4 +336,11 @@ def _differences(old: dict, new: dict) -> list[str]:
     return [d for d in run_differences(old, new) if not d.startswith("config.train.vision.steps:")]
 
 
-__all__ = ["VisionPretrainConfig", "VisionTowerPretrainer", "pretrain_vision", "score_tower"]
+__all__ = [
+    "VisionPretrainConfig",
+    "VisionTowerPretrainer",
+    "frames_dataset",
+    "pretrain_vision",
+    "score_tower",
+    "tower_pretrainer",
+]
