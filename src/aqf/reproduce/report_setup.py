@@ -170,8 +170,9 @@ def _column_cell(vision: dict, split: str) -> str:
 
 
 def _domains_phrase(vision: dict) -> str:
-    """ "train-domain", or e.g. "train- and randomized-domain" for a tower that learnt from several
-    (runs from before ``train.vision.domains`` learnt from the training domain)."""
+    """The tower's training domains as an adjective: ``train-domain``, or ``train- and
+    randomized-domain`` for a tower that learnt from both (runs from before
+    ``train.vision.domains`` learnt from the training domain only)."""
     domains = vision.get("training_domains", ["train"])
     return " and ".join(f"{d}-" for d in domains[:-1]) + (" and " if len(domains) > 1 else "") + f"{domains[-1]}-domain"
 
