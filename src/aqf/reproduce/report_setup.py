@@ -174,7 +174,7 @@ def _domains_phrase(vision: dict) -> str:
     randomized-domain`` for a tower that learnt from both (runs from before
     ``train.vision.domains`` learnt from the training domain only)."""
     domains = vision.get("training_domains", ["train"])
-    return " and ".join(f"{d}-" for d in domains[:-1]) + (" and " if len(domains) > 1 else "") + f"{domains[-1]}-domain"
+    return " and ".join([f"{d}-" for d in domains[:-1]] + [f"{domains[-1]}-domain"])
 
 
 def vision_markdown(vision: dict) -> str:

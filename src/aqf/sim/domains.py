@@ -210,11 +210,11 @@ def _randomized_domain(seed: int = 20261224) -> DomainSpec:
                 taken.add(t.key())
         return tuple(out)
 
-    shifted_rgb = {c for _, c in SHIFTED.palette}
+    named_rgb = {c for _, c in named}
     palette = []
     while len(palette) < 48:
         rgb = colour(0.05, 0.97)
-        if rgb in shifted_rgb:
+        if rgb in named_rgb:
             continue
         # named after the nearest named colour, so instructions use words the grammar knows
         name = min(named, key=lambda nc: sum((a - b) ** 2 for a, b in zip(nc[1], rgb, strict=True)))[0]
