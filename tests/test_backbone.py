@@ -354,6 +354,29 @@ def test_hidden_states_from_generation_match_a_teacher_forced_forward(bb, layer)
     torch.testing.assert_close(g.pack.image_tokens, ref.image_tokens)
 
 
+def test_generation_reads_the_image_latent_at_its_own_layer(bb):
+    """``image_layer`` (backbone.image_latent_layer): the pack's image latent is that layer's prefill
+    state at the image positions, the instruction side stays at ``layer``."""
+    batch = _two_prompts(bb)
+    g = generate_instructions(bb.model, bb.tokenizer, batch, max_new_tokens=4, stop_at_end=False, layer=0, image_layer=-1)
+    out = _teacher_forced(bb, g, batch)
+    ref = build_parse_pack(
+        g.sequences,
+        out.hidden_states[0],
+        list(out.image_outputs.pooler_output),
+        bb.ids,
+        attention_mask=g.attention_mask,
+        generated_from=g.prompt_length,
+        image_hidden=out.hidden_states[-1],
+    )
+    torch.testing.assert_close(g.pack.image_latent, ref.image_latent, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(g.pack.instruction, ref.instruction, atol=1e-4, rtol=1e-4)
+    same = generate_instructions(bb.model, bb.tokenizer, batch, max_new_tokens=4, stop_at_end=False, layer=0)
+    # at the embedding layer the latent is the encoder's output itself; the last layer's is not
+    torch.testing.assert_close(same.pack.image_latent, same.pack.image_tokens)
+    assert not torch.allclose(g.pack.image_latent, same.pack.image_latent)
+
+
 @pytest.mark.parametrize("layer, feed_last, forwards", [(-1, False, 3), (0, False, 2), (0, True, 3)])
 def test_generation_read_at_the_embedding_layer_skips_the_last_tokens_forward(bb, layer, feed_last, forwards):
     """The last token is fed only for its hidden state; at the embedding layer that is its

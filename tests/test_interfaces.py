@@ -163,14 +163,21 @@ def test_each_ablation_changes_what_it_should():
 
 
 def test_direct_fusion_uses_image_and_instruction():
-    df = DirectFusion(DirectFusionConfig(d_model=16, num_heads=2, num_layers=1, ffn_mult=2), D, D).eval()
-    pack = fake_pack()
-    z = df(pack).z
-    p2 = fake_pack()
-    p2.instruction = shifted(p2.instruction) * p2.instruction_mask.unsqueeze(-1)
-    p3 = fake_pack()
-    p3.image_tokens = shifted(p3.image_tokens)
-    assert not torch.allclose(df(p2).z, z) and not torch.allclose(df(p3).z, z)
+    """By default direct fusion reads the image latent (the methodology's H_I), not the encoder's tokens."""
+    assert DirectFusionConfig().visual_source == "image_latent" and ActionQFormerConfig().visual_source == "vision_encoder"
+    for source, part in (("image_latent", "image_latent"), ("vision_encoder", "image_tokens")):
+        cfg = DirectFusionConfig(d_model=16, num_heads=2, num_layers=1, ffn_mult=2, visual_source=source)
+        df = DirectFusion(cfg, D, D).eval()
+        pack = fake_pack()
+        z = df(pack).z
+        p2 = fake_pack()
+        p2.instruction = shifted(p2.instruction) * p2.instruction_mask.unsqueeze(-1)
+        p3, p4 = fake_pack(), fake_pack()
+        setattr(p3, part, shifted(getattr(p3, part)))
+        other = "image_tokens" if part == "image_latent" else "image_latent"
+        setattr(p4, other, shifted(getattr(p4, other)))  # the source it does not read
+        assert not torch.allclose(df(p2).z, z) and not torch.allclose(df(p3).z, z)
+        assert torch.equal(df(p4).z, z)
 
 
 def test_bad_interface_settings_are_refused():

@@ -42,6 +42,11 @@ SMOKE = SMALL_MODEL + [
     "analysis.max_per_class=8",
     "analysis.attention_rows=4",
     "analysis.num_samples=3",
+    # one pressure cell per interface beside its reference, 2 steps each
+    "reproduce.sweep.r_end=[0.0]",
+    "reproduce.sweep.backbone_lr_scale=[10.0]",
+    "reproduce.sweep.steps=2",
+    "reproduce.sweep.eval_rows=16",
 ]
 
 
@@ -124,6 +129,7 @@ def test_killed_run_resumes_where_it_stopped(study):
         "closed_loop",
         "compare",
         "analysis",
+        "sweep",
         "report",
     ]
     final = _state(out)

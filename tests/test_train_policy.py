@@ -150,6 +150,34 @@ def test_resume_after_interruption_gives_the_same_losses(data_dir, tmp_path):
         train_policy(data_dir, cut, cfg_of("train.policy.routing=full_update", "train.policy.lr=1e-3"), steps=6)
 
 
+def test_a_warm_started_run_with_a_faster_backbone_logs_both_losses_gradient_norms(data_dir, tmp_path):
+    """train.policy.init_from starts from a finished run's weights (the first loss is that run's
+    last state's, not a fresh model's), train.policy.backbone_lr_scale multiplies the backbone's
+    rate only, and the backbone's L_lang gradient norm is logged beside L_action's."""
+    from aqf.train.train_policy import train_policy
+
+    first = train_policy(data_dir, tmp_path / "a", cfg_of("train.policy.lr=1e-3"), steps=4)
+    fresh = train_policy(data_dir, tmp_path / "b", cfg_of(), steps=2)
+    warm = train_policy(
+        data_dir,
+        tmp_path / "c",
+        cfg_of(f"train.policy.init_from={tmp_path / 'a'}", "train.policy.backbone_lr_scale=4"),
+        steps=2,
+    )
+
+    def first_log(m):
+        return next(h for h in m["log_history"] if "loss/action" in h)
+
+    assert first_log(warm)["loss/action"] != pytest.approx(first_log(fresh)["loss/action"], rel=1e-4)
+    assert first_log(warm)["learning_rate"] == pytest.approx(4 * first_log(fresh)["learning_rate"])
+    probed = [h for h in warm["log_history"] if "grad_norm/backbone_action" in h]
+    assert probed and all(h["grad_norm/backbone_language"] > 0 for h in probed)
+    assert first["steps"] == 4
+    with pytest.raises(AQFError, match="is not a policy folder"):
+        train_policy(data_dir, tmp_path / "d", cfg_of(f"train.policy.init_from={tmp_path}"), steps=1)
+    assert not (tmp_path / "d").exists()
+
+
 def test_a_loader_worker_gives_the_same_losses_as_encoding_in_process(data_dir, tmp_path):
     """train.policy.loader_workers: the rows are encoded (and cached) in a DataLoader process;
     the batches, and so every logged loss, are the in-process run's, across epochs (3 episodes'

@@ -38,7 +38,9 @@ def policy_cfg(interface="action_qformer", **aqf):
     return PolicyConfig(
         interface=interface,
         action_qformer=ActionQFormerConfig(d_model=32, num_heads=2, num_queries=4, num_layers=2, ffn_mult=2, **aqf),
-        direct_fusion=DirectFusionConfig(d_model=32, num_heads=2, num_layers=1, ffn_mult=2),
+        direct_fusion=DirectFusionConfig(
+            d_model=32, num_heads=2, num_layers=1, ffn_mult=2, visual_source=aqf.get("visual_source", "vision_encoder")
+        ),
         head=HEAD,
     )
 
@@ -98,6 +100,40 @@ def test_image_latent_source_routes_through_the_language_model(bb):
     model.r_loss_weight = 0.0
     model(**make_batch(bb)).loss.backward()
     assert groups_with_gradient(model) == {"interface", "head"}
+
+
+def test_the_image_latent_comes_from_its_own_layer_and_carries_the_action_gradient_into_the_lm(bb):
+    """backbone.image_latent_layer = -1 beside hidden_layer = 0: direct fusion's image side reads the
+    last layer's states at the image positions, so L_action reaches the language model through it
+    even when the instruction route is blocked (at layer 0 it would reach only the tower)."""
+    import copy
+    from dataclasses import replace
+
+    from aqf.model.backbone import Backbone
+
+    def model_at(image_layer, routing="block_instruction_route"):
+        clone = Backbone(copy.deepcopy(bb.model), bb.processor, bb.path)
+        torch.manual_seed(0)
+        cfg = replace(CFG, hidden_layer=0, image_latent_layer=image_layer)
+        return NavVLA(clone, policy_cfg("direct_fusion", visual_source="image_latent"), routing, cfg)
+
+    batch = make_batch(bb)
+    for layer in (-1, None):
+        model = model_at(layer)
+        model.r_loss_weight = 0.0
+        out = model(**batch)
+        states = model.backbone(
+            **{k: batch[k] for k in ("input_ids", "attention_mask", "pixel_values", "image_grid_thw", "mm_token_type_ids")},
+            output_hidden_states=True,
+        ).hidden_states
+        pos = out.pack.image_positions[0]
+        want = states[-1 if layer == -1 else 0][0, pos]
+        torch.testing.assert_close(out.pack.image_latent[0, : len(pos)], want, atol=1e-5, rtol=1e-5)
+        out.loss.backward()
+        # at layer 0 the states at the image positions are the tower's tokens: the LM is bypassed
+        assert groups_with_gradient(model) == (ALL if layer == -1 else {"vision_encoder", "interface", "head"})
+    with pytest.raises(AQFError, match="backbone.image_latent_layer = 9 does not exist"):
+        model_at(9)
 
 
 def test_language_loss_still_trains_the_backbone_when_the_action_route_is_blocked(bb):

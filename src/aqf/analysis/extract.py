@@ -101,9 +101,17 @@ def _grid(thw: torch.Tensor, merge: int) -> tuple[int, int]:
 
 @torch.no_grad()
 def extract(
-    model, rows: list[dict], attention: bool = True, num_samples: int = 8, batch_size: int = 16, seed: int = 0
+    model,
+    rows: list[dict],
+    attention: bool = True,
+    num_samples: int = 8,
+    batch_size: int = 16,
+    seed: int = 0,
+    token_layer: int | None = None,
 ) -> Features:
-    """Features of ``rows`` (dicts with ``image``, ``task``, ``instruction``) under ``model`` (NavVLA)."""
+    """Features of ``rows`` (dicts with ``image``, ``task``, ``instruction``) under ``model`` (NavVLA);
+    ``token_layer``: the hidden layer of the instruction tokens' states (default
+    ``backbone.hidden_layer``, the one the interface reads)."""
     from aqf.model.policy import representative_index, seeded_noise
     from aqf.model.sequence import SequenceBuilder, frame_array
 
@@ -111,7 +119,7 @@ def extract(
     tok = model.processor.tokenizer
     ids = model.ids
     merge = int(getattr(model.backbone.config.vision_config, "spatial_merge_size", 2))
-    layer = model.backbone_cfg.hidden_layer
+    layer = model.backbone_cfg.hidden_layer if token_layer is None else token_layer
     acts, zs, ins, ims, toks, words, groups, atts, grids = [], [], [], [], [], [], [], [], []
     max_diff = 0.0
     default_impl = model.backbone.config._attn_implementation

@@ -34,6 +34,12 @@ train:
   policy:
     compile: true
     compile_parts: [language_model, vision_tower]
+# the image latent (direct fusion's H_I) from the language model's last layer, while the
+# instruction side stays at the embedding layer (the policy-probe finding above): at layer 0 the
+# image latent would be the vision encoder's output itself, and direct fusion's image-side action
+# gradient would bypass the language model as it does with vision_encoder (issue 18)
+backbone:
+  image_latent_layer: -1
 # DDIM 10: the study's measured bars (docs/results/policy-study) sampled with 10 steps; tiny's 4 comes
 # from a sweep of the demo's policies, not of these
 policy:
@@ -54,5 +60,16 @@ reproduce:
   max_control_steps: 40
   probe_views: 4
   probe_scene_seeds: [0, 1]
+  # direct fusion reads the image latent (its default); one more full-update run reads the vision
+  # encoder's output, as before 2026-12-24 and as the Action QFormer does
+  extra_direct_fusion_sources: [vision_encoder]
+  # the action-pressure sweep (issue 18): 3 x 3 cells per interface plus each reference, 200
+  # steps each from the interface's reference run, measured on 256 held-out val rows
+  sweep:
+    enabled: true
+    r_end: [0.2, 0.05, 0.0]
+    backbone_lr_scale: [1.0, 3.0, 10.0]
+    steps: 200
+    eval_rows: 256
   notes:
     - "study is the CPU scale meant to separate the interfaces: 32 episodes per scenario and mode, 3 seeds (intervals across seeds)."

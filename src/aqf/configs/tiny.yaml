@@ -135,5 +135,15 @@ reproduce:
   max_control_steps: 20
   probe_views: 2
   probe_scene_seeds: [0]
+  # the image latent comes from layer 0 here (backbone.hidden_layer, no image_latent_layer), where
+  # it is the vision encoder's output itself: a second direct-fusion run would repeat the first
+  extra_direct_fusion_sources: []
+  # a 2 x 2 action-pressure sweep (the study's is 3 x 3 x 200 steps): the demo shows the table
+  # and the phase plots; at this scale it measures little
+  sweep:
+    r_end: [0.2, 0.0]
+    backbone_lr_scale: [1.0, 10.0]
+    steps: 40
+    eval_rows: 64
   notes:
     - "tiny is the demo scale: 500 policy steps and 600 VL pretraining steps at batch 32, so none of the paper's differences is expected to be separated; the study preset is the scale meant to separate them."

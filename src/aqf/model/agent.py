@@ -283,6 +283,7 @@ class PolicyAgent:
                     temperature=self.temperature,
                     seed=int(obs[0].seed),
                     layer=self.model.backbone_cfg.hidden_layer,
+                    image_layer=self.model.backbone_cfg.image_latent_layer,
                     include_boundaries=self.model.backbone_cfg.include_boundaries,
                     timings=t,
                     image_encoder=self._image_encoder(batch["image_grid_thw"]),

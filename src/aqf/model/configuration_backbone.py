@@ -85,7 +85,9 @@ class BackboneConfig:
     ``source``: ``tiny`` (build the in-project model) or a local Qwen2.5-VL directory.
     ``min_pixels`` / ``max_pixels``: the processor's pixel budget (the paper uses max 200,000; the
     tiny preset 140 x 140 = 19,600, i.e. 25 visual tokens). ``hidden_layer``: which hidden-state
-    layer feeds parse_pack's instruction side and image latent (-1 = last). ``vision_runner``: how
+    layer feeds parse_pack's instruction side (-1 = last); ``image_latent_layer`` the one whose states
+    at the image positions are the image latent (``None``: ``hidden_layer``; an interface reads the
+    latent with ``visual_source: image_latent``, direct fusion's default). ``vision_runner``: how
     a batch's frames go through the vision tower when they share one image grid (a camera's frames):
     ``fixed_grid`` as one batch through :class:`~aqf.model.vision_runner.FixedGridVisionEncoder`
     (the same tokens to float rounding, one attention call per block instead of one per window and
@@ -100,6 +102,7 @@ class BackboneConfig:
     dtype: Literal["auto", "float32", "bfloat16"] = "auto"  # auto: bf16 on GPU, fp32 on CPU
     attn_implementation: Literal["auto", "sdpa", "eager", "flash_attention_2"] = "auto"
     hidden_layer: int = -1
+    image_latent_layer: int | None = None
     include_boundaries: bool = True  # B_S / E_S positions belong to the instruction side
     vision_runner: Literal["auto", "fixed_grid", "tower"] = "auto"
     bridge: str = ""  # short generation bridge before B_S (not supervised)

@@ -77,6 +77,7 @@ def generate_instructions(
     temperature: float = 1.0,
     seed: int | None = None,
     layer: int = -1,
+    image_layer: int | None = None,
     include_boundaries: bool = True,
     build_pack: bool = True,
     keep_hidden: bool = False,
@@ -98,7 +99,10 @@ def generate_instructions(
     reach the language model and the pack exactly as the tower's would.
 
     ``feed_last_token`` feeds the last token even where its hidden state is its embedding (``layer``
-    0): the same result one forward later, to time the forward that is otherwise skipped."""
+    0): the same result one forward later, to time the forward that is otherwise skipped.
+
+    ``image_layer`` (``backbone.image_latent_layer``): the layer whose prefill states at the image
+    positions are the pack's image latent; None takes it from ``layer``."""
     clock = time.perf_counter
     t0 = clock()
     ids = token_ids(tokenizer)
@@ -126,6 +130,12 @@ def generate_instructions(
     )
     image_features = list(out.image_outputs.pooler_output)
     hs = [out.hidden_states[layer]]
+    # the image positions are in the prompt, so the prefill holds every state of the latent
+    image_hidden = None
+    if image_layer is not None:
+        n = len(out.hidden_states) - 1
+        if hidden_state_index(image_layer, n) != hidden_state_index(layer, n):
+            image_hidden = out.hidden_states[image_layer]
     cache, logits = out.cache, out.logits[:, -1]
     t1 = clock()
     done = torch.zeros(B, dtype=torch.bool, device=dev)
@@ -185,6 +195,7 @@ def generate_instructions(
             include_boundaries=include_boundaries,
             detach=detach,
             generated_from=T,
+            image_hidden=image_hidden,
             image_grid=merged_image_grid(batch["image_grid_thw"], int(model.config.vision_config.spatial_merge_size)),
         )
     if timings is not None:

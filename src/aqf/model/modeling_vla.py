@@ -75,13 +75,27 @@ def sample_noise_seed(seed: int, step: int, sample_id: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(step), int(sample_id)]).generate_state(1)[0])
 
 
-def check_hidden_layer(layer: int, num_layers: int) -> None:
-    """``backbone.hidden_layer`` indexes the ``num_layers + 1`` hidden states (embeddings first)."""
+def check_hidden_layer(layer: int, num_layers: int, name: str = "backbone.hidden_layer") -> None:
+    """``backbone.hidden_layer`` (or ``name``) indexes the ``num_layers + 1`` hidden states
+    (embeddings first)."""
     if not -(num_layers + 1) <= layer <= num_layers:
         raise AQFError(
-            f"backbone.hidden_layer = {layer} does not exist: this backbone has {num_layers} layers, so "
+            f"{name} = {layer} does not exist: this backbone has {num_layers} layers, so "
             f"it must be in {-(num_layers + 1)}..{num_layers} (0 = the embeddings, -1 = the last layer)"
         )
+
+
+def image_latent_states(hidden_states, backbone_cfg):
+    """The hidden states whose image positions hold the image latent when
+    ``backbone.image_latent_layer`` names another layer than ``hidden_layer``, else None (the
+    latent comes from the instruction side's layer)."""
+    layer = backbone_cfg.image_latent_layer
+    if layer is None:
+        return None
+    n = len(hidden_states) - 1
+    if hidden_state_index(layer, n) == hidden_state_index(backbone_cfg.hidden_layer, n):
+        return None
+    return hidden_states[layer]
 
 
 def hidden_state_index(layer: int, num_layers: int) -> int:
@@ -136,6 +150,10 @@ class NavVLA(nn.Module):
         self.routing = routing if isinstance(routing, GradientRouting) else GradientRouting.from_name(routing)
         c = self.backbone.config
         check_hidden_layer(self.backbone_cfg.hidden_layer, int(c.text_config.num_hidden_layers))
+        if self.backbone_cfg.image_latent_layer is not None:
+            check_hidden_layer(
+                self.backbone_cfg.image_latent_layer, int(c.text_config.num_hidden_layers), "backbone.image_latent_layer"
+            )
         d_text = int(c.text_config.hidden_size)
         icfg = cfg.interface_config
         d_image = d_text if icfg.visual_source == "image_latent" else int(c.vision_config.out_hidden_size)
@@ -232,6 +250,7 @@ class NavVLA(nn.Module):
             include_boundaries=self.backbone_cfg.include_boundaries,
             detach=self.routing.detach,
             image_grid=self.image_grid(image_grid_thw),
+            image_hidden=image_latent_states(backbone_out.hidden_states, self.backbone_cfg),
         )
 
     def shared_grid_encoder(self, image_grid_thw: torch.Tensor, device: torch.device | str):

@@ -125,6 +125,7 @@ def build_parse_pack(
     detach: DetachFlags = DetachFlags(),
     generated_from: int | None = None,
     image_grid: torch.Tensor | None = None,
+    image_hidden: torch.Tensor | None = None,
 ) -> ParsePack:
     """Builds the pack of a batch.
 
@@ -137,6 +138,9 @@ def build_parse_pack(
         generated_from: index of the first generated position (used when a generation has no B_S).
         image_grid: (B, 2) rows and columns of each image's merged token grid
             (:func:`merged_image_grid`), kept in the pack for position-aware interfaces.
+        image_hidden: (B, T', D) hidden states of another layer whose rows at the image positions
+            are the image latent (``backbone.image_latent_layer``; T' covers the prompt, e.g. a
+            generation's prefill); None takes the latent from ``hidden``.
     """
     B = input_ids.shape[0]
     if isinstance(image_features, torch.Tensor):
@@ -166,7 +170,7 @@ def build_parse_pack(
         starts.append(hs)
         ends.append(he)
         vis.append(image_features[b])
-        lat.append(hidden[b, ip])
+        lat.append((hidden if image_hidden is None else image_hidden)[b, ip])
         ins.append(hidden[b, sp])
     D = hidden.shape[-1]
     image_tokens, image_mask = pad_parts(vis, image_features[0].shape[-1], hidden)

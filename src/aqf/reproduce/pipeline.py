@@ -326,8 +326,74 @@ def plan(study: Study) -> list[Stage]:
                 25.0 * len(study.analysed()) * (1 + rc.checkpoints) / 2,
             )
         )
+    if rc.sweep.enabled:
+        for seed in study.seeds:
+            stages += _sweep_stages(study, seed, trained_from)
     stages.append(Stage("report", "write report.md and report.html", _report_stage(study), 15, refresh=True))
     return stages
+
+
+def _sweep_stages(study: Study, seed: int, trained_from: tuple[str, ...]) -> list[Stage]:
+    """The action-pressure sweep of ``seed`` (:mod:`aqf.reproduce.sweep`): one stage per cell, each
+    after its interface's reference run (and, for a pressure cell, the reference cell whose token
+    states it is compared with), then the table and plots."""
+    from aqf.reproduce.sweep import sweep_cells
+
+    sc = study.cfg.reproduce.sweep
+    r_ref = study.policy_config(seed, study.reference_spec(INTERFACES[0])).train.policy.schedules.r_loss_weight.end
+    out, keys = [], []
+    for cell in sweep_cells(sc, INTERFACES, r_ref):
+        key = f"sweep/seed{seed}/{cell.interface}/{cell.name}"
+        ref_train = f"train/seed{seed}/{study.reference_spec(cell.interface).name}"
+        needs = tuple(dict.fromkeys(trained_from + ("data/train", "data/val", ref_train)))
+        if not cell.is_reference:
+            needs += (f"sweep/seed{seed}/{cell.interface}/reference",)
+        title = (
+            f"sweep: {cell.interface} reference ({sc.steps} steps, seed {seed})"
+            if cell.is_reference
+            else f"sweep: {cell.interface} at r end {cell.r_end:g}, backbone lr x{cell.backbone_lr_scale:g} "
+            f"({sc.steps} steps, seed {seed})"
+        )
+        out.append(Stage(key, title, _sweep_cell_stage(study, seed, cell), 0.6 * sc.steps + 60, needs=needs))
+        keys.append(key)
+    out.append(
+        Stage(
+            f"sweep/seed{seed}/table",
+            f"the sweep's table and phase plots (seed {seed})",
+            _sweep_table_stage(study, seed),
+            10,
+            needs=tuple(keys),
+        )
+    )
+    return out
+
+
+def _sweep_cell_stage(study: Study, seed: int, cell):
+    def run() -> dict:
+        from aqf.reproduce.sweep import run_cell
+
+        rec = run_cell(study, seed, cell)
+        return {
+            "train_seconds": rec.get("train_seconds"),
+            "ood_rate": rec["generation"]["ood_rate"],
+            "direction_accuracy": rec["generation"]["direction_accuracy"],
+        }
+
+    return run
+
+
+def _sweep_table_stage(study: Study, seed: int):
+    def run() -> dict:
+        from aqf.reproduce.sweep_report import write_sweep
+
+        sc = study.cfg.reproduce.sweep
+        res = write_sweep(
+            study.sweep_dir(seed),
+            {"seed": seed, "steps": sc.steps, "eval_rows": sc.eval_rows, "r_end": sc.r_end, "backbone_lr_scale": sc.backbone_lr_scale},
+        )
+        return {k: v["statement"] for k, v in res["verdicts"].items()}
+
+    return run
 
 
 __all__ = ["RunSpec", "Study", "run_specs", "plan", "MAIN_ROUTING", "INTERFACES"]  # the study's names, re-exported

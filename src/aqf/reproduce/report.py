@@ -361,6 +361,9 @@ def build_markdown(study: Study, policies: dict | None = None) -> str:
     _closed_loop(doc, study, results, fig_dir)
     _probes(doc, study, results)
     _analysis(doc, study, analyses)
+    from aqf.reproduce.sweep_report import sweep_section
+
+    sweep_section(doc, study)
     return doc.text()
 
 

@@ -19,6 +19,7 @@ SECTIONS = (
     "Closed-loop evaluation",
     "Fixed-instruction probes",
     "Mechanistic analysis",
+    "Action-pressure sweep",
 )
 MODEL_KEYS = {"direct_fusion-full_update": "direct_fusion", "action_qformer-full_update": "action_qformer"}
 

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from aqf.config import AQFConfig, load_config
+from aqf.errors import AQFError
 from aqf.model.interfaces.registry import BUILT_IN_NAMES, all_ablations, interface_spec
 from aqf.model.routing import PAPER_ROUTINGS, REFERENCE_ROUTING
 from aqf.typed_config import to_dict
@@ -27,16 +28,29 @@ class RunSpec:
     ablation: str | None = None
     evaluate: bool = False
     analyse: bool = False
+    visual_source: str | None = None  # None: the interface's configured one
 
     @property
     def overrides(self) -> list[str]:
         out = [f"policy.interface={self.interface}", f"train.policy.routing={self.routing}"]
+        if self.visual_source is not None:
+            out.append(f"policy.{self.interface}.visual_source={self.visual_source}")
         return out + (list(all_ablations()[self.ablation]) if self.ablation else [])
 
 
-def run_specs(full: bool) -> list[RunSpec]:
+def run_specs(full: bool, extra_direct_fusion_sources: tuple[str, ...] = (), direct_fusion_source: str = "") -> list[RunSpec]:
+    """The study's policy runs: both interfaces under the reference and the main routing (every
+    routing with ``full``, plus the Action QFormer ablations), and one more evaluated direct-fusion
+    ``full_update`` run per entry of ``extra_direct_fusion_sources`` other than
+    ``direct_fusion_source`` (the configured one); those have no reference of their own, so the
+    mechanism analysis leaves them out."""
     routings = PAPER_ROUTINGS if full else (REFERENCE_ROUTING, MAIN_ROUTING)
     specs = [RunSpec(f"{i}-{r}", i, r, evaluate=r == MAIN_ROUTING, analyse=True) for i in INTERFACES for r in routings]
+    specs += [
+        RunSpec(f"direct_fusion-{MAIN_ROUTING}-{v}", "direct_fusion", MAIN_ROUTING, evaluate=True, visual_source=v)
+        for v in extra_direct_fusion_sources
+        if v != direct_fusion_source
+    ]
     if full:
         specs += [
             RunSpec(f"action_qformer-ablation-{a}", "action_qformer", MAIN_ROUTING, a, evaluate=True)
@@ -60,7 +74,12 @@ class Study:
     def create(cls, preset: str, root: str | Path, overrides: list[str] | None = None) -> "Study":
         overrides = list(overrides or [])
         cfg = load_config(preset, overrides)
-        return cls(Path(root), preset, overrides, cfg, run_specs(cfg.reproduce.full))
+        specs = run_specs(
+            cfg.reproduce.full,
+            tuple(cfg.reproduce.extra_direct_fusion_sources),
+            cfg.policy.direct_fusion.visual_source,
+        )
+        return cls(Path(root), preset, overrides, cfg, specs)
 
     @property
     def identity(self) -> dict:
@@ -107,7 +126,8 @@ class Study:
         rc = self.cfg.reproduce
         return rc.policy_steps or self.cfg.train.policy.steps
 
-    def policy_config(self, seed: int, spec: RunSpec) -> AQFConfig:
+    def policy_overrides(self, seed: int, spec: RunSpec) -> list[str]:
+        """The overrides of the preset that make ``spec``'s policy config at ``seed``."""
         steps = self.policy_steps
         n_ck = self.cfg.reproduce.checkpoints
         extra = [
@@ -117,7 +137,21 @@ class Study:
             f"train.policy.save_steps={max(1, steps // n_ck)}",
             f"train.policy.save_total_limit={n_ck}",
         ]
-        return load_config(self.preset, self.overrides + spec.overrides + extra)
+        return self.overrides + spec.overrides + extra
+
+    def policy_config(self, seed: int, spec: RunSpec) -> AQFConfig:
+        return load_config(self.preset, self.policy_overrides(seed, spec))
+
+    def reference_spec(self, interface: str) -> RunSpec:
+        """``interface``'s ``action_update_blocked`` run (the mechanism's and the sweep's reference)."""
+        for s in self.specs:
+            if s.interface == interface and s.routing == REFERENCE_ROUTING and s.ablation is None:
+                return s
+        raise AQFError(f"the study has no {REFERENCE_ROUTING} run of {interface}")
+
+    def sweep_dir(self, seed: int) -> Path:
+        """The action-pressure sweep's cells of ``seed`` (interface / cell), its table and plots."""
+        return self.root / f"seed{seed}" / "sweep"
 
     def backbone_config(self) -> AQFConfig:
         """The config of the backbone stage: the study's, with the vision phase at the study's

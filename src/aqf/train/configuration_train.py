@@ -161,6 +161,12 @@ class PolicyTrainConfig:
     steps: int = 6000
     lr: float = 2e-4
     action_lr_scale: float = 1.0  # interface + head learning rate relative to lr (backbone at lr)
+    # the backbone's learning rate relative to lr (the action-pressure sweep's multiplier; the
+    # paper trains it at lr)
+    backbone_lr_scale: float = 1.0
+    # a policy folder whose backbone and action weights the run starts from (warm start; "" for
+    # the pretrained backbone and a fresh interface and head); the architectures must match
+    init_from: str = ""
     lr_scheduler: str = "cosine"
     warmup_ratio: float = 0.05
     weight_decay: float = 0.0
@@ -212,6 +218,8 @@ class PolicyTrainConfig:
             raise ConfigError(f"train.policy.lr must be in (0, 1), got {self.lr}")
         if not 0 < self.action_lr_scale <= 100:
             raise ConfigError(f"train.policy.action_lr_scale must be in (0, 100], got {self.action_lr_scale}")
+        if not 0 < self.backbone_lr_scale <= 100:
+            raise ConfigError(f"train.policy.backbone_lr_scale must be in (0, 100], got {self.backbone_lr_scale}")
         if not 0 <= self.warmup_ratio < 1:
             raise ConfigError(f"train.policy.warmup_ratio must be in [0, 1), got {self.warmup_ratio}")
         if not self.max_grad_norm > 0:

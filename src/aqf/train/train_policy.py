@@ -102,11 +102,13 @@ def _make_classes():
             grad_norm_every: int = 0,
             compiled_batch: int | None = None,
             action_lr_scale: float = 1.0,
+            backbone_lr_scale: float = 1.0,
             provenance: dict | None = None,
             **kwargs,
         ):
             super().__init__(*args, **kwargs)
             self.action_lr_scale = float(action_lr_scale)
+            self.backbone_lr_scale = float(backbone_lr_scale)
             self.run_cfg = run_cfg
             self.provenance = dict(provenance or {})  # recorded in every checkpoint's aqf_policy.json
             self.schedule_callback = schedule_callback
@@ -117,8 +119,8 @@ def _make_classes():
             self._probed_step = -1
 
         def create_optimizer(self, *args, **kwargs):
-            """AdamW with the backbone at the base rate and the interface + head (trained from scratch)
-            at ``action_lr_scale`` times it; the LR schedule scales both."""
+            """AdamW with the backbone at ``backbone_lr_scale`` times the base rate and the interface +
+            head (trained from scratch) at ``action_lr_scale`` times it; the LR schedule scales both."""
             if self.optimizer is None:
                 groups = self.model.parameter_groups()
                 wd, lr = self.args.weight_decay, self.args.learning_rate
@@ -126,7 +128,7 @@ def _make_classes():
                 action = [p for g in ("interface", "head") for _, p in groups[g] if p.requires_grad]
                 self.optimizer = adamw(
                     [
-                        {"params": backbone, "lr": lr, "weight_decay": wd},
+                        {"params": backbone, "lr": lr * self.backbone_lr_scale, "weight_decay": wd},
                         {"params": action, "lr": lr * self.action_lr_scale, "weight_decay": wd},
                     ],
                     lr=lr,
@@ -154,18 +156,18 @@ def _make_classes():
             if not named:
                 self._record({"grad_norm/backbone_action": 0.0})
                 return
-            grads = torch.autograd.grad(out.action_loss, [p for _, p in named], retain_graph=True, allow_unused=True)
-            sq = {"vision_encoder": 0.0, "language_backbone": 0.0}
-            for (g, _), gr in zip(named, grads):
-                if gr is not None:
-                    sq[g] += float(gr.detach().float().pow(2).sum())
-            self._record(
-                {
-                    "grad_norm/backbone_action": math.sqrt(sum(sq.values())),
-                    "grad_norm/vision_encoder_action": math.sqrt(sq["vision_encoder"]),
-                    "grad_norm/language_backbone_action": math.sqrt(sq["language_backbone"]),
-                }
-            )
+            sq = _group_grad_squares(out.action_loss, named)
+            metrics = {
+                "grad_norm/backbone_action": math.sqrt(sum(sq.values())),
+                "grad_norm/vision_encoder_action": math.sqrt(sq["vision_encoder"]),
+                "grad_norm/language_backbone_action": math.sqrt(sq["language_backbone"]),
+            }
+            if out.lang is not None and out.lang.total.requires_grad:
+                # L_lang's norm beside it (unweighted, as L_action's): which loss moves the backbone
+                sq = _group_grad_squares(out.lang.total, named)
+                metrics["grad_norm/backbone_language"] = math.sqrt(sum(sq.values()))
+                metrics["grad_norm/language_backbone_language"] = math.sqrt(sq["language_backbone"])
+            self._record(metrics)
 
         def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
             # with train.policy.compile, an epoch's partial last batch runs eager: its new shapes
@@ -215,6 +217,17 @@ def _make_classes():
     return LossScheduleCallback, PolicyTrainer
 
 
+def _group_grad_squares(loss: torch.Tensor, named: list[tuple[str, torch.nn.Parameter]]) -> dict[str, float]:
+    """Squared gradient norm of ``loss`` per backbone group (``named``: (group, parameter)),
+    the graph kept for the step's own backward."""
+    grads = torch.autograd.grad(loss, [p for _, p in named], retain_graph=True, allow_unused=True)
+    sq = {"vision_encoder": 0.0, "language_backbone": 0.0}
+    for (g, _), gr in zip(named, grads):
+        if gr is not None:
+            sq[g] += float(gr.detach().float().pow(2).sum())
+    return sq
+
+
 def check_run_record(out: Path, record: dict, write: bool = True) -> None:
     """A run folder belongs to one config and data set; resuming it with another is refused.
     ``write`` records ``record`` in a folder that has none yet."""
@@ -227,6 +240,25 @@ def check_run_record(out: Path, record: dict, write: bool = True) -> None:
     old = folder.check(record, run_differences, foreign_ok=(".gitkeep", "logs"))
     if old is None and write:
         folder.write(record)
+
+
+def warm_start(model: NavVLA, policy: str | Path) -> None:
+    """Loads a policy folder's (or a training run's finished policy's) backbone, interface and head
+    into ``model`` (``train.policy.init_from``); it must be a policy of the same interface and
+    architecture (a mismatch names the first differing tensors)."""
+    src = Path(policy)
+    if (src / "policy" / "aqf_policy.json").is_file():  # a training run folder: its finished policy
+        src = src / "policy"
+    if not (src / "aqf_policy.json").is_file():
+        raise AQFError(f"train.policy.init_from '{policy}' is not a policy folder (no aqf_policy.json)")
+    meta = read_policy_meta(src)
+    theirs = meta.get("interface")
+    if theirs and theirs != model.cfg.interface:
+        raise AQFError(
+            f"train.policy.init_from '{policy}' holds a {theirs} policy, but this run trains {model.cfg.interface}"
+        )
+    load_backbone_weights(model, src)
+    load_action_weights(model, src)
 
 
 def train_policy(
@@ -284,6 +316,8 @@ def train_policy(
         check_run_record(out, record, write=False)
     # a bad backbone fails here, before anything is written
     model = NavVLA.from_config(cfg.policy, cfg.backbone, cfg.train.policy.routing, cfg.seed, "cuda" if cuda else "cpu")
+    if tp.init_from:  # a warm start: a bad or mismatched folder fails here, before anything is written
+        warm_start(model, tp.init_from)
     if main_process:
         ensure_writable_dir(out)
         check_run_record(out, record, write=True)
@@ -338,6 +372,7 @@ def train_policy(
             grad_norm_every=tp.grad_norm_every,
             compiled_batch=per_device if tp.compile else None,
             action_lr_scale=tp.action_lr_scale,
+            backbone_lr_scale=tp.backbone_lr_scale,
         )
         # the gradient-norm probe differentiates the action loss before backward() does
         with gradients_taken_twice(bool(tp.compile and tp.grad_norm_every)):

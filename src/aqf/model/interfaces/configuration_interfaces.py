@@ -4,8 +4,9 @@ Both read the same :class:`~aqf.model.parse_pack.ParsePack` and produce an actio
 representation ``z`` of width ``d_model``. The Action QFormer's ablations of the paper are plain
 values here (``ABLATIONS`` names them as config overrides):
 
-* ``visual_source``: ``vision_encoder`` (default: the vision tower's merged output) or
-  ``image_latent`` (the language model's hidden states at the image positions);
+* ``visual_source``: ``vision_encoder`` (the Action QFormer's default: the vision tower's merged
+  output) or ``image_latent`` (direct fusion's default, the methodology's H_I: the language model's
+  hidden states at the image positions, layer ``backbone.image_latent_layer``);
 * ``query_only``: ``z`` from the pooled queries alone, without the instruction representation;
 * reduced depth (``num_layers``) and reduced queries (``num_queries``).
 
@@ -70,6 +71,10 @@ class DirectFusionConfig(AttentionStackConfig):
     learned type embedding), then masked mean pooling (``pool = mean``) or the first image token."""
 
     pool: str = "mean"
+    # the methodology's H_I: the backbone's hidden states at the image positions (paper §3.2), so
+    # the image side's action gradient passes through the language model (the Action QFormer's
+    # default is the vision encoder's output, the paper's "Embedding vs Latent" ablation)
+    visual_source: str = "image_latent"
 
     def __post_init__(self) -> None:
         self._check_stack("policy.direct_fusion")
