@@ -358,7 +358,9 @@ def test_generation_reads_the_image_latent_at_its_own_layer(bb):
     """``image_layer`` (backbone.image_latent_layer): the pack's image latent is that layer's prefill
     state at the image positions, the instruction side stays at ``layer``."""
     batch = _two_prompts(bb)
-    g = generate_instructions(bb.model, bb.tokenizer, batch, max_new_tokens=4, stop_at_end=False, layer=0, image_layer=-1)
+    g = generate_instructions(
+        bb.model, bb.tokenizer, batch, max_new_tokens=4, stop_at_end=False, layer=0, image_layer=-1
+    )
     out = _teacher_forced(bb, g, batch)
     ref = build_parse_pack(
         g.sequences,

@@ -164,7 +164,9 @@ def test_each_ablation_changes_what_it_should():
 
 def test_direct_fusion_uses_image_and_instruction():
     """By default direct fusion reads the image latent (the methodology's H_I), not the encoder's tokens."""
-    assert DirectFusionConfig().visual_source == "image_latent" and ActionQFormerConfig().visual_source == "vision_encoder"
+    assert (
+        DirectFusionConfig().visual_source == "image_latent" and ActionQFormerConfig().visual_source == "vision_encoder"
+    )
     for source, part in (("image_latent", "image_latent"), ("vision_encoder", "image_tokens")):
         cfg = DirectFusionConfig(d_model=16, num_heads=2, num_layers=1, ffn_mult=2, visual_source=source)
         df = DirectFusion(cfg, D, D).eval()

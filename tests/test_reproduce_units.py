@@ -276,6 +276,11 @@ def test_claims_are_judged_from_our_numbers():
     assert C.evaluate_claims({}, [])[0]["status"] == C.STATUS_MISSING
     close = study_numbers({"direct_fusion": [_result(3, 0, 40)], "action_qformer": [_result(5, 0, 40)]})
     assert {r["key"]: r for r in C.evaluate_claims(close, [])}["success_generated"]["status"] == C.STATUS_DIRECTION
+    # the paper's reverse with separated intervals is a measured contradiction, not a mere miss
+    reverse = study_numbers({"direct_fusion": [_result(35, 0, 40)], "action_qformer": [_result(5, 0, 40)]})
+    assert {r["key"]: r for r in C.evaluate_claims(reverse, [])}["success_generated"]["status"] == C.STATUS_OPPOSITE
+    reverse_close = study_numbers({"direct_fusion": [_result(5, 0, 40)], "action_qformer": [_result(3, 0, 40)]})
+    assert {r["key"]: r for r in C.evaluate_claims(reverse_close, [])}["success_generated"]["status"] == C.STATUS_NOT
 
 
 def test_html_embeds_every_figure(tmp_path):

@@ -113,8 +113,18 @@ def test_the_verdict_rule_breaks_degrades_and_refuses_a_failed_reference():
 
 def test_grad_norm_summary_weights_each_loss_by_its_share():
     hist = [
-        {"step": 10, "grad_norm/backbone_action": 0.2, "grad_norm/backbone_language": 2.0, "schedule/r_loss_weight": 0.5},
-        {"step": 20, "grad_norm/backbone_action": 0.4, "grad_norm/backbone_language": 4.0, "schedule/r_loss_weight": 0.0},
+        {
+            "step": 10,
+            "grad_norm/backbone_action": 0.2,
+            "grad_norm/backbone_language": 2.0,
+            "schedule/r_loss_weight": 0.5,
+        },
+        {
+            "step": 20,
+            "grad_norm/backbone_action": 0.4,
+            "grad_norm/backbone_language": 4.0,
+            "schedule/r_loss_weight": 0.0,
+        },
         {"step": 20, "loss": 1.0},
     ]
     g = grad_norm_summary(hist)

@@ -123,7 +123,10 @@ def test_the_image_latent_comes_from_its_own_layer_and_carries_the_action_gradie
         model.r_loss_weight = 0.0
         out = model(**batch)
         states = model.backbone(
-            **{k: batch[k] for k in ("input_ids", "attention_mask", "pixel_values", "image_grid_thw", "mm_token_type_ids")},
+            **{
+                k: batch[k]
+                for k in ("input_ids", "attention_mask", "pixel_values", "image_grid_thw", "mm_token_type_ids")
+            },
             output_hidden_states=True,
         ).hidden_states
         pos = out.pack.image_positions[0]

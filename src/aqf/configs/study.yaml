@@ -2,7 +2,9 @@
 # interfaces: 32 closed-loop episodes per scenario and mode, 3 training seeds, 1000-step policies,
 # a backbone pretrained in two phases: the vision tower on 12,000 rendered frames (2000 steps), then
 # 1500 VL steps at batch 64 with that tower frozen, on 960 short episodes (the run in
-# docs/results/backbone-study, on this 2-core machine). A few hours on a 2-core CPU (estimate in the README).
+# docs/results/backbone-study, on this 2-core machine); five policy runs per seed (each interface's
+# reference and full update, and direct fusion on the vision encoder's output) and the 3 x 3
+# action-pressure sweep (issue 18). One seed is meant to fit 150 min on a 2-core CPU with --jobs 2.
 extends: tiny
 train:
   # VL phase at batch 64 (why: docs/results/backbone-study/batch.md) with the phase-1 tower frozen

@@ -152,7 +152,9 @@ class NavVLA(nn.Module):
         check_hidden_layer(self.backbone_cfg.hidden_layer, int(c.text_config.num_hidden_layers))
         if self.backbone_cfg.image_latent_layer is not None:
             check_hidden_layer(
-                self.backbone_cfg.image_latent_layer, int(c.text_config.num_hidden_layers), "backbone.image_latent_layer"
+                self.backbone_cfg.image_latent_layer,
+                int(c.text_config.num_hidden_layers),
+                "backbone.image_latent_layer",
             )
         d_text = int(c.text_config.hidden_size)
         icfg = cfg.interface_config

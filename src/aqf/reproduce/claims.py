@@ -9,7 +9,9 @@ the subspace table (``tab:app_subspace_stats``) and the rewrite-share table
 A claim is *reproduced* when our difference has the paper's sign and the two 95% intervals do not
 overlap; *same direction* when the sign matches but the intervals overlap, or there is no interval (analysis
 measures of a single seed);
-*not reproduced* when the sign is opposite or there is no difference.
+*opposite* when the sign is the paper's opposite and the intervals do not overlap (a measured
+contradiction); *not reproduced* when there is no difference, or the sign is opposite within
+overlapping intervals (or without an interval).
 """
 
 from __future__ import annotations
@@ -110,7 +112,16 @@ STATUS_REPRODUCED = "reproduced"
 STATUS_DIRECTION = "same direction, not separated"
 STATUS_DIRECTION_NO_CI = "same direction (no interval)"
 STATUS_NOT = "not reproduced"
+STATUS_OPPOSITE = "opposite"
 STATUS_MISSING = "not measured"
+STATUSES = (
+    STATUS_REPRODUCED,
+    STATUS_DIRECTION,
+    STATUS_DIRECTION_NO_CI,
+    STATUS_NOT,
+    STATUS_OPPOSITE,
+    STATUS_MISSING,
+)
 
 
 def judge(claim: Claim, df: dict | None, aqf: dict | None) -> str:
@@ -120,11 +131,14 @@ def judge(claim: Claim, df: dict | None, aqf: dict | None) -> str:
     diff = aqf["value"] - df["value"]
     if claim.better == "lower":
         diff = -diff
-    if diff <= 0:
-        return STATUS_NOT
-    if any(math.isnan(x.get("lo", math.nan)) for x in (df, aqf)) and not all(
+    no_interval = any(math.isnan(x.get("lo", math.nan)) for x in (df, aqf)) and not all(
         x.get("seed", {}).get("seeds", 0) >= 2 for x in (df, aqf)
-    ):
+    )
+    if diff == 0:
+        return STATUS_NOT
+    if diff < 0:
+        return STATUS_OPPOSITE if not no_interval and separated(df, aqf) else STATUS_NOT
+    if no_interval:
         return STATUS_DIRECTION_NO_CI
     return STATUS_REPRODUCED if separated(df, aqf) else STATUS_DIRECTION
 
@@ -195,5 +209,7 @@ __all__ = [
     "STATUS_DIRECTION",
     "STATUS_DIRECTION_NO_CI",
     "STATUS_NOT",
+    "STATUS_OPPOSITE",
     "STATUS_MISSING",
+    "STATUSES",
 ]

@@ -389,7 +389,13 @@ def _sweep_table_stage(study: Study, seed: int):
         sc = study.cfg.reproduce.sweep
         res = write_sweep(
             study.sweep_dir(seed),
-            {"seed": seed, "steps": sc.steps, "eval_rows": sc.eval_rows, "r_end": sc.r_end, "backbone_lr_scale": sc.backbone_lr_scale},
+            {
+                "seed": seed,
+                "steps": sc.steps,
+                "eval_rows": sc.eval_rows,
+                "r_end": sc.r_end,
+                "backbone_lr_scale": sc.backbone_lr_scale,
+            },
         )
         return {k: v["statement"] for k, v in res["verdicts"].items()}
 

@@ -42,6 +42,52 @@ def _results(study: Study) -> dict[str, list[dict]]:
     return out
 
 
+def _visual_source_phrase(source: str, bb) -> str:
+    if source == "vision_encoder":
+        return "the vision encoder's output"
+    layer = bb.hidden_layer if bb.image_latent_layer is None else bb.image_latent_layer
+    same = ", at the embedding layer the vision encoder's tokens themselves" if layer == 0 else ""
+    return f"the image latent (the language model's hidden states at the image positions, layer {layer}{same})"
+
+
+def _visual_sources(study: Study) -> str:
+    """Which visual source each headline row's interface read (issue 18: DF's default is the image latent)."""
+    p, bb = study.cfg.policy, study.cfg.backbone
+    text = (
+        f"Visual source of the headline rows: DF (`direct_fusion-full_update`) reads "
+        f"{_visual_source_phrase(p.direct_fusion.visual_source, bb)}, AQF (`action_qformer-full_update`) "
+        f"{_visual_source_phrase(p.action_qformer.visual_source, bb)}; the instruction side comes from layer "
+        f"{bb.hidden_layer}."
+    )
+    extra = [s for s in study.specs if s.visual_source]
+    if extra:
+        text += (
+            " Direct fusion also ran reading "
+            + "; ".join(f"{_visual_source_phrase(s.visual_source, bb)} (`{s.name}`, in sections 4-6)" for s in extra)
+            + "."
+        )
+    return text
+
+
+def _competence(doc: MarkdownDoc, numbers_state: tuple[dict, dict]) -> None:
+    """Beside the headline: whether the reference agents meet the prerequisite issues' bars."""
+    from aqf.reproduce.report_policies import competence_rows
+
+    rows = competence_rows(*numbers_state)
+    doc.add(
+        "**Is there something to inherit?** The reference agents (`action_update_blocked`: the backbone "
+        "receives no action gradient) against the bars of the prerequisite issues (a backbone that generates "
+        "grounded instructions; policies that follow the instruction given; their study-scale thresholds, measured "
+        "on val and the probes):",
+        "",
+        markdown_table(
+            ["bar", "threshold", "AQF reference", "", "DF reference", ""],
+            rows,
+        ),
+        "",
+    )
+
+
 def _headline(doc: MarkdownDoc, rows: list[dict], study: Study) -> None:
     doc.add(
         f"## 1. {SECTIONS[0]}",
@@ -52,6 +98,8 @@ def _headline(doc: MarkdownDoc, rows: list[dict], study: Study) -> None:
         + (" or, marked *(seeds)*, the Student-t 95% interval across seeds" if len(study.seeds) > 1 else "")
         + ". A claim counts as reproduced only when our difference has the paper's sign and the intervals do not "
         "overlap.",
+        "",
+        _visual_sources(study),
         "",
     )
     table = [
@@ -67,16 +115,14 @@ def _headline(doc: MarkdownDoc, rows: list[dict], study: Study) -> None:
         for r in rows
     ]
     doc.add(markdown_table(["Claim", "Metric", "Paper DF", "Paper AQF", "Ours DF", "Ours AQF", "Status"], table), "")
-    by = {
-        s: [r for r in rows if r["status"] == s]
-        for s in (C.STATUS_REPRODUCED, C.STATUS_DIRECTION, C.STATUS_DIRECTION_NO_CI, C.STATUS_NOT, C.STATUS_MISSING)
-    }
+    by = {s: [r for r in rows if r["status"] == s] for s in C.STATUSES}
     names = lambda rs: "; ".join(r["metric"] for r in rs) or "none"  # noqa: E731
     doc.add(
         f"**Plain statement.** At the `{study.cfg.preset}` scale, reproduced (paper's direction, separated "
         f"intervals): {names(by[C.STATUS_REPRODUCED])}. Same direction but not separated: "
         f"{names(by[C.STATUS_DIRECTION])}. Same direction, without an interval to test: "
-        f"{names(by[C.STATUS_DIRECTION_NO_CI])}. Not reproduced: {names(by[C.STATUS_NOT])}."
+        f"{names(by[C.STATUS_DIRECTION_NO_CI])}. Not reproduced: {names(by[C.STATUS_NOT])}. Opposite (the "
+        f"paper's reverse, separated intervals): {names(by[C.STATUS_OPPOSITE])}."
         + (f" Not measured: {names(by[C.STATUS_MISSING])}." if by[C.STATUS_MISSING] else ""),
         "",
     )
@@ -355,6 +401,7 @@ def build_markdown(study: Study, policies: dict | None = None) -> str:
         "",
     )
     _headline(doc, rows, study)
+    _competence(doc, numbers_state=(policies, state))
     setup_section(doc, study, state)
     backbone_section(doc, study)
     _training(doc, study, fig_dir, policies)

@@ -114,6 +114,57 @@ def policy_numbers(study: Study, state: dict | None = None) -> dict:
     return out
 
 
+# the prerequisite issues' bars (16: a backbone that generates frame-grounded instructions; 17:
+# policies that follow the instruction given), checked on the study's own runs
+COMPETENCE_BARS = (
+    ("backbone: generated direction accuracy on val, points above the majority direction", 0.25, "min"),
+    ("open-loop direction agreement on val, the instruction given", 0.85, "min"),
+    ("left-right cosine at Action (uncentred)", 0.6, "max"),
+    ("probe: directional control", 0.8, "min"),
+    ("probe: object grounding", 0.5, "min"),
+)
+
+
+def competence_rows(numbers: dict, state: dict) -> list[list[str]]:
+    """Rows (bar, threshold, then per reference run: measured and met) of the prerequisite bars for
+    the two ``action_update_blocked`` references (``numbers``: :func:`policy_numbers`; ``state``:
+    the study's stages.json content, whose backbone stage holds the generation numbers)."""
+    inst = (state.get("stages", {}).get("backbone", {}).get("summary") or {}).get("instruction", {}).get("val") or {}
+    gain = None
+    if inst.get("direction_accuracy") is not None and inst.get("majority_direction_baseline") is not None:
+        gain = inst["direction_accuracy"] - inst["majority_direction_baseline"]
+    rows = []
+    for i, ((name, bar, kind), get) in enumerate(
+        zip(
+            COMPETENCE_BARS,
+            (
+                lambda e: gain,
+                lambda e: (e.get("val") or {}).get("direction_agreement"),
+                lambda e: e.get("lr_cosine_action"),
+                lambda e: (e.get("probes") or {}).get("directional_control"),
+                lambda e: (e.get("probes") or {}).get("object_grounding"),
+            ),
+        )
+    ):
+        threshold = f"{bar:.2f}" if kind == "max" else (f"+{100 * bar:.0f} points" if i == 0 else f"{100 * bar:.0f}%")
+        row = [name, ("<= " if kind == "max" else ">= ") + threshold]
+        for key in ("reference", "df_reference"):
+            v = get(numbers.get(key) or {})
+            if v is None:
+                row += ["–", "–"]
+                continue
+            met = v <= bar if kind == "max" else v >= bar
+            shown = f"{v:.3f}" if kind == "max" else (f"{100 * v:+.1f} points" if i == 0 else _pct(v))
+            row += [shown, "met" if met else "**not met**"]
+        rows.append(row)
+    if inst:
+        rows[0][0] += (
+            f" ({100 * inst['direction_accuracy']:.1f}% against {100 * inst['majority_direction_baseline']:.1f}%;"
+            " the backbone is shared)"
+        )
+    return rows
+
+
 def _pct(x: float | None) -> str:
     return "–" if x is None else f"{100 * x:.1f}%"
 

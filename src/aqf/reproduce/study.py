@@ -38,7 +38,9 @@ class RunSpec:
         return out + (list(all_ablations()[self.ablation]) if self.ablation else [])
 
 
-def run_specs(full: bool, extra_direct_fusion_sources: tuple[str, ...] = (), direct_fusion_source: str = "") -> list[RunSpec]:
+def run_specs(
+    full: bool, extra_direct_fusion_sources: tuple[str, ...] = (), direct_fusion_source: str = ""
+) -> list[RunSpec]:
     """The study's policy runs: both interfaces under the reference and the main routing (every
     routing with ``full``, plus the Action QFormer ablations), and one more evaluated direct-fusion
     ``full_update`` run per entry of ``extra_direct_fusion_sources`` other than

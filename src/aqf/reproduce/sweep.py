@@ -154,8 +154,8 @@ def measure_cell(
     itself). Returns the measures and this cell's token states (for the cells after it)."""
     from aqf.analysis.analyze import distinction, select_rows
     from aqf.analysis.extract import extract
-    from aqf.eval.open_loop import evaluate_open_loop, majority_direction, mean_chunk
     from aqf.eval.metrics import wilson_interval
+    from aqf.eval.open_loop import evaluate_open_loop, majority_direction, mean_chunk
     from aqf.model.modeling_vla import hidden_state_index, load_policy
     from aqf.model.sequence import SequenceBuilder
     from aqf.train.pretrain_backbone import instruction_competence
@@ -250,8 +250,12 @@ def run_cell(study, seed: int, cell: SweepCell) -> dict:
     m = train_policy(study.data("train"), out / "run", cfg, val=study.data("val"))
     val, _ = load_labeled_dataset(study.data("val"), cfg.data)
     train, _ = load_labeled_dataset(study.data("train"), cfg.data)
-    ref_tokens = None if cell.is_reference else load_tokens(study.sweep_dir(seed) / cell.interface / "reference" / TOKENS_FILE)
-    measures, tokens = measure_cell(out / "run" / "policy", val, train, sc.eval_rows, seed, study.cfg.analysis, ref_tokens)
+    ref_tokens = (
+        None if cell.is_reference else load_tokens(study.sweep_dir(seed) / cell.interface / "reference" / TOKENS_FILE)
+    )
+    measures, tokens = measure_cell(
+        out / "run" / "policy", val, train, sc.eval_rows, seed, study.cfg.analysis, ref_tokens
+    )
     if cell.is_reference:
         save_tokens(out / TOKENS_FILE, tokens)
     record = {

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from aqf.eval.tables import markdown_table
 from aqf.io import atomic_write_json, atomic_write_text
 from aqf.reproduce.sweep import read_cells
 
@@ -80,7 +81,8 @@ def verdicts(cells: list[dict]) -> dict[str, dict]:
             text = (
                 f"{_title(iface)}: generation breaks in {len(broken)} of {len(grid)} cells, first at r end "
                 f"{first['r_end']:g} with the backbone at x{first['backbone_lr_scale']:g} "
-                f"(OOD {first['generation']['ood_rate']:.1%}, direction {first['generation']['direction_accuracy']:.1%})"
+                f"(OOD {first['generation']['ood_rate']:.1%}, "
+                f"direction {first['generation']['direction_accuracy']:.1%})"
             )
         else:
             text = f"{_title(iface)}: generation does not break in any of the {len(grid)} cells"
@@ -147,15 +149,15 @@ def table_rows(cells: list[dict]) -> list[list[str]]:
     return rows
 
 
-def markdown_table(header: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
-
-
 def _order(cells: list[dict]) -> list[dict]:
     return sorted(
         cells,
-        key=lambda c: (c["interface"] != "direct_fusion", c["cell"] != "reference", c["backbone_lr_scale"], -c["r_end"]),
+        key=lambda c: (
+            c["interface"] != "direct_fusion",
+            c["cell"] != "reference",
+            c["backbone_lr_scale"],
+            -c["r_end"],
+        ),
     )
 
 
@@ -187,7 +189,9 @@ def phase_plots(cells: list[dict], fig_dir: Path) -> list[Path]:
             ax = axes[i][j]
             for iface in ifaces:
                 col = COLOURS.get(iface)
-                vals = series(iface, x, lambda c: c["generation"][f"{key}_rate" if key == "ood" else "direction_accuracy"])
+                vals = series(
+                    iface, x, lambda c: c["generation"][f"{key}_rate" if key == "ood" else "direction_accuracy"]
+                )
                 ivs = series(iface, x, lambda c: c["generation"][f"{key}_interval"])
                 pts = [(k, v, iv) for k, v, iv in zip(xs, vals, ivs) if v is not None]
                 if pts:
@@ -228,7 +232,13 @@ def phase_plots(cells: list[dict], fig_dir: Path) -> list[Path]:
     for ax, (name, get) in zip(axes[0], metrics):
         for iface in ifaces:
             vals = [v for x in scales for v in series(iface, x, get)]
-            ax.plot(range(len(vals)), [float("nan") if v is None else v for v in vals], "o-", color=COLOURS.get(iface), label=_title(iface))
+            ax.plot(
+                range(len(vals)),
+                [float("nan") if v is None else v for v in vals],
+                "o-",
+                color=COLOURS.get(iface),
+                label=_title(iface),
+            )
             if iface in refs and get(refs[iface]) is not None:
                 ax.axhline(get(refs[iface]), color=COLOURS.get(iface), ls="--", lw=1)
         ax.set_xticks(range(len(labels)), labels, fontsize=7)
@@ -244,7 +254,12 @@ def write_sweep(sweep_dir: Path, meta: dict | None = None) -> dict:
     ``sweep.md`` and the phase plots; returns the JSON's content."""
     sweep_dir = Path(sweep_dir)
     cells = _order(read_cells(sweep_dir))
-    res = {**(meta or {}), "rule": __doc__.split("\n\n")[1].replace("\n", " "), "verdicts": verdicts(cells), "cells": cells}
+    res = {
+        **(meta or {}),
+        "rule": __doc__.split("\n\n")[1].replace("\n", " "),
+        "verdicts": verdicts(cells),
+        "cells": cells,
+    }
     figs = phase_plots(cells, sweep_dir / "figures")
     md = [
         "# Action-pressure sweep",

@@ -96,7 +96,8 @@ def _pad_stack(parts: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
 
 @torch.no_grad()
 def cache_features(model, table, layers: list[int], batch: int = 16, show_progress: bool = True) -> FeatureCache:
-    """Features of every row of ``table`` under ``model``'s (frozen) backbone at ``layers``."""
+    """Features of every row of ``table`` under ``model``'s (frozen) backbone at ``layers`` (the
+    image latent at ``backbone.image_latent_layer`` when that is set, else at each layer)."""
     from tqdm import tqdm
 
     from aqf.eval.open_loop import separation_classes
@@ -114,6 +115,7 @@ def cache_features(model, table, layers: list[int], batch: int = 16, show_progre
         b = coll([ds[i] for i in range(s, min(s + batch, len(table)))])
         out = model.backbone(**{k: b[k] for k in BACKBONE_INPUTS}, output_hidden_states=True, logits_to_keep=1)
         grid = model.image_grid(b["image_grid_thw"])  # (B, 2), the same for every cached layer
+        il = model.backbone_cfg.image_latent_layer
         for j, la in enumerate(layers):
             p = build_parse_pack(
                 b["input_ids"],
@@ -123,6 +125,7 @@ def cache_features(model, table, layers: list[int], batch: int = 16, show_progre
                 attention_mask=b["attention_mask"],
                 include_boundaries=model.backbone_cfg.include_boundaries,
                 image_grid=grid,
+                image_hidden=None if il is None else out.hidden_states[il],
             )
             for r in range(len(b["input_ids"])):
                 if j == 0:
