@@ -187,8 +187,9 @@ def phase_plots(cells: list[dict], fig_dir: Path) -> list[Path]:
     for j, x in enumerate(scales):
         for i, (key, label) in enumerate((("ood", "OOD rate"), ("direction", "direction accuracy"))):
             ax = axes[i][j]
-            for iface in ifaces:
+            for n_if, iface in enumerate(ifaces):
                 col = COLOURS.get(iface)
+                dodge = (n_if - (len(ifaces) - 1) / 2) * 0.08  # side by side where the values coincide
                 vals = series(
                     iface, x, lambda c: c["generation"][f"{key}_rate" if key == "ood" else "direction_accuracy"]
                 )
@@ -196,7 +197,7 @@ def phase_plots(cells: list[dict], fig_dir: Path) -> list[Path]:
                 pts = [(k, v, iv) for k, v, iv in zip(xs, vals, ivs) if v is not None]
                 if pts:
                     ax.errorbar(
-                        [p[0] for p in pts],
+                        [p[0] + dodge for p in pts],
                         [p[1] for p in pts],
                         yerr=[[p[1] - p[2][0] for p in pts], [p[2][1] - p[1] for p in pts]],
                         marker="o",
