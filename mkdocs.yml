@@ -54,6 +54,7 @@ nav:
       - Benchmarks: guide/benchmarks.md
       - Commands: guide/commands.md
   - Measured numbers: measured.md
+  - Earlier findings: findings.md
   - Tests: tests.md
   - API reference:
       - api/index.md

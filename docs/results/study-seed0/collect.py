@@ -3,10 +3,10 @@
     python docs/results/study-seed0/collect.py /work/runs/study57 docs/results/study-seed0
 
 Copied, with their paths relative to the study root so that report.md's figure links resolve:
-report.md, every PNG it links, report/policies.json, stages.json and study.json (the resolved
-config and the stage times), each seed's comparison tables, analysis.json (without its per-token
-curves, which are megabytes) and the sweep's sweep.json / sweep.md with its plots. Refuses an
-unfinished study (no report.md).
+report.md, every local file it links (its PNGs, the data splits' cards), report/policies.json,
+stages.json and study.json (the resolved config and the stage times), each seed's comparison
+tables, analysis.json (without its per-token curves, which are megabytes) and the sweep's
+sweep.json / sweep.md with its plots. Refuses an unfinished study (no report.md).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import shutil
 import sys
 from pathlib import Path
 
-LINK = re.compile(r"!\[[^\]]*\]\(([^)\s]+)\)")
+LINK = re.compile(r"\]\(([^)\s#]+)\)")  # figures and local pages (the data cards) alike
 
 
 def _copy(src_root: Path, dst_root: Path, rel: str) -> int:
@@ -47,7 +47,8 @@ def collect(study: Path, out: Path) -> int:
     out.mkdir(parents=True, exist_ok=True)
     total = _copy(study, out, "report.md")
     for rel in LINK.findall(md.read_text()):
-        total += _copy(study, out, rel)
+        if not rel.startswith(("http://", "https://")):
+            total += _copy(study, out, rel)
     for rel in ("report/policies.json", "stages.json", "study.json"):
         total += _copy(study, out, rel)
     for seed in sorted(study.glob("seed*")):
