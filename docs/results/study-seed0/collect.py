@@ -6,7 +6,8 @@ Copied, with their paths relative to the study root so that report.md's figure l
 report.md, every local file it links (its PNGs, the data splits' cards), report/policies.json,
 stages.json and study.json (the resolved config and the stage times), each seed's comparison
 tables, analysis.json (without its per-token curves, which are megabytes) and the sweep's
-sweep.json / sweep.md with its plots. Refuses an unfinished study (no report.md).
+sweep.json / sweep.md with its plots. PNGs over 150 KB (rollout frames, overlays) are stored with a
+256-colour palette to keep the folder at a few MB. Refuses an unfinished study (no report.md).
 """
 
 from __future__ import annotations
@@ -29,6 +30,14 @@ def _copy(src_root: Path, dst_root: Path, rel: str) -> int:
     return src.stat().st_size
 
 
+def _shrink_pngs(root: Path, limit: int = 150_000) -> None:
+    from PIL import Image
+
+    for p in root.rglob("*.png"):
+        if p.stat().st_size > limit:
+            Image.open(p).convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(p, optimize=True)
+
+
 def _analysis_without_curves(src: Path, dst: Path) -> int:
     a = json.loads(src.read_text())
     for r in a.get("rewriting", {}).values():
@@ -49,11 +58,15 @@ def collect(study: Path, out: Path) -> int:
     for rel in LINK.findall(md.read_text()):
         if not rel.startswith(("http://", "https://")):
             total += _copy(study, out, rel)
+            if rel.endswith(".md") and (study / rel).is_file():  # a card's own figures, one level down
+                for sub in LINK.findall((study / rel).read_text()):
+                    if not sub.startswith(("http://", "https://")):
+                        total += _copy(study, out, str(Path(rel).parent / sub))
     for rel in ("report/policies.json", "stages.json", "study.json"):
         total += _copy(study, out, rel)
     for seed in sorted(study.glob("seed*")):
         s = seed.name
-        for f in sorted((seed / "eval" / "compare").glob("*.json")) + sorted((seed / "eval" / "compare").glob("*.md")):
+        for f in sorted((seed / "eval" / "compare").glob("*.json")):  # its .md links figures left out
             total += _copy(study, out, str(f.relative_to(study)))
         if (seed / "analysis" / "analysis.json").is_file():
             total += _analysis_without_curves(
@@ -63,6 +76,7 @@ def collect(study: Path, out: Path) -> int:
             total += _copy(study, out, f"{s}/{rel}")
         for f in sorted((seed / "sweep" / "figures").glob("*.png")):
             total += _copy(study, out, str(f.relative_to(study)))
+    _shrink_pngs(out)
     return total
 
 
