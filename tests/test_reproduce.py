@@ -42,9 +42,10 @@ SMOKE = SMALL_MODEL + [
     "analysis.max_per_class=8",
     "analysis.attention_rows=4",
     "analysis.num_samples=3",
-    # one pressure cell per interface beside its reference, 2 steps each
+    # one pressure cell per interface beside its reference, 2 steps each (at the base rate: a 10x
+    # rate amplifies the thread-order rounding that --jobs 2 is allowed beyond the 1e-4 compared)
     "reproduce.sweep.r_end=[0.0]",
-    "reproduce.sweep.backbone_lr_scale=[10.0]",
+    "reproduce.sweep.backbone_lr_scale=[1.0]",
     "reproduce.sweep.steps=2",
     "reproduce.sweep.eval_rows=16",
 ]

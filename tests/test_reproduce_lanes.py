@@ -145,7 +145,12 @@ def test_threads_follow_from_the_plan(tmp_path):
     assert (
         threads["train/seed0/direct_fusion-full_update"] == 2 == threads["closed_loop/seed0/action_qformer-full_update"]
     )
-    assert threads["compare/seed0"] == threads["analysis/seed0"] == threads["report"] == 4
+    # the comparison and the analysis can run beside the action-pressure sweep's cells; the report cannot
+    assert threads["compare/seed0"] == threads["analysis/seed0"] == 2 == threads["sweep/seed0/direct_fusion/reference"]
+    assert threads["report"] == 4
+    no_sweep = plan(Study.create("tiny", tmp_path / "t", ["reproduce.sweep.enabled=false"]))
+    alone = lanes._threads(no_sweep, stage_order(no_sweep), cores=4, jobs=2)
+    assert alone["compare/seed0"] == alone["analysis/seed0"] == alone["report"] == 4
     assert lanes._threads(stages, stage_order(stages), cores=1, jobs=2)["train/seed0/direct_fusion-full_update"] == 1
 
 
