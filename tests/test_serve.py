@@ -37,7 +37,9 @@ def service(served):
 
 @pytest.fixture(scope="module")
 def server(service):
-    with ServerThread(PolicyServer(service, port=0, limits=ServeLimits(max_message_bytes=2**20))) as st:
+    # the worker at 1 torch thread, as ``aqf serve`` runs it by default
+    limits = ServeLimits(max_message_bytes=2**20)
+    with ServerThread(PolicyServer(service, port=0, limits=limits, torch_threads=1)) as st:
         yield st
 
 
@@ -52,6 +54,7 @@ def test_round_trip_metadata_health_and_inference(server, service):
         m = c.metadata
         assert m["protocol"] == 2 and m["interface"] == "action_qformer" and m["horizon"] == 8
         assert m["auth_required"] is False and m["limits"]["max_message_bytes"] == 2**20
+        assert m["torch_threads"] == 1  # the worker thread's own count
         h = c.health()
         assert h["ok"] is True and h["queue"] == 0
         r = c.infer(IMAGE, "find the fridge", instruction="turn left", seed=7, request_id="a1")
@@ -249,7 +252,10 @@ def test_load_500_requests_from_4_clients_without_errors_or_memory_growth(server
 
 @pytest.mark.parametrize("mode", ["generated", "given"])
 def test_remote_loop_equals_the_in_process_loop(server, checkpoint, tmp_path, capsys, mode):
+    import torch
+
     out = tmp_path / "client.json"
+    threads_before = torch.get_num_threads()
     rc = main(
         [
             "client",
@@ -272,11 +278,33 @@ def test_remote_loop_equals_the_in_process_loop(server, checkpoint, tmp_path, ca
     )
     text = capsys.readouterr().out
     assert rc == 0, text
-    assert "identical" in text
+    assert "identical" in text and "(1 torch threads)" in text
     import json
 
     res = json.loads(out.read_text())
-    assert res["compare_local"]["identical"] and res["compare_local"]["steps_remote"] >= 2
+    c = res["compare_local"]
+    assert c["identical"] and c["steps_remote"] >= 2 and c["differing_fields"] == {}
+    assert c["torch_threads"] == 1 and torch.get_num_threads() == threads_before  # the server's, then restored
+
+
+def test_compare_loops_names_the_fields_that_differ_first():
+    from types import SimpleNamespace
+
+    from aqf.serve.commands import compare_loops
+
+    def result(samples, instruction="turn left"):
+        steps = [
+            {"episode_id": "e", "step": 0, "pose": [0.0, 0.0, 0.0], "instruction": "turn left", "samples": [[1.0]]},
+            {"episode_id": "e", "step": 1, "pose": [0.1, 0.0, 0.0], "instruction": instruction, "samples": samples},
+        ]
+        return SimpleNamespace(steps=steps, episodes=[{"success": False, "control_steps": 2}])
+
+    same = compare_loops(result([[0.5, 0.25]]), result([[0.5, 0.25]]))
+    assert same["identical"] and same["first_difference"] is None and same["differing_fields"] == {}
+    c = compare_loops(result([[0.5, 0.25]]), result([[0.5, 0.251]], "go forward"))
+    assert not c["identical"] and c["first_difference"] == 1
+    assert set(c["differing_fields"]) == {"samples", "instruction"} and c["differing_fields"]["instruction"] is None
+    assert c["differing_fields"]["samples"] == pytest.approx(0.001)
 
 
 def test_server_worker_sets_its_torch_threads(service):

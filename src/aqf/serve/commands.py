@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+
+import numpy as np
 
 from aqf.cli_args import add_config_args, config_from_args, port_number, positive_float, positive_int
 from aqf.errors import AQFError
@@ -100,19 +103,49 @@ def _run(agent, cfg, scenario: str, episodes: int, mode: str, seed: int):
 
 
 def compare_loops(remote, local) -> dict:
-    """Step-by-step comparison of two closed-loop results of the same episodes."""
+    """Step-by-step comparison of two closed-loop results of the same episodes; at the first
+    differing step, which fields differ and, for numeric ones, the largest absolute difference."""
     rs = [{k: s.get(k) for k in COMPARED_FIELDS} for s in remote.steps]
     ls = [{k: s.get(k) for k in COMPARED_FIELDS} for s in local.steps]
     first = next((i for i, (a, b) in enumerate(zip(rs, ls)) if a != b), None)
     same_eps = [(a["success"], a["control_steps"]) for a in remote.episodes] == [
         (b["success"], b["control_steps"]) for b in local.episodes
     ]
+    fields: dict = {}
+    if first is not None:
+        for k in COMPARED_FIELDS:
+            a, b = rs[first][k], ls[first][k]
+            if a != b:
+                fields[k] = _max_abs_difference(a, b)
     return {
         "steps_remote": len(rs),
         "steps_local": len(ls),
         "identical": rs == ls and same_eps,
         "first_difference": first,
+        "differing_fields": fields,  # field -> max |remote - local| (None: not numeric or shapes differ)
     }
+
+
+def _max_abs_difference(a, b) -> float | None:
+    try:
+        x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
+    return float(np.abs(x - y).max()) if x.shape == y.shape and x.size else None
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int | None):
+    """Runs the block at ``n`` torch threads (None: as it is), restoring the count after."""
+    import torch
+
+    before = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(int(n))
+    try:
+        yield torch.get_num_threads()
+    finally:
+        torch.set_num_threads(before)
 
 
 def cmd_client(args) -> int:
@@ -187,15 +220,21 @@ def cmd_client(args) -> int:
                 f"in-process loop {agent.num_samples}; pass the server's --preset / --set eval.closed_loop.* "
                 "to compare like with like"
             )
-        local = _run(agent, cfg, args.scenario, args.episodes, args.instructions, cfg.seed)
-        out["compare_local"] = compare_loops(remote, local)
+        # at the server's worker's torch threads: a reduction split over another count of threads
+        # may round differently, and a rounded-off bit can change a later step
+        with _torch_threads(meta.get("torch_threads")) as threads:
+            local = _run(agent, cfg, args.scenario, args.episodes, args.instructions, cfg.seed)
+        out["compare_local"] = dict(compare_loops(remote, local), torch_threads=threads)
         c = out["compare_local"]
+        diff = ", ".join(
+            k + ("" if d is None else f" (max |difference| {d:.3g})") for k, d in c["differing_fields"].items()
+        )
         print(
-            f"remote vs in-process loop: {c['steps_remote']} vs {c['steps_local']} steps; "
+            f"remote vs in-process loop ({threads} torch threads): {c['steps_remote']} vs {c['steps_local']} steps; "
             + (
                 "identical (instructions, poses, all samples, outcomes)"
                 if c["identical"]
-                else f"DIFFERENT from step {c['first_difference']}"
+                else f"DIFFERENT from step {c['first_difference']}" + (f": {diff}" if diff else " (the outcomes)")
             )
         )
         rc = 0 if c["identical"] else 1

@@ -115,6 +115,7 @@ class PolicyServer:
         )
         self._queue: asyncio.Queue | None = None
         self._server = None
+        self.worker_torch_threads: int | None = None  # known once started
 
     # ------------------------------------------------------------------ lifecycle
     async def start(self) -> int:
@@ -122,6 +123,9 @@ class PolicyServer:
         from websockets.asyncio.server import serve
 
         self._queue = asyncio.Queue(maxsize=self.limits.queue_size)
+        # the worker thread's own torch threads (a per-thread setting), told to every client so that
+        # ``aqf client --compare-local`` runs its in-process loop at the same count
+        self.worker_torch_threads = await asyncio.get_running_loop().run_in_executor(self._pool, _torch_threads)
         self._worker_task = asyncio.create_task(self._worker())
         self._server = await serve(
             self._handle,
@@ -301,7 +305,8 @@ class PolicyServer:
         loop = asyncio.get_running_loop()
         deadline = loop.time() + lim.auth_timeout_s
         try:
-            await self._send(ws, self.service.metadata(lim, bool(self.token)))
+            meta = dict(self.service.metadata(lim, bool(self.token)), torch_threads=self.worker_torch_threads)
+            await self._send(ws, meta)
             while True:
                 wait = lim.idle_timeout_s if admitted else deadline - loop.time()
                 try:
@@ -363,6 +368,12 @@ def _set_torch_threads(n: int) -> None:
     import torch
 
     torch.set_num_threads(n)
+
+
+def _torch_threads() -> int:
+    import torch
+
+    return torch.get_num_threads()
 
 
 class ServerThread:
