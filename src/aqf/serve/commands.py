@@ -135,7 +135,7 @@ def _max_abs_difference(a, b) -> float | None:
 
 
 @contextlib.contextmanager
-def _torch_threads(n: int | None):
+def _at_torch_threads(n: int | None):
     """Runs the block at ``n`` torch threads (None: as it is), restoring the count after."""
     import torch
 
@@ -222,7 +222,7 @@ def cmd_client(args) -> int:
             )
         # at the server's worker's torch threads: a reduction split over another count of threads
         # may round differently, and a rounded-off bit can change a later step
-        with _torch_threads(meta.get("torch_threads")) as threads:
+        with _at_torch_threads(meta.get("torch_threads")) as threads:
             local = _run(agent, cfg, args.scenario, args.episodes, args.instructions, cfg.seed)
         out["compare_local"] = dict(compare_loops(remote, local), torch_threads=threads)
         c = out["compare_local"]

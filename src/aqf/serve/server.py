@@ -125,7 +125,7 @@ class PolicyServer:
         self._queue = asyncio.Queue(maxsize=self.limits.queue_size)
         # the worker thread's own torch threads (a per-thread setting), told to every client so that
         # ``aqf client --compare-local`` runs its in-process loop at the same count
-        self.worker_torch_threads = await asyncio.get_running_loop().run_in_executor(self._pool, _torch_threads)
+        self.worker_torch_threads = await asyncio.get_running_loop().run_in_executor(self._pool, _get_torch_threads)
         self._worker_task = asyncio.create_task(self._worker())
         self._server = await serve(
             self._handle,
@@ -370,7 +370,7 @@ def _set_torch_threads(n: int) -> None:
     torch.set_num_threads(n)
 
 
-def _torch_threads() -> int:
+def _get_torch_threads() -> int:
     import torch
 
     return torch.get_num_threads()
