@@ -1,6 +1,7 @@
 """``aqf serve`` / ``aqf client``: round trip, validation of bad input (the server keeps serving),
 the token, bounded queueing, a 500-request loopback load test and remote == in-process."""
 
+import json
 import threading
 import time
 from pathlib import Path
@@ -285,6 +286,21 @@ def test_remote_loop_equals_the_in_process_loop(server, checkpoint, tmp_path, ca
     c = res["compare_local"]
     assert c["identical"] and c["steps_remote"] >= 2 and c["differing_fields"] == {}
     assert c["torch_threads"] == 1 and torch.get_num_threads() == threads_before  # the server's, then restored
+
+
+def test_compare_local_ignores_a_bad_thread_count_in_the_metadata(server, checkpoint, tmp_path, capsys, monkeypatch):
+    import torch
+
+    # a server whose metadata gives a thread count that is not a positive integer
+    monkeypatch.setattr(server.server, "worker_torch_threads", "two")
+    out = tmp_path / "client.json"
+    args = ["client", "--url", _url(server), "--compare-local", str(checkpoint), "--scenario", "door_obstacle"]
+    args += ["--episodes", "1", "--max-control-steps", "2", "--instructions", "given", "--out", str(out)]
+    rc = main(args + sum((["--set", o] for o in SERVE_FAST), []))
+    text = capsys.readouterr().out
+    assert "torch_threads='two', not a positive integer" in text
+    assert json.loads(out.read_text())["compare_local"]["torch_threads"] == torch.get_num_threads()
+    assert rc in (0, 1)  # the comparison ran; equality at another thread count is not promised
 
 
 def test_compare_loops_names_the_fields_that_differ_first():

@@ -222,7 +222,14 @@ def cmd_client(args) -> int:
             )
         # at the server's worker's torch threads: a reduction split over another count of threads
         # may round differently, and a rounded-off bit can change a later step
-        with _at_torch_threads(meta.get("torch_threads")) as threads:
+        server_threads = meta.get("torch_threads")
+        if server_threads is not None and (type(server_threads) is not int or server_threads < 1):
+            print(
+                f"warning: the server's metadata gives torch_threads={server_threads!r}, not a positive "
+                "integer; the in-process loop runs at this process's own thread count"
+            )
+            server_threads = None
+        with _at_torch_threads(server_threads) as threads:
             local = _run(agent, cfg, args.scenario, args.episodes, args.instructions, cfg.seed)
         out["compare_local"] = dict(compare_loops(remote, local), torch_threads=threads)
         c = out["compare_local"]
