@@ -1,19 +1,19 @@
 # CPU study scale: the `tiny` model and pipeline at a scale whose intervals can separate the two
 # interfaces: 32 closed-loop episodes per scenario and mode, 3 training seeds, 1000-step policies,
 # a backbone pretrained in two phases: the vision tower on 12,000 rendered frames (2000 steps), then
-# 1500 VL steps at batch 64 with that tower frozen, on 960 short episodes (the run in
+# 1500 VL steps at batch 64 with that tower frozen, on 1920 short episodes (the run in
 # docs/results/backbone-study, on this 2-core machine); five policy runs per seed (each interface's
 # reference and full update, and direct fusion on the vision encoder's output) and the 3 x 3
 # action-pressure sweep (issue 18). One seed is meant to fit 150 min on a 2-core CPU with --jobs 2.
 extends: tiny
 train:
   # VL phase at batch 64 (why: docs/results/backbone-study/batch.md) with the phase-1 tower frozen
-  # (vision_lr_scale 0: a step costs 1.2 s instead of 2.1, so 1500 steps fit where 750 did) on 960
-  # training episodes (10,868 rows): held-out val (128 episodes) direction accuracy 56.1% against a
-  # 30.4% majority; the same recipe on 240 episodes gave 49.5%, and 240 episodes x 750 steps with the
-  # tower training 49.7% (docs/results/backbone-study/README.md). Those runs had the system turn in
-  # every sequence, which tiny (and so study) now leaves out (docs/results/system-turn-2026-12-21);
-  # rebuilt without it: 56.1% again, VL phase 1480 s of training (docs/results/goal-side).
+  # (vision_lr_scale 0: a step costs 1.2 s instead of 2.1, so 1500 steps fit where 750 did). With
+  # the phase-1 tower of the preset's `vision` below, on 1920 training episodes (21,813 rows; see
+  # reproduce.train_episodes): held-out val (128 episodes) direction accuracy 55.4% against a 30.3%
+  # majority, VL phase 1690 s; on 960 episodes 53.3% (docs/results/backbone-study/README.md). An
+  # earlier tower trained on the train look only gave 56.1% on 960 episodes; the same recipe on 240
+  # episodes gave 49.5%, and 240 episodes x 750 steps with the tower training 49.7%.
   backbone:
     batch_size: 64
     steps: 1500
@@ -48,7 +48,10 @@ policy:
   head:
     inference_steps: 10
 reproduce:
-  train_episodes: 960
+  # 1920, not 960: with the study's own randomized phase-1 tower, 960 episodes reached +23.0 points
+  # of val direction accuracy over the majority and 1920 (21,813 rows, 415 s to generate) +25.1,
+  # the competence bar of +25 (docs/results/backbone-study/README.md, top section)
+  train_episodes: 1920
   # 128 held-out episodes per domain: with 32 the majority direction is a few episodes' turns
   # (docs/guide/data.md, "A 32-episode val is too small for the majority baseline")
   val_episodes: 128
