@@ -153,6 +153,42 @@ def test_stage_runner_skips_complete_stages_and_never_marks_a_failed_one(tmp_pat
     assert set(json.loads((tmp_path / STATE_FILE).read_text())["stages"]) == {"a", "b", "c"}
 
 
+def test_a_resumed_run_removes_the_temporaries_a_killed_one_left_and_keeps_every_result(tmp_path):
+    """A SIGKILL runs no cleanup: the half-written files of atomic_path / atomic_dir stay behind (the
+    fresh-clone CI once found `.steps.<random>.jsonl` after a killed study) until the next run."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from aqf.io import atomic_path, atomic_write_text, remove_stale_temporaries
+
+    block = tmp_path / "baselines" / "given"
+    atomic_write_text(block / "steps.jsonl", "{}\n")
+    killed = subprocess.run(  # a process killed inside an atomic write, as a killed stage is
+        [
+            sys.executable,
+            "-c",
+            "import os, signal, sys; from pathlib import Path; from aqf.io import atomic_path, atomic_dir\n"
+            "with atomic_dir(Path(sys.argv[1]) / 'shard-1') as d:\n"
+            "    with atomic_path(Path(sys.argv[1]) / 'steps.jsonl') as t:\n"
+            "        t.write_text('half'); os.kill(os.getpid(), signal.SIGKILL)",
+            str(block),
+        ]
+    )
+    assert killed.returncode == -signal.SIGKILL
+    left = sorted(p.name for p in block.iterdir())
+    assert len(left) == 3 and "steps.jsonl" in left and all(n.startswith(".") for n in left if n != "steps.jsonl")
+    with atomic_path(block / "kept.json") as t:  # a temporary that is not stale is only ours while open
+        t.write_text("{}")
+    (block / ".hidden.config").write_text("a user's dotfile")
+    lines = []
+    run_stages(tmp_path, [Stage("a", "A", lambda: {})], echo=lines.append)
+    assert "removed 2 half-written temporary file(s)" in lines[0]
+    assert sorted(os.listdir(block)) == [".hidden.config", "kept.json", "steps.jsonl"]
+    assert (block / "steps.jsonl").read_text() == "{}\n" and remove_stale_temporaries(tmp_path) == []
+
+
 def test_a_refresh_stage_reruns_only_when_a_stage_before_it_ran(tmp_path):
     ran = []
 

@@ -6,6 +6,7 @@ import contextlib
 import gzip
 import json
 import os
+import re
 import tempfile
 from pathlib import Path
 from typing import Any, Iterator
@@ -43,6 +44,34 @@ def check_writable_file(path: str | os.PathLike) -> Path:
     return target
 
 
+# the temporaries' names: `.{stem}.aqf-tmp-XXXXXXXX{suffix}` (atomic_path) and
+# `.{name}.tmp-XXXXXXXX` (atomic_dir), XXXXXXXX being tempfile's 8 random characters. A SIGKILL runs no
+# cleanup, so a killed job leaves them; remove_stale_temporaries finds them by these names.
+TEMP_MARK = "aqf-tmp-"
+_STALE_FILE = re.compile(r"^\..+\." + TEMP_MARK + r"[a-z0-9_]{8}(\..+)?$")
+_STALE_DIR = re.compile(r"^\..+\.tmp-[a-z0-9_]{8}$")
+
+
+def remove_stale_temporaries(root: str | os.PathLike) -> list[Path]:
+    """Removes, under ``root``, the half-written temporaries of :func:`atomic_path` and
+    :func:`atomic_dir` that a killed process left (what it had renamed into place is kept); returns
+    what it removed. Call it only where no other process is writing under ``root``."""
+    import shutil
+
+    removed: list[Path] = []
+    for parent, dirs, files in os.walk(root):
+        for d in [d for d in dirs if _STALE_DIR.match(d)]:
+            shutil.rmtree(Path(parent) / d, ignore_errors=True)
+            removed.append(Path(parent) / d)
+            dirs.remove(d)
+        for f in files:
+            if _STALE_FILE.match(f):
+                with contextlib.suppress(FileNotFoundError):
+                    (Path(parent) / f).unlink()
+                    removed.append(Path(parent) / f)
+    return sorted(removed)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yields a temporary path next to ``path``; renames it over ``path`` only if the block succeeds.
@@ -52,7 +81,9 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """
     target = Path(path)
     ensure_writable_dir(target.parent)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.stem}.", suffix="".join(target.suffixes) or ".tmp", dir=target.parent)
+    fd, tmp = tempfile.mkstemp(
+        prefix=f".{target.stem}.{TEMP_MARK}", suffix="".join(target.suffixes) or ".tmp", dir=target.parent
+    )
     os.close(fd)
     tmp_path = Path(tmp)
     try:

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Callable
 
 from aqf.errors import AQFError
+from aqf.io import remove_stale_temporaries
 from aqf.reproduce.stage_state import (
     STATE_FILE,
     STUDY_FILE,
@@ -84,6 +85,12 @@ def run_stages(
             todo.append(s)
             ran = True
     skipped = len(stages) - len(todo)
+    if todo:
+        # a killed run (SIGKILL runs no cleanup) leaves its half-written temporaries; this run owns
+        # the folder and starts its stage processes only after this
+        stale = remove_stale_temporaries(root)
+        if stale:
+            echo(f"removed {len(stale)} half-written temporary file(s) that an interrupted run left")
     if todo:  # this run's wall time (stages side by side under --jobs sum to more than it)
         state.setdefault("runs", []).append(
             {"started": now(), "started_unix": time.time(), "jobs": jobs, "seconds": 0.0}
