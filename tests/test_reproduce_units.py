@@ -179,7 +179,7 @@ def test_a_resumed_run_removes_the_temporaries_a_killed_one_left_and_keeps_every
     assert killed.returncode == -signal.SIGKILL
     left = sorted(p.name for p in block.iterdir())
     assert len(left) == 3 and "steps.jsonl" in left and all(n.startswith(".") for n in left if n != "steps.jsonl")
-    with atomic_path(block / "kept.json") as t:  # a temporary that is not stale is only ours while open
+    with atomic_path(block / "kept.json") as t:  # a finished atomic write: its result is kept
         t.write_text("{}")
     (block / ".hidden.config").write_text("a user's dotfile")
     lines = []

@@ -48,8 +48,9 @@ def check_writable_file(path: str | os.PathLike) -> Path:
 # `.{name}.tmp-XXXXXXXX` (atomic_dir), XXXXXXXX being tempfile's 8 random characters. A SIGKILL runs no
 # cleanup, so a killed job leaves them; remove_stale_temporaries finds them by these names.
 TEMP_MARK = "aqf-tmp-"
-_STALE_FILE = re.compile(r"^\..+\." + TEMP_MARK + r"[a-z0-9_]{8}(\..+)?$")
-_STALE_DIR = re.compile(r"^\..+\.tmp-[a-z0-9_]{8}$")
+_DIR_MARK = "tmp-"
+_STALE_FILE = re.compile(r"^\..+\." + re.escape(TEMP_MARK) + r"[a-z0-9_]{8}(\..+)?$")
+_STALE_DIR = re.compile(r"^\..+\." + re.escape(_DIR_MARK) + r"[a-z0-9_]{8}$")
 
 
 def remove_stale_temporaries(root: str | os.PathLike) -> list[Path]:
@@ -104,7 +105,7 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
 
     target = Path(path)
     ensure_writable_dir(target.parent)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.{_DIR_MARK}", dir=target.parent))
     try:
         yield tmp
         if target.is_dir():

@@ -91,7 +91,7 @@ def run_stages(
         stale = remove_stale_temporaries(root)
         if stale:
             echo(f"removed {len(stale)} half-written temporary file(s) that an interrupted run left")
-    if todo:  # this run's wall time (stages side by side under --jobs sum to more than it)
+        # this run's wall time (stages side by side under --jobs sum to more than it)
         state.setdefault("runs", []).append(
             {"started": now(), "started_unix": time.time(), "jobs": jobs, "seconds": 0.0}
         )
