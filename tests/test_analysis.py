@@ -214,6 +214,16 @@ def test_analyze_writes_every_table_and_plot(tiny_runs, capsys):
     assert rw["subspace"]["effective_rank"] > 1
     assert ref not in res["rewriting"]
     assert res["runs"][ref]["eager_max_abs_diff"] < 1e-3  # eager attention = the default outputs
+    # the claims' measures with a bootstrap interval over the held-out rows, and their baselines
+    est = res["estimates"]["runs"]["action_qformer"]
+    assert est["action_repr_cosine"]["value"] == pytest.approx(res["distinction"][full]["action_repr"]["cosine"])
+    assert est["effective_rank"]["value"] == pytest.approx(rw["subspace"]["effective_rank"])
+    assert est["boundary_share"]["value"] == pytest.approx(rw["group_shares"]["boundary"])
+    for m in est.values():
+        assert m["unit"] == "rows" and m["units"] == 12 and m["lo"] <= m["hi"]
+    base = res["estimates"]["baselines"]["action_qformer"]
+    assert 0 < base["boundary_share"]["uniform"] < 1
+    assert base["effective_rank"]["numerical_rank"] >= 1 and base["effective_rank"]["isotropic"] > 1
     md = (out / "analysis.md").read_text()
     for title in (
         "Left-right distinction",

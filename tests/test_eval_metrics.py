@@ -113,6 +113,8 @@ def test_scenario_metrics_counts():
         {"generated": True, "ood": False, "instruction_direction_correct": None, "action_direction_correct": True},
         {"generated": False, "ood": False, "instruction_direction_correct": None, "action_direction_correct": None},
     ]
+    for s, ep in zip(steps, ("a", "a", "b", "c")):
+        s["episode_id"] = ep
     m = scenario_metrics(eps, steps)
     assert (m["instruction_direction"]["k"], m["instruction_direction"]["n"]) == (1, 2)
     assert (m["instruction_ood"]["k"], m["instruction_ood"]["n"]) == (1, 3)
@@ -121,6 +123,18 @@ def test_scenario_metrics_counts():
     assert m["collisions"]["total"] == 3 and m["collisions"]["value"] == pytest.approx(1.0)
     assert m["spl"]["value"] == pytest.approx(0.8 / 3)
     assert m["distance_to_goal"]["n"] == 2 and m["failed"] == 1 and m["stopped"] == 1
+    # step rates are clustered by episode: per-episode counts, the unit and its count
+    assert m["instruction_ood"]["clusters"] == [[1, 2], [0, 1]]
+    assert m["instruction_ood"]["unit"] == "episodes" and m["instruction_ood"]["units"] == 2
+    assert m["success"]["interval_method"] == "wilson"
+    assert m["endings"] == {
+        "success": 1,
+        "stopped_by_instruction": 0,
+        "stopped_still": 0,
+        "timeout": 1,
+        "failed": 1,
+        "with_collision": 2,
+    }
 
 
 # --------------------------------------------------------------------------- probe rules

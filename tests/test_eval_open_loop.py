@@ -65,6 +65,10 @@ def test_every_row_is_scored_like_the_training_runs_report_with_its_baselines(se
     assert base["n"] == len(dirs) and base["k"] == sum(d == ol["majority_direction"] for d in dirs)
     iv = ol["direction_agreement_interval"]
     assert iv["k"] / iv["n"] == pytest.approx(ol["direction_agreement"]) and iv["lo"] <= iv["rate"] <= iv["hi"]
+    # rows of one episode are one unit: the interval is over the source episodes
+    episodes = {table[i]["episode_id"] for i in range(len(table)) if m[i].any()}
+    assert iv["unit"] == "episodes" and iv["units"] == len(episodes)
+    assert sum(c[1] for c in ol["direction_agreement_clusters"]) == ol["rows_with_motion"]
     assert (out / f"open_loop-{data.name}.md").read_text().startswith("# Open loop:")
     # the per-template split covers every row with motion and averages back to the whole
     by = ol["direction_agreement_by_template"]

@@ -66,8 +66,14 @@ def test_probe_baselines_rates(items):
     assert mt["rates"]["straight"]["value"] == pytest.approx(0.5)  # 2 of the 4 motion instructions go straight
     # the side word's frame-blind line exists only where the words say the side
     assert "side_word_line" not in og["rates"] and "side_word_line" in base["object_located"]["rates"]
+    # the strict score: a chunk that meets the rule through a forbidden region does not count
+    for fam in base.values():
+        for name, r in fam["rates"].items():
+            assert fam["rates_collision_free"][name]["k"] <= r["k"]
+        assert fam["best_blind_collision_free"] in BLIND
 
     sample = {"family": "object_grounding", "domain": "train", "representative": True, "correct": True}
+    sample |= {"scene": "s", "view": 0, "instruction": "move towards the chair", "target": 0}
     res = {
         "model": "m",
         "probes": {**probe_metrics([{**sample, "collision": False, "quality": 1.0}]), "baselines": base},
@@ -111,8 +117,41 @@ def test_object_located_names_the_side_the_labeler_would(items):
 def test_overall_pools_the_paper_families_only():
     """``object_located`` is a diagnostic: its samples do not move ``overall``."""
     row = {"domain": "train", "representative": True, "collision": False, "quality": 1.0}
+    row |= {"scene": "s", "view": 0, "instruction": "i", "target": 0}
     paper = [{**row, "family": f, "correct": True} for f in PAPER_FAMILIES]
     extra = [{**row, "family": "object_located", "correct": False}] * 5
     m = probe_metrics(paper + extra)
     assert m["overall"]["samples"] == 3 and m["overall"]["correctness"]["value"] == 1.0
     assert m["families"]["object_located"]["correctness"]["value"] == 0.0
+
+
+def test_probe_rates_are_over_items_and_score_collisions():
+    """8 samples of one item are one unit: 4 items of 8 all-correct or all-wrong samples give the
+    interval of 4 units, not of 32 samples; correct-and-collision-free drops the colliding ones."""
+    rows = []
+    for item in range(4):
+        for k in range(8):
+            rows.append(
+                {
+                    "family": "directional_control",
+                    "domain": "train",
+                    "scene": "s",
+                    "view": item,
+                    "instruction": "turn left",
+                    "target": "left",
+                    "sample": k,
+                    "representative": k == 0,
+                    "correct": item < 2,
+                    "collision": item == 0 and k < 4,
+                    "quality": 1.0,
+                }
+            )
+    m = probe_metrics(rows)["families"]["directional_control"]
+    c = m["correctness"]
+    assert (c["k"], c["n"], c["units"], c["unit"]) == (16, 32, 4, "items")
+    assert c["interval_method"] == "cluster_bootstrap" and c["hi"] - c["lo"] > 0.5  # 4 units, not 32
+    assert sorted(x[0] for x in c["clusters"]) == [0, 0, 8, 8]
+    strict = m["correct_collision_free"]
+    assert (strict["k"], strict["n"]) == (12, 32)
+    assert m["collision"]["k"] == 4
+    assert m["representative_correctness"]["interval_method"] == "wilson"

@@ -277,8 +277,23 @@ def test_report_has_every_section_and_is_self_contained(study):
         "Baseline: oracle",
         "Baseline: always turn left",
         "Baseline: visible-goal rule",
+        "Verdict rule",
+        "how the episodes ended",
+        "correct and collision-free",
     ):
         assert needle in md, needle
+    assert "same direction" not in md
+    # the same claims for machines: every claim with its difference's interval, unit and verdict
+    claims = json.loads((out / "claims.json").read_text())
+    assert len(claims["claims"]) == 8 and claims["seeds"] == 1
+    for c in claims["claims"]:
+        assert c["status"] in ("reproduced", "opposite", "not separated", "not measured"), c
+        assert {"value", "lo", "hi", "interval_method", "unit", "baselines", "ours"} <= set(c)
+    units = {c["key"]: c["unit"] for c in claims["claims"]}
+    assert units["success_generated"] == "episodes" and units["instruction_direction"] == "episodes"
+    assert units["probe_correctness"] == "items" and units["action_repr_cosine"] == "rows"
+    names = {b["name"] for c in claims["claims"] for b in c["baselines"]}
+    assert {"always turn left", "visible-goal rule", "oracle"} <= names
     # the reference agents ran once, in their own stage and folder, not beside a policy
     assert (out / "baselines" / "closed_loop" / "baselines" / "oracle").is_dir()
     assert not (out / "seed0" / "eval" / "direct_fusion-full_update" / "closed_loop" / "baselines").exists()

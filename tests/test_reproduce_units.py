@@ -10,7 +10,7 @@ from scipy import stats
 from aqf.config import load_config
 from aqf.errors import AQFError, ConfigError
 from aqf.reproduce import claims as C
-from aqf.reproduce.aggregate import pooled_rate, seed_interval, separated, study_numbers
+from aqf.reproduce.aggregate import pooled_rate, seed_interval, study_numbers
 from aqf.reproduce.pipeline import MAIN_ROUTING, Study, plan, run_specs
 from aqf.reproduce.report import render_html
 from aqf.reproduce.stage_state import stages_until
@@ -241,16 +241,23 @@ def test_a_study_recorded_before_a_new_config_field_reopens(tmp_path):
         open_study(root, {"config": config})
 
 
-def test_seed_interval_pooled_rates_and_separation():
+def test_seed_interval_and_pooled_rates_at_their_unit():
     s = seed_interval([0.2, 0.4, 0.6])
     h = stats.t.ppf(0.975, 2) * stats.tstd([0.2, 0.4, 0.6]) / math.sqrt(3)
-    assert s["value"] == pytest.approx(0.4) and s["hi"] - s["value"] == pytest.approx(h) and s["seeds"] == 3
+    assert s.value == pytest.approx(0.4) and s.hi - s.value == pytest.approx(h) and s.units == 3
+    assert s.unit == "seeds" and s.method == "student_t"
     one = seed_interval([0.5])
-    assert one["value"] == 0.5 and math.isnan(one["lo"])
+    assert one.value == 0.5 and math.isnan(one.lo)
+    # one outcome per episode: Wilson over the pooled episodes
     p = pooled_rate([{"k": 3, "n": 10}, {"k": 7, "n": 10}])
     assert (p["k"], p["n"], p["value"]) == (10, 20, 0.5) and 0.29 < p["lo"] < 0.5 < p["hi"] < 0.71
-    lo, hi = pooled_rate([{"k": 1, "n": 40}]), pooled_rate([{"k": 35, "n": 40}])
-    assert separated(lo, hi) and not separated(lo, pooled_rate([{"k": 3, "n": 40}]))
+    assert p["interval_method"] == "wilson" and p["unit"] == "episodes"
+    # step rates: the clusters of every scenario, resampled within their scenario
+    a = {"k": 6, "n": 12, "unit": "episodes", "clusters": [[6, 6], [0, 6]]}
+    b = {"k": 3, "n": 12, "unit": "episodes", "clusters": [[1, 6], [2, 6]]}
+    q = pooled_rate([a, b], ["door", "chair"])
+    assert q["k"] == 9 and q["n"] == 24 and q["interval_method"] == "cluster_bootstrap" and q["units"] == 4
+    assert [c[2] for c in q["clusters"]] == ["door", "door", "chair", "chair"]
 
 
 def test_across_seed_intervals_are_never_narrower_than_the_pooled_counts_and_stay_in_0_1(tmp_path):
@@ -260,7 +267,8 @@ def test_across_seed_intervals_are_never_narrower_than_the_pooled_counts_and_sta
     same = across_seeds([{"k": 0, "n": 8}, {"k": 0, "n": 8}, {"k": 0, "n": 8}])
     assert same["seed"]["lo"] == 0.0 and same["seed"]["hi"] == pytest.approx(same["hi"]) and same["hi"] > 0.1
     wide = across_seeds([{"k": 0, "n": 8}, {"k": 8, "n": 8}])
-    assert wide["seed"]["lo"] == 0.0 and wide["seed"]["hi"] == 1.0 and wide["seed"]["seeds"] == 2
+    assert wide["seed"]["lo"] == 0.0 and wide["seed"]["hi"] == 1.0 and wide["seed"]["units"] == 2
+    assert wide["per_seed"] == [0.0, 1.0]
     assert across_seeds([None, None]) is None
     png = seed_success_bars(
         {"DF": {"Door": same, "Chair": wide}, "AQF": {"Door": wide, "Chair": same}}, "given", tmp_path / "bars.png"
@@ -268,55 +276,161 @@ def test_across_seed_intervals_are_never_narrower_than_the_pooled_counts_and_sta
     assert png.is_file() and png.stat().st_size > 1000
 
 
-def _result(success_k, ood_k, n=8):
+def _clustered(k_per_episode: list[int], steps: int = 10) -> dict:
+    """A step rate of len(k_per_episode) episodes of ``steps`` steps (k events in each)."""
+    k = sum(k_per_episode)
+    n = steps * len(k_per_episode)
+    return {
+        "k": k,
+        "n": n,
+        "value": k / n,
+        "lo": 0.0,
+        "hi": 1.0,
+        "unit": "episodes",
+        "clusters": [[x, steps] for x in k_per_episode],
+    }
+
+
+def _result(success_k, ood_per_episode, n=8, direction=None, probe=None):
     rate = lambda k: {"k": k, "n": n, "value": k / n, "lo": 0.0, "hi": 1.0}  # noqa: E731
     sc = {
         "success": rate(success_k),
-        "instruction_ood": rate(ood_k),
-        "instruction_direction": rate(4),
-        "action_direction": rate(4),
+        "instruction_ood": _clustered(ood_per_episode),
+        "instruction_direction": _clustered(direction or [5] * n),
+        "action_direction": _clustered([5] * n),
+        "endings": {
+            "success": success_k,
+            "stopped_by_instruction": n - success_k,
+            "stopped_still": 0,
+            "timeout": 0,
+            "failed": 0,
+            "with_collision": 1,
+        },
     }
-    probes = {"overall": {"correctness": rate(success_k)}, "families": {}}
+    items = [[x, 8, "directional_control"] for x in (probe or [4] * n)]
+    pr = {"k": sum(c[0] for c in items), "n": 8 * len(items), "unit": "items", "clusters": items}
+    pr["value"] = pr["k"] / pr["n"]
+    probes = {"overall": {"correctness": pr, "correct_collision_free": pr}, "families": {}}
     return {
         "closed_loop": {"generated": {"door_obstacle": sc, "chair_turn_around": sc}, "given": {"door_obstacle": sc}},
         "probes": probes,
     }
 
 
-def test_claims_are_judged_from_our_numbers():
-    nums = study_numbers({"direct_fusion": [_result(0, 40, 40)], "action_qformer": [_result(30, 0, 40)]})
-    assert (
-        nums["action_qformer"]["success_generated"]["k"] == 60
-        and nums["direct_fusion"]["instruction_ood"]["value"] == 1
-    )
-    analyses = [
-        {
-            "distinction": {
-                "direct_fusion/full_update": {"action_repr": {"cosine": 0.99}},
-                "action_qformer/full_update": {"action_repr": {"cosine": 0.98}},
+def _analysis(df_cos, aqf_cos, diff):
+    est = lambda v: {
+        "value": v,
+        "lo": v - 0.01,
+        "hi": v + 0.01,
+        "interval_method": "row_bootstrap",  # noqa: E731
+        "unit": "rows",
+        "units": 64,
+    }
+    return {
+        "estimates": {
+            "runs": {
+                "direct_fusion": {"action_repr_cosine": est(df_cos)},
+                "action_qformer": {"action_repr_cosine": est(aqf_cos)},
             },
-            "rewriting": {
-                "direct_fusion/full_update": {"subspace": {"effective_rank": 40.0}, "group_shares": {"boundary": 0.7}},
-                "action_qformer/full_update": {"subspace": {"effective_rank": 30.0}, "group_shares": {"boundary": 0.8}},
-            },
-        }
-    ]
-    rows = {r["key"]: r for r in C.evaluate_claims(nums, analyses)}
+            "differences": {"action_qformer-direct_fusion": {"action_repr_cosine": diff}},
+            "baselines": {"direct_fusion": {"action_repr_cosine": {"img_repr_cosine": 0.998}}},
+        },
+        "distinction": {},
+        "rewriting": {
+            "direct_fusion/full_update": {"subspace": {"effective_rank": 40.0}, "group_shares": {"boundary": 0.7}},
+            "action_qformer/full_update": {"subspace": {"effective_rank": 30.0}, "group_shares": {"boundary": 0.8}},
+        },
+    }
+
+
+def test_claims_are_judged_by_the_interval_of_the_difference():
+    nums = study_numbers({"direct_fusion": [_result(0, [10] * 40, 40)], "action_qformer": [_result(30, [0] * 40, 40)]})
+    assert nums["action_qformer"]["success_generated"]["k"] == 60
+    assert nums["direct_fusion"]["instruction_ood"]["value"] == 1
+    assert nums["direct_fusion"]["endings_generated"]["stopped_by_instruction"] == 80
+    diff = {"value": -0.1, "lo": -0.15, "hi": -0.05, "interval_method": "row_bootstrap", "unit": "rows", "units": 64}
+    rows = {r["key"]: r for r in C.evaluate_claims(nums, [_analysis(0.5, 0.4, diff)])}
     assert rows["success_generated"]["status"] == C.STATUS_REPRODUCED
+    assert rows["success_generated"]["difference"]["interval_method"] == "newcombe"
     assert rows["instruction_ood"]["status"] == C.STATUS_REPRODUCED
-    assert rows["instruction_direction"]["status"] == C.STATUS_NOT  # equal: no difference
-    assert rows["action_repr_cosine"]["status"] == C.STATUS_DIRECTION_NO_CI  # lower, but one seed, no interval
-    assert rows["effective_rank"]["status"] == C.STATUS_NOT  # opposite sign
-    assert rows["boundary_share"]["status"] == C.STATUS_DIRECTION_NO_CI
+    assert rows["instruction_ood"]["difference"]["interval_method"] == "cluster_bootstrap"
+    assert rows["instruction_direction"]["status"] == C.STATUS_NOT_SEPARATED  # equal: no difference
+    assert rows["action_repr_cosine"]["status"] == C.STATUS_REPRODUCED  # lower, separated over rows
+    # an analysis without estimates (a study from before them) has no interval: not separated
+    assert rows["effective_rank"]["status"] == C.STATUS_NOT_SEPARATED
+    assert rows["effective_rank"]["difference"]["value"] == pytest.approx(-10.0)
     assert rows["success_generated"]["paper"] == {"direct_fusion": 0.188, "action_qformer": 0.563}
     assert C.evaluate_claims({}, [])[0]["status"] == C.STATUS_MISSING
-    close = study_numbers({"direct_fusion": [_result(3, 0, 40)], "action_qformer": [_result(5, 0, 40)]})
-    assert {r["key"]: r for r in C.evaluate_claims(close, [])}["success_generated"]["status"] == C.STATUS_DIRECTION
-    # the paper's reverse with separated intervals is a measured contradiction, not a mere miss
-    reverse = study_numbers({"direct_fusion": [_result(35, 0, 40)], "action_qformer": [_result(5, 0, 40)]})
+    statuses = {r["status"] for r in C.evaluate_claims(nums, [])}
+    assert statuses <= set(C.STATUSES) and not any("direction" in s for s in statuses)
+    # a small positive difference is "not separated", never "same direction"
+    close = study_numbers({"direct_fusion": [_result(3, [0] * 40, 40)], "action_qformer": [_result(5, [0] * 40, 40)]})
+    r = {r["key"]: r for r in C.evaluate_claims(close, [])}["success_generated"]
+    assert r["status"] == C.STATUS_NOT_SEPARATED and r["difference"]["value"] > 0
+    assert C.signed(r["difference"], True).startswith("+5.0 points [")
+    # the paper's reverse with a separated difference is a measured contradiction
+    reverse = study_numbers(
+        {"direct_fusion": [_result(35, [0] * 40, 40)], "action_qformer": [_result(5, [0] * 40, 40)]}
+    )
     assert {r["key"]: r for r in C.evaluate_claims(reverse, [])}["success_generated"]["status"] == C.STATUS_OPPOSITE
-    reverse_close = study_numbers({"direct_fusion": [_result(5, 0, 40)], "action_qformer": [_result(3, 0, 40)]})
-    assert {r["key"]: r for r in C.evaluate_claims(reverse_close, [])}["success_generated"]["status"] == C.STATUS_NOT
+    reverse_close = study_numbers(
+        {"direct_fusion": [_result(5, [0] * 40, 40)], "action_qformer": [_result(3, [0] * 40, 40)]}
+    )
+    rc = {r["key"]: r for r in C.evaluate_claims(reverse_close, [])}["success_generated"]
+    assert rc["status"] == C.STATUS_NOT_SEPARATED and rc["difference"]["value"] < 0
+
+
+def test_clustered_step_rates_are_not_separated_by_their_step_count_alone():
+    """Two models whose direction rates differ by 10 points over 40 x 10 steps: per-step Wilson
+    intervals would not overlap, but the steps come in all-or-nothing episodes, so the cluster
+    bootstrap over 80 episodes does not separate them."""
+    df = _result(0, [0] * 40, 40, direction=[10] * 16 + [0] * 24)  # 40% of steps, 16 of 40 episodes
+    aqf = _result(0, [0] * 40, 40, direction=[10] * 20 + [0] * 20)  # 50%
+    nums = study_numbers({"direct_fusion": [df], "action_qformer": [aqf]})
+    row = {r["key"]: r for r in C.evaluate_claims(nums, [])}["instruction_direction"]
+    from aqf.stats import wilson_interval
+
+    lo_a, hi_a = wilson_interval(320, 800)
+    lo_b, hi_b = wilson_interval(400, 800)
+    assert hi_a < lo_b  # what the study used to call separated
+    assert row["status"] == C.STATUS_NOT_SEPARATED
+    assert row["ours"]["direct_fusion"]["interval_method"] == "cluster_bootstrap"
+    assert row["ours"]["direct_fusion"]["units"] == 80
+
+
+def test_claims_across_seeds_use_the_seed_level_interval():
+    per = lambda k: [_result(k, [0] * 40, 40)]  # noqa: E731
+    nums = study_numbers({"direct_fusion": per(5) + per(7) + per(6), "action_qformer": per(30) + per(33) + per(28)})
+    row = {r["key"]: r for r in C.evaluate_claims(nums, [])}["success_generated"]
+    assert row["ours"]["direct_fusion"]["unit"] == "seeds" and row["difference"]["interval_method"] == "welch_t"
+    assert row["per_seed"]["direct_fusion"] == [5 / 40, 7 / 40, 6 / 40]
+    assert row["status"] == C.STATUS_REPRODUCED
+
+
+def test_claims_json_and_headline_carry_every_claim(tmp_path):
+    from aqf.reproduce.claim_baselines import claim_baselines
+    from aqf.reproduce.report_claims import claims_json, headline_section
+    from aqf.reproduce.report_format import MarkdownDoc
+
+    nums = study_numbers({"direct_fusion": [_result(3, [0] * 40, 40)], "action_qformer": [_result(5, [0] * 40, 40)]})
+    left = {"door_obstacle": {"success": {"k": 0, "n": 40}, "instruction_direction": _clustered([3] * 40)}}
+    base = claim_baselines({"always turn left": {"generated": left}}, None, [_analysis(0.5, 0.4, None)])
+    rows = C.evaluate_claims(nums, [_analysis(0.5, 0.4, None)], base)
+    out = claims_json(rows, nums, [0], "tiny")
+    assert [c["key"] for c in out["claims"]] == list(C.CLAIM_KEYS) and len(out["claims"]) == 8
+    for c in out["claims"]:
+        assert {"value", "lo", "hi", "interval_method", "unit", "status", "baselines"} <= set(c)
+        assert c["status"] in C.STATUSES
+    sg = next(c for c in out["claims"] if c["key"] == "success_generated")
+    assert sg["baselines"][0]["name"] == "always turn left" and sg["baselines"][0]["kind"] == "trivial"
+    cos = next(c for c in out["claims"] if c["key"] == "action_repr_cosine")
+    assert cos["baselines"][0]["value"] == 0.998
+    assert out["rule"].startswith("A claim's verdict") and out["endings"]["direct_fusion"]["generated"]["success"] == 6
+    doc = MarkdownDoc(tmp_path)
+    headline_section(doc, rows, nums, ["## 1. Headline", ""])
+    text = doc.text()
+    assert text.count("\n| ") >= 9 and "same direction" not in text and "Verdict rule" in text
+    assert "always turn left: 0.0%" in text and "stopped short" in text
 
 
 def test_html_embeds_every_figure(tmp_path):

@@ -214,11 +214,15 @@ SPEED_ONLY_KEYS = (
 )
 
 
+# settings that only describe a run (the preset's notes, printed in its report)
+DESCRIPTION_ONLY_KEYS = ("reproduce.notes",)
+
+
 def result_differences(old: dict | None, new: dict | None, defaults: dict, prefix: str = "config") -> list[str]:
     """:func:`config_differences` of two config trees (under ``prefix``) that change a result: a
     field added since ``old`` was recorded, at its schema default (``defaults``: the tree of
-    ``AQFConfig()``), and the :data:`SPEED_ONLY_KEYS` are left out."""
-    speed_only = tuple(f"{prefix}.{k}:" for k in SPEED_ONLY_KEYS)
+    ``AQFConfig()``), and the :data:`SPEED_ONLY_KEYS` and :data:`DESCRIPTION_ONLY_KEYS` are left out."""
+    speed_only = tuple(f"{prefix}.{k}:" for k in SPEED_ONLY_KEYS + DESCRIPTION_ONLY_KEYS)
     return [d for d in config_differences(old, new, prefix, defaults) if not d.startswith(speed_only)]
 
 
@@ -240,6 +244,7 @@ def dump_yaml(cfg: Any) -> str:
 
 __all__ = [
     "SPEED_ONLY_KEYS",
+    "DESCRIPTION_ONLY_KEYS",
     "apply_overrides",
     "config_differences",
     "dump_yaml",

@@ -4,9 +4,10 @@
 
 Copied, with their paths relative to the study root so that report.md's figure links resolve:
 report.md, every local file it links (its PNGs, the data splits' cards), report/policies.json,
-stages.json and study.json (the resolved config and the stage times), each seed's comparison
-tables, analysis.json (without its per-token curves, which are megabytes) and the sweep's
-sweep.json / sweep.md with its plots. PNGs over 150 KB (rollout frames, overlays) are stored with a
+claims.json (every claim with its intervals, verdict and baselines), stages.json and study.json
+(the resolved config and the stage times), each seed's comparison tables, analysis.json
+(without its per-token curves, which are megabytes) and the sweep's sweep.json / sweep.md with its
+plots. PNGs over 150 KB (rollout frames, overlays) are stored with a
 256-colour palette to keep the folder at a few MB. Refuses an unfinished study (no report.md).
 """
 
@@ -62,7 +63,7 @@ def collect(study: Path, out: Path) -> int:
                 for sub in LINK.findall((study / rel).read_text()):
                     if not sub.startswith(("http://", "https://")):
                         total += _copy(study, out, str(Path(rel).parent / sub))
-    for rel in ("report/policies.json", "stages.json", "study.json"):
+    for rel in ("report/policies.json", "claims.json", "stages.json", "study.json"):
         total += _copy(study, out, rel)
     for seed in sorted(study.glob("seed*")):
         s = seed.name

@@ -338,6 +338,11 @@ def analyze(
                 res["attention"][key] = attention_compare(
                     f, ref, len(d_rows), len(d_rows) + len(a_rows), ac.top_fraction
                 )
+        if any(r == "full_update" for _, r in feats):
+            from aqf.analysis.estimates import claim_estimates
+
+            # intervals over the held-out rows for the measures the study's claims read
+            res["estimates"] = claim_estimates(feats, labels, "full_update", REFERENCE, seed=seed)
     finally:
         bar.close()
     from aqf.analysis.report import write_outputs

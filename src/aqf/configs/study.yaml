@@ -77,4 +77,4 @@ reproduce:
     steps: 200
     eval_rows: 256
   notes:
-    - "study is the CPU scale meant to separate the interfaces: 32 episodes per scenario and mode, 3 seeds (intervals across seeds)."
+    - "study is the CPU scale meant to separate the interfaces: 32 episodes per scenario and mode; with reproduce.seeds >= 2 the claims use intervals across seeds (with one seed, intervals at the episode, item or row level only)."

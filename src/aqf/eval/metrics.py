@@ -16,12 +16,17 @@ raw-count twin), each per scenario:
 * **task success** (Habitat rule: the agent stops within the success distance of a goal view
   point), **SPL** and the final **distance to goal**.
 
-Rates come with Wilson 95% score intervals, means with percentile-bootstrap 95% intervals.
+Intervals are at the unit of independence (:mod:`aqf.stats`): task success is one outcome per
+episode (Wilson over episodes); the step rates (instruction direction, OOD, action direction)
+pool correlated control steps, so their intervals come from a cluster bootstrap over episodes,
+and each keeps its per-episode counts (``clusters``: ``[k, n]`` per episode) so that pooled and
+compared rates are resampled the same way. Means over episodes have percentile-bootstrap
+intervals. ``endings`` counts how the episodes ended (success, stopped short by a ``stop``
+instruction or by standing still, time-out, crash), and how many had a collision.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -30,8 +35,7 @@ from aqf.data.grammar import DirectionContext, Instruction, direction, longest_p
 from aqf.data.labeler import compatible_direction
 from aqf.data.semantics import MotionSemantics
 from aqf.sim.world import spl  # noqa: F401  (SPL, as Habitat computes it, lives with the success rule)
-
-Z95 = 1.959963984540054
+from aqf.stats import Z95, cluster_rate_of, wilson_interval, wilson_rate
 
 
 @dataclass(frozen=True)
@@ -60,19 +64,6 @@ class Mean:
 
     def as_dict(self) -> dict:
         return asdict(self)
-
-
-def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion k / n; (nan, nan) when n = 0."""
-    if n < 0 or k < 0 or k > n:
-        raise ValueError(f"need 0 <= k <= n, got k={k}, n={n}")
-    if n == 0:
-        return float("nan"), float("nan")
-    p = k / n
-    den = 1.0 + z * z / n
-    centre = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def rate(k: int, n: int, z: float = Z95) -> Rate:
@@ -148,6 +139,45 @@ def instruction_agrees(
 
 
 # --------------------------------------------------------------------------- aggregation
+ENDINGS = ("success", "stopped_by_instruction", "stopped_still", "timeout", "failed")
+ENDING_TITLES = {
+    "success": "success",
+    "stopped_by_instruction": "stopped short (a 'stop' instruction)",
+    "stopped_still": "stopped short (standing still)",
+    "timeout": "time-out (step or time cap)",
+    "failed": "crashed",
+}
+
+
+def episode_ending(e: dict) -> str:
+    """How one episode ended (:data:`ENDINGS`): a success, a stop away from the goal (by the
+    instruction's ``stop`` or by the still-trajectory rule), the step or time cap, or a crash."""
+    if e.get("failed"):
+        return "failed"
+    if e.get("success"):
+        return "success"
+    if e.get("called_stop") or e.get("end_reason") == "stop":
+        return "stopped_still" if e.get("stop_rule") == "still" else "stopped_by_instruction"
+    return "timeout"
+
+
+def episode_endings(episodes: list[dict]) -> dict:
+    """Counts of :func:`episode_ending` over ``episodes`` plus ``with_collision`` (episodes with at
+    least one collision; collisions do not end an episode)."""
+    out = dict.fromkeys(ENDINGS, 0)
+    for e in episodes:
+        out[episode_ending(e)] += 1
+    out["with_collision"] = sum(int(e.get("collisions", 0)) > 0 for e in episodes)
+    return out
+
+
+def step_rate(steps: list[dict], field: str, seed: int = 0) -> dict:
+    """The rate of ``bool(step[field])`` over control ``steps`` with its cluster-bootstrap interval
+    over episodes (:func:`aqf.stats.cluster_rate`) and the per-episode counts ``clusters``."""
+    est, clusters = cluster_rate_of(steps, "episode_id", lambda s: bool(s[field]), "episodes", seed=seed)
+    return {**est.as_dict(), "clusters": clusters}
+
+
 def scenario_metrics(episodes: list[dict], steps: list[dict], seed: int = 0) -> dict:
     """Closed-loop metrics of one group of episodes (usually one model x scenario x mode).
 
@@ -159,20 +189,18 @@ def scenario_metrics(episodes: list[dict], steps: list[dict], seed: int = 0) -> 
     """
     gen = [s for s in steps if s.get("generated")]
     judged = [s for s in gen if s.get("instruction_direction_correct") is not None]
-    instr_ok = sum(bool(s["instruction_direction_correct"]) for s in judged)
-    ood = sum(bool(s.get("ood")) for s in gen)
     act = [s for s in steps if s.get("action_direction_correct") is not None]
-    act_ok = sum(bool(s["action_direction_correct"]) for s in act)
     done = list(episodes)
     return {
         "episodes": len(done),
         "failed": sum(bool(e.get("failed")) for e in done),
         "control_steps": len(steps),
-        "instruction_direction": rate(instr_ok, len(judged)).as_dict(),
-        "instruction_ood": rate(ood, len(gen)).as_dict(),
-        "action_direction": rate(act_ok, len(act)).as_dict(),
+        "instruction_direction": step_rate(judged, "instruction_direction_correct", seed),
+        "instruction_ood": step_rate(gen, "ood", seed),
+        "action_direction": step_rate(act, "action_direction_correct", seed),
         "collisions": bootstrap_mean([e.get("collisions", 0) for e in done], seed=seed).as_dict(),
-        "success": rate(sum(bool(e.get("success")) for e in done), len(done)).as_dict(),
+        "success": wilson_rate(sum(bool(e.get("success")) for e in done), len(done), "episodes").as_dict(),
+        "endings": episode_endings(done),
         "spl": bootstrap_mean([e.get("spl", 0.0) for e in done], seed=seed + 1).as_dict(),
         "distance_to_goal": bootstrap_mean(
             [

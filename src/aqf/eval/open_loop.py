@@ -40,6 +40,7 @@ def evaluate_open_loop(
     coll = PolicyCollator(builder)
     classes = separation_classes(table, idx)
     templates = row_templates(table, idx)
+    episodes = row_episodes(table, idx)
 
     def batches():
         for s in range(0, n, batch):
@@ -48,7 +49,16 @@ def evaluate_open_loop(
             if progress is not None:
                 progress(len(b["actions"]))
 
-    return {"rows": int(n), **open_loop_scores(model, batches(), seed, mean_chunk, majority, templates)}
+    return {"rows": int(n), **open_loop_scores(model, batches(), seed, mean_chunk, majority, templates, episodes)}
+
+
+def row_episodes(table, idx: list[int]) -> list[str | None]:
+    """The episode each of rows ``idx`` of ``table`` comes from (all None without ``episode_id``):
+    the rows of one episode share its scene and path, so they are one cluster for the intervals."""
+    if "episode_id" not in set(getattr(table, "column_names", ())):
+        return [None] * len(idx)
+    cols = table.select_columns(["episode_id"])
+    return [cols[int(i)]["episode_id"] for i in idx]
 
 
 def row_templates(table, idx: list[int]) -> list[str | None]:
@@ -67,6 +77,7 @@ def open_loop_scores(
     mean_chunk: np.ndarray | None = None,
     majority: str | None = None,
     groups: list[str | None] | None = None,
+    episodes: list[str | None] | None = None,
 ) -> dict:
     """Scores of ``model``'s interface and head on ``batches`` of (parse_pack, actions (B, H, 4),
     action_mask (B, H), separation classes): the representative (medoid) of ``num_samples``
@@ -78,12 +89,15 @@ def open_loop_scores(
     labels): the left-right separation at Action (the medoid), Action Repr., Instr. Repr. and Img.
     Repr. (:func:`left_right_separation_report`). ``groups``, one label per row in batch order
     (e.g. the label template), adds ``direction_agreement_by_template``: rows with motion and
-    agreement per label. The sampling noise comes from ``seed``."""
+    agreement per label. ``episodes``, the source episode of each row in batch order, adds
+    ``direction_agreement_clusters`` and ``majority_direction_baseline_clusters``: ``[k, n]`` per
+    episode, for intervals over episodes. The sampling noise comes from ``seed``."""
     gen = torch.Generator().manual_seed(int(seed))
     ade, fde, min_ade, agree, base, base_dir, counted = [], [], [], [], [], [], 0
     levels: dict[str, list[np.ndarray]] = {lv: [] for lv in SEPARATION_LEVELS}
     classes: list[str | None] = []
     by_group: dict[str, list[bool]] = {}
+    by_episode: dict[str, list[int]] = {}  # episode -> [agree, majority agrees, rows]
     row = -1
     for pack, gt, mask, cls in batches:
         iface = model.interface(pack)
@@ -108,6 +122,9 @@ def open_loop_scores(
             if groups is not None and groups[row] is not None:
                 by_group.setdefault(groups[row], []).append(agree[-1])
             base_dir.append(truth == majority)
+            if episodes is not None and episodes[row] is not None:
+                c = by_episode.setdefault(episodes[row], [0, 0, 0])
+                c[0], c[1], c[2] = c[0] + bool(agree[-1]), c[1] + bool(base_dir[-1]), c[2] + 1
             if mean_chunk is not None:
                 base.append(np.linalg.norm(mean_chunk[:, :2] - gt[k, :, :2].numpy(), axis=-1)[m].mean())
     res = {
@@ -130,6 +147,10 @@ def open_loop_scores(
         if majority is not None:
             res["majority_direction"] = majority
             res["majority_direction_baseline_agreement"] = float(np.mean(base_dir))
+    if by_episode:
+        res["direction_agreement_clusters"] = [[c[0], c[2]] for c in by_episode.values()]
+        if majority is not None:
+            res["majority_direction_baseline_clusters"] = [[c[1], c[2]] for c in by_episode.values()]
     if by_group:
         res["direction_agreement_by_template"] = {
             g: {"rows": len(v), "direction_agreement": float(np.mean(v))} for g, v in sorted(by_group.items())

@@ -23,14 +23,28 @@ LEVEL_NAMES = {
 }
 
 
-def _interval(fraction: float | None, n: int) -> dict | None:
-    """``fraction`` of ``n`` rows as k / n with its Wilson interval (the file keeps the key ``rate``)."""
-    from aqf.eval.metrics import rate
+def _interval(fraction: float | None, n: int, clusters: list | None = None) -> dict | None:
+    """``fraction`` of ``n`` rows as k / n with its interval (the file keeps the key ``rate``): the
+    cluster bootstrap over the rows' source episodes when ``clusters`` (``[k, n]`` per episode) is
+    given, else Wilson over rows."""
+    from aqf.stats import cluster_rate, wilson_rate
 
     if fraction is None or not n:
         return None
-    r = rate(int(round(fraction * n)), n)
-    return {"k": r.k, "n": r.n, "rate": r.value, "lo": r.lo, "hi": r.hi}
+    if clusters:
+        e = cluster_rate([c[0] for c in clusters], [c[1] for c in clusters], "episodes")
+    else:
+        e = wilson_rate(int(round(fraction * n)), n, "rows")
+    return {
+        "k": e.k,
+        "n": e.n,
+        "rate": e.value,
+        "lo": e.lo,
+        "hi": e.hi,
+        "interval_method": e.method,
+        "unit": e.unit,
+        "units": e.units,
+    }
 
 
 def _training_table(lp, train_data: str | None, cfg):
@@ -118,8 +132,12 @@ def open_loop_report(
             progress=bar.update,
         )
     motion = int(res.get("rows_with_motion", 0))
-    res["direction_agreement_interval"] = _interval(res.get("direction_agreement"), motion)
-    res["majority_direction_baseline_interval"] = _interval(res.get("majority_direction_baseline_agreement"), motion)
+    res["direction_agreement_interval"] = _interval(
+        res.get("direction_agreement"), motion, res.get("direction_agreement_clusters")
+    )
+    res["majority_direction_baseline_interval"] = _interval(
+        res.get("majority_direction_baseline_agreement"), motion, res.get("majority_direction_baseline_clusters")
+    )
     report = {
         "identity": identity,
         "model": name,

@@ -91,20 +91,29 @@ def probe_baselines(
     step_m: float = 0.25,
     side_bearing_deg: float = SIDE_WORD_BEARING_DEG,
 ) -> dict:
-    """``{family: {"rates": {baseline: Rate dict}, "best_blind": name}}`` over ``items``
+    """``{family: {"rates": {baseline: Rate dict}, "rates_collision_free": {...}, "best_blind": name,
+    "best_blind_collision_free": name}}`` over ``items`` (``rates_collision_free``: correct and
+    entering no forbidden region, the probes' strict score)
     (:func:`aqf.eval.probes.probe_items`), each chunk scored by :func:`aqf.eval.probes.score_sample`;
     ``best_blind`` names the best instruction-blind baseline (``motion``: the direction thresholds;
     ``step_m``: metres per chunk step; ``side_bearing_deg``: ``side_word_line``'s bearing)."""
-    hits: dict[str, dict[str, list[bool]]] = {}
+    hits: dict[str, dict[str, list[tuple[bool, bool]]]] = {}
     for it in items:
         fam = hits.setdefault(it.family, {})
         for name, chunks in baseline_chunks(it, horizon, step_m, motion, side_bearing_deg).items():
-            fam.setdefault(name, []).extend(score_sample(it, c, pcfg, motion)["correct"] for c in chunks)
+            scores = [score_sample(it, c, pcfg, motion) for c in chunks]
+            fam.setdefault(name, []).extend((s["correct"], s["correct"] and not s["collision"]) for s in scores)
     out: dict = {}
     for fam, by_name in hits.items():
-        rates = {n: rate(sum(v), len(v)).as_dict() for n, v in by_name.items()}
+        rates = {n: rate(sum(c for c, _ in v), len(v)).as_dict() for n, v in by_name.items()}
+        free = {n: rate(sum(f for _, f in v), len(v)).as_dict() for n, v in by_name.items()}
         blind = [n for n in BLIND if n in rates]
-        out[fam] = {"rates": rates, "best_blind": max(blind, key=lambda n: rates[n]["value"])}
+        out[fam] = {
+            "rates": rates,
+            "rates_collision_free": free,
+            "best_blind": max(blind, key=lambda n: rates[n]["value"]),
+            "best_blind_collision_free": max(blind, key=lambda n: free[n]["value"]),
+        }
     return out
 
 

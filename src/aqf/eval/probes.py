@@ -39,13 +39,14 @@ from aqf.data.tasks import task_text
 from aqf.errors import check_choice
 from aqf.eval import probe_rules as rules
 from aqf.eval.configuration_eval import ProbeConfig
-from aqf.eval.metrics import bootstrap_mean, rate
+from aqf.eval.metrics import bootstrap_mean
 from aqf.model.decision import Agent, Observation
 from aqf.sim.configuration_sim import SimConfig
 from aqf.sim.domains import get_domain
 from aqf.sim.probes import build_probe
 from aqf.sim.robot import Pose, world_to_local
 from aqf.sim.scene import SceneSpec
+from aqf.stats import cluster_rate, wilson_rate
 
 FAMILIES = {
     "directional_control": "bifurcation",
@@ -273,19 +274,60 @@ def run_probes(
     return ProbeResult(samples, records)
 
 
+def probe_item_key(sample: dict) -> tuple:
+    """The image-instruction item a sample belongs to (the probe's unit of independence: its
+    ``num_samples`` samples share the frame, the instruction and the sampling noise's seed)."""
+    return (
+        sample["family"],
+        sample["domain"],
+        sample["scene"],
+        sample["view"],
+        sample["instruction"],
+        repr(sample["target"]),
+    )
+
+
+def _item_rate(rows: list[dict], event: Callable[[dict], bool], seed: int, stratified: bool) -> dict:
+    """Rate of ``event`` over the samples of ``rows`` with the bootstrap interval over items
+    (within families when ``stratified``), and the per-item counts ``clusters``."""
+    counts: dict = {}
+    for r in rows:
+        c = counts.setdefault(probe_item_key(r), [0, 0, r["family"]])
+        c[0] += bool(event(r))
+        c[1] += 1
+    cl = list(counts.values())
+    est = cluster_rate(
+        [c[0] for c in cl], [c[1] for c in cl], "items", strata=[c[2] for c in cl] if stratified else None, seed=seed
+    )
+    return {**est.as_dict(), "clusters": cl}
+
+
+def correct_and_collision_free(sample: dict) -> bool:
+    """The probe's strict score: the sample meets its family's rule and enters no forbidden region."""
+    return bool(sample["correct"]) and not bool(sample["collision"])
+
+
 def probe_metrics(samples: list[dict], seed: int = 0) -> dict:
     """Per family and overall (the paper's three families pooled, :data:`PAPER_FAMILIES`):
-    correctness and collision rates over all samples (Wilson), the representative samples'
-    correctness, and mean quality (bootstrap); also per domain."""
+    correctness, collision and correct-and-collision-free rates over all samples with their
+    bootstrap intervals over image-instruction items (:func:`probe_item_key`; the 8 samples of an
+    item are not independent; stratified by family where families are pooled), the representative
+    (medoid) samples' rates (one per item: Wilson over items), and mean quality (bootstrap over
+    samples); also per domain."""
 
     def block(rows: list[dict]) -> dict:
         rep = [r for r in rows if r["representative"]]
+        strat = len({r["family"] for r in rows}) > 1
         return {
             "samples": len(rows),
             "pairs": len(rep),
-            "correctness": rate(sum(r["correct"] for r in rows), len(rows)).as_dict(),
-            "representative_correctness": rate(sum(r["correct"] for r in rep), len(rep)).as_dict(),
-            "collision": rate(sum(r["collision"] for r in rows), len(rows)).as_dict(),
+            "correctness": _item_rate(rows, lambda r: r["correct"], seed, strat),
+            "correct_collision_free": _item_rate(rows, correct_and_collision_free, seed, strat),
+            "representative_correctness": wilson_rate(sum(r["correct"] for r in rep), len(rep), "items").as_dict(),
+            "representative_correct_collision_free": wilson_rate(
+                sum(correct_and_collision_free(r) for r in rep), len(rep), "items"
+            ).as_dict(),
+            "collision": _item_rate(rows, lambda r: r["collision"], seed, strat),
             "quality": bootstrap_mean([r["quality"] for r in rows], seed=seed).as_dict(),
         }
 

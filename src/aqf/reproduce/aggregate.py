@@ -1,88 +1,107 @@
 """Numbers of a study pooled over scenarios and seeds (pure functions over results dicts).
 
-Two intervals are kept for every pooled rate: the Wilson 95% interval of the pooled counts (it
-knows the episode-level noise only) and, with two or more seeds, the Student-t 95% interval of the
-per-seed rates (it also knows the training-seed noise), never narrower than the Wilson one. The
-claims use the seed interval when there is one.
+Every pooled rate keeps the interval of its unit of independence (:mod:`aqf.stats`): task
+success is Wilson over episodes; a step rate (instruction direction, OOD, action direction) is
+the cluster bootstrap over episodes, resampled within scenarios (each scenario has a fixed number
+of episodes by design); probe rates are the bootstrap over image-instruction items within
+families. With two or more seeds a rate also carries ``seed``: the Student-t interval of its
+per-seed values, the interval the claims then use. Pooled rates keep their ``clusters``
+(``[k, n, stratum]``) so that a comparison of two models resamples the same units.
 """
 
 from __future__ import annotations
 
 import math
 
-import numpy as np
-
-from aqf.eval.metrics import wilson_interval
 from aqf.eval.probes import FAMILIES as PROBE_FAMILIES
+from aqf.stats import cluster_rate, seed_interval, wilson_rate
+
+__all__ = [
+    "seed_interval",
+    "pooled_rate",
+    "closed_loop_rate",
+    "probe_rate",
+    "across_seeds",
+    "study_numbers",
+    "per_scenario_success",
+]
 
 
-def seed_interval(values: list[float]) -> dict:
-    """Mean and Student-t 95% interval of per-seed values (NaN interval for a single seed)."""
-    v = np.asarray([x for x in values if x is not None and not math.isnan(x)], dtype=np.float64)
-    if len(v) == 0:
-        return {"value": float("nan"), "lo": float("nan"), "hi": float("nan"), "seeds": 0}
-    m = float(v.mean())
-    if len(v) < 2:
-        return {"value": m, "lo": float("nan"), "hi": float("nan"), "seeds": 1}
-    from scipy.stats import t
-
-    h = float(t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / math.sqrt(len(v)))
-    return {"value": m, "lo": m - h, "hi": m + h, "seeds": int(len(v))}
-
-
-def pooled_rate(parts: list[dict]) -> dict:
-    """Sums ``{"k", "n"}`` rates into one with its Wilson interval."""
+def pooled_rate(parts: list[dict], strata: list | None = None, seed: int = 0) -> dict:
+    """Pools rates (dicts with ``k``, ``n`` and, for clustered rates, ``clusters``). Clustered
+    parts pool their clusters (part ``i``'s stratum is ``strata[i]``, or the clusters' own third
+    entry); parts without clusters (one outcome per unit) pool their counts into a Wilson rate over
+    the unit they name (episodes by default)."""
+    if not parts:
+        raise ValueError("pooled_rate needs at least one part")
+    if all("clusters" in p for p in parts):
+        clusters = []
+        for i, p in enumerate(parts):
+            tag = None if strata is None else strata[i]
+            for c in p["clusters"]:
+                own = c[2] if len(c) > 2 else None
+                clusters.append([int(c[0]), int(c[1]), _stratum(tag, own)])
+        unit = parts[0].get("unit", "episodes")
+        est = cluster_rate(
+            [c[0] for c in clusters], [c[1] for c in clusters], unit, [c[2] for c in clusters], seed=seed
+        )
+        return {**est.as_dict(), "clusters": clusters}
     k = int(sum(p["k"] for p in parts))
     n = int(sum(p["n"] for p in parts))
-    lo, hi = wilson_interval(k, n)
-    return {"k": k, "n": n, "value": k / n if n else float("nan"), "lo": lo, "hi": hi}
+    return wilson_rate(k, n, parts[0].get("unit", "episodes")).as_dict()
+
+
+def _stratum(tag, own):
+    if tag is None:
+        return own
+    return tag if own is None else f"{tag}/{own}"
 
 
 def closed_loop_rate(result: dict, mode: str, metric: str) -> dict | None:
-    """``metric`` ("success", "instruction_ood", ...) pooled over the scenarios of one result."""
+    """``metric`` ("success", "instruction_ood", ...) pooled over the scenarios of one result
+    (clustered rates resampled within scenarios)."""
     cl = result.get("closed_loop", {}).get(mode, {})
-    parts = [m[metric] for m in cl.values() if metric in m]
-    return pooled_rate(parts) if parts else None
+    items = [(sc, m[metric]) for sc, m in cl.items() if metric in m]
+    return pooled_rate([p for _, p in items], [sc for sc, _ in items]) if items else None
 
 
-def probe_rate(result: dict, family: str | None = None) -> dict | None:
+def probe_rate(result: dict, family: str | None = None, measure: str = "correctness") -> dict | None:
+    """A probe rate of one result: ``measure`` ("correctness", "correct_collision_free") of the
+    paper's three families pooled, or of one ``family``."""
     pr = result.get("probes")
     if not pr:
         return None
-    return pr["overall"]["correctness"] if family is None else pr["families"].get(family, {}).get("correctness")
+    block = pr["overall"] if family is None else pr["families"].get(family, {})
+    return block.get(measure)
 
 
 def across_seeds(per_seed: list[dict | None]) -> dict | None:
-    """Pooled counts over seeds (Wilson) plus the across-seed interval of the per-seed rates.
-
-    The across-seed interval is the Student-t one widened to the pooled Wilson interval where that
-    is wider (seeds that happen to agree, e.g. all 0/8, would otherwise give a zero-width
-    interval), and clipped to [0, 1]."""
+    """The seeds' rates pooled (their units pooled, strata kept apart per seed) plus, with two or
+    more seeds, ``seed``: the Student-t interval of the per-seed rates (unit: seeds), widened to
+    the pooled interval where that is wider."""
     parts = [p for p in per_seed if p]
     if not parts:
         return None
-    out = pooled_rate(parts)
-    s = seed_interval([p["k"] / p["n"] for p in parts if p["n"]])
-    if s["seeds"] >= 2 and not math.isnan(out["lo"]):
-        s["lo"] = max(0.0, min(s["lo"], out["lo"]))
-        s["hi"] = min(1.0, max(s["hi"], out["hi"]))
-    out["seed"] = s
+    out = pooled_rate(parts, [f"seed{i}" for i in range(len(parts))] if len(parts) > 1 else None)
+    values = [p.get("value", p["k"] / p["n"] if p["n"] else math.nan) for p in parts]
+    out["per_seed"] = values
+    s = seed_interval(values)
+    if s.units >= 2:
+        seed = s.as_dict()
+        if not math.isnan(out["lo"]):
+            # never narrower than the pooled units' interval (seeds that happen to agree, e.g. all
+            # 0/8, would give a zero-width Student-t interval), and within [0, 1]
+            seed["lo"] = max(0.0, min(seed["lo"], out["lo"]))
+            seed["hi"] = min(1.0, max(seed["hi"], out["hi"]))
+        out["seed"] = seed
     return out
-
-
-def separated(a: dict, b: dict) -> bool:
-    """Whether two rates' 95% intervals (the seed interval when both have one) do not overlap."""
-    ia = a.get("seed") if a.get("seed", {}).get("seeds", 0) >= 2 else a
-    ib = b.get("seed") if b.get("seed", {}).get("seeds", 0) >= 2 else b
-    if any(math.isnan(x) for x in (ia["lo"], ia["hi"], ib["lo"], ib["hi"])):
-        return False
-    return ia["hi"] < ib["lo"] or ib["hi"] < ia["lo"]
 
 
 def study_numbers(results: dict[str, list[dict]]) -> dict:
     """``results``: model key ("direct_fusion", "action_qformer", ablation names) -> per-seed
     evaluation results. Returns per model the pooled closed-loop success (generated / given),
-    instruction OOD and direction (generated), action direction, and probe correctness."""
+    instruction OOD and direction (generated), action direction, probe correctness and
+    correct-and-collision-free probe rates, and how the episodes ended."""
     out: dict[str, dict] = {}
     for name, per_seed in results.items():
         row = {}
@@ -91,15 +110,35 @@ def study_numbers(results: dict[str, list[dict]]) -> dict:
             row[f"action_direction_{mode}"] = across_seeds(
                 [closed_loop_rate(r, mode, "action_direction") for r in per_seed]
             )
+            row[f"endings_{mode}"] = episode_endings(per_seed, mode)
         row["instruction_ood"] = across_seeds([closed_loop_rate(r, "generated", "instruction_ood") for r in per_seed])
         row["instruction_direction"] = across_seeds(
             [closed_loop_rate(r, "generated", "instruction_direction") for r in per_seed]
         )
         row["probe_correctness"] = across_seeds([probe_rate(r) for r in per_seed])
+        row["probe_correct_collision_free"] = across_seeds(
+            [probe_rate(r, measure="correct_collision_free") for r in per_seed]
+        )
         for fam in PROBE_FAMILIES:
             row[f"probe_{fam}"] = across_seeds([probe_rate(r, fam) for r in per_seed])
+            row[f"probe_{fam}_collision_free"] = across_seeds(
+                [probe_rate(r, fam, "correct_collision_free") for r in per_seed]
+            )
         out[name] = row
     return out
+
+
+def episode_endings(per_seed: list[dict], mode: str) -> dict | None:
+    """How the episodes of ``mode`` ended, summed over scenarios and seeds (None for results that
+    predate the ``endings`` counts)."""
+    total: dict[str, int] = {}
+    for r in per_seed:
+        for m in r.get("closed_loop", {}).get(mode, {}).values():
+            if "endings" not in m:
+                return None
+            for k, v in m["endings"].items():
+                total[k] = total.get(k, 0) + int(v)
+    return total or None
 
 
 def per_scenario_success(results: list[dict], mode: str) -> dict[str, dict]:
@@ -109,15 +148,3 @@ def per_scenario_success(results: list[dict], mode: str) -> dict[str, dict]:
         for sc, m in r.get("closed_loop", {}).get(mode, {}).items():
             scen.setdefault(sc, []).append(m["success"])
     return {sc: across_seeds(v) for sc, v in scen.items()}
-
-
-__all__ = [
-    "seed_interval",
-    "pooled_rate",
-    "closed_loop_rate",
-    "probe_rate",
-    "across_seeds",
-    "separated",
-    "study_numbers",
-    "per_scenario_success",
-]

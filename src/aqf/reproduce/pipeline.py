@@ -234,6 +234,8 @@ def plan(study: Study) -> list[Stage]:
         vc = bcfg.train.vision
         vision = vc.steps_for(cfg.backbone.source)
         frames = (vc.scenes + 2 * vc.eval_scenes) * vc.views_per_scene if vision else 0
+        train_frames = vc.scenes * vc.views_per_scene
+        domains = " + ".join(vc.domains)
         if vision:
             # phase 1 renders its own frames (no data split), so it runs beside the data stages
             # under --jobs; the backbone stage then reuses its finished folder. Measured on the
@@ -243,7 +245,8 @@ def plan(study: Study) -> list[Stage]:
                 0,
                 Stage(
                     "vision",
-                    f"pretrain the vision tower ({vision} steps on {frames} rendered frames)",
+                    f"pretrain the vision tower ({vision} steps on {train_frames} rendered {domains} frames, "
+                    f"{frames - train_frames} held out)",
                     _vision_stage(study),
                     0.53 * vision + 0.009 * frames + 10,
                     needs=(),

@@ -18,7 +18,6 @@ from aqf.reproduce.report_format import (
     MODEL_KEYS,
     SECTIONS,
     MarkdownDoc,
-    format_paper,
     format_value,
     json_or_none,
     render_html,
@@ -88,44 +87,55 @@ def _competence(doc: MarkdownDoc, numbers_state: tuple[dict, dict]) -> None:
     )
 
 
-def _headline(doc: MarkdownDoc, rows: list[dict], study: Study) -> None:
-    doc.add(
-        f"## 1. {SECTIONS[0]}",
-        "",
-        "Paper values are the paper's (Qwen2.5-VL-3B, Habitat training, real-robot closed loop); ours are this "
-        f"study's (preset `{study.cfg.preset}`, MuJoCo, tiny in-project backbone; see DESIGN.md). Rates are pooled "
-        "over the four scenarios with a Wilson 95% interval"
-        + (" or, marked *(seeds)*, the Student-t 95% interval across seeds" if len(study.seeds) > 1 else "")
-        + ". A claim counts as reproduced only when our difference has the paper's sign and the intervals do not "
-        "overlap.",
-        "",
-        _visual_sources(study),
-        "",
-    )
-    table = [
+def _headline(doc: MarkdownDoc, rows: list[dict], numbers: dict, study: Study) -> None:
+    from aqf.reproduce.report_claims import headline_section
+
+    seeds = len(study.seeds)
+    headline_section(
+        doc,
+        rows,
+        numbers,
         [
-            r["statement"],
-            r["metric"],
-            format_paper(r["paper"]["direct_fusion"], r["percent"]),
-            format_paper(r["paper"]["action_qformer"], r["percent"]),
-            format_value(r["ours"]["direct_fusion"], r["percent"]),
-            format_value(r["ours"]["action_qformer"], r["percent"]),
-            f"**{r['status']}**",
-        ]
-        for r in rows
-    ]
-    doc.add(markdown_table(["Claim", "Metric", "Paper DF", "Paper AQF", "Ours DF", "Ours AQF", "Status"], table), "")
-    by = {s: [r for r in rows if r["status"] == s] for s in C.STATUSES}
-    names = lambda rs: "; ".join(r["metric"] for r in rs) or "none"  # noqa: E731
-    doc.add(
-        f"**Plain statement.** At the `{study.cfg.preset}` scale, reproduced (paper's direction, separated "
-        f"intervals): {names(by[C.STATUS_REPRODUCED])}. Same direction but not separated: "
-        f"{names(by[C.STATUS_DIRECTION])}. Same direction, without an interval to test: "
-        f"{names(by[C.STATUS_DIRECTION_NO_CI])}. Not reproduced: {names(by[C.STATUS_NOT])}. Opposite (the "
-        f"paper's reverse, separated intervals): {names(by[C.STATUS_OPPOSITE])}."
-        + (f" Not measured: {names(by[C.STATUS_MISSING])}." if by[C.STATUS_MISSING] else ""),
-        "",
+            f"## 1. {SECTIONS[0]}",
+            "",
+            "Paper values are the paper's (Qwen2.5-VL-3B, Habitat training, real-robot closed loop); ours are "
+            f"this study's (preset `{study.cfg.preset}`, MuJoCo, tiny in-project backbone; see DESIGN.md), "
+            f"{seeds} training seed{'s' if seeds > 1 else ''}, pooled over the four scenarios. Every interval is "
+            "at its unit of independence (listed under the table)"
+            + (
+                ", across seeds where there are two or more"
+                if seeds > 1
+                else "; with one seed there is no "
+                "seed-level interval, so training-seed noise is not in any interval below"
+            )
+            + ".",
+            "",
+            _visual_sources(study),
+            "",
+        ],
     )
+
+
+def study_claims(
+    study: Study, results: dict[str, list[dict]] | None = None, analyses: list[dict] | None = None
+) -> tuple[list[dict], dict]:
+    """(claim rows of :func:`aqf.reproduce.claims.evaluate_claims`, :func:`study_numbers`) of a
+    study, with the baselines measured on the same episodes, items and rows."""
+    from aqf.eval.results import collect_results
+    from aqf.reproduce.claim_baselines import claim_baselines
+
+    results = _results(study) if results is None else results
+    if analyses is None:
+        analyses = [a for a in (json_or_none(study.analysis_dir(s) / "analysis.json") for s in study.seeds) if a]
+    numbers = study_numbers(results)
+    base_runs = [collect_results(d) for d in study.baseline_runs()]
+    cl_base = base_runs[0].get("baselines", {}) if base_runs else {}
+    probe_base = next(
+        (r["probes"]["baselines"] for rs in results.values() for r in rs if (r.get("probes") or {}).get("baselines")),
+        None,
+    )
+    rows = C.evaluate_claims(numbers, analyses, claim_baselines(cl_base, probe_base, analyses))
+    return rows, numbers
 
 
 def _training(doc: MarkdownDoc, study: Study, fig_dir: Path, policies: dict) -> None:
@@ -172,7 +182,8 @@ def _training(doc: MarkdownDoc, study: Study, fig_dir: Path, policies: dict) -> 
     )
     if sep_rows:
         doc.add(
-            "Left vs right on the same held-out rows (labels: explicit sided motion instructions, given): the "
+            "Left vs right on the same held-out val rows (labels: explicit sided motion instructions, given; "
+            "the headline's cosine at Action Repr. is the analysis split's, section 7, a different row set): the "
             'paper\'s class-mean cosine, the cosine centred on the "move forward" rows (-1: opposite '
             "directions away from straight) and a cross-validated linear probe (chance 50%).",
             "",
@@ -238,7 +249,9 @@ def _closed_loop(doc: MarkdownDoc, study: Study, results: dict[str, list[dict]],
     t = closed_loop_tables(first + [collect_results(d) for d in study.baseline_runs()])
     doc.add(
         f"Seed {study.seeds[0]}, {first[0].get('episodes_per_scenario')} episodes per scenario, "
-        f"{first[0].get('domain')} domain. Rates with Wilson 95% intervals, means with bootstrap intervals.",
+        f"{first[0].get('domain')} domain. 95% intervals: task success Wilson over episodes; instruction "
+        "direction, OOD and action direction (rates over correlated control steps) a cluster bootstrap over "
+        "episodes; means a bootstrap over episodes.",
         "",
         t["percent"],
         "",
@@ -305,6 +318,13 @@ def _probes(doc: MarkdownDoc, study: Study, results: dict[str, list[dict]]) -> N
     doc.add(f"## 6. {SECTIONS[5]}", "")
     first = [v[0] for v in results.values() if v]
     pt = probe_table(first)
+    if pt:
+        doc.add(
+            "Every image-instruction item is sampled 8 times; rates are over all samples, with 95% intervals "
+            "from a bootstrap over items (the samples of one item are not independent). *Correct and "
+            "collision-free* also requires that the sample enters no forbidden region.",
+            "",
+        )
     doc.add(pt or "No probe results.", "")
     s0 = study.seeds[0]
     for spec in study.evaluated()[:2]:
@@ -387,7 +407,7 @@ def build_markdown(study: Study, policies: dict | None = None) -> str:
     fig_dir = study.root / "report" / "figures"
     results = _results(study)
     analyses = [a for a in (json_or_none(study.analysis_dir(s) / "analysis.json") for s in study.seeds) if a]
-    rows = C.evaluate_claims(study_numbers(results), analyses)
+    rows, numbers = study_claims(study, results, analyses)
     doc = MarkdownDoc(study.root)
     from aqf.model.checkpoint import code_version
 
@@ -400,7 +420,7 @@ def build_markdown(study: Study, policies: dict | None = None) -> str:
         f"This report was produced by the **{study.cfg.preset}** preset; its scale is stated in *Setup*.",
         "",
     )
-    _headline(doc, rows, study)
+    _headline(doc, rows, numbers, study)
     _competence(doc, numbers_state=(policies, state))
     setup_section(doc, study, state)
     backbone_section(doc, study)
@@ -416,17 +436,20 @@ def build_markdown(study: Study, policies: dict | None = None) -> str:
 
 def write_report(study: Study) -> dict[str, Path]:
     from aqf.io import atomic_write_json
+    from aqf.reproduce.report_claims import claims_json
     from aqf.reproduce.report_policies import policy_numbers
 
     numbers = policy_numbers(study)
     policies = atomic_write_json(study.root / "report" / "policies.json", numbers)
+    rows, study_nums = study_claims(study)
+    claims = atomic_write_json(study.root / "claims.json", claims_json(rows, study_nums, study.seeds, study.cfg.preset))
     md_text = build_markdown(study, numbers)
     md = atomic_write_text(study.root / "report.md", md_text)
     page = atomic_write_text(
         study.root / "report.html",
         render_html(md_text, study.root, f"Action QFormer reproduction ({study.cfg.preset})"),
     )
-    return {"markdown": md, "html": page, "policies": policies}
+    return {"markdown": md, "html": page, "policies": policies, "claims": claims}
 
 
-__all__ = ["SECTIONS", "build_markdown", "render_html", "summary_numbers", "write_report"]
+__all__ = ["SECTIONS", "build_markdown", "render_html", "study_claims", "summary_numbers", "write_report"]

@@ -76,7 +76,7 @@ def seed_success_bars(per_model: dict[str, dict[str, dict]], mode: str, path: Pa
         vals, lo, hi = [], [], []
         for sc in scen:
             r = per_model[m].get(sc)
-            s = r["seed"] if r and r["seed"]["seeds"] >= 2 else r
+            s = (r.get("seed") or r) if r else r
             v = 100 * (s["value"] if s else math.nan)
             vals.append(v)
             lo.append(v - 100 * s["lo"] if s and not math.isnan(s["lo"]) else 0)

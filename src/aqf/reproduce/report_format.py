@@ -40,7 +40,7 @@ def format_value(x: dict | None, percent: bool) -> str:
     if x is None:
         return "–"
     if percent:
-        s = x.get("seed") if x.get("seed", {}).get("seeds", 0) >= 2 else x
+        s = x.get("seed") or x  # the across-seed interval where there are two seeds or more
         base = f"{100 * x['value']:.1f}%"
         if s.get("lo") is None or s["lo"] != s["lo"]:
             return base

@@ -85,11 +85,24 @@ def policy_entry(study: Study, seed: int, spec: RunSpec, state: dict | None = No
         entry["probes"] = {f: v["correctness"]["value"] for f, v in fams.items()}
         entry["probes"]["all"] = pr["overall"]["correctness"]["value"]
         entry["probe_intervals"] = {f: v["correctness"] for f, v in fams.items()}
+        entry["probes_collision_free"] = {
+            f: v["correct_collision_free"]["value"] for f, v in fams.items() if "correct_collision_free" in v
+        }
+        if "correct_collision_free" in pr["overall"]:
+            entry["probes_collision_free"]["all"] = pr["overall"]["correct_collision_free"]["value"]
         if pr.get("baselines"):  # the best instruction-blind chunk per family (aqf.eval.probe_baselines)
             entry["probe_blind_baselines"] = {
                 f: {"baseline": b["best_blind"], "correctness": b["rates"][b["best_blind"]]["value"]}
                 for f, b in pr["baselines"].items()
             }
+            # the frame-blind line at the side word (object located): what the words alone meet
+            words = {
+                f: b["rates"]["side_word_line"]["value"]
+                for f, b in pr["baselines"].items()
+                if "side_word_line" in b["rates"]
+            }
+            if words:
+                entry["probe_words_only_baselines"] = words
     return entry
 
 
@@ -175,10 +188,14 @@ def _interval(iv: dict | None) -> str:
     return f"{100 * iv['rate']:.1f}% [{100 * iv['lo']:.1f}, {100 * iv['hi']:.1f}]"
 
 
-def _with_blind(probes: dict, blind: dict, family: str) -> str:
-    """A probe family's correctness, with the best instruction-blind baseline's in brackets."""
+def _with_blind(probes: dict, blind: dict, family: str, words: dict | None = None) -> str:
+    """A probe family's correctness, with the best instruction-blind baseline's in brackets (and,
+    where the words alone name the target, the frame-blind line at the side word)."""
     b = blind.get(family)
-    return _pct(probes.get(family)) + ("" if not b else f" (blind {_pct(b['correctness'])})")
+    w = (words or {}).get(family)
+    tail = [f"blind {_pct(b['correctness'])}"] if b else []
+    tail += [f"words only {_pct(w)}"] if w is not None else []
+    return _pct(probes.get(family)) + (f" ({', '.join(tail)})" if tail else "")
 
 
 def policy_rows(numbers: dict) -> list[list[str]]:
@@ -200,7 +217,7 @@ def policy_rows(numbers: dict) -> list[list[str]]:
                 "–" if cos is None else f"{cos:.3f}",
                 _with_blind(pr, blind, "directional_control"),
                 _with_blind(pr, blind, "object_grounding"),
-                _with_blind(pr, blind, "object_located"),
+                _with_blind(pr, blind, "object_located", e.get("probe_words_only_baselines")),
             ]
         )
     return rows

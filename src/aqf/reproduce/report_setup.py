@@ -34,7 +34,13 @@ def setup_section(doc: MarkdownDoc, study: Study, state: dict) -> None:
         "",
         f"- **Preset**: `{cfg.preset}`"
         + (f" with overrides `{' '.join(study.overrides)}`" if study.overrides else "")
-        + f"; seeds {study.seeds}; "
+        + f"; seeds {study.seeds}"
+        + (
+            " (one training seed: no interval in this report includes the training-seed noise)"
+            if len(study.seeds) == 1
+            else ""
+        )
+        + "; "
         + ("full study (all routings and the AQF ablations)." if rc.full else "default study."),
         f"- **Hardware**: {hw['cpu']}, {hw['cores']} cores, {hw['memory_gib']} GiB; accelerator: {hw['accelerator']}; "
         f"Python {hw['python']}, torch {hw['torch']}.",

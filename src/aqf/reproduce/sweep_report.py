@@ -301,7 +301,8 @@ def sweep_section(doc, study) -> None:
             f"`action_update_blocked`. Measured open loop on {res['eval_rows']} held-out val rows (generation "
             "greedy, direction with the instruction given) and on the val split's explicit left / right rows "
             "(separation; drift of the instruction tokens' states against the reference cell). Intervals: "
-            "Wilson 95%.",
+            "Wilson 95% over rows, which counts the rows of one episode as independent: narrower than an "
+            "interval over episodes would be.",
             "",
             markdown_table(HEADER, table_rows(res["cells"])),
             "",

@@ -352,8 +352,9 @@ def _vision_summary(vision: dict | None) -> dict | None:
     """What the report and metrics keep of the vision phase (None when it did not run)."""
     if vision is None:
         return None
-    keep = ("steps", "frames", "majority_category", "render_seconds", "train_seconds", "heldout", "shifted")
-    return {k: vision[k] for k in keep} | {"untrained_tower": vision["untrained_tower"]}
+    keep = ("steps", "frames", "training_domains", "majority_category", "render_seconds", "train_seconds")
+    keep += ("heldout", "shifted")
+    return {k: vision[k] for k in keep if k in vision} | {"untrained_tower": vision["untrained_tower"]}
 
 
 def held_out_report(bb: Backbone, builder: SequenceBuilder, val_t, shifted_t, rows: int, seed: int) -> dict:

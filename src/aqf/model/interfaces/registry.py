@@ -110,6 +110,12 @@ def display_name(name: str) -> str:
     return name
 
 
+def _direct_fusion_tags(c: DirectFusionConfig) -> list[str]:
+    """Direct fusion's visual source when it is not its default (the image latent), so that a
+    study's two direct-fusion runs carry two names."""
+    return ["vision encoder"] if c.visual_source != DirectFusionConfig().visual_source else []
+
+
 def _action_qformer_tags(q: ActionQFormerConfig) -> list[str]:
     """The paper's ablations, read from the settings (reduced sizes only below the defaults)."""
     ref = ActionQFormerConfig()
@@ -132,6 +138,8 @@ BUILT_IN = (
         "DF",
         DirectFusionConfig,
         "aqf.model.interfaces.modeling_interfaces:DirectFusion",
+        {},
+        _direct_fusion_tags,
     ),
     InterfaceSpec(
         "action_qformer",
