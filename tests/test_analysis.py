@@ -220,7 +220,8 @@ def test_analyze_writes_every_table_and_plot(tiny_runs, capsys):
     assert est["effective_rank"]["value"] == pytest.approx(rw["subspace"]["effective_rank"])
     assert est["boundary_share"]["value"] == pytest.approx(rw["group_shares"]["boundary"])
     for m in est.values():
-        assert m["unit"] == "rows" and m["units"] == 12 and m["lo"] <= m["hi"]
+        assert m["unit"] == "rows" and m["units"] == res["rows"]["left"] + res["rows"]["right"]
+        assert m["lo"] <= m["hi"]
     base = res["estimates"]["baselines"]["action_qformer"]
     assert 0 < base["boundary_share"]["uniform"] < 1
     assert base["effective_rank"]["numerical_rank"] >= 1 and base["effective_rank"]["isotropic"] > 1

@@ -39,6 +39,13 @@ def _shrink_pngs(root: Path, limit: int = 150_000) -> None:
             Image.open(p).convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(p, optimize=True)
 
 
+def _compact_json(src: Path, dst: Path) -> int:
+    """A JSON file without indentation (the comparison's per-episode counts are long lists)."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    dst.write_text(json.dumps(json.loads(src.read_text()), separators=(",", ":")))
+    return dst.stat().st_size
+
+
 def _analysis_without_curves(src: Path, dst: Path) -> int:
     a = json.loads(src.read_text())
     for r in a.get("rewriting", {}).values():
@@ -68,7 +75,7 @@ def collect(study: Path, out: Path) -> int:
     for seed in sorted(study.glob("seed*")):
         s = seed.name
         for f in sorted((seed / "eval" / "compare").glob("*.json")):  # its .md links figures left out
-            total += _copy(study, out, str(f.relative_to(study)))
+            total += _compact_json(f, out / f.relative_to(study))
         if (seed / "analysis" / "analysis.json").is_file():
             total += _analysis_without_curves(
                 seed / "analysis" / "analysis.json", out / s / "analysis" / "analysis.json"

@@ -34,6 +34,7 @@ import numpy as np
 from aqf.data.grammar import DirectionContext, Instruction, direction, longest_parsing_prefix
 from aqf.data.labeler import compatible_direction
 from aqf.data.semantics import MotionSemantics
+from aqf.errors import AQFError
 from aqf.sim.world import spl  # noqa: F401  (SPL, as Habitat computes it, lives with the success rule)
 from aqf.stats import Z95, cluster_rate_of, wilson_interval, wilson_rate
 
@@ -174,6 +175,12 @@ def episode_endings(episodes: list[dict]) -> dict:
 def step_rate(steps: list[dict], field: str, seed: int = 0) -> dict:
     """The rate of ``bool(step[field])`` over control ``steps`` with its cluster-bootstrap interval
     over episodes (:func:`aqf.stats.cluster_rate`) and the per-episode counts ``clusters``."""
+    missing = sum("episode_id" not in s for s in steps)
+    if missing:
+        raise AQFError(
+            f"{missing} of {len(steps)} step records have no episode_id (written by an older version): "
+            "rerun the evaluation into a new folder"
+        )
     est, clusters = cluster_rate_of(steps, "episode_id", lambda s: bool(s[field]), "episodes", seed=seed)
     return {**est.as_dict(), "clusters": clusters}
 

@@ -118,7 +118,8 @@ def run_sampler_sweep(
     return write_sweep(out, name, grid, cc)
 
 
-STEP_KEYS = ("generated", "ood", "instruction_direction_correct", "action_direction_correct", "scenario")
+# the episode id: step rates are clustered by episode (aqf.eval.metrics.step_rate)
+STEP_KEYS = ("episode_id", "generated", "ood", "instruction_direction_correct", "action_direction_correct", "scenario")
 
 
 def point_summary(k: int, n: int, blocks: dict[str, dict], envs: int, seed: int) -> dict:

@@ -367,6 +367,7 @@ def _analysis(doc: MarkdownDoc, study: Study, analyses: list[dict]) -> None:
         "",
         t["rewrite_share"],
         "",
+        *_estimates_table(analyses[0]),
         "**Attention stability of the target-noun tokens**",
         "",
         t["attention"],
@@ -390,6 +391,38 @@ def _analysis(doc: MarkdownDoc, study: Study, analyses: list[dict]) -> None:
         doc.figure(figs / name, cap)
     for png in sorted(figs.glob("attention_overlay_*_0.png")):
         doc.figure(png, f"Attention overlay ({png.stem.removeprefix('attention_overlay_')}).")
+
+
+def _estimates_table(analysis: dict) -> list[str]:
+    """The three measures the headline claims read, with their row-bootstrap intervals (lines)."""
+    from aqf.reproduce.report_claims import _fmt
+
+    est = analysis.get("estimates")
+    if not est:
+        return []
+    titles = {
+        "action_repr_cosine": "Left-right cosine at Action Repr.",
+        "effective_rank": "Effective rank of the rewriting",
+        "boundary_share": "Boundary-token share of the rewriting",
+    }
+    diff = est.get("differences", {}).get("action_qformer-direct_fusion", {})
+    rows = [
+        [
+            t,
+            _fmt(est["runs"].get("direct_fusion", {}).get(k), False),
+            _fmt(est["runs"].get("action_qformer", {}).get(k), False),
+            _fmt(diff.get(k), False),
+        ]
+        for k, t in titles.items()
+    ]
+    return [
+        f"**The headline's analysis measures** on the same {est['rows']} left / right rows, 95% intervals from "
+        f"{est['n_boot']} bootstrap resamples of the rows (within class; the difference paired: both interfaces "
+        "saw the same rows):",
+        "",
+        markdown_table(["Measure", "DF full update", "AQF full update", "AQF - DF"], rows),
+        "",
+    ]
 
 
 def summary_numbers(study: Study) -> dict:

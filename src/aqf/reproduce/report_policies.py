@@ -84,7 +84,9 @@ def policy_entry(study: Study, seed: int, spec: RunSpec, state: dict | None = No
         fams = pr.get("families", {})
         entry["probes"] = {f: v["correctness"]["value"] for f, v in fams.items()}
         entry["probes"]["all"] = pr["overall"]["correctness"]["value"]
-        entry["probe_intervals"] = {f: v["correctness"] for f, v in fams.items()}
+        entry["probe_intervals"] = {  # without the per-item counts (probes/metrics.json keeps them)
+            f: {k: x for k, x in v["correctness"].items() if k != "clusters"} for f, v in fams.items()
+        }
         entry["probes_collision_free"] = {
             f: v["correct_collision_free"]["value"] for f, v in fams.items() if "correct_collision_free" in v
         }
@@ -185,7 +187,10 @@ def _pct(x: float | None) -> str:
 def _interval(iv: dict | None) -> str:
     if not iv:
         return "–"
-    return f"{100 * iv['rate']:.1f}% [{100 * iv['lo']:.1f}, {100 * iv['hi']:.1f}]"
+    base = f"{100 * iv['rate']:.1f}%"
+    if iv.get("lo") is None or iv["lo"] != iv["lo"]:  # one episode: no interval
+        return base
+    return f"{base} [{100 * iv['lo']:.1f}, {100 * iv['hi']:.1f}]"
 
 
 def _with_blind(probes: dict, blind: dict, family: str, words: dict | None = None) -> str:
