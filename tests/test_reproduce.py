@@ -207,8 +207,12 @@ def _step_losses(run: Path) -> dict[int, float]:
     return {h["step"]: h["loss"] for h in state["log_history"] if "loss" in h}
 
 
-# what may differ between two runs of the same study: wall times, the command line, the code's state
+# what may differ between two runs of the same study: wall times, the command line, the code's state,
+# and the frozen tower's frame-cache counters (a backbone resumed from its last checkpoint trains
+# no step in the resuming process, so its cache sees no frame: a kill inside the 3-step backbone
+# stage lands there by chance)
 _RUN_SPECIFIC = {
+    "frozen_tower_features",
     "timings_ms",
     "timing",
     "train_seconds",
