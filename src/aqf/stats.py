@@ -227,25 +227,30 @@ def cluster_rate(
     return Estimate(value, lo, hi, "cluster_bootstrap", unit, m, K, N, None if math.isnan(deff) else deff)
 
 
-def cluster_rate_of(records: Sequence[dict], cluster_key: str, event: Callable[[dict], bool], unit: str, **kw):
-    """:func:`cluster_rate` of per-trial ``records`` grouped by ``record[cluster_key]`` (a string
-    or a tuple of keys), ``event(record)`` the outcome; the clusters' first stratum key is
-    ``kw['stratum_key']`` when given."""
-    stratum_key = kw.pop("stratum_key", None)
-    keys = (cluster_key,) if isinstance(cluster_key, str) else tuple(cluster_key)
+def cluster_rate_of(
+    records: Sequence[dict],
+    cluster_key: Callable[[dict], object] | str,
+    event: Callable[[dict], bool],
+    unit: str,
+    stratum_key: Callable[[dict], object] | str | None = None,
+    **kw,
+):
+    """(:func:`cluster_rate`, the clusters ``[k, n]`` or ``[k, n, stratum]``) of per-trial
+    ``records`` grouped by ``cluster_key`` (a record's field name, or a function of the record),
+    ``event(record)`` the outcome, the clusters resampled within ``stratum_key``'s values (a field
+    name or a function) when given; ``kw`` goes to :func:`cluster_rate`."""
+    key = (lambda r: r[cluster_key]) if isinstance(cluster_key, str) else cluster_key
+    stratum = (lambda r: r.get(stratum_key)) if isinstance(stratum_key, str) else stratum_key
     counts: dict = {}
     for r in records:
-        c = counts.setdefault(tuple(r[x] for x in keys), [0, 0, r.get(stratum_key) if stratum_key else None])
+        c = counts.setdefault(key(r), [0, 0] + ([stratum(r)] if stratum else []))
         c[0] += bool(event(r))
         c[1] += 1
     vals = list(counts.values())
-    return cluster_rate(
-        [v[0] for v in vals],
-        [v[1] for v in vals],
-        unit,
-        strata=[v[2] for v in vals] if stratum_key else None,
-        **kw,
-    ), [[v[0], v[1]] + ([v[2]] if stratum_key else []) for v in vals]
+    est = cluster_rate(
+        [v[0] for v in vals], [v[1] for v in vals], unit, strata=[v[2] for v in vals] if stratum else None, **kw
+    )
+    return est, vals
 
 
 def seed_interval(values: Sequence[float]) -> Estimate:

@@ -140,7 +140,6 @@ def instruction_agrees(
 
 
 # --------------------------------------------------------------------------- aggregation
-ENDINGS = ("success", "stopped_by_instruction", "stopped_still", "timeout", "failed")
 ENDING_TITLES = {
     "success": "success",
     "stopped_by_instruction": "stopped short (a 'stop' instruction)",
@@ -148,6 +147,7 @@ ENDING_TITLES = {
     "timeout": "time-out (step or time cap)",
     "failed": "crashed",
 }
+ENDINGS = tuple(ENDING_TITLES)
 
 
 def episode_ending(e: dict) -> str:

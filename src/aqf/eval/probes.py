@@ -46,7 +46,7 @@ from aqf.sim.domains import get_domain
 from aqf.sim.probes import build_probe
 from aqf.sim.robot import Pose, world_to_local
 from aqf.sim.scene import SceneSpec
-from aqf.stats import cluster_rate, wilson_rate
+from aqf.stats import cluster_rate_of, wilson_rate
 
 FAMILIES = {
     "directional_control": "bifurcation",
@@ -287,19 +287,11 @@ def probe_item_key(sample: dict) -> tuple:
     )
 
 
-def _item_rate(rows: list[dict], event: Callable[[dict], bool], seed: int, stratified: bool) -> dict:
+def _item_rate(rows: list[dict], event: Callable[[dict], bool], seed: int) -> dict:
     """Rate of ``event`` over the samples of ``rows`` with the bootstrap interval over items
-    (within families when ``stratified``), and the per-item counts ``clusters``."""
-    counts: dict = {}
-    for r in rows:
-        c = counts.setdefault(probe_item_key(r), [0, 0, r["family"]])
-        c[0] += bool(event(r))
-        c[1] += 1
-    cl = list(counts.values())
-    est = cluster_rate(
-        [c[0] for c in cl], [c[1] for c in cl], "items", strata=[c[2] for c in cl] if stratified else None, seed=seed
-    )
-    return {**est.as_dict(), "clusters": cl}
+    (within families), and the per-item counts ``clusters`` (``[k, n, family]``)."""
+    est, clusters = cluster_rate_of(rows, probe_item_key, event, "items", stratum_key="family", seed=seed)
+    return {**est.as_dict(), "clusters": clusters}
 
 
 def correct_and_collision_free(sample: dict) -> bool:
@@ -317,17 +309,16 @@ def probe_metrics(samples: list[dict], seed: int = 0) -> dict:
 
     def block(rows: list[dict]) -> dict:
         rep = [r for r in rows if r["representative"]]
-        strat = len({r["family"] for r in rows}) > 1
         return {
             "samples": len(rows),
             "pairs": len(rep),
-            "correctness": _item_rate(rows, lambda r: r["correct"], seed, strat),
-            "correct_collision_free": _item_rate(rows, correct_and_collision_free, seed, strat),
+            "correctness": _item_rate(rows, lambda r: r["correct"], seed),
+            "correct_collision_free": _item_rate(rows, correct_and_collision_free, seed),
             "representative_correctness": wilson_rate(sum(r["correct"] for r in rep), len(rep), "items").as_dict(),
             "representative_correct_collision_free": wilson_rate(
                 sum(correct_and_collision_free(r) for r in rep), len(rep), "items"
             ).as_dict(),
-            "collision": _item_rate(rows, lambda r: r["collision"], seed, strat),
+            "collision": _item_rate(rows, lambda r: r["collision"], seed),
             "quality": bootstrap_mean([r["quality"] for r in rows], seed=seed).as_dict(),
         }
 
